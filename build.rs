@@ -1,0 +1,26 @@
+//! Compiles `proto/` without `protoc`: protox parses the files into a descriptor set, which
+//! is written to `OUT_DIR/mantra_descriptor.bin` for server reflection (tonic's
+//! `compile_fds` does not write it) and handed to tonic-prost-build for code generation.
+use prost::Message;
+use std::path::PathBuf;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    println!("cargo:rerun-if-changed=proto");
+    println!("cargo:rerun-if-changed=migrations");
+    let mut files = Vec::new();
+    for entry in std::fs::read_dir("proto/mantra/v1")? {
+        let path = entry?.path();
+        if path.extension().is_some_and(|e| e == "proto") {
+            files.push(path);
+        }
+    }
+    files.sort();
+    let fds = protox::compile(&files, ["proto"])?;
+    let out = PathBuf::from(std::env::var("OUT_DIR")?);
+    std::fs::write(out.join("mantra_descriptor.bin"), fds.encode_to_vec())?;
+    tonic_prost_build::configure()
+        .build_server(true)
+        .build_client(true)
+        .compile_fds(fds)?;
+    Ok(())
+}

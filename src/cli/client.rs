@@ -1,0 +1,125 @@
+//! Connecting to a server, and reporting failures the same way for every command.
+
+use super::ClientOpts;
+use crate::error::Error;
+use crate::proto::dataset_service_client::DatasetServiceClient;
+use crate::server::MAX_MESSAGE_BYTES;
+use crate::service::status::code_of;
+use std::fmt;
+use tonic::Code;
+use tonic::transport::{Channel, Endpoint};
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+
+/// A failed command: the gRPC code (when there is one) and the message.
+#[derive(Debug)]
+pub struct CliError {
+    pub code: Option<Code>,
+    pub message: String,
+}
+
+impl CliError {
+    pub fn local(message: impl Into<String>) -> Self {
+        CliError {
+            code: None,
+            message: message.into(),
+        }
+    }
+}
+
+impl fmt::Display for CliError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.code {
+            Some(code) => write!(f, "{}: {}", code_name(code), self.message),
+            None => f.write_str(&self.message),
+        }
+    }
+}
+
+impl From<tonic::Status> for CliError {
+    fn from(status: tonic::Status) -> Self {
+        CliError {
+            code: Some(status.code()),
+            message: status.message().to_owned(),
+        }
+    }
+}
+
+impl From<Error> for CliError {
+    fn from(error: Error) -> Self {
+        CliError {
+            code: Some(code_of(&error)),
+            message: error.to_string(),
+        }
+    }
+}
+
+/// The canonical upper-case name of a status code, as gRPC tooling prints it.
+pub fn code_name(code: Code) -> &'static str {
+    match code {
+        Code::Ok => "OK",
+        Code::Cancelled => "CANCELLED",
+        Code::Unknown => "UNKNOWN",
+        Code::InvalidArgument => "INVALID_ARGUMENT",
+        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+        Code::NotFound => "NOT_FOUND",
+        Code::AlreadyExists => "ALREADY_EXISTS",
+        Code::PermissionDenied => "PERMISSION_DENIED",
+        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        Code::FailedPrecondition => "FAILED_PRECONDITION",
+        Code::Aborted => "ABORTED",
+        Code::OutOfRange => "OUT_OF_RANGE",
+        Code::Unimplemented => "UNIMPLEMENTED",
+        Code::Internal => "INTERNAL",
+        Code::Unavailable => "UNAVAILABLE",
+        Code::DataLoss => "DATA_LOSS",
+        Code::Unauthenticated => "UNAUTHENTICATED",
+    }
+}
+
+/// Opens a channel to `--server`.
+pub async fn connect(opts: &ClientOpts) -> Result<Channel, CliError> {
+    let endpoint = Endpoint::from_shared(opts.server.clone())
+        .map_err(|e| CliError::local(format!("--server: '{}' is not a URL: {e}", opts.server)))?
+        .tcp_nodelay(true);
+    endpoint.connect().await.map_err(|e| CliError {
+        code: Some(Code::Unavailable),
+        message: format!("cannot connect to {}: {e}", opts.server),
+    })
+}
+
+/// A data-set client with the message limits set explicitly.
+pub async fn dataset_client(opts: &ClientOpts) -> Result<DatasetServiceClient<Channel>, CliError> {
+    Ok(DatasetServiceClient::new(connect(opts).await?)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES))
+}
+
+/// `mantra health`: exit 0 when the server reports SERVING.
+pub async fn health(opts: &ClientOpts) -> Result<(), CliError> {
+    let mut client = HealthClient::new(connect(opts).await?);
+    let response = client
+        .check(HealthCheckRequest {
+            service: String::new(),
+        })
+        .await?
+        .into_inner();
+    let status = ServingStatus::try_from(response.status).unwrap_or(ServingStatus::Unknown);
+    let name = status.as_str_name();
+    if opts.json {
+        println!(
+            "{}",
+            serde_json::json!({ "status": name, "server": opts.server })
+        );
+    } else {
+        println!("{}: {name}", opts.server);
+    }
+    if status == ServingStatus::Serving {
+        Ok(())
+    } else {
+        Err(CliError {
+            code: Some(Code::Unavailable),
+            message: format!("server reports {name}"),
+        })
+    }
+}

@@ -1,0 +1,254 @@
+//! `mantra dataset …`: upload, list, show, download, delete.
+
+use super::client::{CliError, dataset_client};
+use super::files::{CsvWriter, RowSource, open_matrix};
+use super::progress::Progress;
+use super::{ClientOpts, DatasetAction};
+use crate::codec::{decode_f64s, encode_f64s};
+use crate::dataset::{ColumnSpec, Role};
+use crate::ingest::STORE_CHUNK_BYTES;
+use crate::proto::{self, upload_request::Kind};
+use crate::service::convert::column_to_proto;
+use serde_json::{Value, json};
+use std::path::{Path, PathBuf};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+pub async fn run(opts: &ClientOpts, action: DatasetAction) -> Result<(), CliError> {
+    match action {
+        DatasetAction::Upload {
+            file,
+            name,
+            robot,
+            sample_rate,
+            columns,
+        } => upload(opts, file, name, robot, sample_rate, columns).await,
+        DatasetAction::List { page_size } => list(opts, page_size).await,
+        DatasetAction::Show { id } => {
+            let mut client = dataset_client(opts).await?;
+            let info = client
+                .get(proto::GetDatasetRequest { id })
+                .await?
+                .into_inner();
+            print_info(opts, &info);
+            Ok(())
+        }
+        DatasetAction::Download { id, output } => download(opts, id, &output).await,
+        DatasetAction::Delete { id } => {
+            let mut client = dataset_client(opts).await?;
+            client
+                .delete(proto::DeleteDatasetRequest { id: id.clone() })
+                .await?;
+            if opts.json {
+                println!("{}", json!({ "id": id, "deleted": true }));
+            } else {
+                println!("deleted {id}");
+            }
+            Ok(())
+        }
+    }
+}
+
+/// The JSON form of a data set's metadata, shared by every command that prints one.
+pub fn info_json(info: &proto::DatasetInfo) -> Value {
+    let columns: Vec<Value> = info
+        .columns
+        .iter()
+        .map(|c| {
+            let role = crate::service::convert::role_from_proto(c.role, "role")
+                .ok()
+                .flatten()
+                .unwrap_or(Role::Other);
+            let mut col = json!({ "name": c.name, "role": role.as_str() });
+            if let Some(j) = c.joint_index {
+                col["joint_index"] = json!(j);
+            }
+            col
+        })
+        .collect();
+    json!({
+        "id": info.id,
+        "name": info.name,
+        "robot": info.robot,
+        "sample_rate_hz": info.sample_rate_hz,
+        "rows": info.rows,
+        "cols": info.cols,
+        "byte_size": info.byte_size,
+        "sha256": info.sha256,
+        "created_at": info.created_at,
+        "columns": columns,
+    })
+}
+
+fn print_info(opts: &ClientOpts, info: &proto::DatasetInfo) {
+    if opts.json {
+        println!("{}", info_json(info));
+    } else {
+        println!("id:          {}", info.id);
+        println!("name:        {}", info.name);
+        println!("robot:       {}", info.robot);
+        println!("sample rate: {} Hz", info.sample_rate_hz);
+        println!("shape:       {} × {}", info.rows, info.cols);
+        println!(
+            "size:        {} bytes, sha256 {}",
+            info.byte_size, info.sha256
+        );
+        println!("created:     {}", info.created_at);
+        let names: Vec<&str> = info.columns.iter().map(|c| c.name.as_str()).collect();
+        println!("columns:     {}", names.join(", "));
+    }
+}
+
+async fn upload(
+    opts: &ClientOpts,
+    file: PathBuf,
+    name: String,
+    robot: String,
+    sample_rate_hz: f64,
+    columns: Option<Vec<String>>,
+) -> Result<(), CliError> {
+    let source = open_matrix(&file, columns)?;
+    let file_bytes = std::fs::metadata(&file).map(|m| m.len()).unwrap_or(0);
+    let header = proto::UploadHeader {
+        name,
+        robot,
+        sample_rate_hz,
+        columns: source
+            .column_names()
+            .iter()
+            .map(|n| column_to_proto(&ColumnSpec::from_name(n)))
+            .collect(),
+    };
+    let mut client = dataset_client(opts).await?;
+    let (tx, rx) = mpsc::channel(4);
+    let producer = tokio::task::spawn_blocking(move || send_rows(source, header, tx, file_bytes));
+    let (response, produced) = tokio::join!(client.upload(ReceiverStream::new(rx)), producer);
+    produced.map_err(|e| CliError::local(format!("reader thread failed: {e}")))??;
+    let info = response?.into_inner();
+    print_info(opts, &info);
+    Ok(())
+}
+
+/// Reads the file in blocks under the message limit and sends them. On a read error it
+/// sends an empty message, which makes the server abandon the upload, so a bad file never
+/// leaves a truncated data set behind.
+fn send_rows(
+    mut source: Box<dyn RowSource>,
+    header: proto::UploadHeader,
+    tx: mpsc::Sender<proto::UploadRequest>,
+    file_bytes: u64,
+) -> Result<(), CliError> {
+    let send = |kind| tx.blocking_send(proto::UploadRequest { kind });
+    if send(Some(Kind::Header(header))).is_err() {
+        return Ok(()); // the server already answered; its status is reported
+    }
+    let cols = source.column_names().len();
+    let rows_per_block = (STORE_CHUNK_BYTES / (8 * cols)).max(1);
+    let mut progress = Progress::new("upload", file_bytes);
+    let mut values = Vec::with_capacity(rows_per_block * cols);
+    loop {
+        values.clear();
+        match source.read_rows(rows_per_block, &mut values) {
+            Ok(0) => break,
+            Ok(_) => {
+                if send(Some(Kind::Data(encode_f64s(&values)))).is_err() {
+                    return Ok(());
+                }
+                progress.update(source.position());
+            }
+            Err(e) => {
+                let _ = send(None);
+                return Err(e);
+            }
+        }
+    }
+    progress.finish(source.position());
+    Ok(())
+}
+
+async fn list(opts: &ClientOpts, page_size: u32) -> Result<(), CliError> {
+    let mut client = dataset_client(opts).await?;
+    let mut all = Vec::new();
+    let mut page_token = String::new();
+    loop {
+        let page = client
+            .list(proto::ListDatasetsRequest {
+                page_size,
+                page_token,
+            })
+            .await?
+            .into_inner();
+        all.extend(page.datasets);
+        if page.next_page_token.is_empty() {
+            break;
+        }
+        page_token = page.next_page_token;
+    }
+    if opts.json {
+        let datasets: Vec<Value> = all.iter().map(info_json).collect();
+        println!("{}", json!({ "datasets": datasets }));
+    } else if all.is_empty() {
+        println!("no data sets");
+    } else {
+        println!(
+            "{:<32} {:>10} {:>5}  {:<12} name",
+            "id", "rows", "cols", "robot"
+        );
+        for d in &all {
+            println!(
+                "{:<32} {:>10} {:>5}  {:<12} {}",
+                d.id, d.rows, d.cols, d.robot, d.name
+            );
+        }
+    }
+    Ok(())
+}
+
+async fn download(opts: &ClientOpts, id: String, output: &Path) -> Result<(), CliError> {
+    let mut client = dataset_client(opts).await?;
+    let mut stream = client
+        .download(proto::DownloadDatasetRequest { id })
+        .await?
+        .into_inner();
+    let first = stream
+        .message()
+        .await?
+        .ok_or_else(|| CliError::local("the server sent an empty download"))?;
+    let info = first
+        .info
+        .clone()
+        .ok_or_else(|| CliError::local("the server's first download message has no metadata"))?;
+    let names: Vec<String> = info.columns.iter().map(|c| c.name.clone()).collect();
+    let mut writer = CsvWriter::create(output, &names)?;
+    let mut progress = Progress::new("download", info.byte_size);
+    let mut received = 0u64;
+    let mut message = Some(first);
+    while let Some(m) = message {
+        let values = decode_f64s(&m.data)?;
+        writer.write_values(&values)?;
+        received += m.data.len() as u64;
+        progress.update(received);
+        message = stream.message().await?;
+    }
+    writer.finish()?;
+    progress.finish(received);
+    if received != info.byte_size {
+        return Err(CliError::local(format!(
+            "download ended after {received} of {} bytes",
+            info.byte_size
+        )));
+    }
+    if opts.json {
+        let mut v = info_json(&info);
+        v["output"] = json!(output.display().to_string());
+        println!("{v}");
+    } else {
+        println!(
+            "wrote {} rows × {} columns to {}",
+            info.rows,
+            info.cols,
+            output.display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,130 @@
+//! The `mantra` command line. `serve` runs the server; every other command is a gRPC
+//! client that takes `--server URL` (env `MANTRA_SERVER`) and `--json`, which prints
+//! exactly one JSON object on stdout. A failing command prints the status code and the
+//! message on stderr and exits non-zero.
+
+mod client;
+mod datasets;
+mod files;
+mod progress;
+
+use crate::server::{Application, DEFAULT_MAX_DATASET_BYTES, ServerConfig, shutdown_signal};
+use clap::{Args, Parser, Subcommand};
+pub use client::CliError;
+use std::path::PathBuf;
+
+/// mantra: alignment-based transfer learning for robot models, as a gRPC service.
+#[derive(Debug, Parser)]
+#[command(name = "mantra", version, about, propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the gRPC server.
+    Serve(ServeArgs),
+    /// Check that a server answers SERVING (exit 0) or not (exit 1).
+    Health(ClientOpts),
+    /// Upload, list, show, download and delete data sets.
+    Dataset(DatasetCommand),
+}
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Address to listen on; port 0 picks a free port.
+    #[arg(long, env = "MANTRA_ADDR", default_value = "127.0.0.1:50051")]
+    pub addr: String,
+    /// Database URL; the file is created if missing.
+    #[arg(long, env = "MANTRA_DB", default_value = "sqlite://mantra.db")]
+    pub db: String,
+    /// Largest accepted data set, in bytes (default 2 GiB).
+    #[arg(long, env = "MANTRA_MAX_DATASET_BYTES", default_value_t = DEFAULT_MAX_DATASET_BYTES)]
+    pub max_dataset_bytes: u64,
+}
+
+/// Options shared by every client command.
+#[derive(Debug, Clone, Args)]
+pub struct ClientOpts {
+    /// Server URL.
+    #[arg(
+        long,
+        global = true,
+        env = "MANTRA_SERVER",
+        default_value = "http://127.0.0.1:50051"
+    )]
+    pub server: String,
+    /// Print exactly one JSON object on stdout.
+    #[arg(long, global = true)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct DatasetCommand {
+    #[command(flatten)]
+    pub opts: ClientOpts,
+    #[command(subcommand)]
+    pub action: DatasetAction,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum DatasetAction {
+    /// Upload a CSV file with a header row, or a 2-D little-endian .npy file (C order,
+    /// float64/float32/int64/int32) with --columns. Roles follow from the column names:
+    /// t time, q<i> joint position, dq<i> velocity, ddq<i> acceleration, tau<i> torque,
+    /// x/y/z end-effector position, anything else other.
+    Upload {
+        file: PathBuf,
+        /// Name of the data set.
+        #[arg(long)]
+        name: String,
+        /// Robot that recorded it.
+        #[arg(long, default_value = "")]
+        robot: String,
+        /// Sample rate in Hz (0 = unknown).
+        #[arg(long, default_value_t = 0.0)]
+        sample_rate: f64,
+        /// Column names for a .npy file, comma-separated.
+        #[arg(long, value_delimiter = ',')]
+        columns: Option<Vec<String>>,
+    },
+    /// List data sets.
+    List {
+        /// Data sets per request (the command pages through all of them).
+        #[arg(long, default_value_t = 100)]
+        page_size: u32,
+    },
+    /// Show one data set's metadata.
+    Show { id: String },
+    /// Download a data set to CSV (values round-trip exactly).
+    Download {
+        id: String,
+        /// Output CSV file.
+        #[arg(short = 'o', long = "output")]
+        output: PathBuf,
+    },
+    /// Delete a data set.
+    Delete { id: String },
+}
+
+/// Runs a parsed command line.
+pub async fn run(cli: Cli) -> Result<(), CliError> {
+    match cli.command {
+        Command::Serve(args) => serve(args).await,
+        Command::Health(opts) => client::health(&opts).await,
+        Command::Dataset(cmd) => datasets::run(&cmd.opts, cmd.action).await,
+    }
+}
+
+async fn serve(args: ServeArgs) -> Result<(), CliError> {
+    let app = Application::build(ServerConfig {
+        addr: args.addr,
+        db_url: args.db,
+        max_dataset_bytes: args.max_dataset_bytes,
+    })
+    .await?;
+    println!("mantra listening on {}", app.local_addr());
+    app.run_until(shutdown_signal()).await?;
+    Ok(())
+}

@@ -1,0 +1,199 @@
+//! The one matrix codec: row-major little-endian IEEE-754 f64 bytes, the wire and storage
+//! format of every matrix (numpy: `a.astype('<f8').tobytes()` / `np.frombuffer(b, '<f8')`).
+//!
+//! [`RowAssembler`] turns a stream of arbitrarily cut byte chunks into blocks of whole rows
+//! of a bounded size, checking every value on the way, so a data set of any length is
+//! validated and stored in one pass with bounded memory.
+
+use crate::error::{Error, Result};
+
+/// Bytes of one f64.
+pub const F64_BYTES: usize = 8;
+
+/// Encodes values as little-endian f64 bytes.
+pub fn encode_f64s(values: &[f64]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(values.len() * F64_BYTES);
+    for v in values {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out
+}
+
+/// Decodes little-endian f64 bytes; the length must be a multiple of 8.
+pub fn decode_f64s(bytes: &[u8]) -> Result<Vec<f64>> {
+    if bytes.len() % F64_BYTES != 0 {
+        return Err(Error::invalid(
+            "data",
+            format!("byte length {} is not a multiple of 8", bytes.len()),
+        ));
+    }
+    Ok(bytes
+        .chunks_exact(F64_BYTES)
+        .map(|b| f64::from_le_bytes(b.try_into().expect("chunks_exact yields 8 bytes")))
+        .collect())
+}
+
+/// Finds the first value that is NaN or ±Inf in a block of whole rows starting at
+/// `first_row`, as `(row, col, value)`.
+pub fn first_non_finite(block: &[u8], cols: usize, first_row: u64) -> Option<(u64, usize, f64)> {
+    block
+        .chunks_exact(F64_BYTES)
+        .enumerate()
+        .find_map(|(i, b)| {
+            let v = f64::from_le_bytes(b.try_into().expect("chunks_exact yields 8 bytes"));
+            (!v.is_finite()).then(|| (first_row + (i / cols) as u64, i % cols, v))
+        })
+}
+
+/// A block of whole rows produced by [`RowAssembler`].
+#[derive(Debug, PartialEq)]
+pub struct RowBlock {
+    /// Index of the block's first row in the whole matrix.
+    pub row_start: u64,
+    pub rows: u64,
+    pub bytes: Vec<u8>,
+}
+
+/// Re-cuts a byte stream into blocks of whole rows of at most `block_bytes` (but at least
+/// one row).
+#[derive(Debug)]
+pub struct RowAssembler {
+    row_bytes: usize,
+    block_bytes: usize,
+    pending: Vec<u8>,
+    rows_emitted: u64,
+    total_bytes: u64,
+}
+
+impl RowAssembler {
+    /// `cols` must be at least 1.
+    pub fn new(cols: usize, target_block_bytes: usize) -> Self {
+        let row_bytes = cols.max(1) * F64_BYTES;
+        let rows_per_block = (target_block_bytes / row_bytes).max(1);
+        RowAssembler {
+            row_bytes,
+            block_bytes: rows_per_block * row_bytes,
+            pending: Vec::new(),
+            rows_emitted: 0,
+            total_bytes: 0,
+        }
+    }
+
+    /// Bytes pushed so far.
+    pub fn total_bytes(&self) -> u64 {
+        self.total_bytes
+    }
+
+    /// Appends bytes and returns every full block now available.
+    pub fn push(&mut self, mut data: &[u8]) -> Vec<RowBlock> {
+        self.total_bytes += data.len() as u64;
+        let mut blocks = Vec::new();
+        while !data.is_empty() {
+            let room = self.block_bytes - self.pending.len();
+            let take = room.min(data.len());
+            if self.pending.is_empty() && take == self.block_bytes {
+                // Fast path: a whole block straight from the input, no staging copy.
+                blocks.push(self.block(data[..take].to_vec()));
+            } else {
+                self.pending.extend_from_slice(&data[..take]);
+                if self.pending.len() == self.block_bytes {
+                    let full = std::mem::take(&mut self.pending);
+                    blocks.push(self.block(full));
+                }
+            }
+            data = &data[take..];
+        }
+        blocks
+    }
+
+    /// Ends the stream: returns the last (short) block, or an error if the bytes do not
+    /// form whole rows.
+    pub fn finish(mut self) -> Result<(Option<RowBlock>, u64)> {
+        if self.total_bytes % self.row_bytes as u64 != 0 {
+            return Err(Error::invalid(
+                "data",
+                format!(
+                    "byte length {} is not a multiple of 8·cols = {}",
+                    self.total_bytes, self.row_bytes
+                ),
+            ));
+        }
+        let last = if self.pending.is_empty() {
+            None
+        } else {
+            let rest = std::mem::take(&mut self.pending);
+            Some(self.block(rest))
+        };
+        Ok((last, self.rows_emitted))
+    }
+
+    fn block(&mut self, bytes: Vec<u8>) -> RowBlock {
+        let rows = (bytes.len() / self.row_bytes) as u64;
+        let block = RowBlock {
+            row_start: self.rows_emitted,
+            rows,
+            bytes,
+        };
+        self.rows_emitted += rows;
+        block
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn encoding_round_trips_every_bit_pattern_class() {
+        let values = [0.0, -0.0, f64::MIN_POSITIVE, 5e-324, -1.5e308, 1.0 / 3.0];
+        let decoded = decode_f64s(&encode_f64s(&values)).unwrap();
+        for (a, b) in values.iter().zip(&decoded) {
+            assert_eq!(a.to_bits(), b.to_bits());
+        }
+    }
+
+    #[test]
+    fn assembler_cuts_arbitrary_chunks_into_whole_row_blocks() {
+        let cols = 3;
+        let values: Vec<f64> = (0..100).map(f64::from).collect::<Vec<_>>()[..99].to_vec();
+        let bytes = encode_f64s(&values);
+        let mut asm = RowAssembler::new(cols, 5 * cols * F64_BYTES);
+        let mut blocks = Vec::new();
+        for piece in bytes.chunks(17) {
+            blocks.extend(asm.push(piece));
+        }
+        let (last, rows) = asm.finish().unwrap();
+        blocks.extend(last);
+        assert_eq!(rows, 33);
+        let mut expected_start = 0;
+        let mut joined = Vec::new();
+        for b in &blocks {
+            assert_eq!(b.row_start, expected_start);
+            assert!(b.rows <= 5);
+            expected_start += b.rows;
+            joined.extend_from_slice(&b.bytes);
+        }
+        assert_eq!(joined, bytes);
+    }
+
+    #[test]
+    fn assembler_rejects_a_partial_row_naming_the_row_width() {
+        let mut asm = RowAssembler::new(2, 1024);
+        asm.push(&[0u8; 24]);
+        let err = asm.finish().unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "data: byte length 24 is not a multiple of 8·cols = 16"
+        );
+    }
+
+    #[test]
+    fn non_finite_values_are_located_by_row_and_column() {
+        let bytes = encode_f64s(&[1.0, 2.0, 3.0, f64::NEG_INFINITY]);
+        assert_eq!(
+            first_non_finite(&bytes, 2, 10),
+            Some((11, 1, f64::NEG_INFINITY))
+        );
+        assert_eq!(first_non_finite(&bytes[..16], 2, 0), None);
+    }
+}

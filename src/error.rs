@@ -1,0 +1,54 @@
+//! The domain error type. Every failure a client can cause is one of these variants; the
+//! service layer maps them to gRPC codes in exactly one place (`service::status`).
+
+use std::fmt;
+
+/// What went wrong, in terms a client can act on.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Error {
+    /// Bad data from the client: names the field and the reason.
+    InvalidArgument { field: String, reason: String },
+    /// An id that does not exist (or is of the wrong kind).
+    NotFound { kind: &'static str, id: String },
+    /// The request is well-formed but the state does not allow it.
+    FailedPrecondition(String),
+    /// A configured limit was exceeded.
+    ResourceExhausted(String),
+    /// A concurrent change got in the way (for example, deleted mid-download).
+    Aborted(String),
+    /// A bug or an infrastructure failure; never caused by client input alone.
+    Internal(String),
+}
+
+impl Error {
+    pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Error::InvalidArgument {
+            field: field.into(),
+            reason: reason.into(),
+        }
+    }
+
+    pub fn not_found(kind: &'static str, id: impl Into<String>) -> Self {
+        Error::NotFound {
+            kind,
+            id: id.into(),
+        }
+    }
+}
+
+impl fmt::Display for Error {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Error::InvalidArgument { field, reason } => write!(f, "{field}: {reason}"),
+            Error::NotFound { kind, id } => write!(f, "{kind} {id} not found"),
+            Error::FailedPrecondition(m)
+            | Error::ResourceExhausted(m)
+            | Error::Aborted(m)
+            | Error::Internal(m) => f.write_str(m),
+        }
+    }
+}
+
+impl std::error::Error for Error {}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;

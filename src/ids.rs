@@ -1,0 +1,86 @@
+//! Typed, self-describing ids: a kind prefix (`ds_`) and 26 lowercase hex digits, the first
+//! 12 of which are the creation time in milliseconds so ids sort roughly by age.
+
+use crate::error::{Error, Result};
+use std::fmt;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+const HEX_DIGITS: usize = 26;
+
+fn fresh(prefix: &str) -> String {
+    let millis = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0);
+    let random: u64 = rand::random::<u64>() & 0x00ff_ffff_ffff_ffff;
+    format!("{prefix}{:012x}{random:014x}", millis & 0xffff_ffff_ffff)
+}
+
+fn parse(prefix: &str, kind: &'static str, field: &str, raw: &str) -> Result<String> {
+    let Some(rest) = raw.strip_prefix(prefix) else {
+        if raw.is_empty() {
+            return Err(Error::invalid(field, format!("missing {kind} id")));
+        }
+        return Err(Error::invalid(
+            field,
+            format!("'{raw}' is not a {kind} id (expected {prefix}…)"),
+        ));
+    };
+    if rest.len() != HEX_DIGITS || !rest.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f')) {
+        return Err(Error::invalid(
+            field,
+            format!(
+                "'{raw}' is not a well-formed {kind} id ({prefix} and {HEX_DIGITS} hex digits)"
+            ),
+        ));
+    }
+    Ok(raw.to_owned())
+}
+
+/// The id of a stored data set, `ds_…`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct DatasetId(String);
+
+impl DatasetId {
+    pub const PREFIX: &'static str = "ds_";
+
+    pub fn generate() -> Self {
+        DatasetId(fresh(Self::PREFIX))
+    }
+
+    /// Parses a client-supplied id; `field` names the request field for the error.
+    pub fn parse(raw: &str, field: &str) -> Result<Self> {
+        parse(Self::PREFIX, "data set", field, raw).map(DatasetId)
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl fmt::Display for DatasetId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn generated_ids_parse_back_and_are_distinct() {
+        let a = DatasetId::generate();
+        let b = DatasetId::generate();
+        assert_ne!(a, b);
+        assert_eq!(DatasetId::parse(a.as_str(), "id").unwrap(), a);
+    }
+
+    #[test]
+    fn ids_of_another_kind_are_rejected_with_the_field_name() {
+        let err = DatasetId::parse("al_0123", "source_id").unwrap_err();
+        assert!(err.to_string().starts_with("source_id: "), "{err}");
+        assert!(DatasetId::parse("ds_xyz", "id").is_err());
+        assert!(DatasetId::parse("", "id").is_err());
+    }
+}

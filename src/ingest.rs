@@ -1,0 +1,131 @@
+//! Writing an uploaded data set: the bytes are re-cut into whole-row blocks, every value is
+//! checked, the SHA-256 is accumulated, and each block is stored as a chunk of a pending
+//! data set, which is published only when the stream ends cleanly. Dropping an unfinished
+//! [`UploadWriter`] (a failed or cancelled stream) deletes what was stored.
+
+use crate::codec::{RowAssembler, RowBlock, first_non_finite};
+use crate::dataset::DatasetHeader;
+use crate::error::{Error, Result};
+use crate::store::{DatasetRecord, PendingUpload, Store};
+use sha2::{Digest, Sha256};
+
+/// Target size of one stored chunk (whole rows; at least one row).
+pub const STORE_CHUNK_BYTES: usize = 4 << 20;
+
+/// An upload in progress.
+pub struct UploadWriter {
+    store: Store,
+    pending: Option<PendingUpload>,
+    assembler: RowAssembler,
+    hasher: Sha256,
+    next_chunk: i64,
+    max_bytes: u64,
+}
+
+impl UploadWriter {
+    /// Registers a pending data set for `header`.
+    pub async fn begin(store: Store, header: DatasetHeader, max_bytes: u64) -> Result<Self> {
+        let cols = header.columns.len();
+        let pending = store.begin_upload(header).await?;
+        Ok(UploadWriter {
+            store,
+            pending: Some(pending),
+            assembler: RowAssembler::new(cols, STORE_CHUNK_BYTES),
+            hasher: Sha256::new(),
+            next_chunk: 0,
+            max_bytes,
+        })
+    }
+
+    /// Adds the next bytes of the row-major matrix.
+    pub async fn write(&mut self, bytes: &[u8]) -> Result<()> {
+        let total = self.assembler.total_bytes() + bytes.len() as u64;
+        if total > self.max_bytes {
+            return Err(Error::ResourceExhausted(format!(
+                "data: the data set exceeds the server's limit of {} bytes",
+                self.max_bytes
+            )));
+        }
+        for block in self.assembler.push(bytes) {
+            self.store_block(block).await?;
+        }
+        Ok(())
+    }
+
+    /// Ends the stream and publishes the data set.
+    pub async fn finish(mut self) -> Result<DatasetRecord> {
+        let assembler = std::mem::replace(&mut self.assembler, RowAssembler::new(1, 8));
+        let (last, rows) = assembler.finish()?;
+        if let Some(block) = last {
+            self.store_block(block).await?;
+        }
+        if rows == 0 {
+            return Err(Error::invalid("data", "zero rows; send at least one row"));
+        }
+        let sha256 = hex(&std::mem::take(&mut self.hasher).finalize());
+        let pending = self.pending.as_ref().expect("pending until finished");
+        let record = self.store.publish_upload(pending, rows, &sha256).await?;
+        self.pending = None;
+        Ok(record)
+    }
+
+    async fn store_block(&mut self, block: RowBlock) -> Result<()> {
+        let pending = self.pending.as_ref().expect("pending until finished");
+        let columns = &pending.header.columns;
+        if let Some((row, col, value)) =
+            first_non_finite(&block.bytes, columns.len(), block.row_start)
+        {
+            return Err(Error::invalid(
+                "data",
+                format!(
+                    "row {row}, column {col} ('{}') is {value}; only finite values are allowed",
+                    columns[col].name
+                ),
+            ));
+        }
+        self.hasher.update(&block.bytes);
+        self.store
+            .append_chunk(
+                &pending.id,
+                self.next_chunk,
+                block.row_start,
+                block.rows,
+                &block.bytes,
+            )
+            .await?;
+        self.next_chunk += 1;
+        Ok(())
+    }
+}
+
+impl Drop for UploadWriter {
+    fn drop(&mut self) {
+        let Some(pending) = self.pending.take() else {
+            return;
+        };
+        let store = self.store.clone();
+        match tokio::runtime::Handle::try_current() {
+            Ok(handle) => {
+                handle.spawn(async move {
+                    if let Err(e) = store.abort_upload(&pending.id).await {
+                        tracing::warn!(id = %pending.id, error = %e, "could not remove an aborted upload; it is removed at the next start");
+                    }
+                });
+            }
+            Err(_) => {
+                tracing::warn!(id = %pending.id, "aborted upload left pending; it is removed at the next start")
+            }
+        }
+    }
+}
+
+/// Lowercase hex of a digest.
+pub fn hex(bytes: &[u8]) -> String {
+    use std::fmt::Write;
+    bytes
+        .iter()
+        .fold(String::with_capacity(bytes.len() * 2), |mut s, b| {
+            let _ = write!(s, "{b:02x}");
+            s
+        })
+}

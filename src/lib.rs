@@ -1,0 +1,45 @@
+//! # mantra
+//!
+//! A gRPC model-learning service for robots. It makes data recorded on one robot useful
+//! for learning a model of another, after *Alignment-based Transfer Learning for Robot
+//! Models* (Bócsi, Csató, Peters, 2013): both data sets are reduced with PCA to latent
+//! spaces of one dimension, a linear map between the latent spaces is fitted, and source
+//! samples travel through it into the target robot's space.
+//!
+//! ## Module map
+//!
+//! | module | what it holds |
+//! |---|---|
+//! | [`proto`] | the generated `mantra.v1` messages, clients and servers |
+//! | [`error`] | the domain error type; mapped to gRPC codes once, in [`service::status`] |
+//! | [`ids`] | typed, self-describing ids (`ds_…`) |
+//! | [`codec`] | the one matrix codec: row-major little-endian f64 bytes, re-cut into whole rows |
+//! | [`dataset`] | column roles, the naming convention, header validation |
+//! | [`store`] | sqlx on SQLite: chunked data sets, atomic uploads |
+//! | [`ingest`] | validating, hashing and storing an upload stream |
+//! | [`service`] | thin tonic handlers |
+//! | [`server`] | start-up: bind, assemble services (health, reflection), graceful shutdown |
+//! | [`cli`] | the `mantra` command line: `serve`, `health`, `dataset …` |
+//!
+//! The numeric core (`linalg`, `align`, `gp`, `robot`, arriving with later work) never
+//! depends on tonic, sqlx or tokio.
+
+pub mod cli;
+pub mod codec;
+pub mod dataset;
+pub mod error;
+pub mod ids;
+pub mod ingest;
+pub mod server;
+pub mod service;
+pub mod store;
+
+/// Generated protobuf types and gRPC stubs for `mantra.v1`.
+#[allow(clippy::all, missing_docs)]
+pub mod proto {
+    tonic::include_proto!("mantra.v1");
+
+    /// The encoded file-descriptor set of `proto/`, served by reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/mantra_descriptor.bin"));
+}

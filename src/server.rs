@@ -1,0 +1,162 @@
+//! Start-up: open the store, bind the port, assemble the gRPC services, serve until a
+//! shutdown signal. Binding happens in [`Application::build`], so tests can ask for port 0
+//! and read the real address back before serving.
+
+use crate::error::Error;
+use crate::proto::dataset_service_server::DatasetServiceServer;
+use crate::service::DatasetService;
+use crate::store::Store;
+use std::future::Future;
+use std::net::SocketAddr;
+use tonic::transport::Server;
+use tonic::transport::server::TcpIncoming;
+use tonic_health::ServingStatus;
+use tonic_health::server::HealthReporter;
+
+/// The gRPC message-size limit on both sides. Matrices are streamed in chunks well below it.
+pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+/// Default limit on the size of one data set.
+pub const DEFAULT_MAX_DATASET_BYTES: u64 = 2 << 30;
+
+/// After a shutdown signal, how long requests in flight (and open watch streams) may take
+/// before the server closes anyway.
+const DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(15);
+
+/// Service names reported by the health service, besides the overall "" entry.
+const SERVICE_NAMES: &[&str] = &["mantra.v1.DatasetService"];
+
+/// How the server is configured.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    /// `HOST:PORT`; port 0 picks a free port.
+    pub addr: String,
+    /// e.g. `sqlite://mantra.db`.
+    pub db_url: String,
+    pub max_dataset_bytes: u64,
+}
+
+/// A bound, ready-to-run server.
+pub struct Application {
+    incoming: TcpIncoming,
+    local_addr: SocketAddr,
+    store: Store,
+    max_dataset_bytes: u64,
+}
+
+impl Application {
+    /// Opens the database (running migrations) and binds the listening socket.
+    pub async fn build(config: ServerConfig) -> Result<Self, Error> {
+        let store = Store::open(&config.db_url).await?;
+        let removed = store.remove_pending_uploads().await?;
+        if removed > 0 {
+            tracing::info!(removed, "removed uploads left incomplete by an earlier run");
+        }
+        let listener = tokio::net::TcpListener::bind(&config.addr)
+            .await
+            .map_err(|e| {
+                Error::invalid("addr", format!("cannot listen on {}: {e}", config.addr))
+            })?;
+        let local_addr = listener
+            .local_addr()
+            .map_err(|e| Error::Internal(format!("no local address: {e}")))?;
+        let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+        Ok(Application {
+            incoming,
+            local_addr,
+            store,
+            max_dataset_bytes: config.max_dataset_bytes,
+        })
+    }
+
+    pub fn local_addr(&self) -> SocketAddr {
+        self.local_addr
+    }
+
+    /// Serves until `shutdown` resolves; then health turns NOT_SERVING, new connections are
+    /// refused, and requests in flight finish.
+    pub async fn run_until(self, shutdown: impl Future<Output = ()> + Send) -> Result<(), Error> {
+        let (reporter, health_service) = tonic_health::server::health_reporter();
+        set_health(&reporter, ServingStatus::Serving).await;
+
+        let reflection_v1 = reflection_builder()
+            .build_v1()
+            .map_err(|e| Error::Internal(format!("reflection: {e}")))?;
+        let reflection_v1alpha = reflection_builder()
+            .build_v1alpha()
+            .map_err(|e| Error::Internal(format!("reflection: {e}")))?;
+        let datasets = DatasetServiceServer::new(DatasetService::new(
+            self.store.clone(),
+            self.max_dataset_bytes,
+        ))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+
+        tracing::info!(addr = %self.local_addr, "mantra serving");
+        let draining = tokio::sync::Notify::new();
+        let signal = async {
+            shutdown.await;
+            tracing::info!("shutting down: health NOT_SERVING, draining requests");
+            set_health(&reporter, ServingStatus::NotServing).await;
+            draining.notify_one();
+        };
+        let serve = Server::builder()
+            .add_service(health_service)
+            .add_service(reflection_v1)
+            .add_service(reflection_v1alpha)
+            .add_service(datasets)
+            .serve_with_incoming_shutdown(self.incoming, signal);
+        let served = tokio::select! {
+            served = serve => served,
+            () = async {
+                draining.notified().await;
+                tokio::time::sleep(DRAIN_TIMEOUT).await;
+            } => {
+                tracing::warn!(timeout = ?DRAIN_TIMEOUT, "requests still open after the drain timeout; closing");
+                Ok(())
+            }
+        };
+        self.store.close().await;
+        served.map_err(|e| Error::Internal(format!("server failed: {e}")))
+    }
+}
+
+fn reflection_builder() -> tonic_reflection::server::Builder<'static> {
+    tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+}
+
+async fn set_health(reporter: &HealthReporter, status: ServingStatus) {
+    reporter.set_service_status("", status).await;
+    for name in SERVICE_NAMES {
+        reporter.set_service_status(*name, status).await;
+    }
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::warn!(error = %e, "cannot listen for Ctrl-C");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {},
+        () = terminate => {},
+    }
+}

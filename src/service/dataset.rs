@@ -1,0 +1,179 @@
+//! `mantra.v1.DatasetService`: thin handlers over the store and the upload writer.
+
+use super::convert::{columns_from_proto, dataset_info};
+use crate::dataset::DatasetHeader;
+use crate::error::Error;
+use crate::ids::DatasetId;
+use crate::ingest::UploadWriter;
+use crate::proto::{self, upload_request::Kind};
+use crate::store::Store;
+use std::pin::Pin;
+use tokio::sync::mpsc;
+use tokio_stream::Stream;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+const DEFAULT_PAGE_SIZE: u32 = 100;
+const MAX_PAGE_SIZE: u32 = 1000;
+const PAGE_TOKEN_PREFIX: &str = "after:";
+
+/// The data-set service.
+#[derive(Clone)]
+pub struct DatasetService {
+    store: Store,
+    max_dataset_bytes: u64,
+}
+
+impl DatasetService {
+    pub fn new(store: Store, max_dataset_bytes: u64) -> Self {
+        DatasetService {
+            store,
+            max_dataset_bytes,
+        }
+    }
+}
+
+fn parse_page_token(token: &str) -> Result<i64, Error> {
+    if token.is_empty() {
+        return Ok(0);
+    }
+    token
+        .strip_prefix(PAGE_TOKEN_PREFIX)
+        .and_then(|n| n.parse::<i64>().ok())
+        .filter(|&n| n > 0)
+        .ok_or_else(|| Error::invalid("page_token", "not a token returned by List"))
+}
+
+type DownloadStream =
+    Pin<Box<dyn Stream<Item = Result<proto::DownloadDatasetResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl proto::dataset_service_server::DatasetService for DatasetService {
+    async fn upload(
+        &self,
+        request: Request<Streaming<proto::UploadRequest>>,
+    ) -> Result<Response<proto::DatasetInfo>, Status> {
+        let mut stream = request.into_inner();
+        let header = match stream.message().await?.and_then(|m| m.kind) {
+            Some(Kind::Header(h)) => h,
+            Some(Kind::Data(_)) => {
+                return Err(Error::invalid(
+                    "data",
+                    "a data chunk arrived before the header; send the header first",
+                )
+                .into());
+            }
+            None => {
+                return Err(Error::invalid(
+                    "header",
+                    "missing; the first message of an upload must be a header",
+                )
+                .into());
+            }
+        };
+        let header = DatasetHeader::validate(
+            &header.name,
+            &header.robot,
+            header.sample_rate_hz,
+            columns_from_proto(header.columns)?,
+        )?;
+        let mut writer =
+            UploadWriter::begin(self.store.clone(), header, self.max_dataset_bytes).await?;
+        while let Some(message) = stream.message().await? {
+            match message.kind {
+                Some(Kind::Data(bytes)) => writer.write(&bytes).await?,
+                Some(Kind::Header(_)) => {
+                    return Err(
+                        Error::invalid("header", "repeated; send exactly one header").into(),
+                    );
+                }
+                None => {
+                    return Err(Error::invalid(
+                        "kind",
+                        "empty message: the client abandoned the upload; nothing was stored",
+                    )
+                    .into());
+                }
+            }
+        }
+        let record = writer.finish().await?;
+        tracing::info!(id = %record.id, rows = record.rows, cols = record.cols(), "data set uploaded");
+        Ok(Response::new(dataset_info(&record)))
+    }
+
+    async fn get(
+        &self,
+        request: Request<proto::GetDatasetRequest>,
+    ) -> Result<Response<proto::DatasetInfo>, Status> {
+        let id = DatasetId::parse(&request.get_ref().id, "id")?;
+        let record = self.store.dataset(&id).await?;
+        Ok(Response::new(dataset_info(&record)))
+    }
+
+    async fn list(
+        &self,
+        request: Request<proto::ListDatasetsRequest>,
+    ) -> Result<Response<proto::ListDatasetsResponse>, Status> {
+        let request = request.into_inner();
+        let page_size = match request.page_size {
+            0 => DEFAULT_PAGE_SIZE,
+            n if n <= MAX_PAGE_SIZE => n,
+            n => {
+                return Err(Error::invalid(
+                    "page_size",
+                    format!("{n} is above the maximum of {MAX_PAGE_SIZE}"),
+                )
+                .into());
+            }
+        };
+        let after = parse_page_token(&request.page_token)?;
+        let (records, last) = self.store.list_datasets(after, page_size).await?;
+        Ok(Response::new(proto::ListDatasetsResponse {
+            datasets: records.iter().map(dataset_info).collect(),
+            next_page_token: last
+                .map(|seq| format!("{PAGE_TOKEN_PREFIX}{seq}"))
+                .unwrap_or_default(),
+        }))
+    }
+
+    type DownloadStream = DownloadStream;
+
+    async fn download(
+        &self,
+        request: Request<proto::DownloadDatasetRequest>,
+    ) -> Result<Response<Self::DownloadStream>, Status> {
+        let id = DatasetId::parse(&request.get_ref().id, "id")?;
+        let record = self.store.dataset(&id).await?;
+        let chunks = self.store.dataset_chunks(&id).await?;
+        let store = self.store.clone();
+        let (tx, rx) = mpsc::channel(2);
+        tokio::spawn(async move {
+            let mut info = Some(dataset_info(&record));
+            for chunk in chunks {
+                let message = store
+                    .chunk_bytes(&id, chunk.chunk)
+                    .await
+                    .map(|data| proto::DownloadDatasetResponse {
+                        info: info.take(),
+                        data,
+                    })
+                    .map_err(Status::from);
+                let failed = message.is_err();
+                if tx.send(message).await.is_err() || failed {
+                    return; // the client went away, or the data set was deleted
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn delete(
+        &self,
+        request: Request<proto::DeleteDatasetRequest>,
+    ) -> Result<Response<proto::DeleteDatasetResponse>, Status> {
+        let id = DatasetId::parse(&request.get_ref().id, "id")?;
+        self.store.delete_dataset(&id).await?;
+        tracing::info!(%id, "data set deleted");
+        Ok(Response::new(proto::DeleteDatasetResponse {}))
+    }
+}

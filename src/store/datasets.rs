@@ -1,0 +1,295 @@
+//! Data sets: metadata rows plus chunks of whole rows. An upload is written as a 'pending'
+//! data set, chunk by chunk, and published by one `BEGIN IMMEDIATE` transaction that checks
+//! the chunks and flips the state; until then no query can see it, and a failed, cancelled
+//! or crashed upload is deleted (at once, or at the next start).
+
+use super::{Store, db_error, now_rfc3339};
+use crate::dataset::{ColumnSpec, DatasetHeader};
+use crate::error::{Error, Result};
+use crate::ids::DatasetId;
+use sqlx::Row;
+use sqlx::sqlite::SqliteRow;
+
+/// Metadata of a stored data set.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetRecord {
+    pub id: DatasetId,
+    pub name: String,
+    pub robot: String,
+    pub sample_rate_hz: f64,
+    pub rows: u64,
+    pub columns: Vec<ColumnSpec>,
+    pub sha256: String,
+    pub created_at: String,
+}
+
+impl DatasetRecord {
+    pub fn cols(&self) -> usize {
+        self.columns.len()
+    }
+
+    pub fn byte_size(&self) -> u64 {
+        self.rows * self.cols() as u64 * 8
+    }
+}
+
+/// An upload in progress: invisible until [`Store::publish_upload`].
+#[derive(Debug, Clone)]
+pub struct PendingUpload {
+    pub id: DatasetId,
+    pub header: DatasetHeader,
+    pub created_at: String,
+}
+
+/// A stored chunk's place in the matrix.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChunkRef {
+    pub chunk: i64,
+    pub row_start: u64,
+    pub rows: u64,
+}
+
+/// A query over published data sets, as a `&'static str` (sqlx accepts only static SQL).
+macro_rules! select_ready {
+    ($tail:literal) => {
+        concat!(
+            "SELECT seq, id, name, robot, sample_rate_hz, rows, columns_json, sha256, created_at ",
+            "FROM datasets WHERE state = 'ready' ",
+            $tail
+        )
+    };
+}
+
+fn record_from_row(row: &SqliteRow) -> Result<DatasetRecord> {
+    let columns_json: String = row.try_get("columns_json").map_err(db_error("columns"))?;
+    let columns: Vec<ColumnSpec> = serde_json::from_str(&columns_json)
+        .map_err(|e| Error::Internal(format!("corrupt column metadata: {e}")))?;
+    let id: String = row.try_get("id").map_err(db_error("id"))?;
+    Ok(DatasetRecord {
+        id: DatasetId::parse(&id, "id").map_err(|e| Error::Internal(e.to_string()))?,
+        name: row.try_get("name").map_err(db_error("name"))?,
+        robot: row.try_get("robot").map_err(db_error("robot"))?,
+        sample_rate_hz: row.try_get("sample_rate_hz").map_err(db_error("rate"))?,
+        rows: row.try_get::<i64, _>("rows").map_err(db_error("rows"))? as u64,
+        columns,
+        sha256: row.try_get("sha256").map_err(db_error("sha256"))?,
+        created_at: row.try_get("created_at").map_err(db_error("created_at"))?,
+    })
+}
+
+impl Store {
+    /// Registers a new, invisible data set.
+    pub async fn begin_upload(&self, header: DatasetHeader) -> Result<PendingUpload> {
+        let id = DatasetId::generate();
+        let created_at = now_rfc3339();
+        let columns_json = serde_json::to_string(&header.columns)
+            .map_err(|e| Error::Internal(format!("cannot encode columns: {e}")))?;
+        sqlx::query(
+            "INSERT INTO datasets (id, state, name, robot, sample_rate_hz, rows, cols, columns_json, byte_size, sha256, created_at) \
+             VALUES (?, 'pending', ?, ?, ?, 0, ?, ?, 0, '', ?)",
+        )
+        .bind(id.as_str())
+        .bind(&header.name)
+        .bind(&header.robot)
+        .bind(header.sample_rate_hz)
+        .bind(header.columns.len() as i64)
+        .bind(columns_json)
+        .bind(&created_at)
+        .execute(&self.pool)
+        .await
+        .map_err(db_error("begin upload"))?;
+        Ok(PendingUpload {
+            id,
+            header,
+            created_at,
+        })
+    }
+
+    /// Stores one chunk of whole rows of a pending upload.
+    pub async fn append_chunk(
+        &self,
+        id: &DatasetId,
+        chunk: i64,
+        row_start: u64,
+        rows: u64,
+        bytes: &[u8],
+    ) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO dataset_chunks (dataset_id, chunk, row_start, row_count, data) VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(id.as_str())
+        .bind(chunk)
+        .bind(row_start as i64)
+        .bind(rows as i64)
+        .bind(bytes)
+        .execute(&self.pool)
+        .await
+        .map_err(db_error("store chunk"))?;
+        Ok(())
+    }
+
+    /// Publishes a pending upload after checking that its chunks hold exactly `rows` rows.
+    pub async fn publish_upload(
+        &self,
+        upload: &PendingUpload,
+        rows: u64,
+        sha256: &str,
+    ) -> Result<DatasetRecord> {
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(db_error("begin publish"))?;
+        let stored: i64 = sqlx::query_scalar(
+            "SELECT COALESCE(SUM(row_count), 0) FROM dataset_chunks WHERE dataset_id = ?",
+        )
+        .bind(upload.id.as_str())
+        .fetch_one(&mut *tx)
+        .await
+        .map_err(db_error("count chunks"))?;
+        if stored as u64 != rows {
+            return Err(Error::Internal(format!(
+                "upload {}: {stored} rows stored but {rows} received",
+                upload.id
+            )));
+        }
+        let byte_size = rows * upload.header.columns.len() as u64 * 8;
+        let updated = sqlx::query(
+            "UPDATE datasets SET state = 'ready', rows = ?, byte_size = ?, sha256 = ? WHERE id = ? AND state = 'pending'",
+        )
+        .bind(rows as i64)
+        .bind(byte_size as i64)
+        .bind(sha256)
+        .bind(upload.id.as_str())
+        .execute(&mut *tx)
+        .await
+        .map_err(db_error("publish"))?;
+        if updated.rows_affected() != 1 {
+            return Err(Error::Internal(format!(
+                "upload {} vanished before it was published",
+                upload.id
+            )));
+        }
+        tx.commit().await.map_err(db_error("commit publish"))?;
+        Ok(DatasetRecord {
+            id: upload.id.clone(),
+            name: upload.header.name.clone(),
+            robot: upload.header.robot.clone(),
+            sample_rate_hz: upload.header.sample_rate_hz,
+            rows,
+            columns: upload.header.columns.clone(),
+            sha256: sha256.to_owned(),
+            created_at: upload.created_at.clone(),
+        })
+    }
+
+    /// Deletes a pending upload and its chunks.
+    pub async fn abort_upload(&self, id: &DatasetId) -> Result<()> {
+        sqlx::query("DELETE FROM datasets WHERE id = ? AND state = 'pending'")
+            .bind(id.as_str())
+            .execute(&self.pool)
+            .await
+            .map_err(db_error("abort upload"))?;
+        Ok(())
+    }
+
+    /// Deletes every pending upload (and its chunks); run once at server start-up, when
+    /// none can be in progress. Returns how many were removed.
+    pub async fn remove_pending_uploads(&self) -> Result<u64> {
+        let done = sqlx::query("DELETE FROM datasets WHERE state = 'pending'")
+            .execute(&self.pool)
+            .await
+            .map_err(db_error("remove pending uploads"))?;
+        Ok(done.rows_affected())
+    }
+
+    /// Metadata of a published data set.
+    pub async fn dataset(&self, id: &DatasetId) -> Result<DatasetRecord> {
+        let row = sqlx::query(select_ready!("AND id = ?"))
+            .bind(id.as_str())
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(db_error("get data set"))?
+            .ok_or_else(|| Error::not_found("data set", id.as_str()))?;
+        record_from_row(&row)
+    }
+
+    /// A page of published data sets, oldest first, after the position `after` (0 = start).
+    /// Returns the records and the position of the last one if more may follow.
+    pub async fn list_datasets(
+        &self,
+        after: i64,
+        limit: u32,
+    ) -> Result<(Vec<DatasetRecord>, Option<i64>)> {
+        let rows = sqlx::query(select_ready!("AND seq > ? ORDER BY seq LIMIT ?"))
+            .bind(after)
+            .bind(i64::from(limit) + 1)
+            .fetch_all(&self.pool)
+            .await
+            .map_err(db_error("list data sets"))?;
+        let more = rows.len() > limit as usize;
+        let mut records = Vec::with_capacity(rows.len().min(limit as usize));
+        let mut last = after;
+        for row in rows.iter().take(limit as usize) {
+            last = row.try_get("seq").map_err(db_error("seq"))?;
+            records.push(record_from_row(row)?);
+        }
+        Ok((records, more.then_some(last)))
+    }
+
+    /// Where each chunk of a published data set sits, in row order.
+    pub async fn dataset_chunks(&self, id: &DatasetId) -> Result<Vec<ChunkRef>> {
+        let rows = sqlx::query(
+            "SELECT chunk, row_start, row_count FROM dataset_chunks WHERE dataset_id = ? ORDER BY chunk",
+        )
+        .bind(id.as_str())
+        .fetch_all(&self.pool)
+        .await
+        .map_err(db_error("list chunks"))?;
+        rows.iter()
+            .map(|r| {
+                Ok(ChunkRef {
+                    chunk: r.try_get("chunk").map_err(db_error("chunk"))?,
+                    row_start: r
+                        .try_get::<i64, _>("row_start")
+                        .map_err(db_error("row_start"))? as u64,
+                    rows: r
+                        .try_get::<i64, _>("row_count")
+                        .map_err(db_error("row_count"))? as u64,
+                })
+            })
+            .collect()
+    }
+
+    /// The bytes of one chunk; `Aborted` if the data set was deleted meanwhile.
+    pub async fn chunk_bytes(&self, id: &DatasetId, chunk: i64) -> Result<Vec<u8>> {
+        sqlx::query_scalar("SELECT data FROM dataset_chunks WHERE dataset_id = ? AND chunk = ?")
+            .bind(id.as_str())
+            .bind(chunk)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(db_error("read chunk"))?
+            .ok_or_else(|| Error::Aborted(format!("data set {id} was deleted during the read")))
+    }
+
+    /// Deletes a published data set and its chunks.
+    pub async fn delete_dataset(&self, id: &DatasetId) -> Result<()> {
+        let done = sqlx::query("DELETE FROM datasets WHERE id = ? AND state = 'ready'")
+            .bind(id.as_str())
+            .execute(&self.pool)
+            .await
+            .map_err(db_error("delete data set"))?;
+        if done.rows_affected() == 0 {
+            return Err(Error::not_found("data set", id.as_str()));
+        }
+        Ok(())
+    }
+
+    /// Counts stored chunks of any state; for tests that check nothing was left behind.
+    pub async fn count_all_chunks(&self) -> Result<i64> {
+        sqlx::query_scalar("SELECT COUNT(*) FROM dataset_chunks")
+            .fetch_one(&self.pool)
+            .await
+            .map_err(db_error("count chunks"))
+    }
+}

@@ -1,0 +1,110 @@
+//! Persistence with sqlx on SQLite: data sets (chunked), and later alignments, models and
+//! jobs. Opening a store runs the embedded migrations and turns on WAL and a busy timeout.
+//!
+//! Opening a store does not touch pending uploads: the server calls
+//! [`Store::remove_pending_uploads`] once at start-up, when none of its uploads can be in
+//! progress (a second handle, such as a test's, must not).
+//!
+//! Concurrency rules: single statements are atomic on their own; any transaction that
+//! reads and then writes starts with `BEGIN IMMEDIATE`, so it takes the write lock up front
+//! instead of failing with "database is locked" when it tries to upgrade a read snapshot.
+
+mod datasets;
+
+pub use datasets::{DatasetRecord, PendingUpload};
+
+use crate::error::Error;
+use sqlx::SqlitePool;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use std::str::FromStr;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+/// How long a connection waits for another writer before giving up.
+const BUSY_TIMEOUT: Duration = Duration::from_secs(60);
+/// Pool size: SQLite has one writer at a time; readers run in parallel under WAL.
+const MAX_CONNECTIONS: u32 = 8;
+
+/// A handle to the database; cheap to clone.
+#[derive(Clone, Debug)]
+pub struct Store {
+    pool: SqlitePool,
+}
+
+impl Store {
+    /// Opens (creating if missing) the database at `url`, e.g. `sqlite://mantra.db`.
+    pub async fn open(url: &str) -> Result<Store, Error> {
+        let options = SqliteConnectOptions::from_str(url)
+            .map_err(|e| Error::invalid("db", format!("bad database URL '{url}': {e}")))?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .busy_timeout(BUSY_TIMEOUT)
+            .foreign_keys(true);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(MAX_CONNECTIONS)
+            .acquire_timeout(BUSY_TIMEOUT)
+            .connect_with(options)
+            .await
+            .map_err(|e| Error::Internal(format!("cannot open database '{url}': {e}")))?;
+        sqlx::migrate!("./migrations")
+            .run(&pool)
+            .await
+            .map_err(|e| Error::Internal(format!("database migration failed: {e}")))?;
+        Ok(Store { pool })
+    }
+
+    /// Closes every connection (checkpointing the WAL).
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+}
+
+/// Infrastructure failures are internal: client input never causes them.
+fn db_error(context: &str) -> impl FnOnce(sqlx::Error) -> Error + '_ {
+    move |e| Error::Internal(format!("{context}: {e}"))
+}
+
+/// The current UTC time as RFC 3339 with milliseconds, e.g. `2026-12-14T15:04:05.123Z`.
+pub(crate) fn now_rfc3339() -> String {
+    let now = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or(Duration::ZERO);
+    format_rfc3339(now.as_secs() as i64, now.subsec_millis())
+}
+
+fn format_rfc3339(unix_secs: i64, millis: u32) -> String {
+    let days = unix_secs.div_euclid(86_400);
+    let secs = unix_secs.rem_euclid(86_400);
+    // Civil-from-days (Howard Hinnant's algorithm), proleptic Gregorian calendar.
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}.{millis:03}Z",
+        secs / 3600,
+        secs / 60 % 60,
+        secs % 60
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn timestamps_are_formatted_as_rfc3339_utc() {
+        assert_eq!(super::format_rfc3339(0, 0), "1970-01-01T00:00:00.000Z");
+        assert_eq!(
+            super::format_rfc3339(1_797_260_645, 7),
+            "2026-12-14T15:04:05.007Z"
+        );
+        assert_eq!(
+            super::format_rfc3339(951_782_400, 0),
+            "2000-02-29T00:00:00.000Z"
+        );
+    }
+}

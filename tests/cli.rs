@@ -1,0 +1,253 @@
+//! The `mantra` binary as a user runs it, against a real server.
+
+mod common;
+
+use common::spawn_app;
+use serde_json::Value;
+use std::path::Path;
+use std::process::Output;
+
+async fn mantra(args: Vec<String>) -> Output {
+    tokio::task::spawn_blocking(move || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_mantra"))
+            .args(&args)
+            .env_remove("MANTRA_SERVER")
+            .output()
+            .expect("runs mantra")
+    })
+    .await
+    .unwrap()
+}
+
+fn args(server: &str, rest: &[&str]) -> Vec<String> {
+    let mut v: Vec<String> = rest.iter().map(|s| s.to_string()).collect();
+    v.extend(["--server".to_string(), server.to_string()]);
+    v
+}
+
+/// Parses stdout, which `--json` makes exactly one JSON object.
+fn json_of(out: &Output) -> Value {
+    assert!(
+        out.status.success(),
+        "failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout.clone()).unwrap();
+    assert_eq!(text.trim().lines().count(), 1, "one line of JSON: {text}");
+    serde_json::from_str(text.trim()).expect("valid JSON")
+}
+
+fn write_csv(path: &Path, names: &[&str], rows: &[Vec<f64>]) -> String {
+    let mut buf = ryu::Buffer::new();
+    let mut text = names.join(",") + "\n";
+    for row in rows {
+        let cells: Vec<String> = row.iter().map(|v| buf.format(*v).to_string()).collect();
+        text += &(cells.join(",") + "\n");
+    }
+    std::fs::write(path, &text).unwrap();
+    text
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn csv_upload_then_download_reproduces_the_file_exactly() {
+    let app = spawn_app().await;
+    let dir = app.dir();
+    let input = dir.join("in.csv");
+    let rows: Vec<Vec<f64>> = (0..50)
+        .map(|i| {
+            let t = i as f64 / 500.0;
+            vec![
+                t,
+                (t * 3.0).sin(),
+                -0.0,
+                1e-310 * i as f64,
+                0.1 + t,
+                6.02e23,
+            ]
+        })
+        .collect();
+    let original = write_csv(&input, &["t", "q1", "dq1", "tau1", "x", "mass"], &rows);
+
+    let up = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "dataset",
+                "upload",
+                input.to_str().unwrap(),
+                "--name",
+                "trefoil",
+                "--robot",
+                "wam",
+                "--sample-rate",
+                "500",
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    let id = up["id"].as_str().unwrap().to_string();
+    assert!(id.starts_with("ds_"));
+    assert_eq!(up["name"], "trefoil");
+    assert_eq!(
+        (up["rows"].as_u64(), up["cols"].as_u64()),
+        (Some(50), Some(6))
+    );
+    let roles: Vec<&str> = up["columns"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["role"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        roles,
+        [
+            "time",
+            "joint_position",
+            "joint_velocity",
+            "joint_torque",
+            "end_effector_position",
+            "other"
+        ]
+    );
+
+    let output = dir.join("out.csv");
+    let down = mantra(args(
+        &app.url,
+        &[
+            "dataset",
+            "download",
+            &id,
+            "-o",
+            output.to_str().unwrap(),
+            "--json",
+        ],
+    ))
+    .await;
+    json_of(&down);
+    assert_eq!(std::fs::read_to_string(&output).unwrap(), original);
+
+    let listed = json_of(&mantra(args(&app.url, &["dataset", "list", "--json"])).await);
+    assert_eq!(listed["datasets"].as_array().unwrap().len(), 1);
+    assert_eq!(listed["datasets"][0]["id"], id.as_str());
+
+    let shown = json_of(&mantra(args(&app.url, &["dataset", "show", &id, "--json"])).await);
+    assert_eq!(shown["sha256"], up["sha256"]);
+
+    json_of(&mantra(args(&app.url, &["dataset", "delete", &id, "--json"])).await);
+    let gone = mantra(args(&app.url, &["dataset", "show", &id])).await;
+    assert!(!gone.status.success());
+    let stderr = String::from_utf8_lossy(&gone.stderr);
+    assert!(stderr.contains("NOT_FOUND"), "{stderr}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn npy_upload_takes_column_names_from_the_command_line() {
+    let app = spawn_app().await;
+    let path = app.dir().join("a.npy");
+    // A 3×2 float64 array in C order, written by hand in the .npy v1.0 format.
+    let header = "{'descr': '<f8', 'fortran_order': False, 'shape': (3, 2), }";
+    let mut padded = header.to_string();
+    while (10 + padded.len() + 1) % 64 != 0 {
+        padded.push(' ');
+    }
+    padded.push('\n');
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    bytes.extend_from_slice(&(padded.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(padded.as_bytes());
+    let values = [1.5, -2.0, 3.25, 4.0, 5e-324, 6.0];
+    bytes.extend(mantra::codec::encode_f64s(&values));
+    std::fs::write(&path, bytes).unwrap();
+
+    let up = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "dataset",
+                "upload",
+                path.to_str().unwrap(),
+                "--name",
+                "np",
+                "--columns",
+                "q1,q2",
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(
+        (up["rows"].as_u64(), up["cols"].as_u64()),
+        (Some(3), Some(2))
+    );
+    let mut client = app.datasets().await;
+    let (_, data) = common::download(&mut client, up["id"].as_str().unwrap())
+        .await
+        .unwrap();
+    assert_eq!(data, mantra::codec::encode_f64s(&values));
+
+    let missing = mantra(args(
+        &app.url,
+        &["dataset", "upload", path.to_str().unwrap(), "--name", "np"],
+    ))
+    .await;
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("--columns"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bad_csv_value_fails_with_the_line_and_stores_nothing() {
+    let app = spawn_app().await;
+    let input = app.dir().join("bad.csv");
+    let mut text = String::from("t,q1\n");
+    for i in 0..100_000 {
+        text += &format!("{i},0.5\n");
+    }
+    text += "oops,1\n";
+    std::fs::write(&input, text).unwrap();
+    let out = mantra(args(
+        &app.url,
+        &[
+            "dataset",
+            "upload",
+            input.to_str().unwrap(),
+            "--name",
+            "bad",
+        ],
+    ))
+    .await;
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("CSV line 100002, column 't': 'oops' is not a number"),
+        "{stderr}"
+    );
+    app.assert_no_chunks_remain().await;
+    let listed = json_of(&mantra(args(&app.url, &["dataset", "list", "--json"])).await);
+    assert!(listed["datasets"].as_array().unwrap().is_empty());
+
+    let nan = app.dir().join("nan.csv");
+    std::fs::write(&nan, "a,b\n1,2\n3,NaN\n").unwrap();
+    let out = mantra(args(
+        &app.url,
+        &["dataset", "upload", nan.to_str().unwrap(), "--name", "nan"],
+    ))
+    .await;
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("INVALID_ARGUMENT: data: row 1, column 1 ('b') is NaN"),
+        "{stderr}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_exits_zero_against_a_serving_server_and_non_zero_without_one() {
+    let app = spawn_app().await;
+    let ok = json_of(&mantra(args(&app.url, &["health", "--json"])).await);
+    assert_eq!(ok["status"], "SERVING");
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let dead = format!("http://{}", listener.local_addr().unwrap());
+    drop(listener);
+    let out = mantra(args(&dead, &["health"])).await;
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("UNAVAILABLE"));
+}

@@ -1,0 +1,211 @@
+//! The one test helper: a real server on 127.0.0.1:0 over a temporary SQLite file, and
+//! typed clients for it.
+#![allow(dead_code)]
+
+use mantra::proto::dataset_service_client::DatasetServiceClient;
+use mantra::proto::{self, upload_request::Kind};
+use mantra::server::{Application, DEFAULT_MAX_DATASET_BYTES, MAX_MESSAGE_BYTES, ServerConfig};
+use mantra::store::Store;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+use tempfile::TempDir;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+use tonic::transport::Channel;
+
+pub struct TestApp {
+    pub addr: SocketAddr,
+    pub url: String,
+    pub db_url: String,
+    dir: TempDir,
+    max_dataset_bytes: u64,
+    shutdown: Option<oneshot::Sender<()>>,
+    server: Option<JoinHandle<()>>,
+}
+
+pub async fn spawn_app() -> TestApp {
+    spawn_app_with_limit(DEFAULT_MAX_DATASET_BYTES).await
+}
+
+pub async fn spawn_app_with_limit(max_dataset_bytes: u64) -> TestApp {
+    let dir = tempfile::tempdir().expect("temp dir");
+    start(dir, max_dataset_bytes).await
+}
+
+async fn start(dir: TempDir, max_dataset_bytes: u64) -> TestApp {
+    let db_url = format!("sqlite://{}", dir.path().join("mantra.db").display());
+    let app = Application::build(ServerConfig {
+        addr: "127.0.0.1:0".into(),
+        db_url: db_url.clone(),
+        max_dataset_bytes,
+    })
+    .await
+    .expect("server builds");
+    let addr = app.local_addr();
+    let (tx, rx) = oneshot::channel::<()>();
+    let server = tokio::spawn(async move {
+        app.run_until(async {
+            let _ = rx.await;
+        })
+        .await
+        .expect("server runs");
+    });
+    TestApp {
+        addr,
+        url: format!("http://{addr}"),
+        db_url,
+        dir,
+        max_dataset_bytes,
+        shutdown: Some(tx),
+        server: Some(server),
+    }
+}
+
+impl TestApp {
+    pub async fn channel(&self) -> Channel {
+        Channel::from_shared(self.url.clone())
+            .unwrap()
+            .connect()
+            .await
+            .expect("connects")
+    }
+
+    pub async fn datasets(&self) -> DatasetServiceClient<Channel> {
+        DatasetServiceClient::new(self.channel().await)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES)
+    }
+
+    pub fn dir(&self) -> PathBuf {
+        self.dir.path().to_owned()
+    }
+
+    /// Stops the server gracefully and waits for it.
+    pub async fn stop(mut self) -> (TempDir, u64) {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        if let Some(server) = self.server.take() {
+            server.await.expect("server task");
+        }
+        let dir = std::mem::replace(&mut self.dir, tempfile::tempdir().unwrap());
+        (dir, self.max_dataset_bytes)
+    }
+
+    /// Stops the server and starts a new one on the same database.
+    pub async fn restart(self) -> TestApp {
+        let (dir, limit) = self.stop().await;
+        start(dir, limit).await
+    }
+
+    /// A second handle on the database, to look beneath the API.
+    pub async fn store(&self) -> Store {
+        Store::open(&self.db_url).await.expect("store opens")
+    }
+
+    /// Waits (up to 10 s) until no chunk of any data set, pending or not, is stored.
+    pub async fn assert_no_chunks_remain(&self) {
+        let store = self.store().await;
+        for _ in 0..200 {
+            if store.count_all_chunks().await.unwrap() == 0 {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        panic!("{} chunks remain", store.count_all_chunks().await.unwrap());
+    }
+}
+
+impl Drop for TestApp {
+    fn drop(&mut self) {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+    }
+}
+
+/// Column headers named with the convention (roles unspecified, inferred by the server).
+pub fn header(name: &str, columns: &[&str]) -> proto::UploadRequest {
+    proto::UploadRequest {
+        kind: Some(Kind::Header(proto::UploadHeader {
+            name: name.into(),
+            robot: "wam".into(),
+            sample_rate_hz: 500.0,
+            columns: columns
+                .iter()
+                .map(|c| proto::Column {
+                    name: (*c).into(),
+                    role: 0,
+                    joint_index: None,
+                })
+                .collect(),
+        })),
+    }
+}
+
+pub fn data(bytes: Vec<u8>) -> proto::UploadRequest {
+    proto::UploadRequest {
+        kind: Some(Kind::Data(bytes)),
+    }
+}
+
+/// Uploads `values` (row-major) under `columns`, in messages of `chunk_bytes`.
+pub async fn upload(
+    client: &mut DatasetServiceClient<Channel>,
+    name: &str,
+    columns: &[&str],
+    values: &[f64],
+    chunk_bytes: usize,
+) -> Result<proto::DatasetInfo, tonic::Status> {
+    let bytes = mantra::codec::encode_f64s(values);
+    let mut messages = vec![header(name, columns)];
+    messages.extend(bytes.chunks(chunk_bytes.max(1)).map(|c| data(c.to_vec())));
+    client
+        .upload(tokio_stream::iter(messages))
+        .await
+        .map(|r| r.into_inner())
+}
+
+/// Downloads a data set's bytes.
+pub async fn download(
+    client: &mut DatasetServiceClient<Channel>,
+    id: &str,
+) -> Result<(proto::DatasetInfo, Vec<u8>), tonic::Status> {
+    let mut stream = client
+        .download(proto::DownloadDatasetRequest { id: id.into() })
+        .await?
+        .into_inner();
+    let mut info = None;
+    let mut bytes = Vec::new();
+    while let Some(m) = stream.message().await? {
+        if info.is_none() {
+            info = m.info;
+        }
+        bytes.extend_from_slice(&m.data);
+    }
+    Ok((info.expect("first message carries the metadata"), bytes))
+}
+
+/// A small seeded generator (SplitMix64) so tests need no RNG crate.
+pub struct SplitMix(pub u64);
+
+impl SplitMix {
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// A finite f64 from uniformly random bits: covers subnormals and extreme exponents.
+    pub fn finite_bits(&mut self) -> f64 {
+        loop {
+            let v = f64::from_bits(self.next_u64());
+            if v.is_finite() {
+                return v;
+            }
+        }
+    }
+}
