@@ -21,7 +21,7 @@ pub fn encode_f64s(values: &[f64]) -> Vec<u8> {
 
 /// Decodes little-endian f64 bytes; the length must be a multiple of 8.
 pub fn decode_f64s(bytes: &[u8]) -> Result<Vec<f64>> {
-    if bytes.len() % F64_BYTES != 0 {
+    if !bytes.len().is_multiple_of(F64_BYTES) {
         return Err(Error::invalid(
             "data",
             format!("byte length {} is not a multiple of 8", bytes.len()),
@@ -109,7 +109,7 @@ impl RowAssembler {
     /// Ends the stream: returns the last (short) block, or an error if the bytes do not
     /// form whole rows.
     pub fn finish(mut self) -> Result<(Option<RowBlock>, u64)> {
-        if self.total_bytes % self.row_bytes as u64 != 0 {
+        if !self.total_bytes.is_multiple_of(self.row_bytes as u64) {
             return Err(Error::invalid(
                 "data",
                 format!(

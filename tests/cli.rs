@@ -148,7 +148,7 @@ async fn npy_upload_takes_column_names_from_the_command_line() {
     // A 3×2 float64 array in C order, written by hand in the .npy v1.0 format.
     let header = "{'descr': '<f8', 'fortran_order': False, 'shape': (3, 2), }";
     let mut padded = header.to_string();
-    while (10 + padded.len() + 1) % 64 != 0 {
+    while !(10 + padded.len() + 1).is_multiple_of(64) {
         padded.push(' ');
     }
     padded.push('\n');

@@ -47,10 +47,16 @@ def download(stub, dataset_id):
     return info, array
 
 
+PASSED = 0
+
+
 def check(condition, what):
+    global PASSED
     if not condition:
         print(f"FAIL: {what}", file=sys.stderr)
+        print(f"interop: {PASSED} passed, 1 failed")
         sys.exit(1)
+    PASSED += 1
     print(f"ok: {what}")
 
 
@@ -106,7 +112,7 @@ def main():
     check("mantra.v1.DatasetService" in names, f"reflection lists the services: {names}")
 
     stub.Delete(pb.DeleteDatasetRequest(id=info.id))
-    print("interop: all checks passed")
+    print(f"interop: {PASSED} passed, 0 failed")
 
 
 if __name__ == "__main__":
