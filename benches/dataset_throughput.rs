@@ -36,8 +36,11 @@ async fn raw_loopback(bytes: usize) -> f64 {
     let block = vec![7u8; 1 << 20];
     let start = Instant::now();
     let mut socket = tokio::net::TcpStream::connect(addr).await.unwrap();
-    for _ in 0..bytes / block.len() {
-        socket.write_all(&block).await.unwrap();
+    let mut left = bytes;
+    while left > 0 {
+        let n = left.min(block.len());
+        socket.write_all(&block[..n]).await.unwrap();
+        left -= n;
     }
     reader.await.unwrap();
     mb_per_s(bytes, start.elapsed().as_secs_f64())
@@ -63,7 +66,7 @@ async fn main() {
 
     let raw = raw_loopback(bytes.len()).await;
 
-    let channel = tonic::transport::Channel::from_shared(format!("http://{addr}"))
+    let channel = mantra::transport::client_endpoint(&format!("http://{addr}"))
         .unwrap()
         .connect()
         .await

@@ -18,6 +18,7 @@
 //! | [`store`] | sqlx on SQLite: chunked data sets, atomic uploads |
 //! | [`ingest`] | validating, hashing and storing an upload stream |
 //! | [`service`] | thin tonic handlers |
+//! | [`transport`] | message limits and HTTP/2 windows shared by server and clients |
 //! | [`server`] | start-up: bind, assemble services (health, reflection), graceful shutdown |
 //! | [`cli`] | the `mantra` command line: `serve`, `health`, `dataset …` |
 //!
@@ -33,6 +34,7 @@ pub mod ingest;
 pub mod server;
 pub mod service;
 pub mod store;
+pub mod transport;
 
 /// Generated protobuf types and gRPC stubs for `mantra.v1`.
 #[allow(clippy::all, missing_docs)]

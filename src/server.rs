@@ -13,8 +13,8 @@ use tonic::transport::server::TcpIncoming;
 use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
-/// The gRPC message-size limit on both sides. Matrices are streamed in chunks well below it.
-pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+pub use crate::transport::MAX_MESSAGE_BYTES;
+use crate::transport::{CONNECTION_WINDOW_BYTES, STREAM_WINDOW_BYTES};
 /// Default limit on the size of one data set.
 pub const DEFAULT_MAX_DATASET_BYTES: u64 = 2 << 30;
 
@@ -100,6 +100,8 @@ impl Application {
             draining.notify_one();
         };
         let serve = Server::builder()
+            .initial_stream_window_size(STREAM_WINDOW_BYTES)
+            .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
             .add_service(health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)

@@ -5,9 +5,10 @@ use crate::error::Error;
 use crate::proto::dataset_service_client::DatasetServiceClient;
 use crate::server::MAX_MESSAGE_BYTES;
 use crate::service::status::code_of;
+use crate::transport::client_endpoint;
 use std::fmt;
 use tonic::Code;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Channel;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
@@ -79,9 +80,8 @@ pub fn code_name(code: Code) -> &'static str {
 
 /// Opens a channel to `--server`.
 pub async fn connect(opts: &ClientOpts) -> Result<Channel, CliError> {
-    let endpoint = Endpoint::from_shared(opts.server.clone())
-        .map_err(|e| CliError::local(format!("--server: '{}' is not a URL: {e}", opts.server)))?
-        .tcp_nodelay(true);
+    let endpoint = client_endpoint(&opts.server)
+        .map_err(|e| CliError::local(format!("--server: '{}' is not a URL: {e}", opts.server)))?;
     endpoint.connect().await.map_err(|e| CliError {
         code: Some(Code::Unavailable),
         message: format!("cannot connect to {}: {e}", opts.server),

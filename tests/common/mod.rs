@@ -64,7 +64,7 @@ async fn start(dir: TempDir, max_dataset_bytes: u64) -> TestApp {
 
 impl TestApp {
     pub async fn channel(&self) -> Channel {
-        Channel::from_shared(self.url.clone())
+        mantra::transport::client_endpoint(&self.url)
             .unwrap()
             .connect()
             .await
