@@ -22,15 +22,26 @@
 //! | [`server`] | start-up: bind, assemble services (health, reflection), graceful shutdown |
 //! | [`cli`] | the `mantra` command line: `serve`, `health`, `dataset …` |
 //!
-//! The numeric core (`linalg`, `align`, `gp`, `robot`, arriving with later work) never
-//! depends on tonic, sqlx or tokio.
+//! The numeric core never depends on tonic, sqlx or tokio (`tests/core_is_pure.rs` keeps it
+//! so):
+//!
+//! | module | what it holds |
+//! |---|---|
+//! | [`linalg`] | streaming moments (Chan et al. merge), sorted symmetric eigen, SPD solves |
+//! | [`align`] | PCA, direct and rough alignment, sign policies, sweeps over J, spline resampling |
+//! | [`gp`] | SE-ARD kernel, exact GP with LML gradient and hyperparameter fit, sparse online GP |
+//! | [`robot`] | DH chains, the WAM and the Master stand-in, RNEA, controllers, tasks, recording |
 
+pub mod align;
 pub mod cli;
 pub mod codec;
 pub mod dataset;
 pub mod error;
+pub mod gp;
 pub mod ids;
 pub mod ingest;
+pub mod linalg;
+pub mod robot;
 pub mod server;
 pub mod service;
 pub mod store;

@@ -1,0 +1,34 @@
+//! Alignment-based transfer (Bócsi, Csató, Peters 2013): standardized PCA on both data sets,
+//! a linear map `A` between the `J`-dimensional latent spaces, and transfer
+//! `d̂_t = μ_t + σ_t ∘ (V_t A V_sᵀ z_s)`.
+//!
+//! * [`pca`]: standardization (constant columns flagged), sorted eigendecomposition, rank.
+//! * [`direct`]: paired rows, `A = Σ_ts (Σ_ss + λI)⁻¹` from one pass of joint moments.
+//! * [`rough`]: unpaired, `A = diag(sign_i sqrt(λ_t,i/λ_s,i))` with an explicit sign policy.
+//! * [`model`]: the plain-data [`AlignmentModel`] and the chunked [`Transformer`].
+//! * [`sweep`]: held-out MSE over `J` with contiguous blocks, and the `auto` rule.
+//! * [`mod@resample`]: not-a-knot cubic-spline resampling onto a rate or a time grid.
+//! * [`data`]: chunked sources; the core holds one chunk plus `O(D²)` state.
+//! * [`synthetic`]: seeded paired data with a latent linear relation.
+
+pub mod data;
+pub mod direct;
+pub mod error;
+pub mod model;
+pub mod pca;
+pub mod resample;
+pub mod rough;
+pub mod sweep;
+pub mod synthetic;
+
+#[cfg(test)]
+mod tests;
+
+pub use data::{FnPairedSource, FnSource, PairedSlices, PairedSource, RowSource, SliceSource};
+pub use direct::{DirectParams, fit_direct, fit_direct_from_moments, joint_moments};
+pub use error::{AlignError, Result, Side};
+pub use model::{AlignmentModel, InverseKind, Method, SignPolicy, Transformer};
+pub use pca::{PcaModel, PcaParams};
+pub use resample::{Grid, Resampled, resample};
+pub use rough::{RoughParams, fit_rough, fit_rough_with_pcas};
+pub use sweep::{Holdout, SweepParams, SweepPoint, SweepResult, auto_j, sweep_direct};

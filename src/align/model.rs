@@ -1,0 +1,262 @@
+//! The fitted alignment model (plain data) and the streaming transfer.
+//!
+//! # Math
+//!
+//! With `M = V_{t,J} A V_{s,J}ᵀ` (`D_t × D_s`), a source row is transferred as
+//! `d̂_t = μ_t + σ_t ∘ (M z_s)`, `z_s = (d_s − μ_s) / σ_s`. The inverse map uses
+//! `M⁻ = V_{s,J} A⁻ V_{t,J}ᵀ` with the model's `a_inverse` (see [`InverseKind`]).
+//! [`Transformer`] precomputes `M` and `M⁻` and works chunk by chunk: an input chunk of `m` rows
+//! gives an output chunk of `m` rows; nothing of size `N × J` is ever held.
+
+use faer::Mat;
+
+use super::data::RowSource;
+use super::error::{AlignError, Result, Side};
+use super::pca::{PcaModel, check_chunk};
+use crate::linalg::{Matrix, Moments};
+
+/// How `A` was obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Method {
+    /// Paired rows: `A = Σ_ts (Σ_ss + λI)⁻¹` (least squares in latent space).
+    Direct,
+    /// Unpaired: `A = diag(sign_i sqrt(λ_t,i / λ_s,i))` (minimum-KL Gaussian match).
+    Rough,
+}
+
+/// How rough alignment chooses the free sign of each latent dimension.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SignPolicy {
+    /// `sign_i = sign(skew_s,i · skew_t,i)`; invariant to eigenvector sign flips.
+    Skewness,
+    /// `sign_i = sign(Σ_k s_ki t_ki)` over a few known pairs.
+    Pairs,
+    /// All `+1` after the deterministic eigenvector sign convention.
+    Positive,
+}
+
+/// How the target → source map `a_inverse` was obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InverseKind {
+    /// Direct: the reverse regression `B = Σ_st (Σ_tt + λI)⁻¹`, fitted from the same moments.
+    /// It is the least-squares map target → source, *not* `A⁻¹` (the two differ when the
+    /// relation is noisy).
+    ReverseRegression,
+    /// Rough: `A⁻¹ = diag(sign_i sqrt(λ_s,i / λ_t,i))`, the exact inverse of the diagonal map.
+    DiagonalInverse,
+}
+
+/// A fitted alignment (plain data; every field is meant to be stored and served).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AlignmentModel {
+    pub method: Method,
+    /// Latent dimension `J`.
+    pub j: usize,
+    /// Source PCA (μ, σ, V, eigenvalues, explained variance, rank, row count).
+    pub source: PcaModel,
+    /// Target PCA.
+    pub target: PcaModel,
+    /// `J × J` map source latent → target latent.
+    pub a: Matrix,
+    /// `J × J` map target latent → source latent.
+    pub a_inverse: Matrix,
+    pub inverse_kind: InverseKind,
+    /// Ridge `λ` added to the latent covariance before solving (direct; 0 for rough).
+    pub ridge: f64,
+    /// Absolute floor applied to latent variances (rough: `eigen_floor_rel · λ_1` of the
+    /// source; direct: extra regularization added only if the solve failed, else 0).
+    pub eigen_floor: f64,
+    /// Number of latent variances that were raised to the floor (rough).
+    pub floored: usize,
+    /// Rough only.
+    pub sign_policy: Option<SignPolicy>,
+    /// Chosen signs (rough; empty for direct).
+    pub signs: Vec<f64>,
+    /// Latent skewness of the source and target (rough with `Skewness`; else empty).
+    pub source_skewness: Vec<f64>,
+    pub target_skewness: Vec<f64>,
+    /// Pairs `(source row, target row)` used by `SignPolicy::Pairs` (else empty).
+    pub pairs: Vec<(u64, u64)>,
+    /// Condition number of the (regularized) source / target latent covariance, `λ_1/λ_J`.
+    pub condition_source: f64,
+    pub condition_target: f64,
+    /// Fraction of standardized variance kept by `J` latents, per side.
+    pub explained_variance_source: f64,
+    pub explained_variance_target: f64,
+    /// MSE of the transferred training rows in target standardized units (mean over rows and
+    /// target columns of `(z_t − M z_s)²`). Direct: over all training pairs, exact from the
+    /// moments. Rough with `Pairs`: over the given pairs only. Otherwise `None` (no pairing).
+    pub train_mse: Option<f64>,
+}
+
+impl AlignmentModel {
+    /// Rebuilds a model from stored parts, checking consistency.
+    pub fn from_parts(parts: AlignmentModel) -> Result<Self> {
+        parts.validate()?;
+        Ok(parts)
+    }
+
+    /// Checks shapes, finiteness and `J ≤ rank` on both sides.
+    pub fn validate(&self) -> Result<()> {
+        self.source.validate(Side::Source)?;
+        self.target.validate(Side::Target)?;
+        let j = self.j;
+        if j == 0 {
+            return Err(AlignError::LatentDimZero);
+        }
+        for (side, p) in [(Side::Source, &self.source), (Side::Target, &self.target)] {
+            if j > p.rank {
+                return Err(AlignError::LatentDimAboveRank {
+                    side,
+                    j,
+                    rank: p.rank,
+                });
+            }
+        }
+        for (name, m) in [("a", &self.a), ("a_inverse", &self.a_inverse)] {
+            if m.rows != j || m.cols != j || m.data.len() != j * j || !m.is_finite() {
+                return Err(AlignError::InvalidModel {
+                    reason: format!("{name} must be a finite {j}×{j} matrix"),
+                });
+            }
+        }
+        if self.method == Method::Rough && self.signs.len() != j {
+            return Err(AlignError::InvalidModel {
+                reason: format!("rough alignment needs {j} signs, got {}", self.signs.len()),
+            });
+        }
+        if !(self.ridge.is_finite() && self.ridge >= 0.0) {
+            return Err(AlignError::InvalidModel {
+                reason: "ridge must be finite and non-negative".into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// `M = V_t A V_sᵀ` (`D_t × D_s`).
+    pub fn forward_matrix(&self) -> Mat<f64> {
+        self.target.basis(self.j) * self.a.to_faer() * self.source.basis(self.j).transpose()
+    }
+
+    /// `M⁻ = V_s A⁻ V_tᵀ` (`D_s × D_t`).
+    pub fn inverse_matrix(&self) -> Mat<f64> {
+        self.source.basis(self.j) * self.a_inverse.to_faer() * self.target.basis(self.j).transpose()
+    }
+
+    /// A chunk transformer with the data-space maps precomputed.
+    pub fn transformer(&self) -> Transformer<'_> {
+        Transformer {
+            model: self,
+            forward_t: self.forward_matrix().transpose().to_owned(),
+            inverse_t: self.inverse_matrix().transpose().to_owned(),
+        }
+    }
+}
+
+/// Chunk-by-chunk transfer with a fitted model.
+#[derive(Debug)]
+pub struct Transformer<'a> {
+    model: &'a AlignmentModel,
+    /// `Mᵀ` (`D_s × D_t`), so that `Z_t = Z_s Mᵀ`.
+    forward_t: Mat<f64>,
+    /// `(M⁻)ᵀ` (`D_t × D_s`).
+    inverse_t: Mat<f64>,
+}
+
+impl Transformer<'_> {
+    /// Source rows → transferred target rows (`m × D_s` in, `m × D_t` out, row-major).
+    pub fn transfer_chunk(&self, source_chunk: &[f64]) -> Result<Vec<f64>> {
+        let p = &self.model.source;
+        check_chunk(source_chunk, p.dim(), Side::Source)?;
+        let zt = p.standardize(source_chunk) * &self.forward_t;
+        Ok(self.model.target.destandardize(&zt))
+    }
+
+    /// Target rows → source rows (`m × D_t` in, `m × D_s` out).
+    pub fn inverse_chunk(&self, target_chunk: &[f64]) -> Result<Vec<f64>> {
+        let p = &self.model.target;
+        check_chunk(target_chunk, p.dim(), Side::Target)?;
+        let zs = p.standardize(target_chunk) * &self.inverse_t;
+        Ok(self.model.source.destandardize(&zs))
+    }
+
+    /// Streams a whole source through [`Self::transfer_chunk`], one output chunk per input chunk.
+    pub fn transfer_source(
+        &self,
+        source: &dyn RowSource,
+        sink: &mut dyn FnMut(&[f64]) -> Result<()>,
+    ) -> Result<()> {
+        if source.cols() != self.model.source.dim() {
+            return Err(AlignError::ColumnMismatch {
+                side: Side::Source,
+                expected: self.model.source.dim(),
+                got: source.cols(),
+            });
+        }
+        source.for_each_chunk(&mut |c| sink(&self.transfer_chunk(c)?))
+    }
+
+    /// Streams a whole target through [`Self::inverse_chunk`].
+    pub fn inverse_target(
+        &self,
+        target: &dyn RowSource,
+        sink: &mut dyn FnMut(&[f64]) -> Result<()>,
+    ) -> Result<()> {
+        if target.cols() != self.model.target.dim() {
+            return Err(AlignError::ColumnMismatch {
+                side: Side::Target,
+                expected: self.model.target.dim(),
+                got: target.cols(),
+            });
+        }
+        target.for_each_chunk(&mut |c| sink(&self.inverse_chunk(c)?))
+    }
+}
+
+/// Mean squared residual in target standardized units, from joint moments of paired rows.
+///
+/// With `x = (d_s, d_t)` of mean `m` and population covariance `C`, standardized with the
+/// model's `μ, σ` (which need not be those of these rows: held-out evaluation), the residual is
+/// `e = W D⁻¹ (x − μ)`, `W = [−M | I]`, and
+/// `E‖e‖² = ‖W D⁻¹ (m − μ)‖² + tr(W D⁻¹ C D⁻¹ Wᵀ)`; returned divided by `D_t`, clamped at 0.
+pub fn residual_mse_from_moments(joint: &Moments, model: &AlignmentModel, m: &Mat<f64>) -> f64 {
+    let (ds, dt) = (model.source.dim(), model.target.dim());
+    let dim = ds + dt;
+    let mu: Vec<f64> = model
+        .source
+        .mean
+        .iter()
+        .chain(&model.target.mean)
+        .copied()
+        .collect();
+    let sg: Vec<f64> = model
+        .source
+        .scale
+        .iter()
+        .chain(&model.target.scale)
+        .copied()
+        .collect();
+    let w = Mat::from_fn(dt, dim, |i, j| {
+        if j < ds {
+            -m[(i, j)]
+        } else if j - ds == i {
+            1.0
+        } else {
+            0.0
+        }
+    });
+    let jm = joint.mean();
+    let shift = Mat::from_fn(dim, 1, |i, _| (jm[i] - mu[i]) / sg[i]);
+    let c = joint.covariance();
+    let cz = Mat::from_fn(dim, dim, |i, j| c[(i, j)] / (sg[i] * sg[j]));
+    let ws = &w * &shift;
+    let wc = &w * &cz;
+    let mut total = 0.0;
+    for i in 0..dt {
+        total += ws[(i, 0)] * ws[(i, 0)];
+        for j in 0..dim {
+            total += wc[(i, j)] * w[(i, j)];
+        }
+    }
+    (total / dt as f64).max(0.0)
+}

@@ -1,0 +1,214 @@
+//! Cubic-spline resampling onto a rate or onto another time grid.
+//!
+//! # Math
+//!
+//! Every column except the time column is interpolated by a cubic spline with **not-a-knot**
+//! end conditions (the third derivative is continuous at the second and the second-to-last
+//! knots). A not-a-knot spline through samples of a cubic polynomial is that polynomial, so
+//! cubics are reproduced exactly (to rounding). With second derivatives `M_i` and
+//! `h_i = x_{i+1} − x_i`, the interior equations
+//! `h_{i−1} M_{i−1} + 2(h_{i−1} + h_i) M_i + h_i M_{i+1} = 6(Δ_i − Δ_{i−1})` plus the two
+//! not-a-knot equations are reduced to a diagonally dominant tridiagonal system in
+//! `M_1 … M_{n−2}` (eliminating `M_0` and `M_{n−1}`), solved once for all columns (Thomas).
+//!
+//! # Rules
+//!
+//! * Time must be strictly increasing; at least 4 samples are needed.
+//! * `Grid::Rate(r)`: times `t_0 + k / r` for `k = 0, 1, …` while `≤ t_end`.
+//! * `Grid::Times(g)`: `g` must be non-decreasing; times outside `[t_0, t_end]` are dropped
+//!   (the grid is **clipped to the overlap**, never extrapolated); the number dropped is
+//!   reported. An empty overlap is an error.
+//! * The output has the same columns; its time column holds the grid times.
+//! * The input is held in memory (a spline is a global fit), `O(N·D)`.
+
+use super::error::{AlignError, Result, Side};
+use super::pca::check_chunk;
+
+/// The grid to resample onto.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Grid {
+    /// A sample rate in Hz (per time unit), starting at the first sample time.
+    Rate(f64),
+    /// Explicit times (non-decreasing).
+    Times(Vec<f64>),
+}
+
+/// Resampled rows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Resampled {
+    /// Row-major `rows × cols`.
+    pub data: Vec<f64>,
+    pub rows: usize,
+    pub cols: usize,
+    /// Requested grid times dropped because they lay outside the data's time range.
+    pub clipped: usize,
+}
+
+/// Resamples row-major `data` (`cols` columns, time in column `time_col`) onto `grid`.
+pub fn resample(data: &[f64], cols: usize, time_col: usize, grid: &Grid) -> Result<Resampled> {
+    if time_col >= cols {
+        return Err(AlignError::BadTimeColumn {
+            index: time_col,
+            cols,
+        });
+    }
+    let n = check_chunk(data, cols, Side::Source)?;
+    if n < 4 {
+        return Err(AlignError::TooFewPoints { needed: 4, got: n });
+    }
+    let t: Vec<f64> = (0..n).map(|i| data[i * cols + time_col]).collect();
+    if let Some(row) = (1..n).find(|&i| t[i] <= t[i - 1]) {
+        return Err(AlignError::NonIncreasingTime { row });
+    }
+    let (t0, t1) = (t[0], t[n - 1]);
+    let (times, clipped) = match grid {
+        Grid::Rate(r) => {
+            if !(r.is_finite() && *r > 0.0) {
+                return Err(AlignError::InvalidParameter {
+                    name: "rate",
+                    reason: format!("must be finite and > 0, got {r}"),
+                });
+            }
+            let kmax = ((t1 - t0) * r * (1.0 + 1e-12)).floor() as usize;
+            (
+                (0..=kmax)
+                    .map(|k| (t0 + k as f64 / r).min(t1))
+                    .collect::<Vec<_>>(),
+                0,
+            )
+        }
+        Grid::Times(g) => {
+            if g.iter().any(|x| !x.is_finite()) || g.windows(2).any(|w| w[1] < w[0]) {
+                return Err(AlignError::InvalidParameter {
+                    name: "grid",
+                    reason: "times must be finite and non-decreasing".into(),
+                });
+            }
+            let kept: Vec<f64> = g.iter().copied().filter(|x| *x >= t0 && *x <= t1).collect();
+            let clipped = g.len() - kept.len();
+            (kept, clipped)
+        }
+    };
+    if times.is_empty() {
+        return Err(AlignError::EmptyGrid {
+            data_start: t0,
+            data_end: t1,
+        });
+    }
+    let spline = NotAKnot::new(&t);
+    let mut out = vec![0.0; times.len() * cols];
+    let mut second = vec![0.0; n];
+    let mut y = vec![0.0; n];
+    for c in 0..cols {
+        if c == time_col {
+            for (k, tk) in times.iter().enumerate() {
+                out[k * cols + c] = *tk;
+            }
+            continue;
+        }
+        for i in 0..n {
+            y[i] = data[i * cols + c];
+        }
+        spline.second_derivatives(&y, &mut second);
+        let mut seg = 0usize;
+        for (k, &x) in times.iter().enumerate() {
+            while seg + 2 < n && x > t[seg + 1] {
+                seg += 1;
+            }
+            out[k * cols + c] = spline.eval(&y, &second, seg, x);
+        }
+    }
+    Ok(Resampled {
+        rows: times.len(),
+        data: out,
+        cols,
+        clipped,
+    })
+}
+
+/// Factorized not-a-knot system for fixed knots.
+struct NotAKnot<'a> {
+    x: &'a [f64],
+    h: Vec<f64>,
+    /// Tridiagonal system on M_1..M_{n-2}: sub, diag (after elimination), super.
+    sub: Vec<f64>,
+    cprime: Vec<f64>,
+    denom: Vec<f64>,
+}
+
+impl<'a> NotAKnot<'a> {
+    fn new(x: &'a [f64]) -> Self {
+        let n = x.len();
+        let h: Vec<f64> = x.windows(2).map(|w| w[1] - w[0]).collect();
+        let m = n - 2;
+        let mut sub = vec![0.0; m];
+        let mut diag = vec![0.0; m];
+        let mut sup = vec![0.0; m];
+        for k in 0..m {
+            let i = k + 1;
+            sub[k] = h[i - 1];
+            diag[k] = 2.0 * (h[i - 1] + h[i]);
+            sup[k] = h[i];
+        }
+        // M_0 = ((h0+h1) M_1 − h0 M_2) / h1 substituted into the first interior row.
+        let (h0, h1) = (h[0], h[1]);
+        diag[0] = (h0 + h1) * (h0 + 2.0 * h1) / h1;
+        sup[0] = (h1 * h1 - h0 * h0) / h1;
+        // M_{n−1} = ((a+b) M_{n−2} − b M_{n−3}) / a with a = h_{n−3}, b = h_{n−2}.
+        let (a, b) = (h[n - 3], h[n - 2]);
+        diag[m - 1] = (a + b) * (2.0 * a + b) / a;
+        sub[m - 1] = (a * a - b * b) / a;
+        let mut cprime = vec![0.0; m];
+        let mut denom = vec![0.0; m];
+        for k in 0..m {
+            let d = diag[k] - if k > 0 { sub[k] * cprime[k - 1] } else { 0.0 };
+            denom[k] = d;
+            cprime[k] = if k + 1 < m { sup[k] / d } else { 0.0 };
+        }
+        Self {
+            x,
+            h,
+            sub,
+            cprime,
+            denom,
+        }
+    }
+
+    fn second_derivatives(&self, y: &[f64], mm: &mut [f64]) {
+        let n = y.len();
+        let m = n - 2;
+        let h = &self.h;
+        let mut dprime = vec![0.0; m];
+        for k in 0..m {
+            let i = k + 1;
+            let r = 6.0 * ((y[i + 1] - y[i]) / h[i] - (y[i] - y[i - 1]) / h[i - 1]);
+            let prev = if k > 0 {
+                self.sub[k] * dprime[k - 1]
+            } else {
+                0.0
+            };
+            dprime[k] = (r - prev) / self.denom[k];
+        }
+        for k in (0..m).rev() {
+            let next = if k + 1 < m {
+                self.cprime[k] * mm[k + 2]
+            } else {
+                0.0
+            };
+            mm[k + 1] = dprime[k] - next;
+        }
+        let (h0, h1) = (h[0], h[1]);
+        mm[0] = ((h0 + h1) * mm[1] - h0 * mm[2]) / h1;
+        let (a, b) = (h[n - 3], h[n - 2]);
+        mm[n - 1] = ((a + b) * mm[n - 2] - b * mm[n - 3]) / a;
+    }
+
+    fn eval(&self, y: &[f64], mm: &[f64], i: usize, x: f64) -> f64 {
+        let h = self.h[i];
+        let (a, b) = (self.x[i + 1] - x, x - self.x[i]);
+        mm[i] * a * a * a / (6.0 * h)
+            + mm[i + 1] * b * b * b / (6.0 * h)
+            + (y[i] / h - mm[i] * h / 6.0) * a
+            + (y[i + 1] / h - mm[i + 1] * h / 6.0) * b
+    }
+}

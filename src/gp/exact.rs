@@ -1,0 +1,459 @@
+//! Exact GP regression by Cholesky factorization, and its log marginal likelihood.
+//!
+//! With standardized inputs Z (n × D), standardized outputs Y (n × m) and
+//! K_y = K(Z, Z) + (σ_n² + δ) I, where δ ≥ 0 is the adaptive jitter:
+//!
+//! * L Lᵀ = K_y, A = K_y⁻¹ Y (n × m; one Cholesky shared by all outputs);
+//! * mean m_j(z*) = k*ᵀ A_j, latent variance σ²(z*) = σ_f² − ‖L⁻¹ k*‖² (clamped at 0),
+//!   observation variance σ²(z*) + σ_n²; both scaled by σ_y,j² in raw units;
+//! * multi-output hyperparameters are **shared**: the objective is the sum of the per-output
+//!   log marginal likelihoods
+//!   log p(Y) = Σ_j [−½ Y_jᵀ A_j] − m Σ_i ln L_ii − (n m / 2) ln 2π,
+//!   with gradient w.r.t. each log hyperparameter θ_p
+//!   ∂ log p / ∂θ_p = ½ tr((A Aᵀ − m K_y⁻¹) ∂K_y/∂θ_p), where
+//!   ∂K/∂ln ℓ_d = K_f ∘ (Δ_d² / ℓ_d²), ∂K/∂ln σ_f² = K_f, ∂K/∂ln σ_n² = σ_n² I.
+//!
+//! The jitter policy: try δ = 0; on failure δ = `initial`·mean(diag K_y), multiplied by
+//! `factor` until `max`·mean(diag K_y); the δ used is reported by [`ExactGp::jitter`].
+
+use faer::linalg::solvers::DenseSolveCore;
+use faer::prelude::*;
+use faer::{Mat, Side};
+
+use crate::gp::error::GpError;
+use crate::gp::kernel::{
+    Dataset, PredictOptions, Prediction, SeArdParams, check_query, expansion_mean_jacobian,
+    kernel_vector, se,
+};
+use crate::gp::scale::Standardizer;
+use crate::gp::{Regressor, emit_raw};
+
+/// Jitter schedule for the Cholesky factorization (relative to the mean diagonal).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JitterPolicy {
+    pub initial: f64,
+    pub factor: f64,
+    pub max: f64,
+}
+
+impl Default for JitterPolicy {
+    fn default() -> Self {
+        Self {
+            initial: 1e-10,
+            factor: 10.0,
+            max: 1e-4,
+        }
+    }
+}
+
+/// Settings of an exact GP: the (frozen) kernel, the row limit and the jitter schedule.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExactGpParams {
+    pub kernel: SeArdParams,
+    /// Largest training set accepted (O(n³) time, O(n²) memory). Default 5000.
+    pub max_rows: usize,
+    pub jitter: JitterPolicy,
+}
+
+impl ExactGpParams {
+    /// Default row limit and jitter for `kernel`.
+    pub fn new(kernel: SeArdParams) -> Self {
+        Self {
+            kernel,
+            max_rows: 5000,
+            jitter: JitterPolicy::default(),
+        }
+    }
+
+    /// Fits the exact GP: standardizes inputs and outputs with μ, σ from `data`, factors K_y.
+    pub fn fit(&self, data: &Dataset<'_>) -> Result<ExactGp, GpError> {
+        ExactGp::fit(self, data)
+    }
+}
+
+/// A fitted exact GP.
+#[derive(Debug, Clone)]
+pub struct ExactGp {
+    kernel: SeArdParams,
+    inv_l2: Vec<f64>,
+    x_scaler: Standardizer,
+    y_scaler: Standardizer,
+    n_in: usize,
+    n_out: usize,
+    z: Vec<f64>,
+    ys: Vec<f64>,
+    chol: Mat<f64>,
+    alpha: Vec<f64>,
+    jitter: f64,
+    lml: f64,
+}
+
+/// Plain-data snapshot of an [`ExactGp`]: enough to rebuild it bit for bit (the Cholesky factor is
+/// recomputed from the stored standardized data with the stored jitter, no retries).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExactState {
+    pub kernel: SeArdParams,
+    pub x_scaler: Standardizer,
+    pub y_scaler: Standardizer,
+    pub n_in: usize,
+    pub n_out: usize,
+    /// Standardized training inputs, rows × n_in.
+    pub inputs_std: Vec<f64>,
+    /// Standardized training outputs, rows × n_out.
+    pub outputs_std: Vec<f64>,
+    /// Jitter δ added to the diagonal at fit time.
+    pub jitter: f64,
+}
+
+/// K_f(Z, Z) for standardized rows.
+fn gram(kernel: &SeArdParams, inv_l2: &[f64], z: &[f64], n: usize, d: usize) -> Mat<f64> {
+    let mut k = Mat::<f64>::zeros(n, n);
+    for i in 0..n {
+        let zi = &z[i * d..(i + 1) * d];
+        k[(i, i)] = kernel.signal_var;
+        for j in 0..i {
+            let v = se(kernel.signal_var, inv_l2, zi, &z[j * d..(j + 1) * d]);
+            k[(i, j)] = v;
+            k[(j, i)] = v;
+        }
+    }
+    k
+}
+
+/// Cholesky of K_f + (σ_n² + δ) I following the jitter schedule; `fixed` forces one δ.
+fn factor(
+    kf: &Mat<f64>,
+    noise: f64,
+    policy: &JitterPolicy,
+    fixed: Option<f64>,
+) -> Result<(faer::linalg::solvers::Llt<f64>, f64), GpError> {
+    let n = kf.nrows();
+    let mean_diag = (0..n).map(|i| kf[(i, i)]).sum::<f64>() / n.max(1) as f64 + noise;
+    let try_with = |delta: f64| {
+        let mut k = kf.clone();
+        for i in 0..n {
+            k[(i, i)] += noise + delta;
+        }
+        k.llt(Side::Lower).ok()
+    };
+    if let Some(delta) = fixed {
+        return try_with(delta)
+            .map(|l| (l, delta))
+            .ok_or(GpError::NotPositiveDefinite { max_jitter: delta });
+    }
+    if let Some(l) = try_with(0.0) {
+        return Ok((l, 0.0));
+    }
+    // Guard against a zero or negative initial jitter (which would never grow).
+    let mut rel = policy.initial.max(1e-16);
+    while rel <= policy.max * (1.0 + 1e-12) {
+        let delta = rel * mean_diag;
+        if let Some(l) = try_with(delta) {
+            return Ok((l, delta));
+        }
+        rel *= policy.factor.max(1.5);
+    }
+    Err(GpError::NotPositiveDefinite {
+        max_jitter: policy.max * mean_diag,
+    })
+}
+
+/// Log marginal likelihood (summed over outputs) and, if `want_grad`, its gradient w.r.t.
+/// θ = (ln ℓ, ln σ_f², ln σ_n²), for standardized `z` (n × d) and `ys` (n × m).
+/// Returns (lml, gradient, jitter used).
+pub fn log_marginal_likelihood(
+    kernel: &SeArdParams,
+    z: &[f64],
+    ys: &[f64],
+    d: usize,
+    m: usize,
+    policy: &JitterPolicy,
+    want_grad: bool,
+) -> Result<(f64, Vec<f64>, f64), GpError> {
+    kernel.validate(d)?;
+    let n = crate::gp::error::check_rows("inputs", z, d)?;
+    let ny = crate::gp::error::check_rows("outputs", ys, m)?;
+    if n != ny {
+        return Err(GpError::DimensionMismatch {
+            what: "output rows",
+            expected: n,
+            got: ny,
+        });
+    }
+    if n == 0 {
+        return Err(GpError::EmptyData);
+    }
+    let inv_l2 = kernel.inv_sq_lengths();
+    let kf = gram(kernel, &inv_l2, z, n, d);
+    let (llt, jitter) = factor(&kf, kernel.noise_var, policy, None)?;
+    let y = Mat::<f64>::from_fn(n, m, |i, j| ys[i * m + j]);
+    let a = llt.solve(&y);
+    let l = llt.L();
+    let mut lml = 0.0;
+    for j in 0..m {
+        for i in 0..n {
+            lml -= 0.5 * y[(i, j)] * a[(i, j)];
+        }
+    }
+    let logdet_half: f64 = (0..n).map(|i| l[(i, i)].ln()).sum();
+    lml -= m as f64 * logdet_half;
+    lml -= 0.5 * (n * m) as f64 * (2.0 * std::f64::consts::PI).ln();
+    if !want_grad {
+        return Ok((lml, Vec::new(), jitter));
+    }
+    // W = A Aᵀ − m K_y⁻¹ (symmetric).
+    let kinv = llt.inverse();
+    let mut grad = vec![0.0; d + 2];
+    let mf = m as f64;
+    for i in 0..n {
+        for k in 0..=i {
+            let mut aa = 0.0;
+            for j in 0..m {
+                aa += a[(i, j)] * a[(k, j)];
+            }
+            let w = aa - mf * kinv[(i, k)];
+            if i == k {
+                grad[d] += 0.5 * w * kf[(i, i)];
+                grad[d + 1] += 0.5 * w * kernel.noise_var;
+            } else {
+                // Off-diagonal entries appear twice in the trace.
+                let wk = w * kf[(i, k)];
+                grad[d] += wk;
+                let zi = &z[i * d..(i + 1) * d];
+                let zk = &z[k * d..(k + 1) * d];
+                for dd in 0..d {
+                    let diff = zi[dd] - zk[dd];
+                    grad[dd] += wk * diff * diff * inv_l2[dd];
+                }
+            }
+        }
+    }
+    Ok((lml, grad, jitter))
+}
+
+impl ExactGp {
+    /// See [`ExactGpParams::fit`].
+    pub fn fit(params: &ExactGpParams, data: &Dataset<'_>) -> Result<Self, GpError> {
+        if data.rows == 0 {
+            return Err(GpError::EmptyData);
+        }
+        if data.rows > params.max_rows {
+            return Err(GpError::TooManyRows {
+                rows: data.rows,
+                limit: params.max_rows,
+            });
+        }
+        params.kernel.validate(data.n_in)?;
+        let x_scaler = Standardizer::fit(data.x, data.n_in)?;
+        let y_scaler = Standardizer::fit(data.y, data.n_out)?;
+        let z = x_scaler.apply(data.x);
+        let ys = y_scaler.apply(data.y);
+        Self::build(
+            params.kernel.clone(),
+            &params.jitter,
+            None,
+            x_scaler,
+            y_scaler,
+            data.n_in,
+            data.n_out,
+            z,
+            ys,
+        )
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn build(
+        kernel: SeArdParams,
+        policy: &JitterPolicy,
+        fixed_jitter: Option<f64>,
+        x_scaler: Standardizer,
+        y_scaler: Standardizer,
+        n_in: usize,
+        n_out: usize,
+        z: Vec<f64>,
+        ys: Vec<f64>,
+    ) -> Result<Self, GpError> {
+        let n = z.len() / n_in;
+        let inv_l2 = kernel.inv_sq_lengths();
+        let kf = gram(&kernel, &inv_l2, &z, n, n_in);
+        let (llt, jitter) = factor(&kf, kernel.noise_var, policy, fixed_jitter)?;
+        let y = Mat::<f64>::from_fn(n, n_out, |i, j| ys[i * n_out + j]);
+        let a = llt.solve(&y);
+        let chol = llt.L().to_owned();
+        let mut alpha = vec![0.0; n * n_out];
+        let mut lml = -0.5 * (n * n_out) as f64 * (2.0 * std::f64::consts::PI).ln();
+        for i in 0..n {
+            for j in 0..n_out {
+                alpha[i * n_out + j] = a[(i, j)];
+                lml -= 0.5 * y[(i, j)] * a[(i, j)];
+            }
+            lml -= n_out as f64 * chol[(i, i)].ln();
+        }
+        Ok(Self {
+            kernel,
+            inv_l2,
+            x_scaler,
+            y_scaler,
+            n_in,
+            n_out,
+            z,
+            ys,
+            chol,
+            alpha,
+            jitter,
+            lml,
+        })
+    }
+
+    /// Jitter δ that was added to the diagonal (0 if none was needed).
+    pub fn jitter(&self) -> f64 {
+        self.jitter
+    }
+
+    /// Log marginal likelihood of the standardized training outputs, summed over outputs.
+    pub fn log_marginal_likelihood(&self) -> f64 {
+        self.lml
+    }
+
+    /// The frozen kernel hyperparameters (standardized space).
+    pub fn kernel(&self) -> &SeArdParams {
+        &self.kernel
+    }
+
+    /// Input and output standardizers.
+    pub fn scalers(&self) -> (&Standardizer, &Standardizer) {
+        (&self.x_scaler, &self.y_scaler)
+    }
+
+    /// Number of training rows.
+    pub fn rows(&self) -> usize {
+        self.z.len() / self.n_in
+    }
+
+    /// Plain-data snapshot.
+    pub fn to_state(&self) -> ExactState {
+        ExactState {
+            kernel: self.kernel.clone(),
+            x_scaler: self.x_scaler.clone(),
+            y_scaler: self.y_scaler.clone(),
+            n_in: self.n_in,
+            n_out: self.n_out,
+            inputs_std: self.z.clone(),
+            outputs_std: self.ys.clone(),
+            jitter: self.jitter,
+        }
+    }
+
+    /// Rebuilds a model from a snapshot after validating it.
+    pub fn from_state(state: ExactState) -> Result<Self, GpError> {
+        let invalid = |reason: String| GpError::InvalidState { reason };
+        if state.n_in == 0 || state.n_out == 0 {
+            return Err(invalid("n_in and n_out must be positive".into()));
+        }
+        state.kernel.validate(state.n_in)?;
+        state.x_scaler.validate(state.n_in)?;
+        state.y_scaler.validate(state.n_out)?;
+        let n = crate::gp::error::check_rows("inputs_std", &state.inputs_std, state.n_in)?;
+        let ny = crate::gp::error::check_rows("outputs_std", &state.outputs_std, state.n_out)?;
+        if n == 0 || n != ny {
+            return Err(invalid(format!("{n} input rows vs {ny} output rows")));
+        }
+        if !(state.jitter.is_finite() && state.jitter >= 0.0) {
+            return Err(invalid(format!("jitter {} must be ≥ 0", state.jitter)));
+        }
+        Self::build(
+            state.kernel,
+            &JitterPolicy::default(),
+            Some(state.jitter),
+            state.x_scaler,
+            state.y_scaler,
+            state.n_in,
+            state.n_out,
+            state.inputs_std,
+            state.outputs_std,
+        )
+    }
+}
+
+impl Regressor for ExactGp {
+    fn input_dim(&self) -> usize {
+        self.n_in
+    }
+
+    fn output_dim(&self) -> usize {
+        self.n_out
+    }
+
+    fn noise_var(&self) -> f64 {
+        self.kernel.noise_var
+    }
+
+    fn predict(&self, x: &[f64], opts: PredictOptions) -> Result<Prediction, GpError> {
+        let rows = check_query(x, self.n_in)?;
+        let (d, m) = (self.n_in, self.n_out);
+        let n = self.rows();
+        let mut out = Prediction {
+            rows,
+            n_in: d,
+            n_out: m,
+            mean: vec![0.0; rows * m],
+            variance: vec![0.0; rows * m],
+            jacobian: opts.jacobian.then(|| vec![0.0; rows * m * d]),
+        };
+        if rows == 0 {
+            return Ok(out);
+        }
+        // K* as an n × rows matrix; its columns are solved against L in one call.
+        let mut kstar = Mat::<f64>::zeros(n, rows);
+        let mut z = vec![0.0; d];
+        let mut k = vec![0.0; n];
+        let mut mean = vec![0.0; m];
+        let mut jac = vec![0.0; m * d];
+        for r in 0..rows {
+            self.x_scaler.apply_into(&x[r * d..(r + 1) * d], &mut z);
+            kernel_vector(self.kernel.signal_var, &self.inv_l2, &self.z, &z, &mut k);
+            for (i, ki) in k.iter().enumerate() {
+                kstar[(i, r)] = *ki;
+            }
+            expansion_mean_jacobian(
+                &self.inv_l2,
+                &self.z,
+                &self.alpha,
+                m,
+                &z,
+                &k,
+                &mut mean,
+                opts.jacobian.then_some(&mut jac[..]),
+            );
+            emit_raw(
+                &mut out,
+                r,
+                &mean,
+                0.0,
+                opts.jacobian.then_some(&jac[..]),
+                &self.x_scaler,
+                &self.y_scaler,
+            );
+        }
+        faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+            self.chol.as_ref(),
+            kstar.as_mut(),
+            Par::Seq,
+        );
+        for r in 0..rows {
+            let mut v = self.kernel.signal_var;
+            for i in 0..n {
+                v -= kstar[(i, r)] * kstar[(i, r)];
+            }
+            let mut v = v.max(0.0);
+            if opts.include_noise {
+                v += self.kernel.noise_var;
+            }
+            for j in 0..m {
+                let s = self.y_scaler.scale[j];
+                out.variance[r * m + j] = v * s * s;
+            }
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,325 @@
+//! Squared-exponential kernel with automatic relevance determination (ARD).
+//!
+//! k(x, x') = σ_f² exp(−½ Σ_d (x_d − x'_d)² / ℓ_d²), observations y = f(x) + ε, ε ~ N(0, σ_n²).
+//!
+//! All hyperparameters live in the model's **standardized** space: ℓ_d is measured in units of
+//! input column d's standard deviation, σ_f² and σ_n² in units of each output's variance (one
+//! set shared by all outputs). The log-parameter vector used by the optimizer is
+//! θ = (ln ℓ_1, …, ln ℓ_D, ln σ_f², ln σ_n²), the same convention as scikit-learn's `theta`.
+
+use crate::gp::error::{GpError, check_finite};
+
+/// Hyperparameters of the SE-ARD kernel plus the Gaussian noise variance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeArdParams {
+    /// Signal variance σ_f² (> 0).
+    pub signal_var: f64,
+    /// One length scale ℓ_d per input (> 0), in standardized input units.
+    pub length_scales: Vec<f64>,
+    /// Noise variance σ_n² (> 0), in standardized output units.
+    pub noise_var: f64,
+}
+
+impl SeArdParams {
+    /// σ_f² = 1, ℓ_d = 1, σ_n² = 0.01 for `dim` inputs: a neutral start on standardized data.
+    pub fn default_for(dim: usize) -> Self {
+        Self {
+            signal_var: 1.0,
+            length_scales: vec![1.0; dim],
+            noise_var: 0.01,
+        }
+    }
+
+    /// Number of inputs.
+    pub fn dim(&self) -> usize {
+        self.length_scales.len()
+    }
+
+    /// Checks that every hyperparameter is finite and positive and the width is `dim`.
+    pub fn validate(&self, dim: usize) -> Result<(), GpError> {
+        if self.length_scales.len() != dim {
+            return Err(GpError::DimensionMismatch {
+                what: "length_scales",
+                expected: dim,
+                got: self.length_scales.len(),
+            });
+        }
+        let bad = |name: &'static str, v: f64| -> Result<(), GpError> {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(GpError::InvalidParameter {
+                    name,
+                    reason: format!("must be finite and > 0, got {v}"),
+                })
+            }
+        };
+        bad("signal_var", self.signal_var)?;
+        bad("noise_var", self.noise_var)?;
+        for l in &self.length_scales {
+            bad("length_scales", *l)?;
+        }
+        Ok(())
+    }
+
+    /// θ = (ln ℓ_1, …, ln ℓ_D, ln σ_f², ln σ_n²).
+    pub fn to_log(&self) -> Vec<f64> {
+        let mut t: Vec<f64> = self.length_scales.iter().map(|l| l.ln()).collect();
+        t.push(self.signal_var.ln());
+        t.push(self.noise_var.ln());
+        t
+    }
+
+    /// Inverse of [`SeArdParams::to_log`].
+    pub fn from_log(theta: &[f64]) -> Self {
+        let d = theta.len().saturating_sub(2);
+        Self {
+            length_scales: theta[..d].iter().map(|t| t.exp()).collect(),
+            signal_var: theta.get(d).copied().unwrap_or(0.0).exp(),
+            noise_var: theta.get(d + 1).copied().unwrap_or(0.0).exp(),
+        }
+    }
+
+    /// Length scales expressed in the raw input units of a model whose input standardizer has
+    /// column scales `input_scale` (ℓ_raw,d = ℓ_d σ_x,d).
+    pub fn length_scales_in_input_units(&self, input_scale: &[f64]) -> Vec<f64> {
+        self.length_scales
+            .iter()
+            .zip(input_scale)
+            .map(|(l, s)| l * s)
+            .collect()
+    }
+
+    /// Precomputed 1/ℓ_d².
+    pub(crate) fn inv_sq_lengths(&self) -> Vec<f64> {
+        self.length_scales.iter().map(|l| 1.0 / (l * l)).collect()
+    }
+}
+
+/// Dot product with four accumulators (lets the compiler vectorize; the summation order is
+/// fixed, so results are deterministic).
+#[inline]
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0; 4];
+    let mut ca = a.chunks_exact(4);
+    let mut cb = b.chunks_exact(4);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        acc[0] += x[0] * y[0];
+        acc[1] += x[1] * y[1];
+        acc[2] += x[2] * y[2];
+        acc[3] += x[3] * y[3];
+    }
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    (acc[0] + acc[2]) + (acc[1] + acc[3]) + tail
+}
+
+/// e^x for kernel evaluations. Cody–Waite reduction x = k ln 2 + r with |r| ≤ ½ ln 2 (ln 2
+/// split in a 32-bit-exact head and a tail), a degree-13 Taylor polynomial for e^r (truncation
+/// error < 5e-18 relative) and the scaling by 2^k through the exponent bits; the result is
+/// within a few ulp of `f64::exp`. It exists because the system libm's `exp` on this
+/// platform was measured to take a slow path of 300–600 ns for some ordinary arguments
+/// (e.g. x ≈ −3.07), which dominated prediction time.
+#[inline]
+pub(crate) fn exp_kernel(x: f64) -> f64 {
+    if x.is_nan() {
+        return x;
+    }
+    if x < -745.2 {
+        return 0.0;
+    }
+    if x > 709.7 {
+        return f64::INFINITY;
+    }
+    // fdlibm's split of ln 2: head with 32 trailing zero bits, tail.
+    const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
+    const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
+    const INV_LN2: f64 = std::f64::consts::LOG2_E;
+    let k = (x * INV_LN2).round();
+    let r = (x - k * LN2_HI) - k * LN2_LO;
+    // 1/n! for n = 13 down to 1.
+    const C: [f64; 13] = [
+        1.0 / 6_227_020_800.0,
+        1.0 / 479_001_600.0,
+        1.0 / 39_916_800.0,
+        1.0 / 3_628_800.0,
+        1.0 / 362_880.0,
+        1.0 / 40_320.0,
+        1.0 / 5_040.0,
+        1.0 / 720.0,
+        1.0 / 120.0,
+        1.0 / 24.0,
+        1.0 / 6.0,
+        0.5,
+        1.0,
+    ];
+    let mut p = C[0];
+    for c in &C[1..] {
+        p = p * r + c;
+    }
+    p = p * r + 1.0;
+    let ki = k as i64;
+    if ki < -1020 {
+        // Subnormal result: scale in two steps.
+        let s = f64::from_bits(((ki + 60 + 1023) as u64) << 52);
+        return p * s * f64::from_bits(((1023 - 60) as u64) << 52);
+    }
+    p * f64::from_bits(((ki + 1023) as u64) << 52)
+}
+
+/// k(a, b) given precomputed 1/ℓ².
+#[inline]
+pub(crate) fn se(signal_var: f64, inv_l2: &[f64], a: &[f64], b: &[f64]) -> f64 {
+    let mut s = 0.0;
+    for ((x, y), w) in a.iter().zip(b).zip(inv_l2) {
+        let d = x - y;
+        s += d * d * w;
+    }
+    signal_var * exp_kernel(-0.5 * s)
+}
+
+/// Writes k(z, c_i) for every row c_i of `centers` into `out` (standardized space).
+#[inline]
+pub(crate) fn kernel_vector(
+    signal_var: f64,
+    inv_l2: &[f64],
+    centers: &[f64],
+    z: &[f64],
+    out: &mut [f64],
+) {
+    let d = z.len();
+    for (o, c) in out.iter_mut().zip(centers.chunks_exact(d)) {
+        *o = se(signal_var, inv_l2, z, c);
+    }
+}
+
+/// A borrowed, validated training set: row-major inputs (rows × n_in) and outputs
+/// (rows × n_out).
+#[derive(Debug, Clone, Copy)]
+/// Fields are private so that every `Dataset` has passed [`Dataset::new`].
+pub struct Dataset<'a> {
+    pub(crate) x: &'a [f64],
+    pub(crate) y: &'a [f64],
+    pub(crate) n_in: usize,
+    pub(crate) n_out: usize,
+    pub(crate) rows: usize,
+}
+
+impl<'a> Dataset<'a> {
+    /// Row-major inputs.
+    pub fn x(&self) -> &'a [f64] {
+        self.x
+    }
+    /// Row-major outputs.
+    pub fn y(&self) -> &'a [f64] {
+        self.y
+    }
+    /// Inputs per row.
+    pub fn n_in(&self) -> usize {
+        self.n_in
+    }
+    /// Outputs per row.
+    pub fn n_out(&self) -> usize {
+        self.n_out
+    }
+    /// Number of rows.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Validates widths, row counts and finiteness.
+    pub fn new(x: &'a [f64], n_in: usize, y: &'a [f64], n_out: usize) -> Result<Self, GpError> {
+        let rows = crate::gp::error::check_rows("inputs", x, n_in)?;
+        let rows_y = crate::gp::error::check_rows("outputs", y, n_out)?;
+        if rows != rows_y {
+            return Err(GpError::DimensionMismatch {
+                what: "output rows",
+                expected: rows,
+                got: rows_y,
+            });
+        }
+        Ok(Self {
+            x,
+            y,
+            n_in,
+            n_out,
+            rows,
+        })
+    }
+}
+
+/// Options of a batch prediction.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PredictOptions {
+    /// Also return the Jacobian of the mean with respect to the raw inputs.
+    pub jacobian: bool,
+    /// Add the observation noise σ_n² to the variance (predictive variance of a new y rather
+    /// than of the latent f). Default: latent variance.
+    pub include_noise: bool,
+}
+
+/// A batch prediction in raw (unstandardized) units, all row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Prediction {
+    pub rows: usize,
+    pub n_in: usize,
+    pub n_out: usize,
+    /// rows × n_out.
+    pub mean: Vec<f64>,
+    /// rows × n_out: latent variance of f_j(x), or of y_j if `include_noise`.
+    pub variance: Vec<f64>,
+    /// rows × n_out × n_in: ∂mean_j/∂x_d at flat index (r·n_out + j)·n_in + d.
+    pub jacobian: Option<Vec<f64>>,
+}
+
+/// Mean (standardized) and its Jacobian w.r.t. the standardized input for a kernel expansion
+/// m_j(z) = Σ_i k(z, c_i) w_ij, given the kernel vector `k`:
+/// ∂m_j/∂z_d = −(1/ℓ_d²) Σ_i w_ij k_i (z_d − c_id).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn expansion_mean_jacobian(
+    inv_l2: &[f64],
+    centers: &[f64],
+    weights: &[f64],
+    n_out: usize,
+    z: &[f64],
+    k: &[f64],
+    mean: &mut [f64],
+    jac: Option<&mut [f64]>,
+) {
+    let d = z.len();
+    mean.iter_mut().for_each(|m| *m = 0.0);
+    for (ki, w) in k.iter().zip(weights.chunks_exact(n_out)) {
+        for (m, wj) in mean.iter_mut().zip(w) {
+            *m += ki * wj;
+        }
+    }
+    if let Some(jac) = jac {
+        jac.iter_mut().for_each(|v| *v = 0.0);
+        for ((ki, w), c) in k
+            .iter()
+            .zip(weights.chunks_exact(n_out))
+            .zip(centers.chunks_exact(d))
+        {
+            for (j, wj) in w.iter().enumerate() {
+                let f = ki * wj;
+                let row = &mut jac[j * d..(j + 1) * d];
+                for dd in 0..d {
+                    row[dd] -= f * (z[dd] - c[dd]) * inv_l2[dd];
+                }
+            }
+        }
+    }
+}
+
+/// Validates a prediction input and returns its row count.
+pub(crate) fn check_query(x: &[f64], n_in: usize) -> Result<usize, GpError> {
+    let rows = crate::gp::error::check_rows("query inputs", x, n_in)?;
+    check_finite("query inputs", x)?;
+    Ok(rows)
+}

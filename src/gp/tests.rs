@@ -1,0 +1,946 @@
+//! Seeded tests of the GP core; every tolerance is stated at its assertion.
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+use crate::gp::exact::log_marginal_likelihood;
+use crate::gp::*;
+
+fn rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed)
+}
+
+/// A smooth 3-output test function of `d` inputs.
+fn smooth(x: &[f64]) -> [f64; 3] {
+    let s: f64 = x
+        .iter()
+        .enumerate()
+        .map(|(i, v)| v * (0.3 + 0.1 * i as f64))
+        .sum();
+    [
+        s.sin() + 0.3 * x[0] * x[0],
+        (0.7 * x[1]).cos() * 5.0 + x[0],
+        0.1 * s * s - 2.0,
+    ]
+}
+
+fn synthetic(seed: u64, rows: usize, d: usize, noise: f64) -> (Vec<f64>, Vec<f64>) {
+    let mut r = rng(seed);
+    let mut x = Vec::with_capacity(rows * d);
+    let mut y = Vec::with_capacity(rows * 3);
+    for _ in 0..rows {
+        let row: Vec<f64> = (0..d).map(|_| r.random_range(-2.0..2.0)).collect();
+        let f = smooth(&row);
+        for v in f {
+            let e: f64 = r.sample(StandardNormal);
+            y.push(v + noise * e);
+        }
+        x.extend(row);
+    }
+    (x, y)
+}
+
+fn kernel(d: usize) -> SeArdParams {
+    SeArdParams {
+        signal_var: 1.1,
+        length_scales: (0..d).map(|i| 0.8 + 0.3 * i as f64).collect(),
+        noise_var: 0.01,
+    }
+}
+
+/// |a − b| ≤ rtol · max(|b|, floor) elementwise.
+fn assert_close(a: &[f64], b: &[f64], rtol: f64, floor: f64, what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        let tol = rtol * y.abs().max(floor);
+        assert!(
+            (x - y).abs() <= tol,
+            "{what}[{i}]: {x} vs {y} (tol {tol:e})"
+        );
+    }
+}
+
+const LATENT: PredictOptions = PredictOptions {
+    jacobian: false,
+    include_noise: false,
+};
+const NOISY: PredictOptions = PredictOptions {
+    jacobian: false,
+    include_noise: true,
+};
+const WITH_JAC: PredictOptions = PredictOptions {
+    jacobian: true,
+    include_noise: false,
+};
+
+#[derive(serde::Deserialize)]
+struct Fixture {
+    n_in: usize,
+    n_out: usize,
+    signal_var: f64,
+    length_scales: Vec<f64>,
+    noise_var: f64,
+    x_train: Vec<f64>,
+    y_train: Vec<f64>,
+    x_test: Vec<f64>,
+    mean: Vec<f64>,
+    var_with_noise: Vec<f64>,
+    var_latent: Vec<f64>,
+    log_marginal_likelihood_std: f64,
+}
+
+fn fixture() -> Fixture {
+    serde_json::from_str(include_str!("fixtures/sklearn_gpr.json")).expect("fixture parses")
+}
+
+fn fixture_kernel(f: &Fixture) -> SeArdParams {
+    SeArdParams {
+        signal_var: f.signal_var,
+        length_scales: f.length_scales.clone(),
+        noise_var: f.noise_var,
+    }
+}
+
+#[test]
+fn exact_gp_matches_scikit_learn_with_a_fixed_kernel() {
+    let f = fixture();
+    let data = Dataset::new(&f.x_train, f.n_in, &f.y_train, f.n_out).unwrap();
+    let gp = ExactGpParams::new(fixture_kernel(&f)).fit(&data).unwrap();
+    assert_eq!(gp.jitter(), 0.0);
+    let p = gp.predict(&f.x_test, LATENT).unwrap();
+    // Relative 1e-8 (mean: relative to max(|mean|, 1e-3)).
+    assert_close(&p.mean, &f.mean, 1e-8, 1e-3, "mean");
+    assert_close(&p.variance, &f.var_latent, 1e-8, 0.0, "latent variance");
+    let p = gp.predict(&f.x_test, NOISY).unwrap();
+    assert_close(&p.variance, &f.var_with_noise, 1e-8, 0.0, "noisy variance");
+    assert_close(
+        &[gp.log_marginal_likelihood()],
+        &[f.log_marginal_likelihood_std],
+        1e-8,
+        0.0,
+        "lml",
+    );
+}
+
+#[test]
+fn sparse_gp_matches_scikit_learn_with_unlimited_capacity() {
+    let f = fixture();
+    let data = Dataset::new(&f.x_train, f.n_in, &f.y_train, f.n_out).unwrap();
+    let params = SogpParams {
+        kernel: fixture_kernel(&f),
+        settings: SogpSettings::unlimited(),
+    };
+    let gp = params.fit(&data).unwrap();
+    assert_eq!(gp.len(), 60);
+    let p = gp.predict(&f.x_test, LATENT).unwrap();
+    assert_close(&p.mean, &f.mean, 1e-8, 1e-3, "mean");
+    assert_close(&p.variance, &f.var_latent, 1e-8, 0.0, "latent variance");
+    let p = gp.predict(&f.x_test, NOISY).unwrap();
+    assert_close(&p.variance, &f.var_with_noise, 1e-8, 0.0, "noisy variance");
+}
+
+#[test]
+fn sparse_gp_with_unlimited_capacity_and_zero_tolerance_equals_the_exact_gp() {
+    let d = 5;
+    let (x, y) = synthetic(1, 150, d, 0.05);
+    let (xt, _) = synthetic(2, 40, d, 0.0);
+    let data = Dataset::new(&x, d, &y, 3).unwrap();
+    let exact = ExactGpParams::new(kernel(d)).fit(&data).unwrap();
+    for tol in [1e-12, 0.0] {
+        let sparse = SogpParams {
+            kernel: kernel(d),
+            settings: SogpSettings {
+                novelty_tol: tol,
+                ..SogpSettings::unlimited()
+            },
+        }
+        .fit(&data)
+        .unwrap();
+        assert_eq!(sparse.len(), 150);
+        let a = exact.predict(&xt, WITH_JAC).unwrap();
+        let b = sparse.predict(&xt, WITH_JAC).unwrap();
+        // Relative 1e-8 on mean, variance and Jacobian.
+        assert_close(&b.mean, &a.mean, 1e-8, 1e-3, "mean");
+        assert_close(&b.variance, &a.variance, 1e-8, 0.0, "variance");
+        assert_close(
+            b.jacobian.as_ref().unwrap(),
+            a.jacobian.as_ref().unwrap(),
+            1e-8,
+            1e-3,
+            "jacobian",
+        );
+    }
+}
+
+#[test]
+fn exact_gp_does_not_depend_on_sample_order() {
+    let d = 4;
+    let (x, y) = synthetic(3, 80, d, 0.05);
+    let (xt, _) = synthetic(4, 30, d, 0.0);
+    let mut order: Vec<usize> = (0..80).collect();
+    let mut r = rng(5);
+    for i in (1..order.len()).rev() {
+        order.swap(i, r.random_range(0..=i));
+    }
+    let xp: Vec<f64> = order
+        .iter()
+        .flat_map(|&i| x[i * d..(i + 1) * d].to_vec())
+        .collect();
+    let yp: Vec<f64> = order
+        .iter()
+        .flat_map(|&i| y[i * 3..(i + 1) * 3].to_vec())
+        .collect();
+    let params = ExactGpParams::new(kernel(d));
+    let a = params.fit(&Dataset::new(&x, d, &y, 3).unwrap()).unwrap();
+    let b = params.fit(&Dataset::new(&xp, d, &yp, 3).unwrap()).unwrap();
+    let pa = a.predict(&xt, LATENT).unwrap();
+    let pb = b.predict(&xt, LATENT).unwrap();
+    // Relative 1e-10: only summation order differs.
+    assert_close(&pb.mean, &pa.mean, 1e-10, 1e-3, "mean");
+    assert_close(&pb.variance, &pa.variance, 1e-10, 0.0, "variance");
+    assert_close(
+        &[b.log_marginal_likelihood()],
+        &[a.log_marginal_likelihood()],
+        1e-10,
+        0.0,
+        "lml",
+    );
+}
+
+#[test]
+fn predictive_variance_never_increases_while_no_basis_vector_is_deleted() {
+    let d = 3;
+    let (x, y) = synthetic(6, 300, d, 0.05);
+    let (xt, _) = synthetic(7, 25, d, 0.0);
+    // Tolerance 1e-3 so that both full and projection updates happen; no deletion.
+    let params = SogpParams {
+        kernel: kernel(d),
+        settings: SogpSettings {
+            capacity: usize::MAX,
+            novelty_tol: 1e-3,
+            refresh_every: 50,
+            min_noise_var: 1e-6,
+        },
+    };
+    let mut gp = params
+        .empty(
+            Standardizer::fit(&x, d).unwrap(),
+            Standardizer::fit(&y, 3).unwrap(),
+        )
+        .unwrap();
+    let mut prev = gp.predict(&xt, LATENT).unwrap().variance;
+    let prior = prev.clone();
+    let mut projected = 0;
+    for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact(3)) {
+        if gp.update(xr, yr).unwrap() == UpdateKind::Projected {
+            projected += 1;
+        }
+        let var = gp.predict(&xt, LATENT).unwrap().variance;
+        for ((v, p), p0) in var.iter().zip(&prev).zip(&prior) {
+            // Slack for rounding: 1e-12 of the prior variance σ_f²σ_y² (σ² = σ_f² + kᵀCk is
+            // computed by cancellation at that scale).
+            assert!(*v <= p + 1e-12 * p0, "variance rose: {p} -> {v}");
+        }
+        prev = var;
+    }
+    assert!(projected > 0, "no projection update was exercised");
+    assert!(gp.len() < 300);
+}
+
+#[test]
+fn inserting_and_deleting_an_information_free_basis_vector_restores_the_state() {
+    let d = 4;
+    let (x, y) = synthetic(8, 60, d, 0.05);
+    let params = SogpParams {
+        kernel: kernel(d),
+        settings: SogpSettings::with_capacity(100),
+    };
+    let mut gp = params.fit(&Dataset::new(&x, d, &y, 3).unwrap()).unwrap();
+    let before = gp.to_state();
+    let (xt, _) = synthetic(9, 10, d, 0.0);
+    let pred_before = gp.predict(&xt, LATENT).unwrap();
+    gp.insert_basis_vector(&[0.5, -0.3, 1.7, 0.2]).unwrap();
+    assert_eq!(gp.len(), before.basis.len() / d + 1);
+    // Adding it does not change the posterior (relative 1e-10).
+    let pred_mid = gp.predict(&xt, LATENT).unwrap();
+    assert_close(&pred_mid.mean, &pred_before.mean, 1e-10, 1e-3, "mean");
+    assert_close(
+        &pred_mid.variance,
+        &pred_before.variance,
+        1e-10,
+        0.0,
+        "variance",
+    );
+    gp.delete_basis_vector(gp.len() - 1).unwrap();
+    let after = gp.to_state();
+    assert_eq!(after.basis, before.basis);
+    // α and C restored to 1e-12 absolute, Q to 1e-8 relative of its largest entry.
+    assert_close(&after.alpha, &before.alpha, 1e-12, 1.0, "alpha");
+    assert_close(&after.c, &before.c, 1e-12, 1.0, "C");
+    let qmax = before.q.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+    assert_close(&after.q, &before.q, 1e-8, qmax, "Q");
+}
+
+#[test]
+fn invariants_hold_after_every_update_with_deletions() {
+    let d = 4;
+    let (x, y) = synthetic(10, 600, d, 0.05);
+    let (xt, _) = synthetic(11, 20, d, 0.0);
+    for capacity in [1, 5, 25] {
+        let params = SogpParams {
+            kernel: kernel(d),
+            settings: SogpSettings {
+                capacity,
+                novelty_tol: 1e-6,
+                refresh_every: 97,
+                min_noise_var: 1e-6,
+            },
+        };
+        let mut gp = params
+            .empty(
+                Standardizer::fit(&x, d).unwrap(),
+                Standardizer::fit(&y, 3).unwrap(),
+            )
+            .unwrap();
+        let mut deleted = 0;
+        for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact(3)) {
+            if gp.update(xr, yr).unwrap() == UpdateKind::AddedAndDeleted {
+                deleted += 1;
+            }
+            let inv = gp.invariants();
+            assert!(inv.size <= capacity);
+            // Symmetric to 1e-12 absolute (C, Q are O(1)–O(1e3) here), Q_ii + C_ii > 0.
+            let qscale = gp.to_state().q.iter().fold(1.0_f64, |a, v| a.max(v.abs()));
+            assert!(inv.asymmetry_c <= 1e-12, "C asymmetry {}", inv.asymmetry_c);
+            assert!(
+                inv.asymmetry_q <= 1e-12 * qscale,
+                "Q asymmetry {}",
+                inv.asymmetry_q
+            );
+            assert!(inv.min_q_plus_c > 0.0, "Q_ii + C_ii = {}", inv.min_q_plus_c);
+            let p = gp.predict(&xt, LATENT).unwrap();
+            assert!(p.variance.iter().all(|v| *v >= 0.0 && v.is_finite()));
+            assert!(p.mean.iter().all(|v| v.is_finite()));
+        }
+        assert!(deleted > 0);
+    }
+}
+
+/// Central differences of the mean with step h, compared to the closed-form Jacobian.
+fn check_jacobian(model: &dyn Regressor, x: &[f64]) {
+    let (d, m) = (model.input_dim(), model.output_dim());
+    let p = model.predict(x, WITH_JAC).unwrap();
+    let jac = p.jacobian.unwrap();
+    let rows = x.len() / d;
+    let h = 1e-5;
+    for r in 0..rows {
+        for dd in 0..d {
+            let mut xp = x[r * d..(r + 1) * d].to_vec();
+            let mut xm = xp.clone();
+            xp[dd] += h;
+            xm[dd] -= h;
+            let fp = model.predict(&xp, LATENT).unwrap().mean;
+            let fm = model.predict(&xm, LATENT).unwrap().mean;
+            for j in 0..m {
+                let fd = (fp[j] - fm[j]) / (2.0 * h);
+                let an = jac[(r * m + j) * d + dd];
+                // Absolute 1e-6 + relative 1e-6 (central differences are O(h²) ≈ 1e-10).
+                assert!(
+                    (fd - an).abs() <= 1e-6 + 1e-6 * an.abs(),
+                    "row {r} out {j} in {dd}: fd {fd} vs analytic {an}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn jacobian_of_the_mean_matches_central_finite_differences() {
+    let d = 4;
+    // Inputs on different scales so that the un-standardization is exercised.
+    let (mut x, y) = synthetic(12, 120, d, 0.05);
+    for row in x.chunks_exact_mut(d) {
+        row[1] *= 10.0;
+        row[3] = 0.1 * row[3] + 5.0;
+    }
+    let (mut xt, _) = synthetic(13, 8, d, 0.0);
+    for row in xt.chunks_exact_mut(d) {
+        row[1] *= 10.0;
+        row[3] = 0.1 * row[3] + 5.0;
+    }
+    let data = Dataset::new(&x, d, &y, 3).unwrap();
+    let exact = ExactGpParams::new(kernel(d)).fit(&data).unwrap();
+    check_jacobian(&exact, &xt);
+    let sparse = SogpParams {
+        kernel: kernel(d),
+        settings: SogpSettings::with_capacity(30),
+    }
+    .fit(&data)
+    .unwrap();
+    check_jacobian(&sparse, &xt);
+}
+
+#[test]
+fn log_marginal_likelihood_gradient_matches_finite_differences() {
+    let d = 3;
+    let (x, y) = synthetic(14, 50, d, 0.1);
+    let z = Standardizer::fit(&x, d).unwrap().apply(&x);
+    let ys = Standardizer::fit(&y, 3).unwrap().apply(&y);
+    let k = SeArdParams {
+        signal_var: 0.7,
+        length_scales: vec![0.6, 1.3, 2.0],
+        noise_var: 0.05,
+    };
+    let policy = JitterPolicy::default();
+    let (_, g, _) = log_marginal_likelihood(&k, &z, &ys, d, 3, &policy, true).unwrap();
+    let theta = k.to_log();
+    let h = 1e-5;
+    for p in 0..theta.len() {
+        let mut tp = theta.clone();
+        let mut tm = theta.clone();
+        tp[p] += h;
+        tm[p] -= h;
+        let lp =
+            log_marginal_likelihood(&SeArdParams::from_log(&tp), &z, &ys, d, 3, &policy, false)
+                .unwrap()
+                .0;
+        let lm =
+            log_marginal_likelihood(&SeArdParams::from_log(&tm), &z, &ys, d, 3, &policy, false)
+                .unwrap()
+                .0;
+        let fd = (lp - lm) / (2.0 * h);
+        // Relative 1e-6.
+        assert!(
+            (fd - g[p]).abs() <= 1e-6 * g[p].abs().max(1.0),
+            "θ{p}: fd {fd} vs {}",
+            g[p]
+        );
+    }
+}
+
+/// Draws `n` rows from a GP prior with known raw-unit length scales (σ_f² = 1, σ_n² = 1e-3).
+fn gp_prior_sample(seed: u64, n: usize, ls: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    let d = ls.len();
+    let mut r = rng(seed);
+    let x: Vec<f64> = (0..n * d).map(|_| r.random_range(-2.0..2.0)).collect();
+    let k = SeArdParams {
+        signal_var: 1.0,
+        length_scales: ls.to_vec(),
+        noise_var: 1e-3,
+    };
+    let kf = faer::Mat::<f64>::from_fn(n, n, |i, j| {
+        let v = crate::gp::kernel::se(
+            1.0,
+            &k.inv_sq_lengths(),
+            &x[i * d..(i + 1) * d],
+            &x[j * d..(j + 1) * d],
+        );
+        if i == j { v + 1e-3 } else { v }
+    });
+    let llt = kf.llt(faer::Side::Lower).unwrap();
+    let l = llt.L();
+    let eps: Vec<f64> = (0..n).map(|_| r.sample(StandardNormal)).collect();
+    let y: Vec<f64> = (0..n)
+        .map(|i| (0..=i).map(|j| l[(i, j)] * eps[j]).sum())
+        .collect();
+    (x, y)
+}
+
+#[test]
+fn hyperparameter_fit_recovers_the_generating_length_scales() {
+    let truth = [0.5, 1.0, 1.6];
+    let (x, y) = gp_prior_sample(15, 400, &truth);
+    let data = Dataset::new(&x, 3, &y, 1).unwrap();
+    let settings = HyperFitSettings {
+        restarts: 3,
+        seed: 7,
+        ..HyperFitSettings::default()
+    };
+    let fit = fit_hyperparameters(&settings, &data).unwrap();
+    let raw = fit.params.length_scales_in_input_units(&fit.x_scaler.scale);
+    for (got, want) in raw.iter().zip(&truth) {
+        // Within 30%.
+        assert!(
+            (got / want - 1.0).abs() < 0.3,
+            "length scales {raw:?} vs {truth:?}"
+        );
+    }
+    // The best restart is at least as good as the default start's optimum, and the fitted
+    // LML is reproduced by an exact GP frozen with these hyperparameters (relative 1e-9).
+    let gp = ExactGpParams::new(fit.params.clone()).fit(&data).unwrap();
+    assert_close(
+        &[gp.log_marginal_likelihood()],
+        &[fit.log_marginal_likelihood],
+        1e-9,
+        0.0,
+        "lml",
+    );
+    // Same seed, same answer.
+    let again = fit_hyperparameters(&settings, &data).unwrap();
+    assert_eq!(again.params, fit.params);
+}
+
+#[test]
+fn hyperparameter_fit_subsamples_large_data_deterministically() {
+    let (x, y) = synthetic(16, 300, 2, 0.05);
+    let data = Dataset::new(&x, 2, &y, 3).unwrap();
+    let settings = HyperFitSettings {
+        restarts: 1,
+        max_rows: 120,
+        max_iter: 30,
+        seed: 3,
+        ..HyperFitSettings::default()
+    };
+    let a = fit_hyperparameters(&settings, &data).unwrap();
+    let b = fit_hyperparameters(&settings, &data).unwrap();
+    assert_eq!(a.rows_used, 120);
+    assert_eq!(a, b);
+}
+
+/// Closed-form FK of a 4-DoF arm: base yaw q1, then three pitch joints with links
+/// 0.4, 0.3, 0.2 m on a 0.3 m column. Returns (x, y, z).
+fn arm_fk(q: &[f64]) -> [f64; 3] {
+    let (l1, l2, l3, h) = (0.4, 0.3, 0.2, 0.3);
+    let a2 = q[1];
+    let a3 = a2 + q[2];
+    let a4 = a3 + q[3];
+    let radial = l1 * a2.cos() + l2 * a3.cos() + l3 * a4.cos();
+    let height = h + l1 * a2.sin() + l2 * a3.sin() + l3 * a4.sin();
+    [radial * q[0].cos(), radial * q[0].sin(), height]
+}
+
+fn arm_data(seed: u64, n: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut r = rng(seed);
+    let mut x = Vec::with_capacity(n * 4);
+    let mut y = Vec::with_capacity(n * 3);
+    for _ in 0..n {
+        let q = [
+            r.random_range(-1.5..1.5),
+            r.random_range(-0.5..1.5),
+            r.random_range(-1.5..1.5),
+            r.random_range(-1.5..1.5),
+        ];
+        y.extend(arm_fk(&q));
+        x.extend(q);
+    }
+    (x, y)
+}
+
+/// nMSE averaged over outputs: mean_j MSE_j / Var(y_test,j).
+fn nmse(pred: &[f64], truth: &[f64], m: usize) -> f64 {
+    let n = truth.len() / m;
+    (0..m)
+        .map(|j| {
+            let mu = (0..n).map(|i| truth[i * m + j]).sum::<f64>() / n as f64;
+            let var = (0..n).map(|i| (truth[i * m + j] - mu).powi(2)).sum::<f64>() / n as f64;
+            let mse = (0..n)
+                .map(|i| (pred[i * m + j] - truth[i * m + j]).powi(2))
+                .sum::<f64>()
+                / n as f64;
+            mse / var
+        })
+        .sum::<f64>()
+        / m as f64
+}
+
+#[test]
+fn budgeted_sparse_gp_learns_a_four_joint_arm_and_improves_with_capacity() {
+    let (x, y) = arm_data(17, 2000);
+    let (xt, yt) = arm_data(18, 400);
+    let data = Dataset::new(&x, 4, &y, 3).unwrap();
+    let hyper = fit_hyperparameters(
+        &HyperFitSettings {
+            restarts: 2,
+            max_rows: 400,
+            max_iter: 60,
+            seed: 1,
+            ..HyperFitSettings::default()
+        },
+        &data,
+    )
+    .unwrap();
+    let mut scores = Vec::new();
+    for capacity in [50, 100, 200] {
+        let gp = SogpParams {
+            kernel: hyper.params.clone(),
+            settings: SogpSettings::with_capacity(capacity),
+        }
+        .fit(&data)
+        .unwrap();
+        let p = gp.predict(&xt, LATENT).unwrap();
+        scores.push(nmse(&p.mean, &yt, 3));
+    }
+    eprintln!("arm nMSE at capacities 50/100/200: {scores:?}");
+    // Coarse: nMSE(200) < 0.05 and non-increasing in capacity within 20% slack.
+    assert!(
+        scores[2] < 0.05,
+        "nMSE at capacities 50/100/200: {scores:?}"
+    );
+    assert!(
+        scores[1] <= scores[0] * 1.2 && scores[2] <= scores[1] * 1.2,
+        "{scores:?}"
+    );
+}
+
+#[test]
+fn bad_input_is_rejected_with_a_distinct_error_and_no_panic() {
+    let d = 2;
+    let (x, y) = synthetic(19, 20, d, 0.05);
+    let k = kernel(d);
+    assert!(matches!(
+        Dataset::new(&x[..5], d, &y, 3),
+        Err(GpError::DimensionMismatch { .. })
+    ));
+    let mut xn = x.clone();
+    xn[3] = f64::NAN;
+    assert_eq!(
+        Dataset::new(&xn, d, &y, 3).unwrap_err(),
+        GpError::NonFinite {
+            what: "inputs",
+            index: 3
+        }
+    );
+    let data = Dataset::new(&x, d, &y, 3).unwrap();
+    let small = ExactGpParams {
+        max_rows: 10,
+        ..ExactGpParams::new(k.clone())
+    };
+    assert_eq!(
+        small.fit(&data).unwrap_err(),
+        GpError::TooManyRows {
+            rows: 20,
+            limit: 10
+        }
+    );
+    let zero = SogpParams {
+        kernel: k.clone(),
+        settings: SogpSettings::with_capacity(0),
+    };
+    assert_eq!(zero.fit(&data).unwrap_err(), GpError::ZeroCapacity);
+    let bad_kernel = SeArdParams {
+        length_scales: vec![1.0, -1.0],
+        ..k.clone()
+    };
+    assert!(matches!(
+        ExactGpParams::new(bad_kernel).fit(&data),
+        Err(GpError::InvalidParameter { .. })
+    ));
+    let wrong_width = SeArdParams::default_for(3);
+    assert!(matches!(
+        ExactGpParams::new(wrong_width).fit(&data),
+        Err(GpError::DimensionMismatch { .. })
+    ));
+    let exact = ExactGpParams::new(k.clone()).fit(&data).unwrap();
+    assert!(matches!(
+        exact.predict(&[1.0, 2.0, 3.0], LATENT),
+        Err(GpError::DimensionMismatch { .. })
+    ));
+    assert!(matches!(
+        exact.predict(&[1.0, f64::INFINITY], LATENT),
+        Err(GpError::NonFinite { .. })
+    ));
+    let mut sparse = SogpParams {
+        kernel: k,
+        settings: SogpSettings::with_capacity(5),
+    }
+    .fit(&data)
+    .unwrap();
+    assert!(sparse.update(&[1.0], &[1.0, 2.0, 3.0]).is_err());
+    assert!(sparse.update(&[1.0, 2.0], &[1.0, f64::NAN, 3.0]).is_err());
+    assert!(sparse.delete_basis_vector(99).is_err());
+    let inverted = HyperFitSettings {
+        bounds: HyperBounds {
+            noise_var: (1.0, 1e-3),
+            ..HyperBounds::default()
+        },
+        ..HyperFitSettings::default()
+    };
+    assert!(matches!(
+        fit_hyperparameters(&inverted, &data),
+        Err(GpError::InvalidParameter { .. })
+    ));
+    let zero_jitter = ExactGpParams {
+        jitter: JitterPolicy {
+            initial: 0.0,
+            factor: 1.0,
+            max: 1e-8,
+        },
+        ..ExactGpParams::new(SeArdParams {
+            noise_var: 1e-300,
+            ..kernel(d)
+        })
+    };
+    let dup = vec![0.25; 40];
+    let dup_y = vec![1.0; 20];
+    let dup_data = Dataset::new(&dup, d, &dup_y, 1).unwrap();
+    // A degenerate jitter schedule must terminate (Ok or Err), never loop or panic.
+    let _ = zero_jitter.fit(&dup_data);
+    assert_eq!(
+        Dataset::new(&[], d, &[], 3)
+            .and_then(|e| ExactGpParams::new(kernel(d)).fit(&e))
+            .unwrap_err(),
+        GpError::EmptyData
+    );
+}
+
+#[test]
+fn duplicate_rows_without_noise_are_factored_with_reported_jitter() {
+    let x = vec![0.5; 30 * 2];
+    let mut x = x;
+    x.extend([1.0, 2.0, -1.0, 0.0]);
+    let y: Vec<f64> = (0..32).map(|i| i as f64 * 0.01).collect();
+    let data = Dataset::new(&x, 2, &y, 1).unwrap();
+    let k = SeArdParams {
+        signal_var: 1.0,
+        length_scales: vec![1.0, 1.0],
+        noise_var: 1e-300,
+    };
+    let gp = ExactGpParams::new(k).fit(&data).unwrap();
+    assert!(gp.jitter() > 0.0, "expected jitter, got {}", gp.jitter());
+    let p = gp.predict(&[0.5, 0.5, 0.0, 0.0], NOISY).unwrap();
+    assert!(p.mean.iter().chain(&p.variance).all(|v| v.is_finite()));
+    // The snapshot keeps the jitter and rebuilds the same model.
+    let again = ExactGp::from_state(gp.to_state()).unwrap();
+    assert_eq!(
+        again.predict(&[0.5, 0.5], LATENT),
+        gp.predict(&[0.5, 0.5], LATENT)
+    );
+}
+
+#[test]
+fn snapshots_rebuild_identical_models_and_bad_snapshots_are_rejected() {
+    let d = 3;
+    let (x, y) = synthetic(20, 100, d, 0.05);
+    let (xt, _) = synthetic(21, 10, d, 0.0);
+    let data = Dataset::new(&x, d, &y, 3).unwrap();
+    let exact = GpModel::Exact(ExactGpParams::new(kernel(d)).fit(&data).unwrap());
+    let sparse = GpModel::Sparse(
+        SogpParams {
+            kernel: kernel(d),
+            settings: SogpSettings::with_capacity(40),
+        }
+        .fit(&data)
+        .unwrap(),
+    );
+    for model in [exact, sparse] {
+        let back = GpModel::from_state(model.to_state()).unwrap();
+        // Bit-for-bit identical predictions.
+        assert_eq!(back.predict(&xt, WITH_JAC), model.predict(&xt, WITH_JAC));
+    }
+    let GpModel::Sparse(mut s) = GpModel::from_state(
+        GpModel::Sparse(
+            SogpParams {
+                kernel: kernel(d),
+                settings: SogpSettings::with_capacity(40),
+            }
+            .fit(&data)
+            .unwrap(),
+        )
+        .to_state(),
+    )
+    .unwrap() else {
+        unreachable!()
+    };
+    // A rebuilt sparse model keeps learning exactly like the original.
+    let mut orig = SogpParams {
+        kernel: kernel(d),
+        settings: SogpSettings::with_capacity(40),
+    }
+    .fit(&data)
+    .unwrap();
+    s.update(&xt[..d], &[1.0, 2.0, 3.0]).unwrap();
+    orig.update(&xt[..d], &[1.0, 2.0, 3.0]).unwrap();
+    assert_eq!(s.to_state(), orig.to_state());
+
+    let mut bad = s.to_state();
+    bad.c[1] += 1.0;
+    assert!(matches!(
+        Sogp::from_state(bad),
+        Err(GpError::InvalidState { .. })
+    ));
+    let mut bad = s.to_state();
+    bad.settings.capacity = 3;
+    assert!(matches!(
+        Sogp::from_state(bad),
+        Err(GpError::InvalidState { .. })
+    ));
+    let mut bad = s.to_state();
+    bad.alpha.pop();
+    assert!(matches!(
+        Sogp::from_state(bad),
+        Err(GpError::InvalidState { .. })
+    ));
+    let mut bad = ExactGpParams::new(kernel(d)).fit(&data).unwrap().to_state();
+    bad.outputs_std.truncate(6);
+    assert!(ExactGp::from_state(bad).is_err());
+}
+
+#[test]
+fn a_constant_input_column_is_centred_but_not_divided() {
+    let (mut x, y) = synthetic(22, 50, 3, 0.05);
+    for row in x.chunks_exact_mut(3) {
+        row[2] = 4.2;
+    }
+    let s = Standardizer::fit(&x, 3).unwrap();
+    assert_eq!(s.scale[2], 1.0);
+    let data = Dataset::new(&x, 3, &y, 3).unwrap();
+    let gp = ExactGpParams::new(kernel(3)).fit(&data).unwrap();
+    let p = gp.predict(&x[..3], WITH_JAC).unwrap();
+    assert!(
+        p.mean
+            .iter()
+            .chain(p.jacobian.as_ref().unwrap())
+            .all(|v| v.is_finite())
+    );
+    check_jacobian(&gp, &x[..6]);
+}
+
+#[test]
+fn sparse_gp_stays_stable_when_the_kernel_noise_is_below_the_floor() {
+    let (x, y) = arm_data(23, 1500);
+    let (xt, yt) = arm_data(24, 300);
+    let kernel = SeArdParams {
+        signal_var: 2.4,
+        length_scales: vec![2.3, 3.0, 2.2, 2.5],
+        noise_var: 1e-10,
+    };
+    let mut gp = SogpParams {
+        kernel,
+        settings: SogpSettings::with_capacity(150),
+    }
+    .empty(
+        Standardizer::fit(&x, 4).unwrap(),
+        Standardizer::fit(&y, 3).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(gp.noise_var(), 1e-6);
+    for (xr, yr) in x.chunks_exact(4).zip(y.chunks_exact(3)) {
+        gp.update(xr, yr).unwrap();
+        assert!(gp.invariants().min_q_plus_c > 0.0);
+    }
+    let p = gp.predict(&xt, LATENT).unwrap();
+    // Coarse: nMSE < 0.01.
+    assert!(nmse(&p.mean, &yt, 3) < 0.01);
+}
+
+#[test]
+fn the_fused_replacement_update_equals_a_full_update_followed_by_deletion() {
+    let d = 4;
+    let (x, y) = synthetic(25, 400, d, 0.05);
+    let (xt, _) = synthetic(26, 20, d, 0.0);
+    let cap = 15;
+    let mut a = SogpParams {
+        kernel: kernel(d),
+        settings: SogpSettings {
+            refresh_every: 0,
+            ..SogpSettings::with_capacity(cap)
+        },
+    }
+    .empty(
+        Standardizer::fit(&x, d).unwrap(),
+        Standardizer::fit(&y, 3).unwrap(),
+    )
+    .unwrap();
+    let (mut replaced, mut projected) = (0, 0);
+    for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact(3)) {
+        let mut state = a.to_state();
+        state.settings.capacity = cap + 1;
+        let mut b = Sogp::from_state(state).unwrap();
+        let full_budget = a.len() == cap;
+        let kind_a = a.update(xr, yr).unwrap();
+        let kind_b = b.update(xr, yr).unwrap();
+        if !full_budget || kind_b != UpdateKind::Added {
+            continue;
+        }
+        let scores = b.scores();
+        let worst = (0..scores.len())
+            .min_by(|i, j| scores[*i].total_cmp(&scores[*j]))
+            .unwrap();
+        b.delete_basis_vector(worst).unwrap();
+        match kind_a {
+            UpdateKind::AddedAndDeleted => replaced += 1,
+            UpdateKind::Projected => {
+                assert_eq!(
+                    worst, cap,
+                    "projection chosen but the new BV was not the worst"
+                );
+                projected += 1
+            }
+            UpdateKind::Added => unreachable!(),
+        }
+        let pa = a.predict(&xt, LATENT).unwrap();
+        let pb = b.predict(&xt, LATENT).unwrap();
+        // Relative 1e-9.
+        assert_close(&pa.mean, &pb.mean, 1e-9, 1e-2, "mean");
+        assert_close(&pa.variance, &pb.variance, 1e-9, 1e-6, "variance");
+    }
+    assert!(
+        replaced > 10 && projected > 0,
+        "replaced {replaced}, projected {projected}"
+    );
+}
+
+#[test]
+fn the_kernel_exponential_agrees_with_the_standard_library_to_a_few_ulp() {
+    let mut worst: f64 = 0.0;
+    let mut r = rng(27);
+    for i in 0..200_000 {
+        let x = if i < 1000 {
+            -(i as f64) * 0.75
+        } else {
+            -r.random_range(0.0..60.0)
+        };
+        let (a, b) = (crate::gp::kernel::exp_kernel(x), x.exp());
+        if b > 1e-300 {
+            worst = worst.max(((a - b) / b).abs());
+        } else {
+            // Near and below the subnormal range: absolute agreement.
+            assert!((a - b).abs() <= 1e-308, "x {x}: {a} vs {b}");
+        }
+    }
+    // Relative 1e-15 (≈ 4.5 ulp).
+    assert!(worst < 1e-15, "worst relative error {worst:e}");
+    assert_eq!(crate::gp::kernel::exp_kernel(0.0), 1.0);
+    assert_eq!(crate::gp::kernel::exp_kernel(-1e4), 0.0);
+}
+
+#[test]
+fn batched_and_single_row_predictions_agree() {
+    let d = 4;
+    let (x, y) = synthetic(28, 300, d, 0.05);
+    let (xt, _) = synthetic(29, 40, d, 0.0);
+    let data = Dataset::new(&x, d, &y, 3).unwrap();
+    let models: [Box<dyn Regressor>; 2] = [
+        Box::new(ExactGpParams::new(kernel(d)).fit(&data).unwrap()),
+        Box::new(
+            SogpParams {
+                kernel: kernel(d),
+                settings: SogpSettings::with_capacity(60),
+            }
+            .fit(&data)
+            .unwrap(),
+        ),
+    ];
+    for model in &models {
+        let batch = model.predict(&xt, NOISY).unwrap();
+        for r in 0..40 {
+            let one = model.predict(&xt[r * d..(r + 1) * d], NOISY).unwrap();
+            // Relative 1e-12 (the batch path uses a matrix product for K* C).
+            assert_close(
+                &one.mean,
+                &batch.mean[r * 3..(r + 1) * 3],
+                1e-12,
+                1e-3,
+                "mean",
+            );
+            assert_close(
+                &one.variance,
+                &batch.variance[r * 3..(r + 1) * 3],
+                1e-12,
+                0.0,
+                "var",
+            );
+        }
+    }
+}

@@ -1,0 +1,196 @@
+use faer::Mat;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Exp, StandardNormal};
+
+use super::*;
+
+/// `n × 4` rows with mean ≈ `offset`, sd ≈ 1 and correlated columns.
+fn offset_data(n: usize, offset: f64, seed: u64) -> Vec<f64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::with_capacity(n * 4);
+    for _ in 0..n {
+        let a: f64 = StandardNormal.sample(&mut rng);
+        let b: f64 = StandardNormal.sample(&mut rng);
+        out.extend_from_slice(&[
+            offset + a,
+            offset + 0.6 * a + 0.8 * b,
+            -offset + b,
+            3.0 * offset - a,
+        ]);
+    }
+    out
+}
+
+/// Two-pass reference: mean by compensated (Neumaier) summation first, then centred products.
+fn two_pass(data: &[f64], d: usize) -> (Vec<f64>, Mat<f64>) {
+    let n = data.len() / d;
+    let mut mean = vec![0.0; d];
+    for (j, m) in mean.iter_mut().enumerate() {
+        let (mut sum, mut comp) = (0.0f64, 0.0f64);
+        for r in data.chunks_exact(d) {
+            let t = sum + r[j];
+            comp += if sum.abs() >= r[j].abs() {
+                (sum - t) + r[j]
+            } else {
+                (r[j] - t) + sum
+            };
+            sum = t;
+        }
+        *m = (sum + comp) / n as f64;
+    }
+    let mut c = Mat::<f64>::zeros(d, d);
+    for r in data.chunks_exact(d) {
+        for i in 0..d {
+            for j in 0..d {
+                c[(i, j)] += (r[i] - mean[i]) * (r[j] - mean[j]);
+            }
+        }
+    }
+    (mean, Mat::from_fn(d, d, |i, j| c[(i, j)] / n as f64))
+}
+
+fn max_rel_diff(a: &Mat<f64>, b: &Mat<f64>) -> f64 {
+    let scale = (0..a.nrows())
+        .flat_map(|i| (0..a.ncols()).map(move |j| (i, j)))
+        .map(|(i, j)| b[(i, j)].abs())
+        .fold(0.0, f64::max);
+    (0..a.nrows())
+        .flat_map(|i| (0..a.ncols()).map(move |j| (i, j)))
+        .map(|(i, j)| (a[(i, j)] - b[(i, j)]).abs() / scale)
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn streaming_moments_match_a_two_pass_reference_on_data_with_a_large_offset() {
+    // Mean 1e8, sd 1: a naive one-pass Σx² − n m² would lose all digits here.
+    let data = offset_data(20_000, 1e8, 1);
+    let (mean, cov) = two_pass(&data, 4);
+    for rows in [1usize, 7, 1000, 20_000] {
+        let mut m = Moments::new(4);
+        for c in data.chunks(rows * 4) {
+            m.push_chunk(c).unwrap();
+        }
+        for (got, want) in m.mean().iter().zip(&mean) {
+            // Relative tolerance 1e-15 on the mean (|mean| ≈ 1e8, so ≈ 1e-7 absolute).
+            let e = (got - want).abs() / want.abs();
+            assert!(e <= 1e-15, "chunk {rows}: mean relative error {e}");
+        }
+        // Relative tolerance 1e-12 on the covariance (scaled by its largest entry).
+        let e = max_rel_diff(&m.covariance(), &cov);
+        assert!(e < 1e-12, "chunk rows {rows}: relative error {e}");
+    }
+}
+
+#[test]
+fn streaming_moments_are_independent_of_chunking() {
+    let data = offset_data(5_000, 1e8, 2);
+    let mut reference = Moments::new(4);
+    reference.push_chunk(&data).unwrap();
+    for rows in [1usize, 3, 64, 4999] {
+        let mut m = Moments::new(4);
+        for c in data.chunks(rows * 4) {
+            m.push_chunk(c).unwrap();
+        }
+        assert_eq!(m.count(), 5_000);
+        let e = max_rel_diff(&m.covariance(), &reference.covariance());
+        assert!(e < 1e-12);
+    }
+}
+
+#[test]
+fn merging_two_accumulators_equals_pushing_all_rows() {
+    let data = offset_data(3_000, 10.0, 3);
+    let (a, b) = data.split_at(1_234 * 4);
+    let (mut ma, mut mb, mut all) = (Moments::new(4), Moments::new(4), Moments::new(4));
+    ma.push_chunk(a).unwrap();
+    mb.push_chunk(b).unwrap();
+    all.push_chunk(&data).unwrap();
+    ma.merge(&mb);
+    assert!(max_rel_diff(&ma.covariance(), &all.covariance()) < 1e-12);
+    assert!((ma.mean()[0] - all.mean()[0]).abs() < 1e-12);
+}
+
+#[test]
+fn paired_chunks_give_the_cross_covariance_as_the_joint_off_diagonal_block() {
+    let data = offset_data(2_000, 5.0, 4);
+    let left: Vec<f64> = data.chunks_exact(4).flat_map(|r| r[..3].to_vec()).collect();
+    let right: Vec<f64> = data.chunks_exact(4).map(|r| r[3]).collect();
+    let mut joint = Moments::new(4);
+    for (l, r) in left.chunks(300 * 3).zip(right.chunks(300)) {
+        joint.push_pair_chunk(l, 3, r).unwrap();
+    }
+    let (_, cov) = two_pass(&data, 4);
+    assert!(max_rel_diff(&joint.covariance(), &cov) < 1e-12);
+    let block = joint.covariance_block(3..4, 0..3);
+    assert!((block[(0, 0)] - cov[(3, 0)]).abs() < 1e-12);
+}
+
+#[test]
+fn malformed_and_non_finite_chunks_are_rejected() {
+    let mut m = Moments::new(3);
+    assert!(matches!(
+        m.push_chunk(&[1.0, 2.0]),
+        Err(ChunkError::Ragged { .. })
+    ));
+    assert_eq!(
+        m.push_chunk(&[1.0, f64::NAN, 2.0]),
+        Err(ChunkError::NonFinite)
+    );
+    assert!(matches!(
+        m.push_pair_chunk(&[1.0, 2.0, 3.0, 4.0], 2, &[1.0, 2.0, 3.0]),
+        Err(ChunkError::UnequalPairRows { .. })
+    ));
+}
+
+#[test]
+fn sorted_eigen_is_decreasing_orthonormal_and_signed_by_the_largest_loading() {
+    let c = Mat::from_fn(3, 3, |i, j| {
+        [[4.0, 1.0, 0.5], [1.0, 3.0, -0.2], [0.5, -0.2, 1.0]][i][j]
+    });
+    let e = sorted_symmetric_eigen(&c).unwrap();
+    assert!(e.values.windows(2).all(|w| w[0] >= w[1]));
+    let recon = &e.vectors
+        * Mat::from_fn(3, 3, |i, j| if i == j { e.values[i] } else { 0.0 })
+        * e.vectors.transpose();
+    assert!(max_rel_diff(&recon, &c) < 1e-13);
+    for k in 0..3 {
+        let col: Vec<f64> = (0..3).map(|i| e.vectors[(i, k)]).collect();
+        let big = col
+            .iter()
+            .cloned()
+            .fold(0.0f64, |a, b| if b.abs() > a.abs() { b } else { a });
+        assert!(big > 0.0);
+    }
+}
+
+#[test]
+fn spd_solve_solves_the_ridge_system_without_an_inverse() {
+    let s = Mat::from_fn(3, 3, |i, j| {
+        [[4.0, 1.0, 0.5], [1.0, 3.0, -0.2], [0.5, -0.2, 1.0]][i][j]
+    });
+    let b = Mat::from_fn(3, 2, |i, j| (i + 2 * j) as f64 - 1.0);
+    let x = spd_solve(&s, &b, 0.1).unwrap();
+    let reg = Mat::from_fn(3, 3, |i, j| s[(i, j)] + if i == j { 0.1 } else { 0.0 });
+    assert!(max_rel_diff(&(&reg * &x), &b) < 1e-13);
+    assert_eq!(condition_number(&[4.0, 2.0, 0.5]), 8.0);
+    assert_eq!(condition_number(&[1.0, 0.0]), f64::INFINITY);
+}
+
+#[test]
+fn projected_skewness_of_an_exponential_latent_is_close_to_two() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let exp = Exp::new(1.0).unwrap();
+    let data: Vec<f64> = (0..200_000)
+        .map(|_| 7.0 + 2.0 * exp.sample(&mut rng))
+        .collect();
+    let mut m = Moments::new(1);
+    m.push_chunk(&data).unwrap();
+    let sd = m.std();
+    let mut sk = ProjectedSkewness::new(&m.mean(), &sd, Mat::from_fn(1, 1, |_, _| -1.0));
+    for c in data.chunks(999) {
+        sk.push_chunk(c).unwrap();
+    }
+    // Flipping the direction flips the skewness; sampling error of skew at N = 2e5 is ≈ 0.03.
+    assert!((sk.skewness()[0] + 2.0).abs() < 0.15, "{:?}", sk.skewness());
+}
