@@ -251,3 +251,100 @@ async fn health_exits_zero_against_a_serving_server_and_non_zero_without_one() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("UNAVAILABLE"));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sim_record_uploads_a_wam_trefoil_at_500_hz_and_writes_a_master_subset_to_csv() {
+    let app = spawn_app().await;
+    let up = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "sim",
+                "record",
+                "--arm",
+                "wam",
+                "--task",
+                "trefoil",
+                "--duration",
+                "2",
+                "--upload",
+                "--name",
+                "wam-trefoil",
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(
+        (up["arm"].as_str(), up["task"].as_str()),
+        (Some("wam"), Some("trefoil"))
+    );
+    assert_eq!(
+        (up["rows"].as_u64(), up["cols"].as_u64()),
+        (Some(1000), Some(32))
+    );
+    assert_eq!(up["rate_hz"].as_f64(), Some(500.0));
+    assert!(up["tracking_rmse_m"].as_f64().unwrap() < 2e-3);
+    let id = up["dataset_id"].as_str().unwrap();
+    let shown = json_of(&mantra(args(&app.url, &["dataset", "show", id, "--json"])).await);
+    assert_eq!(
+        (shown["robot"].as_str(), shown["sample_rate_hz"].as_f64()),
+        (Some("wam"), Some(500.0))
+    );
+    assert_eq!(shown["columns"][8]["name"], "dq1");
+    assert_eq!(shown["columns"][8]["role"], "joint_velocity");
+
+    let csv = app.dir().join("master.csv");
+    let out = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "sim",
+                "record",
+                "--arm",
+                "master",
+                "--task",
+                "figure8",
+                "--duration",
+                "1",
+                "--joints",
+                "5",
+                "--noise",
+                "off",
+                "-o",
+                csv.to_str().unwrap(),
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(
+        (out["rows"].as_u64(), out["cols"].as_u64()),
+        (Some(480), Some(1 + 4 * 5 + 3))
+    );
+    assert!(out["dataset_id"].is_null());
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert!(text.starts_with("t,q1,q2,q3,q4,q5,dq1,"), "{}", &text[..40]);
+    assert_eq!(text.lines().count(), 1 + 480);
+
+    let bad = mantra(args(
+        &app.url,
+        &[
+            "sim",
+            "record",
+            "--arm",
+            "wam",
+            "--task",
+            "trefoil",
+            "--duration",
+            "1",
+            "--joints",
+            "9",
+            "-o",
+            "x.csv",
+        ],
+    ))
+    .await;
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--joints"));
+}

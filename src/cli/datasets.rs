@@ -109,6 +109,21 @@ async fn upload(
 ) -> Result<(), CliError> {
     let source = open_matrix(&file, columns)?;
     let file_bytes = std::fs::metadata(&file).map(|m| m.len()).unwrap_or(0);
+    let info = upload_source(opts, source, name, robot, sample_rate_hz, file_bytes).await?;
+    print_info(opts, &info);
+    Ok(())
+}
+
+/// Uploads every row of `source` as a new data set; `total_bytes` sizes the progress display
+/// (in the units of [`RowSource::position`]).
+pub async fn upload_source(
+    opts: &ClientOpts,
+    source: Box<dyn RowSource>,
+    name: String,
+    robot: String,
+    sample_rate_hz: f64,
+    total_bytes: u64,
+) -> Result<proto::DatasetInfo, CliError> {
     let header = proto::UploadHeader {
         name,
         robot,
@@ -121,12 +136,10 @@ async fn upload(
     };
     let mut client = dataset_client(opts).await?;
     let (tx, rx) = mpsc::channel(4);
-    let producer = tokio::task::spawn_blocking(move || send_rows(source, header, tx, file_bytes));
+    let producer = tokio::task::spawn_blocking(move || send_rows(source, header, tx, total_bytes));
     let (response, produced) = tokio::join!(client.upload(ReceiverStream::new(rx)), producer);
     produced.map_err(|e| CliError::local(format!("reader thread failed: {e}")))??;
-    let info = response?.into_inner();
-    print_info(opts, &info);
-    Ok(())
+    Ok(response?.into_inner())
 }
 
 /// Reads the file in blocks under the message limit and sends them. On a read error it

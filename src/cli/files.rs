@@ -123,6 +123,43 @@ impl RowSource for CsvSource {
     }
 }
 
+/// Rows already in memory (for example a simulator recording).
+pub struct MemorySource {
+    names: Vec<String>,
+    values: Vec<f64>,
+    next: usize,
+}
+
+impl MemorySource {
+    /// `values` is row-major with `names.len()` columns.
+    pub fn new(names: Vec<String>, values: Vec<f64>) -> Self {
+        MemorySource {
+            names,
+            values,
+            next: 0,
+        }
+    }
+}
+
+impl RowSource for MemorySource {
+    fn column_names(&self) -> &[String] {
+        &self.names
+    }
+
+    fn read_rows(&mut self, max_rows: usize, out: &mut Vec<f64>) -> Result<usize, CliError> {
+        let cols = self.names.len().max(1);
+        let end = (self.next + max_rows * cols).min(self.values.len());
+        out.extend_from_slice(&self.values[self.next..end]);
+        let rows = (end - self.next) / cols;
+        self.next = end;
+        Ok(rows)
+    }
+
+    fn position(&self) -> u64 {
+        (self.next * 8) as u64
+    }
+}
+
 #[derive(Clone, Copy)]
 enum NpyType {
     F8,

@@ -7,6 +7,7 @@ mod client;
 mod datasets;
 mod files;
 mod progress;
+mod sim;
 
 use crate::server::{Application, DEFAULT_MAX_DATASET_BYTES, ServerConfig, shutdown_signal};
 use clap::{Args, Parser, Subcommand};
@@ -29,6 +30,23 @@ pub enum Command {
     Health(ClientOpts),
     /// Upload, list, show, download and delete data sets.
     Dataset(DatasetCommand),
+    /// Simulate the WAM or the Master arm and record data sets.
+    Sim(SimCommand),
+}
+
+#[derive(Debug, Args)]
+pub struct SimCommand {
+    #[command(flatten)]
+    pub opts: ClientOpts,
+    #[command(subcommand)]
+    pub action: SimAction,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum SimAction {
+    /// Record an arm doing a task at its own rate (WAM 500 Hz, Master 480 Hz), with columns
+    /// t, q1..qn, dq1..dqn, ddq1..ddqn, tau1..taun, x, y, z.
+    Record(sim::RecordArgs),
 }
 
 #[derive(Debug, Args)]
@@ -114,6 +132,9 @@ pub async fn run(cli: Cli) -> Result<(), CliError> {
         Command::Serve(args) => serve(args).await,
         Command::Health(opts) => client::health(&opts).await,
         Command::Dataset(cmd) => datasets::run(&cmd.opts, cmd.action).await,
+        Command::Sim(cmd) => match cmd.action {
+            SimAction::Record(args) => sim::record(&cmd.opts, args).await,
+        },
     }
 }
 
