@@ -170,6 +170,12 @@ pub async fn record(opts: &ClientOpts, args: RecordArgs) -> Result<(), CliError>
         SimTask::Random => "random",
     };
     let (rows, cols, rmse) = (recording.rows, recording.cols(), recording.rmse);
+    let (limit_violation, saturated) = (recording.max_limit_violation, recording.saturated_steps);
+    if limit_violation > 0.0 || saturated > 0 {
+        eprintln!(
+            "warning: the arm left its joint limits by up to {limit_violation:.3e} rad and hit a torque limit in {saturated} control steps"
+        );
+    }
     let mut dataset_id = None;
     if let Some(path) = &args.output {
         let mut writer = CsvWriter::create(path, &recording.columns)?;
@@ -192,6 +198,8 @@ pub async fn record(opts: &ClientOpts, args: RecordArgs) -> Result<(), CliError>
                 "cols": cols,
                 "rate_hz": hz,
                 "tracking_rmse_m": rmse,
+                "max_limit_violation_rad": limit_violation,
+                "saturated_steps": saturated,
                 "dataset_id": dataset_id,
             })
         );
