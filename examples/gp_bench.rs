@@ -13,42 +13,8 @@ use mantra::gp::*;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-const DH: [(f64, f64, f64, f64, f64); 7] = [
-    // a, alpha, d, lo, hi
-    (0.0, -std::f64::consts::FRAC_PI_2, 0.0, -2.6, 2.6),
-    (0.0, std::f64::consts::FRAC_PI_2, 0.0, -2.0, 2.0),
-    (0.045, -std::f64::consts::FRAC_PI_2, 0.55, -2.8, 2.8),
-    (-0.045, std::f64::consts::FRAC_PI_2, 0.0, -0.9, 3.1),
-    (0.0, -std::f64::consts::FRAC_PI_2, 0.30, -4.76, 1.24),
-    (0.0, std::f64::consts::FRAC_PI_2, 0.0, -1.6, 1.6),
-    (0.0, 0.0, 0.06, -3.0, 3.0),
-];
-
-fn fk(q: &[f64]) -> [f64; 3] {
-    let mut t = [[0.0; 4]; 4];
-    for (i, row) in t.iter_mut().enumerate() {
-        row[i] = 1.0;
-    }
-    for (qi, &(a, al, d, _, _)) in q.iter().zip(DH.iter()) {
-        let (ct, st, ca, sa) = (qi.cos(), qi.sin(), al.cos(), al.sin());
-        let m = [
-            [ct, -st * ca, st * sa, a * ct],
-            [st, ct * ca, -ct * sa, a * st],
-            [0.0, sa, ca, d],
-            [0.0, 0.0, 0.0, 1.0],
-        ];
-        let mut n = [[0.0; 4]; 4];
-        for r in 0..4 {
-            for c in 0..4 {
-                n[r][c] = (0..4).map(|k| t[r][k] * m[k][c]).sum();
-            }
-        }
-        t = n;
-    }
-    [t[0][3], t[1][3], t[2][3]]
-}
-
 fn data(seed: u64, n: usize, dof: usize) -> (Vec<f64>, Vec<f64>) {
+    let wam = mantra::robot::wam();
     let mut r = ChaCha8Rng::seed_from_u64(seed);
     let mut x = Vec::new();
     let mut y = Vec::new();
@@ -56,30 +22,14 @@ fn data(seed: u64, n: usize, dof: usize) -> (Vec<f64>, Vec<f64>) {
         let mut q = [0.0; 7];
         for (i, qi) in q.iter_mut().enumerate().take(dof) {
             // Half of each joint range, centred, to keep the map learnable with a few hundred BVs.
-            let (lo, hi) = (DH[i].3, DH[i].4);
+            let (lo, hi) = (wam.links[i].lower, wam.links[i].upper);
             let (c, h) = (0.5 * (lo + hi), 0.25 * (hi - lo));
             *qi = r.random_range(c - h..c + h);
         }
-        y.extend(fk(&q));
+        y.extend(wam.ee_position(&q).expect("7 joint angles"));
         x.extend_from_slice(&q[..dof]);
     }
     (x, y)
-}
-
-fn nmse(pred: &[f64], truth: &[f64], m: usize) -> f64 {
-    let n = truth.len() / m;
-    (0..m)
-        .map(|j| {
-            let mu = (0..n).map(|i| truth[i * m + j]).sum::<f64>() / n as f64;
-            let var = (0..n).map(|i| (truth[i * m + j] - mu).powi(2)).sum::<f64>() / n as f64;
-            let mse = (0..n)
-                .map(|i| (pred[i * m + j] - truth[i * m + j]).powi(2))
-                .sum::<f64>()
-                / n as f64;
-            mse / var
-        })
-        .sum::<f64>()
-        / m as f64
 }
 
 fn pct(sorted: &[f64], p: f64) -> f64 {

@@ -24,6 +24,7 @@ pub mod error;
 pub mod exact;
 pub mod hyper;
 pub mod kernel;
+pub mod metrics;
 pub mod scale;
 pub mod sogp;
 
@@ -34,6 +35,7 @@ pub use error::GpError;
 pub use exact::{ExactGp, ExactGpParams, ExactState, JitterPolicy};
 pub use hyper::{HyperBounds, HyperFit, HyperFitSettings, RestartOutcome, fit_hyperparameters};
 pub use kernel::{Dataset, PredictOptions, Prediction, SeArdParams};
+pub use metrics::nmse;
 pub use scale::Standardizer;
 pub use sogp::{Invariants, Sogp, SogpParams, SogpSettings, SogpState, UpdateKind};
 

@@ -500,6 +500,8 @@ fn hyperparameter_fit_subsamples_large_data_deterministically() {
 
 /// Closed-form FK of a 4-DoF arm: base yaw q1, then three pitch joints with links
 /// 0.4, 0.3, 0.2 m on a 0.3 m column. Returns (x, y, z).
+/// A closed-form 4-joint arm (base yaw, three pitch joints). The 4-joint WAM itself is not
+/// used here yet: at capacity 200 the sparse GP turns NaN on it (see issue 5's notes).
 fn arm_fk(q: &[f64]) -> [f64; 3] {
     let (l1, l2, l3, h) = (0.4, 0.3, 0.2, 0.3);
     let a2 = q[1];
@@ -525,23 +527,6 @@ fn arm_data(seed: u64, n: usize) -> (Vec<f64>, Vec<f64>) {
         x.extend(q);
     }
     (x, y)
-}
-
-/// nMSE averaged over outputs: mean_j MSE_j / Var(y_test,j).
-fn nmse(pred: &[f64], truth: &[f64], m: usize) -> f64 {
-    let n = truth.len() / m;
-    (0..m)
-        .map(|j| {
-            let mu = (0..n).map(|i| truth[i * m + j]).sum::<f64>() / n as f64;
-            let var = (0..n).map(|i| (truth[i * m + j] - mu).powi(2)).sum::<f64>() / n as f64;
-            let mse = (0..n)
-                .map(|i| (pred[i * m + j] - truth[i * m + j]).powi(2))
-                .sum::<f64>()
-                / n as f64;
-            mse / var
-        })
-        .sum::<f64>()
-        / m as f64
 }
 
 #[test]
