@@ -64,6 +64,33 @@ impl fmt::Display for DatasetId {
     }
 }
 
+/// The id of a fitted alignment, `al_…`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct AlignmentId(String);
+
+impl AlignmentId {
+    pub const PREFIX: &'static str = "al_";
+
+    pub fn generate() -> Self {
+        AlignmentId(fresh(Self::PREFIX))
+    }
+
+    /// Parses a client-supplied id; `field` names the request field for the error.
+    pub fn parse(raw: &str, field: &str) -> Result<Self> {
+        parse(Self::PREFIX, "alignment", field, raw).map(AlignmentId)
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl fmt::Display for AlignmentId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -82,5 +109,13 @@ mod tests {
         assert!(err.to_string().starts_with("source_id: "), "{err}");
         assert!(DatasetId::parse("ds_xyz", "id").is_err());
         assert!(DatasetId::parse("", "id").is_err());
+    }
+
+    #[test]
+    fn alignment_ids_round_trip_and_reject_data_set_ids() {
+        let a = AlignmentId::generate();
+        assert!(a.as_str().starts_with("al_"));
+        assert_eq!(AlignmentId::parse(a.as_str(), "id").unwrap(), a);
+        assert!(AlignmentId::parse(DatasetId::generate().as_str(), "id").is_err());
     }
 }

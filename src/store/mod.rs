@@ -1,5 +1,5 @@
-//! Persistence with sqlx on SQLite: data sets (chunked), and later alignments, models and
-//! jobs. Opening a store runs the embedded migrations and turns on WAL and a busy timeout.
+//! Persistence with sqlx on SQLite: data sets (chunked), fitted alignments, and later models
+//! and jobs. Opening a store runs the embedded migrations and turns on WAL and a busy timeout.
 //!
 //! Opening a store does not touch pending uploads: the server calls
 //! [`Store::remove_pending_uploads`] once at start-up, when none of its uploads can be in
@@ -9,9 +9,11 @@
 //! reads and then writes starts with `BEGIN IMMEDIATE`, so it takes the write lock up front
 //! instead of failing with "database is locked" when it tries to upgrade a read snapshot.
 
+mod alignments;
 mod datasets;
 
-pub use datasets::{DatasetRecord, PendingUpload};
+pub use alignments::AlignmentRecord;
+pub use datasets::{ChunkRef, DatasetRecord, PendingUpload};
 
 use crate::error::Error;
 use sqlx::SqlitePool;
