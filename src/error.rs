@@ -52,3 +52,31 @@ impl fmt::Display for Error {
 impl std::error::Error for Error {}
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// The one conversion of alignment-core errors into domain errors (and so, through
+/// `service::status`, into gRPC codes). Unpaired rows for a direct fit are a state problem
+/// the user fixes by resampling (FAILED_PRECONDITION); a stored model that does not decode
+/// is a bug (INTERNAL); a factorization that fails even after regularization is a property
+/// of the data (FAILED_PRECONDITION); everything else is bad input (INVALID_ARGUMENT).
+impl From<crate::align::AlignError> for Error {
+    fn from(e: crate::align::AlignError) -> Self {
+        use crate::align::AlignError as A;
+        let message = e.to_string();
+        match e {
+            A::UnequalRowCounts { .. } | A::Numerical { .. } => Error::FailedPrecondition(message),
+            A::InvalidModel { .. } => Error::Internal(message),
+            A::LatentDimAboveRank { .. } | A::LatentDimZero => {
+                Error::invalid("latent_dim", message)
+            }
+            A::TooFewRows { .. } | A::TooFewPoints { .. } => Error::invalid("rows", message),
+            A::BadChunk { .. } | A::NonFinite { .. } => Error::invalid("data", message),
+            A::ColumnMismatch { .. } => Error::invalid("columns", message),
+            A::BadTimeColumn { .. } | A::NonIncreasingTime { .. } => {
+                Error::invalid("time", message)
+            }
+            A::EmptyGrid { .. } => Error::invalid("grid", message),
+            A::InvalidParameter { name, reason } => Error::invalid(name, reason),
+            A::PairIndexOutOfRange { .. } => Error::invalid("pairs", message),
+        }
+    }
+}

@@ -3,8 +3,9 @@
 //! and read the real address back before serving.
 
 use crate::error::Error;
+use crate::proto::alignment_service_server::AlignmentServiceServer;
 use crate::proto::dataset_service_server::DatasetServiceServer;
-use crate::service::DatasetService;
+use crate::service::{AlignmentService, DatasetService};
 use crate::store::Store;
 use std::future::Future;
 use std::net::SocketAddr;
@@ -23,7 +24,7 @@ pub const DEFAULT_MAX_DATASET_BYTES: u64 = 2 << 30;
 const DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(15);
 
 /// Service names reported by the health service, besides the overall "" entry.
-const SERVICE_NAMES: &[&str] = &["mantra.v1.DatasetService"];
+const SERVICE_NAMES: &[&str] = &["mantra.v1.DatasetService", "mantra.v1.AlignmentService"];
 
 /// How the server is configured.
 #[derive(Debug, Clone)]
@@ -90,6 +91,12 @@ impl Application {
         ))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let alignments = AlignmentServiceServer::new(AlignmentService::new(
+            self.store.clone(),
+            self.max_dataset_bytes,
+        ))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
 
         tracing::info!(addr = %self.local_addr, "mantra serving");
         let draining = tokio::sync::Notify::new();
@@ -106,6 +113,7 @@ impl Application {
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
             .add_service(datasets)
+            .add_service(alignments)
             .serve_with_incoming_shutdown(self.incoming, signal);
         let served = tokio::select! {
             served = serve => served,

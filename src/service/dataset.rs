@@ -33,7 +33,24 @@ impl DatasetService {
     }
 }
 
-fn parse_page_token(token: &str) -> Result<i64, Error> {
+/// Checks a requested page size (0 means the default). Shared by every `List`.
+pub(super) fn page_size(requested: u32) -> Result<u32, Error> {
+    match requested {
+        0 => Ok(DEFAULT_PAGE_SIZE),
+        n if n <= MAX_PAGE_SIZE => Ok(n),
+        n => Err(Error::invalid(
+            "page_size",
+            format!("{n} is above the maximum of {MAX_PAGE_SIZE}"),
+        )),
+    }
+}
+
+/// The token for the page after position `seq`.
+pub(super) fn page_token(seq: i64) -> String {
+    format!("{PAGE_TOKEN_PREFIX}{seq}")
+}
+
+pub(super) fn parse_page_token(token: &str) -> Result<i64, Error> {
     if token.is_empty() {
         return Ok(0);
     }
@@ -115,24 +132,12 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         request: Request<proto::ListDatasetsRequest>,
     ) -> Result<Response<proto::ListDatasetsResponse>, Status> {
         let request = request.into_inner();
-        let page_size = match request.page_size {
-            0 => DEFAULT_PAGE_SIZE,
-            n if n <= MAX_PAGE_SIZE => n,
-            n => {
-                return Err(Error::invalid(
-                    "page_size",
-                    format!("{n} is above the maximum of {MAX_PAGE_SIZE}"),
-                )
-                .into());
-            }
-        };
+        let page_size = page_size(request.page_size)?;
         let after = parse_page_token(&request.page_token)?;
         let (records, last) = self.store.list_datasets(after, page_size).await?;
         Ok(Response::new(proto::ListDatasetsResponse {
             datasets: records.iter().map(dataset_info).collect(),
-            next_page_token: last
-                .map(|seq| format!("{PAGE_TOKEN_PREFIX}{seq}"))
-                .unwrap_or_default(),
+            next_page_token: last.map(page_token).unwrap_or_default(),
         }))
     }
 

@@ -2,8 +2,11 @@
 //! later the numeric core on a blocking pool), and converts back; errors become statuses
 //! in one place, [`status`].
 
+mod alignment;
 pub mod convert;
 mod dataset;
+mod sources;
 pub mod status;
 
+pub use alignment::{AlignmentService, model_from_proto, select_columns};
 pub use dataset::DatasetService;

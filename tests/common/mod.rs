@@ -2,6 +2,7 @@
 //! typed clients for it.
 #![allow(dead_code)]
 
+use mantra::proto::alignment_service_client::AlignmentServiceClient;
 use mantra::proto::dataset_service_client::DatasetServiceClient;
 use mantra::proto::{self, upload_request::Kind};
 use mantra::server::{Application, DEFAULT_MAX_DATASET_BYTES, MAX_MESSAGE_BYTES, ServerConfig};
@@ -73,6 +74,12 @@ impl TestApp {
 
     pub async fn datasets(&self) -> DatasetServiceClient<Channel> {
         DatasetServiceClient::new(self.channel().await)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES)
+    }
+
+    pub async fn alignments(&self) -> AlignmentServiceClient<Channel> {
+        AlignmentServiceClient::new(self.channel().await)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES)
     }

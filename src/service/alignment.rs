@@ -1,0 +1,873 @@
+//! `mantra.v1.AlignmentService`: fit, sweep, transfer and manage alignments.
+//!
+//! Handlers resolve ids and column selections, then run the core on the blocking pool over
+//! store-backed sources (fits are CPU-bound; the runtime and the health check must not
+//! starve). A fitted model is stored as its portable encoding, `FittedAlignment`, which is
+//! also what `Get` decodes and `Export` returns, so there is one serialized form.
+
+use super::convert::{column_to_proto, dataset_info, role_from_proto};
+use super::dataset::{page_size, page_token, parse_page_token};
+use super::sources::{StoredPair, StoredRows};
+use crate::align::{
+    self, AlignError, AlignmentModel, DirectParams, InverseKind, Method, PcaModel, PcaParams,
+    RoughParams, Side, SliceSource, SweepParams,
+};
+use crate::codec::{decode_f64s, encode_f64s};
+use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn, Role, infer_role};
+use crate::error::Error;
+use crate::ids::{AlignmentId, DatasetId};
+use crate::ingest::UploadWriter;
+use crate::linalg::Matrix;
+use crate::proto;
+use crate::store::{AlignmentRecord, DatasetRecord, Store, now_rfc3339};
+use prost::Message;
+use std::pin::Pin;
+use tokio::sync::mpsc;
+use tokio_stream::Stream;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status};
+
+/// Layout version of `FittedAlignment` written by this server.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Rough `auto`: the smallest `J` keeping this fraction of the standardized variance on both
+/// sides (rough alignment has no pairs, so no held-out error to minimize).
+pub const ROUGH_AUTO_VARIANCE: f64 = 0.99;
+
+/// The alignment service.
+#[derive(Clone)]
+pub struct AlignmentService {
+    store: Store,
+    max_dataset_bytes: u64,
+}
+
+impl AlignmentService {
+    pub fn new(store: Store, max_dataset_bytes: u64) -> Self {
+        AlignmentService {
+            store,
+            max_dataset_bytes,
+        }
+    }
+}
+
+/// Resolves a column selection to indices into `record`'s columns.
+///
+/// Empty selection: every column except time. Unknown names and roles that match no column
+/// are INVALID_ARGUMENT naming them.
+pub fn select_columns(
+    record: &DatasetRecord,
+    selection: Option<&proto::ColumnSelection>,
+    field: &str,
+) -> Result<Vec<usize>, Error> {
+    let empty = proto::ColumnSelection::default();
+    let sel = selection.unwrap_or(&empty);
+    if !sel.roles.is_empty() && !sel.names.is_empty() {
+        return Err(Error::invalid(field, "give roles or names, not both"));
+    }
+    let picked: Vec<usize> = if !sel.names.is_empty() {
+        sel.names
+            .iter()
+            .map(|name| {
+                record
+                    .columns
+                    .iter()
+                    .position(|c| &c.name == name)
+                    .ok_or_else(|| {
+                        Error::invalid(
+                            format!("{field}.names"),
+                            format!(
+                                "unknown column '{name}': data set {} has no such column",
+                                record.id
+                            ),
+                        )
+                    })
+            })
+            .collect::<Result<_, _>>()?
+    } else if !sel.roles.is_empty() {
+        let mut roles = Vec::new();
+        for &raw in &sel.roles {
+            let role = role_from_proto(raw, &format!("{field}.roles"))?.ok_or_else(|| {
+                Error::invalid(
+                    format!("{field}.roles"),
+                    "COLUMN_ROLE_UNSPECIFIED is not a role",
+                )
+            })?;
+            if !record.columns.iter().any(|c| c.role == role) {
+                return Err(Error::invalid(
+                    format!("{field}.roles"),
+                    format!(
+                        "unknown role '{}' for data set {}: it has no column of that role",
+                        role.as_str(),
+                        record.id
+                    ),
+                ));
+            }
+            roles.push(role);
+        }
+        (0..record.cols())
+            .filter(|&i| roles.contains(&record.columns[i].role))
+            .collect()
+    } else {
+        (0..record.cols())
+            .filter(|&i| record.columns[i].role != Role::Time)
+            .collect()
+    };
+    if picked.is_empty() {
+        return Err(Error::invalid(
+            field,
+            format!("selects no column of data set {}", record.id),
+        ));
+    }
+    Ok(picked)
+}
+
+fn matrix_to_proto(m: &Matrix) -> proto::Matrix {
+    proto::Matrix {
+        rows: m.rows as u32,
+        cols: m.cols as u32,
+        data: encode_f64s(&m.data),
+    }
+}
+
+/// Decodes a matrix; errors name `field` (client input) and are INVALID_ARGUMENT.
+fn matrix_from_proto(m: &proto::Matrix, field: &str) -> Result<Matrix, Error> {
+    let (rows, cols) = (m.rows as usize, m.cols as usize);
+    let expected = rows.checked_mul(cols).and_then(|n| n.checked_mul(8));
+    if expected != Some(m.data.len()) {
+        return Err(Error::invalid(
+            field,
+            format!(
+                "{} bytes do not hold {rows} × {cols} f64 values ({} bytes)",
+                m.data.len(),
+                rows as u128 * cols as u128 * 8
+            ),
+        ));
+    }
+    let data = decode_f64s(&m.data).map_err(|e| Error::invalid(field, e.to_string()))?;
+    Ok(Matrix { rows, cols, data })
+}
+
+fn spec_from_proto(c: &proto::Column) -> ColumnSpec {
+    let role = role_from_proto(c.role, "role")
+        .ok()
+        .flatten()
+        .unwrap_or_else(|| infer_role(&c.name).0);
+    ColumnSpec {
+        name: c.name.clone(),
+        role,
+        joint_index: c.joint_index,
+    }
+}
+
+/// Where one side of a fit came from.
+struct SideMeta {
+    record: DatasetRecord,
+    select: Vec<usize>,
+}
+
+impl SideMeta {
+    fn columns(&self) -> Vec<ColumnSpec> {
+        self.select
+            .iter()
+            .map(|&i| self.record.columns[i].clone())
+            .collect()
+    }
+    fn names(&self) -> Vec<String> {
+        self.columns().into_iter().map(|c| c.name).collect()
+    }
+}
+
+fn side_to_proto(
+    p: &PcaModel,
+    meta: &SideMeta,
+    explained_variance: f64,
+    condition: f64,
+) -> proto::AlignmentSide {
+    proto::AlignmentSide {
+        dataset_id: meta.record.id.to_string(),
+        dataset_sha256: meta.record.sha256.clone(),
+        robot: meta.record.robot.clone(),
+        columns: meta.columns().iter().map(column_to_proto).collect(),
+        mean: p.mean.clone(),
+        scale: p.scale.clone(),
+        constant: p.constant.clone(),
+        eigenvalues: p.eigenvalues.clone(),
+        components: Some(matrix_to_proto(&p.components)),
+        rank: p.rank as u32,
+        rows: p.n_rows,
+        explained_variance,
+        condition_number: condition,
+    }
+}
+
+fn method_to_proto(m: Method) -> proto::AlignmentMethod {
+    match m {
+        Method::Direct => proto::AlignmentMethod::Direct,
+        Method::Rough => proto::AlignmentMethod::Rough,
+    }
+}
+
+fn sign_policy_to_proto(p: Option<align::SignPolicy>) -> proto::SignPolicy {
+    match p {
+        None => proto::SignPolicy::Unspecified,
+        Some(align::SignPolicy::Skewness) => proto::SignPolicy::Skewness,
+        Some(align::SignPolicy::Pairs) => proto::SignPolicy::Pairs,
+        Some(align::SignPolicy::Positive) => proto::SignPolicy::Positive,
+    }
+}
+
+fn fitted_to_proto(
+    model: &AlignmentModel,
+    id: &AlignmentId,
+    source: &SideMeta,
+    target: &SideMeta,
+    created_at: String,
+    latent_dim_auto: bool,
+) -> proto::FittedAlignment {
+    proto::FittedAlignment {
+        format_version: FORMAT_VERSION,
+        id: id.to_string(),
+        method: method_to_proto(model.method) as i32,
+        latent_dim: model.j as u32,
+        source: Some(side_to_proto(
+            &model.source,
+            source,
+            model.explained_variance_source,
+            model.condition_source,
+        )),
+        target: Some(side_to_proto(
+            &model.target,
+            target,
+            model.explained_variance_target,
+            model.condition_target,
+        )),
+        a: Some(matrix_to_proto(&model.a)),
+        a_inverse: Some(matrix_to_proto(&model.a_inverse)),
+        ridge: model.ridge,
+        eigen_floor: model.eigen_floor,
+        floored: model.floored as u32,
+        sign_policy: sign_policy_to_proto(model.sign_policy) as i32,
+        signs: model.signs.clone(),
+        source_skewness: model.source_skewness.clone(),
+        target_skewness: model.target_skewness.clone(),
+        pairs: model
+            .pairs
+            .iter()
+            .map(|&(s, t)| proto::RowPair {
+                source_row: s,
+                target_row: t,
+            })
+            .collect(),
+        train_mse: model.train_mse,
+        created_at,
+        latent_dim_auto,
+    }
+}
+
+fn corrupt(reason: impl std::fmt::Display) -> Error {
+    Error::Internal(format!("stored alignment does not decode: {reason}"))
+}
+
+fn pca_from_proto(side: Option<&proto::AlignmentSide>) -> Result<PcaModel, Error> {
+    let s = side.ok_or_else(|| corrupt("a side is missing"))?;
+    let components = matrix_from_proto(
+        s.components
+            .as_ref()
+            .ok_or_else(|| corrupt("components missing"))?,
+        "components",
+    )
+    .map_err(corrupt)?;
+    let total: f64 = s.eigenvalues.iter().sum();
+    Ok(PcaModel {
+        mean: s.mean.clone(),
+        scale: s.scale.clone(),
+        constant: s.constant.clone(),
+        eigenvalues: s.eigenvalues.clone(),
+        components,
+        explained_variance_ratio: s
+            .eigenvalues
+            .iter()
+            .map(|v| if total > 0.0 { v / total } else { 0.0 })
+            .collect(),
+        rank: s.rank as usize,
+        n_rows: s.rows,
+    })
+}
+
+/// Rebuilds the core model from its portable form (validated: shapes, finiteness, ranks).
+pub fn model_from_proto(f: &proto::FittedAlignment) -> Result<AlignmentModel, Error> {
+    if f.format_version != FORMAT_VERSION {
+        return Err(corrupt(format!(
+            "unknown format_version {}",
+            f.format_version
+        )));
+    }
+    let method = match proto::AlignmentMethod::try_from(f.method) {
+        Ok(proto::AlignmentMethod::Direct) => Method::Direct,
+        Ok(proto::AlignmentMethod::Rough) => Method::Rough,
+        _ => return Err(corrupt(format!("method {}", f.method))),
+    };
+    let sign_policy = match proto::SignPolicy::try_from(f.sign_policy) {
+        Ok(proto::SignPolicy::Skewness) => Some(align::SignPolicy::Skewness),
+        Ok(proto::SignPolicy::Pairs) => Some(align::SignPolicy::Pairs),
+        Ok(proto::SignPolicy::Positive) => Some(align::SignPolicy::Positive),
+        _ => None,
+    };
+    let matrix = |m: Option<&proto::Matrix>, name: &str| {
+        matrix_from_proto(m.ok_or_else(|| corrupt(format!("{name} missing")))?, name)
+            .map_err(corrupt)
+    };
+    let side = |s: Option<&proto::AlignmentSide>| {
+        s.map(|s| (s.explained_variance, s.condition_number))
+            .unwrap_or_default()
+    };
+    let (ev_s, cond_s) = side(f.source.as_ref());
+    let (ev_t, cond_t) = side(f.target.as_ref());
+    let model = AlignmentModel {
+        method,
+        j: f.latent_dim as usize,
+        source: pca_from_proto(f.source.as_ref())?,
+        target: pca_from_proto(f.target.as_ref())?,
+        a: matrix(f.a.as_ref(), "a")?,
+        a_inverse: matrix(f.a_inverse.as_ref(), "a_inverse")?,
+        inverse_kind: match method {
+            Method::Direct => InverseKind::ReverseRegression,
+            Method::Rough => InverseKind::DiagonalInverse,
+        },
+        ridge: f.ridge,
+        eigen_floor: f.eigen_floor,
+        floored: f.floored as usize,
+        sign_policy,
+        signs: f.signs.clone(),
+        source_skewness: f.source_skewness.clone(),
+        target_skewness: f.target_skewness.clone(),
+        pairs: f
+            .pairs
+            .iter()
+            .map(|p| (p.source_row, p.target_row))
+            .collect(),
+        condition_source: cond_s,
+        condition_target: cond_t,
+        explained_variance_source: ev_s,
+        explained_variance_target: ev_t,
+        train_mse: f.train_mse,
+    };
+    model.validate().map_err(corrupt)?;
+    Ok(model)
+}
+
+/// Smallest `J ≤ min(rank)` keeping [`ROUGH_AUTO_VARIANCE`] of the variance on both sides.
+pub fn rough_auto_j(ps: &PcaModel, pt: &PcaModel) -> usize {
+    let max = ps.rank.min(pt.rank).max(1);
+    (1..=max)
+        .find(|&j| {
+            ps.explained_variance(j) >= ROUGH_AUTO_VARIANCE
+                && pt.explained_variance(j) >= ROUGH_AUTO_VARIANCE
+        })
+        .unwrap_or(max)
+}
+
+fn join_error(e: tokio::task::JoinError) -> Error {
+    Error::Internal(format!("the fit task failed: {e}"))
+}
+
+/// Resolves both data sets and their column selections.
+async fn resolve_pair(
+    store: &Store,
+    source_id: &str,
+    target_id: &str,
+    source_sel: Option<&proto::ColumnSelection>,
+    target_sel: Option<&proto::ColumnSelection>,
+) -> Result<(SideMeta, SideMeta), Error> {
+    let sid = DatasetId::parse(source_id, "source_dataset_id")?;
+    let tid = DatasetId::parse(target_id, "target_dataset_id")?;
+    let srec = store.dataset(&sid).await?;
+    let trec = store.dataset(&tid).await?;
+    let ssel = select_columns(&srec, source_sel, "source_columns")?;
+    let tsel = select_columns(&trec, target_sel, "target_columns")?;
+    Ok((
+        SideMeta {
+            record: srec,
+            select: ssel,
+        },
+        SideMeta {
+            record: trec,
+            select: tsel,
+        },
+    ))
+}
+
+async fn open_sides(store: &Store, s: &SideMeta, t: &SideMeta) -> Result<StoredPair, Error> {
+    Ok(StoredPair {
+        source: StoredRows::open(store, &s.record, s.select.clone(), Side::Source).await?,
+        target: StoredRows::open(store, &t.record, t.select.clone(), Side::Target).await?,
+    })
+}
+
+fn check_ridge(ridge: f64) -> Result<(), Error> {
+    if ridge.is_finite() && ridge >= 0.0 {
+        Ok(())
+    } else {
+        Err(Error::invalid(
+            "ridge",
+            format!("must be finite and >= 0, got {ridge}"),
+        ))
+    }
+}
+
+fn unequal_rows(s: &SideMeta, t: &SideMeta) -> Result<(), Error> {
+    if s.record.rows != t.record.rows {
+        return Err(AlignError::UnequalRowCounts {
+            source: s.record.rows,
+            target: t.record.rows,
+        }
+        .into());
+    }
+    Ok(())
+}
+
+fn summary(r: &AlignmentRecord) -> proto::AlignmentSummary {
+    let method = match r.method.as_str() {
+        "direct" => proto::AlignmentMethod::Direct,
+        _ => proto::AlignmentMethod::Rough,
+    };
+    proto::AlignmentSummary {
+        id: r.id.to_string(),
+        method: method as i32,
+        latent_dim: r.latent_dim,
+        source_dataset_id: r.source_id.clone(),
+        target_dataset_id: r.target_id.clone(),
+        train_mse: r.train_mse,
+        created_at: r.created_at.clone(),
+    }
+}
+
+type TransformStream = Pin<Box<dyn Stream<Item = Result<proto::TransformResponse, Status>> + Send>>;
+
+/// Rows per inline-input chunk of a transform.
+const INLINE_CHUNK_ROWS: usize = 4096;
+
+#[tonic::async_trait]
+impl proto::alignment_service_server::AlignmentService for AlignmentService {
+    async fn fit(
+        &self,
+        request: Request<proto::FitAlignmentRequest>,
+    ) -> Result<Response<proto::FittedAlignment>, Status> {
+        let req = request.into_inner();
+        let method = match proto::AlignmentMethod::try_from(req.method) {
+            Ok(proto::AlignmentMethod::Direct) => Method::Direct,
+            Ok(proto::AlignmentMethod::Rough) => Method::Rough,
+            _ => return Err(Error::invalid("method", "choose direct or rough").into()),
+        };
+        check_ridge(req.ridge)?;
+        let sign_policy = match proto::SignPolicy::try_from(req.sign_policy) {
+            Ok(proto::SignPolicy::Unspecified | proto::SignPolicy::Skewness) => {
+                align::SignPolicy::Skewness
+            }
+            Ok(proto::SignPolicy::Pairs) => align::SignPolicy::Pairs,
+            Ok(proto::SignPolicy::Positive) => align::SignPolicy::Positive,
+            Err(_) => {
+                return Err(Error::invalid(
+                    "sign_policy",
+                    format!("unknown sign policy {}", req.sign_policy),
+                )
+                .into());
+            }
+        };
+        let (s, t) = resolve_pair(
+            &self.store,
+            &req.source_dataset_id,
+            &req.target_dataset_id,
+            req.source_columns.as_ref(),
+            req.target_columns.as_ref(),
+        )
+        .await?;
+        if method == Method::Direct {
+            unequal_rows(&s, &t)?;
+        }
+        let pair = open_sides(&self.store, &s, &t).await?;
+        let requested = req.latent_dim as usize;
+        let ridge = req.ridge;
+        let pairs: Vec<(u64, u64)> = req
+            .pairs
+            .iter()
+            .map(|p| (p.source_row, p.target_row))
+            .collect();
+        let pairs_for_fit = pairs.clone();
+        let (model, auto) = tokio::task::spawn_blocking(move || -> Result<_, Error> {
+            let sources = [&pair.source, &pair.target];
+            match method {
+                Method::Direct => {
+                    let (j, auto) = if requested == 0 {
+                        let params = SweepParams {
+                            ridge,
+                            ..SweepParams::default()
+                        };
+                        let sweep = align::sweep_direct(&pair, &params);
+                        (StoredRows::core_result(sweep, &sources)?.auto_j, true)
+                    } else {
+                        (requested, false)
+                    };
+                    let params = DirectParams {
+                        j,
+                        ridge,
+                        pca: PcaParams::default(),
+                    };
+                    let model = align::fit_direct(&pair, &params);
+                    Ok((StoredRows::core_result(model, &sources)?, auto))
+                }
+                Method::Rough => {
+                    let pca = PcaParams::default();
+                    let ps = PcaModel::fit(&pair.source, &pca, Side::Source);
+                    let ps = StoredRows::core_result(ps, &sources)?;
+                    let pt = PcaModel::fit(&pair.target, &pca, Side::Target);
+                    let pt = StoredRows::core_result(pt, &sources)?;
+                    let (j, auto) = if requested == 0 {
+                        (rough_auto_j(&ps, &pt), true)
+                    } else {
+                        (requested, false)
+                    };
+                    let mut params = RoughParams::new(j, sign_policy);
+                    params.pairs = pairs_for_fit;
+                    let model =
+                        align::fit_rough_with_pcas(ps, pt, &pair.source, &pair.target, &params);
+                    Ok((StoredRows::core_result(model, &sources)?, auto))
+                }
+            }
+        })
+        .await
+        .map_err(join_error)??;
+
+        let id = AlignmentId::generate();
+        let created_at = now_rfc3339();
+        let fitted = fitted_to_proto(&model, &id, &s, &t, created_at.clone(), auto);
+        let params_json = serde_json::json!({
+            "method": match method { Method::Direct => "direct", Method::Rough => "rough" },
+            "latent_dim": if auto { serde_json::json!("auto") } else { serde_json::json!(requested) },
+            "ridge": ridge,
+            "sign_policy": match method {
+                Method::Direct => serde_json::Value::Null,
+                Method::Rough => serde_json::json!(format!("{sign_policy:?}").to_lowercase()),
+            },
+            "pairs": pairs,
+            "source_columns": s.names(),
+            "target_columns": t.names(),
+        })
+        .to_string();
+        self.store
+            .insert_alignment(&AlignmentRecord {
+                id: id.clone(),
+                source_id: s.record.id.to_string(),
+                source_sha256: s.record.sha256.clone(),
+                target_id: t.record.id.to_string(),
+                target_sha256: t.record.sha256.clone(),
+                method: match method {
+                    Method::Direct => "direct".into(),
+                    Method::Rough => "rough".into(),
+                },
+                latent_dim: model.j as u32,
+                train_mse: model.train_mse,
+                params_json,
+                model: fitted.encode_to_vec(),
+                created_at,
+            })
+            .await?;
+        tracing::info!(%id, j = model.j, "alignment fitted");
+        Ok(Response::new(fitted))
+    }
+
+    async fn get(
+        &self,
+        request: Request<proto::GetAlignmentRequest>,
+    ) -> Result<Response<proto::FittedAlignment>, Status> {
+        let id = AlignmentId::parse(&request.get_ref().id, "id")?;
+        let record = self.store.alignment(&id).await?;
+        let fitted = proto::FittedAlignment::decode(&record.model[..]).map_err(corrupt)?;
+        Ok(Response::new(fitted))
+    }
+
+    async fn list(
+        &self,
+        request: Request<proto::ListAlignmentsRequest>,
+    ) -> Result<Response<proto::ListAlignmentsResponse>, Status> {
+        let req = request.into_inner();
+        let size = page_size(req.page_size)?;
+        let after = parse_page_token(&req.page_token)?;
+        let (records, last) = self.store.list_alignments(after, size).await?;
+        Ok(Response::new(proto::ListAlignmentsResponse {
+            alignments: records.iter().map(summary).collect(),
+            next_page_token: last.map(page_token).unwrap_or_default(),
+        }))
+    }
+
+    async fn delete(
+        &self,
+        request: Request<proto::DeleteAlignmentRequest>,
+    ) -> Result<Response<proto::DeleteAlignmentResponse>, Status> {
+        let id = AlignmentId::parse(&request.get_ref().id, "id")?;
+        self.store.delete_alignment(&id).await?;
+        Ok(Response::new(proto::DeleteAlignmentResponse {}))
+    }
+
+    async fn export(
+        &self,
+        request: Request<proto::ExportAlignmentRequest>,
+    ) -> Result<Response<proto::ExportAlignmentResponse>, Status> {
+        let id = AlignmentId::parse(&request.get_ref().id, "id")?;
+        let record = self.store.alignment(&id).await?;
+        Ok(Response::new(proto::ExportAlignmentResponse {
+            data: record.model,
+        }))
+    }
+
+    type TransformStream = TransformStream;
+
+    async fn transform(
+        &self,
+        request: Request<proto::TransformRequest>,
+    ) -> Result<Response<Self::TransformStream>, Status> {
+        let req = request.into_inner();
+        let id = AlignmentId::parse(&req.alignment_id, "alignment_id")?;
+        let record = self.store.alignment(&id).await?;
+        let fitted = proto::FittedAlignment::decode(&record.model[..]).map_err(corrupt)?;
+        let model = model_from_proto(&fitted)?;
+        let (in_side, out_side) = if req.inverse {
+            (fitted.target.as_ref(), fitted.source.as_ref())
+        } else {
+            (fitted.source.as_ref(), fitted.target.as_ref())
+        };
+        let (in_side, out_side) = (
+            in_side.ok_or_else(|| corrupt("a side is missing"))?,
+            out_side.ok_or_else(|| corrupt("a side is missing"))?,
+        );
+        let out_columns: Vec<ColumnSpec> = out_side.columns.iter().map(spec_from_proto).collect();
+
+        enum Input {
+            Stored(StoredRows),
+            Inline(Vec<f64>),
+        }
+        let (input, sample_rate) = match req.input {
+            Some(proto::transform_request::Input::DatasetId(raw)) => {
+                let did = DatasetId::parse(&raw, "dataset_id")?;
+                let rec = self.store.dataset(&did).await?;
+                let select = in_side
+                    .columns
+                    .iter()
+                    .map(|c| {
+                        rec.columns.iter().position(|d| d.name == c.name).ok_or_else(|| {
+                            Error::invalid(
+                                "dataset_id",
+                                format!(
+                                    "unknown column '{}': data set {did} lacks this column of the alignment's input",
+                                    c.name
+                                ),
+                            )
+                        })
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                let side = if req.inverse {
+                    Side::Target
+                } else {
+                    Side::Source
+                };
+                let rate = rec.sample_rate_hz;
+                (
+                    Input::Stored(StoredRows::open(&self.store, &rec, select, side).await?),
+                    rate,
+                )
+            }
+            Some(proto::transform_request::Input::Rows(m)) => {
+                let m = matrix_from_proto(&m, "rows")?;
+                if m.cols != in_side.columns.len() {
+                    return Err(Error::invalid(
+                        "rows",
+                        format!(
+                            "{} columns, but the alignment's input has {}",
+                            m.cols,
+                            in_side.columns.len()
+                        ),
+                    )
+                    .into());
+                }
+                (Input::Inline(m.data), 0.0)
+            }
+            None => {
+                return Err(Error::invalid("input", "give dataset_id or rows").into());
+            }
+        };
+
+        let mut writer = if req.store_as.is_empty() {
+            None
+        } else {
+            let header = DatasetHeader::validate(
+                &req.store_as,
+                &out_side.robot,
+                sample_rate,
+                out_columns
+                    .iter()
+                    .map(|c| RawColumn {
+                        name: c.name.clone(),
+                        role: Some(c.role),
+                        joint_index: c.joint_index,
+                    })
+                    .collect(),
+            )
+            .map_err(|e| match e {
+                Error::InvalidArgument { reason, .. } => Error::invalid("store_as", reason),
+                other => other,
+            })?;
+            Some(UploadWriter::begin(self.store.clone(), header, self.max_dataset_bytes).await?)
+        };
+
+        let (tx, rx) = mpsc::channel(2);
+        let handle = tokio::runtime::Handle::current();
+        let inverse = req.inverse;
+        let columns_proto: Vec<proto::Column> = out_columns.iter().map(column_to_proto).collect();
+        let out_cols = out_columns.len();
+        tokio::task::spawn_blocking(move || {
+            let transformer = model.transformer();
+            let mut first = Some(columns_proto);
+            let mut gone = false;
+            let mut sink = |out: &[f64]| -> Result<(), AlignError> {
+                let data = encode_f64s(out);
+                if let Some(w) = writer.as_mut()
+                    && let Err(e) = handle.block_on(w.write(&data))
+                {
+                    let _ = tx.blocking_send(Err(Status::from(e)));
+                    gone = true;
+                }
+                let message = proto::TransformResponse {
+                    columns: first.take().unwrap_or_default(),
+                    rows: (out.len() / out_cols) as u64,
+                    data,
+                    stored: None,
+                };
+                if gone || tx.blocking_send(Ok(message)).is_err() {
+                    gone = true;
+                    return Err(AlignError::InvalidParameter {
+                        name: "stream",
+                        reason: "ended".into(),
+                    });
+                }
+                Ok(())
+            };
+            let result = match &input {
+                Input::Stored(rows) => {
+                    let r = if inverse {
+                        transformer.inverse_target(rows, &mut sink)
+                    } else {
+                        transformer.transfer_source(rows, &mut sink)
+                    };
+                    StoredRows::core_result(r, &[rows])
+                }
+                Input::Inline(data) => {
+                    let src = SliceSource {
+                        data,
+                        cols: if inverse {
+                            model.target.dim()
+                        } else {
+                            model.source.dim()
+                        },
+                        chunk_rows: INLINE_CHUNK_ROWS,
+                    };
+                    let r = if inverse {
+                        transformer.inverse_target(&src, &mut sink)
+                    } else {
+                        transformer.transfer_source(&src, &mut sink)
+                    };
+                    r.map_err(Error::from)
+                }
+            };
+            if gone {
+                return; // the client went away, or storing failed and was reported
+            }
+            if let Err(e) = result {
+                let _ = tx.blocking_send(Err(Status::from(e)));
+                return;
+            }
+            let stored = match writer {
+                Some(w) => match handle.block_on(w.finish()) {
+                    Ok(record) => Some(dataset_info(&record)),
+                    Err(e) => {
+                        let _ = tx.blocking_send(Err(Status::from(e)));
+                        return;
+                    }
+                },
+                None => None,
+            };
+            if first.is_some() || stored.is_some() {
+                let _ = tx.blocking_send(Ok(proto::TransformResponse {
+                    columns: first.take().unwrap_or_default(),
+                    rows: 0,
+                    data: Vec::new(),
+                    stored,
+                }));
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn sweep(
+        &self,
+        request: Request<proto::SweepRequest>,
+    ) -> Result<Response<proto::SweepResponse>, Status> {
+        let req = request.into_inner();
+        match proto::AlignmentMethod::try_from(req.method) {
+            Ok(proto::AlignmentMethod::Unspecified | proto::AlignmentMethod::Direct) => {}
+            _ => {
+                return Err(Error::invalid(
+                    "method",
+                    "a sweep needs a held-out error, which needs paired rows: use direct",
+                )
+                .into());
+            }
+        }
+        check_ridge(req.ridge)?;
+        let fraction = if req.holdout_fraction == 0.0 {
+            0.2
+        } else {
+            req.holdout_fraction
+        };
+        if !(fraction > 0.0 && fraction < 1.0) {
+            return Err(Error::invalid(
+                "holdout_fraction",
+                format!("must be in (0, 1), got {fraction}"),
+            )
+            .into());
+        }
+        let (s, t) = resolve_pair(
+            &self.store,
+            &req.source_dataset_id,
+            &req.target_dataset_id,
+            req.source_columns.as_ref(),
+            req.target_columns.as_ref(),
+        )
+        .await?;
+        unequal_rows(&s, &t)?;
+        let pair = open_sides(&self.store, &s, &t).await?;
+        let params = SweepParams {
+            j_max: (req.max_dim > 0).then_some(req.max_dim as usize),
+            holdout: align::Holdout::LastFraction(fraction),
+            ridge: req.ridge,
+            ..SweepParams::default()
+        };
+        let result = tokio::task::spawn_blocking(move || {
+            let r = align::sweep_direct(&pair, &params);
+            StoredRows::core_result(r, &[&pair.source, &pair.target])
+        })
+        .await
+        .map_err(join_error)??;
+        Ok(Response::new(proto::SweepResponse {
+            points: result
+                .points
+                .iter()
+                .map(|p| proto::SweepPoint {
+                    latent_dim: p.j as u32,
+                    mse: p.mse,
+                })
+                .collect(),
+            suggested_latent_dim: result.auto_j as u32,
+            baseline_mse: result.baseline_mse,
+        }))
+    }
+}

@@ -1,0 +1,498 @@
+//! `AlignmentService` against a real server: fits on uploaded data agree with the in-process
+//! core, transfers recover noise-free truth, exports decode, sweeps pick the true rank, and
+//! every error of the table has its status.
+
+mod common;
+
+use common::{download, spawn_app, upload};
+use mantra::align::synthetic::{LatentLinear, LatentLinearSpec};
+use mantra::align::{DirectParams, PairedSlices, fit_direct};
+use mantra::codec::{decode_f64s, encode_f64s};
+use mantra::proto::{self, alignment_service_client::AlignmentServiceClient};
+use prost::Message;
+use tonic::Code;
+use tonic::transport::Channel;
+
+fn names(prefix: &str, n: usize) -> Vec<String> {
+    (1..=n).map(|i| format!("{prefix}{i}")).collect()
+}
+
+fn spec(rows: usize, ds: usize, dt: usize, r: usize, noise: f64, seed: u64) -> LatentLinearSpec {
+    LatentLinearSpec {
+        rows,
+        source_cols: ds,
+        target_cols: dt,
+        latent_dim: r,
+        noise_sd: noise,
+        offset: 1.0,
+        seed,
+    }
+}
+
+struct Pair {
+    source_id: String,
+    target_id: String,
+    source_sha: String,
+    s: Vec<f64>,
+    t: Vec<f64>,
+}
+
+/// Uploads seeded paired data: source columns q1..q{ds}, target columns q1..q{dt}, in
+/// messages of 10 000 bytes so stored chunks do not line up across the two sides.
+async fn upload_pair(app: &common::TestApp, spec: LatentLinearSpec) -> Pair {
+    let (s, t) = LatentLinear::new(spec).generate();
+    let mut client = app.datasets().await;
+    let sn = names("q", spec.source_cols);
+    let tn = names("q", spec.target_cols);
+    let sn: Vec<&str> = sn.iter().map(String::as_str).collect();
+    let tn: Vec<&str> = tn.iter().map(String::as_str).collect();
+    let si = upload(&mut client, "master", &sn, &s, 10_000)
+        .await
+        .unwrap();
+    let ti = upload(&mut client, "wam", &tn, &t, 10_000).await.unwrap();
+    Pair {
+        source_id: si.id,
+        target_id: ti.id,
+        source_sha: si.sha256,
+        s,
+        t,
+    }
+}
+
+fn fit_request(p: &Pair, method: proto::AlignmentMethod, j: u32) -> proto::FitAlignmentRequest {
+    proto::FitAlignmentRequest {
+        source_dataset_id: p.source_id.clone(),
+        target_dataset_id: p.target_id.clone(),
+        method: method as i32,
+        latent_dim: j,
+        ..Default::default()
+    }
+}
+
+/// Runs a transform and gathers `(columns, row-major values, stored data set)`.
+async fn transform(
+    client: &mut AlignmentServiceClient<Channel>,
+    request: proto::TransformRequest,
+) -> Result<(Vec<proto::Column>, Vec<f64>, Option<proto::DatasetInfo>), tonic::Status> {
+    let mut stream = client.transform(request).await?.into_inner();
+    let (mut columns, mut values, mut stored) = (None, Vec::new(), None);
+    while let Some(m) = stream.message().await? {
+        if columns.is_none() {
+            columns = Some(m.columns);
+        }
+        values.extend(decode_f64s(&m.data).unwrap());
+        if m.stored.is_some() {
+            stored = m.stored;
+        }
+    }
+    Ok((columns.expect("at least one message"), values, stored))
+}
+
+fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+fn mean_cov(data: &[f64], cols: usize) -> (Vec<f64>, Vec<f64>) {
+    let n = (data.len() / cols) as f64;
+    let mut mean = vec![0.0; cols];
+    for row in data.chunks(cols) {
+        for (m, v) in mean.iter_mut().zip(row) {
+            *m += v / n;
+        }
+    }
+    let mut cov = vec![0.0; cols * cols];
+    for row in data.chunks(cols) {
+        for i in 0..cols {
+            for j in 0..cols {
+                cov[i * cols + j] += (row[i] - mean[i]) * (row[j] - mean[j]) / n;
+            }
+        }
+    }
+    (mean, cov)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_direct_fit_transfers_noise_free_data_to_the_truth_and_matches_the_core() {
+    let app = spawn_app().await;
+    let p = upload_pair(&app, spec(3000, 6, 5, 3, 0.0, 7)).await;
+    let mut client = app.alignments().await;
+    let fitted = client
+        .fit(fit_request(&p, proto::AlignmentMethod::Direct, 3))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(fitted.id.starts_with("al_"));
+    assert_eq!(fitted.latent_dim, 3);
+    assert!(fitted.train_mse.unwrap() < 1e-12, "{:?}", fitted.train_mse);
+
+    let core = fit_direct(&PairedSlices::new(&p.s, 6, &p.t, 5), &DirectParams::new(3)).unwrap();
+    let expected = core.transformer().transfer_chunk(&p.s).unwrap();
+
+    let (columns, rows, stored) = transform(
+        &mut client,
+        proto::TransformRequest {
+            alignment_id: fitted.id.clone(),
+            input: Some(proto::transform_request::Input::DatasetId(
+                p.source_id.clone(),
+            )),
+            store_as: "master-as-wam".into(),
+            ..Default::default()
+        },
+    )
+    .await
+    .unwrap();
+    let column_names: Vec<&str> = columns.iter().map(|c| c.name.as_str()).collect();
+    assert_eq!(column_names, ["q1", "q2", "q3", "q4", "q5"]);
+    assert!(max_abs_diff(&rows, &expected) < 1e-9, "service vs core");
+    assert!(max_abs_diff(&rows, &p.t) < 1e-9, "service vs truth");
+
+    let stored = stored.expect("store_as returns the new data set");
+    assert_eq!((stored.rows, stored.cols), (3000, 5));
+    let (_, bytes) = download(&mut app.datasets().await, &stored.id)
+        .await
+        .unwrap();
+    assert_eq!(
+        decode_f64s(&bytes).unwrap(),
+        rows,
+        "stored rows are the streamed rows"
+    );
+
+    let inline = proto::Matrix {
+        rows: 10,
+        cols: 6,
+        data: encode_f64s(&p.s[..60]),
+    };
+    let (_, inline_rows, none) = transform(
+        &mut client,
+        proto::TransformRequest {
+            alignment_id: fitted.id.clone(),
+            input: Some(proto::transform_request::Input::Rows(inline)),
+            ..Default::default()
+        },
+    )
+    .await
+    .unwrap();
+    assert!(none.is_none());
+    assert_eq!(
+        inline_rows,
+        rows[..50],
+        "inline rows transfer like stored ones"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rough_fit_matches_the_target_mean_and_covariance() {
+    let app = spawn_app().await;
+    let p = upload_pair(&app, spec(4000, 6, 5, 3, 0.0, 11)).await;
+    let mut client = app.alignments().await;
+    let fitted = client
+        .fit(fit_request(&p, proto::AlignmentMethod::Rough, 3))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(fitted.signs.len(), 3);
+    assert_eq!(fitted.sign_policy, proto::SignPolicy::Skewness as i32);
+    let (_, rows, _) = transform(
+        &mut client,
+        proto::TransformRequest {
+            alignment_id: fitted.id,
+            input: Some(proto::transform_request::Input::DatasetId(
+                p.source_id.clone(),
+            )),
+            ..Default::default()
+        },
+    )
+    .await
+    .unwrap();
+    // Noise-free rank-3 data: the target's rank-3 covariance is its covariance.
+    let (m_hat, c_hat) = mean_cov(&rows, 5);
+    let (m_t, c_t) = mean_cov(&p.t, 5);
+    let scale = c_t.iter().fold(1.0_f64, |a, v| a.max(v.abs()));
+    assert!(max_abs_diff(&m_hat, &m_t) < 1e-9, "means");
+    assert!(max_abs_diff(&c_hat, &c_t) < 1e-9 * scale, "covariances");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn exported_bytes_decode_to_the_full_fitted_alignment() {
+    let app = spawn_app().await;
+    let p = upload_pair(&app, spec(500, 6, 5, 3, 0.01, 3)).await;
+    let mut client = app.alignments().await;
+    let mut request = fit_request(&p, proto::AlignmentMethod::Direct, 2);
+    request.ridge = 0.5;
+    let fitted = client.fit(request).await.unwrap().into_inner();
+    let bytes = client
+        .export(proto::ExportAlignmentRequest {
+            id: fitted.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .data;
+    let decoded = proto::FittedAlignment::decode(&bytes[..]).unwrap();
+    assert_eq!(decoded, fitted);
+    assert_eq!(decoded.format_version, 1);
+    assert_eq!(decoded.method, proto::AlignmentMethod::Direct as i32);
+    assert_eq!(decoded.ridge, 0.5);
+    let a = decoded.a.as_ref().unwrap();
+    assert_eq!((a.rows, a.cols, a.data.len()), (2, 2, 32));
+    let source = decoded.source.as_ref().unwrap();
+    assert_eq!(source.dataset_id, p.source_id);
+    assert_eq!(source.dataset_sha256, p.source_sha);
+    assert_eq!((source.mean.len(), source.scale.len()), (6, 6));
+    assert_eq!(source.columns.len(), 6);
+    let components = source.components.as_ref().unwrap();
+    assert_eq!((components.rows, components.cols), (6, 6));
+    assert!(source.explained_variance > 0.0 && source.condition_number >= 1.0);
+    let target = decoded.target.as_ref().unwrap();
+    assert_eq!(target.dataset_id, p.target_id);
+    assert_eq!(target.columns.len(), 5);
+    assert!(mantra::service::model_from_proto(&decoded).is_ok());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sweep_on_rank_three_data_with_noise_suggests_three() {
+    let app = spawn_app().await;
+    let p = upload_pair(&app, spec(4000, 8, 6, 3, 0.01, 5)).await;
+    let mut client = app.alignments().await;
+    let sweep = client
+        .sweep(proto::SweepRequest {
+            source_dataset_id: p.source_id.clone(),
+            target_dataset_id: p.target_id.clone(),
+            max_dim: 6,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let js: Vec<u32> = sweep.points.iter().map(|p| p.latent_dim).collect();
+    assert_eq!(js, [1, 2, 3, 4, 5, 6]);
+    assert_eq!(sweep.suggested_latent_dim, 3);
+
+    let auto = client
+        .fit(fit_request(&p, proto::AlignmentMethod::Direct, 0))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(auto.latent_dim, 3, "auto uses the sweep's rule");
+    assert!(auto.latent_dim_auto);
+}
+
+fn assert_status(result: Result<impl std::fmt::Debug, tonic::Status>, code: Code, needle: &str) {
+    let status = result.expect_err("must fail");
+    assert_eq!(status.code(), code, "{status:?}");
+    assert!(
+        status.message().contains(needle),
+        "{:?} should mention {needle:?}",
+        status.message()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_direct_fit_on_unequal_row_counts_is_failed_precondition_asking_to_resample() {
+    let app = spawn_app().await;
+    let mut datasets = app.datasets().await;
+    let a = upload(
+        &mut datasets,
+        "a",
+        &["q1", "q2"],
+        &[1.0, 2.0, 3.0, 5.0, 4.0, 1.0],
+        64,
+    )
+    .await
+    .unwrap();
+    let b = upload(&mut datasets, "b", &["q1", "q2"], &[1.0, 2.0, 3.0, 5.0], 64)
+        .await
+        .unwrap();
+    let mut client = app.alignments().await;
+    let request = proto::FitAlignmentRequest {
+        source_dataset_id: a.id.clone(),
+        target_dataset_id: b.id.clone(),
+        method: proto::AlignmentMethod::Direct as i32,
+        latent_dim: 1,
+        ..Default::default()
+    };
+    assert_status(
+        client.fit(request).await,
+        Code::FailedPrecondition,
+        "resample",
+    );
+    let sweep = proto::SweepRequest {
+        source_dataset_id: a.id,
+        target_dataset_id: b.id,
+        ..Default::default()
+    };
+    assert_status(
+        client.sweep(sweep).await,
+        Code::FailedPrecondition,
+        "resample",
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_latent_dimension_above_the_rank_is_invalid_argument_stating_the_rank() {
+    let app = spawn_app().await;
+    let p = upload_pair(&app, spec(500, 6, 5, 3, 0.0, 9)).await;
+    let mut client = app.alignments().await;
+    for method in [
+        proto::AlignmentMethod::Direct,
+        proto::AlignmentMethod::Rough,
+    ] {
+        let result = client.fit(fit_request(&p, method, 5)).await;
+        assert_status(result, Code::InvalidArgument, "rank of the source data (3)");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unknown_column_or_role_is_invalid_argument_naming_it() {
+    let app = spawn_app().await;
+    let p = upload_pair(&app, spec(100, 3, 3, 2, 0.01, 1)).await;
+    let mut client = app.alignments().await;
+    let mut request = fit_request(&p, proto::AlignmentMethod::Direct, 1);
+    request.source_columns = Some(proto::ColumnSelection {
+        names: vec!["q1".into(), "elbow".into()],
+        roles: vec![],
+    });
+    assert_status(client.fit(request).await, Code::InvalidArgument, "'elbow'");
+
+    let mut request = fit_request(&p, proto::AlignmentMethod::Rough, 1);
+    request.target_columns = Some(proto::ColumnSelection {
+        names: vec![],
+        roles: vec![proto::ColumnRole::JointTorque as i32],
+    });
+    assert_status(
+        client.fit(request).await,
+        Code::InvalidArgument,
+        "joint_torque",
+    );
+
+    let mut request = fit_request(&p, proto::AlignmentMethod::Direct, 1);
+    request.source_columns = Some(proto::ColumnSelection {
+        names: vec![],
+        roles: vec![proto::ColumnRole::JointPosition as i32],
+    });
+    assert!(
+        client.fit(request).await.is_ok(),
+        "a present role selects its columns"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn too_few_rows_are_invalid_argument() {
+    let app = spawn_app().await;
+    let mut datasets = app.datasets().await;
+    let a = upload(&mut datasets, "a", &["q1", "q2"], &[1.0, 2.0], 64)
+        .await
+        .unwrap();
+    let b = upload(&mut datasets, "b", &["q1", "q2"], &[3.0, 1.0], 64)
+        .await
+        .unwrap();
+    let mut client = app.alignments().await;
+    for method in [
+        proto::AlignmentMethod::Direct,
+        proto::AlignmentMethod::Rough,
+    ] {
+        let request = proto::FitAlignmentRequest {
+            source_dataset_id: a.id.clone(),
+            target_dataset_id: b.id.clone(),
+            method: method as i32,
+            latent_dim: 1,
+            ..Default::default()
+        };
+        assert_status(client.fit(request).await, Code::InvalidArgument, "rows");
+    }
+    let sweep = proto::SweepRequest {
+        source_dataset_id: a.id,
+        target_dataset_id: b.id,
+        ..Default::default()
+    };
+    assert_status(client.sweep(sweep).await, Code::InvalidArgument, "rows");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn alignments_can_be_got_listed_in_pages_and_deleted() {
+    let app = spawn_app().await;
+    let p = upload_pair(&app, spec(300, 4, 4, 2, 0.01, 2)).await;
+    let mut client = app.alignments().await;
+    let mut ids = Vec::new();
+    for j in [1, 2, 2] {
+        let fitted = client
+            .fit(fit_request(&p, proto::AlignmentMethod::Direct, j))
+            .await
+            .unwrap()
+            .into_inner();
+        ids.push(fitted.id);
+    }
+    let got = client
+        .get(proto::GetAlignmentRequest { id: ids[1].clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(got.latent_dim, 2);
+
+    let mut listed = Vec::new();
+    let mut token = String::new();
+    loop {
+        let page = client
+            .list(proto::ListAlignmentsRequest {
+                page_size: 2,
+                page_token: token,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        listed.extend(page.alignments.into_iter().map(|a| a.id));
+        if page.next_page_token.is_empty() {
+            break;
+        }
+        token = page.next_page_token;
+    }
+    assert_eq!(listed, ids);
+
+    client
+        .delete(proto::DeleteAlignmentRequest { id: ids[0].clone() })
+        .await
+        .unwrap();
+    let gone = client
+        .get(proto::GetAlignmentRequest { id: ids[0].clone() })
+        .await;
+    assert_status(gone, Code::NotFound, &ids[0]);
+    let again = client
+        .delete(proto::DeleteAlignmentRequest { id: ids[0].clone() })
+        .await;
+    assert_status(again, Code::NotFound, &ids[0]);
+    let bad = client
+        .get(proto::GetAlignmentRequest {
+            id: p.source_id.clone(),
+        })
+        .await;
+    assert_status(bad, Code::InvalidArgument, "alignment id");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_transform_of_a_data_set_lacking_the_source_columns_is_invalid_argument() {
+    let app = spawn_app().await;
+    let p = upload_pair(&app, spec(300, 4, 3, 2, 0.01, 4)).await;
+    let mut client = app.alignments().await;
+    let fitted = client
+        .fit(fit_request(&p, proto::AlignmentMethod::Direct, 2))
+        .await
+        .unwrap()
+        .into_inner();
+    // The target data set has q1..q3 only; the alignment's source needs q4.
+    let result = transform(
+        &mut client,
+        proto::TransformRequest {
+            alignment_id: fitted.id,
+            input: Some(proto::transform_request::Input::DatasetId(
+                p.target_id.clone(),
+            )),
+            ..Default::default()
+        },
+    )
+    .await;
+    assert_status(result, Code::InvalidArgument, "'q4'");
+}
