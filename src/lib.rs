@@ -12,15 +12,15 @@
 //! |---|---|
 //! | [`proto`] | the generated `mantra.v1` messages, clients and servers |
 //! | [`error`] | the domain error type; mapped to gRPC codes once, in [`service::status`] |
-//! | [`ids`] | typed, self-describing ids (`ds_…`) |
+//! | [`ids`] | typed, self-describing ids (`ds_…`, `al_…`) |
 //! | [`codec`] | the one matrix codec: row-major little-endian f64 bytes, re-cut into whole rows |
 //! | [`dataset`] | column roles, the naming convention, header validation |
-//! | [`store`] | sqlx on SQLite: chunked data sets, atomic uploads |
+//! | [`store`] | sqlx on SQLite: chunked data sets, atomic uploads, fitted alignments |
 //! | [`ingest`] | validating, hashing and storing an upload stream |
-//! | [`service`] | thin tonic handlers |
+//! | [`service`] | thin tonic handlers; store-backed chunk sources for the core |
 //! | [`transport`] | message limits and HTTP/2 windows shared by server and clients |
 //! | [`server`] | start-up: bind, assemble services (health, reflection), graceful shutdown |
-//! | [`cli`] | the `mantra` command line: `serve`, `health`, `dataset …` |
+//! | [`cli`] | the `mantra` command line: `serve`, `health`, `dataset …`, `align …` |
 //!
 //! The numeric core never depends on tonic, sqlx or tokio (`tests/core_is_pure.rs` keeps it
 //! so):

@@ -251,3 +251,203 @@ async fn health_exits_zero_against_a_serving_server_and_non_zero_without_one() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("UNAVAILABLE"));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn align_commands_fit_sweep_transform_show_list_export_and_delete() {
+    use mantra::align::synthetic::{LatentLinear, LatentLinearSpec};
+    let app = spawn_app().await;
+    let dir = app.dir();
+    let spec = LatentLinearSpec {
+        rows: 400,
+        source_cols: 5,
+        target_cols: 4,
+        latent_dim: 3,
+        noise_sd: 0.001,
+        offset: 1.0,
+        seed: 21,
+    };
+    let (s, t) = LatentLinear::new(spec).generate();
+    let to_rows = |v: &[f64], c: usize| v.chunks(c).map(<[f64]>::to_vec).collect::<Vec<_>>();
+    write_csv(
+        &dir.join("s.csv"),
+        &["q1", "q2", "q3", "q4", "q5"],
+        &to_rows(&s, 5),
+    );
+    write_csv(
+        &dir.join("t.csv"),
+        &["q1", "q2", "q3", "q4"],
+        &to_rows(&t, 4),
+    );
+    let mut ids = Vec::new();
+    for (file, name) in [("s.csv", "master"), ("t.csv", "wam")] {
+        let path = dir.join(file);
+        let up = json_of(
+            &mantra(args(
+                &app.url,
+                &[
+                    "dataset",
+                    "upload",
+                    path.to_str().unwrap(),
+                    "--name",
+                    name,
+                    "--json",
+                ],
+            ))
+            .await,
+        );
+        ids.push(up["id"].as_str().unwrap().to_string());
+    }
+
+    let fit = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "align",
+                "fit",
+                "--source",
+                &ids[0],
+                "--target",
+                &ids[1],
+                "--method",
+                "direct",
+                "--latent-dim",
+                "3",
+                "--source-columns",
+                "joint_position",
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    let id = fit["id"].as_str().unwrap().to_string();
+    assert!(id.starts_with("al_"));
+    assert_eq!(fit["method"], "direct");
+    assert_eq!(fit["latent_dim"], 3);
+    assert!(fit["train_mse"].as_f64().unwrap() < 1e-4);
+    assert!(fit["explained_variance"]["source"].as_f64().unwrap() > 0.999);
+    assert!(fit["explained_variance"]["target"].as_f64().is_some());
+    assert!(fit["signs"].as_array().unwrap().is_empty());
+
+    let sweep = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "align",
+                "sweep",
+                "--source",
+                &ids[0],
+                "--target",
+                &ids[1],
+                "--max-dim",
+                "4",
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(sweep["suggested_latent_dim"], 3);
+    assert_eq!(sweep["points"].as_array().unwrap().len(), 4);
+    assert!(sweep["points"][0]["mse"].as_f64().is_some());
+
+    let csv = dir.join("out.csv");
+    let tr = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "align",
+                "transform",
+                &id,
+                "--dataset",
+                &ids[0],
+                "-o",
+                csv.to_str().unwrap(),
+                "--store-as",
+                "master-as-wam",
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(
+        (tr["rows"].as_u64(), tr["cols"].as_u64()),
+        (Some(400), Some(4))
+    );
+    assert!(tr["dataset_id"].as_str().unwrap().starts_with("ds_"));
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(text.lines().next(), Some("q1,q2,q3,q4"));
+    assert_eq!(text.lines().count(), 401);
+
+    let rough = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "align",
+                "fit",
+                "--source",
+                &ids[0],
+                "--target",
+                &ids[1],
+                "--method",
+                "rough",
+                "--latent-dim",
+                "2",
+                "--sign-policy",
+                "pairs",
+                "--pairs",
+                "0:0,1:1,2:2,3:3,4:4",
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(rough["signs"].as_array().unwrap().len(), 2);
+
+    let show = json_of(&mantra(args(&app.url, &["align", "show", &id, "--json"])).await);
+    assert_eq!(show["id"], id.as_str());
+    let list = json_of(&mantra(args(&app.url, &["align", "list", "--json"])).await);
+    assert_eq!(list["alignments"].as_array().unwrap().len(), 2);
+    let file = dir.join("model.pb");
+    let export = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "align",
+                "export",
+                &id,
+                "-o",
+                file.to_str().unwrap(),
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(
+        export["bytes"].as_u64(),
+        Some(std::fs::metadata(&file).unwrap().len())
+    );
+    let del = json_of(&mantra(args(&app.url, &["align", "delete", &id, "--json"])).await);
+    assert_eq!(del["deleted"], true);
+    let gone = mantra(args(&app.url, &["align", "show", &id, "--json"])).await;
+    assert!(!gone.status.success());
+    assert!(String::from_utf8_lossy(&gone.stderr).contains("NOT_FOUND"));
+
+    let bad = mantra(args(
+        &app.url,
+        &[
+            "align",
+            "fit",
+            "--source",
+            &ids[0],
+            "--target",
+            &ids[1],
+            "--method",
+            "direct",
+            "--latent-dim",
+            "5",
+            "--json",
+        ],
+    ))
+    .await;
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("INVALID_ARGUMENT"));
+}

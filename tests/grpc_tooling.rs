@@ -8,10 +8,10 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn health_reports_serving_overall_and_for_the_dataset_service() {
+async fn health_reports_serving_overall_and_for_each_mantra_service() {
     let app = spawn_app().await;
     let mut health = HealthClient::new(app.channel().await);
-    for service in ["", "mantra.v1.DatasetService"] {
+    for service in ["", "mantra.v1.DatasetService", "mantra.v1.AlignmentService"] {
         let status = health
             .check(HealthCheckRequest {
                 service: service.into(),

@@ -3,6 +3,7 @@
 //! exactly one JSON object on stdout. A failing command prints the status code and the
 //! message on stderr and exits non-zero.
 
+mod alignments;
 mod client;
 mod datasets;
 mod files;
@@ -29,6 +30,8 @@ pub enum Command {
     Health(ClientOpts),
     /// Upload, list, show, download and delete data sets.
     Dataset(DatasetCommand),
+    /// Fit, sweep, apply, show, list, delete and export alignments between data sets.
+    Align(AlignCommand),
 }
 
 #[derive(Debug, Args)]
@@ -108,12 +111,104 @@ pub enum DatasetAction {
     Delete { id: String },
 }
 
+#[derive(Debug, Args)]
+pub struct AlignCommand {
+    #[command(flatten)]
+    pub opts: ClientOpts,
+    #[command(subcommand)]
+    pub action: AlignAction,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum AlignAction {
+    /// Fit an alignment from a source data set to a target data set. Prints id, method,
+    /// latent_dim, train_mse, explained_variance {source, target} and signs. train_mse is the
+    /// mean squared error of the transferred training rows, in the target's standardized
+    /// units (each target column divided by its standard deviation); direct: over all pairs,
+    /// rough: over --pairs, else null.
+    Fit {
+        /// Source data set id.
+        #[arg(long)]
+        source: String,
+        /// Target data set id.
+        #[arg(long)]
+        target: String,
+        /// direct (paired rows) or rough (no pairs needed).
+        #[arg(long)]
+        method: String,
+        /// Latent dimension J, or auto (direct: the sweep's rule; rough: the smallest J
+        /// keeping 99% of the standardized variance on both sides).
+        #[arg(long, default_value = "auto")]
+        latent_dim: String,
+        /// Source columns, comma-separated: role names (joint_position, joint_torque, …) or
+        /// column names. Default: every column but time.
+        #[arg(long, value_delimiter = ',')]
+        source_columns: Option<Vec<String>>,
+        /// Target columns, like --source-columns.
+        #[arg(long, value_delimiter = ',')]
+        target_columns: Option<Vec<String>>,
+        /// Rough only: skewness (default), pairs or positive.
+        #[arg(long)]
+        sign_policy: Option<String>,
+        /// Known pairs SOURCE_ROW:TARGET_ROW for --sign-policy pairs, comma-separated.
+        #[arg(long, value_delimiter = ',')]
+        pairs: Option<Vec<String>>,
+        /// Ridge regularization λ ≥ 0 (direct).
+        #[arg(long, default_value_t = 0.0)]
+        ridge: f64,
+    },
+    /// Held-out MSE (last 20% of the rows, target standardized units) for J = 1..max-dim,
+    /// and the suggested J.
+    Sweep {
+        #[arg(long)]
+        source: String,
+        #[arg(long)]
+        target: String,
+        #[arg(long, default_value = "direct")]
+        method: String,
+        /// Largest J (default: the smallest rank of the two sides).
+        #[arg(long)]
+        max_dim: Option<u32>,
+        #[arg(long, value_delimiter = ',')]
+        source_columns: Option<Vec<String>>,
+        #[arg(long, value_delimiter = ',')]
+        target_columns: Option<Vec<String>>,
+    },
+    /// Transfer a stored data set into the target's space. Prints rows, cols, dataset_id.
+    Transform {
+        /// Alignment id.
+        id: String,
+        /// Data set holding the alignment's source columns.
+        #[arg(long)]
+        dataset: String,
+        /// Write the transferred rows to this CSV file.
+        #[arg(short = 'o', long = "output")]
+        output: Option<PathBuf>,
+        /// Also store the result as a new data set of this name.
+        #[arg(long)]
+        store_as: Option<String>,
+    },
+    /// Show one alignment.
+    Show { id: String },
+    /// List alignments.
+    List,
+    /// Delete an alignment.
+    Delete { id: String },
+    /// Write the portable encoded mantra.v1.FittedAlignment to a file.
+    Export {
+        id: String,
+        #[arg(short = 'o', long = "output")]
+        output: PathBuf,
+    },
+}
+
 /// Runs a parsed command line.
 pub async fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
         Command::Serve(args) => serve(args).await,
         Command::Health(opts) => client::health(&opts).await,
         Command::Dataset(cmd) => datasets::run(&cmd.opts, cmd.action).await,
+        Command::Align(cmd) => alignments::run(&cmd.opts, cmd.action).await,
     }
 }
 

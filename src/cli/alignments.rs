@@ -1,0 +1,362 @@
+//! `mantra align …`: fit, sweep, transform, show, list, delete, export.
+
+use super::client::{CliError, connect};
+use super::files::CsvWriter;
+use super::{AlignAction, ClientOpts};
+use crate::codec::decode_f64s;
+use crate::dataset::Role;
+use crate::proto::{self, alignment_service_client::AlignmentServiceClient};
+use crate::server::MAX_MESSAGE_BYTES;
+use crate::service::convert::role_to_proto;
+use serde_json::{Value, json};
+use std::path::PathBuf;
+use tonic::transport::Channel;
+
+async fn client(opts: &ClientOpts) -> Result<AlignmentServiceClient<Channel>, CliError> {
+    Ok(AlignmentServiceClient::new(connect(opts).await?)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES))
+}
+
+/// A `--*-columns` list: all role names select by role, otherwise by column name.
+fn selection(list: Option<Vec<String>>) -> Option<proto::ColumnSelection> {
+    let list = list?;
+    let roles: Option<Vec<Role>> = list.iter().map(|s| Role::parse(s)).collect();
+    Some(match roles {
+        Some(roles) => proto::ColumnSelection {
+            roles: roles.into_iter().map(|r| role_to_proto(r) as i32).collect(),
+            names: Vec::new(),
+        },
+        None => proto::ColumnSelection {
+            roles: Vec::new(),
+            names: list,
+        },
+    })
+}
+
+fn parse_latent_dim(raw: &str) -> Result<u32, CliError> {
+    if raw == "auto" {
+        return Ok(0);
+    }
+    match raw.parse::<u32>() {
+        Ok(j) if j >= 1 => Ok(j),
+        _ => Err(CliError::local(format!(
+            "--latent-dim: expected a positive integer or 'auto', got '{raw}'"
+        ))),
+    }
+}
+
+fn parse_pairs(raw: Option<Vec<String>>) -> Result<Vec<proto::RowPair>, CliError> {
+    raw.unwrap_or_default()
+        .iter()
+        .map(|p| {
+            let parsed = p
+                .split_once(':')
+                .and_then(|(a, b)| Some((a.trim().parse().ok()?, b.trim().parse().ok()?)));
+            parsed
+                .map(|(source_row, target_row)| proto::RowPair {
+                    source_row,
+                    target_row,
+                })
+                .ok_or_else(|| {
+                    CliError::local(format!(
+                        "--pairs: expected SOURCE_ROW:TARGET_ROW, got '{p}'"
+                    ))
+                })
+        })
+        .collect()
+}
+
+fn method_name(raw: i32) -> &'static str {
+    match proto::AlignmentMethod::try_from(raw) {
+        Ok(proto::AlignmentMethod::Direct) => "direct",
+        Ok(proto::AlignmentMethod::Rough) => "rough",
+        _ => "unspecified",
+    }
+}
+
+/// The JSON printed by `fit` and `show`.
+fn fitted_json(f: &proto::FittedAlignment) -> Value {
+    let ev = |s: &Option<proto::AlignmentSide>| s.as_ref().map(|s| s.explained_variance);
+    let ds = |s: &Option<proto::AlignmentSide>| s.as_ref().map(|s| s.dataset_id.clone());
+    json!({
+        "id": f.id,
+        "method": method_name(f.method),
+        "latent_dim": f.latent_dim,
+        "train_mse": f.train_mse,
+        "explained_variance": { "source": ev(&f.source), "target": ev(&f.target) },
+        "signs": f.signs,
+        "source": ds(&f.source),
+        "target": ds(&f.target),
+        "created_at": f.created_at,
+    })
+}
+
+pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError> {
+    match action {
+        AlignAction::Fit {
+            source,
+            target,
+            method,
+            latent_dim,
+            source_columns,
+            target_columns,
+            sign_policy,
+            pairs,
+            ridge,
+        } => {
+            let method = match method.as_str() {
+                "direct" => proto::AlignmentMethod::Direct,
+                "rough" => proto::AlignmentMethod::Rough,
+                other => {
+                    return Err(CliError::local(format!(
+                        "--method: expected direct or rough, got '{other}'"
+                    )));
+                }
+            };
+            let sign_policy = match sign_policy.as_deref() {
+                None | Some("skewness") => proto::SignPolicy::Skewness,
+                Some("pairs") => proto::SignPolicy::Pairs,
+                Some("positive") => proto::SignPolicy::Positive,
+                Some(other) => {
+                    return Err(CliError::local(format!(
+                        "--sign-policy: expected skewness, pairs or positive, got '{other}'"
+                    )));
+                }
+            };
+            let request = proto::FitAlignmentRequest {
+                source_dataset_id: source,
+                target_dataset_id: target,
+                source_columns: selection(source_columns),
+                target_columns: selection(target_columns),
+                method: method as i32,
+                latent_dim: parse_latent_dim(&latent_dim)?,
+                ridge,
+                sign_policy: sign_policy as i32,
+                pairs: parse_pairs(pairs)?,
+            };
+            let fitted = client(opts).await?.fit(request).await?.into_inner();
+            print_fitted(opts, &fitted);
+            Ok(())
+        }
+        AlignAction::Sweep {
+            source,
+            target,
+            method,
+            max_dim,
+            source_columns,
+            target_columns,
+        } => {
+            if method != "direct" {
+                return Err(CliError::local(
+                    "--method: a sweep needs paired rows; only direct is supported",
+                ));
+            }
+            let response = client(opts)
+                .await?
+                .sweep(proto::SweepRequest {
+                    source_dataset_id: source,
+                    target_dataset_id: target,
+                    source_columns: selection(source_columns),
+                    target_columns: selection(target_columns),
+                    method: proto::AlignmentMethod::Direct as i32,
+                    max_dim: max_dim.unwrap_or(0),
+                    ..Default::default()
+                })
+                .await?
+                .into_inner();
+            if opts.json {
+                let points: Vec<Value> = response
+                    .points
+                    .iter()
+                    .map(|p| json!({ "latent_dim": p.latent_dim, "mse": p.mse }))
+                    .collect();
+                println!(
+                    "{}",
+                    json!({ "points": points, "suggested_latent_dim": response.suggested_latent_dim })
+                );
+            } else {
+                println!("{:>4}  held-out mse", "J");
+                for p in &response.points {
+                    println!("{:>4}  {:.6e}", p.latent_dim, p.mse);
+                }
+                println!("suggested J = {}", response.suggested_latent_dim);
+            }
+            Ok(())
+        }
+        AlignAction::Transform {
+            id,
+            dataset,
+            output,
+            store_as,
+        } => transform(opts, id, dataset, output, store_as).await,
+        AlignAction::Show { id } => {
+            let fitted = client(opts)
+                .await?
+                .get(proto::GetAlignmentRequest { id })
+                .await?
+                .into_inner();
+            print_fitted(opts, &fitted);
+            Ok(())
+        }
+        AlignAction::List => {
+            let mut c = client(opts).await?;
+            let mut all = Vec::new();
+            let mut page_token = String::new();
+            loop {
+                let page = c
+                    .list(proto::ListAlignmentsRequest {
+                        page_size: 100,
+                        page_token,
+                    })
+                    .await?
+                    .into_inner();
+                all.extend(page.alignments);
+                if page.next_page_token.is_empty() {
+                    break;
+                }
+                page_token = page.next_page_token;
+            }
+            if opts.json {
+                let items: Vec<Value> = all
+                    .iter()
+                    .map(|a| {
+                        json!({
+                            "id": a.id,
+                            "method": method_name(a.method),
+                            "latent_dim": a.latent_dim,
+                            "source": a.source_dataset_id,
+                            "target": a.target_dataset_id,
+                            "train_mse": a.train_mse,
+                            "created_at": a.created_at,
+                        })
+                    })
+                    .collect();
+                println!("{}", json!({ "alignments": items }));
+            } else if all.is_empty() {
+                println!("no alignments");
+            } else {
+                for a in &all {
+                    println!(
+                        "{}  {:<6} J={:<3} {} -> {}",
+                        a.id,
+                        method_name(a.method),
+                        a.latent_dim,
+                        a.source_dataset_id,
+                        a.target_dataset_id
+                    );
+                }
+            }
+            Ok(())
+        }
+        AlignAction::Delete { id } => {
+            client(opts)
+                .await?
+                .delete(proto::DeleteAlignmentRequest { id: id.clone() })
+                .await?;
+            if opts.json {
+                println!("{}", json!({ "id": id, "deleted": true }));
+            } else {
+                println!("deleted {id}");
+            }
+            Ok(())
+        }
+        AlignAction::Export { id, output } => {
+            let data = client(opts)
+                .await?
+                .export(proto::ExportAlignmentRequest { id: id.clone() })
+                .await?
+                .into_inner()
+                .data;
+            std::fs::write(&output, &data)
+                .map_err(|e| CliError::local(format!("cannot write {}: {e}", output.display())))?;
+            if opts.json {
+                println!(
+                    "{}",
+                    json!({ "id": id, "bytes": data.len(), "output": output.display().to_string() })
+                );
+            } else {
+                println!(
+                    "wrote {} bytes (mantra.v1.FittedAlignment) to {}",
+                    data.len(),
+                    output.display()
+                );
+            }
+            Ok(())
+        }
+    }
+}
+
+fn print_fitted(opts: &ClientOpts, f: &proto::FittedAlignment) {
+    if opts.json {
+        println!("{}", fitted_json(f));
+    } else {
+        println!("id:         {}", f.id);
+        println!("method:     {}", method_name(f.method));
+        println!("latent dim: {}", f.latent_dim);
+        match f.train_mse {
+            Some(m) => println!("train mse:  {m:.6e} (target standardized units)"),
+            None => println!("train mse:  n/a (no pairs)"),
+        }
+        if !f.signs.is_empty() {
+            println!("signs:      {:?}", f.signs);
+        }
+    }
+}
+
+async fn transform(
+    opts: &ClientOpts,
+    id: String,
+    dataset: String,
+    output: Option<PathBuf>,
+    store_as: Option<String>,
+) -> Result<(), CliError> {
+    let mut stream = client(opts)
+        .await?
+        .transform(proto::TransformRequest {
+            alignment_id: id,
+            input: Some(proto::transform_request::Input::DatasetId(dataset)),
+            inverse: false,
+            store_as: store_as.unwrap_or_default(),
+        })
+        .await?
+        .into_inner();
+    let (mut rows, mut cols, mut dataset_id) = (0u64, 0usize, None);
+    let mut writer: Option<CsvWriter> = None;
+    let mut first = true;
+    while let Some(m) = stream.message().await? {
+        if first {
+            first = false;
+            cols = m.columns.len();
+            if let Some(path) = &output {
+                let names: Vec<String> = m.columns.iter().map(|c| c.name.clone()).collect();
+                writer = Some(CsvWriter::create(path, &names)?);
+            }
+        }
+        if let Some(w) = writer.as_mut() {
+            w.write_values(&decode_f64s(&m.data)?)?;
+        }
+        rows += m.rows;
+        if let Some(info) = m.stored {
+            dataset_id = Some(info.id);
+        }
+    }
+    if let Some(w) = writer {
+        w.finish()?;
+    }
+    if opts.json {
+        println!(
+            "{}",
+            json!({ "rows": rows, "cols": cols, "dataset_id": dataset_id })
+        );
+    } else {
+        println!("transferred {rows} rows × {cols} columns");
+        if let Some(path) = &output {
+            println!("wrote {}", path.display());
+        }
+        if let Some(id) = &dataset_id {
+            println!("stored as {id}");
+        }
+    }
+    Ok(())
+}
