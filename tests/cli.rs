@@ -451,3 +451,40 @@ async fn align_commands_fit_sweep_transform_show_list_export_and_delete() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("INVALID_ARGUMENT"));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dataset_resample_by_rate_prints_the_new_data_set() {
+    let app = spawn_app().await;
+    let path = app.dir().join("m.csv");
+    let rows: Vec<Vec<f64>> = (0..48)
+        .map(|i| vec![i as f64 / 480.0, (i as f64).sin()])
+        .collect();
+    write_csv(&path, &["t", "q1"], &rows);
+    let up = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "dataset",
+                "upload",
+                path.to_str().unwrap(),
+                "--name",
+                "m",
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    let id = up["id"].as_str().unwrap();
+    let out = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "dataset", "resample", id, "--rate", "500", "--name", "m500", "--json",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(out["name"], "m500");
+    assert_eq!(out["sample_rate_hz"], 500.0);
+    assert!(out["id"].as_str().unwrap() != id);
+}

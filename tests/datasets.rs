@@ -490,3 +490,96 @@ async fn sixteen_concurrent_uploads_all_succeed() {
         .into_inner();
     assert_eq!(listed.datasets.len(), 16);
 }
+
+fn cubic_rows(rate: f64, n: usize) -> Vec<f64> {
+    (0..n)
+        .flat_map(|i| {
+            let t = i as f64 / rate;
+            [t, 1.0 + 2.0 * t - 3.0 * t * t + t * t * t, t * t * t]
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn resampling_a_cubic_from_480_to_500_hz_is_exact_and_stored_as_a_new_data_set() {
+    let app = spawn_app().await;
+    let mut client = app.datasets().await;
+    let master = upload(
+        &mut client,
+        "master",
+        &["t", "q1", "x"],
+        &cubic_rows(480.0, 481),
+        4096,
+    )
+    .await
+    .unwrap();
+    let by_rate = client
+        .resample(proto::ResampleDatasetRequest {
+            id: master.id.clone(),
+            grid: Some(proto::resample_dataset_request::Grid::RateHz(500.0)),
+            name: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(by_rate.name, "master-resampled");
+    assert_eq!(by_rate.sample_rate_hz, 500.0);
+    assert!((500..=501).contains(&by_rate.rows), "{}", by_rate.rows);
+    let (_, bytes) = download(&mut client, &by_rate.id).await.unwrap();
+    for row in mantra::codec::decode_f64s(&bytes).unwrap().chunks(3) {
+        let t = row[0];
+        assert!((row[1] - (1.0 + 2.0 * t - 3.0 * t * t + t * t * t)).abs() < 1e-9);
+        assert!((row[2] - t * t * t).abs() < 1e-9);
+    }
+
+    let wam = upload(
+        &mut client,
+        "wam",
+        &["t", "q1", "x"],
+        &cubic_rows(500.0, 400),
+        4096,
+    )
+    .await
+    .unwrap();
+    let like = client
+        .resample(proto::ResampleDatasetRequest {
+            id: master.id,
+            grid: Some(proto::resample_dataset_request::Grid::LikeDatasetId(wam.id)),
+            name: "master@wam".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((like.name.as_str(), like.rows), ("master@wam", 400));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn resampling_without_a_time_column_or_with_non_increasing_time_is_invalid() {
+    let app = spawn_app().await;
+    let mut client = app.datasets().await;
+    let rows: Vec<f64> = (0..10).map(f64::from).collect();
+    let no_time = upload(&mut client, "a", &["q1", "q2"], &rows, 4096)
+        .await
+        .unwrap();
+    let stuck = upload(
+        &mut client,
+        "b",
+        &["t", "q1"],
+        &[0.0, 1.0, 0.1, 2.0, 0.1, 3.0, 0.2, 4.0, 0.3, 5.0],
+        4096,
+    )
+    .await
+    .unwrap();
+    for (id, needle) in [(no_time.id, "time column"), (stuck.id, "increasing")] {
+        let status = client
+            .resample(proto::ResampleDatasetRequest {
+                id,
+                grid: Some(proto::resample_dataset_request::Grid::RateHz(100.0)),
+                name: String::new(),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+        assert!(status.message().contains(needle), "{}", status.message());
+    }
+}

@@ -34,6 +34,30 @@ pub async fn run(opts: &ClientOpts, action: DatasetAction) -> Result<(), CliErro
             Ok(())
         }
         DatasetAction::Download { id, output } => download(opts, id, &output).await,
+        DatasetAction::Resample {
+            id,
+            rate,
+            like,
+            name,
+        } => {
+            use proto::resample_dataset_request::Grid;
+            let grid = match (rate, like) {
+                (Some(r), _) => Grid::RateHz(r),
+                (None, Some(l)) => Grid::LikeDatasetId(l),
+                (None, None) => return Err(CliError::local("give --rate or --like")),
+            };
+            let mut client = dataset_client(opts).await?;
+            let info = client
+                .resample(proto::ResampleDatasetRequest {
+                    id,
+                    grid: Some(grid),
+                    name,
+                })
+                .await?
+                .into_inner();
+            print_info(opts, &info);
+            Ok(())
+        }
         DatasetAction::Delete { id } => {
             let mut client = dataset_client(opts).await?;
             client

@@ -109,6 +109,20 @@ pub enum DatasetAction {
     },
     /// Delete a data set.
     Delete { id: String },
+    /// Resample every column onto a new time grid with a not-a-knot cubic spline (needs a
+    /// time column) and store the result as a new data set; prints it.
+    Resample {
+        id: String,
+        /// Target sample rate in Hz.
+        #[arg(long, conflicts_with = "like", required_unless_present = "like")]
+        rate: Option<f64>,
+        /// Use this data set's time column as the grid.
+        #[arg(long)]
+        like: Option<String>,
+        /// Name of the new data set (default: "<name>-resampled").
+        #[arg(long, default_value = "")]
+        name: String,
+    },
 }
 
 #[derive(Debug, Args)]

@@ -1,11 +1,15 @@
 //! `mantra.v1.DatasetService`: thin handlers over the store and the upload writer.
 
 use super::convert::{columns_from_proto, dataset_info};
-use crate::dataset::DatasetHeader;
+use crate::align::{Grid, resample};
+use crate::codec::{decode_f64s, encode_f64s};
+use crate::dataset::{DatasetHeader, RawColumn, Role};
 use crate::error::Error;
 use crate::ids::DatasetId;
+use crate::ingest::STORE_CHUNK_BYTES;
 use crate::ingest::UploadWriter;
 use crate::proto::{self, upload_request::Kind};
+use crate::store::DatasetRecord;
 use crate::store::Store;
 use std::pin::Pin;
 use tokio::sync::mpsc;
@@ -59,6 +63,34 @@ pub(super) fn parse_page_token(token: &str) -> Result<i64, Error> {
         .and_then(|n| n.parse::<i64>().ok())
         .filter(|&n| n > 0)
         .ok_or_else(|| Error::invalid("page_token", "not a token returned by List"))
+}
+
+/// Every value of a data set, row-major. Resampling needs them all (a spline is a global
+/// fit), so this is bounded by the server's data-set size limit.
+async fn read_all(store: &Store, record: &DatasetRecord) -> Result<Vec<f64>, Error> {
+    let mut values = Vec::with_capacity((record.rows as usize).saturating_mul(record.cols()));
+    for chunk in store.dataset_chunks(&record.id).await? {
+        values.extend(decode_f64s(
+            &store.chunk_bytes(&record.id, chunk.chunk).await?,
+        )?);
+    }
+    Ok(values)
+}
+
+fn time_column(record: &DatasetRecord, field: &str) -> Result<usize, Error> {
+    record
+        .columns
+        .iter()
+        .position(|c| c.role == Role::Time)
+        .ok_or_else(|| {
+            Error::invalid(
+                field,
+                format!(
+                    "data set {} has no time column (role time, e.g. named 't'); cannot resample",
+                    record.id
+                ),
+            )
+        })
 }
 
 type DownloadStream =
@@ -141,6 +173,8 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         }))
     }
 
+    /// Every value of a data set, row-major. Resampling needs them all (a spline is a global
+    /// fit), so this is bounded by the server's data-set size limit.
     type DownloadStream = DownloadStream;
 
     async fn download(
@@ -170,6 +204,73 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
             }
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn resample(
+        &self,
+        request: Request<proto::ResampleDatasetRequest>,
+    ) -> Result<Response<proto::DatasetInfo>, Status> {
+        use proto::resample_dataset_request::Grid as G;
+        let request = request.into_inner();
+        let id = DatasetId::parse(&request.id, "id")?;
+        let record = self.store.dataset(&id).await?;
+        let time_col = time_column(&record, "id")?;
+        let (grid, rate) = match request.grid {
+            Some(G::RateHz(r)) => {
+                if !(r.is_finite() && r > 0.0) {
+                    return Err(Error::invalid("rate_hz", format!("must be > 0, got {r}")).into());
+                }
+                (Grid::Rate(r), r)
+            }
+            Some(G::LikeDatasetId(raw)) => {
+                let like = self
+                    .store
+                    .dataset(&DatasetId::parse(&raw, "like_dataset_id")?)
+                    .await?;
+                let col = time_column(&like, "like_dataset_id")?;
+                let values = read_all(&self.store, &like).await?;
+                let times = values.chunks_exact(like.cols()).map(|r| r[col]).collect();
+                (Grid::Times(times), like.sample_rate_hz)
+            }
+            None => {
+                return Err(Error::invalid("grid", "give rate_hz or like_dataset_id").into());
+            }
+        };
+        let name = if request.name.is_empty() {
+            format!("{}-resampled", record.name)
+        } else {
+            request.name
+        };
+        let raw_columns = record
+            .columns
+            .iter()
+            .map(|c| RawColumn {
+                name: c.name.clone(),
+                role: Some(c.role),
+                joint_index: c.joint_index,
+            })
+            .collect();
+        let header = DatasetHeader::validate(&name, &record.robot, rate, raw_columns).map_err(
+            |e| match e {
+                Error::InvalidArgument { reason, .. } => Error::invalid("name", reason),
+                other => other,
+            },
+        )?;
+        let data = read_all(&self.store, &record).await?;
+        let cols = record.cols();
+        let out = tokio::task::spawn_blocking(move || resample(&data, cols, time_col, &grid))
+            .await
+            .map_err(|e| Error::Internal(format!("the resample task failed: {e}")))?
+            .map_err(Error::from)?;
+        let mut writer =
+            UploadWriter::begin(self.store.clone(), header, self.max_dataset_bytes).await?;
+        let rows_per_block = (STORE_CHUNK_BYTES / (8 * cols)).max(1);
+        for block in out.data.chunks(rows_per_block * cols) {
+            writer.write(&encode_f64s(block)).await?;
+        }
+        let stored = writer.finish().await?;
+        tracing::info!(%id, new = %stored.id, rows = stored.rows, clipped = out.clipped, "data set resampled");
+        Ok(Response::new(dataset_info(&stored)))
     }
 
     async fn delete(
