@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Python interop check: builds a venv with stock grpcio, generates stubs from proto/ only,
-# starts the release server on a free port with a temporary database, and runs interop.py.
+# Python interop checks: builds a venv with stock grpcio, generates stubs from proto/ only,
+# starts the release server on a free port with a temporary database, and runs interop.py
+# (data sets, errors, health, reflection) and align_reference.py (alignments against numpy).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 
@@ -40,3 +41,4 @@ if [ -z "$addr" ]; then
 fi
 
 PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/interop.py --server "$addr"
+PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/align_reference.py --server "$addr"
