@@ -182,6 +182,29 @@ async fn a_direct_fit_transfers_noise_free_data_to_the_truth_and_matches_the_cor
         rows[..50],
         "inline rows transfer like stored ones"
     );
+
+    let mut with_nan = p.s[..12].to_vec();
+    with_nan[7] = f64::NAN;
+    let err = transform(
+        &mut client,
+        proto::TransformRequest {
+            alignment_id: fitted.id.clone(),
+            input: Some(proto::transform_request::Input::Rows(proto::Matrix {
+                rows: 2,
+                cols: 6,
+                data: encode_f64s(&with_nan),
+            })),
+            ..Default::default()
+        },
+    )
+    .await
+    .unwrap_err();
+    assert_eq!(err.code(), tonic::Code::InvalidArgument);
+    assert!(
+        err.message().contains("rows: row 1, column 1 is NaN"),
+        "{}",
+        err.message()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -143,6 +143,12 @@ fn matrix_from_proto(m: &proto::Matrix, field: &str) -> Result<Matrix, Error> {
             ),
         ));
     }
+    if let Some((row, col, value)) = crate::codec::first_non_finite(&m.data, cols.max(1), 0) {
+        return Err(Error::invalid(
+            field,
+            format!("row {row}, column {col} is {value}; only finite values are allowed"),
+        ));
+    }
     let data = decode_f64s(&m.data).map_err(|e| Error::invalid(field, e.to_string()))?;
     Ok(Matrix { rows, cols, data })
 }
