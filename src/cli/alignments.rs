@@ -1,6 +1,6 @@
 //! `mantra align …`: fit, sweep, transform, show, list, delete, export.
 
-use super::client::{CliError, connect};
+use super::client::{CliError, collect_pages, connect};
 use super::files::CsvWriter;
 use super::{AlignAction, ClientOpts};
 use crate::codec::decode_f64s;
@@ -200,23 +200,21 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
             Ok(())
         }
         AlignAction::List => {
-            let mut c = client(opts).await?;
-            let mut all = Vec::new();
-            let mut page_token = String::new();
-            loop {
-                let page = c
-                    .list(proto::ListAlignmentsRequest {
-                        page_size: 100,
-                        page_token,
-                    })
-                    .await?
-                    .into_inner();
-                all.extend(page.alignments);
-                if page.next_page_token.is_empty() {
-                    break;
+            let c = client(opts).await?;
+            let all = collect_pages(|page_token| {
+                let mut c = c.clone();
+                async move {
+                    let page = c
+                        .list(proto::ListAlignmentsRequest {
+                            page_size: 100,
+                            page_token,
+                        })
+                        .await?
+                        .into_inner();
+                    Ok((page.alignments, page.next_page_token))
                 }
-                page_token = page.next_page_token;
-            }
+            })
+            .await?;
             if opts.json {
                 let items: Vec<Value> = all
                     .iter()

@@ -78,6 +78,25 @@ pub fn code_name(code: Code) -> &'static str {
     }
 }
 
+/// Follows `next_page_token` until the last page and returns every item. `fetch` gets the
+/// page token and returns the page's items and the next token (empty at the end).
+pub async fn collect_pages<T, F, Fut>(mut fetch: F) -> Result<Vec<T>, CliError>
+where
+    F: FnMut(String) -> Fut,
+    Fut: std::future::Future<Output = Result<(Vec<T>, String), tonic::Status>>,
+{
+    let mut all = Vec::new();
+    let mut token = String::new();
+    loop {
+        let (items, next) = fetch(token).await?;
+        all.extend(items);
+        if next.is_empty() {
+            return Ok(all);
+        }
+        token = next;
+    }
+}
+
 /// Opens a channel to `--server`.
 pub async fn connect(opts: &ClientOpts) -> Result<Channel, CliError> {
     let endpoint = client_endpoint(&opts.server)

@@ -1,6 +1,6 @@
 //! `mantra dataset …`: upload, list, show, download, delete.
 
-use super::client::{CliError, dataset_client};
+use super::client::{CliError, collect_pages, dataset_client};
 use super::files::{CsvWriter, RowSource, open_matrix};
 use super::progress::Progress;
 use super::{ClientOpts, DatasetAction};
@@ -204,23 +204,21 @@ fn send_rows(
 }
 
 async fn list(opts: &ClientOpts, page_size: u32) -> Result<(), CliError> {
-    let mut client = dataset_client(opts).await?;
-    let mut all = Vec::new();
-    let mut page_token = String::new();
-    loop {
-        let page = client
-            .list(proto::ListDatasetsRequest {
-                page_size,
-                page_token,
-            })
-            .await?
-            .into_inner();
-        all.extend(page.datasets);
-        if page.next_page_token.is_empty() {
-            break;
+    let client = dataset_client(opts).await?;
+    let all = collect_pages(|page_token| {
+        let mut client = client.clone();
+        async move {
+            let page = client
+                .list(proto::ListDatasetsRequest {
+                    page_size,
+                    page_token,
+                })
+                .await?
+                .into_inner();
+            Ok((page.datasets, page.next_page_token))
         }
-        page_token = page.next_page_token;
-    }
+    })
+    .await?;
     if opts.json {
         let datasets: Vec<Value> = all.iter().map(info_json).collect();
         println!("{}", json!({ "datasets": datasets }));
