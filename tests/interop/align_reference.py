@@ -4,7 +4,6 @@ standardize, PCA to J, least squares (direct, to 1e-6 relative) and the rough-al
 formula (mean and covariance, to 1e-6 relative). Prints 'align-reference: N passed, 0 failed'.
 """
 import argparse
-import sys
 
 import grpc
 import numpy as np
@@ -14,28 +13,9 @@ from mantra.v1 import alignment_pb2_grpc as apb_grpc
 from mantra.v1 import dataset_pb2 as pb
 from mantra.v1 import dataset_pb2_grpc as pb_grpc
 
-PASSED = 0
+from interop_common import Checks, upload
 
-
-def check(condition, what):
-    global PASSED
-    if not condition:
-        print(f"FAIL: {what}", file=sys.stderr)
-        print(f"align-reference: {PASSED} passed, 1 failed")
-        sys.exit(1)
-    PASSED += 1
-    print(f"ok: {what}")
-
-
-def upload(stub, name, columns, array):
-    data = np.ascontiguousarray(array, dtype="<f8").tobytes()
-
-    def requests():
-        yield pb.UploadRequest(header=pb.UploadHeader(name=name, columns=[pb.Column(name=c) for c in columns]))
-        for i in range(0, len(data), 4 << 20):
-            yield pb.UploadRequest(data=data[i : i + (4 << 20)])
-
-    return stub.Upload(requests()).id
+check = Checks("align-reference")
 
 
 def transform(stub, alignment_id, dataset_id):
@@ -75,8 +55,8 @@ def main():
     target = latent @ rng.standard_normal((j, 5)) + 0.05 * rng.standard_normal((n, 5)) - 2.0
     s_cols = [f"q{i}" for i in range(1, 7)]
     t_cols = [f"q{i}" for i in range(1, 6)]
-    s_id = upload(datasets, "ref-source", s_cols, source)
-    t_id = upload(datasets, "ref-target", t_cols, target)
+    s_id = upload(datasets, "ref-source", s_cols, source).id
+    t_id = upload(datasets, "ref-target", t_cols, target).id
 
     # Direct correspondence: numpy reference.
     mu_s, sd_s, z_s, _, v_s = pca(source, j)
@@ -108,7 +88,7 @@ def main():
         alignments.Delete(apb.DeleteAlignmentRequest(id=alignment_id))
     for dataset_id in (s_id, t_id):
         datasets.Delete(pb.DeleteDatasetRequest(id=dataset_id))
-    print(f"align-reference: {PASSED} passed, 0 failed")
+    check.done()
 
 
 if __name__ == "__main__":
