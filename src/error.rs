@@ -80,3 +80,27 @@ impl From<crate::align::AlignError> for Error {
         }
     }
 }
+
+/// The one conversion of GP-core errors into domain errors. Handlers validate requests
+/// before calling the core, so what reaches this is mostly data-dependent: a training set
+/// too large for the exact GP or a kernel matrix that stays indefinite is a state the user
+/// changes (FAILED_PRECONDITION); a stored model that does not rebuild is a bug (INTERNAL);
+/// the rest is bad input (INVALID_ARGUMENT) naming the offending value.
+impl From<crate::gp::GpError> for Error {
+    fn from(e: crate::gp::GpError) -> Self {
+        use crate::gp::GpError as G;
+        let message = e.to_string();
+        match e {
+            G::TooManyRows { .. } | G::NotPositiveDefinite { .. } => {
+                Error::FailedPrecondition(message)
+            }
+            G::InvalidState { .. } => Error::Internal(message),
+            G::DimensionMismatch { what, .. } | G::NonFinite { what, .. } => {
+                Error::invalid(what, message)
+            }
+            G::InvalidParameter { name, reason } => Error::invalid(name, reason),
+            G::ZeroCapacity => Error::invalid("capacity", message),
+            G::EmptyData => Error::invalid("dataset_ids", message),
+        }
+    }
+}

@@ -37,59 +37,50 @@ fn parse(prefix: &str, kind: &'static str, field: &str, raw: &str) -> Result<Str
     Ok(raw.to_owned())
 }
 
-/// The id of a stored data set, `ds_…`.
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
-pub struct DatasetId(String);
+/// Declares a typed id with its prefix and the kind named in errors.
+macro_rules! typed_id {
+    ($(#[$doc:meta])* $name:ident, $prefix:literal, $kind:literal) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, PartialEq, Eq, Hash)]
+        pub struct $name(String);
 
-impl DatasetId {
-    pub const PREFIX: &'static str = "ds_";
+        impl $name {
+            pub const PREFIX: &'static str = $prefix;
 
-    pub fn generate() -> Self {
-        DatasetId(fresh(Self::PREFIX))
-    }
+            pub fn generate() -> Self {
+                $name(fresh(Self::PREFIX))
+            }
 
-    /// Parses a client-supplied id; `field` names the request field for the error.
-    pub fn parse(raw: &str, field: &str) -> Result<Self> {
-        parse(Self::PREFIX, "data set", field, raw).map(DatasetId)
-    }
+            /// Parses a client-supplied id; `field` names the request field for the error.
+            pub fn parse(raw: &str, field: &str) -> Result<Self> {
+                parse(Self::PREFIX, $kind, field, raw).map($name)
+            }
 
-    pub fn as_str(&self) -> &str {
-        &self.0
-    }
+            pub fn as_str(&self) -> &str {
+                &self.0
+            }
+        }
+
+        impl fmt::Display for $name {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str(&self.0)
+            }
+        }
+    };
 }
 
-impl fmt::Display for DatasetId {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-/// The id of a fitted alignment, `al_…`.
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
-pub struct AlignmentId(String);
-
-impl AlignmentId {
-    pub const PREFIX: &'static str = "al_";
-
-    pub fn generate() -> Self {
-        AlignmentId(fresh(Self::PREFIX))
-    }
-
-    /// Parses a client-supplied id; `field` names the request field for the error.
-    pub fn parse(raw: &str, field: &str) -> Result<Self> {
-        parse(Self::PREFIX, "alignment", field, raw).map(AlignmentId)
-    }
-
-    pub fn as_str(&self) -> &str {
-        &self.0
-    }
-}
-
-impl fmt::Display for AlignmentId {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
-    }
-}
+typed_id!(
+    /// The id of a stored data set, `ds_…`.
+    DatasetId, "ds_", "data set"
+);
+typed_id!(
+    /// The id of a fitted alignment, `al_…`.
+    AlignmentId, "al_", "alignment"
+);
+typed_id!(
+    /// The id of a trained forward-kinematics model, `md_…`.
+    ModelId, "md_", "model"
+);
 
 #[cfg(test)]
 mod tests {
@@ -117,5 +108,9 @@ mod tests {
         assert!(a.as_str().starts_with("al_"));
         assert_eq!(AlignmentId::parse(a.as_str(), "id").unwrap(), a);
         assert!(AlignmentId::parse(DatasetId::generate().as_str(), "id").is_err());
+        let m = ModelId::generate();
+        assert!(m.as_str().starts_with("md_"));
+        assert_eq!(ModelId::parse(m.as_str(), "id").unwrap(), m);
+        assert!(ModelId::parse(a.as_str(), "model_id").is_err());
     }
 }

@@ -5,7 +5,8 @@
 use crate::error::Error;
 use crate::proto::alignment_service_server::AlignmentServiceServer;
 use crate::proto::dataset_service_server::DatasetServiceServer;
-use crate::service::{AlignmentService, DatasetService};
+use crate::proto::model_service_server::ModelServiceServer;
+use crate::service::{AlignmentService, DatasetService, ModelService};
 use crate::store::Store;
 use std::future::Future;
 use std::net::SocketAddr;
@@ -24,7 +25,11 @@ pub const DEFAULT_MAX_DATASET_BYTES: u64 = 2 << 30;
 const DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(15);
 
 /// Service names reported by the health service, besides the overall "" entry.
-const SERVICE_NAMES: &[&str] = &["mantra.v1.DatasetService", "mantra.v1.AlignmentService"];
+const SERVICE_NAMES: &[&str] = &[
+    "mantra.v1.DatasetService",
+    "mantra.v1.AlignmentService",
+    "mantra.v1.ModelService",
+];
 
 /// How the server is configured.
 #[derive(Debug, Clone)]
@@ -97,6 +102,9 @@ impl Application {
         ))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let models = ModelServiceServer::new(ModelService::new(self.store.clone()))
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
 
         tracing::info!(addr = %self.local_addr, "mantra serving");
         let draining = tokio::sync::Notify::new();
@@ -114,6 +122,7 @@ impl Application {
             .add_service(reflection_v1alpha)
             .add_service(datasets)
             .add_service(alignments)
+            .add_service(models)
             .serve_with_incoming_shutdown(self.incoming, signal);
         let served = tokio::select! {
             served = serve => served,

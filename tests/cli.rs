@@ -585,3 +585,194 @@ async fn dataset_resample_by_rate_prints_the_new_data_set() {
     assert_eq!(out["sample_rate_hz"], 500.0);
     assert!(out["id"].as_str().unwrap() != id);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn model_commands_train_predict_show_list_export_and_delete() {
+    let app = spawn_app().await;
+    let dir = app.dir();
+    // A 2-joint planar arm: x = cos q1 + cos(q1 + q2), y = sin q1 + sin(q1 + q2), z = 0.1 q2.
+    let rows: Vec<Vec<f64>> = (0..120)
+        .map(|i| {
+            let (q1, q2) = ((i as f64 * 0.37).sin(), (i as f64 * 0.23).cos());
+            vec![
+                q1,
+                q2,
+                q1.cos() + (q1 + q2).cos(),
+                q1.sin() + (q1 + q2).sin(),
+                0.1 * q2,
+            ]
+        })
+        .collect();
+    let train_csv = dir.join("fk.csv");
+    write_csv(&train_csv, &["q1", "q2", "x", "y", "z"], &rows);
+    let up = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "dataset",
+                "upload",
+                train_csv.to_str().unwrap(),
+                "--name",
+                "fk",
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    let dataset = up["id"].as_str().unwrap().to_string();
+    let hyper = dir.join("hyper.json");
+    std::fs::write(
+        &hyper,
+        r#"{"length_scales": [0.8, 0.9], "signal_variance": 1.5, "noise_variance": 1e-4}"#,
+    )
+    .unwrap();
+
+    let exact = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "model",
+                "train",
+                "--dataset",
+                &dataset,
+                "--inputs",
+                "q",
+                "--outputs",
+                "x,y,z",
+                "--kind",
+                "exact",
+                "--hyper",
+                hyper.to_str().unwrap(),
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    for key in [
+        "id",
+        "kind",
+        "basis_vectors",
+        "hyperparameters",
+        "train_nmse",
+    ] {
+        assert!(exact.get(key).is_some(), "train prints {key}: {exact}");
+    }
+    assert_eq!(exact["kind"], "exact");
+    assert_eq!(exact["basis_vectors"], 120);
+    assert_eq!(exact["hyperparameters"]["length_scales"][1], 0.9);
+    assert_eq!(exact["hyperparameters"]["signal_variance"], 1.5);
+    assert!(exact["train_nmse"].as_f64().unwrap() < 1e-3, "{exact}");
+    let id = exact["id"].as_str().unwrap().to_string();
+
+    // Predict reads the model's input columns by name from any CSV (here the training file).
+    let out = dir.join("pred.csv");
+    let pred = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "model",
+                "predict",
+                &id,
+                "--input",
+                train_csv.to_str().unwrap(),
+                "--jacobian",
+                "-o",
+                out.to_str().unwrap(),
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(pred["rows"], 120);
+    let text = std::fs::read_to_string(&out).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "mean_x,mean_y,mean_z,var_x,var_y,var_z,dx_dq1,dx_dq2,dy_dq1,dy_dq2,dz_dq1,dz_dq2"
+    );
+    let first: Vec<f64> = lines
+        .next()
+        .unwrap()
+        .split(',')
+        .map(|v| v.parse().unwrap())
+        .collect();
+    // Row 0 is q = (0, 1): the mean is close to the arm's position there, and so is the
+    // Jacobian (dx/dq1 = −sin q1 − sin(q1 + q2), dz/dq2 = 0.1).
+    let (q1, q2) = (0.0f64, 1.0f64);
+    assert!(
+        (first[0] - (q1.cos() + (q1 + q2).cos())).abs() < 1e-2,
+        "{first:?}"
+    );
+    assert!(
+        (first[6] - (-q1.sin() - (q1 + q2).sin())).abs() < 0.1,
+        "{first:?}"
+    );
+    assert!((first[11] - 0.1).abs() < 0.05, "{first:?}");
+    assert!(first[3..6].iter().all(|v| *v >= 0.0));
+
+    let sparse = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "model",
+                "train",
+                "--dataset",
+                &dataset,
+                "--kind",
+                "sogp",
+                "--capacity",
+                "30",
+                "--hyper",
+                hyper.to_str().unwrap(),
+                "--name",
+                "budget",
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(sparse["basis_vectors"], 30);
+    assert_eq!(sparse["capacity"], 30);
+
+    let show = json_of(&mantra(args(&app.url, &["model", "show", &id, "--json"])).await);
+    assert_eq!(show["id"], exact["id"]);
+    assert_eq!(show["inputs"], serde_json::json!(["q1", "q2"]));
+    let list = json_of(&mantra(args(&app.url, &["model", "list", "--json"])).await);
+    assert_eq!(list["models"].as_array().unwrap().len(), 2);
+
+    let exported = dir.join("model.pb");
+    let export = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "model",
+                "export",
+                &id,
+                "-o",
+                exported.to_str().unwrap(),
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    let bytes = std::fs::read(&exported).unwrap();
+    assert_eq!(export["bytes"], bytes.len());
+    use prost::Message;
+    let fitted = mantra::proto::FittedModel::decode(&bytes[..]).unwrap();
+    assert_eq!(fitted.info.unwrap().id, id);
+
+    // A capacity of 0 is refused with the field named, and the exit code says so.
+    let bad = mantra(args(
+        &app.url,
+        &["model", "train", "--dataset", &dataset, "--capacity", "0"],
+    ))
+    .await;
+    assert!(!bad.status.success());
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(stderr.contains("INVALID_ARGUMENT: capacity: "), "{stderr}");
+
+    json_of(&mantra(args(&app.url, &["model", "delete", &id, "--json"])).await);
+    let gone = mantra(args(&app.url, &["model", "show", &id])).await;
+    assert!(!gone.status.success());
+    assert!(String::from_utf8_lossy(&gone.stderr).contains("NOT_FOUND"));
+}

@@ -1,13 +1,11 @@
 //! `mantra align …`: fit, sweep, transform, show, list, delete, export.
 
-use super::client::{CliError, collect_pages, connect};
+use super::client::{CliError, collect_pages, connect, report_deleted, selection, write_export};
 use super::files::CsvWriter;
 use super::{AlignAction, ClientOpts};
 use crate::codec::decode_f64s;
-use crate::dataset::Role;
 use crate::proto::{self, alignment_service_client::AlignmentServiceClient};
 use crate::server::MAX_MESSAGE_BYTES;
-use crate::service::convert::role_to_proto;
 use serde_json::{Value, json};
 use std::path::PathBuf;
 use tonic::transport::Channel;
@@ -16,22 +14,6 @@ async fn client(opts: &ClientOpts) -> Result<AlignmentServiceClient<Channel>, Cl
     Ok(AlignmentServiceClient::new(connect(opts).await?)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))
-}
-
-/// A `--*-columns` list: all role names select by role, otherwise by column name.
-fn selection(list: Option<Vec<String>>) -> Option<proto::ColumnSelection> {
-    let list = list?;
-    let roles: Option<Vec<Role>> = list.iter().map(|s| Role::parse(s)).collect();
-    Some(match roles {
-        Some(roles) => proto::ColumnSelection {
-            roles: roles.into_iter().map(|r| role_to_proto(r) as i32).collect(),
-            names: Vec::new(),
-        },
-        None => proto::ColumnSelection {
-            roles: Vec::new(),
-            names: list,
-        },
-    })
 }
 
 fn parse_latent_dim(raw: &str) -> Result<u32, CliError> {
@@ -252,11 +234,7 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
                 .await?
                 .delete(proto::DeleteAlignmentRequest { id: id.clone() })
                 .await?;
-            if opts.json {
-                println!("{}", json!({ "id": id, "deleted": true }));
-            } else {
-                println!("deleted {id}");
-            }
+            report_deleted(opts, &id);
             Ok(())
         }
         AlignAction::Export { id, output } => {
@@ -266,21 +244,7 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
                 .await?
                 .into_inner()
                 .data;
-            std::fs::write(&output, &data)
-                .map_err(|e| CliError::local(format!("cannot write {}: {e}", output.display())))?;
-            if opts.json {
-                println!(
-                    "{}",
-                    json!({ "id": id, "bytes": data.len(), "output": output.display().to_string() })
-                );
-            } else {
-                println!(
-                    "wrote {} bytes (mantra.v1.FittedAlignment) to {}",
-                    data.len(),
-                    output.display()
-                );
-            }
-            Ok(())
+            write_export(opts, &id, &data, "mantra.v1.FittedAlignment", &output)
         }
     }
 }

@@ -1,9 +1,12 @@
 //! Connecting to a server, and reporting failures the same way for every command.
 
 use super::ClientOpts;
+use crate::dataset::Role;
 use crate::error::Error;
+use crate::proto;
 use crate::proto::dataset_service_client::DatasetServiceClient;
 use crate::server::MAX_MESSAGE_BYTES;
+use crate::service::convert::role_to_proto;
 use crate::service::status::code_of;
 use crate::transport::client_endpoint;
 use std::fmt;
@@ -141,4 +144,67 @@ pub async fn health(opts: &ClientOpts) -> Result<(), CliError> {
             message: format!("server reports {name}"),
         })
     }
+}
+
+/// A role given on the command line: its full name (`joint_position`, `joint_torque`, …) or
+/// the short form of its column prefix (`q`, `dq`, `ddq`, `tau`).
+fn cli_role(s: &str) -> Option<Role> {
+    match s {
+        "q" => Some(Role::JointPosition),
+        "dq" => Some(Role::JointVelocity),
+        "ddq" => Some(Role::JointAcceleration),
+        "tau" => Some(Role::JointTorque),
+        _ => Role::parse(s),
+    }
+}
+
+/// A comma-separated column list (`--inputs`, `--source-columns`, …): when every entry is a
+/// role it selects by role, otherwise by column name.
+pub fn selection(list: Option<Vec<String>>) -> Option<proto::ColumnSelection> {
+    let list = list?;
+    let roles: Option<Vec<Role>> = list.iter().map(|s| cli_role(s)).collect();
+    Some(match roles {
+        Some(roles) => proto::ColumnSelection {
+            roles: roles.into_iter().map(|r| role_to_proto(r) as i32).collect(),
+            names: Vec::new(),
+        },
+        None => proto::ColumnSelection {
+            roles: Vec::new(),
+            names: list,
+        },
+    })
+}
+
+/// What `delete` prints.
+pub fn report_deleted(opts: &ClientOpts, id: &str) {
+    if opts.json {
+        println!("{}", serde_json::json!({ "id": id, "deleted": true }));
+    } else {
+        println!("deleted {id}");
+    }
+}
+
+/// Writes an exported message to `output` and reports it; `message` names its type.
+pub fn write_export(
+    opts: &ClientOpts,
+    id: &str,
+    data: &[u8],
+    message: &str,
+    output: &std::path::Path,
+) -> Result<(), CliError> {
+    std::fs::write(output, data)
+        .map_err(|e| CliError::local(format!("cannot write {}: {e}", output.display())))?;
+    if opts.json {
+        println!(
+            "{}",
+            serde_json::json!({ "id": id, "bytes": data.len(), "output": output.display().to_string() })
+        );
+    } else {
+        println!(
+            "wrote {} bytes ({message}) to {}",
+            data.len(),
+            output.display()
+        );
+    }
+    Ok(())
 }

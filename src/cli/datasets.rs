@@ -1,6 +1,6 @@
 //! `mantra dataset …`: upload, list, show, download, delete.
 
-use super::client::{CliError, collect_pages, dataset_client};
+use super::client::{CliError, collect_pages, dataset_client, report_deleted};
 use super::files::{CsvWriter, RowSource, open_matrix};
 use super::progress::Progress;
 use super::{ClientOpts, DatasetAction};
@@ -63,11 +63,7 @@ pub async fn run(opts: &ClientOpts, action: DatasetAction) -> Result<(), CliErro
             client
                 .delete(proto::DeleteDatasetRequest { id: id.clone() })
                 .await?;
-            if opts.json {
-                println!("{}", json!({ "id": id, "deleted": true }));
-            } else {
-                println!("deleted {id}");
-            }
+            report_deleted(opts, &id);
             Ok(())
         }
     }

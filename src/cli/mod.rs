@@ -7,6 +7,7 @@ mod alignments;
 mod client;
 mod datasets;
 mod files;
+mod models;
 mod progress;
 mod sim;
 
@@ -33,8 +34,93 @@ pub enum Command {
     Dataset(DatasetCommand),
     /// Fit, sweep, apply, show, list, delete and export alignments between data sets.
     Align(AlignCommand),
+    /// Train, query, show, list, delete and export forward-kinematics models (GPs).
+    Model(ModelCommand),
     /// Simulate the WAM or the Master arm and record data sets.
     Sim(SimCommand),
+}
+
+#[derive(Debug, Args)]
+pub struct ModelCommand {
+    #[command(flatten)]
+    pub opts: ClientOpts,
+    #[command(subcommand)]
+    pub action: ModelAction,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ModelAction {
+    /// Train a Gaussian-process model (joint angles → end-effector position by default) on
+    /// one or more data sets. Prints id, kind, basis_vectors, hyperparameters
+    /// {length_scales, signal_variance, noise_variance} (in the model's standardized units)
+    /// and train_nmse (MSE / variance on the training rows, averaged over outputs).
+    Train {
+        /// Data set ids, comma-separated; the columns are resolved on the first and found by
+        /// name in the others.
+        #[arg(long, value_delimiter = ',', required = true)]
+        dataset: Vec<String>,
+        /// Input columns: roles (q, dq, ddq, tau or full role names) or column names,
+        /// comma-separated. Default: the joint positions.
+        #[arg(long, value_delimiter = ',')]
+        inputs: Option<Vec<String>>,
+        /// Output columns, like --inputs. Default: the end-effector position.
+        #[arg(long, value_delimiter = ',')]
+        outputs: Option<Vec<String>>,
+        /// sogp (sparse online GP, bounded memory, learns online) or exact.
+        #[arg(long, default_value = "sogp")]
+        kind: String,
+        /// sogp: the basis-vector budget (default 200).
+        #[arg(long)]
+        capacity: Option<u32>,
+        /// sogp: novelty tolerance ε; a sample becomes a basis vector when its novelty γ
+        /// exceeds ε·σ_f² (default 1e-6).
+        #[arg(long)]
+        tolerance: Option<f64>,
+        /// auto (fit by maximum marginal likelihood on ≤ 2000 rows) or a JSON file with
+        /// length_scales, signal_variance and noise_variance.
+        #[arg(long, default_value = "auto")]
+        hyper: String,
+        /// exact: the largest training set, also the limit for learning online (default 5000).
+        #[arg(long)]
+        max_rows: Option<u32>,
+        /// Seed of the hyperparameter fit's subsample and restarts.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// A label for the model.
+        #[arg(long, default_value = "")]
+        name: String,
+    },
+    /// Predict for the rows of a CSV file holding the model's input columns (by name; other
+    /// columns are ignored). Writes mean_<out>, var_<out> and, with --jacobian,
+    /// d<out>_d<in>. Prints rows.
+    Predict {
+        /// Model id.
+        id: String,
+        /// Input CSV file.
+        #[arg(long)]
+        input: PathBuf,
+        /// Also write the Jacobian of the mean.
+        #[arg(long)]
+        jacobian: bool,
+        /// Variance of a new observation (adds the noise variance) instead of the latent one.
+        #[arg(long)]
+        include_noise: bool,
+        /// Output CSV file.
+        #[arg(short = 'o', long = "output")]
+        output: PathBuf,
+    },
+    /// Show one model.
+    Show { id: String },
+    /// List models.
+    List,
+    /// Delete a model.
+    Delete { id: String },
+    /// Write the portable encoded mantra.v1.FittedModel to a file.
+    Export {
+        id: String,
+        #[arg(short = 'o', long = "output")]
+        output: PathBuf,
+    },
 }
 
 #[derive(Debug, Args)]
@@ -241,6 +327,7 @@ pub async fn run(cli: Cli) -> Result<(), CliError> {
         Command::Health(opts) => client::health(&opts).await,
         Command::Dataset(cmd) => datasets::run(&cmd.opts, cmd.action).await,
         Command::Align(cmd) => alignments::run(&cmd.opts, cmd.action).await,
+        Command::Model(cmd) => models::run(&cmd.opts, cmd.action).await,
         Command::Sim(cmd) => match cmd.action {
             SimAction::Record(args) => sim::record(&cmd.opts, args).await,
         },

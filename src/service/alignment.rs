@@ -121,7 +121,7 @@ pub fn select_columns(
     Ok(picked)
 }
 
-fn matrix_to_proto(m: &Matrix) -> proto::Matrix {
+pub(crate) fn matrix_to_proto(m: &Matrix) -> proto::Matrix {
     proto::Matrix {
         rows: m.rows as u32,
         cols: m.cols as u32,
@@ -130,7 +130,7 @@ fn matrix_to_proto(m: &Matrix) -> proto::Matrix {
 }
 
 /// Decodes a matrix; errors name `field` (client input) and are INVALID_ARGUMENT.
-fn matrix_from_proto(m: &proto::Matrix, field: &str) -> Result<Matrix, Error> {
+pub(crate) fn matrix_from_proto(m: &proto::Matrix, field: &str) -> Result<Matrix, Error> {
     let (rows, cols) = (m.rows as usize, m.cols as usize);
     let expected = rows.checked_mul(cols).and_then(|n| n.checked_mul(8));
     if expected != Some(m.data.len()) {

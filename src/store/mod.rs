@@ -1,5 +1,5 @@
-//! Persistence with sqlx on SQLite: data sets (chunked), fitted alignments, and later models
-//! and jobs. Opening a store runs the embedded migrations and turns on WAL and a busy timeout.
+//! Persistence with sqlx on SQLite: data sets (chunked), fitted alignments and trained
+//! models. Opening a store runs the embedded migrations and turns on WAL and a busy timeout.
 //!
 //! Opening a store does not touch pending uploads: the server calls
 //! [`Store::remove_pending_uploads`] once at start-up, when none of its uploads can be in
@@ -11,9 +11,11 @@
 
 mod alignments;
 mod datasets;
+mod models;
 
 pub use alignments::AlignmentRecord;
 pub use datasets::{ChunkRef, DatasetRecord, PendingUpload};
+pub use models::ModelRecord;
 
 use crate::error::Error;
 use sqlx::SqlitePool;

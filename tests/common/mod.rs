@@ -4,6 +4,7 @@
 
 use mantra::proto::alignment_service_client::AlignmentServiceClient;
 use mantra::proto::dataset_service_client::DatasetServiceClient;
+use mantra::proto::model_service_client::ModelServiceClient;
 use mantra::proto::{self, upload_request::Kind};
 use mantra::server::{Application, DEFAULT_MAX_DATASET_BYTES, MAX_MESSAGE_BYTES, ServerConfig};
 use mantra::store::Store;
@@ -80,6 +81,12 @@ impl TestApp {
 
     pub async fn alignments(&self) -> AlignmentServiceClient<Channel> {
         AlignmentServiceClient::new(self.channel().await)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES)
+    }
+
+    pub async fn models(&self) -> ModelServiceClient<Channel> {
+        ModelServiceClient::new(self.channel().await)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES)
     }

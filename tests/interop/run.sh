@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Python interop checks: builds a venv with stock grpcio, generates stubs from proto/ only,
 # starts the release server on a free port with a temporary database, and runs interop.py
-# (data sets, errors, health, reflection) and align_reference.py (alignments against numpy).
+# (data sets, errors, health, reflection), align_reference.py (alignments against numpy) and
+# model_reference.py (GP models against scikit-learn, and a Learn stream in a loop).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 
@@ -18,7 +19,7 @@ if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi
 "$venv/bin/python" -m pip install --quiet --disable-pip-version-check \
-  grpcio grpcio-tools grpcio-health-checking grpcio-reflection numpy
+  grpcio grpcio-tools grpcio-health-checking grpcio-reflection numpy scikit-learn
 
 mkdir -p "$work/stubs"
 "$venv/bin/python" -m grpc_tools.protoc -I proto \
@@ -42,3 +43,4 @@ fi
 
 PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/interop.py --server "$addr"
 PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/align_reference.py --server "$addr"
+PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/model_reference.py --server "$addr"

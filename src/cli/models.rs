@@ -1,0 +1,378 @@
+//! `mantra model …`: train, predict, show, list, delete, export.
+
+use super::client::{CliError, collect_pages, connect, report_deleted, selection, write_export};
+use super::files::{CsvWriter, open_matrix};
+use super::{ClientOpts, ModelAction};
+use crate::codec::{decode_f64s, encode_f64s};
+use crate::proto::{self, model_service_client::ModelServiceClient};
+use crate::server::MAX_MESSAGE_BYTES;
+use serde_json::{Value, json};
+use std::io::IsTerminal;
+use std::path::Path;
+use tonic::transport::Channel;
+
+/// Rows sent per Predict request (well inside the message limit for any model width).
+const PREDICT_BATCH_ROWS: usize = 20_000;
+
+async fn client(opts: &ClientOpts) -> Result<ModelServiceClient<Channel>, CliError> {
+    Ok(ModelServiceClient::new(connect(opts).await?)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES))
+}
+
+fn kind_name(raw: i32) -> &'static str {
+    match proto::ModelKind::try_from(raw) {
+        Ok(proto::ModelKind::Exact) => "exact",
+        Ok(proto::ModelKind::Sogp) => "sogp",
+        _ => "unspecified",
+    }
+}
+
+fn hyper_json(h: Option<&proto::Hyperparameters>) -> Value {
+    match h {
+        Some(h) => json!({
+            "length_scales": h.length_scales,
+            "signal_variance": h.signal_variance,
+            "noise_variance": h.noise_variance,
+        }),
+        None => Value::Null,
+    }
+}
+
+/// The JSON printed by `train` and `show`.
+fn info_json(m: &proto::ModelInfo) -> Value {
+    let names = |cols: &[proto::Column]| cols.iter().map(|c| c.name.clone()).collect::<Vec<_>>();
+    json!({
+        "id": m.id,
+        "name": m.name,
+        "kind": kind_name(m.kind),
+        "inputs": names(&m.inputs),
+        "outputs": names(&m.outputs),
+        "basis_vectors": m.basis_vectors,
+        "capacity": (m.capacity > 0).then_some(m.capacity),
+        "tolerance": (m.capacity > 0).then_some(m.tolerance),
+        "max_rows": (m.max_rows > 0).then_some(m.max_rows),
+        "hyperparameters": hyper_json(m.hyperparameters.as_ref()),
+        "hyperparameters_fitted": m.hyper_fit.is_some(),
+        "hyper_fit_seconds": m.hyper_fit.as_ref().map(|f| f.fit_seconds),
+        "train_nmse": m.train_nmse,
+        "train_seconds": m.train_seconds,
+        "samples_seen": m.samples_seen,
+        "version": m.version,
+        "datasets": m.training.iter().map(|t| t.dataset_id.clone()).collect::<Vec<_>>(),
+        "created_at": m.created_at,
+        "updated_at": m.updated_at,
+    })
+}
+
+fn print_info(opts: &ClientOpts, m: &proto::ModelInfo) {
+    if opts.json {
+        println!("{}", info_json(m));
+        return;
+    }
+    let names = |cols: &[proto::Column]| {
+        cols.iter()
+            .map(|c| c.name.as_str())
+            .collect::<Vec<_>>()
+            .join(",")
+    };
+    println!("id:            {}", m.id);
+    println!("kind:          {}", kind_name(m.kind));
+    println!(
+        "columns:       {} -> {}",
+        names(&m.inputs),
+        names(&m.outputs)
+    );
+    match proto::ModelKind::try_from(m.kind) {
+        Ok(proto::ModelKind::Exact) => {
+            println!("rows:          {} (limit {})", m.basis_vectors, m.max_rows)
+        }
+        _ => println!(
+            "basis vectors: {} of {} (tolerance {:e})",
+            m.basis_vectors, m.capacity, m.tolerance
+        ),
+    }
+    if let Some(h) = &m.hyperparameters {
+        let how = if m.hyper_fit.is_some() {
+            "fitted"
+        } else {
+            "given"
+        };
+        println!(
+            "kernel ({how}):  length scales {:?}, signal variance {:.4e}, noise variance {:.4e} \
+             (standardized units)",
+            h.length_scales, h.signal_variance, h.noise_variance
+        );
+    }
+    if let Some(n) = m.train_nmse {
+        println!("train nMSE:    {n:.4e}");
+    }
+    println!(
+        "version:       {} ({} samples seen)",
+        m.version, m.samples_seen
+    );
+}
+
+/// `--hyper auto` (fit) or a JSON file with length_scales, signal_variance, noise_variance
+/// (the shape `model show --json` prints under "hyperparameters").
+fn read_hyper(raw: &str) -> Result<Option<proto::Hyperparameters>, CliError> {
+    if raw == "auto" {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(raw)
+        .map_err(|e| CliError::local(format!("--hyper: cannot read '{raw}': {e}")))?;
+    let v: Value = serde_json::from_str(&text)
+        .map_err(|e| CliError::local(format!("--hyper: {raw} is not JSON: {e}")))?;
+    let v = v.get("hyperparameters").unwrap_or(&v);
+    let number = |key: &str| {
+        v.get(key)
+            .and_then(Value::as_f64)
+            .ok_or_else(|| CliError::local(format!("--hyper: {raw} needs a number \"{key}\"")))
+    };
+    let length_scales = v
+        .get("length_scales")
+        .and_then(Value::as_array)
+        .and_then(|a| a.iter().map(Value::as_f64).collect::<Option<Vec<f64>>>())
+        .ok_or_else(|| {
+            CliError::local(format!(
+                "--hyper: {raw} needs \"length_scales\", an array of numbers"
+            ))
+        })?;
+    Ok(Some(proto::Hyperparameters {
+        length_scales,
+        signal_variance: number("signal_variance")?,
+        noise_variance: number("noise_variance")?,
+    }))
+}
+
+pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError> {
+    match action {
+        ModelAction::Train {
+            dataset,
+            inputs,
+            outputs,
+            kind,
+            capacity,
+            tolerance,
+            hyper,
+            max_rows,
+            seed,
+            name,
+        } => {
+            let kind = match kind.as_str() {
+                "sogp" => proto::ModelKind::Sogp,
+                "exact" => proto::ModelKind::Exact,
+                other => {
+                    return Err(CliError::local(format!(
+                        "--kind: expected sogp or exact, got '{other}'"
+                    )));
+                }
+            };
+            let request = proto::TrainModelRequest {
+                dataset_ids: dataset,
+                inputs: selection(inputs),
+                outputs: selection(outputs),
+                kind: kind as i32,
+                capacity,
+                tolerance,
+                hyperparameters: read_hyper(&hyper)?,
+                hyper_fit: Some(proto::HyperFitOptions {
+                    seed,
+                    ..Default::default()
+                }),
+                name,
+                max_rows,
+            };
+            if std::io::stderr().is_terminal() {
+                eprintln!(
+                    "training a {} model{}…",
+                    kind_name(kind as i32),
+                    if request.hyperparameters.is_none() {
+                        " (fitting hyperparameters first)"
+                    } else {
+                        ""
+                    }
+                );
+            }
+            let info = client(opts).await?.train(request).await?.into_inner();
+            print_info(opts, &info);
+            Ok(())
+        }
+        ModelAction::Predict {
+            id,
+            input,
+            jacobian,
+            include_noise,
+            output,
+        } => predict(opts, id, &input, jacobian, include_noise, &output).await,
+        ModelAction::Show { id } => {
+            let info = client(opts)
+                .await?
+                .get(proto::GetModelRequest { id })
+                .await?
+                .into_inner();
+            print_info(opts, &info);
+            Ok(())
+        }
+        ModelAction::List => {
+            let c = client(opts).await?;
+            let all = collect_pages(|page_token| {
+                let mut c = c.clone();
+                async move {
+                    let page = c
+                        .list(proto::ListModelsRequest {
+                            page_size: 100,
+                            page_token,
+                        })
+                        .await?
+                        .into_inner();
+                    Ok((page.models, page.next_page_token))
+                }
+            })
+            .await?;
+            if opts.json {
+                let items: Vec<Value> = all.iter().map(info_json).collect();
+                println!("{}", json!({ "models": items }));
+            } else if all.is_empty() {
+                println!("no models");
+            } else {
+                for m in &all {
+                    println!(
+                        "{}  {:<5} {:>5} bv  v{:<6} {}",
+                        m.id,
+                        kind_name(m.kind),
+                        m.basis_vectors,
+                        m.version,
+                        m.name
+                    );
+                }
+            }
+            Ok(())
+        }
+        ModelAction::Delete { id } => {
+            client(opts)
+                .await?
+                .delete(proto::DeleteModelRequest { id: id.clone() })
+                .await?;
+            report_deleted(opts, &id);
+            Ok(())
+        }
+        ModelAction::Export { id, output } => {
+            let data = client(opts)
+                .await?
+                .export(proto::ExportModelRequest { id: id.clone() })
+                .await?
+                .into_inner()
+                .data;
+            write_export(opts, &id, &data, "mantra.v1.FittedModel", &output)
+        }
+    }
+}
+
+/// Reads the model's input columns (by name) from the CSV, predicts in batches and writes
+/// mean_<out>, var_<out> and, with --jacobian, d<out>_d<in>.
+async fn predict(
+    opts: &ClientOpts,
+    id: String,
+    input: &Path,
+    jacobian: bool,
+    include_noise: bool,
+    output: &Path,
+) -> Result<(), CliError> {
+    let mut c = client(opts).await?;
+    let info = c
+        .get(proto::GetModelRequest { id: id.clone() })
+        .await?
+        .into_inner();
+    let inputs: Vec<String> = info.inputs.iter().map(|c| c.name.clone()).collect();
+    let outputs: Vec<String> = info.outputs.iter().map(|c| c.name.clone()).collect();
+    let mut source = open_matrix(input, None)?;
+    let file_cols = source.column_names().to_vec();
+    let pick: Vec<usize> = inputs
+        .iter()
+        .map(|name| {
+            file_cols.iter().position(|c| c == name).ok_or_else(|| {
+                CliError::local(format!(
+                    "{}: no column '{name}'; model {id} takes {}",
+                    input.display(),
+                    inputs.join(",")
+                ))
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    let mut header: Vec<String> = outputs.iter().map(|o| format!("mean_{o}")).collect();
+    header.extend(outputs.iter().map(|o| format!("var_{o}")));
+    if jacobian {
+        for o in &outputs {
+            header.extend(inputs.iter().map(|i| format!("d{o}_d{i}")));
+        }
+    }
+    let mut writer = CsvWriter::create(output, &header)?;
+    let (n_in, n_out) = (inputs.len(), outputs.len());
+    let mut rows_done = 0u64;
+    let mut block = Vec::new();
+    loop {
+        block.clear();
+        let rows = source.read_rows(PREDICT_BATCH_ROWS, &mut block)?;
+        if rows == 0 {
+            break;
+        }
+        let x: Vec<f64> = block
+            .chunks_exact(file_cols.len())
+            .flat_map(|row| pick.iter().map(move |&i| row[i]))
+            .collect();
+        let response = c
+            .predict(proto::PredictRequest {
+                model_id: id.clone(),
+                inputs: Some(proto::Matrix {
+                    rows: rows as u32,
+                    cols: n_in as u32,
+                    data: encode_f64s(&x),
+                }),
+                jacobian,
+                include_noise,
+            })
+            .await?
+            .into_inner();
+        let matrix = |m: Option<proto::Matrix>| -> Result<Vec<f64>, CliError> {
+            Ok(decode_f64s(&m.unwrap_or_default().data)?)
+        };
+        let mean = matrix(response.mean)?;
+        let var = matrix(response.variance)?;
+        let jac = if jacobian {
+            matrix(response.jacobian)?
+        } else {
+            Vec::new()
+        };
+        let width = n_out * n_in;
+        if mean.len() != rows * n_out
+            || var.len() != rows * n_out
+            || (jacobian && jac.len() != rows * width)
+        {
+            return Err(CliError::local(format!(
+                "the server answered {} values for {rows} rows × {n_out} outputs",
+                mean.len()
+            )));
+        }
+        let mut out = Vec::with_capacity(rows * header.len());
+        for r in 0..rows {
+            out.extend_from_slice(&mean[r * n_out..(r + 1) * n_out]);
+            out.extend_from_slice(&var[r * n_out..(r + 1) * n_out]);
+            if jacobian {
+                out.extend_from_slice(&jac[r * width..(r + 1) * width]);
+            }
+        }
+        writer.write_values(&out)?;
+        rows_done += rows as u64;
+    }
+    writer.finish()?;
+    if opts.json {
+        println!(
+            "{}",
+            json!({ "rows": rows_done, "output": output.display().to_string() })
+        );
+    } else {
+        println!("predicted {rows_done} rows; wrote {}", output.display());
+    }
+    Ok(())
+}

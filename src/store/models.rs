@@ -1,0 +1,141 @@
+//! Trained models: the encoded `ModelInfo` (for Get and List) beside the encoded
+//! `FittedModel` (the numerical state, for Predict, Learn and Export).
+
+use super::{Store, db_error};
+use crate::error::{Error, Result};
+use crate::ids::ModelId;
+use sqlx::Row;
+
+/// One stored model; `info` is the encoded `mantra.v1.ModelInfo`, `model` the encoded
+/// `mantra.v1.FittedModel`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelRecord {
+    pub id: ModelId,
+    /// `exact` or `sogp`.
+    pub kind: String,
+    pub version: u64,
+    pub info: Vec<u8>,
+    pub model: Vec<u8>,
+    pub created_at: String,
+    pub updated_at: String,
+}
+
+impl Store {
+    /// Stores a newly trained model.
+    pub async fn insert_model(&self, record: &ModelRecord) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO models (id, kind, version, info, model, created_at, updated_at) \
+             VALUES (?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(record.id.as_str())
+        .bind(&record.kind)
+        .bind(record.version as i64)
+        .bind(&record.info)
+        .bind(&record.model)
+        .bind(&record.created_at)
+        .bind(&record.updated_at)
+        .execute(&self.pool)
+        .await
+        .map_err(db_error("store model"))?;
+        Ok(())
+    }
+
+    /// A model with its state.
+    pub async fn model(&self, id: &ModelId) -> Result<ModelRecord> {
+        let row = sqlx::query(
+            "SELECT id, kind, version, info, model, created_at, updated_at FROM models WHERE id = ?",
+        )
+        .bind(id.as_str())
+        .fetch_optional(&self.pool)
+        .await
+        .map_err(db_error("get model"))?
+        .ok_or_else(|| Error::not_found("model", id.as_str()))?;
+        Ok(ModelRecord {
+            id: id.clone(),
+            kind: row.try_get("kind").map_err(db_error("kind"))?,
+            version: row
+                .try_get::<i64, _>("version")
+                .map_err(db_error("version"))? as u64,
+            info: row.try_get("info").map_err(db_error("info"))?,
+            model: row.try_get("model").map_err(db_error("model"))?,
+            created_at: row.try_get("created_at").map_err(db_error("created_at"))?,
+            updated_at: row.try_get("updated_at").map_err(db_error("updated_at"))?,
+        })
+    }
+
+    /// Just the encoded `ModelInfo` of a model.
+    pub async fn model_info(&self, id: &ModelId) -> Result<Vec<u8>> {
+        sqlx::query_scalar("SELECT info FROM models WHERE id = ?")
+            .bind(id.as_str())
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(db_error("get model"))?
+            .ok_or_else(|| Error::not_found("model", id.as_str()))
+    }
+
+    /// A page of encoded `ModelInfo`s, oldest first, after position `after` (0 = start);
+    /// returns the position of the last one if more may follow.
+    pub async fn list_model_infos(
+        &self,
+        after: i64,
+        limit: u32,
+    ) -> Result<(Vec<Vec<u8>>, Option<i64>)> {
+        let rows = sqlx::query("SELECT seq, info FROM models WHERE seq > ? ORDER BY seq LIMIT ?")
+            .bind(after)
+            .bind(i64::from(limit) + 1)
+            .fetch_all(&self.pool)
+            .await
+            .map_err(db_error("list models"))?;
+        let more = rows.len() > limit as usize;
+        let mut infos = Vec::new();
+        let mut last = after;
+        for row in rows.iter().take(limit as usize) {
+            last = row.try_get("seq").map_err(db_error("seq"))?;
+            infos.push(row.try_get("info").map_err(db_error("info"))?);
+        }
+        Ok((infos, more.then_some(last)))
+    }
+
+    /// Replaces a model's state with a newer version (one statement, so readers see the old
+    /// or the new state, never a mix). A stale write, one whose version is not newer than the
+    /// stored one, is ignored. NOT_FOUND if the model was deleted meanwhile.
+    pub async fn update_model(
+        &self,
+        id: &ModelId,
+        version: u64,
+        info: &[u8],
+        model: &[u8],
+        updated_at: &str,
+    ) -> Result<()> {
+        let done = sqlx::query(
+            "UPDATE models SET version = ?, info = ?, model = ?, updated_at = ? \
+             WHERE id = ? AND version < ?",
+        )
+        .bind(version as i64)
+        .bind(info)
+        .bind(model)
+        .bind(updated_at)
+        .bind(id.as_str())
+        .bind(version as i64)
+        .execute(&self.pool)
+        .await
+        .map_err(db_error("update model"))?;
+        if done.rows_affected() == 0 {
+            // Either deleted or already at this version or newer.
+            self.model_info(id).await?;
+        }
+        Ok(())
+    }
+
+    pub async fn delete_model(&self, id: &ModelId) -> Result<()> {
+        let done = sqlx::query("DELETE FROM models WHERE id = ?")
+            .bind(id.as_str())
+            .execute(&self.pool)
+            .await
+            .map_err(db_error("delete model"))?;
+        if done.rows_affected() == 0 {
+            return Err(Error::not_found("model", id.as_str()));
+        }
+        Ok(())
+    }
+}

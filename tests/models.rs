@@ -1,0 +1,708 @@
+//! `ModelService` against a real server: models trained through the service predict exactly
+//! what the in-process core predicts, a Learn stream teaches a model online and persists it,
+//! exports decode, and bad requests get their statuses.
+
+mod common;
+
+use common::{TestApp, spawn_app, upload};
+use mantra::codec::{decode_f64s, encode_f64s};
+use mantra::gp::{
+    Dataset, ExactGpParams, PredictOptions, Prediction, Regressor, SeArdParams, SogpParams,
+    SogpSettings,
+};
+use mantra::proto::{self, model_service_client::ModelServiceClient};
+use prost::Message;
+use tonic::Code;
+use tonic::transport::Channel;
+
+const INPUTS: [&str; 3] = ["q1", "q2", "q3"];
+const OUTPUTS: [&str; 3] = ["x", "y", "z"];
+
+/// Forward kinematics of a small 3-joint arm (base yaw, two pitch links), closed form.
+fn fk(q: &[f64]) -> [f64; 3] {
+    let reach = 0.5 + 0.4 * q[1].cos() + 0.3 * (q[1] + q[2]).cos();
+    [
+        q[0].cos() * reach,
+        q[0].sin() * reach,
+        0.4 * q[1].sin() + 0.3 * (q[1] + q[2]).sin(),
+    ]
+}
+
+/// `rows` seeded joint samples in [-1.5, 1.5]³ and their end-effector positions.
+fn samples(rows: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
+    let mut rng = common::SplitMix(seed);
+    let mut x = Vec::new();
+    let mut y = Vec::new();
+    for _ in 0..rows {
+        let q: Vec<f64> = (0..3)
+            .map(|_| (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64 * 3.0 - 1.5)
+            .collect();
+        y.extend(fk(&q));
+        x.extend(q);
+    }
+    (x, y)
+}
+
+fn kernel() -> SeArdParams {
+    SeArdParams {
+        signal_var: 1.0,
+        length_scales: vec![1.0, 1.2, 1.5],
+        noise_var: 1e-4,
+    }
+}
+
+fn hyper() -> proto::Hyperparameters {
+    let k = kernel();
+    proto::Hyperparameters {
+        length_scales: k.length_scales,
+        signal_variance: k.signal_var,
+        noise_variance: k.noise_var,
+    }
+}
+
+fn matrix(rows: usize, cols: usize, data: &[f64]) -> proto::Matrix {
+    proto::Matrix {
+        rows: rows as u32,
+        cols: cols as u32,
+        data: encode_f64s(data),
+    }
+}
+
+fn values(m: &Option<proto::Matrix>) -> Vec<f64> {
+    decode_f64s(&m.as_ref().expect("matrix present").data).unwrap()
+}
+
+/// Uploads rows with columns `names` (x and y interleaved per row as q1 q2 q3 x y z).
+async fn upload_fk(app: &TestApp, x: &[f64], y: &[f64]) -> String {
+    let mut values = Vec::new();
+    for (q, p) in x.chunks_exact(3).zip(y.chunks_exact(3)) {
+        values.extend_from_slice(q);
+        values.extend_from_slice(p);
+    }
+    let names: Vec<&str> = INPUTS.iter().chain(&OUTPUTS).copied().collect();
+    let mut client = app.datasets().await;
+    upload(&mut client, "fk", &names, &values, 64 << 10)
+        .await
+        .unwrap()
+        .id
+}
+
+fn train_request(datasets: Vec<String>, kind: proto::ModelKind) -> proto::TrainModelRequest {
+    proto::TrainModelRequest {
+        dataset_ids: datasets,
+        kind: kind as i32,
+        hyperparameters: Some(hyper()),
+        ..Default::default()
+    }
+}
+
+async fn predict(
+    client: &mut ModelServiceClient<Channel>,
+    id: &str,
+    x: &[f64],
+    jacobian: bool,
+) -> proto::PredictResponse {
+    client
+        .predict(proto::PredictRequest {
+            model_id: id.into(),
+            inputs: Some(matrix(x.len() / 3, 3, x)),
+            jacobian,
+            include_noise: false,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+}
+
+/// Largest |a − b| / max(1, |b|).
+fn max_rel(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(a, b)| (a - b).abs() / b.abs().max(1.0))
+        .fold(0.0, f64::max)
+}
+
+fn assert_same(resp: &proto::PredictResponse, reference: &Prediction, tol: f64) {
+    assert!(max_rel(&values(&resp.mean), &reference.mean) <= tol);
+    assert!(max_rel(&values(&resp.variance), &reference.variance) <= tol);
+    if let Some(j) = &reference.jacobian {
+        assert!(max_rel(&values(&resp.jacobian), j) <= tol);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_exact_model_trained_through_the_service_predicts_what_the_core_predicts() {
+    let app = spawn_app().await;
+    let (x, y) = samples(300, 1);
+    let id = upload_fk(&app, &x, &y).await;
+    let mut models = app.models().await;
+    let info = models
+        .train(train_request(vec![id.clone()], proto::ModelKind::Exact))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(info.id.starts_with("md_"));
+    assert_eq!(info.kind, proto::ModelKind::Exact as i32);
+    assert_eq!(info.basis_vectors, 300);
+    assert_eq!(info.samples_seen, 300);
+    assert_eq!(info.version, 0);
+    assert!(
+        info.hyper_fit.is_none(),
+        "given hyperparameters are not fitted"
+    );
+    let names: Vec<&str> = info.inputs.iter().map(|c| c.name.as_str()).collect();
+    assert_eq!(names, INPUTS, "inputs default to the joint positions");
+    let names: Vec<&str> = info.outputs.iter().map(|c| c.name.as_str()).collect();
+    assert_eq!(
+        names, OUTPUTS,
+        "outputs default to the end-effector position"
+    );
+    assert_eq!(info.training[0].dataset_id, id);
+
+    let data = Dataset::new(&x, 3, &y, 3).unwrap();
+    let core = ExactGpParams::new(kernel()).fit(&data).unwrap();
+    let core_train = core.predict(&x, PredictOptions::default()).unwrap();
+    let nmse = mantra::gp::nmse(&core_train.mean, &y, 3);
+    assert!((info.train_nmse.unwrap() - nmse).abs() <= 1e-12 * nmse.max(1e-300));
+
+    let (xq, _) = samples(50, 2);
+    let opts = PredictOptions {
+        jacobian: true,
+        include_noise: false,
+    };
+    let reference = core.predict(&xq, opts).unwrap();
+    let resp = predict(&mut models, &info.id, &xq, true).await;
+    assert_eq!(resp.version, 0);
+    let jac = resp.jacobian.as_ref().unwrap();
+    assert_eq!((jac.rows, jac.cols), (50, 9));
+    assert_same(&resp, &reference, 1e-12);
+    // A second query is answered from the cached decoded model: still the same numbers.
+    assert_same(
+        &predict(&mut models, &info.id, &xq, true).await,
+        &reference,
+        1e-12,
+    );
+
+    // The export is the portable model; it rebuilds to the same predictions.
+    let bytes = models
+        .export(proto::ExportModelRequest {
+            id: info.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .data;
+    let fitted = proto::FittedModel::decode(&bytes[..]).unwrap();
+    assert_eq!(fitted.format_version, 1);
+    assert_eq!(fitted.info.as_ref(), Some(&info));
+    let (_, rebuilt) = mantra::service::gp_model_from_proto(&fitted).unwrap();
+    assert_eq!(rebuilt.predict(&xq, opts).unwrap(), reference);
+
+    // Models survive a restart.
+    let app = app.restart().await;
+    let mut models = app.models().await;
+    assert_same(
+        &predict(&mut models, &info.id, &xq, true).await,
+        &reference,
+        1e-12,
+    );
+    let got = models
+        .get(proto::GetModelRequest {
+            id: info.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(got, info);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sparse_model_with_room_for_every_row_equals_the_exact_model() {
+    let app = spawn_app().await;
+    let (x, y) = samples(200, 3);
+    let id = upload_fk(&app, &x, &y).await;
+    let mut models = app.models().await;
+    let exact = models
+        .train(train_request(vec![id.clone()], proto::ModelKind::Exact))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut req = train_request(vec![id], proto::ModelKind::Sogp);
+    req.capacity = Some(1000);
+    req.tolerance = Some(0.0);
+    let sparse = models.train(req).await.unwrap().into_inner();
+    assert_eq!(sparse.basis_vectors, 200);
+    assert_eq!(sparse.capacity, 1000);
+    let (xq, _) = samples(40, 4);
+    let a = predict(&mut models, &exact.id, &xq, false).await;
+    let b = predict(&mut models, &sparse.id, &xq, false).await;
+    assert!(max_rel(&values(&b.mean), &values(&a.mean)) < 1e-8);
+    assert!(max_rel(&values(&b.variance), &values(&a.variance)) < 1e-8);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn training_on_several_data_sets_maps_columns_by_name() {
+    let app = spawn_app().await;
+    let (x1, y1) = samples(120, 5);
+    let (x2, y2) = samples(80, 6);
+    let first = upload_fk(&app, &x1, &y1).await;
+    // The second data set has its columns in another order, plus one the model ignores.
+    let mut shuffled = Vec::new();
+    for (q, p) in x2.chunks_exact(3).zip(y2.chunks_exact(3)) {
+        shuffled.extend_from_slice(&[p[2], 7.0, q[1], p[0], q[0], q[2], p[1]]);
+    }
+    let mut client = app.datasets().await;
+    let second = upload(
+        &mut client,
+        "transferred",
+        &["z", "mass", "q2", "x", "q1", "q3", "y"],
+        &shuffled,
+        4096,
+    )
+    .await
+    .unwrap()
+    .id;
+    let mut models = app.models().await;
+    let info = models
+        .train(train_request(
+            vec![first.clone(), second.clone()],
+            proto::ModelKind::Exact,
+        ))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.samples_seen, 200);
+    assert_eq!(info.training.len(), 2);
+
+    let x: Vec<f64> = x1.iter().chain(&x2).copied().collect();
+    let y: Vec<f64> = y1.iter().chain(&y2).copied().collect();
+    let core = ExactGpParams::new(kernel())
+        .fit(&Dataset::new(&x, 3, &y, 3).unwrap())
+        .unwrap();
+    let (xq, _) = samples(30, 7);
+    let reference = core.predict(&xq, PredictOptions::default()).unwrap();
+    assert_same(
+        &predict(&mut models, &info.id, &xq, false).await,
+        &reference,
+        1e-12,
+    );
+
+    // A data set without one of the model's columns is named in the error.
+    let mut client = app.datasets().await;
+    let partial = upload(&mut client, "partial", &["q1", "q2", "x"], &[0.0; 9], 4096)
+        .await
+        .unwrap()
+        .id;
+    let err = models
+        .train(train_request(
+            vec![first, partial.clone()],
+            proto::ModelKind::Exact,
+        ))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(err.message().starts_with("inputs: "), "{}", err.message());
+    assert!(
+        err.message().contains(&partial) && err.message().contains("'q3'"),
+        "{}",
+        err.message()
+    );
+}
+
+/// Sends one Learn message per sample (with a query), like a control loop, and returns the
+/// responses.
+async fn learn_loop(
+    models: &mut ModelServiceClient<Channel>,
+    id: &str,
+    x: &[f64],
+    y: &[f64],
+    query: &[f64],
+    persist_every: u32,
+) -> Result<Vec<proto::LearnResponse>, tonic::Status> {
+    let mut pending = x
+        .chunks_exact(3)
+        .zip(y.chunks_exact(3))
+        .enumerate()
+        .map(|(i, (q, p))| proto::LearnRequest {
+            model_id: if i == 0 { id.into() } else { String::new() },
+            inputs: Some(matrix(1, 3, q)),
+            outputs: Some(matrix(1, 3, p)),
+            query: Some(matrix(1, 3, query)),
+            persist_every,
+            ..Default::default()
+        });
+    // The server reads the first message before it answers the call, so send it first.
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(pending.next().expect("at least one sample"))
+        .await
+        .unwrap();
+    let mut tx = Some(tx);
+    let mut stream = models
+        .learn(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await?
+        .into_inner();
+    let mut out = Vec::new();
+    while let Some(r) = stream.message().await? {
+        out.push(r);
+        match pending.next() {
+            // A send fails only when the server has ended the stream; its status follows.
+            Some(m) => {
+                if let Some(tx) = &tx {
+                    let _ = tx.send(m).await;
+                }
+            }
+            None => tx = None,
+        }
+    }
+    Ok(out)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learn_stream_teaches_a_sparse_model_online_and_persists_it() {
+    let app = spawn_app().await;
+    let (x, y) = samples(260, 8);
+    let (x0, y0) = (&x[..100 * 3], &y[..100 * 3]);
+    let (x1, y1) = (&x[100 * 3..], &y[100 * 3..]);
+    let id = upload_fk(&app, x0, y0).await;
+    let mut models = app.models().await;
+    let mut req = train_request(vec![id], proto::ModelKind::Sogp);
+    req.capacity = Some(60);
+    let info = models.train(req).await.unwrap().into_inner();
+    assert_eq!(info.basis_vectors, 60);
+
+    // The in-process twin: the same training, then the same online samples in order.
+    let params = SogpParams {
+        kernel: kernel(),
+        settings: SogpSettings {
+            novelty_tol: 1e-6,
+            ..SogpSettings::with_capacity(60)
+        },
+    };
+    let mut twin = params.fit(&Dataset::new(x0, 3, y0, 3).unwrap()).unwrap();
+    let query = [0.3, -0.2, 0.5];
+    let responses = learn_loop(&mut models, &info.id, x1, y1, &query, 50)
+        .await
+        .unwrap();
+    assert_eq!(responses.len(), 160);
+    for (i, (r, (q, p))) in responses
+        .iter()
+        .zip(x1.chunks_exact(3).zip(y1.chunks_exact(3)))
+        .enumerate()
+    {
+        twin.update(q, p).unwrap();
+        assert_eq!(r.version, i as u64 + 1, "one version per sample");
+        assert_eq!(r.learned, 1);
+        assert_eq!(r.persisted_version, (i as u64 + 1) / 50 * 50);
+        let reference = twin.predict(&query, PredictOptions::default()).unwrap();
+        assert!(max_rel(&values(&r.mean), &reference.mean) <= 1e-12);
+        assert!(max_rel(&values(&r.variance), &reference.variance) <= 1e-12);
+        assert!(r.basis_vectors <= 60);
+    }
+
+    // The stream's end persisted the last version; Predict now answers from it.
+    let got = models
+        .get(proto::GetModelRequest {
+            id: info.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(got.version, 160);
+    assert_eq!(got.samples_seen, 260);
+    let (xq, _) = samples(20, 9);
+    let reference = twin.predict(&xq, PredictOptions::default()).unwrap();
+    let resp = predict(&mut models, &info.id, &xq, false).await;
+    assert_eq!(resp.version, 160);
+    assert_same(&resp, &reference, 1e-12);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_exact_model_learns_up_to_its_row_limit_and_then_fails_precondition() {
+    let app = spawn_app().await;
+    let (x, y) = samples(60, 10);
+    let id = upload_fk(&app, &x[..50 * 3], &y[..50 * 3]).await;
+    let mut models = app.models().await;
+    let mut req = train_request(vec![id], proto::ModelKind::Exact);
+    req.max_rows = Some(55);
+    let info = models.train(req).await.unwrap().into_inner();
+    // Learn rows 50..55, always asking for row 54.
+    let query = x[162..165].to_vec();
+    let ok = learn_loop(&mut models, &info.id, &x[150..165], &y[150..165], &query, 0)
+        .await
+        .unwrap();
+    let last = ok.last().unwrap();
+    assert_eq!(last.basis_vectors, 55);
+    assert_eq!(last.version, 5);
+    // With σ_n² = 1e-4 (standardized) the GP nearly interpolates a row it has learned.
+    let miss = values(&last.mean)
+        .iter()
+        .zip(&y[162..165])
+        .map(|(m, t)| (m - t).abs())
+        .fold(0.0, f64::max);
+    assert!(miss < 1e-2, "{miss}");
+
+    let err = learn_loop(&mut models, &info.id, &x[165..], &y[165..], &query, 0)
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{}", err.message());
+    assert!(err.message().contains("limit is 55"), "{}", err.message());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_second_learn_stream_on_the_same_model_is_aborted() {
+    let app = spawn_app().await;
+    let (x, y) = samples(40, 11);
+    let id = upload_fk(&app, &x, &y).await;
+    let mut models = app.models().await;
+    let info = models
+        .train(train_request(vec![id], proto::ModelKind::Sogp))
+        .await
+        .unwrap()
+        .into_inner();
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(proto::LearnRequest {
+        model_id: info.id.clone(),
+        query: Some(matrix(1, 3, &[0.0, 0.0, 0.0])),
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let mut first = models
+        .learn(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let r = first.message().await.unwrap().unwrap();
+    assert_eq!(r.learned, 0);
+    assert_eq!(values(&r.mean).len(), 3);
+
+    let mut other = app.models().await;
+    let err = learn_loop(&mut other, &info.id, &x[..3], &y[..3], &[0.0; 3], 0)
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Aborted, "{}", err.message());
+    drop(tx);
+    assert!(first.message().await.unwrap().is_none());
+    // Once the first stream has ended, the model can be learned again.
+    let mut again = app.models().await;
+    let mut tries = 0;
+    loop {
+        match learn_loop(&mut again, &info.id, &x[..3], &y[..3], &[0.0; 3], 0).await {
+            Ok(r) => {
+                assert_eq!(r[0].version, 1);
+                break;
+            }
+            Err(e) if e.code() == Code::Aborted && tries < 100 => {
+                tries += 1;
+                tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+            }
+            Err(e) => panic!("{e}"),
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_requests_get_statuses_that_name_the_field_and_store_nothing() {
+    let app = spawn_app().await;
+    let (x, y) = samples(30, 12);
+    let id = upload_fk(&app, &x, &y).await;
+    let mut models = app.models().await;
+    let info = models
+        .train(train_request(vec![id.clone()], proto::ModelKind::Sogp))
+        .await
+        .unwrap()
+        .into_inner();
+
+    let train_cases: Vec<(proto::TrainModelRequest, &str)> = vec![
+        (
+            proto::TrainModelRequest {
+                capacity: Some(0),
+                ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
+            },
+            "capacity: ",
+        ),
+        (
+            proto::TrainModelRequest {
+                inputs: Some(proto::ColumnSelection {
+                    names: vec!["q1".into(), "q7".into()],
+                    roles: vec![],
+                }),
+                ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
+            },
+            "inputs.names: unknown column 'q7'",
+        ),
+        (
+            train_request(vec![], proto::ModelKind::Sogp),
+            "dataset_ids: ",
+        ),
+        (
+            proto::TrainModelRequest {
+                hyperparameters: Some(proto::Hyperparameters {
+                    length_scales: vec![1.0, 1.0],
+                    ..hyper()
+                }),
+                ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
+            },
+            "hyperparameters.length_scales: 2 length scales for 3 inputs",
+        ),
+        (
+            proto::TrainModelRequest {
+                hyperparameters: Some(proto::Hyperparameters {
+                    noise_variance: -1.0,
+                    ..hyper()
+                }),
+                ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
+            },
+            "hyperparameters.noise_variance: ",
+        ),
+        (
+            proto::TrainModelRequest {
+                tolerance: Some(f64::NAN),
+                ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
+            },
+            "tolerance: ",
+        ),
+        (
+            proto::TrainModelRequest {
+                max_rows: Some(10),
+                ..train_request(vec![id.clone()], proto::ModelKind::Exact)
+            },
+            "max_rows: the exact GP takes at most 10 rows",
+        ),
+        (
+            proto::TrainModelRequest {
+                outputs: Some(proto::ColumnSelection {
+                    names: vec!["q1".into()],
+                    roles: vec![],
+                }),
+                ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
+            },
+            "outputs: column 'q1' is selected as an input and as an output",
+        ),
+        (
+            proto::TrainModelRequest {
+                kind: 9,
+                ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
+            },
+            "kind: ",
+        ),
+    ];
+    for (req, expected) in train_cases {
+        let err = models.train(req).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{}", err.message());
+        assert!(
+            err.message().starts_with(expected),
+            "{} should start with {expected}",
+            err.message()
+        );
+    }
+    let err = models
+        .train(train_request(
+            vec!["ds_0123456789abcdef0123456789".into()],
+            proto::ModelKind::Sogp,
+        ))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+
+    let bad_predicts: Vec<(proto::Matrix, &str)> = vec![
+        (
+            matrix(1, 3, &[0.0, f64::NAN, 0.0]),
+            "inputs: row 0, column 1 is NaN",
+        ),
+        (
+            matrix(1, 2, &[0.0, 0.0]),
+            "inputs: 2 columns, but the model has 3",
+        ),
+        (
+            proto::Matrix {
+                rows: 2,
+                cols: 3,
+                data: vec![0; 8],
+            },
+            "inputs: 8 bytes do not hold 2 × 3",
+        ),
+        (matrix(0, 3, &[]), "inputs: give at least one row"),
+    ];
+    for (inputs, expected) in bad_predicts {
+        let err = models
+            .predict(proto::PredictRequest {
+                model_id: info.id.clone(),
+                inputs: Some(inputs),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{}", err.message());
+        assert!(
+            err.message().starts_with(expected),
+            "{} should start with {expected}",
+            err.message()
+        );
+    }
+    let err = models
+        .predict(proto::PredictRequest {
+            model_id: "md_0123456789abcdef0123456789".into(),
+            inputs: Some(matrix(1, 3, &[0.0; 3])),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    let err = models
+        .get(proto::GetModelRequest { id: id.clone() })
+        .await
+        .unwrap_err();
+    assert_eq!(
+        err.code(),
+        Code::InvalidArgument,
+        "a data set id is not a model id"
+    );
+
+    // A Learn message whose inputs and outputs disagree on the row count.
+    let (tx, rx) = tokio::sync::mpsc::channel(2);
+    tx.send(proto::LearnRequest {
+        model_id: info.id.clone(),
+        inputs: Some(matrix(2, 3, &x[..6])),
+        outputs: Some(matrix(1, 3, &y[..3])),
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    drop(tx);
+    let mut stream = models
+        .learn(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let err = stream.message().await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(
+        err.message()
+            .starts_with("outputs: 1 rows of outputs for 2 rows"),
+        "{}",
+        err.message()
+    );
+
+    // Only the first, good model was stored.
+    let list = models
+        .list(proto::ListModelsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(list.models.len(), 1);
+    assert_eq!(list.models[0].id, info.id);
+
+    models
+        .delete(proto::DeleteModelRequest {
+            id: info.id.clone(),
+        })
+        .await
+        .unwrap();
+    let err = models
+        .get(proto::GetModelRequest { id: info.id })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+}
