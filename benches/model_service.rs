@@ -5,7 +5,8 @@
 //!
 //! `cargo bench --bench model_service` (see README, "Benchmarks"). Environment:
 //! `MODEL_BENCH_CAPACITY` (default 200), `MODEL_BENCH_STEPS` (lockstep round trips, default
-//! 5000).
+//! 5000), and `MANTRA_BENCH_PYTHON` with `MANTRA_BENCH_STUBS` to run the same loop from
+//! Python grpcio (`benches/learn_loop.py`).
 
 use mantra::codec::{decode_f64s, encode_f64s};
 use mantra::proto::{self, model_service_client::ModelServiceClient};
@@ -215,4 +216,35 @@ async fn main() {
         percentile(&times, 0.999),
         percentile(&times, 1.0)
     );
+
+    if let (Ok(python), Ok(stubs)) = (
+        std::env::var("MANTRA_BENCH_PYTHON"),
+        std::env::var("MANTRA_BENCH_STUBS"),
+    ) {
+        let out = std::process::Command::new(python)
+            .arg("benches/learn_loop.py")
+            .args(["--server", &url, "--model", &info.id])
+            .args(["--steps", &steps.to_string()])
+            .env("PYTHONPATH", stubs)
+            .output()
+            .expect("runs the Python client");
+        let text = String::from_utf8_lossy(&out.stdout);
+        let figures: Vec<String> = text
+            .lines()
+            .filter_map(|l| l.split_once('='))
+            .map(|(k, v)| format!("{k} {v} µs"))
+            .collect();
+        println!(
+            "Learn round trip from Python grpcio (same loop): {}",
+            figures.join(", ")
+        );
+        if !out.status.success() {
+            eprintln!(
+                "python client failed: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+    } else {
+        println!("(set MANTRA_BENCH_PYTHON and MANTRA_BENCH_STUBS for the Python client)");
+    }
 }
