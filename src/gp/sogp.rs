@@ -1,32 +1,53 @@
 //! Sparse online Gaussian process (Csató & Opper, *Sparse on-line Gaussian processes*, 2002).
 //!
-//! The posterior over f after t samples is parameterized by a set of basis vectors (BV)
-//! b_1..b_B (standardized inputs), a weight matrix α (B × m, one column per output) and a
-//! symmetric B × B matrix C shared by all outputs:
+//! The posterior over f after t samples is that of Csató & Opper, parameterized by a set of
+//! basis vectors (BV) b_1..b_B (standardized inputs), a weight matrix α (B × m, one column per
+//! output) and a symmetric B × B matrix C shared by all outputs:
 //!
-//! m_j(z) = Σ_i α_ij k(z, b_i),  σ²(z) = k(z, z) + k_zᵀ C k_z  (latent; clamped at ≥ 0),
+//! m_j(z) = Σ_i α_ij k(z, b_i),  σ²(z) = k(z, z) + k_zᵀ C k_z  (latent),
 //!
-//! and Q = K_BB⁻¹ is kept alongside (updated recursively, recomputed from a Cholesky factor of
-//! K_BB every `refresh_every` updates). C and Q are stored as lower triangles, so they are
-//! symmetric by construction and every O(B²) pass touches half of each matrix.
+//! with Q = K_BB⁻¹. **It is not stored that way.** On smooth data with long length scales
+//! (the WAM's forward kinematics) K_BB is singular to working precision after a few BVs, the
+//! entries of Q and C grow like its condition number, and σ_z² = k** + kᵀCk or
+//! γ = k** − kᵀQk are then differences of huge numbers: a recursively updated Q and C lose
+//! positive definiteness within tens of samples and the predictions turn NaN. Instead:
 //!
-//! **Update** with a sample (z, y) (standardized), k = k(B, z), k** = σ_f²:
-//! σ_z² = k** + kᵀCk, q_j = (y_j − kᵀα_j)/(σ_n² + σ_z²), r = −1/(σ_n² + σ_z²);
-//! ê = Q k, novelty γ = k** − kᵀê (clamped at ≥ 0).
-//! * γ > tol·σ_f² (**full update**, z becomes a BV): s = [Ck; 1],
-//!   α ← [α; 0] + s qᵀ, C ← [C 0; 0 0] + r s sᵀ, Q ← [Q 0; 0 0] + γ⁻¹ [ê; −1][ê; −1]ᵀ.
-//! * otherwise (**projection update**, z is represented by its projection Σ ê_i k(·, b_i)):
-//!   s = Ck + ê, α ← α + s qᵀ, C ← C + r s sᵀ.
+//! * L, the lower **Cholesky factor of K_BB** (K_BB = L Lᵀ), is maintained: a new BV appends
+//!   the row [wᵀ, √γ] with w = L⁻¹k (forward substitution, backward stable), a deletion
+//!   re-triangularizes with Givens rotations, and every `refresh_every` updates it is
+//!   recomputed from the basis vectors;
+//! * the posterior lives in **whitened coordinates** u = L⁻¹ f_B (prior N(0, I)): mean β
+//!   (B × m) and covariance Σ̃ (0 ≼ Σ̃ ≼ I, lower triangle stored). Then
+//!   γ = k** − ‖w‖², m_j(z) = wᵀβ_j, σ²(z) = γ + wᵀΣ̃w, and every quantity is O(1);
+//! * α = L⁻ᵀβ and diag(Q + C) = diag(L⁻ᵀΣ̃L⁻¹) are maintained for the deletion scores and
+//!   recomputed exactly at each refresh; C = L⁻ᵀ(Σ̃ − I)L⁻¹ and Q are formed only for
+//!   snapshots.
+//!
+//! **Update** with a sample (z, y) (standardized), k = k(B, z), k** = σ_f², w = L⁻¹k:
+//! novelty γ = k** − ‖w‖² (clamped at ≥ 0), σ_z² = γ + wᵀΣ̃w,
+//! q_j = (y_j − wᵀβ_j)/(σ_n² + σ_z²), r = −1/(σ_n² + σ_z²).
+//! * γ > tol·σ_f² (**full update**, z becomes a BV): L ← [L 0; wᵀ √γ], β ← [β; 0],
+//!   Σ̃ ← [Σ̃ 0; 0 1] (the new coordinate has its prior), w ← [w; √γ];
+//! * otherwise (**projection update**) the basis is unchanged;
+//!
+//! then, with v = Σ̃w: β ← β + v qᵀ, Σ̃ ← Σ̃ + r v vᵀ (a Kalman step: the posterior of u given
+//! the projected observation, so Σ̃ stays a covariance). In Csató–Opper terms s = L⁻ᵀv equals
+//! Ck + Qk (projection) or [Ck; 1] (full update), and α ← α + s qᵀ, C ← C + r s sᵀ.
 //!
 //! **Deletion** when B exceeds the capacity: the BV with the lowest score
-//! ε_i = ‖α_i‖² / (Q_ii + C_ii) (α_i the i-th row, summed over outputs) is removed. With
-//! q* = Q_ii, c* = C_ii, Q*, C* the rest of the i-th columns and α* the i-th row:
-//! α̂ = α − Q* α*/q*, Ĉ = C + c* Q*Q*ᵀ/q*² − (Q*C*ᵀ + C*Q*ᵀ)/q*, Q̂ = Q − Q*Q*ᵀ/q*.
-//! Deleting a BV that carries no information (α_i = 0, C_i· = 0) restores the previous state
-//! exactly, and with unlimited capacity and tolerance ~0 every sample is a full update, so
+//! ε_i = ‖α_i‖² / (Q_ii + C_ii) (α_i the i-th row, summed over outputs) is removed. The
+//! Csató–Opper equations (q* = Q_ii, c* = C_ii, Q*, C* the rest of the i-th columns, α* the
+//! i-th row: α̂ = α − Q* α*/q*, Ĉ = C + c* Q*Q*ᵀ/q*² − (Q*C*ᵀ + C*Q*ᵀ)/q*, Q̂ = Q − Q*Q*ᵀ/q*)
+//! are, in whitened coordinates, a marginalization: once BV i is last in the factor's order,
+//! its own coordinate is dropped from β and Σ̃ ([`Sogp::delete_basis_vector`]). If the
+//! lowest-scoring BV is the one just added, add-then-delete equals the projection update.
+//! Deleting a BV that carries no information (α_i = 0, C_i· = 0) restores the previous state,
+//! and with unlimited capacity and tolerance ~0 every sample is a full update, so
 //! α = (K + σ_n² I)⁻¹ Y and C = −(K + σ_n² I)⁻¹: the exact GP.
+//!
+//! Every step is O(B²): forward/back substitutions with L, one product with Σ̃, rank-one
+//! updates, and for a deletion B − i Givens rotations on L and Σ̃.
 
-use faer::linalg::solvers::DenseSolveCore;
 use faer::{Mat, Side};
 
 use crate::gp::error::{GpError, check_finite};
@@ -42,16 +63,16 @@ use crate::gp::{OnlineRegressor, Regressor, emit_raw};
 pub struct SogpSettings {
     /// Maximum number of basis vectors (≥ 1; `usize::MAX` = unlimited).
     pub capacity: usize,
-    /// Full update when γ > `novelty_tol`·σ_f², projection update otherwise.
+    /// Full update when γ > `novelty_tol`·σ_f², projection update otherwise (the threshold
+    /// is never below 1e-12·σ_f², the smallest pivot the Cholesky factor accepts).
     pub novelty_tol: f64,
-    /// Recompute Q from a Cholesky factor of K_BB (and symmetrize C) every this many updates
-    /// (0 = never).
+    /// Recompute the Cholesky factor of K_BB from the basis vectors (and α, diag(Q + C) from
+    /// it) every this many updates (0 = never). O(B³) when it happens.
     pub refresh_every: usize,
     /// Floor on the noise variance used by the updates (standardized units), default 1e-6.
-    /// The C parameterization computes σ_z² = k** + kᵀCk by cancellation with an absolute
-    /// error ≈ ε_mach·‖C‖·B·σ_f², and ‖C‖ ≈ 1/σ_n²; below ~1e-6 that error exceeds σ_n² and
-    /// the recursion diverges. The effective σ_n² = max(kernel.noise_var, min_noise_var) is
-    /// what [`Regressor::noise_var`] reports.
+    /// Each Kalman step on Σ̃ amplifies rounding by about σ_f²/σ_n², so the floor bounds that
+    /// amplification. The effective σ_n² = max(kernel.noise_var, min_noise_var) is what
+    /// [`Regressor::noise_var`] reports.
     pub min_noise_var: f64,
 }
 
@@ -140,9 +161,10 @@ pub enum UpdateKind {
 pub struct Invariants {
     pub size: usize,
     pub capacity: usize,
-    /// max |C_ij − C_ji|.
+    /// max |Σ̃_ij − Σ̃_ji| of the whitened posterior covariance (C = L⁻ᵀ(Σ̃ − I)L⁻¹), as read
+    /// by the model: 0 by construction (one triangle stored).
     pub asymmetry_c: f64,
-    /// max |Q_ij − Q_ji|.
+    /// max |Q_ij − Q_ji|: 0, Q = L⁻ᵀL⁻¹ is never stored (only its Cholesky factor).
     pub asymmetry_q: f64,
     /// min_i (Q_ii + C_ii), which must stay > 0 (+∞ when empty).
     pub min_q_plus_c: f64,
@@ -199,20 +221,6 @@ impl Square {
             self.data[j * self.stride + last] = 0.0;
         }
     }
-    /// Swaps rows and columns `a` and `b` (mirrors the lower triangle first).
-    fn swap(&mut self, a: usize, b: usize) {
-        if a == b {
-            return;
-        }
-        self.symmetrize();
-        let s = self.stride;
-        for j in 0..self.n {
-            self.data.swap(a * s + j, b * s + j);
-        }
-        for i in 0..self.n {
-            self.data.swap(i * s + a, i * s + b);
-        }
-    }
     /// Adds `scale · u vᵀ` to the lower triangle of the leading `u.len()` block (callers pass
     /// u = v, or the two halves u vᵀ + v uᵀ of a symmetric rank-2 term).
     #[inline]
@@ -261,15 +269,6 @@ impl Square {
         }
         m
     }
-    /// Mirrors the lower triangle into the upper one.
-    fn symmetrize(&mut self) {
-        let s = self.stride;
-        for i in 0..self.n {
-            for j in 0..i {
-                self.data[j * s + i] = self.data[i * s + j];
-            }
-        }
-    }
     /// max |A_ij − A_ji| of the stored entries (meaningful on a mirrored or loaded matrix).
     fn raw_asymmetry(&self) -> f64 {
         let s = self.stride;
@@ -294,7 +293,39 @@ impl Square {
     }
 }
 
+/// x ← L⁻¹ x (forward substitution) for the lower-triangular `l` of size `l.n`.
+#[inline]
+fn forward_solve(l: &Square, x: &mut [f64]) {
+    for i in 0..l.n {
+        let row = l.lower(i);
+        let s = dot(&row[..i], &x[..i]);
+        x[i] = (x[i] - s) / row[i];
+    }
+}
+
+/// x ← L⁻ᵀ x (back substitution, row-oriented axpy form) for the lower-triangular `l`.
+#[inline]
+fn backward_solve(l: &Square, x: &mut [f64]) {
+    for i in (0..l.n).rev() {
+        let row = l.lower(i);
+        let xi = x[i] / row[i];
+        x[i] = xi;
+        for (xj, lij) in x[..i].iter_mut().zip(&row[..i]) {
+            *xj -= lij * xi;
+        }
+    }
+}
+
 /// A fitted (and still learning) sparse online GP.
+///
+/// Internally the posterior is kept in **whitened** coordinates: with L the lower Cholesky
+/// factor of K_BB (K_BB = L Lᵀ), f_B = L u and u has prior N(0, I); the posterior over u is
+/// N(β, Σ̃). For an input z with k = k(B, z) and w = L⁻¹ k:
+/// γ = k** − ‖w‖², m_j(z) = wᵀβ_j, σ²(z) = γ + wᵀΣ̃w.
+/// Every entry of w, β and Σ̃ is O(1) whatever the conditioning of K_BB (0 ≼ Σ̃ ≼ I), which is
+/// what keeps the recursion finite when K_BB is nearly singular. The Csató–Opper quantities
+/// are α = K_BB⁻¹ m_B = L⁻ᵀβ, Q = K_BB⁻¹ = L⁻ᵀL⁻¹ and C = L⁻ᵀ(Σ̃ − I)L⁻¹ (so Q + C =
+/// L⁻ᵀΣ̃L⁻¹ ≽ 0); α and diag(Q + C) are maintained for the deletion scores.
 #[derive(Debug, Clone)]
 pub struct Sogp {
     kernel: SeArdParams,
@@ -306,24 +337,37 @@ pub struct Sogp {
     n_in: usize,
     n_out: usize,
     basis: Vec<f64>,
+    /// Lower Cholesky factor of K_BB (lower triangle).
+    l: Square,
+    /// Whitened mean β (B × n_out).
+    beta: Vec<f64>,
+    /// Whitened posterior covariance Σ̃ (lower triangle).
+    sigma: Square,
+    /// α = L⁻ᵀβ (B × n_out), maintained (recomputed at each refresh).
     alpha: Vec<f64>,
-    c: Square,
-    q: Square,
+    /// diag(Q + C), maintained (recomputed at each refresh).
+    p_diag: Vec<f64>,
     since_refresh: usize,
     samples_seen: u64,
     last_refresh_jitter: f64,
     // Scratch buffers (not part of the state).
     z: Vec<f64>,
     k: Vec<f64>,
-    ck: Vec<f64>,
-    e: Vec<f64>,
+    w: Vec<f64>,
+    v: Vec<f64>,
     s: Vec<f64>,
+    e: Vec<f64>,
     qv: Vec<f64>,
     t1: Vec<f64>,
     t2: Vec<f64>,
 }
 
 /// Plain-data snapshot of a [`Sogp`]; [`Sogp::from_state`] rebuilds it exactly.
+///
+/// `alpha`, `c` and `q` are the Csató–Opper parameters (α, C, Q = K_BB⁻¹), derived from the
+/// whitened representation in `chol`, `beta`, `sigma` and `p_diag`. A snapshot whose whitened
+/// fields are empty (an older snapshot) is rebuilt from `basis`, `alpha` and `c` instead,
+/// which is exact in exact arithmetic but loses accuracy when K_BB is ill-conditioned.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SogpState {
     pub kernel: SeArdParams,
@@ -342,6 +386,14 @@ pub struct SogpState {
     pub q: Vec<f64>,
     pub updates_since_refresh: usize,
     pub samples_seen: u64,
+    /// B × B, lower Cholesky factor L of K_BB (zeros above the diagonal); empty = rebuild.
+    pub chol: Vec<f64>,
+    /// B × n_out, whitened mean β = Lᵀα.
+    pub beta: Vec<f64>,
+    /// B × B, whitened posterior covariance Σ̃ = I + LᵀCL.
+    pub sigma: Vec<f64>,
+    /// B, diag(Q + C) as maintained for the deletion scores.
+    pub p_diag: Vec<f64>,
 }
 
 impl Sogp {
@@ -380,17 +432,20 @@ impl Sogp {
             n_in,
             n_out,
             basis: Vec::new(),
+            l: Square::default(),
+            beta: Vec::new(),
+            sigma: Square::default(),
             alpha: Vec::new(),
-            c: Square::default(),
-            q: Square::default(),
+            p_diag: Vec::new(),
             since_refresh: 0,
             samples_seen: 0,
             last_refresh_jitter: 0.0,
             z: vec![0.0; n_in],
             k: Vec::new(),
-            ck: Vec::new(),
-            e: Vec::new(),
+            w: Vec::new(),
+            v: Vec::new(),
             s: Vec::new(),
+            e: Vec::new(),
             qv: vec![0.0; n_out],
             t1: Vec::new(),
             t2: Vec::new(),
@@ -399,12 +454,12 @@ impl Sogp {
 
     /// Number of basis vectors.
     pub fn len(&self) -> usize {
-        self.c.n
+        self.l.n
     }
 
     /// True when no basis vector has been added yet.
     pub fn is_empty(&self) -> bool {
-        self.c.n == 0
+        self.l.n == 0
     }
 
     /// Settings in force.
@@ -427,7 +482,8 @@ impl Sogp {
         self.samples_seen
     }
 
-    /// Jitter used by the last refresh of Q (0 if none was needed).
+    /// Jitter used by the last refresh (always 0: a K_BB that needs jitter keeps its
+    /// incrementally maintained factor instead).
     pub fn last_refresh_jitter(&self) -> f64 {
         self.last_refresh_jitter
     }
@@ -437,13 +493,33 @@ impl Sogp {
         &self.basis
     }
 
+    /// Smallest pivot L_ii² of the Cholesky factor of K_BB, relative to σ_f² (+∞ when empty):
+    /// a conditioning figure, ≥ the effective novelty threshold whenever no deletion reordered
+    /// the basis.
+    pub fn min_relative_pivot(&self) -> f64 {
+        (0..self.len())
+            .map(|i| {
+                let d = self.l.lower(i)[i];
+                d * d / self.kernel.signal_var
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// The novelty threshold γ_min: a sample with γ > γ_min becomes a basis vector. It is
+    /// `novelty_tol`·σ_f², but never below 1e-12·σ_f² (a smaller pivot would make the
+    /// Cholesky factor of K_BB singular to working precision).
+    fn novelty_threshold(&self) -> f64 {
+        self.settings.novelty_tol.max(1e-12) * self.kernel.signal_var
+    }
+
     fn resize_scratch(&mut self) {
         let b = self.len() + 1;
         for v in [
             &mut self.k,
-            &mut self.ck,
-            &mut self.e,
+            &mut self.w,
+            &mut self.v,
             &mut self.s,
+            &mut self.e,
             &mut self.t1,
             &mut self.t2,
         ] {
@@ -453,7 +529,8 @@ impl Sogp {
         }
     }
 
-    /// k = k(B, z), ck = C k, ê = Q k for the standardized `self.z`; returns (σ_z², γ).
+    /// For the standardized `self.z`: k = k(B, z), w = L⁻¹k, v = Σ̃w; returns (σ_z², γ) with
+    /// γ = k** − ‖w‖² and σ_z² = γ + wᵀΣ̃w, each clamped at ≥ 0.
     fn project(&mut self) -> (f64, f64) {
         self.resize_scratch();
         let b = self.len();
@@ -464,35 +541,49 @@ impl Sogp {
             &self.z,
             &mut self.k[..b],
         );
-        self.c.mat_vec(&self.k[..b], &mut self.ck[..b]);
-        self.q.mat_vec(&self.k[..b], &mut self.e[..b]);
-        let kss = self.kernel.signal_var;
-        let kck: f64 = self.k[..b]
-            .iter()
-            .zip(&self.ck[..b])
-            .map(|(a, c)| a * c)
-            .sum();
-        let kqk: f64 = self.k[..b]
-            .iter()
-            .zip(&self.e[..b])
-            .map(|(a, c)| a * c)
-            .sum();
-        ((kss + kck).max(0.0), (kss - kqk).max(0.0))
+        self.w[..b].copy_from_slice(&self.k[..b]);
+        forward_solve(&self.l, &mut self.w[..b]);
+        self.sigma.mat_vec(&self.w[..b], &mut self.v[..b]);
+        let ww = dot(&self.w[..b], &self.w[..b]);
+        let wsw = dot(&self.w[..b], &self.v[..b]).max(0.0);
+        let gamma = (self.kernel.signal_var - ww).max(0.0);
+        (gamma + wsw, gamma)
     }
 
-    /// Appends the standardized `self.z` as a BV with zero weight: α row 0, C row/column 0,
-    /// Q ← [Q 0; 0 0] + γ⁻¹ [ê; −1][ê; −1]ᵀ. Needs `project` first.
+    /// Appends the standardized `self.z` as a BV with zero weight (β and α rows 0, Σ̃'s new
+    /// row and column those of the prior, e_B), L ← [L 0; wᵀ √γ]; then w ← [w; √γ] and
+    /// v ← [v; √γ] are the whitened kernel vector and Σ̃w of z in the grown basis. Needs
+    /// `project` first. diag(Q) grows by ê²/γ (ê = Q k = L⁻ᵀw), the new entry is 1/γ.
     fn append_bv(&mut self, gamma: f64) {
         let b = self.len();
+        self.e[..b].copy_from_slice(&self.w[..b]);
+        backward_solve(&self.l, &mut self.e[..b]);
+        for (p, e) in self.p_diag.iter_mut().zip(&self.e[..b]) {
+            *p += e * e / gamma;
+        }
+        self.p_diag.push(1.0 / gamma);
         self.basis.extend_from_slice(&self.z);
         self.alpha.extend(std::iter::repeat_n(0.0, self.n_out));
-        self.c.grow(self.settings.capacity);
-        self.q.grow(self.settings.capacity);
-        self.e[b] = -1.0;
-        self.q.rank1(1.0 / gamma, &self.e[..=b], &self.e[..=b]);
+        self.beta.extend(std::iter::repeat_n(0.0, self.n_out));
+        let sg = gamma.sqrt();
+        self.l.grow(self.settings.capacity);
+        self.sigma.grow(self.settings.capacity);
+        let row = self.l.row_mut(b);
+        row[..b].copy_from_slice(&self.w[..b]);
+        row[b] = sg;
+        self.sigma.row_mut(b)[b] = 1.0;
+        self.w[b] = sg;
+        self.v[b] = sg;
     }
 
     /// Learns one raw sample.
+    ///
+    /// With v = Σ̃w (w, v of the grown basis after a full update), σ_z² = γ + wᵀΣ̃w,
+    /// q = (y − wᵀβ)/(σ_n² + σ_z²), r = −1/(σ_n² + σ_z²):
+    /// β ← β + v qᵀ, Σ̃ ← Σ̃ + r v vᵀ (a Kalman update, so 0 ≼ Σ̃ ≼ I is kept), and with
+    /// s = L⁻ᵀv (the Csató–Opper s = Ck + ê or [Ck; 1]) α ← α + s qᵀ, diag(Q + C) += r s².
+    /// Over the budget, the BV with the lowest score is deleted; if that is the new one, the
+    /// result is the projection update and `Projected` is returned.
     pub fn update(&mut self, x: &[f64], y: &[f64]) -> Result<UpdateKind, GpError> {
         if x.len() != self.n_in {
             return Err(GpError::DimensionMismatch {
@@ -515,38 +606,36 @@ impl Sogp {
         self.z = z;
         let (var_z, gamma) = self.project();
         let b = self.len();
+        let m = self.n_out;
+        // σ_n² > 0, so the denominator is bounded away from 0.
         let denom = self.noise + var_z;
         let r = -1.0 / denom;
-        for j in 0..self.n_out {
+        for j in 0..m {
             let yj = (y[j] - self.y_scaler.mean[j]) / self.y_scaler.scale[j];
-            let mj: f64 = (0..b)
-                .map(|i| self.k[i] * self.alpha[i * self.n_out + j])
-                .sum();
+            let mj: f64 = (0..b).map(|i| self.w[i] * self.beta[i * m + j]).sum();
             self.qv[j] = (yj - mj) / denom;
         }
-        let full = gamma > self.settings.novelty_tol * self.kernel.signal_var;
-        let kind;
-        if full && b >= self.settings.capacity {
-            kind = self.replace_update(gamma, r);
-        } else if full {
-            // s = [Ck; 1]; copy before append_bv overwrites e.
-            self.s[..b].copy_from_slice(&self.ck[..b]);
-            self.s[b] = 1.0;
+        let full = gamma > self.novelty_threshold();
+        let n = if full {
             self.append_bv(gamma);
-            self.apply_s(b + 1, r);
-            kind = if self.len() > self.settings.capacity {
-                let worst = self.lowest_score();
-                self.delete_index(worst);
-                UpdateKind::AddedAndDeleted
-            } else {
-                UpdateKind::Added
-            };
+            b + 1
         } else {
-            for i in 0..b {
-                self.s[i] = self.ck[i] + self.e[i];
-            }
-            self.apply_s(b, r);
-            kind = UpdateKind::Projected;
+            b
+        };
+        self.kalman_step(n, r);
+        let mut kind = if full {
+            UpdateKind::Added
+        } else {
+            UpdateKind::Projected
+        };
+        if self.len() > self.settings.capacity {
+            let worst = self.lowest_score();
+            kind = if worst == self.len() - 1 {
+                UpdateKind::Projected
+            } else {
+                UpdateKind::AddedAndDeleted
+            };
+            self.delete_index(worst);
         }
         self.samples_seen += 1;
         self.since_refresh += 1;
@@ -556,123 +645,33 @@ impl Sogp {
         Ok(kind)
     }
 
-    /// Full update followed by deletion, fused into one pass over C and one over Q (the budget
-    /// is full). The scores after the full update are known in O(B m) without forming it:
-    /// ε_x = ‖α_x + ck_x q‖² / (Q_xx + ê_x²/γ + C_xx + r ck_x²) for the old BVs and
-    /// ε_new = ‖q‖² / (1/γ + r) for the new one. If the new BV scores lowest, adding and
-    /// deleting it equals the projection update exactly, which is done instead. Otherwise
-    /// BV i is deleted from the updated (α', C', Q') with the deletion equations, where
-    /// u = Q'_{·i} = Q_{·i} + v ê_i/γ, w = C'_{·i} = C_{·i} + r s ck_i (v = [ê; −1], s = [ck; 1]),
-    /// and the new BV takes slot i.
-    fn replace_update(&mut self, gamma: f64, r: f64) -> UpdateKind {
-        let b = self.len();
+    /// β += v qᵀ, Σ̃ += r v vᵀ, s = L⁻ᵀv, α += s qᵀ, diag(Q + C) += r s² over the first `n`
+    /// coordinates (`self.v`, `self.qv` set).
+    fn kalman_step(&mut self, n: usize, r: f64) {
         let m = self.n_out;
-        let q2: f64 = self.qv.iter().map(|v| v * v).sum();
-        let mut worst = (q2 / (1.0 / gamma + r).max(f64::MIN_POSITIVE), b);
-        for x in 0..b {
-            let ckx = self.ck[x];
-            let num: f64 = (0..m)
-                .map(|j| {
-                    let a = self.alpha[x * m + j] + ckx * self.qv[j];
-                    a * a
-                })
-                .sum();
-            let den =
-                self.q.at(x, x) + self.e[x] * self.e[x] / gamma + self.c.at(x, x) + r * ckx * ckx;
-            let score = num / den.max(f64::MIN_POSITIVE);
-            if score < worst.0 {
-                worst = (score, x);
+        for i in 0..n {
+            let vi = self.v[i];
+            for j in 0..m {
+                self.beta[i * m + j] += vi * self.qv[j];
             }
         }
-        let i = worst.1;
-        if i == b {
-            for x in 0..b {
-                self.s[x] = self.ck[x] + self.e[x];
-            }
-            self.apply_s(b, r);
-            return UpdateKind::Projected;
-        }
-        // Slot vectors (slot i holds the new BV): S = s, V = v, U = u, W = w.
-        let (ei, cki) = (self.e[i], self.ck[i]);
-        let qstar = self.q.at(i, i) + ei * ei / gamma;
-        let cstar = self.c.at(i, i) + r * cki * cki;
-        let mut sv = std::mem::take(&mut self.s);
-        let mut vv = std::mem::take(&mut self.t1);
-        let mut uu = std::mem::take(&mut self.t2);
-        let mut ww = std::mem::take(&mut self.ck);
-        // ww aliases ck: read ck into sv first.
-        for x in 0..b {
-            let (sx, vx) = if x == i {
-                (1.0, -1.0)
-            } else {
-                (ww[x], self.e[x])
-            };
-            sv[x] = sx;
-            vv[x] = vx;
-        }
-        for x in 0..b {
-            let (qxi, cxi) = if x == i {
-                (0.0, 0.0)
-            } else {
-                (self.q.at(x, i), self.c.at(x, i))
-            };
-            uu[x] = qxi + vv[x] * ei / gamma;
-            ww[x] = cxi + r * sv[x] * cki;
-        }
-        // α̂ = α' − U a*/q*, a* = α_i + ck_i q.
-        for j in 0..m {
-            let astar = self.alpha[i * m + j] + cki * self.qv[j];
-            for x in 0..b {
-                let ax = if x == i { 0.0 } else { self.alpha[x * m + j] };
-                self.alpha[x * m + j] = ax + sv[x] * self.qv[j] - uu[x] * astar / qstar;
+        self.sigma.rank1(r, &self.v[..n], &self.v[..n]);
+        // Σ̃ is a covariance: keep its diagonal ≥ 0 against rounding.
+        for i in 0..n {
+            let d = &mut self.sigma.row_mut(i)[i];
+            if *d < 0.0 {
+                *d = 0.0;
             }
         }
-        let cu = cstar / (qstar * qstar);
-        let iq = 1.0 / qstar;
-        let ig = 1.0 / gamma;
-        let stride = self.c.stride;
-        for k in 0..b {
-            let (sk, vk, uk, wk) = (sv[k], vv[k], uu[k], ww[k]);
-            let (a1, a2, a3, a4) = (r * sk, cu * uk - iq * wk, iq * uk, ig * vk);
-            // Lower triangle only: l ≤ k.
-            let crow = &mut self.c.data[k * stride..k * stride + k + 1];
-            let qrow = &mut self.q.data[k * stride..k * stride + k + 1];
-            if k == i {
-                crow.iter_mut().for_each(|x| *x = 0.0);
-                qrow.iter_mut().for_each(|x| *x = 0.0);
-            } else if k > i {
-                crow[i] = 0.0;
-                qrow[i] = 0.0;
-            }
-            // Ĉ_kl += r S_k S_l + (c*/q*²) U_k U_l − (U_k W_l + W_k U_l)/q*
-            for (((x, sl), ul), wl) in crow.iter_mut().zip(&sv[..=k]).zip(&uu[..=k]).zip(&ww[..=k])
-            {
-                *x += a1 * sl + a2 * ul - a3 * wl;
-            }
-            // Q̂_kl += V_k V_l/γ − U_k U_l/q*
-            for ((x, vl), ul) in qrow.iter_mut().zip(&vv[..=k]).zip(&uu[..=k]) {
-                *x += a4 * vl - a3 * ul;
-            }
-        }
-        let d = self.n_in;
-        self.basis[i * d..(i + 1) * d].copy_from_slice(&self.z);
-        self.s = sv;
-        self.t1 = vv;
-        self.t2 = uu;
-        self.ck = ww;
-        UpdateKind::AddedAndDeleted
-    }
-
-    /// α ← α + s qᵀ, C ← C + r s sᵀ over the first `n` entries of s.
-    fn apply_s(&mut self, n: usize, r: f64) {
-        let m = self.n_out;
+        self.s[..n].copy_from_slice(&self.v[..n]);
+        backward_solve(&self.l, &mut self.s[..n]);
         for i in 0..n {
             let si = self.s[i];
             for j in 0..m {
                 self.alpha[i * m + j] += si * self.qv[j];
             }
+            self.p_diag[i] += r * si * si;
         }
-        self.c.rank1(r, &self.s[..n], &self.s[..n]);
     }
 
     /// Streams many rows through [`Sogp::update`].
@@ -692,14 +691,18 @@ impl Sogp {
         Ok(())
     }
 
-    /// Scores ε_i = ‖α_i‖² / (Q_ii + C_ii); returns the index of the smallest.
-    fn lowest_score(&self) -> usize {
+    fn score(&self, i: usize) -> f64 {
         let m = self.n_out;
-        let mut best = (f64::INFINITY, 0);
-        for i in 0..self.len() {
-            let a2: f64 = self.alpha[i * m..(i + 1) * m].iter().map(|a| a * a).sum();
-            let den = (self.q.at(i, i) + self.c.at(i, i)).max(f64::MIN_POSITIVE);
-            let score = a2 / den;
+        let a2: f64 = self.alpha[i * m..(i + 1) * m].iter().map(|a| a * a).sum();
+        a2 / self.p_diag[i].max(f64::MIN_POSITIVE)
+    }
+
+    /// Scores ε_i = ‖α_i‖² / (Q_ii + C_ii); returns the index of the smallest (the last one
+    /// among ties).
+    fn lowest_score(&self) -> usize {
+        let mut best = (f64::INFINITY, self.len() - 1);
+        for i in (0..self.len()).rev() {
+            let score = self.score(i);
             if score < best.0 {
                 best = (score, i);
             }
@@ -709,53 +712,116 @@ impl Sogp {
 
     /// The deletion scores ε_i = ‖α_i‖² / (Q_ii + C_ii), one per BV.
     pub fn scores(&self) -> Vec<f64> {
-        let m = self.n_out;
-        (0..self.len())
-            .map(|i| {
-                let a2: f64 = self.alpha[i * m..(i + 1) * m].iter().map(|a| a * a).sum();
-                a2 / (self.q.at(i, i) + self.c.at(i, i)).max(f64::MIN_POSITIVE)
-            })
-            .collect()
+        (0..self.len()).map(|i| self.score(i)).collect()
     }
 
-    /// Removes BV `idx` with the Csató–Opper deletion equations (see module docs).
+    /// Removes BV `idx` (Csató–Opper deletion, see the module docs).
+    ///
+    /// In whitened coordinates the deletion is a marginalization: the rows of L are reordered
+    /// so that BV `idx` comes last, Givens rotations G on adjacent columns make the factor
+    /// lower-triangular again (u ← Gᵀu, so β ← Gᵀβ, Σ̃ ← GᵀΣ̃G), and the last coordinate, the
+    /// only one BV `idx` has on its own, is dropped. α and diag(Q + C) follow the Csató–Opper
+    /// equations with Q_{·i}/Q_ii = −K_rr⁻¹k_r = −L_r⁻ᵀl_r and (Q + C)_{·i} from the last
+    /// column of the rotated Σ̃. O(B²).
     fn delete_index(&mut self, idx: usize) {
-        let last = self.len() - 1;
+        let n = self.len();
         let (d, m) = (self.n_in, self.n_out);
-        if idx != last {
-            for t in 0..d {
-                self.basis.swap(idx * d + t, last * d + t);
-            }
-            for t in 0..m {
-                self.alpha.swap(idx * m + t, last * m + t);
-            }
-            self.c.swap(idx, last);
-            self.q.swap(idx, last);
-        }
         self.resize_scratch();
-        let qstar = self.q.at(last, last);
-        let cstar = self.c.at(last, last);
-        self.t1[..last].copy_from_slice(&self.q.lower(last)[..last]);
-        self.t2[..last].copy_from_slice(&self.c.lower(last)[..last]);
-        let (qs, cs) = (&self.t1[..last], &self.t2[..last]);
-        for k in 0..last {
-            for t in 0..m {
-                self.alpha[k * m + t] -= self.alpha[last * m + t] * qs[k] / qstar;
-            }
+        let s = self.l.stride;
+        // t1 = row idx of L (the deleted BV's row, moved to the end), zero-padded.
+        self.t1[..n].iter_mut().for_each(|x| *x = 0.0);
+        self.t1[..=idx].copy_from_slice(self.l.lower(idx));
+        for j in idx + 1..n {
+            self.l.data.copy_within(j * s..j * s + j + 1, (j - 1) * s);
         }
-        self.c.rank1(cstar / (qstar * qstar), qs, qs);
-        self.c.rank1(-1.0 / qstar, qs, cs);
-        self.c.rank1(-1.0 / qstar, cs, qs);
-        self.q.rank1(-1.0 / qstar, qs, qs);
-        self.basis.truncate(last * d);
-        self.alpha.truncate(last * m);
-        self.c.n = last;
-        self.q.n = last;
+        let ss = self.sigma.stride;
+        for p in idx..n - 1 {
+            // Position p holds the old row p + 1: zero its entry (p, p + 1).
+            let (a, b) = (self.l.data[p * s + p], self.l.data[p * s + p + 1]);
+            let rr = a.hypot(b);
+            if rr == 0.0 || b == 0.0 {
+                continue;
+            }
+            let (c, sn) = (a / rr, b / rr);
+            self.l.data[p * s + p] = rr;
+            self.l.data[p * s + p + 1] = 0.0;
+            for row in p + 1..n - 1 {
+                let (x, y) = (self.l.data[row * s + p], self.l.data[row * s + p + 1]);
+                self.l.data[row * s + p] = c * x + sn * y;
+                self.l.data[row * s + p + 1] = c * y - sn * x;
+            }
+            let (x, y) = (self.t1[p], self.t1[p + 1]);
+            self.t1[p] = c * x + sn * y;
+            self.t1[p + 1] = c * y - sn * x;
+            // u ← Gᵀu on coordinates (p, p + 1).
+            for j in 0..m {
+                let (x, y) = (self.beta[p * m + j], self.beta[(p + 1) * m + j]);
+                self.beta[p * m + j] = c * x + sn * y;
+                self.beta[(p + 1) * m + j] = c * y - sn * x;
+            }
+            let sd = &mut self.sigma.data;
+            {
+                let (lo, hi) = sd.split_at_mut((p + 1) * ss);
+                let rp = &mut lo[p * ss..p * ss + p];
+                let rq = &mut hi[..p];
+                for (x, y) in rp.iter_mut().zip(rq.iter_mut()) {
+                    let (a0, b0) = (*x, *y);
+                    *x = c * a0 + sn * b0;
+                    *y = c * b0 - sn * a0;
+                }
+            }
+            for row in p + 2..n {
+                let (x, y) = (sd[row * ss + p], sd[row * ss + p + 1]);
+                sd[row * ss + p] = c * x + sn * y;
+                sd[row * ss + p + 1] = c * y - sn * x;
+            }
+            let (aa, bb, dd) = (
+                sd[p * ss + p],
+                sd[(p + 1) * ss + p],
+                sd[(p + 1) * ss + p + 1],
+            );
+            let (c2, s2, cs) = (c * c, sn * sn, c * sn);
+            sd[p * ss + p] = c2 * aa + 2.0 * cs * bb + s2 * dd;
+            sd[(p + 1) * ss + p + 1] = s2 * aa - 2.0 * cs * bb + c2 * dd;
+            sd[(p + 1) * ss + p] = cs * (dd - aa) + (c2 - s2) * bb;
+        }
+        let last = n - 1;
+        let lii = self.t1[last];
+        // L now holds L_r in rows 0..last; the factor's last row is t1 = [l_r, l_ii].
+        self.l.n = last;
+        // u = Q_{ri}/Q_ii = −L_r⁻ᵀ l_r (t2).
+        for x in 0..last {
+            self.t2[x] = -self.t1[x];
+        }
+        backward_solve(&self.l, &mut self.t2[..last]);
+        // (Q + C)_{·i}: x = L'⁻ᵀ Σ̃'_{·,last}/l_ii (e), p* = x_last.
+        for x in 0..=last {
+            self.e[x] = self.sigma.at(x, last) / lii;
+        }
+        let pstar = self.e[last] / lii;
+        for x in 0..last {
+            self.e[x] -= self.t1[x] * pstar;
+        }
+        backward_solve(&self.l, &mut self.e[..last]);
+        // Remove BV idx from the BV-indexed arrays, then apply the Csató–Opper equations.
+        let a_star: Vec<f64> = self.alpha[idx * m..(idx + 1) * m].to_vec();
+        self.alpha.drain(idx * m..(idx + 1) * m);
+        self.p_diag.remove(idx);
+        self.basis.drain(idx * d..(idx + 1) * d);
+        for x in 0..last {
+            let u = self.t2[x];
+            for j in 0..m {
+                self.alpha[x * m + j] -= u * a_star[j];
+            }
+            self.p_diag[x] += u * (pstar * u - 2.0 * self.e[x]);
+        }
+        self.beta.truncate(last * m);
+        self.sigma.n = last;
     }
 
-    /// Adds the raw input `x` as a basis vector **without** an observation (α_i = 0, C's new
-    /// row and column 0): the posterior is unchanged, only the representation grows.
-    /// Fails if `x` is already spanned (γ ≤ novelty tolerance) or the budget is full.
+    /// Adds the raw input `x` as a basis vector **without** an observation (α_i = 0, the
+    /// posterior is unchanged, only the representation grows).
+    /// Fails if `x` is already spanned (γ ≤ novelty threshold) or the budget is full.
     pub fn insert_basis_vector(&mut self, x: &[f64]) -> Result<(), GpError> {
         if x.len() != self.n_in {
             return Err(GpError::DimensionMismatch {
@@ -775,7 +841,7 @@ impl Sogp {
         self.x_scaler.apply_into(x, &mut z);
         self.z = z;
         let (_, gamma) = self.project();
-        if gamma <= self.settings.novelty_tol.max(1e-14) * self.kernel.signal_var {
+        if gamma <= self.novelty_threshold() {
             return Err(GpError::InvalidParameter {
                 name: "x",
                 reason: format!("already spanned by the basis (γ = {gamma:e})"),
@@ -797,15 +863,9 @@ impl Sogp {
         Ok(())
     }
 
-    /// Recomputes Q = K_BB⁻¹ from a Cholesky factor (growing jitter if needed) and symmetrizes C.
-    pub fn refresh(&mut self) -> Result<(), GpError> {
-        self.since_refresh = 0;
-        self.c.symmetrize();
-        let b = self.len();
-        if b == 0 {
-            return Ok(());
-        }
-        let d = self.n_in;
+    /// K_BB from the basis vectors.
+    fn kbb(&self) -> Mat<f64> {
+        let (b, d) = (self.len(), self.n_in);
         let mut kbb = Mat::<f64>::zeros(b, b);
         for i in 0..b {
             kbb[(i, i)] = self.kernel.signal_var;
@@ -820,52 +880,117 @@ impl Sogp {
                 kbb[(j, i)] = v;
             }
         }
-        let mut jitter = 0.0;
-        let mut rel = 1e-12;
-        let inv = loop {
-            let mut k = kbb.clone();
+        kbb
+    }
+
+    /// Recomputes the Cholesky factor of K_BB from the basis vectors and moves β, Σ̃ into its
+    /// coordinates (u ← T u, T = L_new⁻¹ L_old, orthogonal up to the drift being removed),
+    /// then recomputes α = L⁻ᵀβ and diag(Q + C) = diag(L⁻ᵀΣ̃L⁻¹) exactly. If K_BB is not
+    /// numerically positive definite, the incrementally maintained factor is kept. O(B³).
+    pub fn refresh(&mut self) -> Result<(), GpError> {
+        self.since_refresh = 0;
+        let b = self.len();
+        if b == 0 {
+            return Ok(());
+        }
+        let m = self.n_out;
+        let l_old = self.l_dense();
+        if let Ok(llt) = self.kbb().llt(Side::Lower) {
+            let l_new = llt.L().to_owned();
+            let mut t = l_old;
+            faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+                l_new.as_ref(),
+                t.as_mut(),
+                faer::Par::Seq,
+            );
+            let sig = self.sigma_dense();
+            let ts = &t * &sig;
+            let tst = &ts * t.transpose();
+            let beta = faer::MatRef::from_row_major_slice(&self.beta, b, m);
+            let tb = &t * beta;
             for i in 0..b {
-                k[(i, i)] += jitter;
-            }
-            if let Ok(llt) = k.llt(Side::Lower) {
-                break llt.inverse();
-            }
-            if rel > 1e-4 {
-                // Keep the recursive Q rather than fail the update.
-                self.q.symmetrize();
-                return Ok(());
-            }
-            jitter = rel * self.kernel.signal_var;
-            rel *= 10.0;
-        };
-        self.last_refresh_jitter = jitter;
-        for i in 0..b {
-            let row = self.q.row_mut(i);
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = 0.5 * (inv[(i, j)] + inv[(j, i)]);
+                let row = self.l.row_mut(i);
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v = if j <= i { l_new[(i, j)] } else { 0.0 };
+                }
+                let row = self.sigma.row_mut(i);
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v = 0.5 * (tst[(i, j)] + tst[(j, i)]);
+                }
+                for j in 0..m {
+                    self.beta[i * m + j] = tb[(i, j)];
+                }
             }
         }
+        self.last_refresh_jitter = 0.0;
+        self.recompute_alpha_and_p_diag();
         Ok(())
+    }
+
+    /// α = L⁻ᵀβ and diag(L⁻ᵀΣ̃L⁻¹) from the current factor. O(B³).
+    fn recompute_alpha_and_p_diag(&mut self) {
+        self.alpha = self.alpha_exact();
+        // M = L⁻¹, diag(MᵀΣ̃M)_i = Σ_kl M_ki Σ̃_kl M_li.
+        let minv = self.l_inverse();
+        let sm = &self.sigma_dense() * &minv;
+        for (i, p) in self.p_diag.iter_mut().enumerate() {
+            *p = (0..minv.nrows()).map(|k| minv[(k, i)] * sm[(k, i)]).sum();
+        }
+    }
+
+    /// L⁻¹ (dense).
+    fn l_inverse(&self) -> Mat<f64> {
+        let b = self.len();
+        let mut minv = Mat::<f64>::identity(b, b);
+        faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+            self.l_dense().as_ref(),
+            minv.as_mut(),
+            faer::Par::Seq,
+        );
+        minv
+    }
+
+    fn l_dense(&self) -> Mat<f64> {
+        let b = self.len();
+        Mat::from_fn(b, b, |i, j| if j <= i { self.l.lower(i)[j] } else { 0.0 })
+    }
+
+    fn sigma_dense(&self) -> Mat<f64> {
+        let b = self.len();
+        Mat::from_fn(b, b, |i, j| self.sigma.at(i, j))
     }
 
     /// Symmetry, positivity and size figures of the current state.
     pub fn invariants(&self) -> Invariants {
-        let b = self.len();
-        let mut min_qc = f64::INFINITY;
-        for i in 0..b {
-            min_qc = min_qc.min(self.q.at(i, i) + self.c.at(i, i));
-        }
+        let min_qc = self.p_diag.iter().copied().fold(f64::INFINITY, f64::min);
         Invariants {
-            size: b,
+            size: self.len(),
             capacity: self.settings.capacity,
-            asymmetry_c: self.c.logical_asymmetry(),
-            asymmetry_q: self.q.logical_asymmetry(),
+            asymmetry_c: self.sigma.logical_asymmetry(),
+            asymmetry_q: 0.0,
             min_q_plus_c: min_qc,
         }
     }
 
-    /// Plain-data snapshot.
+    /// Plain-data snapshot (C and Q are derived from the whitened representation, O(B³)).
     pub fn to_state(&self) -> SogpState {
+        let b = self.len();
+        let minv = self.l_inverse();
+        let q = minv.transpose() * &minv;
+        let mut sm = self.sigma_dense();
+        for i in 0..b {
+            sm[(i, i)] -= 1.0;
+        }
+        let c = minv.transpose() * (&sm * &minv);
+        let sym = |a: &Mat<f64>| -> Vec<f64> {
+            (0..b * b)
+                .map(|t| {
+                    let (i, j) = (t / b, t % b);
+                    0.5 * (a[(i, j)] + a[(j, i)])
+                })
+                .collect()
+        };
+        let l = self.l_dense();
         SogpState {
             kernel: self.kernel.clone(),
             settings: self.settings,
@@ -875,15 +1000,21 @@ impl Sogp {
             n_out: self.n_out,
             basis: self.basis.clone(),
             alpha: self.alpha.clone(),
-            c: self.c.to_dense(),
-            q: self.q.to_dense(),
+            c: sym(&c),
+            q: sym(&q),
             updates_since_refresh: self.since_refresh,
             samples_seen: self.samples_seen,
+            chol: (0..b * b).map(|t| l[(t / b, t % b)]).collect(),
+            beta: self.beta.clone(),
+            sigma: self.sigma.to_dense(),
+            p_diag: self.p_diag.clone(),
         }
     }
 
     /// Rebuilds a model from a snapshot after checking shapes, finiteness, symmetry
-    /// (|A_ij − A_ji| ≤ 1e-8·max|A|), size ≤ capacity and Q_ii + C_ii > 0.
+    /// (|A_ij − A_ji| ≤ 1e-8·max|A| for C, Q and Σ̃), size ≤ capacity, Q_ii + C_ii > 0 and a
+    /// positive diagonal of the Cholesky factor. A snapshot without the whitened fields is
+    /// rebuilt from the basis (L = chol K_BB), α (β = Lᵀα) and C (Σ̃ = I + LᵀCL).
     pub fn from_state(state: SogpState) -> Result<Self, GpError> {
         let invalid = |reason: String| GpError::InvalidState { reason };
         let params = SogpParams {
@@ -896,11 +1027,18 @@ impl Sogp {
             ));
         }
         let mut model = Sogp::new(&params, state.x_scaler, state.y_scaler)?;
-        let b = state.basis.len() / state.n_in.max(1);
-        if state.basis.len() != b * state.n_in
-            || state.alpha.len() != b * state.n_out
+        let (d, m) = (state.n_in, state.n_out);
+        let b = state.basis.len() / d.max(1);
+        let whitened = !state.chol.is_empty();
+        if state.basis.len() != b * d
+            || state.alpha.len() != b * m
             || state.c.len() != b * b
             || state.q.len() != b * b
+            || (whitened
+                && (state.chol.len() != b * b
+                    || state.beta.len() != b * m
+                    || state.sigma.len() != b * b
+                    || state.p_diag.len() != b))
         {
             return Err(invalid(format!(
                 "shapes inconsistent with {b} basis vectors"
@@ -917,14 +1055,23 @@ impl Sogp {
             ("alpha", &state.alpha),
             ("c", &state.c),
             ("q", &state.q),
+            ("chol", &state.chol),
+            ("beta", &state.beta),
+            ("sigma", &state.sigma),
+            ("p_diag", &state.p_diag),
         ] {
             check_finite(what, v)?;
         }
         let c = Square::from_dense(&state.c, b);
         let q = Square::from_dense(&state.q, b);
-        for (name, m) in [("c", &c), ("q", &q)] {
-            let scale = m.data.iter().fold(0.0_f64, |a, v| a.max(v.abs())).max(1.0);
-            if m.raw_asymmetry() > 1e-8 * scale {
+        let sigma = Square::from_dense(&state.sigma, if whitened { b } else { 0 });
+        for (name, mat) in [("c", &c), ("q", &q), ("sigma", &sigma)] {
+            let scale = mat
+                .data
+                .iter()
+                .fold(0.0_f64, |a, v| a.max(v.abs()))
+                .max(1.0);
+            if mat.raw_asymmetry() > 1e-8 * scale {
                 return Err(invalid(format!("{name} is not symmetric")));
             }
         }
@@ -933,11 +1080,94 @@ impl Sogp {
         }
         model.basis = state.basis;
         model.alpha = state.alpha;
-        model.c = c;
-        model.q = q;
         model.since_refresh = state.updates_since_refresh;
         model.samples_seen = state.samples_seen;
+        if whitened {
+            if (0..b).any(|i| state.chol[i * b + i] <= 0.0)
+                || (0..b).any(|i| (i + 1..b).any(|j| state.chol[i * b + j] != 0.0))
+            {
+                return Err(invalid(
+                    "chol must be lower-triangular with a positive diagonal".into(),
+                ));
+            }
+            if state.p_diag.iter().any(|p| *p <= 0.0) {
+                return Err(invalid("p_diag must be positive".into()));
+            }
+            model.l = Square::from_dense(&state.chol, b);
+            model.sigma = sigma;
+            model.beta = state.beta;
+            model.p_diag = state.p_diag;
+        } else {
+            let llt = model.kbb().llt(Side::Lower).map_err(|_| {
+                invalid("K_BB of the basis vectors is not positive definite".into())
+            })?;
+            let l = llt.L().to_owned();
+            let alpha = faer::MatRef::from_row_major_slice(&model.alpha, b, m);
+            let beta = l.transpose() * alpha;
+            let cd = Mat::<f64>::from_fn(b, b, |i, j| c.at(i, j));
+            let mut sig = l.transpose() * (&cd * &l);
+            for i in 0..b {
+                sig[(i, i)] += 1.0;
+            }
+            model.l = Square::from_dense(
+                &(0..b * b)
+                    .map(|t| {
+                        if t % b <= t / b {
+                            l[(t / b, t % b)]
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect::<Vec<_>>(),
+                b,
+            );
+            model.sigma = Square::from_dense(
+                &(0..b * b)
+                    .map(|t| 0.5 * (sig[(t / b, t % b)] + sig[(t % b, t / b)]))
+                    .collect::<Vec<_>>(),
+                b,
+            );
+            model.beta = (0..b * m).map(|t| beta[(t / m, t % m)]).collect();
+            model.p_diag = vec![0.0; b];
+            model.recompute_alpha_and_p_diag();
+        }
         Ok(model)
+    }
+
+    /// Standardized mean (`mean`, n_out) and latent variance of one standardized input `z`,
+    /// with k and w = L⁻¹k left in `k`, `w`.
+    #[inline]
+    fn predict_std(&self, z: &[f64], k: &mut [f64], w: &mut [f64], mean: &mut [f64]) -> f64 {
+        let (b, m) = (self.len(), self.n_out);
+        kernel_vector(self.kernel.signal_var, &self.inv_l2, &self.basis, z, k);
+        w.copy_from_slice(k);
+        forward_solve(&self.l, w);
+        mean.iter_mut().for_each(|v| *v = 0.0);
+        for i in 0..b {
+            let wi = w[i];
+            for j in 0..m {
+                mean[j] += wi * self.beta[i * m + j];
+            }
+        }
+        let gamma = (self.kernel.signal_var - dot(w, w)).max(0.0);
+        (gamma + self.sigma.quad(w).max(0.0)).max(0.0)
+    }
+
+    /// α = L⁻ᵀβ computed afresh (for the Jacobian).
+    fn alpha_exact(&self) -> Vec<f64> {
+        let (b, m) = (self.len(), self.n_out);
+        let mut alpha = vec![0.0; b * m];
+        let mut col = vec![0.0; b];
+        for j in 0..m {
+            for i in 0..b {
+                col[i] = self.beta[i * m + j];
+            }
+            backward_solve(&self.l, &mut col);
+            for i in 0..b {
+                alpha[i * m + j] = col[i];
+            }
+        }
+        alpha
     }
 }
 
@@ -965,65 +1195,40 @@ impl Regressor for Sogp {
             variance: vec![0.0; rows * m],
             jacobian: opts.jacobian.then(|| vec![0.0; rows * m * d]),
         };
+        let alpha = opts.jacobian.then(|| self.alpha_exact());
         let mut z = vec![0.0; d];
-        let mut kstar = vec![0.0; rows * b];
+        let mut k = vec![0.0; b];
+        let mut w = vec![0.0; b];
         let mut mean = vec![0.0; m];
         let mut jac = vec![0.0; m * d];
+        let mut scratch = vec![0.0; m];
         for r in 0..rows {
             self.x_scaler.apply_into(&x[r * d..(r + 1) * d], &mut z);
-            let k = &mut kstar[r * b..(r + 1) * b];
-            kernel_vector(self.kernel.signal_var, &self.inv_l2, &self.basis, &z, k);
-            expansion_mean_jacobian(
-                &self.inv_l2,
-                &self.basis,
-                &self.alpha,
-                m,
-                &z,
-                k,
-                &mut mean,
-                opts.jacobian.then_some(&mut jac[..]),
-            );
+            let mut var = self.predict_std(&z, &mut k, &mut w, &mut mean);
+            if let Some(alpha) = &alpha {
+                expansion_mean_jacobian(
+                    &self.inv_l2,
+                    &self.basis,
+                    alpha,
+                    m,
+                    &z,
+                    &k,
+                    &mut scratch,
+                    Some(&mut jac[..]),
+                );
+            }
+            if opts.include_noise {
+                var += self.noise;
+            }
             emit_raw(
                 &mut out,
                 r,
                 &mean,
-                0.0,
+                var,
                 opts.jacobian.then_some(&jac[..]),
                 &self.x_scaler,
                 &self.y_scaler,
             );
-        }
-        // σ²(z_r) = σ_f² + k_rᵀ C k_r; for a batch, K* C is one matrix product.
-        let mut var = vec![0.0; rows];
-        if rows >= 16 && b > 0 {
-            let ks = faer::MatRef::from_row_major_slice(&kstar, rows, b);
-            let cd = Mat::<f64>::from_fn(b, b, |i, j| self.c.at(i, j));
-            let mut kc = Mat::<f64>::zeros(rows, b);
-            faer::linalg::matmul::matmul(
-                kc.as_mut(),
-                faer::Accum::Replace,
-                ks,
-                cd.as_ref(),
-                1.0,
-                faer::Par::Seq,
-            );
-            for (r, v) in var.iter_mut().enumerate() {
-                *v = (0..b).map(|i| kstar[r * b + i] * kc[(r, i)]).sum();
-            }
-        } else {
-            for (r, v) in var.iter_mut().enumerate() {
-                *v = self.c.quad(&kstar[r * b..(r + 1) * b]);
-            }
-        }
-        for (r, kc) in var.iter().enumerate() {
-            let mut v = (self.kernel.signal_var + kc).max(0.0);
-            if opts.include_noise {
-                v += self.noise;
-            }
-            for j in 0..m {
-                let sc = self.y_scaler.scale[j];
-                out.variance[r * m + j] = v * sc * sc;
-            }
         }
         Ok(out)
     }

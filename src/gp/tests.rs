@@ -499,9 +499,8 @@ fn hyperparameter_fit_subsamples_large_data_deterministically() {
 }
 
 /// Closed-form FK of a 4-DoF arm: base yaw q1, then three pitch joints with links
-/// 0.4, 0.3, 0.2 m on a 0.3 m column. Returns (x, y, z).
-/// A closed-form 4-joint arm (base yaw, three pitch joints). The 4-joint WAM itself is not
-/// used here yet: at capacity 200 the sparse GP turns NaN on it (see issue 5's notes).
+/// 0.4, 0.3, 0.2 m on a 0.3 m column. Returns (x, y, z). (The budgeted-accuracy test uses the
+/// simulated 4-joint WAM instead, see [`wam4_recorded`].)
 fn arm_fk(q: &[f64]) -> [f64; 3] {
     let (l1, l2, l3, h) = (0.4, 0.3, 0.2, 0.3);
     let a2 = q[1];
@@ -527,45 +526,6 @@ fn arm_data(seed: u64, n: usize) -> (Vec<f64>, Vec<f64>) {
         x.extend(q);
     }
     (x, y)
-}
-
-#[test]
-fn budgeted_sparse_gp_learns_a_four_joint_arm_and_improves_with_capacity() {
-    let (x, y) = arm_data(17, 2000);
-    let (xt, yt) = arm_data(18, 400);
-    let data = Dataset::new(&x, 4, &y, 3).unwrap();
-    let hyper = fit_hyperparameters(
-        &HyperFitSettings {
-            restarts: 2,
-            max_rows: 400,
-            max_iter: 60,
-            seed: 1,
-            ..HyperFitSettings::default()
-        },
-        &data,
-    )
-    .unwrap();
-    let mut scores = Vec::new();
-    for capacity in [50, 100, 200] {
-        let gp = SogpParams {
-            kernel: hyper.params.clone(),
-            settings: SogpSettings::with_capacity(capacity),
-        }
-        .fit(&data)
-        .unwrap();
-        let p = gp.predict(&xt, LATENT).unwrap();
-        scores.push(nmse(&p.mean, &yt, 3));
-    }
-    eprintln!("arm nMSE at capacities 50/100/200: {scores:?}");
-    // Coarse: nMSE(200) < 0.05 and non-increasing in capacity within 20% slack.
-    assert!(
-        scores[2] < 0.05,
-        "nMSE at capacities 50/100/200: {scores:?}"
-    );
-    assert!(
-        scores[1] <= scores[0] * 1.2 && scores[2] <= scores[1] * 1.2,
-        "{scores:?}"
-    );
 }
 
 #[test]
@@ -928,4 +888,161 @@ fn batched_and_single_row_predictions_agree() {
             );
         }
     }
+}
+
+/// Joint angles and end-effector positions of the 4-joint WAM (`wam().subset(4, start)`)
+/// recorded by the simulator doing seeded quasi-random joint sines (default measurement noise,
+/// 500 Hz), every `stride`-th row of a `duration`-second recording per seed.
+fn wam4_recorded(
+    seeds: &[u64],
+    duration: f64,
+    stride: usize,
+    excursion: f64,
+) -> (Vec<f64>, Vec<f64>) {
+    use crate::robot::{
+        JointSines, JointSinesParams, RecordConfig, Task, WAM_CONTROL_HZ, record, wam,
+        wam_start_posture,
+    };
+    let q_full = wam_start_posture();
+    let chain = wam().subset(4, &q_full).unwrap();
+    let q0 = q_full[..4].to_vec();
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    for &seed in seeds {
+        let js = JointSines::seeded(
+            &chain,
+            &q0,
+            &JointSinesParams {
+                seed,
+                fraction: 0.9,
+                max_excursion: excursion,
+                ..JointSinesParams::default()
+            },
+        )
+        .unwrap();
+        let cfg = RecordConfig {
+            seed,
+            ..RecordConfig::new(duration, WAM_CONTROL_HZ, q0.clone())
+        };
+        let rec = record(&chain, &Task::JointSines(js), &cfg, |_| {}).unwrap();
+        let (iq, ix) = (
+            rec.column_index("q1").unwrap(),
+            rec.column_index("x").unwrap(),
+        );
+        for r in (0..rec.rows).step_by(stride) {
+            let row = rec.row(r).unwrap();
+            x.extend_from_slice(&row[iq..iq + 4]);
+            y.extend_from_slice(&row[ix..ix + 3]);
+        }
+    }
+    (x, y)
+}
+
+/// An empty 4-input, 3-output sparse GP with standardizers fitted on (x, y).
+fn empty_sogp(kernel: &SeArdParams, capacity: usize, x: &[f64], y: &[f64]) -> Sogp {
+    SogpParams {
+        kernel: kernel.clone(),
+        settings: SogpSettings::with_capacity(capacity),
+    }
+    .empty(
+        Standardizer::fit(x, 4).unwrap(),
+        Standardizer::fit(y, 3).unwrap(),
+    )
+    .unwrap()
+}
+
+/// Runs `gp` over the rows, checking the invariants after every update: size ≤ capacity,
+/// Q_ii + C_ii > 0, and finite, non-negative predictions at `xt`'s first rows.
+fn stream_checking_invariants(gp: &mut Sogp, x: &[f64], y: &[f64], xt: &[f64]) -> [usize; 3] {
+    let (d, m) = (gp.input_dim(), gp.output_dim());
+    let probe = &xt[..d * 5];
+    let mut kinds = [0; 3];
+    for (t, (xr, yr)) in x.chunks_exact(d).zip(y.chunks_exact(m)).enumerate() {
+        let kind = gp.update(xr, yr).unwrap();
+        kinds[kind as usize] += 1;
+        let inv = gp.invariants();
+        assert!(inv.size <= inv.capacity, "step {t}: {inv:?}");
+        assert!(inv.min_q_plus_c > 0.0, "step {t}: {inv:?}");
+        assert_eq!(inv.asymmetry_c, 0.0);
+        let p = gp.predict(probe, LATENT).unwrap();
+        assert!(
+            p.mean.iter().all(|v| v.is_finite())
+                && p.variance.iter().all(|v| v.is_finite() && *v >= 0.0),
+            "step {t}: {p:?}"
+        );
+    }
+    kinds
+}
+
+/// Regression: on the recorded 4-joint WAM with its fitted hyperparameters (long length
+/// scales, σ_f² ≈ 46, σ_n² ≈ 3e-6 standardized), K_BB is singular to working precision after a
+/// few basis vectors. The former recursively updated Q = K_BB⁻¹ and C lost positive
+/// definiteness by step 19 (Q_ii + C_ii = −20) and every prediction turned NaN.
+#[test]
+fn sparse_gp_stays_finite_on_the_recorded_wam_with_a_near_singular_basis() {
+    let (x, y) = wam4_recorded(&[1, 2, 3, 4], 20.0, 10, 0.5);
+    let (xt, yt) = wam4_recorded(&[5], 20.0, 10, 0.5);
+    // Rounded from fit_hyperparameters on these rows (2 starts, 800 rows).
+    let kernel = SeArdParams {
+        signal_var: 45.9,
+        length_scales: vec![11.1, 12.3, 15.5, 11.1],
+        noise_var: 2.76e-6,
+    };
+    for capacity in [30, 200] {
+        let mut gp = empty_sogp(&kernel, capacity, &x, &y);
+        let kinds = stream_checking_invariants(&mut gp, &x, &y, &xt);
+        let p = gp.predict(&xt, NOISY).unwrap();
+        let score = nmse(&p.mean, &yt, 3);
+        eprintln!(
+            "capacity {capacity}: {} BVs, kinds {kinds:?}, nMSE {score:e}",
+            gp.len()
+        );
+        // Measured 5.4e-5 (30 BVs, with deletions) and 2.9e-5 (48 BVs); coarse bound 1e-3.
+        assert!(score < 1e-3, "nMSE {score:e}");
+        // The factor's pivots stay at the novelty threshold (1e-6 σ_f²) or above.
+        assert!(
+            gp.min_relative_pivot() >= 0.99e-6,
+            "{}",
+            gp.min_relative_pivot()
+        );
+    }
+}
+
+/// Issue 5's budgeted accuracy on the simulated 4-joint WAM (`wam().subset(4, start)`):
+/// quasi-random joint sines with excursions up to 1.5 rad, 8 training recordings of 12 s and 2
+/// held-out ones (other seeds), 50 Hz, default measurement noise; hyperparameters fitted
+/// on 600 training rows.
+#[test]
+fn budgeted_sparse_gp_learns_the_four_joint_wam_and_improves_with_capacity() {
+    let (x, y) = wam4_recorded(&[1, 2, 3, 4, 5, 6, 7, 8], 12.0, 10, 1.5);
+    let (xt, yt) = wam4_recorded(&[9, 10], 12.0, 10, 1.5);
+    let data = Dataset::new(&x, 4, &y, 3).unwrap();
+    let hyper = fit_hyperparameters(
+        &HyperFitSettings {
+            restarts: 2,
+            max_rows: 600,
+            max_iter: 80,
+            seed: 1,
+            ..HyperFitSettings::default()
+        },
+        &data,
+    )
+    .unwrap();
+    let mut scores = Vec::new();
+    for capacity in [50, 100, 200] {
+        let mut gp = empty_sogp(&hyper.params, capacity, &x, &y);
+        let kinds = stream_checking_invariants(&mut gp, &x, &y, &xt);
+        let p = gp.predict(&xt, LATENT).unwrap();
+        scores.push(nmse(&p.mean, &yt, 3));
+        eprintln!("capacity {capacity}: {} BVs, kinds {kinds:?}", gp.len());
+    }
+    eprintln!(
+        "WAM-4 nMSE at capacities 50/100/200: {scores:?}; {:?}",
+        hyper.params
+    );
+    // Coarse order only: nMSE < 1e-2, 1e-3, 1e-4 (measured about 1.4e-3, 1e-4, 1e-5), and
+    // strictly better with each doubling of the budget.
+    for (s, bound) in scores.iter().zip([1e-2, 1e-3, 1e-4]) {
+        assert!(*s < bound, "nMSE at capacities 50/100/200: {scores:?}");
+    }
+    assert!(scores[1] < scores[0] && scores[2] < scores[1], "{scores:?}");
 }
