@@ -1,79 +1,153 @@
 //! Benchmark of the GP core (not a test): `cargo run --release --example gp_bench`.
 //!
-//! Data: forward kinematics of a 7-DoF Barrett-WAM-like chain (standard DH, DESIGN §4), joint
-//! angles uniform within limits, 3 outputs (x, y, z). Measures hyperparameter fit time, SOGP
-//! update latency (p50/p99/max) at capacities 100/200/400, update+predict(+Jacobian) p99 at
-//! capacity 200, batch predict throughput, held-out nMSE, and the exact GP on 2000 rows. Then it
-//! writes the data to `target/gp_bench_data.json` and runs `scripts/gp_bench_sklearn.py` with
-//! `.venv/bin/python` (if present) for scikit-learn figures on the same data.
+//! Data: the simulated 4-joint WAM (`robot::wam().subset(4, start)`) doing seeded quasi-random
+//! joint sines (excursions up to `GP_BENCH_EXCURSION` rad, default 1.5), recorded at 500 Hz
+//! with the default measurement noise and kept at 50 Hz: 8 recordings of 12 s for training
+//! (4800 rows), 2 other seeds held out (1200 rows); inputs q1..q4, outputs x, y, z.
+//!
+//! Reports, in one run:
+//! * hyperparameter fit time (L-BFGS, 2 starts, 600 rows);
+//! * SOGP at capacities 100/200/400: update latency p50/p99/max over the training stream
+//!   (all updates, and the mix of update kinds), then a control-loop pass over the held-out
+//!   stream: update + predict(1 row, mean + variance) of the next input, p50/p99/max, and
+//!   update + predict with the Jacobian; batch predict throughput (1200 rows, with and without
+//!   the Jacobian);
+//! * training time and held-out nMSE: mantra exact GP (2000 rows) and SOGP at capacities
+//!   50/100/200, then `scripts/gp_bench_peers.py` (scikit-learn GaussianProcessRegressor, GPy
+//!   SparseGPRegression with 50/100/200 inducing points) on the same rows, run with
+//!   `$GP_BENCH_PYTHON` (default `.venv/bin/python`); `GP_BENCH_SKIP_PEERS` (or the older
+//!   `GP_BENCH_SKIP_SKLEARN`) skips that part.
+//!
+//! Latencies are wall-clock `Instant` deltas on a shared machine: quote several runs.
 
 use std::time::Instant;
 
 use mantra::gp::*;
-use rand::{RngExt, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use mantra::robot::{
+    JointSines, JointSinesParams, RecordConfig, Task, WAM_CONTROL_HZ, record, wam,
+    wam_start_posture,
+};
 
-fn data(seed: u64, n: usize, dof: usize) -> (Vec<f64>, Vec<f64>) {
-    let wam = mantra::robot::wam();
-    let mut r = ChaCha8Rng::seed_from_u64(seed);
-    let mut x = Vec::new();
-    let mut y = Vec::new();
-    for _ in 0..n {
-        let mut q = [0.0; 7];
-        for (i, qi) in q.iter_mut().enumerate().take(dof) {
-            // Half of each joint range, centred, to keep the map learnable with a few hundred BVs.
-            let (lo, hi) = (wam.links[i].lower, wam.links[i].upper);
-            let (c, h) = (0.5 * (lo + hi), 0.25 * (hi - lo));
-            *qi = r.random_range(c - h..c + h);
+/// (q1..q4, x y z) rows of the 4-joint WAM for each seed, every 10th row (50 Hz).
+fn wam4(seeds: &[u64], duration: f64, excursion: f64) -> (Vec<f64>, Vec<f64>) {
+    let q_full = wam_start_posture();
+    let chain = wam().subset(4, &q_full).expect("4-joint subset");
+    let q0 = q_full[..4].to_vec();
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    for &seed in seeds {
+        let params = JointSinesParams {
+            seed,
+            fraction: 0.9,
+            max_excursion: excursion,
+            ..JointSinesParams::default()
+        };
+        let js = JointSines::seeded(&chain, &q0, &params).expect("joint sines");
+        let cfg = RecordConfig {
+            seed,
+            ..RecordConfig::new(duration, WAM_CONTROL_HZ, q0.clone())
+        };
+        let rec = record(&chain, &Task::JointSines(js), &cfg, |_| {}).expect("recording");
+        let iq = rec.column_index("q1").expect("q1");
+        let ix = rec.column_index("x").expect("x");
+        for r in (0..rec.rows).step_by(10) {
+            let row = rec.row(r).expect("row");
+            x.extend_from_slice(&row[iq..iq + 4]);
+            y.extend_from_slice(&row[ix..ix + 3]);
         }
-        y.extend(wam.ee_position(&q).expect("7 joint angles"));
-        x.extend_from_slice(&q[..dof]);
     }
     (x, y)
+}
+
+/// Involuntary context switches of this thread so far (0 if /proc is unavailable).
+fn preemptions() -> u64 {
+    std::fs::read_to_string("/proc/thread-self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("nonvoluntary_ctxt_switches:"))
+                .and_then(|v| v.trim().parse().ok())
+        })
+        .unwrap_or(0)
+}
+
+/// Latency samples (µs) with a flag for the ones during which the thread was preempted.
+#[derive(Default)]
+struct Lat {
+    all: Vec<f64>,
+    clean: Vec<f64>,
+}
+
+impl Lat {
+    fn push(&mut self, us: f64, preempted: bool) {
+        self.all.push(us);
+        if !preempted {
+            self.clean.push(us);
+        }
+    }
+    fn report(self) -> String {
+        let n = self.all.len() - self.clean.len();
+        format!(
+            "{} | not preempted ({} of {}): {}",
+            summary(self.all),
+            self.clean.len(),
+            self.clean.len() + n,
+            summary(self.clean)
+        )
+    }
 }
 
 fn pct(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-fn main() -> Result<(), GpError> {
-    let dof = 7;
-    let (n_train, n_test) = (5000, 1000);
-    let (x, y) = data(1, n_train, dof);
-    let (xt, yt) = data(2, n_test, dof);
-    let train = Dataset::new(&x, dof, &y, 3)?;
-    // Calibration: the machine is shared, so print its load and the time of a plain
-    // 200 × 200 matrix-vector product (the unit of work of one update).
-    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    let a: Vec<f64> = (0..40_000).map(|i| (i as f64).sin()).collect();
-    let v: Vec<f64> = (0..200).map(|i| (i as f64).cos()).collect();
-    let mut mv = Vec::new();
-    for _ in 0..2000 {
-        let t = Instant::now();
-        let s: f64 = a
-            .chunks_exact(200)
-            .map(|row| row.iter().zip(&v).map(|(x, y)| x * y).sum::<f64>())
-            .sum();
-        std::hint::black_box(s);
-        mv.push(t.elapsed().as_secs_f64() * 1e6);
+fn summary(mut v: Vec<f64>) -> String {
+    v.sort_by(f64::total_cmp);
+    format!(
+        "p50 {:>6.1} µs  p99 {:>6.1} µs  max {:>7.1} µs",
+        pct(&v, 0.5),
+        pct(&v, 0.99),
+        v.last().copied().unwrap_or(0.0)
+    )
+}
+
+fn sogp(kernel: &SeArdParams, capacity: usize, x: &[f64], y: &[f64]) -> Result<Sogp, GpError> {
+    SogpParams {
+        kernel: kernel.clone(),
+        settings: SogpSettings::with_capacity(capacity),
     }
-    mv.sort_by(f64::total_cmp);
+    .empty(Standardizer::fit(x, 4)?, Standardizer::fit(y, 3)?)
+}
+
+fn main() -> Result<(), GpError> {
+    let excursion: f64 = std::env::var("GP_BENCH_EXCURSION")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1.5);
+    let t = Instant::now();
+    let (x, y) = wam4(&[1, 2, 3, 4, 5, 6, 7, 8], 12.0, excursion);
+    let (xt, yt) = wam4(&[9, 10], 12.0, excursion);
+    let (n_train, n_test) = (x.len() / 4, xt.len() / 4);
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     println!(
-        "machine: loadavg {} | 200x200 mat-vec p50 {:.1} µs",
+        "machine: loadavg {}",
         load.split_whitespace()
             .take(3)
             .collect::<Vec<_>>()
-            .join(" "),
-        pct(&mv, 0.5)
+            .join(" ")
     );
-    println!("data: WAM-like FK, {dof} inputs, 3 outputs, {n_train} train / {n_test} test rows");
+    println!(
+        "data: 4-joint WAM joint sines (excursion ≤ {excursion} rad), 4 inputs, 3 outputs, \
+         {n_train} train / {n_test} held-out rows, recorded in {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
+    let train = Dataset::new(&x, 4, &y, 3)?;
 
     let t0 = Instant::now();
     let hyper = fit_hyperparameters(
         &HyperFitSettings {
             restarts: 2,
-            max_rows: 1000,
-            max_iter: 60,
+            max_rows: 600,
+            max_iter: 80,
             seed: 1,
             ..HyperFitSettings::default()
         },
@@ -81,138 +155,156 @@ fn main() -> Result<(), GpError> {
     )?;
     let hyper_s = t0.elapsed().as_secs_f64();
     println!(
-        "hyperparameter fit (L-BFGS, 2 starts, 1000 rows): {hyper_s:.2} s, lml {:.1}, {:?}",
-        hyper.log_marginal_likelihood, hyper.params
+        "hyperparameter fit (L-BFGS, 2 starts, 600 rows): {hyper_s:.2} s, {:?}",
+        hyper.params
     );
+    let k = &hyper.params;
 
+    println!("--- SOGP latency (one sample at a time, in-process) ---");
+    let mean_var = PredictOptions::default();
+    let with_jac = PredictOptions {
+        jacobian: true,
+        include_noise: false,
+    };
     for capacity in [100, 200, 400] {
-        let params = SogpParams {
-            kernel: hyper.params.clone(),
-            settings: SogpSettings::with_capacity(capacity),
-        };
-        let mut gp = params.empty(Standardizer::fit(&x, dof)?, Standardizer::fit(&y, 3)?)?;
+        let mut gp = sogp(k, capacity, &x, &y)?;
         let mut lat = Vec::with_capacity(n_train);
-        let t_all = Instant::now();
-        for (xr, yr) in x.chunks_exact(dof).zip(y.chunks_exact(3)) {
+        let mut kinds = [0usize; 3];
+        for (xr, yr) in x.chunks_exact(4).zip(y.chunks_exact(3)) {
             let t = Instant::now();
-            gp.update(xr, yr)?;
+            let kind = gp.update(xr, yr)?;
             lat.push(t.elapsed().as_secs_f64() * 1e6);
+            kinds[kind as usize] += 1;
         }
-        let total = t_all.elapsed().as_secs_f64();
-        // Latency once the budget is full (the steady state).
-        let mut steady: Vec<f64> = lat[capacity.min(n_train - 1)..].to_vec();
-        steady.sort_by(f64::total_cmp);
-        let p = gp.predict(&xt, PredictOptions::default())?;
+        println!(
+            "cap {capacity:>3}: {} BVs after training; train-stream update {} \
+             [added {}, added+deleted {}, projected {}]",
+            gp.len(),
+            summary(lat),
+            kinds[0],
+            kinds[1],
+            kinds[2]
+        );
+        // Control loop over the held-out stream: learn a sample, predict the next input. Each
+        // sample is flagged if the thread was preempted meanwhile (this machine is shared).
+        let (mut ups, mut up, mut upj) = (Lat::default(), Lat::default(), Lat::default());
+        let mut by_kind: [Lat; 3] = Default::default();
+        let mut gj = gp.clone();
+        for r in 0..n_test - 1 {
+            let (xr, yr) = (&xt[r * 4..(r + 1) * 4], &yt[r * 3..(r + 1) * 3]);
+            let xn = &xt[(r + 1) * 4..(r + 2) * 4];
+            let c0 = preemptions();
+            let t = Instant::now();
+            let kind = gp.update(xr, yr)?;
+            let t1 = Instant::now();
+            std::hint::black_box(gp.predict(xn, mean_var)?);
+            let t2 = Instant::now();
+            let pre = preemptions() != c0;
+            let u = (t1 - t).as_secs_f64() * 1e6;
+            ups.push(u, pre);
+            by_kind[kind as usize].push(u, pre);
+            up.push((t2 - t).as_secs_f64() * 1e6, pre);
+            let c0 = preemptions();
+            let t = Instant::now();
+            gj.update(xr, yr)?;
+            std::hint::black_box(gj.predict(xn, with_jac)?);
+            upj.push(t.elapsed().as_secs_f64() * 1e6, preemptions() != c0);
+        }
+        println!(
+            "         held-out stream at {} BVs; update: {}",
+            gp.len(),
+            ups.report()
+        );
+        for (name, v) in ["added", "added+deleted", "projected"].iter().zip(by_kind) {
+            if !v.all.is_empty() {
+                println!("           {name:<14} {}", v.report());
+            }
+        }
+        println!("         update + predict(mean,var)  {}", up.report());
+        println!("         update + predict(+Jacobian) {}", upj.report());
+        let reps = 5;
         let t = Instant::now();
-        let reps = 3;
         for _ in 0..reps {
-            std::hint::black_box(gp.predict(&xt, PredictOptions::default())?);
+            std::hint::black_box(gp.predict(&xt, mean_var)?);
         }
         let thr = (reps * n_test) as f64 / t.elapsed().as_secs_f64();
         let t = Instant::now();
         for _ in 0..reps {
-            std::hint::black_box(gp.predict(
-                &xt,
-                PredictOptions {
-                    jacobian: true,
-                    include_noise: false,
-                },
-            )?);
+            std::hint::black_box(gp.predict(&xt, with_jac)?);
         }
         let thr_j = (reps * n_test) as f64 / t.elapsed().as_secs_f64();
         println!(
-            "SOGP cap {capacity:>3}: update p50 {:>6.1} µs p99 {:>6.1} µs max {:>7.1} µs | \
-             train {:.2} s | predict {:>8.0} rows/s ({:>8.0} with Jacobian) | nMSE {:.2e}",
-            pct(&steady, 0.5),
-            pct(&steady, 0.99),
-            steady.last().copied().unwrap_or(0.0),
-            total,
-            thr,
-            thr_j,
-            nmse(&p.mean, &yt, 3)
+            "         batch predict {thr:>8.0} rows/s (mean+var), {thr_j:>8.0} rows/s (+Jacobian)"
         );
     }
 
-    // Control-loop step at capacity 200: learn one sample, then predict mean+variance+Jacobian.
-    let params = SogpParams {
-        kernel: hyper.params.clone(),
-        settings: SogpSettings::with_capacity(200),
-    };
-    let mut gp = params.fit(&Dataset::new(&x[..2000 * dof], dof, &y[..6000], 3)?)?;
-    let opts = PredictOptions {
-        jacobian: true,
-        include_noise: false,
-    };
-    let mut lat = Vec::new();
-    let mut lat_p = Vec::new();
-    for r in 2000..n_train {
-        let xr = &x[r * dof..(r + 1) * dof];
-        let yr = &y[r * 3..(r + 1) * 3];
-        let xn = &x[((r + 1) % n_train) * dof..((r + 1) % n_train + 1) * dof];
-        let t = Instant::now();
-        gp.update(xr, yr)?;
-        let t1 = Instant::now();
-        std::hint::black_box(gp.predict(xn, opts)?);
-        lat_p.push(t1.elapsed().as_secs_f64() * 1e6);
-        lat.push(t.elapsed().as_secs_f64() * 1e6);
-    }
-    lat.sort_by(f64::total_cmp);
-    lat_p.sort_by(f64::total_cmp);
-    println!(
-        "SOGP cap 200 update+predict(+Jacobian) of the next input: p50 {:.1} µs p99 {:.1} µs \
-         max {:.1} µs (predict alone p50 {:.1} µs p99 {:.1} µs)",
-        pct(&lat, 0.5),
-        pct(&lat, 0.99),
-        lat.last().unwrap(),
-        pct(&lat_p, 0.5),
-        pct(&lat_p, 0.99)
-    );
-
-    // Exact GP with the same hyperparameters on the first 2000 rows.
+    println!("--- training time and held-out nMSE (same rows for every model) ---");
+    let n_exact = 2000.min(n_train);
     let t = Instant::now();
-    let exact = ExactGpParams::new(hyper.params.clone()).fit(&Dataset::new(
-        &x[..2000 * dof],
-        dof,
-        &y[..6000],
+    let exact = ExactGpParams::new(k.clone()).fit(&Dataset::new(
+        &x[..n_exact * 4],
+        4,
+        &y[..n_exact * 3],
         3,
     )?)?;
     let fit_s = t.elapsed().as_secs_f64();
     let p = exact.predict(&xt, PredictOptions::default())?;
     println!(
-        "exact GP 2000 rows (fixed hyperparameters): fit {fit_s:.2} s, jitter {:e}, nMSE {:.2e}",
-        exact.jitter(),
+        "mantra exact GP, first {n_exact} rows (fixed hyperparameters): fit {fit_s:.3} s, \
+         nMSE {:.2e}",
         nmse(&p.mean, &yt, 3)
     );
+    for capacity in [50, 100, 200] {
+        let t = Instant::now();
+        let gp = SogpParams {
+            kernel: k.clone(),
+            settings: SogpSettings::with_capacity(capacity),
+        }
+        .fit(&train)?;
+        let fit_s = t.elapsed().as_secs_f64();
+        let p = gp.predict(&xt, PredictOptions::default())?;
+        println!(
+            "mantra SOGP cap {capacity:>3}, all {n_train} rows streamed: train {fit_s:.3} s, \
+             {} BVs, nMSE {:.2e}",
+            gp.len(),
+            nmse(&p.mean, &yt, 3)
+        );
+    }
 
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/gp_bench_data.json");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let path = root.join("target/gp_bench_data.json");
     let json = serde_json::json!({
-        "n_in": dof, "n_out": 3,
+        "n_in": 4, "n_out": 3, "n_exact": n_exact,
         "x_train": x, "y_train": y, "x_test": xt, "y_test": yt,
-        "length_scales": hyper.params.length_scales,
-        "signal_var": hyper.params.signal_var,
-        "noise_var": hyper.params.noise_var,
+        "length_scales": k.length_scales,
+        "signal_var": k.signal_var,
+        "noise_var": k.noise_var,
     });
     std::fs::write(&path, json.to_string()).map_err(|e| GpError::InvalidState {
         reason: e.to_string(),
     })?;
-    let py = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    let script =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/gp_bench_sklearn.py");
-    if std::env::var_os("GP_BENCH_SKIP_SKLEARN").is_some() {
-        println!("(scikit-learn part skipped)");
+    let py = std::env::var_os("GP_BENCH_PYTHON")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| root.join(".venv/bin/python"));
+    let script = root.join("scripts/gp_bench_peers.py");
+    if std::env::var_os("GP_BENCH_SKIP_PEERS").is_some()
+        || std::env::var_os("GP_BENCH_SKIP_SKLEARN").is_some()
+    {
+        println!("(peers skipped)");
     } else if py.exists() {
-        println!("--- scikit-learn on the same data ---");
-        match std::process::Command::new(py)
+        println!("--- peers on the same rows ({}) ---", py.display());
+        match std::process::Command::new(&py)
             .arg(script)
             .arg(&path)
             .status()
         {
             Ok(s) if s.success() => {}
-            other => println!("sklearn script failed: {other:?}"),
+            other => println!("peer script failed: {other:?}"),
         }
     } else {
         println!(
-            "(no .venv: run scripts/gp_bench_sklearn.py {} yourself)",
+            "(no {}: set GP_BENCH_PYTHON or run scripts/gp_bench_peers.py {} yourself)",
+            py.display(),
             path.display()
         );
     }

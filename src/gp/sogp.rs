@@ -1153,7 +1153,7 @@ impl Sogp {
         (gamma + self.sigma.quad(w).max(0.0)).max(0.0)
     }
 
-    /// α = L⁻ᵀβ computed afresh (for the Jacobian).
+    /// α = L⁻ᵀβ computed afresh.
     fn alpha_exact(&self) -> Vec<f64> {
         let (b, m) = (self.len(), self.n_out);
         let mut alpha = vec![0.0; b * m];
@@ -1195,7 +1195,6 @@ impl Regressor for Sogp {
             variance: vec![0.0; rows * m],
             jacobian: opts.jacobian.then(|| vec![0.0; rows * m * d]),
         };
-        let alpha = opts.jacobian.then(|| self.alpha_exact());
         let mut z = vec![0.0; d];
         let mut k = vec![0.0; b];
         let mut w = vec![0.0; b];
@@ -1205,11 +1204,12 @@ impl Regressor for Sogp {
         for r in 0..rows {
             self.x_scaler.apply_into(&x[r * d..(r + 1) * d], &mut z);
             let mut var = self.predict_std(&z, &mut k, &mut w, &mut mean);
-            if let Some(alpha) = &alpha {
+            if opts.jacobian {
+                // ∂m/∂z = (∂k/∂z)ᵀα with the maintained α = L⁻ᵀβ.
                 expansion_mean_jacobian(
                     &self.inv_l2,
                     &self.basis,
-                    alpha,
+                    &self.alpha,
                     m,
                     &z,
                     &k,
