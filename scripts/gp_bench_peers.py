@@ -10,8 +10,8 @@ Inputs/outputs are standardized as in crate::gp (population std, ddof=0); all th
 share one kernel, as in mantra. Models:
 * scikit-learn GaussianProcessRegressor, fixed kernel (mantra's fitted hyperparameters,
   optimizer=None) on the same first n_exact rows as mantra's exact GP;
-* scikit-learn GPR with its own L-BFGS-B fit (2 starts) on the first 600 rows (mantra's
-  hyperparameter fit uses 600 subsampled rows);
+* scikit-learn GPR with its own L-BFGS-B fit (2 starts) on 600 seeded random training rows
+  (mantra's hyperparameter fit also uses 600 subsampled rows);
 * GPy SparseGPRegression (variational/DTC with M inducing points, seeded random subset of
   the training rows), M = 50, 100, 200, on all training rows: (a) mantra's hyperparameters
   and the inducing inputs fixed, (b) everything optimized (L-BFGS-B, max 50 iterations,
@@ -51,21 +51,22 @@ def row(label, train_s, score, extra=""):
     print(f"{label:<58} train {train_s:8.3f} s   nMSE {score:.2e} {extra}")
 
 
-def sklearn_run(n, kernel, optimizer, label, restarts=0):
+def sklearn_run(rows, kernel, optimizer, label, restarts=0):
     gpr = GaussianProcessRegressor(
         kernel=kernel, optimizer=optimizer, n_restarts_optimizer=restarts, alpha=0.0, random_state=0
     )
     t = time.perf_counter()
-    gpr.fit(zx[:n], zy[:n])
+    gpr.fit(zx[rows], zy[rows])
     fit_s = time.perf_counter() - t
     row(label, fit_s, nmse(gpr.predict(zt)))
     return gpr
 
 
 fixed = ConstantKernel(sf2, "fixed") * RBF(ls, "fixed") + WhiteKernel(sn2, "fixed")
-sklearn_run(n_exact, fixed, None, f"sklearn GPR, fixed kernel, first {n_exact} rows")
+sklearn_run(slice(0, n_exact), fixed, None, f"sklearn GPR, fixed kernel, first {n_exact} rows")
 free = ConstantKernel(1.0) * RBF([1.0] * n_in) + WhiteKernel(0.01, (1e-6, 10.0))
-g = sklearn_run(600, free, "fmin_l_bfgs_b", "sklearn GPR, own L-BFGS-B fit (2 starts), 600 rows", 1)
+sub = np.sort(np.random.default_rng(1).choice(len(zx), size=600, replace=False))
+g = sklearn_run(sub, free, "fmin_l_bfgs_b", "sklearn GPR, own L-BFGS-B fit (2 starts), 600 random rows", 1)
 print(f"  sklearn fitted kernel: {g.kernel_}")
 
 try:

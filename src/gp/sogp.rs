@@ -865,7 +865,8 @@ impl Sogp {
 
     /// K_BB from the basis vectors.
     fn kbb(&self) -> Mat<f64> {
-        let (b, d) = (self.len(), self.n_in);
+        let d = self.n_in;
+        let b = self.basis.len() / d;
         let mut kbb = Mat::<f64>::zeros(b, b);
         for i in 0..b {
             kbb[(i, i)] = self.kernel.signal_var;

@@ -61,6 +61,20 @@ fn assert_close(a: &[f64], b: &[f64], rtol: f64, floor: f64, what: &str) {
     }
 }
 
+/// Mean (floor 1e-3), variance (floor `var_floor`) and Jacobian (floor 1e-3) of `a` within
+/// `rtol` of `b`.
+fn assert_predictions_close(a: &Prediction, b: &Prediction, rtol: f64, var_floor: f64) {
+    assert_close(&a.mean, &b.mean, rtol, 1e-3, "mean");
+    assert_close(&a.variance, &b.variance, rtol, var_floor, "variance");
+    assert_close(
+        a.jacobian.as_ref().unwrap(),
+        b.jacobian.as_ref().unwrap(),
+        rtol,
+        1e-3,
+        "jacobian",
+    );
+}
+
 const LATENT: PredictOptions = PredictOptions {
     jacobian: false,
     include_noise: false,
@@ -161,15 +175,7 @@ fn sparse_gp_with_unlimited_capacity_and_zero_tolerance_equals_the_exact_gp() {
         let a = exact.predict(&xt, WITH_JAC).unwrap();
         let b = sparse.predict(&xt, WITH_JAC).unwrap();
         // Relative 1e-8 on mean, variance and Jacobian.
-        assert_close(&b.mean, &a.mean, 1e-8, 1e-3, "mean");
-        assert_close(&b.variance, &a.variance, 1e-8, 0.0, "variance");
-        assert_close(
-            b.jacobian.as_ref().unwrap(),
-            a.jacobian.as_ref().unwrap(),
-            1e-8,
-            1e-3,
-            "jacobian",
-        );
+        assert_predictions_close(&b, &a, 1e-8, 0.0);
     }
 }
 
@@ -280,6 +286,115 @@ fn inserting_and_deleting_an_information_free_basis_vector_restores_the_state() 
     assert_close(&after.c, &before.c, 1e-12, 1.0, "C");
     let qmax = before.q.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
     assert_close(&after.q, &before.q, 1e-8, qmax, "Q");
+    // The whitened representation comes back bit for bit (the appended coordinate is the last
+    // one, so the deletion drops it without rotations); diag(Q + C) to 1e-9 relative.
+    assert_eq!(after.chol, before.chol);
+    assert_eq!(after.beta, before.beta);
+    assert_eq!(after.sigma, before.sigma);
+    assert_close(&after.p_diag, &before.p_diag, 1e-9, 0.0, "diag(Q + C)");
+}
+
+/// A sparse GP (3 inputs, `kernel(3)`) fitted on `n` synthetic rows, and 15 test inputs.
+fn fitted_sparse_3d(seed: u64, n: usize, capacity: usize) -> (Sogp, Vec<f64>) {
+    let (x, y) = synthetic(seed, n, 3, 0.05);
+    let gp = SogpParams {
+        kernel: kernel(3),
+        settings: SogpSettings::with_capacity(capacity),
+    }
+    .fit(&Dataset::new(&x, 3, &y, 3).unwrap())
+    .unwrap();
+    (gp, synthetic(seed + 1, 15, 3, 0.0).0)
+}
+
+fn max_abs(v: &[f64]) -> f64 {
+    v.iter().fold(0.0_f64, |a, x| a.max(x.abs()))
+}
+
+#[test]
+fn deleting_any_basis_vector_follows_the_csato_opper_equations() {
+    let d = 3;
+    let (gp, xt) = fitted_sparse_3d(30, 80, 200);
+    let s0 = gp.to_state();
+    let (b, m) = (gp.len(), 3);
+    assert!(b > 20, "{b} BVs");
+    let (q, c, a) = (&s0.q, &s0.c, &s0.alpha);
+    // Interior indices exercise the Givens re-triangularization, b − 1 the plain drop.
+    for i in [0, 3, b / 2, b - 1] {
+        let mut del = gp.clone();
+        del.delete_basis_vector(i).unwrap();
+        let s1 = del.to_state();
+        let keep: Vec<usize> = (0..b).filter(|&j| j != i).collect();
+        let (qs, cs) = (q[i * b + i], c[i * b + i]);
+        // α̂ = α − Q* α*/q*, Ĉ = C + c* Q*Q*ᵀ/q*² − (Q*C*ᵀ + C*Q*ᵀ)/q*, Q̂ = Q − Q*Q*ᵀ/q*.
+        let mut alpha = Vec::new();
+        let (mut cc, mut qq) = (Vec::new(), Vec::new());
+        for &j in &keep {
+            for t in 0..m {
+                alpha.push(a[j * m + t] - q[j * b + i] * a[i * m + t] / qs);
+            }
+            for &l in &keep {
+                let (qj, ql, cj, cl) = (q[j * b + i], q[l * b + i], c[j * b + i], c[l * b + i]);
+                cc.push(c[j * b + l] + cs * qj * ql / (qs * qs) - (qj * cl + cj * ql) / qs);
+                qq.push(q[j * b + l] - qj * ql / qs);
+            }
+        }
+        // Relative to the largest entry: 1e-7 (Q has entries ~1e4 here; the two sides round
+        // differently).
+        assert_close(&s1.alpha, &alpha, 1e-7, max_abs(&alpha), "alpha");
+        assert_close(&s1.c, &cc, 1e-7, max_abs(&cc), "C");
+        assert_close(&s1.q, &qq, 1e-7, max_abs(&qq), "Q");
+        // The maintained scores follow: ε_j = ‖α̂_j‖² / (Q̂_jj + Ĉ_jj).
+        let want: Vec<f64> = (0..b - 1)
+            .map(|j| {
+                let a2: f64 = (0..m).map(|t| alpha[j * m + t].powi(2)).sum();
+                a2 / (qq[j * (b - 1) + j] + cc[j * (b - 1) + j])
+            })
+            .collect();
+        assert_close(&del.scores(), &want, 1e-6, max_abs(&want), "scores");
+        // And the model predicts with the deleted expansion: mean kᵀα̂ (relative 1e-8).
+        let p = del.predict(&xt, LATENT).unwrap();
+        let (xs, ys) = del.scalers();
+        let mut mean = Vec::new();
+        for r in 0..xt.len() / d {
+            let z = xs.apply(&xt[r * d..(r + 1) * d]);
+            for t in 0..m {
+                let f: f64 = (0..b - 1)
+                    .map(|j| {
+                        crate::gp::kernel::se(
+                            kernel(d).signal_var,
+                            &kernel(d).inv_sq_lengths(),
+                            &z,
+                            &s1.basis[j * d..(j + 1) * d],
+                        ) * alpha[j * m + t]
+                    })
+                    .sum();
+                mean.push(ys.mean[t] + ys.scale[t] * f);
+            }
+        }
+        assert_close(&p.mean, &mean, 1e-8, 1e-3, "mean");
+    }
+}
+
+#[test]
+fn a_snapshot_without_the_whitened_fields_is_rebuilt_from_alpha_and_c() {
+    let (gp, xt) = fitted_sparse_3d(32, 120, 40);
+    let mut legacy = gp.to_state();
+    for v in [
+        &mut legacy.chol,
+        &mut legacy.beta,
+        &mut legacy.sigma,
+        &mut legacy.p_diag,
+    ] {
+        v.clear();
+    }
+    let back = Sogp::from_state(legacy).unwrap();
+    let (a, b) = (
+        gp.predict(&xt, WITH_JAC).unwrap(),
+        back.predict(&xt, WITH_JAC).unwrap(),
+    );
+    // Relative 1e-8 (C and α pass through K_BB's factor once more).
+    assert_predictions_close(&b, &a, 1e-8, 1e-6);
+    assert_close(&back.scores(), &gp.scores(), 1e-6, 0.0, "scores");
 }
 
 #[test]
