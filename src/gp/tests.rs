@@ -61,6 +61,20 @@ fn assert_close(a: &[f64], b: &[f64], rtol: f64, floor: f64, what: &str) {
     }
 }
 
+/// Mean (floor 1e-3), variance (floor `var_floor`) and Jacobian (floor 1e-3) of `a` within
+/// `rtol` of `b`.
+fn assert_predictions_close(a: &Prediction, b: &Prediction, rtol: f64, var_floor: f64) {
+    assert_close(&a.mean, &b.mean, rtol, 1e-3, "mean");
+    assert_close(&a.variance, &b.variance, rtol, var_floor, "variance");
+    assert_close(
+        a.jacobian.as_ref().unwrap(),
+        b.jacobian.as_ref().unwrap(),
+        rtol,
+        1e-3,
+        "jacobian",
+    );
+}
+
 const LATENT: PredictOptions = PredictOptions {
     jacobian: false,
     include_noise: false,
@@ -161,15 +175,7 @@ fn sparse_gp_with_unlimited_capacity_and_zero_tolerance_equals_the_exact_gp() {
         let a = exact.predict(&xt, WITH_JAC).unwrap();
         let b = sparse.predict(&xt, WITH_JAC).unwrap();
         // Relative 1e-8 on mean, variance and Jacobian.
-        assert_close(&b.mean, &a.mean, 1e-8, 1e-3, "mean");
-        assert_close(&b.variance, &a.variance, 1e-8, 0.0, "variance");
-        assert_close(
-            b.jacobian.as_ref().unwrap(),
-            a.jacobian.as_ref().unwrap(),
-            1e-8,
-            1e-3,
-            "jacobian",
-        );
+        assert_predictions_close(&b, &a, 1e-8, 0.0);
     }
 }
 
@@ -280,6 +286,115 @@ fn inserting_and_deleting_an_information_free_basis_vector_restores_the_state() 
     assert_close(&after.c, &before.c, 1e-12, 1.0, "C");
     let qmax = before.q.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
     assert_close(&after.q, &before.q, 1e-8, qmax, "Q");
+    // The whitened representation comes back bit for bit (the appended coordinate is the last
+    // one, so the deletion drops it without rotations); diag(Q + C) to 1e-9 relative.
+    assert_eq!(after.chol, before.chol);
+    assert_eq!(after.beta, before.beta);
+    assert_eq!(after.sigma, before.sigma);
+    assert_close(&after.p_diag, &before.p_diag, 1e-9, 0.0, "diag(Q + C)");
+}
+
+/// A sparse GP (3 inputs, `kernel(3)`) fitted on `n` synthetic rows, and 15 test inputs.
+fn fitted_sparse_3d(seed: u64, n: usize, capacity: usize) -> (Sogp, Vec<f64>) {
+    let (x, y) = synthetic(seed, n, 3, 0.05);
+    let gp = SogpParams {
+        kernel: kernel(3),
+        settings: SogpSettings::with_capacity(capacity),
+    }
+    .fit(&Dataset::new(&x, 3, &y, 3).unwrap())
+    .unwrap();
+    (gp, synthetic(seed + 1, 15, 3, 0.0).0)
+}
+
+fn max_abs(v: &[f64]) -> f64 {
+    v.iter().fold(0.0_f64, |a, x| a.max(x.abs()))
+}
+
+#[test]
+fn deleting_any_basis_vector_follows_the_csato_opper_equations() {
+    let d = 3;
+    let (gp, xt) = fitted_sparse_3d(30, 80, 200);
+    let s0 = gp.to_state();
+    let (b, m) = (gp.len(), 3);
+    assert!(b > 20, "{b} BVs");
+    let (q, c, a) = (&s0.q, &s0.c, &s0.alpha);
+    // Interior indices exercise the Givens re-triangularization, b − 1 the plain drop.
+    for i in [0, 3, b / 2, b - 1] {
+        let mut del = gp.clone();
+        del.delete_basis_vector(i).unwrap();
+        let s1 = del.to_state();
+        let keep: Vec<usize> = (0..b).filter(|&j| j != i).collect();
+        let (qs, cs) = (q[i * b + i], c[i * b + i]);
+        // α̂ = α − Q* α*/q*, Ĉ = C + c* Q*Q*ᵀ/q*² − (Q*C*ᵀ + C*Q*ᵀ)/q*, Q̂ = Q − Q*Q*ᵀ/q*.
+        let mut alpha = Vec::new();
+        let (mut cc, mut qq) = (Vec::new(), Vec::new());
+        for &j in &keep {
+            for t in 0..m {
+                alpha.push(a[j * m + t] - q[j * b + i] * a[i * m + t] / qs);
+            }
+            for &l in &keep {
+                let (qj, ql, cj, cl) = (q[j * b + i], q[l * b + i], c[j * b + i], c[l * b + i]);
+                cc.push(c[j * b + l] + cs * qj * ql / (qs * qs) - (qj * cl + cj * ql) / qs);
+                qq.push(q[j * b + l] - qj * ql / qs);
+            }
+        }
+        // Relative to the largest entry: 1e-7 (Q has entries ~1e4 here; the two sides round
+        // differently).
+        assert_close(&s1.alpha, &alpha, 1e-7, max_abs(&alpha), "alpha");
+        assert_close(&s1.c, &cc, 1e-7, max_abs(&cc), "C");
+        assert_close(&s1.q, &qq, 1e-7, max_abs(&qq), "Q");
+        // The maintained scores follow: ε_j = ‖α̂_j‖² / (Q̂_jj + Ĉ_jj).
+        let want: Vec<f64> = (0..b - 1)
+            .map(|j| {
+                let a2: f64 = (0..m).map(|t| alpha[j * m + t].powi(2)).sum();
+                a2 / (qq[j * (b - 1) + j] + cc[j * (b - 1) + j])
+            })
+            .collect();
+        assert_close(&del.scores(), &want, 1e-6, max_abs(&want), "scores");
+        // And the model predicts with the deleted expansion: mean kᵀα̂ (relative 1e-8).
+        let p = del.predict(&xt, LATENT).unwrap();
+        let (xs, ys) = del.scalers();
+        let mut mean = Vec::new();
+        for r in 0..xt.len() / d {
+            let z = xs.apply(&xt[r * d..(r + 1) * d]);
+            for t in 0..m {
+                let f: f64 = (0..b - 1)
+                    .map(|j| {
+                        crate::gp::kernel::se(
+                            kernel(d).signal_var,
+                            &kernel(d).inv_sq_lengths(),
+                            &z,
+                            &s1.basis[j * d..(j + 1) * d],
+                        ) * alpha[j * m + t]
+                    })
+                    .sum();
+                mean.push(ys.mean[t] + ys.scale[t] * f);
+            }
+        }
+        assert_close(&p.mean, &mean, 1e-8, 1e-3, "mean");
+    }
+}
+
+#[test]
+fn a_snapshot_without_the_whitened_fields_is_rebuilt_from_alpha_and_c() {
+    let (gp, xt) = fitted_sparse_3d(32, 120, 40);
+    let mut legacy = gp.to_state();
+    for v in [
+        &mut legacy.chol,
+        &mut legacy.beta,
+        &mut legacy.sigma,
+        &mut legacy.p_diag,
+    ] {
+        v.clear();
+    }
+    let back = Sogp::from_state(legacy).unwrap();
+    let (a, b) = (
+        gp.predict(&xt, WITH_JAC).unwrap(),
+        back.predict(&xt, WITH_JAC).unwrap(),
+    );
+    // Relative 1e-8 (C and α pass through K_BB's factor once more).
+    assert_predictions_close(&b, &a, 1e-8, 1e-6);
+    assert_close(&back.scores(), &gp.scores(), 1e-6, 0.0, "scores");
 }
 
 #[test]
@@ -499,9 +614,8 @@ fn hyperparameter_fit_subsamples_large_data_deterministically() {
 }
 
 /// Closed-form FK of a 4-DoF arm: base yaw q1, then three pitch joints with links
-/// 0.4, 0.3, 0.2 m on a 0.3 m column. Returns (x, y, z).
-/// A closed-form 4-joint arm (base yaw, three pitch joints). The 4-joint WAM itself is not
-/// used here yet: at capacity 200 the sparse GP turns NaN on it (see issue 5's notes).
+/// 0.4, 0.3, 0.2 m on a 0.3 m column. Returns (x, y, z). (The budgeted-accuracy test uses the
+/// simulated 4-joint WAM instead, see [`wam4_recorded`].)
 fn arm_fk(q: &[f64]) -> [f64; 3] {
     let (l1, l2, l3, h) = (0.4, 0.3, 0.2, 0.3);
     let a2 = q[1];
@@ -527,45 +641,6 @@ fn arm_data(seed: u64, n: usize) -> (Vec<f64>, Vec<f64>) {
         x.extend(q);
     }
     (x, y)
-}
-
-#[test]
-fn budgeted_sparse_gp_learns_a_four_joint_arm_and_improves_with_capacity() {
-    let (x, y) = arm_data(17, 2000);
-    let (xt, yt) = arm_data(18, 400);
-    let data = Dataset::new(&x, 4, &y, 3).unwrap();
-    let hyper = fit_hyperparameters(
-        &HyperFitSettings {
-            restarts: 2,
-            max_rows: 400,
-            max_iter: 60,
-            seed: 1,
-            ..HyperFitSettings::default()
-        },
-        &data,
-    )
-    .unwrap();
-    let mut scores = Vec::new();
-    for capacity in [50, 100, 200] {
-        let gp = SogpParams {
-            kernel: hyper.params.clone(),
-            settings: SogpSettings::with_capacity(capacity),
-        }
-        .fit(&data)
-        .unwrap();
-        let p = gp.predict(&xt, LATENT).unwrap();
-        scores.push(nmse(&p.mean, &yt, 3));
-    }
-    eprintln!("arm nMSE at capacities 50/100/200: {scores:?}");
-    // Coarse: nMSE(200) < 0.05 and non-increasing in capacity within 20% slack.
-    assert!(
-        scores[2] < 0.05,
-        "nMSE at capacities 50/100/200: {scores:?}"
-    );
-    assert!(
-        scores[1] <= scores[0] * 1.2 && scores[2] <= scores[1] * 1.2,
-        "{scores:?}"
-    );
 }
 
 #[test]
@@ -928,4 +1003,161 @@ fn batched_and_single_row_predictions_agree() {
             );
         }
     }
+}
+
+/// Joint angles and end-effector positions of the 4-joint WAM (`wam().subset(4, start)`)
+/// recorded by the simulator doing seeded quasi-random joint sines (default measurement noise,
+/// 500 Hz), every `stride`-th row of a `duration`-second recording per seed.
+fn wam4_recorded(
+    seeds: &[u64],
+    duration: f64,
+    stride: usize,
+    excursion: f64,
+) -> (Vec<f64>, Vec<f64>) {
+    use crate::robot::{
+        JointSines, JointSinesParams, RecordConfig, Task, WAM_CONTROL_HZ, record, wam,
+        wam_start_posture,
+    };
+    let q_full = wam_start_posture();
+    let chain = wam().subset(4, &q_full).unwrap();
+    let q0 = q_full[..4].to_vec();
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    for &seed in seeds {
+        let js = JointSines::seeded(
+            &chain,
+            &q0,
+            &JointSinesParams {
+                seed,
+                fraction: 0.9,
+                max_excursion: excursion,
+                ..JointSinesParams::default()
+            },
+        )
+        .unwrap();
+        let cfg = RecordConfig {
+            seed,
+            ..RecordConfig::new(duration, WAM_CONTROL_HZ, q0.clone())
+        };
+        let rec = record(&chain, &Task::JointSines(js), &cfg, |_| {}).unwrap();
+        let (iq, ix) = (
+            rec.column_index("q1").unwrap(),
+            rec.column_index("x").unwrap(),
+        );
+        for r in (0..rec.rows).step_by(stride) {
+            let row = rec.row(r).unwrap();
+            x.extend_from_slice(&row[iq..iq + 4]);
+            y.extend_from_slice(&row[ix..ix + 3]);
+        }
+    }
+    (x, y)
+}
+
+/// An empty 4-input, 3-output sparse GP with standardizers fitted on (x, y).
+fn empty_sogp(kernel: &SeArdParams, capacity: usize, x: &[f64], y: &[f64]) -> Sogp {
+    SogpParams {
+        kernel: kernel.clone(),
+        settings: SogpSettings::with_capacity(capacity),
+    }
+    .empty(
+        Standardizer::fit(x, 4).unwrap(),
+        Standardizer::fit(y, 3).unwrap(),
+    )
+    .unwrap()
+}
+
+/// Runs `gp` over the rows, checking the invariants after every update: size ≤ capacity,
+/// Q_ii + C_ii > 0, and finite, non-negative predictions at `xt`'s first rows.
+fn stream_checking_invariants(gp: &mut Sogp, x: &[f64], y: &[f64], xt: &[f64]) -> [usize; 3] {
+    let (d, m) = (gp.input_dim(), gp.output_dim());
+    let probe = &xt[..d * 5];
+    let mut kinds = [0; 3];
+    for (t, (xr, yr)) in x.chunks_exact(d).zip(y.chunks_exact(m)).enumerate() {
+        let kind = gp.update(xr, yr).unwrap();
+        kinds[kind as usize] += 1;
+        let inv = gp.invariants();
+        assert!(inv.size <= inv.capacity, "step {t}: {inv:?}");
+        assert!(inv.min_q_plus_c > 0.0, "step {t}: {inv:?}");
+        assert_eq!(inv.asymmetry_c, 0.0);
+        let p = gp.predict(probe, LATENT).unwrap();
+        assert!(
+            p.mean.iter().all(|v| v.is_finite())
+                && p.variance.iter().all(|v| v.is_finite() && *v >= 0.0),
+            "step {t}: {p:?}"
+        );
+    }
+    kinds
+}
+
+/// Regression: on the recorded 4-joint WAM with its fitted hyperparameters (long length
+/// scales, σ_f² ≈ 46, σ_n² ≈ 3e-6 standardized), K_BB is singular to working precision after a
+/// few basis vectors. The former recursively updated Q = K_BB⁻¹ and C lost positive
+/// definiteness by step 19 (Q_ii + C_ii = −20) and every prediction turned NaN.
+#[test]
+fn sparse_gp_stays_finite_on_the_recorded_wam_with_a_near_singular_basis() {
+    let (x, y) = wam4_recorded(&[1, 2, 3, 4], 20.0, 10, 0.5);
+    let (xt, yt) = wam4_recorded(&[5], 20.0, 10, 0.5);
+    // Rounded from fit_hyperparameters on these rows (2 starts, 800 rows).
+    let kernel = SeArdParams {
+        signal_var: 45.9,
+        length_scales: vec![11.1, 12.3, 15.5, 11.1],
+        noise_var: 2.76e-6,
+    };
+    for capacity in [30, 200] {
+        let mut gp = empty_sogp(&kernel, capacity, &x, &y);
+        let kinds = stream_checking_invariants(&mut gp, &x, &y, &xt);
+        let p = gp.predict(&xt, NOISY).unwrap();
+        let score = nmse(&p.mean, &yt, 3);
+        eprintln!(
+            "capacity {capacity}: {} BVs, kinds {kinds:?}, nMSE {score:e}",
+            gp.len()
+        );
+        // Measured 5.4e-5 (30 BVs, with deletions) and 2.9e-5 (48 BVs); coarse bound 1e-3.
+        assert!(score < 1e-3, "nMSE {score:e}");
+        // The factor's pivots stay at the novelty threshold (1e-6 σ_f²) or above.
+        assert!(
+            gp.min_relative_pivot() >= 0.99e-6,
+            "{}",
+            gp.min_relative_pivot()
+        );
+    }
+}
+
+/// Issue 5's budgeted accuracy on the simulated 4-joint WAM (`wam().subset(4, start)`):
+/// quasi-random joint sines with excursions up to 1.5 rad, 8 training recordings of 12 s and 2
+/// held-out ones (other seeds), 50 Hz, default measurement noise; hyperparameters fitted
+/// on 600 training rows.
+#[test]
+fn budgeted_sparse_gp_learns_the_four_joint_wam_and_improves_with_capacity() {
+    let (x, y) = wam4_recorded(&[1, 2, 3, 4, 5, 6, 7, 8], 12.0, 10, 1.5);
+    let (xt, yt) = wam4_recorded(&[9, 10], 12.0, 10, 1.5);
+    let data = Dataset::new(&x, 4, &y, 3).unwrap();
+    let hyper = fit_hyperparameters(
+        &HyperFitSettings {
+            restarts: 2,
+            max_rows: 600,
+            max_iter: 80,
+            seed: 1,
+            ..HyperFitSettings::default()
+        },
+        &data,
+    )
+    .unwrap();
+    let mut scores = Vec::new();
+    for capacity in [50, 100, 200] {
+        let mut gp = empty_sogp(&hyper.params, capacity, &x, &y);
+        let kinds = stream_checking_invariants(&mut gp, &x, &y, &xt);
+        let p = gp.predict(&xt, LATENT).unwrap();
+        scores.push(nmse(&p.mean, &yt, 3));
+        eprintln!("capacity {capacity}: {} BVs, kinds {kinds:?}", gp.len());
+    }
+    eprintln!(
+        "WAM-4 nMSE at capacities 50/100/200: {scores:?}; {:?}",
+        hyper.params
+    );
+    // Coarse order only: nMSE < 1e-2, 1e-3, 1e-4 (measured about 1.4e-3, 1e-4, 1e-5), and
+    // strictly better with each doubling of the budget.
+    for (s, bound) in scores.iter().zip([1e-2, 1e-3, 1e-4]) {
+        assert!(*s < bound, "nMSE at capacities 50/100/200: {scores:?}");
+    }
+    assert!(scores[1] < scores[0] && scores[2] < scores[1], "{scores:?}");
 }
