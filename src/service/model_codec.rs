@@ -100,6 +100,19 @@ fn unflat(m: Option<&proto::Matrix>, name: &str, cols: usize) -> Result<Vec<f64>
     Ok(m.data)
 }
 
+/// A whitened matrix, absent when the core left it empty (it then rebuilds it).
+fn whitened(rows: usize, cols: usize, data: &[f64]) -> Option<proto::Matrix> {
+    (!data.is_empty()).then(|| flat(rows, cols, data))
+}
+
+/// An optional matrix: absent means empty (the core rebuilds it).
+fn optional(m: Option<&proto::Matrix>, name: &str, cols: usize) -> Result<Vec<f64>, Error> {
+    match m {
+        None => Ok(Vec::new()),
+        Some(_) => unflat(m, name, cols),
+    }
+}
+
 /// The portable form of `model` with its metadata.
 pub fn fitted_to_proto(info: &proto::ModelInfo, model: &GpModel) -> proto::FittedModel {
     let (n_in, n_out) = (model.input_dim(), model.output_dim());
@@ -123,6 +136,10 @@ pub fn fitted_to_proto(info: &proto::ModelInfo, model: &GpModel) -> proto::Fitte
                 refresh_every: s.settings.refresh_every as u32,
                 min_noise_variance: s.settings.min_noise_var,
                 updates_since_refresh: s.updates_since_refresh as u64,
+                chol: whitened(b, b, &s.chol),
+                beta: whitened(b, n_out, &s.beta),
+                sigma: whitened(b, b, &s.sigma),
+                p_diag: s.p_diag.clone(),
             });
             (s.x_scaler, s.y_scaler, state)
         }
@@ -184,6 +201,10 @@ pub fn model_from_proto(f: &proto::FittedModel) -> Result<(proto::ModelInfo, GpM
                 q: unflat(s.q.as_ref(), "q", b)?,
                 updates_since_refresh: s.updates_since_refresh as usize,
                 samples_seen: info.samples_seen,
+                chol: optional(s.chol.as_ref(), "chol", b)?,
+                beta: optional(s.beta.as_ref(), "beta", n_out)?,
+                sigma: optional(s.sigma.as_ref(), "sigma", b)?,
+                p_diag: s.p_diag.clone(),
             })
         }
     };
