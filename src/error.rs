@@ -56,14 +56,18 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 /// The one conversion of alignment-core errors into domain errors (and so, through
 /// `service::status`, into gRPC codes). Unpaired rows for a direct fit are a state problem
 /// the user fixes by resampling (FAILED_PRECONDITION); a stored model that does not decode
-/// is a bug (INTERNAL); a factorization that fails even after regularization is a property
-/// of the data (FAILED_PRECONDITION); everything else is bad input (INVALID_ARGUMENT).
+/// is a bug (INTERNAL); a factorization that fails even after regularization, and bounds that
+/// no map can meet, are properties of the data (FAILED_PRECONDITION); a solver stopped at its
+/// iteration or time limit is over a limit (RESOURCE_EXHAUSTED); everything else is bad input (INVALID_ARGUMENT).
 impl From<crate::align::AlignError> for Error {
     fn from(e: crate::align::AlignError) -> Self {
         use crate::align::AlignError as A;
         let message = e.to_string();
         match e {
-            A::UnequalRowCounts { .. } | A::Numerical { .. } => Error::FailedPrecondition(message),
+            A::UnequalRowCounts { .. } | A::Numerical { .. } | A::Infeasible { .. } => {
+                Error::FailedPrecondition(message)
+            }
+            A::SolverLimit { .. } => Error::ResourceExhausted(message),
             A::InvalidModel { .. } => Error::Internal(message),
             A::LatentDimAboveRank { .. } | A::LatentDimZero => {
                 Error::invalid("latent_dim", message)

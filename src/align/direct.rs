@@ -112,14 +112,11 @@ pub fn fit_direct_from_moments(
             });
         }
     }
-    let (_, scale, constant) = standardization(joint, &params.pca);
-    let c_ss = standardized_block(joint, 0..ds, 0..ds, &scale, &constant);
-    let c_tt = standardized_block(joint, ds..d, ds..d, &scale, &constant);
-    let c_ts = standardized_block(joint, ds..d, 0..ds, &scale, &constant);
-    let (vs, vt) = (source.basis(j), target.basis(j));
-    let sig_ss = vs.transpose() * &c_ss * &vs;
-    let sig_tt = vt.transpose() * &c_tt * &vt;
-    let sig_ts = vt.transpose() * &c_ts * &vs;
+    let LatentCovariances {
+        ss: sig_ss,
+        tt: sig_tt,
+        ts: sig_ts,
+    } = latent_covariances(joint, ds, &source, &target, j, &params.pca);
     let sig_st = sig_ts.transpose().to_owned();
 
     let (a_t, extra_s) = solve_regularized(&sig_ss, &sig_st, params.ridge)?;
@@ -154,6 +151,38 @@ pub fn fit_direct_from_moments(
     let m = model.forward_matrix();
     model.train_mse = Some(residual_mse_from_moments(joint, &model, &m));
     Ok(model)
+}
+
+/// The `J × J` latent covariances of paired rows (population, ddof = 0).
+pub(crate) struct LatentCovariances {
+    /// `Σ_ss = V_sᵀ C_{zs,zs} V_s`.
+    pub ss: Mat<f64>,
+    /// `Σ_tt = V_tᵀ C_{zt,zt} V_t`.
+    pub tt: Mat<f64>,
+    /// `Σ_ts = V_tᵀ C_{zt,zs} V_s`.
+    pub ts: Mat<f64>,
+}
+
+/// Latent covariances of the first `j` components from joint moments (`ds` source columns).
+pub(crate) fn latent_covariances(
+    joint: &Moments,
+    ds: usize,
+    source: &PcaModel,
+    target: &PcaModel,
+    j: usize,
+    pca: &PcaParams,
+) -> LatentCovariances {
+    let d = joint.dim();
+    let (_, scale, constant) = standardization(joint, pca);
+    let c_ss = standardized_block(joint, 0..ds, 0..ds, &scale, &constant);
+    let c_tt = standardized_block(joint, ds..d, ds..d, &scale, &constant);
+    let c_ts = standardized_block(joint, ds..d, 0..ds, &scale, &constant);
+    let (vs, vt) = (source.basis(j), target.basis(j));
+    LatentCovariances {
+        ss: vs.transpose() * &c_ss * &vs,
+        tt: vt.transpose() * &c_tt * &vt,
+        ts: vt.transpose() * &c_ts * &vs,
+    }
 }
 
 /// Solves `(S + λI) X = B`; if that is numerically singular, retries with an extra ridge of

@@ -56,8 +56,12 @@ pub enum AlignError {
     PairIndexOutOfRange { side: Side, index: u64, rows: u64 },
     /// A stored model is inconsistent.
     InvalidModel { reason: String },
-    /// A factorization failed even after regularization.
+    /// A factorization failed even after regularization, or a solver failed numerically.
     Numerical { reason: String },
+    /// A constrained problem has no feasible point; `reason` names the conflicting bounds.
+    Infeasible { reason: String },
+    /// A solver stopped at an iteration or time limit before converging (never a success).
+    SolverLimit { what: String, iterations: u32 },
 }
 
 impl fmt::Display for AlignError {
@@ -115,6 +119,11 @@ impl fmt::Display for AlignError {
             ),
             InvalidModel { reason } => write!(f, "invalid alignment model: {reason}"),
             Numerical { reason } => write!(f, "numerical failure: {reason}"),
+            Infeasible { reason } => write!(f, "infeasible constraints: {reason}"),
+            SolverLimit { what, iterations } => write!(
+                f,
+                "not solved: {what} (after {iterations} interior-point iterations in all)"
+            ),
         }
     }
 }

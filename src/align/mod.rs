@@ -6,11 +6,13 @@
 //! * [`direct`]: paired rows, `A = Σ_ts (Σ_ss + λI)⁻¹` from one pass of joint moments.
 //! * [`rough`]: unpaired, `A = diag(sign_i sqrt(λ_t,i/λ_s,i))` with an explicit sign policy.
 //! * [`model`]: the plain-data [`AlignmentModel`] and the chunked [`Transformer`].
+//! * [`constrained`]: bounded, sparse and rough-bounded alignments as QPs solved with clarabel.
 //! * [`sweep`]: held-out MSE over `J` with contiguous blocks, and the `auto` rule.
 //! * [`mod@resample`]: not-a-knot cubic-spline resampling onto a rate or a time grid.
 //! * [`data`]: chunked sources; the core holds one chunk plus `O(D²)` state.
 //! * [`synthetic`]: seeded paired data with a latent linear relation.
 
+pub mod constrained;
 pub mod data;
 pub mod direct;
 pub mod error;
@@ -22,8 +24,14 @@ pub mod sweep;
 pub mod synthetic;
 
 #[cfg(test)]
+mod constrained_tests;
+#[cfg(test)]
 mod tests;
 
+pub use constrained::{
+    ColumnBound, ConstrainedFit, ConstraintParams, SolveStatus, SolverReport, SolverSettings,
+    fit_direct_constrained, fit_rough_bounded, fit_rough_bounded_with_pcas, target_range_bounds,
+};
 pub use data::{FnPairedSource, FnSource, PairedSlices, PairedSource, RowSource, SliceSource};
 pub use direct::{DirectParams, fit_direct, fit_direct_from_moments, joint_moments};
 pub use error::{AlignError, Result, Side};

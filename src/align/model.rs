@@ -22,6 +22,32 @@ pub enum Method {
     Direct,
     /// Unpaired: `A = diag(sign_i sqrt(λ_t,i / λ_s,i))` (minimum-KL Gaussian match).
     Rough,
+    /// Paired rows: the direct least squares subject to bounds on the transferred training
+    /// rows (see [`super::constrained`]).
+    Bounded,
+    /// Paired rows: the direct least squares with an L1 penalty on `A`.
+    Sparse,
+    /// Unpaired: the `A` closest to the rough solution whose transferred source rows respect
+    /// the bounds.
+    RoughBounded,
+}
+
+impl Method {
+    /// The lower-case name used in the API, the CLI and stored parameters.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Direct => "direct",
+            Method::Rough => "rough",
+            Method::Bounded => "bounded",
+            Method::Sparse => "sparse",
+            Method::RoughBounded => "rough-bounded",
+        }
+    }
+
+    /// Whether the method fits unpaired data with a sign policy (rough and rough-bounded).
+    pub fn is_rough(self) -> bool {
+        matches!(self, Method::Rough | Method::RoughBounded)
+    }
 }
 
 /// How rough alignment chooses the free sign of each latent dimension.
@@ -120,7 +146,7 @@ impl AlignmentModel {
                 });
             }
         }
-        if self.method == Method::Rough && self.signs.len() != j {
+        if self.method.is_rough() && self.signs.len() != j {
             return Err(AlignError::InvalidModel {
                 reason: format!("rough alignment needs {j} signs, got {}", self.signs.len()),
             });

@@ -71,7 +71,33 @@ fn method_name(raw: i32) -> &'static str {
     match proto::AlignmentMethod::try_from(raw) {
         Ok(proto::AlignmentMethod::Direct) => "direct",
         Ok(proto::AlignmentMethod::Rough) => "rough",
+        Ok(proto::AlignmentMethod::Bounded) => "bounded",
+        Ok(proto::AlignmentMethod::Sparse) => "sparse",
+        Ok(proto::AlignmentMethod::RoughBounded) => "rough-bounded",
         _ => "unspecified",
+    }
+}
+
+/// `--bound NAME=LO:HI` (the server checks the name, finiteness and `lo < hi`).
+fn parse_bound(raw: &str) -> Result<proto::ColumnBound, CliError> {
+    let parsed = raw.split_once('=').and_then(|(name, range)| {
+        let (lo, hi) = range.split_once(':')?;
+        Some((
+            name.trim(),
+            lo.trim().parse().ok()?,
+            hi.trim().parse().ok()?,
+        ))
+    });
+    match parsed {
+        Some((name, lo, hi)) if !name.is_empty() => Ok(proto::ColumnBound {
+            column: name.to_string(),
+            lo,
+            hi,
+            origin: String::new(),
+        }),
+        _ => Err(CliError::local(format!(
+            "--bound: expected NAME=LO:HI (for example q1=-2.6:2.6), got '{raw}'"
+        ))),
     }
 }
 
@@ -89,6 +115,26 @@ fn fitted_json(f: &proto::FittedAlignment) -> Value {
         "source": ds(&f.source),
         "target": ds(&f.target),
         "created_at": f.created_at,
+        "solver": f.solver.as_ref().map(|r| json!({
+            "status": r.status,
+            "iterations": r.iterations,
+            "objective": r.objective,
+            "unconstrained_objective": r.unconstrained_objective,
+            "max_violation": r.max_violation,
+            "solve_ms": r.solve_ms,
+            "constraints": r.constraints,
+            "rounds": r.rounds,
+            "zeros": r.zeros,
+        })),
+        "constraints": f.constraints.as_ref().map(|c| json!({
+            "bounds": c.bounds.iter().map(|b| json!({
+                "column": b.column, "lo": b.lo, "hi": b.hi, "origin": b.origin,
+            })).collect::<Vec<_>>(),
+            "l1": c.l1,
+            "bounds_from_target_margin": c.bounds_from_target_margin,
+            "bounds_from_robot": c.bounds_from_robot,
+            "guarantee": c.guarantee,
+        })),
     })
 }
 
@@ -104,13 +150,21 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
             sign_policy,
             pairs,
             ridge,
+            bounds,
+            bounds_from_target,
+            bounds_from_robot,
+            l1,
         } => {
             let method = match method.as_str() {
                 "direct" => proto::AlignmentMethod::Direct,
                 "rough" => proto::AlignmentMethod::Rough,
+                "bounded" => proto::AlignmentMethod::Bounded,
+                "sparse" => proto::AlignmentMethod::Sparse,
+                "rough-bounded" => proto::AlignmentMethod::RoughBounded,
                 other => {
                     return Err(CliError::local(format!(
-                        "--method: expected direct or rough, got '{other}'"
+                        "--method: expected direct, rough, bounded, sparse or rough-bounded, \
+                         got '{other}'"
                     )));
                 }
             };
@@ -134,6 +188,13 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
                 ridge,
                 sign_policy: sign_policy as i32,
                 pairs: parse_pairs(pairs)?,
+                bounds: bounds
+                    .iter()
+                    .map(|b| parse_bound(b))
+                    .collect::<Result<_, _>>()?,
+                bounds_from_target_margin: bounds_from_target,
+                bounds_from_robot: bounds_from_robot.unwrap_or_default(),
+                l1,
             };
             let fitted = client(opts).await?.fit(request).await?.into_inner();
             print_fitted(opts, &fitted);
@@ -298,6 +359,19 @@ fn print_fitted(opts: &ClientOpts, f: &proto::FittedAlignment) {
         }
         if !f.signs.is_empty() {
             println!("signs:      {:?}", f.signs);
+        }
+        if let Some(r) = &f.solver {
+            println!(
+                "solver:     {} in {} iterations, {:.1} ms; objective {:.6e} (unconstrained \
+                 {:.6e}); max violation {:.1e}; {} bound rows",
+                r.status,
+                r.iterations,
+                r.solve_ms,
+                r.objective,
+                r.unconstrained_objective,
+                r.max_violation,
+                r.constraints
+            );
         }
     }
 }

@@ -165,7 +165,8 @@ pub enum AlignAction {
         /// Target data set id.
         #[arg(long)]
         target: String,
-        /// direct (paired rows) or rough (no pairs needed).
+        /// direct (paired rows), rough (no pairs needed), or the constrained bounded, sparse
+        /// (paired) and rough-bounded (unpaired), solved with clarabel; these print "solver".
         #[arg(long)]
         method: String,
         /// Latent dimension J, or auto (direct: the sweep's rule; rough: the smallest J
@@ -188,6 +189,18 @@ pub enum AlignAction {
         /// Ridge regularization λ ≥ 0 (direct).
         #[arg(long, default_value_t = 0.0)]
         ridge: f64,
+        /// A bound NAME=LO:HI on a target column's transferred values (repeatable).
+        #[arg(long = "bound")]
+        bounds: Vec<String>,
+        /// Bound every target column to its data range widened by MARGIN × range.
+        #[arg(long)]
+        bounds_from_target: Option<f64>,
+        /// Bound the target's joint positions to a robot's joint limits: wam or master.
+        #[arg(long)]
+        bounds_from_robot: Option<String>,
+        /// Sparse: L1 weight on the entries of A.
+        #[arg(long, default_value_t = 0.0)]
+        l1: f64,
     },
     /// Held-out MSE (last 20% of the rows, target standardized units) for J = 1..max-dim,
     /// and the suggested J.

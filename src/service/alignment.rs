@@ -5,12 +5,14 @@
 //! starve). A fitted model is stored as its portable encoding, `FittedAlignment`, which is
 //! also what `Get` decodes and `Export` returns, so there is one serialized form.
 
+use super::constraints::{self, BoundPlan, Origin, bound_to_proto, report_to_proto};
 use super::convert::{column_to_proto, dataset_info, role_from_proto};
 use super::dataset::{page_size, page_token, parse_page_token};
 use super::sources::{StoredPair, StoredRows};
 use crate::align::{
-    self, AlignError, AlignmentModel, DirectParams, InverseKind, Method, PcaModel, PcaParams,
-    RoughParams, Side, SliceSource, SweepParams,
+    self, AlignError, AlignmentModel, ColumnBound, ConstraintParams, DirectParams, InverseKind,
+    Method, PcaModel, PcaParams, RoughParams, Side, SliceSource, SolverReport, SolverSettings,
+    SweepParams,
 };
 use crate::codec::{decode_f64s, encode_f64s};
 use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn, Role, infer_role};
@@ -210,6 +212,40 @@ fn method_to_proto(m: Method) -> proto::AlignmentMethod {
     match m {
         Method::Direct => proto::AlignmentMethod::Direct,
         Method::Rough => proto::AlignmentMethod::Rough,
+        Method::Bounded => proto::AlignmentMethod::Bounded,
+        Method::Sparse => proto::AlignmentMethod::Sparse,
+        Method::RoughBounded => proto::AlignmentMethod::RoughBounded,
+    }
+}
+
+fn method_from_proto(raw: i32) -> Option<Method> {
+    match proto::AlignmentMethod::try_from(raw) {
+        Ok(proto::AlignmentMethod::Direct) => Some(Method::Direct),
+        Ok(proto::AlignmentMethod::Rough) => Some(Method::Rough),
+        Ok(proto::AlignmentMethod::Bounded) => Some(Method::Bounded),
+        Ok(proto::AlignmentMethod::Sparse) => Some(Method::Sparse),
+        Ok(proto::AlignmentMethod::RoughBounded) => Some(Method::RoughBounded),
+        _ => None,
+    }
+}
+
+/// The constraints and solver report of a constrained fit, for the stored model.
+struct Constrained {
+    bounds: Vec<(ColumnBound, Origin)>,
+    plan: BoundPlan,
+    l1: f64,
+    tolerance: f64,
+    report: SolverReport,
+}
+
+fn constraints_to_proto(c: &Constrained) -> proto::AlignmentConstraints {
+    proto::AlignmentConstraints {
+        bounds: c.bounds.iter().map(bound_to_proto).collect(),
+        l1: c.l1,
+        bounds_from_target_margin: c.plan.margin,
+        bounds_from_robot: c.plan.robot.clone(),
+        guarantee: "training_rows".into(),
+        tolerance: c.tolerance,
     }
 }
 
@@ -229,6 +265,7 @@ fn fitted_to_proto(
     target: &SideMeta,
     created_at: String,
     latent_dim_auto: bool,
+    constrained: Option<&Constrained>,
 ) -> proto::FittedAlignment {
     proto::FittedAlignment {
         format_version: FORMAT_VERSION,
@@ -267,6 +304,8 @@ fn fitted_to_proto(
         train_mse: model.train_mse,
         created_at,
         latent_dim_auto,
+        constraints: constrained.map(constraints_to_proto),
+        solver: constrained.map(|c| report_to_proto(&c.report)),
     }
 }
 
@@ -308,10 +347,8 @@ pub fn model_from_proto(f: &proto::FittedAlignment) -> Result<AlignmentModel, Er
             f.format_version
         )));
     }
-    let method = match proto::AlignmentMethod::try_from(f.method) {
-        Ok(proto::AlignmentMethod::Direct) => Method::Direct,
-        Ok(proto::AlignmentMethod::Rough) => Method::Rough,
-        _ => return Err(corrupt(format!("method {}", f.method))),
+    let Some(method) = method_from_proto(f.method) else {
+        return Err(corrupt(format!("method {}", f.method)));
     };
     let sign_policy = match proto::SignPolicy::try_from(f.sign_policy) {
         Ok(proto::SignPolicy::Skewness) => Some(align::SignPolicy::Skewness),
@@ -336,9 +373,10 @@ pub fn model_from_proto(f: &proto::FittedAlignment) -> Result<AlignmentModel, Er
         target: pca_from_proto(f.target.as_ref())?,
         a: matrix(f.a.as_ref(), "a")?,
         a_inverse: matrix(f.a_inverse.as_ref(), "a_inverse")?,
-        inverse_kind: match method {
-            Method::Direct => InverseKind::ReverseRegression,
-            Method::Rough => InverseKind::DiagonalInverse,
+        inverse_kind: if method.is_rough() {
+            InverseKind::DiagonalInverse
+        } else {
+            InverseKind::ReverseRegression
         },
         ridge: f.ridge,
         eigen_floor: f.eigen_floor,
@@ -421,6 +459,35 @@ fn check_ridge(ridge: f64) -> Result<(), Error> {
     }
 }
 
+/// Bounds and L1 only where the method uses them; L1 finite and non-negative.
+fn check_constraint_fields(req: &proto::FitAlignmentRequest, method: Method) -> Result<(), Error> {
+    if !(req.l1.is_finite() && req.l1 >= 0.0) {
+        return Err(Error::invalid(
+            "l1",
+            format!("must be finite and >= 0, got {}", req.l1),
+        ));
+    }
+    if req.l1 != 0.0 && method != Method::Sparse {
+        return Err(Error::invalid(
+            "l1",
+            format!("only sparse has an L1 term, not {}", method.name()),
+        ));
+    }
+    let has_bounds = !req.bounds.is_empty()
+        || req.bounds_from_target_margin.is_some()
+        || !req.bounds_from_robot.is_empty();
+    if has_bounds && matches!(method, Method::Direct | Method::Rough) {
+        return Err(Error::invalid(
+            "bounds",
+            format!(
+                "{} takes no bounds: use bounded, sparse or rough-bounded",
+                method.name()
+            ),
+        ));
+    }
+    Ok(())
+}
+
 fn unequal_rows(s: &SideMeta, t: &SideMeta) -> Result<(), Error> {
     if s.record.rows != t.record.rows {
         return Err(AlignError::UnequalRowCounts {
@@ -433,10 +500,15 @@ fn unequal_rows(s: &SideMeta, t: &SideMeta) -> Result<(), Error> {
 }
 
 fn summary(r: &AlignmentRecord) -> proto::AlignmentSummary {
-    let method = match r.method.as_str() {
-        "direct" => proto::AlignmentMethod::Direct,
-        _ => proto::AlignmentMethod::Rough,
-    };
+    let method = [
+        Method::Direct,
+        Method::Bounded,
+        Method::Sparse,
+        Method::RoughBounded,
+    ]
+    .into_iter()
+    .find(|m| m.name() == r.method)
+    .map_or(proto::AlignmentMethod::Rough, method_to_proto);
     proto::AlignmentSummary {
         id: r.id.to_string(),
         method: method as i32,
@@ -460,12 +532,15 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         request: Request<proto::FitAlignmentRequest>,
     ) -> Result<Response<proto::FittedAlignment>, Status> {
         let req = request.into_inner();
-        let method = match proto::AlignmentMethod::try_from(req.method) {
-            Ok(proto::AlignmentMethod::Direct) => Method::Direct,
-            Ok(proto::AlignmentMethod::Rough) => Method::Rough,
-            _ => return Err(Error::invalid("method", "choose direct or rough").into()),
+        let Some(method) = method_from_proto(req.method) else {
+            return Err(Error::invalid(
+                "method",
+                "choose direct, rough, bounded, sparse or rough-bounded",
+            )
+            .into());
         };
         check_ridge(req.ridge)?;
+        check_constraint_fields(&req, method)?;
         let sign_policy = match proto::SignPolicy::try_from(req.sign_policy) {
             Ok(proto::SignPolicy::Unspecified | proto::SignPolicy::Skewness) => {
                 align::SignPolicy::Skewness
@@ -488,9 +563,23 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
             req.target_columns.as_ref(),
         )
         .await?;
-        if method == Method::Direct {
+        let bound_plan = constraints::plan(&req, &t.columns())?;
+        if matches!(method, Method::Bounded | Method::RoughBounded) && bound_plan.is_empty() {
+            return Err(Error::invalid(
+                "bounds",
+                format!(
+                    "{} needs bounds: give bounds, bounds_from_target_margin or \
+                     bounds_from_robot",
+                    method.name()
+                ),
+            )
+            .into());
+        }
+        if !method.is_rough() {
             unequal_rows(&s, &t)?;
         }
+        let target_names = t.names();
+        let l1 = req.l1;
         let pair = open_sides(&self.store, &s, &t).await?;
         let requested = req.latent_dim as usize;
         let ridge = req.ridge;
@@ -500,29 +589,29 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
             .map(|p| (p.source_row, p.target_row))
             .collect();
         let pairs_for_fit = pairs.clone();
-        let (model, auto) = tokio::task::spawn_blocking(move || -> Result<_, Error> {
-            let sources = [&pair.source, &pair.target];
-            match method {
-                Method::Direct => {
-                    let (j, auto) = if requested == 0 {
-                        let params = SweepParams {
-                            ridge,
-                            ..SweepParams::default()
-                        };
-                        let sweep = align::sweep_direct(&pair, &params);
-                        (StoredRows::core_result(sweep, &sources)?.auto_j, true)
-                    } else {
-                        (requested, false)
-                    };
-                    let params = DirectParams {
-                        j,
-                        ridge,
-                        pca: PcaParams::default(),
-                    };
-                    let model = align::fit_direct(&pair, &params);
-                    Ok((StoredRows::core_result(model, &sources)?, auto))
-                }
-                Method::Rough => {
+        let plan_for_fit = bound_plan.clone();
+        let (model, auto, constrained) =
+            tokio::task::spawn_blocking(move || -> Result<_, Error> {
+                let sources = [&pair.source, &pair.target];
+                let bounds = if method == Method::Direct || method == Method::Rough {
+                    Vec::new()
+                } else {
+                    let b = plan_for_fit.resolve(&pair.target, &target_names);
+                    StoredRows::core_result(b, &sources)?
+                };
+                let cparams = ConstraintParams {
+                    bounds: bounds.iter().map(|(b, _)| b.clone()).collect(),
+                    l1,
+                    solver: SolverSettings::default(),
+                };
+                let constrained = |report: SolverReport| Constrained {
+                    bounds: bounds.clone(),
+                    plan: plan_for_fit.clone(),
+                    l1,
+                    tolerance: cparams.solver.tolerance,
+                    report,
+                };
+                if method.is_rough() {
                     let pca = PcaParams::default();
                     let ps = PcaModel::fit(&pair.source, &pca, Side::Source);
                     let ps = StoredRows::core_result(ps, &sources)?;
@@ -535,26 +624,74 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
                     };
                     let mut params = RoughParams::new(j, sign_policy);
                     params.pairs = pairs_for_fit;
-                    let model =
-                        align::fit_rough_with_pcas(ps, pt, &pair.source, &pair.target, &params);
-                    Ok((StoredRows::core_result(model, &sources)?, auto))
+                    if method == Method::Rough {
+                        let model =
+                            align::fit_rough_with_pcas(ps, pt, &pair.source, &pair.target, &params);
+                        return Ok((StoredRows::core_result(model, &sources)?, auto, None));
+                    }
+                    let fit = align::fit_rough_bounded_with_pcas(
+                        ps,
+                        pt,
+                        &pair.source,
+                        &pair.target,
+                        &params,
+                        &cparams,
+                    );
+                    let fit = StoredRows::core_result(fit, &sources)?;
+                    return Ok((fit.model, auto, Some(constrained(fit.report))));
                 }
-            }
-        })
-        .await
-        .map_err(join_error)??;
+                let (j, auto) = if requested == 0 {
+                    let params = SweepParams {
+                        ridge,
+                        ..SweepParams::default()
+                    };
+                    let sweep = align::sweep_direct(&pair, &params);
+                    (StoredRows::core_result(sweep, &sources)?.auto_j, true)
+                } else {
+                    (requested, false)
+                };
+                let params = DirectParams {
+                    j,
+                    ridge,
+                    pca: PcaParams::default(),
+                };
+                if method == Method::Direct {
+                    let model = align::fit_direct(&pair, &params);
+                    return Ok((StoredRows::core_result(model, &sources)?, auto, None));
+                }
+                let fit = align::fit_direct_constrained(&pair, &params, method, &cparams);
+                let fit = StoredRows::core_result(fit, &sources)?;
+                Ok((fit.model, auto, Some(constrained(fit.report))))
+            })
+            .await
+            .map_err(join_error)??;
 
         let id = AlignmentId::generate();
         let created_at = now_rfc3339();
-        let fitted = fitted_to_proto(&model, &id, &s, &t, created_at.clone(), auto);
+        let fitted = fitted_to_proto(
+            &model,
+            &id,
+            &s,
+            &t,
+            created_at.clone(),
+            auto,
+            constrained.as_ref(),
+        );
         let params_json = serde_json::json!({
-            "method": match method { Method::Direct => "direct", Method::Rough => "rough" },
+            "method": method.name(),
             "latent_dim": if auto { serde_json::json!("auto") } else { serde_json::json!(requested) },
             "ridge": ridge,
-            "sign_policy": match method {
-                Method::Direct => serde_json::Value::Null,
-                Method::Rough => serde_json::json!(format!("{sign_policy:?}").to_lowercase()),
+            "sign_policy": if method.is_rough() {
+                serde_json::json!(format!("{sign_policy:?}").to_lowercase())
+            } else {
+                serde_json::Value::Null
             },
+            "bounds": req.bounds.iter().map(|b| serde_json::json!({
+                "column": b.column, "lo": b.lo, "hi": b.hi,
+            })).collect::<Vec<_>>(),
+            "bounds_from_target_margin": req.bounds_from_target_margin,
+            "bounds_from_robot": bound_plan.robot,
+            "l1": req.l1,
             "pairs": pairs,
             "source_columns": s.names(),
             "target_columns": t.names(),
@@ -567,10 +704,7 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
                 source_sha256: s.record.sha256.clone(),
                 target_id: t.record.id.to_string(),
                 target_sha256: t.record.sha256.clone(),
-                method: match method {
-                    Method::Direct => "direct".into(),
-                    Method::Rough => "rough".into(),
-                },
+                method: method.name().into(),
                 latent_dim: model.j as u32,
                 train_mse: model.train_mse,
                 params_json,

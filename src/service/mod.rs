@@ -3,6 +3,7 @@
 //! in one place, [`status`].
 
 mod alignment;
+mod constraints;
 pub mod convert;
 mod dataset;
 mod sources;
