@@ -3,6 +3,7 @@
 use super::constrained::solve_rows_for_test;
 use super::synthetic::{LatentLinear, LatentLinearSpec};
 use super::*;
+use crate::linalg::Matrix;
 use faer::Mat;
 
 const DS: usize = 6;
@@ -341,4 +342,87 @@ fn target_range_bounds_widen_each_columns_range_by_the_margin_and_skip_constants
     assert_eq!((b[0].column, b[0].lo, b[0].hi), (0, -1.0, 11.0));
     assert_eq!(b[1].name, "b");
     assert!(target_range_bounds(&SliceSource::new(&t, 3), &[], -0.1).is_err());
+}
+
+/// `V_t A V_sᵀ` (`D_t × D_s`, row-major): invariant to eigenvector signs.
+fn data_space_map(model: &AlignmentModel) -> Vec<f64> {
+    Matrix::from_faer(model.forward_matrix().as_ref()).data
+}
+
+fn fixture_bounds(v: &serde_json::Value) -> Vec<ColumnBound> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|b| {
+            let c = b["column"].as_u64().unwrap() as usize;
+            ColumnBound {
+                column: c,
+                name: format!("t{c}"),
+                lo: b["lo"].as_f64().unwrap(),
+                hi: b["hi"].as_f64().unwrap(),
+            }
+        })
+        .collect()
+}
+
+fn floats(v: &serde_json::Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+#[test]
+fn constrained_fits_match_cvxpy_with_every_training_row_constrained() {
+    // scripts/constrained_fixture.py: the full problems (all 2·N·|bounded| rows) in cvxpy,
+    // solved with HiGHS. Tolerances: objective 1e-7 relative, the sign-invariant map
+    // M = V_t A V_sᵀ 1e-5 absolute (entries of order 1; HiGHS and clarabel-through-cvxpy
+    // agree to 2e-7 on the sparse M).
+    let f: serde_json::Value =
+        serde_json::from_str(include_str!("fixtures/constrained_fixture.json")).unwrap();
+    let (ds, dt) = (
+        f["source_cols"].as_u64().unwrap() as usize,
+        f["target_cols"].as_u64().unwrap() as usize,
+    );
+    let j = f["latent_dim"].as_u64().unwrap() as usize;
+    let (s, t) = (floats(&f["source"]), floats(&f["target"]));
+    let pair = PairedSlices::new(&s, ds, &t, dt);
+    let direct = DirectParams {
+        ridge: f["ridge"].as_f64().unwrap(),
+        ..DirectParams::new(j)
+    };
+    let check = |name: &str, fit: &ConstrainedFit| {
+        let want = &f["highs"][name];
+        let obj = want["objective"].as_f64().unwrap();
+        let rel = (fit.report.objective - obj).abs() / obj.abs();
+        assert!(
+            rel < 1e-7,
+            "{name}: objective {} vs cvxpy {obj}",
+            fit.report.objective
+        );
+        let dm = max_abs_diff(&data_space_map(&fit.model), &floats(&want["m"]));
+        assert!(dm < 1e-5, "{name}: M differs from cvxpy's by {dm}");
+        println!("{name}: objective rel diff {rel:.2e}, max |ΔM| {dm:.2e}");
+    };
+
+    let bounds = fixture_bounds(&f["bounds"]);
+    let fit = fit_direct_constrained(
+        &pair,
+        &direct,
+        Method::Bounded,
+        &ConstraintParams::bounds(bounds),
+    )
+    .unwrap();
+    check("bounded", &fit);
+
+    let sparse = ConstraintParams::l1(f["l1"].as_f64().unwrap());
+    let fit = fit_direct_constrained(&pair, &direct, Method::Sparse, &sparse).unwrap();
+    check("sparse", &fit);
+
+    let (src, tgt) = (SliceSource::new(&s, ds), SliceSource::new(&t, dt));
+    let rough = RoughParams::new(j, SignPolicy::Skewness);
+    let params = ConstraintParams::bounds(fixture_bounds(&f["rough_bounds"]));
+    let fit = fit_rough_bounded(&src, &tgt, &rough, &params).unwrap();
+    check("rough_bounded", &fit);
 }
