@@ -585,3 +585,124 @@ async fn dataset_resample_by_rate_prints_the_new_data_set() {
     assert_eq!(out["sample_rate_hz"], 500.0);
     assert!(out["id"].as_str().unwrap() != id);
 }
+
+#[tokio::test]
+async fn align_fit_bounded_prints_the_solver_report_and_the_constraints_as_json() {
+    use mantra::align::synthetic::{LatentLinear, LatentLinearSpec};
+    let app = spawn_app().await;
+    let dir = app.dir();
+    let spec = LatentLinearSpec {
+        rows: 600,
+        source_cols: 4,
+        target_cols: 3,
+        latent_dim: 3,
+        noise_sd: 0.1,
+        offset: 1.0,
+        seed: 22,
+    };
+    let (s, t) = LatentLinear::new(spec).generate();
+    let to_rows = |v: &[f64], c: usize| v.chunks(c).map(<[f64]>::to_vec).collect::<Vec<_>>();
+    write_csv(
+        &dir.join("s.csv"),
+        &["q1", "q2", "q3", "q4"],
+        &to_rows(&s, 4),
+    );
+    write_csv(&dir.join("t.csv"), &["q1", "q2", "q3"], &to_rows(&t, 3));
+    let mut ids = Vec::new();
+    for (file, name) in [("s.csv", "master"), ("t.csv", "wam")] {
+        let path = dir.join(file);
+        let up = json_of(
+            &mantra(args(
+                &app.url,
+                &[
+                    "dataset",
+                    "upload",
+                    path.to_str().unwrap(),
+                    "--name",
+                    name,
+                    "--json",
+                ],
+            ))
+            .await,
+        );
+        ids.push(up["id"].as_str().unwrap().to_string());
+    }
+    // The middle 60% of q2's range: active.
+    let q2: Vec<f64> = t.chunks(3).map(|r| r[1]).collect();
+    let (lo, hi) = q2
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+    let bound = format!("q2={}:{}", lo + 0.2 * (hi - lo), hi - 0.2 * (hi - lo));
+    let fit = |extra: Vec<String>| {
+        let mut a = vec![
+            "align",
+            "fit",
+            "--source",
+            &ids[0],
+            "--target",
+            &ids[1],
+            "--latent-dim",
+            "3",
+            "--json",
+        ]
+        .into_iter()
+        .map(String::from)
+        .collect::<Vec<_>>();
+        a.extend(extra);
+        a.extend(["--server".to_string(), app.url.clone()]);
+        mantra(a)
+    };
+    let out = json_of(
+        &fit([
+            "--method",
+            "bounded",
+            "--bound",
+            &bound,
+            "--bounds-from-target",
+            "0.1",
+        ]
+        .map(String::from)
+        .to_vec())
+        .await,
+    );
+    assert_eq!(out["method"], "bounded");
+    let solver = &out["solver"];
+    assert_eq!(solver["status"], "solved");
+    for key in ["iterations", "objective", "max_violation", "solve_ms"] {
+        assert!(solver[key].is_number(), "solver.{key} in {solver}");
+    }
+    assert!(solver["max_violation"].as_f64().unwrap() <= 1e-7);
+    let bounds = out["constraints"]["bounds"].as_array().unwrap();
+    assert_eq!(bounds.len(), 3);
+    assert_eq!(bounds[1]["origin"], "user");
+
+    let sparse = json_of(
+        &fit(["--method", "sparse", "--l1", "0.5"]
+            .map(String::from)
+            .to_vec())
+        .await,
+    );
+    assert!(sparse["solver"]["zeros"].as_u64().is_some());
+
+    let bad = fit(["--method", "bounded", "--bound", "q2=one:2"]
+        .map(String::from)
+        .to_vec())
+    .await;
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--bound: expected NAME=LO:HI"));
+    let infeasible = fit([
+        "--method",
+        "bounded",
+        "--bound",
+        &format!("q2={}:{}", hi + 1.0, hi + 2.0),
+    ]
+    .map(String::from)
+    .to_vec())
+    .await;
+    assert!(!infeasible.status.success());
+    let err = String::from_utf8_lossy(&infeasible.stderr);
+    assert!(
+        err.contains("FAILED_PRECONDITION") && err.contains("'q2'"),
+        "{err}"
+    );
+}
