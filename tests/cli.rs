@@ -37,6 +37,41 @@ fn json_of(out: &Output) -> Value {
     serde_json::from_str(text.trim()).expect("valid JSON")
 }
 
+/// Writes source and target rows as CSV, uploads both with the CLI, returns their ids.
+async fn upload_pair_csv(
+    app: &common::TestApp,
+    s: &[f64],
+    s_names: &[&str],
+    t: &[f64],
+    t_names: &[&str],
+) -> Vec<String> {
+    let mut ids = Vec::new();
+    for (file, name, data, names) in [
+        ("s.csv", "master", s, s_names),
+        ("t.csv", "wam", t, t_names),
+    ] {
+        let path = app.dir().join(file);
+        let rows: Vec<Vec<f64>> = data.chunks(names.len()).map(<[f64]>::to_vec).collect();
+        write_csv(&path, names, &rows);
+        let up = json_of(
+            &mantra(args(
+                &app.url,
+                &[
+                    "dataset",
+                    "upload",
+                    path.to_str().unwrap(),
+                    "--name",
+                    name,
+                    "--json",
+                ],
+            ))
+            .await,
+        );
+        ids.push(up["id"].as_str().unwrap().to_string());
+    }
+    ids
+}
+
 fn write_csv(path: &Path, names: &[&str], rows: &[Vec<f64>]) -> String {
     let mut buf = ryu::Buffer::new();
     let mut text = names.join(",") + "\n";
@@ -364,36 +399,14 @@ async fn align_commands_fit_sweep_transform_show_list_export_and_delete() {
         seed: 21,
     };
     let (s, t) = LatentLinear::new(spec).generate();
-    let to_rows = |v: &[f64], c: usize| v.chunks(c).map(<[f64]>::to_vec).collect::<Vec<_>>();
-    write_csv(
-        &dir.join("s.csv"),
+    let ids = upload_pair_csv(
+        &app,
+        &s,
         &["q1", "q2", "q3", "q4", "q5"],
-        &to_rows(&s, 5),
-    );
-    write_csv(
-        &dir.join("t.csv"),
+        &t,
         &["q1", "q2", "q3", "q4"],
-        &to_rows(&t, 4),
-    );
-    let mut ids = Vec::new();
-    for (file, name) in [("s.csv", "master"), ("t.csv", "wam")] {
-        let path = dir.join(file);
-        let up = json_of(
-            &mantra(args(
-                &app.url,
-                &[
-                    "dataset",
-                    "upload",
-                    path.to_str().unwrap(),
-                    "--name",
-                    name,
-                    "--json",
-                ],
-            ))
-            .await,
-        );
-        ids.push(up["id"].as_str().unwrap().to_string());
-    }
+    )
+    .await;
 
     let fit = json_of(
         &mantra(args(
@@ -590,7 +603,6 @@ async fn dataset_resample_by_rate_prints_the_new_data_set() {
 async fn align_fit_bounded_prints_the_solver_report_and_the_constraints_as_json() {
     use mantra::align::synthetic::{LatentLinear, LatentLinearSpec};
     let app = spawn_app().await;
-    let dir = app.dir();
     let spec = LatentLinearSpec {
         rows: 600,
         source_cols: 4,
@@ -601,32 +613,7 @@ async fn align_fit_bounded_prints_the_solver_report_and_the_constraints_as_json(
         seed: 22,
     };
     let (s, t) = LatentLinear::new(spec).generate();
-    let to_rows = |v: &[f64], c: usize| v.chunks(c).map(<[f64]>::to_vec).collect::<Vec<_>>();
-    write_csv(
-        &dir.join("s.csv"),
-        &["q1", "q2", "q3", "q4"],
-        &to_rows(&s, 4),
-    );
-    write_csv(&dir.join("t.csv"), &["q1", "q2", "q3"], &to_rows(&t, 3));
-    let mut ids = Vec::new();
-    for (file, name) in [("s.csv", "master"), ("t.csv", "wam")] {
-        let path = dir.join(file);
-        let up = json_of(
-            &mantra(args(
-                &app.url,
-                &[
-                    "dataset",
-                    "upload",
-                    path.to_str().unwrap(),
-                    "--name",
-                    name,
-                    "--json",
-                ],
-            ))
-            .await,
-        );
-        ids.push(up["id"].as_str().unwrap().to_string());
-    }
+    let ids = upload_pair_csv(&app, &s, &["q1", "q2", "q3", "q4"], &t, &["q1", "q2", "q3"]).await;
     // The middle 60% of q2's range: active.
     let q2: Vec<f64> = t.chunks(3).map(|r| r[1]).collect();
     let (lo, hi) = q2

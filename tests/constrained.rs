@@ -223,13 +223,16 @@ async fn a_sparse_fit_reports_its_zeros_and_an_l1_elsewhere_is_refused() {
     assert!(err.message().starts_with("l1:"), "{}", err.message());
 }
 
+/// A change to a valid bounded request.
+type Edit = Box<dyn Fn(&mut proto::FitAlignmentRequest)>;
+
 #[tokio::test]
 async fn bad_bounds_are_invalid_arguments_naming_the_field_and_infeasible_ones_name_the_column() {
     let app = spawn_app().await;
     let p = upload_pair(&app, 34, 1.0).await;
     let mut client = app.alignments().await;
     let (lo2, hi2) = range(&p.t, 1);
-    let cases: Vec<(&str, Box<dyn Fn(&mut proto::FitAlignmentRequest)>, &str)> = vec![
+    let cases: Vec<(&str, Edit, &str)> = vec![
         (
             "unknown column",
             Box::new(|r| r.bounds = vec![bound("q9", 0.0, 1.0)]),
