@@ -181,6 +181,20 @@ async fn a_bounded_fit_keeps_every_transferred_training_row_within_its_bounds_an
         .into_inner()
         .data;
     assert_eq!(proto::FittedAlignment::decode(&bytes[..]).unwrap(), fitted);
+    let listed = client
+        .list(proto::ListAlignmentsRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
+        .alignments;
+    let methods: Vec<i32> = listed.iter().map(|a| a.method).collect();
+    assert_eq!(
+        methods,
+        [
+            proto::AlignmentMethod::Direct as i32,
+            proto::AlignmentMethod::Bounded as i32
+        ]
+    );
 }
 
 #[tokio::test]
