@@ -108,6 +108,7 @@ fn bounded_with_inactive_bounds_equals_the_closed_form_direct_fit() {
     assert!(da < 1e-6, "A differs by {da}");
     let dx = max_abs_diff(&transfer(&fit.model, &s), &transfer(&direct, &s));
     assert!(dx < 1e-6, "transferred rows differ by {dx}");
+    println!("inactive bounds: max |ΔA| {da:.1e}, max |Δ transferred| {dx:.1e}");
     assert!((fit.report.objective - fit.report.unconstrained_objective).abs() < 1e-9);
     assert_eq!(fit.model.method, Method::Bounded);
 }
@@ -136,6 +137,15 @@ fn bounded_with_active_bounds_keeps_every_training_row_within_them() {
     // The issue's tolerance: 1e-7 relative to the range, on every training row.
     assert!(worst <= 1e-7, "violation {worst}");
     assert!(fit.report.max_violation <= 1e-7);
+    println!(
+        "active bounds: worst violation {worst:.1e}, train mse {:.6} vs {:.6} unconstrained, {} \
+         bound rows, {} rounds, {} iterations",
+        fit.model.train_mse.unwrap(),
+        direct.train_mse.unwrap(),
+        fit.report.constraints,
+        fit.report.rounds,
+        fit.report.iterations
+    );
     assert!((fit.report.max_violation - worst).abs() < 1e-12);
     // A constrained optimum cannot beat the unconstrained one.
     let (mse, mse0) = (fit.model.train_mse.unwrap(), direct.train_mse.unwrap());
@@ -195,6 +205,7 @@ fn sparse_with_zero_weight_equals_the_direct_fit_and_zeros_grow_with_the_weight(
         last = zeros;
         counts.push(zeros);
     }
+    println!("sparse zeros for l1 in [0, 0.05, 0.5, 2, 50]: {counts:?}; l1 = 0 vs direct {da:.1e}");
     assert_eq!(counts[0], 0);
     assert!(counts[2] > counts[0], "{counts:?}");
     // A weight far above every |∂f/∂A_ik| at 0 zeroes A entirely.
