@@ -18,6 +18,10 @@
 //!   `$GP_BENCH_PYTHON` (default `.venv/bin/python`); `GP_BENCH_SKIP_PEERS` (or the older
 //!   `GP_BENCH_SKIP_SKLEARN`) skips that part.
 //!
+//! With the default novelty tolerance (1e-6) about 200 BVs span this data, so a budget of 400
+//! is never reached and its latencies are those of ~200 BVs (the report prints the BV count).
+//! `GP_BENCH_NOVELTY_TOL` changes the tolerance of the latency runs (1e-9 ends at ~115 BVs:
+//! at pivots that small γ is near working precision, so that is no way to fill the budget).
 //! Latencies are wall-clock `Instant` deltas on a shared machine: quote several runs.
 
 use std::time::Instant;
@@ -110,10 +114,19 @@ fn summary(mut v: Vec<f64>) -> String {
     )
 }
 
+/// An empty SOGP; `GP_BENCH_NOVELTY_TOL` overrides the default novelty tolerance (1e-6) of the
+/// latency runs.
 fn sogp(kernel: &SeArdParams, capacity: usize, x: &[f64], y: &[f64]) -> Result<Sogp, GpError> {
+    let mut settings = SogpSettings::with_capacity(capacity);
+    if let Some(tol) = std::env::var("GP_BENCH_NOVELTY_TOL")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        settings.novelty_tol = tol;
+    }
     SogpParams {
         kernel: kernel.clone(),
-        settings: SogpSettings::with_capacity(capacity),
+        settings,
     }
     .empty(Standardizer::fit(x, 4)?, Standardizer::fit(y, 3)?)
 }
@@ -127,13 +140,29 @@ fn main() -> Result<(), GpError> {
     let (x, y) = wam4(&[1, 2, 3, 4, 5, 6, 7, 8], 12.0, excursion);
     let (xt, yt) = wam4(&[9, 10], 12.0, excursion);
     let (n_train, n_test) = (x.len() / 4, xt.len() / 4);
+    // Calibration: the machine is shared, so print its load and the time of a plain
+    // 200 × 200 matrix-vector product (about a fifth of the work of one update at 200 BVs).
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let a: Vec<f64> = (0..40_000).map(|i| (i as f64).sin()).collect();
+    let v: Vec<f64> = (0..200).map(|i| (i as f64).cos()).collect();
+    let mut mv = Vec::new();
+    for _ in 0..2000 {
+        let t = Instant::now();
+        let s: f64 = a
+            .chunks_exact(200)
+            .map(|row| row.iter().zip(&v).map(|(x, y)| x * y).sum::<f64>())
+            .sum();
+        std::hint::black_box(s);
+        mv.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    mv.sort_by(f64::total_cmp);
     println!(
-        "machine: loadavg {}",
+        "machine: loadavg {} | 200x200 mat-vec p50 {:.1} µs",
         load.split_whitespace()
             .take(3)
             .collect::<Vec<_>>()
-            .join(" ")
+            .join(" "),
+        pct(&mv, 0.5)
     );
     println!(
         "data: 4-joint WAM joint sines (excursion ≤ {excursion} rad), 4 inputs, 3 outputs, \
