@@ -218,6 +218,8 @@ fn main() -> Result<(), GpError> {
         // sample is flagged if the thread was preempted meanwhile (this machine is shared).
         let (mut ups, mut up, mut upj) = (Lat::default(), Lat::default(), Lat::default());
         let mut by_kind: [Lat; 3] = Default::default();
+        // The Jacobian pass runs afterwards on a copy, so that one model's matrices at a time
+        // compete for the cache.
         let mut gj = gp.clone();
         for r in 0..n_test - 1 {
             let (xr, yr) = (&xt[r * 4..(r + 1) * 4], &yt[r * 3..(r + 1) * 3]);
@@ -233,6 +235,10 @@ fn main() -> Result<(), GpError> {
             ups.push(u, pre);
             by_kind[kind as usize].push(u, pre);
             up.push((t2 - t).as_secs_f64() * 1e6, pre);
+        }
+        for r in 0..n_test - 1 {
+            let (xr, yr) = (&xt[r * 4..(r + 1) * 4], &yt[r * 3..(r + 1) * 3]);
+            let xn = &xt[(r + 1) * 4..(r + 2) * 4];
             let c0 = preemptions();
             let t = Instant::now();
             gj.update(xr, yr)?;

@@ -98,7 +98,7 @@ impl SeArdParams {
 
 /// Dot product with four accumulators (lets the compiler vectorize; the summation order is
 /// fixed, so results are deterministic).
-#[inline]
+#[inline(always)]
 pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
@@ -174,7 +174,7 @@ pub(crate) fn exp_kernel(x: f64) -> f64 {
 }
 
 /// k(a, b) given precomputed 1/ℓ².
-#[inline]
+#[inline(always)]
 pub(crate) fn se(signal_var: f64, inv_l2: &[f64], a: &[f64], b: &[f64]) -> f64 {
     let mut s = 0.0;
     for ((x, y), w) in a.iter().zip(b).zip(inv_l2) {
@@ -185,7 +185,7 @@ pub(crate) fn se(signal_var: f64, inv_l2: &[f64], a: &[f64], b: &[f64]) -> f64 {
 }
 
 /// Writes k(z, c_i) for every row c_i of `centers` into `out` (standardized space).
-#[inline]
+#[inline(always)]
 pub(crate) fn kernel_vector(
     signal_var: f64,
     inv_l2: &[f64],

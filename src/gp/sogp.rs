@@ -223,7 +223,7 @@ impl Square {
     }
     /// Adds `scale · u vᵀ` to the lower triangle of the leading `u.len()` block (callers pass
     /// u = v, or the two halves u vᵀ + v uᵀ of a symmetric rank-2 term).
-    #[inline]
+    #[inline(always)]
     fn rank1(&mut self, scale: f64, u: &[f64], v: &[f64]) {
         let s = self.stride;
         for (i, ui) in u.iter().enumerate() {
@@ -235,6 +235,7 @@ impl Square {
         }
     }
     /// out = A v, reading only the lower triangle.
+    #[inline(always)]
     fn mat_vec(&self, v: &[f64], out: &mut [f64]) {
         let n = self.n;
         out[..n].iter_mut().for_each(|o| *o = 0.0);
@@ -251,6 +252,7 @@ impl Square {
         }
     }
     /// vᵀ A v = Σ_i v_i (A_ii v_i + 2 Σ_{j<i} A_ij v_j), reading only the lower triangle.
+    #[inline(always)]
     fn quad(&self, v: &[f64]) -> f64 {
         (0..self.n)
             .map(|i| {
@@ -293,8 +295,28 @@ impl Square {
     }
 }
 
+/// Runs `f` in a function compiled for AVX2 when the CPU has it, so that the O(B²) loops
+/// inlined into `f` use 4-wide vectors. Only the vector width changes: Rust does not contract
+/// a·b + c into FMAs and every reduction order is fixed in the code, so the results are bit
+/// for bit those of the baseline (SSE2) build.
+#[inline(always)]
+fn with_simd<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        fn avx2<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            return unsafe { avx2(f) };
+        }
+    }
+    f()
+}
+
 /// x ← L⁻¹ x (forward substitution) for the lower-triangular `l` of size `l.n`.
-#[inline]
+#[inline(always)]
 fn forward_solve(l: &Square, x: &mut [f64]) {
     for i in 0..l.n {
         let row = l.lower(i);
@@ -304,7 +326,7 @@ fn forward_solve(l: &Square, x: &mut [f64]) {
 }
 
 /// x ← L⁻ᵀ x (back substitution, row-oriented axpy form) for the lower-triangular `l`.
-#[inline]
+#[inline(always)]
 fn backward_solve(l: &Square, x: &mut [f64]) {
     for i in (0..l.n).rev() {
         let row = l.lower(i);
@@ -531,6 +553,7 @@ impl Sogp {
 
     /// For the standardized `self.z`: k = k(B, z), w = L⁻¹k, v = Σ̃w; returns (σ_z², γ) with
     /// γ = k** − ‖w‖² and σ_z² = γ + wᵀΣ̃w, each clamped at ≥ 0.
+    #[inline(always)]
     fn project(&mut self) -> (f64, f64) {
         self.resize_scratch();
         let b = self.len();
@@ -585,6 +608,11 @@ impl Sogp {
     /// Over the budget, the BV with the lowest score is deleted; if that is the new one, the
     /// result is the projection update and `Projected` is returned.
     pub fn update(&mut self, x: &[f64], y: &[f64]) -> Result<UpdateKind, GpError> {
+        with_simd(|| self.update_inner(x, y))
+    }
+
+    #[inline(always)]
+    fn update_inner(&mut self, x: &[f64], y: &[f64]) -> Result<UpdateKind, GpError> {
         if x.len() != self.n_in {
             return Err(GpError::DimensionMismatch {
                 what: "input",
@@ -647,6 +675,7 @@ impl Sogp {
 
     /// β += v qᵀ, Σ̃ += r v vᵀ, s = L⁻ᵀv, α += s qᵀ, diag(Q + C) += r s² over the first `n`
     /// coordinates (`self.v`, `self.qv` set).
+    #[inline(always)]
     fn kalman_step(&mut self, n: usize, r: f64) {
         let m = self.n_out;
         for i in 0..n {
@@ -1137,7 +1166,7 @@ impl Sogp {
 
     /// Standardized mean (`mean`, n_out) and latent variance of one standardized input `z`,
     /// with k and w = L⁻¹k left in `k`, `w`.
-    #[inline]
+    #[inline(always)]
     fn predict_std(&self, z: &[f64], k: &mut [f64], w: &mut [f64], mean: &mut [f64]) -> f64 {
         let (b, m) = (self.len(), self.n_out);
         kernel_vector(self.kernel.signal_var, &self.inv_l2, &self.basis, z, k);
@@ -1186,6 +1215,13 @@ impl Regressor for Sogp {
     }
 
     fn predict(&self, x: &[f64], opts: PredictOptions) -> Result<Prediction, GpError> {
+        with_simd(|| self.predict_inner(x, opts))
+    }
+}
+
+impl Sogp {
+    #[inline(always)]
+    fn predict_inner(&self, x: &[f64], opts: PredictOptions) -> Result<Prediction, GpError> {
         let rows = check_query(x, self.n_in)?;
         let (d, m, b) = (self.n_in, self.n_out, self.len());
         let mut out = Prediction {
