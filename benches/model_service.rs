@@ -97,7 +97,8 @@ async fn main() {
 
     // 20 s of training data (10 000 rows) and, from another seed, the online samples.
     let (q, x) = wam4(20.0, 1);
-    let (q_online, x_online) = wam4(steps as f64 / 500.0 + 1.0, 2);
+    // Enough for the 10 000-row predict batch and the lockstep loop.
+    let (q_online, x_online) = wam4((steps.max(10_000) + 1) as f64 / 500.0 + 1.0, 2);
     let mut values = Vec::new();
     for (qr, xr) in q.chunks_exact(4).zip(x.chunks_exact(3)) {
         values.extend_from_slice(qr);

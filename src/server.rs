@@ -102,7 +102,8 @@ impl Application {
         ))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
-        let models = ModelServiceServer::new(ModelService::new(self.store.clone()))
+        let (models_down, models_down_rx) = tokio::sync::watch::channel(false);
+        let models = ModelServiceServer::new(ModelService::new(self.store.clone(), models_down_rx))
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
 
@@ -112,9 +113,14 @@ impl Application {
             shutdown.await;
             tracing::info!("shutting down: health NOT_SERVING, draining requests");
             set_health(&reporter, ServingStatus::NotServing).await;
+            // Open Learn streams persist their models and end.
+            let _ = models_down.send(true);
             draining.notify_one();
         };
         let serve = Server::builder()
+            // Find dead peers of long streams (a Learn stream holds its model).
+            .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
+            .http2_keepalive_timeout(Some(std::time::Duration::from_secs(20)))
             .initial_stream_window_size(STREAM_WINDOW_BYTES)
             .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
             .add_service(health_service)

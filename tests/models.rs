@@ -126,8 +126,9 @@ fn max_rel(a: &[f64], b: &[f64]) -> f64 {
 fn assert_same(resp: &proto::PredictResponse, reference: &Prediction, tol: f64) {
     assert!(max_rel(&values(&resp.mean), &reference.mean) <= tol);
     assert!(max_rel(&values(&resp.variance), &reference.variance) <= tol);
-    if let Some(j) = &reference.jacobian {
-        assert!(max_rel(&values(&resp.jacobian), j) <= tol);
+    match &reference.jacobian {
+        Some(j) => assert!(max_rel(&values(&resp.jacobian), j) <= tol),
+        None => assert!(resp.jacobian.is_none(), "no Jacobian unless asked for"),
     }
 }
 
@@ -380,6 +381,15 @@ async fn a_learn_stream_teaches_a_sparse_model_online_and_persists_it() {
         },
     };
     let mut twin = params.fit(&Dataset::new(x0, 3, y0, 3).unwrap()).unwrap();
+    // Predict once first, so the decoded version 0 sits in the server's cache.
+    let (xq, _) = samples(20, 9);
+    let before = predict(&mut models, &info.id, &xq, false).await;
+    assert_eq!(before.version, 0);
+    assert_same(
+        &before,
+        &twin.predict(&xq, PredictOptions::default()).unwrap(),
+        1e-12,
+    );
     let query = [0.3, -0.2, 0.5];
     let responses = learn_loop(&mut models, &info.id, x1, y1, &query, 50)
         .await
@@ -410,7 +420,6 @@ async fn a_learn_stream_teaches_a_sparse_model_online_and_persists_it() {
         .into_inner();
     assert_eq!(got.version, 160);
     assert_eq!(got.samples_seen, 260);
-    let (xq, _) = samples(20, 9);
     let reference = twin.predict(&xq, PredictOptions::default()).unwrap();
     let resp = predict(&mut models, &info.id, &xq, false).await;
     assert_eq!(resp.version, 160);
@@ -447,6 +456,99 @@ async fn an_exact_model_learns_up_to_its_row_limit_and_then_fails_precondition()
         .unwrap_err();
     assert_eq!(err.code(), Code::FailedPrecondition, "{}", err.message());
     assert!(err.message().contains("limit is 55"), "{}", err.message());
+    let after = models
+        .get(proto::GetModelRequest { id: info.id })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(after.version, 5, "the refused sample is not counted");
+    assert_eq!(after.basis_vectors, 55);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learn_stream_open_at_shutdown_persists_its_model_and_blocks_delete_until_then() {
+    let app = spawn_app().await;
+    let (x, y) = samples(60, 13);
+    let id = upload_fk(&app, &x[..120], &y[..120]).await;
+    let mut models = app.models().await;
+    let info = models
+        .train(train_request(vec![id], proto::ModelKind::Sogp))
+        .await
+        .unwrap()
+        .into_inner();
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let sample = |i: usize| proto::LearnRequest {
+        model_id: if i == 40 {
+            info.id.clone()
+        } else {
+            String::new()
+        },
+        inputs: Some(matrix(1, 3, &x[i * 3..i * 3 + 3])),
+        outputs: Some(matrix(1, 3, &y[i * 3..i * 3 + 3])),
+        ..Default::default()
+    };
+    tx.send(sample(40)).await.unwrap();
+    let mut stream = models
+        .learn(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(stream.message().await.unwrap().unwrap().version, 1);
+    for i in 41..43 {
+        tx.send(sample(i)).await.unwrap();
+        assert_eq!(
+            stream.message().await.unwrap().unwrap().version,
+            (i - 39) as u64
+        );
+    }
+    let err = models
+        .delete(proto::DeleteModelRequest {
+            id: info.id.clone(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{}", err.message());
+    assert_eq!(
+        models
+            .get(proto::GetModelRequest {
+                id: info.id.clone()
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .version,
+        0,
+        "not persisted yet (persist_every defaults to 1000)"
+    );
+
+    // Shutting down ends the stream with ABORTED after persisting the three samples.
+    let ended = tokio::spawn(async move {
+        let last = stream.message().await;
+        drop(tx);
+        last
+    });
+    let app = app.restart().await;
+    let status = ended.await.unwrap().unwrap_err();
+    assert_eq!(status.code(), Code::Aborted, "{}", status.message());
+    assert!(
+        status.message().contains("shutting down"),
+        "{}",
+        status.message()
+    );
+    let mut models = app.models().await;
+    let got = models
+        .get(proto::GetModelRequest {
+            id: info.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(got.version, 3);
+    assert_eq!(got.samples_seen, 43);
+    models
+        .delete(proto::DeleteModelRequest { id: info.id })
+        .await
+        .unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -535,6 +637,23 @@ async fn bad_requests_get_statuses_that_name_the_field_and_store_nothing() {
         (
             train_request(vec![], proto::ModelKind::Sogp),
             "dataset_ids: ",
+        ),
+        (
+            proto::TrainModelRequest {
+                capacity: Some(20_000),
+                ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
+            },
+            "capacity: 20000 is above the maximum of 10000",
+        ),
+        (
+            proto::TrainModelRequest {
+                inputs: Some(proto::ColumnSelection {
+                    names: vec!["q1".into(), "q2".into(), "q1".into()],
+                    roles: vec![],
+                }),
+                ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
+            },
+            "inputs: column 'q1' is listed twice",
         ),
         (
             proto::TrainModelRequest {
@@ -641,6 +760,23 @@ async fn bad_requests_get_statuses_that_name_the_field_and_store_nothing() {
             err.message()
         );
     }
+    // 600 000 rows fit in a request (14 MB) but their Jacobians do not fit in an answer.
+    let err = models
+        .predict(proto::PredictRequest {
+            model_id: info.id.clone(),
+            inputs: Some(matrix(600_000, 3, &vec![0.1; 1_800_000])),
+            jacobian: true,
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{}", err.message());
+    assert!(
+        err.message()
+            .starts_with("inputs: 600000 rows would need a 72 MB answer"),
+        "{}",
+        err.message()
+    );
     let err = models
         .predict(proto::PredictRequest {
             model_id: "md_0123456789abcdef0123456789".into(),

@@ -11,7 +11,8 @@ use std::io::IsTerminal;
 use std::path::Path;
 use tonic::transport::Channel;
 
-/// Rows sent per Predict request (well inside the message limit for any model width).
+/// Rows sent per Predict request at most; fewer for wide models, so that the answer stays
+/// within half the message limit.
 const PREDICT_BATCH_ROWS: usize = 20_000;
 
 async fn client(opts: &ClientOpts) -> Result<ModelServiceClient<Channel>, CliError> {
@@ -309,11 +310,14 @@ async fn predict(
     }
     let mut writer = CsvWriter::create(output, &header)?;
     let (n_in, n_out) = (inputs.len(), outputs.len());
+    let per_row = 8 * (2 * n_out + if jacobian { n_out * n_in } else { 0 });
+    let batch_rows = PREDICT_BATCH_ROWS.min((MAX_MESSAGE_BYTES / 2 / per_row.max(1)).max(1));
     let mut rows_done = 0u64;
+    let mut version = None;
     let mut block = Vec::new();
     loop {
         block.clear();
-        let rows = source.read_rows(PREDICT_BATCH_ROWS, &mut block)?;
+        let rows = source.read_rows(batch_rows, &mut block)?;
         if rows == 0 {
             break;
         }
@@ -334,6 +338,16 @@ async fn predict(
             })
             .await?
             .into_inner();
+        // Every batch must come from the same model version (a Learn stream may persist a
+        // newer one meanwhile).
+        if *version.get_or_insert(response.version) != response.version {
+            return Err(CliError::local(format!(
+                "model {id} changed from version {} to {} during the prediction; run it again \
+                 when no Learn stream is persisting it",
+                version.unwrap_or_default(),
+                response.version
+            )));
+        }
         let matrix = |m: Option<proto::Matrix>| -> Result<Vec<f64>, CliError> {
             Ok(decode_f64s(&m.unwrap_or_default().data)?)
         };
@@ -350,8 +364,11 @@ async fn predict(
             || (jacobian && jac.len() != rows * width)
         {
             return Err(CliError::local(format!(
-                "the server answered {} values for {rows} rows × {n_out} outputs",
-                mean.len()
+                "the server answered {} means, {} variances and {} Jacobian entries for \
+                 {rows} rows × {n_out} outputs",
+                mean.len(),
+                var.len(),
+                jac.len()
             )));
         }
         let mut out = Vec::with_capacity(rows * header.len());
@@ -369,7 +386,7 @@ async fn predict(
     if opts.json {
         println!(
             "{}",
-            json!({ "rows": rows_done, "output": output.display().to_string() })
+            json!({ "rows": rows_done, "version": version, "output": output.display().to_string() })
         );
     } else {
         println!("predicted {rows_done} rows; wrote {}", output.display());

@@ -29,7 +29,7 @@ use prost::Message;
 use std::collections::{HashMap, HashSet};
 use std::pin::Pin;
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
@@ -53,13 +53,28 @@ pub const DEFAULT_PERSIST_EVERY: u32 = 1000;
 /// `train_nmse` is measured on at most this many training rows, evenly spaced.
 pub const TRAIN_NMSE_ROWS: usize = 10_000;
 const MAX_NAME_BYTES: usize = 256;
-/// Learn messages with at most this many rows (learned plus queried) on a sparse model run
-/// on the stream's task; larger ones, and every exact refit, go to the blocking pool.
-const INLINE_ROWS: usize = 256;
-/// Decoded models kept for Predict.
-const CACHE_ENTRIES: usize = 16;
+/// The largest sparse GP budget: its whitened posterior and factor are 2·B² f64 (1.6 GB at
+/// this size), and an update costs O(B²).
+pub const MAX_CAPACITY: u32 = 10_000;
+/// Rows predicted per block: bounds the exact GP's cross-kernel matrix (block × training
+/// rows) whatever the batch size.
+const PREDICT_BLOCK_ROWS: usize = 1024;
+/// Budget for decoded models kept for Predict, by their estimated size.
+const CACHE_BYTES: usize = 1 << 30;
+/// A Learn stream that sends nothing for this long is ended (its model persisted first).
+pub const LEARN_IDLE_TIMEOUT: Duration = Duration::from_secs(600);
+/// How long a Learn stream waits for its client to take a response before giving up.
+const LEARN_SEND_TIMEOUT: Duration = Duration::from_secs(60);
+/// Work (in multiply-adds, roughly) above which a Learn message runs on the blocking pool.
+const INLINE_WORK: usize = 10_000_000;
 
-type Cached = (u64, Arc<(proto::ModelInfo, GpModel)>);
+/// A decoded model in the Predict cache: its version, estimated bytes and last use.
+struct Cached {
+    version: u64,
+    bytes: usize,
+    used: Instant,
+    model: Arc<(proto::ModelInfo, GpModel)>,
+}
 
 /// The model service.
 #[derive(Clone)]
@@ -69,14 +84,18 @@ pub struct ModelService {
     learning: Arc<Mutex<HashSet<String>>>,
     /// Decoded models by id, with the version they hold.
     cache: Arc<Mutex<HashMap<String, Cached>>>,
+    /// Turns true when the server shuts down: open Learn streams persist and end.
+    shutdown: tokio::sync::watch::Receiver<bool>,
 }
 
 impl ModelService {
-    pub fn new(store: Store) -> Self {
+    /// `shutdown` turning true ends every open Learn stream after persisting its model.
+    pub fn new(store: Store, shutdown: tokio::sync::watch::Receiver<bool>) -> Self {
         ModelService {
             store,
             learning: Arc::default(),
             cache: Arc::default(),
+            shutdown,
         }
     }
 
@@ -84,25 +103,44 @@ impl ModelService {
     async fn load(&self, id: &ModelId) -> Result<Arc<(proto::ModelInfo, GpModel)>, Error> {
         let info = proto::ModelInfo::decode(&self.store.model_info(id).await?[..])
             .map_err(|e| Error::Internal(format!("stored model info does not decode: {e}")))?;
-        if let Some((version, model)) = lock(&self.cache).get(id.as_str())
-            && *version == info.version
+        if let Some(hit) = lock(&self.cache).get_mut(id.as_str())
+            && hit.version == info.version
         {
-            return Ok(model.clone());
+            hit.used = Instant::now();
+            return Ok(hit.model.clone());
         }
         let record = self.store.model(id).await?;
         let version = record.version;
         let decoded = tokio::task::spawn_blocking(move || decode(&record))
             .await
             .map_err(join_error)??;
+        let bytes = model_bytes(&decoded.1);
         let decoded = Arc::new(decoded);
         let mut cache = lock(&self.cache);
-        if cache.len() >= CACHE_ENTRIES && !cache.contains_key(id.as_str()) {
-            // Evict the entry of the oldest id (ids start with their creation time).
-            if let Some(oldest) = cache.keys().min().cloned() {
-                cache.remove(&oldest);
+        cache.remove(id.as_str());
+        // Evict the least recently used models until this one fits the budget.
+        while !cache.is_empty()
+            && cache.values().map(|c| c.bytes).sum::<usize>() + bytes > CACHE_BYTES
+        {
+            let lru = cache
+                .iter()
+                .min_by_key(|(_, c)| c.used)
+                .map(|(k, _)| k.clone());
+            if let Some(k) = lru {
+                cache.remove(&k);
             }
         }
-        cache.insert(id.to_string(), (version, decoded.clone()));
+        if bytes <= CACHE_BYTES {
+            cache.insert(
+                id.to_string(),
+                Cached {
+                    version,
+                    bytes,
+                    used: Instant::now(),
+                    model: decoded.clone(),
+                },
+            );
+        }
         Ok(decoded)
     }
 
@@ -118,6 +156,14 @@ impl ModelService {
             id: id.to_string(),
         })
     }
+}
+
+/// Rough memory of a decoded model: the exact GP's factor and rows, or the sparse GP's
+/// B × B matrices.
+fn model_bytes(model: &GpModel) -> usize {
+    let n = basis_vectors(model) as usize;
+    let width = model.input_dim() + model.output_dim();
+    8 * (n * n * 3 + n * width)
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -188,6 +234,15 @@ impl TrainPlan {
                     return Err(Error::invalid(
                         "capacity",
                         "must be at least 1 basis vector",
+                    ));
+                }
+                if capacity > MAX_CAPACITY {
+                    return Err(Error::invalid(
+                        "capacity",
+                        format!(
+                            "{capacity} is above the maximum of {MAX_CAPACITY} basis vectors \
+                             (memory grows with its square)"
+                        ),
                     ));
                 }
                 let tolerance = req.tolerance.unwrap_or(DEFAULT_TOLERANCE);
@@ -316,6 +371,14 @@ async fn resolve_training_sets(
     let out_sel = default_roles(req.outputs.as_ref(), Role::EndEffectorPosition);
     let in_idx = select_columns(first, Some(&in_sel), "inputs")?;
     let out_idx = select_columns(first, Some(&out_sel), "outputs")?;
+    for (field, idx) in [("inputs", &in_idx), ("outputs", &out_idx)] {
+        if let Some((_, &twice)) = idx.iter().enumerate().find(|(k, i)| idx[..*k].contains(i)) {
+            return Err(Error::invalid(
+                field,
+                format!("column '{}' is listed twice", first.columns[twice].name),
+            ));
+        }
+    }
     if let Some(&both) = in_idx.iter().find(|i| out_idx.contains(i)) {
         return Err(Error::invalid(
             "outputs",
@@ -465,7 +528,7 @@ fn training_nmse(
         xs.extend_from_slice(&x[r * n_in..(r + 1) * n_in]);
         ys.extend_from_slice(&y[r * n_out..(r + 1) * n_out]);
     }
-    let p = model.predict(&xs, PredictOptions::default())?;
+    let p = predict_blocks(model, &xs, PredictOptions::default())?;
     Ok(gp::nmse(&p.mean, &ys, n_out))
 }
 
@@ -527,6 +590,57 @@ fn prediction_to_proto(p: &Prediction) -> (proto::Matrix, proto::Matrix, Option<
     )
 }
 
+/// Predicts in blocks of [`PREDICT_BLOCK_ROWS`] rows, so the exact GP's cross-kernel matrix
+/// stays small whatever the batch size; the result is the same as one call.
+fn predict_blocks(model: &GpModel, x: &[f64], opts: PredictOptions) -> Result<Prediction, Error> {
+    let d = model.input_dim();
+    let mut all: Option<Prediction> = None;
+    for block in x.chunks(PREDICT_BLOCK_ROWS * d) {
+        let p = model.predict(block, opts)?;
+        match all.as_mut() {
+            None => all = Some(p),
+            Some(a) => {
+                a.rows += p.rows;
+                a.mean.extend(p.mean);
+                a.variance.extend(p.variance);
+                if let (Some(j), Some(pj)) = (a.jacobian.as_mut(), p.jacobian) {
+                    j.extend(pj);
+                }
+            }
+        }
+    }
+    match all {
+        Some(p) => Ok(p),
+        None => Ok(model.predict(x, opts)?),
+    }
+}
+
+/// INVALID_ARGUMENT (naming `field`) when the answer for `rows` rows would not fit in one
+/// gRPC message.
+fn check_answer_size(
+    rows: usize,
+    n_in: usize,
+    n_out: usize,
+    jacobian: bool,
+    field: &str,
+) -> Result<(), Error> {
+    let per_row = 8 * (2 * n_out + if jacobian { n_out * n_in } else { 0 });
+    // Leave room for the message framing.
+    let max_rows = (crate::transport::MAX_MESSAGE_BYTES - (64 << 10)) / per_row.max(1);
+    if rows > max_rows {
+        return Err(Error::invalid(
+            field,
+            format!(
+                "{rows} rows would need a {} MB answer, above the {} MiB message limit; send at \
+                 most {max_rows} rows per request",
+                rows * per_row / 1_000_000,
+                crate::transport::MAX_MESSAGE_BYTES >> 20
+            ),
+        ));
+    }
+    Ok(())
+}
+
 fn predict_options(jacobian: bool, include_noise: bool) -> PredictOptions {
     PredictOptions {
         jacobian,
@@ -534,40 +648,74 @@ fn predict_options(jacobian: bool, include_noise: bool) -> PredictOptions {
     }
 }
 
-/// Learns `rows` samples: sparse updates one by one; an exact GP appends them and refactors
-/// (FAILED_PRECONDITION past its row limit, which it keeps in `info.max_rows`).
+/// Learns `rows` samples and returns how many were applied, with the failure if one stopped
+/// it: sparse updates one by one (a failure leaves the earlier ones applied); an exact GP
+/// appends them all and refactors, or applies none (FAILED_PRECONDITION past its row limit,
+/// which it keeps in `info.max_rows`).
 fn learn_rows(
     model: &mut GpModel,
     info: &proto::ModelInfo,
     x: &[f64],
     y: &[f64],
-) -> Result<(), Error> {
+) -> (usize, Result<(), Error>) {
     let (n_in, n_out) = (model.input_dim(), model.output_dim());
     match model {
         GpModel::Sparse(m) => {
-            for (xr, yr) in x.chunks_exact(n_in).zip(y.chunks_exact(n_out)) {
-                m.update(xr, yr)?;
+            for (i, (xr, yr)) in x.chunks_exact(n_in).zip(y.chunks_exact(n_out)).enumerate() {
+                if let Err(e) = m.update(xr, yr) {
+                    return (i, Err(e.into()));
+                }
             }
+            (x.len() / n_in, Ok(()))
         }
-        GpModel::Exact(m) => {
-            let rows = x.len() / n_in;
-            let limit = info.max_rows as usize;
-            if m.rows() + rows > limit {
-                return Err(Error::FailedPrecondition(format!(
-                    "exact model {} holds {} rows and its limit is {limit}; {rows} more would \
-                     exceed it (train a sogp model to learn without bound)",
-                    info.id,
-                    m.rows()
-                )));
+        GpModel::Exact(m) => match learn_exact(m, info, x, y) {
+            Ok(()) => (x.len() / n_in, Ok(())),
+            Err(e) => (0, Err(e)),
+        },
+    }
+}
+
+/// Appends rows to an exact GP (standardized with its own statistics) and refactors; the
+/// jitter grows tenfold up to five times if the extended kernel matrix is not positive
+/// definite with the trained one (near-duplicate samples).
+fn learn_exact(
+    m: &mut ExactGp,
+    info: &proto::ModelInfo,
+    x: &[f64],
+    y: &[f64],
+) -> Result<(), Error> {
+    let rows = x.len() / m.input_dim();
+    let limit = info.max_rows as usize;
+    if m.rows() + rows > limit {
+        return Err(Error::FailedPrecondition(format!(
+            "exact model {} holds {} rows and its limit is {limit}; {rows} more would exceed it \
+             (train a sogp model to learn without bound)",
+            info.id,
+            m.rows()
+        )));
+    }
+    let mut state = m.to_state();
+    let (xs, ys) = m.scalers();
+    state.inputs_std.extend(xs.apply(x));
+    state.outputs_std.extend(ys.apply(y));
+    let floor = 1e-10 * state.kernel.signal_var;
+    let mut last = None;
+    for _ in 0..6 {
+        match ExactGp::from_state(state.clone()) {
+            Ok(rebuilt) => {
+                *m = rebuilt;
+                return Ok(());
             }
-            let mut state = m.to_state();
-            let (xs, ys) = m.scalers();
-            state.inputs_std.extend(xs.apply(x));
-            state.outputs_std.extend(ys.apply(y));
-            *m = ExactGp::from_state(state)?;
+            Err(e @ gp::GpError::NotPositiveDefinite { .. }) => {
+                last = Some(e);
+                state.jitter = (state.jitter * 10.0).max(floor);
+            }
+            Err(e) => return Err(e.into()),
         }
     }
-    Ok(())
+    Err(last
+        .map(Error::from)
+        .unwrap_or_else(|| Error::Internal("the exact refit neither succeeded nor failed".into())))
 }
 
 /// One Learn stream's model and bookkeeping.
@@ -607,22 +755,30 @@ impl LearnSession {
                 ),
             ));
         }
+        let q_rows = query.len() / n_in;
+        check_answer_size(q_rows, n_in, n_out, msg.jacobian, "query")?;
         let opts = predict_options(msg.jacobian, msg.include_noise);
         let mut model = self
             .model
             .take()
             .ok_or_else(|| Error::Internal("the Learn stream lost its model".into()))?;
         let info = self.info.clone();
+        // An exact refit is O(n³); otherwise each row costs about B² (sparse update or
+        // variance) or n² (exact variance).
+        let b = basis_vectors(&model) as usize;
         let heavy = matches!(model, GpModel::Exact(_) if rows > 0)
-            || rows + query.len() / n_in > INLINE_ROWS;
-        let work = move |model: &mut GpModel| -> Result<Option<Prediction>, Error> {
-            learn_rows(model, &info, &x, &y)?;
-            if query.is_empty() {
-                return Ok(None);
+            || (rows + q_rows).saturating_mul(b * b) > INLINE_WORK;
+        let work = move |model: &mut GpModel| -> (usize, Result<Option<Prediction>, Error>) {
+            let (applied, learned) = learn_rows(model, &info, &x, &y);
+            if let Err(e) = learned {
+                return (applied, Err(e));
             }
-            Ok(Some(model.predict(&query, opts)?))
+            if query.is_empty() {
+                return (applied, Ok(None));
+            }
+            (applied, predict_blocks(model, &query, opts).map(Some))
         };
-        let (model, result) = if heavy {
+        let (model, (applied, result)) = if heavy {
             tokio::task::spawn_blocking(move || {
                 let r = work(&mut model);
                 (model, r)
@@ -635,12 +791,13 @@ impl LearnSession {
         };
         let bvs = basis_vectors(&model);
         self.model = Some(model);
-        // A failure ends the stream; this message's samples are then not counted.
-        let prediction = result?;
-        self.info.version += rows as u64;
-        self.info.samples_seen += rows as u64;
+        // Count what was applied even when a failure ends the stream, so the persisted
+        // version always matches the persisted state.
+        self.info.version += applied as u64;
+        self.info.samples_seen += applied as u64;
         self.info.basis_vectors = bvs;
-        self.since_persist += rows as u64;
+        self.since_persist += applied as u64;
+        let prediction = result?;
         if self.since_persist >= self.persist_every {
             self.persist().await?;
         }
@@ -667,11 +824,19 @@ impl LearnSession {
         if self.info.version == self.persisted_version {
             return Ok(());
         }
-        let Some(model) = self.model.as_ref() else {
+        let Some(model) = self.model.take() else {
             return Ok(());
         };
         self.info.updated_at = now_rfc3339();
-        let (info, bytes) = encode(&self.info, model);
+        // Forming C and Q for the portable form is O(B³): off the runtime.
+        let info = self.info.clone();
+        let (model, (info, bytes)) = tokio::task::spawn_blocking(move || {
+            let encoded = encode(&info, &model);
+            (model, encoded)
+        })
+        .await
+        .map_err(join_error)?;
+        self.model = Some(model);
         self.store
             .update_model(
                 &self.id,
@@ -797,12 +962,13 @@ impl proto::model_service_server::ModelService for ModelService {
         if x.is_empty() {
             return Err(Error::invalid("inputs", "give at least one row to predict").into());
         }
+        let (n_in, n_out) = (info.inputs.len(), info.outputs.len());
+        check_answer_size(x.len() / n_in, n_in, n_out, req.jacobian, "inputs")?;
         let version = info.version;
         let opts = predict_options(req.jacobian, req.include_noise);
-        let prediction = tokio::task::spawn_blocking(move || loaded.1.predict(&x, opts))
+        let prediction = tokio::task::spawn_blocking(move || predict_blocks(&loaded.1, &x, opts))
             .await
-            .map_err(join_error)?
-            .map_err(Error::from)?;
+            .map_err(join_error)??;
         let (mean, variance, jacobian) = prediction_to_proto(&prediction);
         Ok(Response::new(proto::PredictResponse {
             mean: Some(mean),
@@ -842,25 +1008,48 @@ impl proto::model_service_server::ModelService for ModelService {
             since_persist: 0,
         };
         let (tx, rx) = mpsc::channel(16);
+        let mut shutdown = self.shutdown.clone();
         tokio::spawn(async move {
-            let _lease = lease;
             let mut next = Some(first);
             let failure = loop {
                 let msg = match next.take() {
                     Some(m) => m,
-                    None => match inbound.message().await {
-                        Ok(Some(m)) => m,
-                        Ok(None) => break None,
-                        // The client went away or broke the stream: keep what was learned.
-                        Err(status) => {
-                            tracing::debug!(%status, "Learn stream ended by the client");
-                            break None;
+                    None => {
+                        let received = tokio::select! {
+                            r = tokio::time::timeout(LEARN_IDLE_TIMEOUT, inbound.message()) => r,
+                            _ = shutdown.wait_for(|down| *down) => {
+                                break Some(Error::Aborted(
+                                    "the server is shutting down; the model was persisted, \
+                                     reconnect to continue".into(),
+                                ));
+                            }
+                        };
+                        match received {
+                            Ok(Ok(Some(m))) => m,
+                            Ok(Ok(None)) => break None,
+                            // The client went away or broke the stream: keep what was learned.
+                            Ok(Err(status)) => {
+                                tracing::debug!(%status, "Learn stream ended by the client");
+                                break None;
+                            }
+                            Err(_) => {
+                                break Some(Error::Aborted(format!(
+                                    "no message for {} s; the Learn stream was closed and its \
+                                     model persisted",
+                                    LEARN_IDLE_TIMEOUT.as_secs()
+                                )));
+                            }
                         }
-                    },
+                    }
                 };
                 match session.step(msg).await {
                     Ok(response) => {
-                        if tx.send(Ok(response)).await.is_err() {
+                        // A client that stops reading must not hold the model forever.
+                        if tx
+                            .send_timeout(Ok(response), LEARN_SEND_TIMEOUT)
+                            .await
+                            .is_err()
+                        {
                             break None;
                         }
                     }
@@ -868,12 +1057,15 @@ impl proto::model_service_server::ModelService for ModelService {
                 }
             };
             let persisted = session.persist().await;
+            // Free the model before the last message, so a client that reconnects at once
+            // is not refused.
+            drop(lease);
             let outcome = match (failure, persisted) {
                 (Some(e), _) | (None, Err(e)) => Err(Status::from(e)),
                 (None, Ok(())) => Ok(()),
             };
             if let Err(status) = outcome {
-                let _ = tx.send(Err(status)).await;
+                let _ = tx.send_timeout(Err(status), LEARN_SEND_TIMEOUT).await;
             }
             tracing::info!(id = %session.id, version = session.info.version, "Learn stream ended");
         });
@@ -916,6 +1108,12 @@ impl proto::model_service_server::ModelService for ModelService {
         request: Request<proto::DeleteModelRequest>,
     ) -> Result<Response<proto::DeleteModelResponse>, Status> {
         let id = ModelId::parse(&request.get_ref().id, "id")?;
+        if lock(&self.learning).contains(id.as_str()) {
+            return Err(Error::FailedPrecondition(format!(
+                "model {id} has an open Learn stream; end it before deleting the model"
+            ))
+            .into());
+        }
         self.store.delete_model(&id).await?;
         lock(&self.cache).remove(id.as_str());
         Ok(Response::new(proto::DeleteModelResponse {}))
