@@ -30,8 +30,10 @@ fn wam4(seconds: f64, seed: u64) -> (Vec<f64>, Vec<f64>) {
         JointSines::seeded(
             &chain,
             &q0,
+            // Wide motion (up to 1.5 rad per joint), so the budget of basis vectors fills.
             &JointSinesParams {
                 seed,
+                max_excursion: 1.5,
                 ..JointSinesParams::default()
             },
         )
@@ -81,7 +83,8 @@ async fn main() {
     })
     .await
     .unwrap();
-    let url = format!("http://{}", app.local_addr());
+    let addr = app.local_addr().to_string();
+    let url = format!("http://{addr}");
     tokio::spawn(app.run_until(std::future::pending()));
     let channel = mantra::transport::client_endpoint(&url)
         .unwrap()
@@ -224,7 +227,7 @@ async fn main() {
     ) {
         let out = std::process::Command::new(python)
             .arg("benches/learn_loop.py")
-            .args(["--server", &url, "--model", &info.id])
+            .args(["--server", &addr, "--model", &info.id])
             .args(["--steps", &steps.to_string()])
             .env("PYTHONPATH", stubs)
             .output()
