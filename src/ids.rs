@@ -78,8 +78,8 @@ typed_id!(
     AlignmentId, "al_", "alignment"
 );
 typed_id!(
-    /// The id of a trained forward-kinematics model, `md_…`.
-    ModelId, "md_", "model"
+    /// The id of a trained forward-kinematics model, `gp_…`.
+    ModelId, "gp_", "model"
 );
 
 #[cfg(test)]
@@ -109,7 +109,7 @@ mod tests {
         assert_eq!(AlignmentId::parse(a.as_str(), "id").unwrap(), a);
         assert!(AlignmentId::parse(DatasetId::generate().as_str(), "id").is_err());
         let m = ModelId::generate();
-        assert!(m.as_str().starts_with("md_"));
+        assert!(m.as_str().starts_with("gp_"));
         assert_eq!(ModelId::parse(m.as_str(), "id").unwrap(), m);
         assert!(ModelId::parse(a.as_str(), "model_id").is_err());
     }

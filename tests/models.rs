@@ -143,7 +143,7 @@ async fn an_exact_model_trained_through_the_service_predicts_what_the_core_predi
         .await
         .unwrap()
         .into_inner();
-    assert!(info.id.starts_with("md_"));
+    assert!(info.id.starts_with("gp_"));
     assert_eq!(info.kind, proto::ModelKind::Exact as i32);
     assert_eq!(info.basis_vectors, 300);
     assert_eq!(info.samples_seen, 300);
@@ -779,7 +779,7 @@ async fn bad_requests_get_statuses_that_name_the_field_and_store_nothing() {
     );
     let err = models
         .predict(proto::PredictRequest {
-            model_id: "md_0123456789abcdef0123456789".into(),
+            model_id: "gp_0123456789abcdef0123456789".into(),
             inputs: Some(matrix(1, 3, &[0.0; 3])),
             ..Default::default()
         })

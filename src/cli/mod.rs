@@ -83,6 +83,10 @@ pub enum ModelAction {
         /// exact: the largest training set, also the limit for learning online (default 5000).
         #[arg(long)]
         max_rows: Option<u32>,
+        /// Rows the hyperparameter fit uses at most (seeded subsample; default 2000, at most
+        /// 5000). Each step is O(n³): fewer rows fit much faster.
+        #[arg(long)]
+        hyper_rows: Option<u32>,
         /// Seed of the hyperparameter fit's subsample and restarts.
         #[arg(long, default_value_t = 0)]
         seed: u64,

@@ -157,6 +157,7 @@ pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError>
             tolerance,
             hyper,
             max_rows,
+            hyper_rows,
             seed,
             name,
         } => {
@@ -169,6 +170,9 @@ pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError>
                     )));
                 }
             };
+            if hyper_rows == Some(0) {
+                return Err(CliError::local("--hyper-rows must be at least 1"));
+            }
             let request = proto::TrainModelRequest {
                 dataset_ids: dataset,
                 inputs: selection(inputs),
@@ -179,6 +183,7 @@ pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError>
                 hyperparameters: read_hyper(&hyper)?,
                 hyper_fit: Some(proto::HyperFitOptions {
                     seed,
+                    max_rows: hyper_rows.unwrap_or(0),
                     ..Default::default()
                 }),
                 name,

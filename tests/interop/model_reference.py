@@ -69,7 +69,7 @@ def main():
     info = models.Train(
         mpb.TrainModelRequest(dataset_ids=[ds], kind=mpb.MODEL_KIND_EXACT, hyperparameters=hyper)
     )
-    check(info.id.startswith("md_") and info.basis_vectors == n, "exact model trained on every row")
+    check(info.id.startswith("gp_") and info.basis_vectors == n, "exact model trained on every row")
     check([c.name for c in info.inputs] == cols[:4], "inputs default to the joint positions")
 
     # scikit-learn on the same standardization (population std, like normalize_y).
