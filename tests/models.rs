@@ -178,7 +178,7 @@ async fn an_exact_model_trained_through_the_service_predicts_what_the_core_predi
     let jac = resp.jacobian.as_ref().unwrap();
     assert_eq!((jac.rows, jac.cols), (50, 9));
     assert_same(&resp, &reference, 1e-12);
-    // A second query is answered from the cached decoded model: still the same numbers.
+    // Asking again (the server may answer from its cache) gives the same numbers.
     assert_same(
         &predict(&mut models, &info.id, &xq, true).await,
         &reference,

@@ -101,10 +101,9 @@ impl ModelService {
 
     /// The stored version of `id`, decoded (from the cache when it holds that version).
     async fn load(&self, id: &ModelId) -> Result<Arc<(proto::ModelInfo, GpModel)>, Error> {
-        let info = proto::ModelInfo::decode(&self.store.model_info(id).await?[..])
-            .map_err(|e| Error::Internal(format!("stored model info does not decode: {e}")))?;
+        let stored_version = self.store.model_version(id).await?;
         if let Some(hit) = lock(&self.cache).get_mut(id.as_str())
-            && hit.version == info.version
+            && hit.version == stored_version
         {
             hit.used = Instant::now();
             return Ok(hit.model.clone());
@@ -184,6 +183,11 @@ impl Drop for LearnLease {
 
 fn join_error(e: tokio::task::JoinError) -> Error {
     Error::Internal(format!("the model task failed: {e}"))
+}
+
+fn decode_info(bytes: &[u8]) -> Result<proto::ModelInfo, Error> {
+    proto::ModelInfo::decode(bytes)
+        .map_err(|e| Error::Internal(format!("stored model info does not decode: {e}")))
 }
 
 fn decode(record: &ModelRecord) -> Result<(proto::ModelInfo, GpModel), Error> {
@@ -442,8 +446,10 @@ struct Trained {
 }
 
 /// Reads every selected row, fits the hyperparameters if needed and trains the model.
+/// `given` holds the request's hyperparameters, already validated for `n_in` inputs.
 fn train_blocking(
     plan: &TrainPlan,
+    given: Option<SeArdParams>,
     sources: &[StoredRows],
     n_in: usize,
     n_out: usize,
@@ -463,8 +469,8 @@ fn train_blocking(
     }
     let data =
         Dataset::new(&x, n_in, &y, n_out).map_err(|e| Error::invalid("data", e.to_string()))?;
-    let (kernel, hyper_fit) = match &plan.hyper {
-        Some(h) => (hyper_from_proto(h, n_in, "hyperparameters")?, None),
+    let (kernel, hyper_fit) = match given {
+        Some(k) => (k, None),
         None => {
             let t = Instant::now();
             let fit = gp::fit_hyperparameters(&plan.hyper_fit, &data)?;
@@ -864,9 +870,11 @@ impl proto::model_service_server::ModelService for ModelService {
         let plan = TrainPlan::from_request(&req)?;
         let sets = resolve_training_sets(&self.store, &req).await?;
         let (n_in, n_out) = (sets.inputs.len(), sets.outputs.len());
-        if let Some(h) = &plan.hyper {
-            hyper_from_proto(h, n_in, "hyperparameters")?;
-        }
+        let given = plan
+            .hyper
+            .as_ref()
+            .map(|h| hyper_from_proto(h, n_in, "hyperparameters"))
+            .transpose()?;
         let total: u64 = sets.records.iter().map(|r| r.rows).sum();
         if total == 0 {
             return Err(Error::invalid("dataset_ids", "the data sets hold no rows").into());
@@ -893,7 +901,7 @@ impl proto::model_service_server::ModelService for ModelService {
             "training a model"
         );
         let (plan, trained) = tokio::task::spawn_blocking(move || {
-            let trained = train_blocking(&plan, &sources, n_in, n_out);
+            let trained = train_blocking(&plan, given, &sources, n_in, n_out);
             (plan, trained)
         })
         .await
@@ -1077,9 +1085,9 @@ impl proto::model_service_server::ModelService for ModelService {
         request: Request<proto::GetModelRequest>,
     ) -> Result<Response<proto::ModelInfo>, Status> {
         let id = ModelId::parse(&request.get_ref().id, "id")?;
-        let info = proto::ModelInfo::decode(&self.store.model_info(&id).await?[..])
-            .map_err(|e| Error::Internal(format!("stored model info does not decode: {e}")))?;
-        Ok(Response::new(info))
+        Ok(Response::new(decode_info(
+            &self.store.model_info(&id).await?,
+        )?))
     }
 
     async fn list(
@@ -1092,10 +1100,7 @@ impl proto::model_service_server::ModelService for ModelService {
         let (infos, last) = self.store.list_model_infos(after, size).await?;
         let models = infos
             .iter()
-            .map(|b| {
-                proto::ModelInfo::decode(&b[..])
-                    .map_err(|e| Error::Internal(format!("stored model info does not decode: {e}")))
-            })
+            .map(|b| decode_info(b))
             .collect::<Result<_, _>>()?;
         Ok(Response::new(proto::ListModelsResponse {
             models,

@@ -63,6 +63,17 @@ impl Store {
         })
     }
 
+    /// The stored version of a model (what the Predict cache is checked against).
+    pub async fn model_version(&self, id: &ModelId) -> Result<u64> {
+        let version: i64 = sqlx::query_scalar("SELECT version FROM models WHERE id = ?")
+            .bind(id.as_str())
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(db_error("get model version"))?
+            .ok_or_else(|| Error::not_found("model", id.as_str()))?;
+        Ok(version as u64)
+    }
+
     /// Just the encoded `ModelInfo` of a model.
     pub async fn model_info(&self, id: &ModelId) -> Result<Vec<u8>> {
         sqlx::query_scalar("SELECT info FROM models WHERE id = ?")
@@ -122,7 +133,7 @@ impl Store {
         .map_err(db_error("update model"))?;
         if done.rows_affected() == 0 {
             // Either deleted or already at this version or newer.
-            self.model_info(id).await?;
+            self.model_version(id).await?;
         }
         Ok(())
     }
