@@ -44,6 +44,7 @@ pub mod linalg;
 pub mod robot;
 pub mod server;
 pub mod service;
+pub mod sim;
 pub mod store;
 pub mod transport;
 
