@@ -6,20 +6,22 @@
 //! also what `Get` decodes and `Export` returns, so there is one serialized form.
 
 use super::constraints::{self, BoundPlan, Origin, bound_to_proto, report_to_proto};
-use super::convert::{column_to_proto, dataset_info, role_from_proto};
-use super::dataset::{page_size, page_token, parse_page_token};
+use super::convert::{
+    column_to_proto, dataset_info, matrix_from_proto, matrix_to_proto, role_from_proto,
+    select_columns,
+};
+use super::convert::{page_size, page_token, parse_page_token};
 use super::sources::{StoredPair, StoredRows};
 use crate::align::{
     self, AlignError, AlignmentModel, ColumnBound, ConstraintParams, DirectParams, InverseKind,
     Method, PcaModel, PcaParams, RoughParams, Side, SliceSource, SolverReport, SolverSettings,
     SweepParams,
 };
-use crate::codec::{decode_f64s, encode_f64s};
-use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn, Role, infer_role};
+use crate::codec::encode_f64s;
+use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn, infer_role};
 use crate::error::Error;
 use crate::ids::{AlignmentId, DatasetId};
 use crate::ingest::UploadWriter;
-use crate::linalg::Matrix;
 use crate::proto;
 use crate::store::{AlignmentRecord, DatasetRecord, Store, now_rfc3339};
 use prost::Message;
@@ -50,109 +52,6 @@ impl AlignmentService {
             max_dataset_bytes,
         }
     }
-}
-
-/// Resolves a column selection to indices into `record`'s columns.
-///
-/// Empty selection: every column except time. Unknown names and roles that match no column
-/// are INVALID_ARGUMENT naming them.
-pub fn select_columns(
-    record: &DatasetRecord,
-    selection: Option<&proto::ColumnSelection>,
-    field: &str,
-) -> Result<Vec<usize>, Error> {
-    let empty = proto::ColumnSelection::default();
-    let sel = selection.unwrap_or(&empty);
-    if !sel.roles.is_empty() && !sel.names.is_empty() {
-        return Err(Error::invalid(field, "give roles or names, not both"));
-    }
-    let picked: Vec<usize> = if !sel.names.is_empty() {
-        sel.names
-            .iter()
-            .map(|name| {
-                record
-                    .columns
-                    .iter()
-                    .position(|c| &c.name == name)
-                    .ok_or_else(|| {
-                        Error::invalid(
-                            format!("{field}.names"),
-                            format!(
-                                "unknown column '{name}': data set {} has no such column",
-                                record.id
-                            ),
-                        )
-                    })
-            })
-            .collect::<Result<_, _>>()?
-    } else if !sel.roles.is_empty() {
-        let mut roles = Vec::new();
-        for &raw in &sel.roles {
-            let role = role_from_proto(raw, &format!("{field}.roles"))?.ok_or_else(|| {
-                Error::invalid(
-                    format!("{field}.roles"),
-                    "COLUMN_ROLE_UNSPECIFIED is not a role",
-                )
-            })?;
-            if !record.columns.iter().any(|c| c.role == role) {
-                return Err(Error::invalid(
-                    format!("{field}.roles"),
-                    format!(
-                        "unknown role '{}' for data set {}: it has no column of that role",
-                        role.as_str(),
-                        record.id
-                    ),
-                ));
-            }
-            roles.push(role);
-        }
-        (0..record.cols())
-            .filter(|&i| roles.contains(&record.columns[i].role))
-            .collect()
-    } else {
-        (0..record.cols())
-            .filter(|&i| record.columns[i].role != Role::Time)
-            .collect()
-    };
-    if picked.is_empty() {
-        return Err(Error::invalid(
-            field,
-            format!("selects no column of data set {}", record.id),
-        ));
-    }
-    Ok(picked)
-}
-
-pub(crate) fn matrix_to_proto(m: &Matrix) -> proto::Matrix {
-    proto::Matrix {
-        rows: m.rows as u32,
-        cols: m.cols as u32,
-        data: encode_f64s(&m.data),
-    }
-}
-
-/// Decodes a matrix; errors name `field` (client input) and are INVALID_ARGUMENT.
-pub(crate) fn matrix_from_proto(m: &proto::Matrix, field: &str) -> Result<Matrix, Error> {
-    let (rows, cols) = (m.rows as usize, m.cols as usize);
-    let expected = rows.checked_mul(cols).and_then(|n| n.checked_mul(8));
-    if expected != Some(m.data.len()) {
-        return Err(Error::invalid(
-            field,
-            format!(
-                "{} bytes do not hold {rows} × {cols} f64 values ({} bytes)",
-                m.data.len(),
-                rows as u128 * cols as u128 * 8
-            ),
-        ));
-    }
-    if let Some((row, col, value)) = crate::codec::first_non_finite(&m.data, cols.max(1), 0) {
-        return Err(Error::invalid(
-            field,
-            format!("row {row}, column {col} is {value}; only finite values are allowed"),
-        ));
-    }
-    let data = decode_f64s(&m.data).map_err(|e| Error::invalid(field, e.to_string()))?;
-    Ok(Matrix { rows, cols, data })
 }
 
 fn spec_from_proto(c: &proto::Column) -> ColumnSpec {

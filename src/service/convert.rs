@@ -1,9 +1,15 @@
 //! Conversions between protobuf messages and domain types.
 
+use crate::codec::{decode_f64s, encode_f64s};
 use crate::dataset::{ColumnSpec, RawColumn, Role};
-use crate::error::{Error, Result};
+use crate::error::Error;
+use crate::linalg::Matrix;
 use crate::proto;
 use crate::store::DatasetRecord;
+
+const DEFAULT_PAGE_SIZE: u32 = 100;
+const MAX_PAGE_SIZE: u32 = 1000;
+const PAGE_TOKEN_PREFIX: &str = "after:";
 
 pub fn role_to_proto(role: Role) -> proto::ColumnRole {
     use proto::ColumnRole as P;
@@ -20,7 +26,7 @@ pub fn role_to_proto(role: Role) -> proto::ColumnRole {
 
 /// `None` for `UNSPECIFIED` (the role is then inferred from the name); an error for a
 /// number outside the enum.
-pub fn role_from_proto(raw: i32, field: &str) -> Result<Option<Role>> {
+pub fn role_from_proto(raw: i32, field: &str) -> Result<Option<Role>, Error> {
     use proto::ColumnRole as P;
     let role = P::try_from(raw).map_err(|_| {
         Error::invalid(
@@ -48,7 +54,7 @@ pub fn column_to_proto(column: &ColumnSpec) -> proto::Column {
     }
 }
 
-pub fn columns_from_proto(columns: Vec<proto::Column>) -> Result<Vec<RawColumn>> {
+pub fn columns_from_proto(columns: Vec<proto::Column>) -> Result<Vec<RawColumn>, Error> {
     columns
         .into_iter()
         .enumerate()
@@ -75,4 +81,137 @@ pub fn dataset_info(record: &DatasetRecord) -> proto::DatasetInfo {
         sha256: record.sha256.clone(),
         created_at: record.created_at.clone(),
     }
+}
+
+/// Resolves a column selection to indices into `record`'s columns.
+///
+/// Empty selection: every column except time. Unknown names and roles that match no column
+/// are INVALID_ARGUMENT naming them.
+pub fn select_columns(
+    record: &DatasetRecord,
+    selection: Option<&proto::ColumnSelection>,
+    field: &str,
+) -> Result<Vec<usize>, Error> {
+    let empty = proto::ColumnSelection::default();
+    let sel = selection.unwrap_or(&empty);
+    if !sel.roles.is_empty() && !sel.names.is_empty() {
+        return Err(Error::invalid(field, "give roles or names, not both"));
+    }
+    let picked: Vec<usize> = if !sel.names.is_empty() {
+        sel.names
+            .iter()
+            .map(|name| {
+                record
+                    .columns
+                    .iter()
+                    .position(|c| &c.name == name)
+                    .ok_or_else(|| {
+                        Error::invalid(
+                            format!("{field}.names"),
+                            format!(
+                                "unknown column '{name}': data set {} has no such column",
+                                record.id
+                            ),
+                        )
+                    })
+            })
+            .collect::<Result<_, _>>()?
+    } else if !sel.roles.is_empty() {
+        let mut roles = Vec::new();
+        for &raw in &sel.roles {
+            let role = role_from_proto(raw, &format!("{field}.roles"))?.ok_or_else(|| {
+                Error::invalid(
+                    format!("{field}.roles"),
+                    "COLUMN_ROLE_UNSPECIFIED is not a role",
+                )
+            })?;
+            if !record.columns.iter().any(|c| c.role == role) {
+                return Err(Error::invalid(
+                    format!("{field}.roles"),
+                    format!(
+                        "unknown role '{}' for data set {}: it has no column of that role",
+                        role.as_str(),
+                        record.id
+                    ),
+                ));
+            }
+            roles.push(role);
+        }
+        (0..record.cols())
+            .filter(|&i| roles.contains(&record.columns[i].role))
+            .collect()
+    } else {
+        (0..record.cols())
+            .filter(|&i| record.columns[i].role != Role::Time)
+            .collect()
+    };
+    if picked.is_empty() {
+        return Err(Error::invalid(
+            field,
+            format!("selects no column of data set {}", record.id),
+        ));
+    }
+    Ok(picked)
+}
+
+pub fn matrix_to_proto(m: &Matrix) -> proto::Matrix {
+    proto::Matrix {
+        rows: m.rows as u32,
+        cols: m.cols as u32,
+        data: encode_f64s(&m.data),
+    }
+}
+
+/// Decodes a matrix; errors name `field` (client input) and are INVALID_ARGUMENT.
+pub fn matrix_from_proto(m: &proto::Matrix, field: &str) -> Result<Matrix, Error> {
+    let (rows, cols) = (m.rows as usize, m.cols as usize);
+    let expected = rows.checked_mul(cols).and_then(|n| n.checked_mul(8));
+    if expected != Some(m.data.len()) {
+        return Err(Error::invalid(
+            field,
+            format!(
+                "{} bytes do not hold {rows} × {cols} f64 values ({} bytes)",
+                m.data.len(),
+                rows as u128 * cols as u128 * 8
+            ),
+        ));
+    }
+    if let Some((row, col, value)) = crate::codec::first_non_finite(&m.data, cols.max(1), 0) {
+        return Err(Error::invalid(
+            field,
+            format!("row {row}, column {col} is {value}; only finite values are allowed"),
+        ));
+    }
+    let data = decode_f64s(&m.data).map_err(|e| Error::invalid(field, e.to_string()))?;
+    Ok(Matrix { rows, cols, data })
+}
+
+// Paging, shared by every `List`.
+
+/// Checks a requested page size (0 means the default). Shared by every `List`.
+pub fn page_size(requested: u32) -> Result<u32, Error> {
+    match requested {
+        0 => Ok(DEFAULT_PAGE_SIZE),
+        n if n <= MAX_PAGE_SIZE => Ok(n),
+        n => Err(Error::invalid(
+            "page_size",
+            format!("{n} is above the maximum of {MAX_PAGE_SIZE}"),
+        )),
+    }
+}
+
+/// The token for the page after position `seq`.
+pub fn page_token(seq: i64) -> String {
+    format!("{PAGE_TOKEN_PREFIX}{seq}")
+}
+
+pub fn parse_page_token(token: &str) -> Result<i64, Error> {
+    if token.is_empty() {
+        return Ok(0);
+    }
+    token
+        .strip_prefix(PAGE_TOKEN_PREFIX)
+        .and_then(|n| n.parse::<i64>().ok())
+        .filter(|&n| n > 0)
+        .ok_or_else(|| Error::invalid("page_token", "not a token returned by List"))
 }

@@ -1,6 +1,6 @@
 //! `mantra.v1.DatasetService`: thin handlers over the store and the upload writer.
 
-use super::convert::{columns_from_proto, dataset_info};
+use super::convert::{columns_from_proto, dataset_info, page_size, page_token, parse_page_token};
 use crate::align::{Grid, resample};
 use crate::codec::{decode_f64s, encode_f64s};
 use crate::dataset::{DatasetHeader, RawColumn, Role};
@@ -17,10 +17,6 @@ use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-const DEFAULT_PAGE_SIZE: u32 = 100;
-const MAX_PAGE_SIZE: u32 = 1000;
-const PAGE_TOKEN_PREFIX: &str = "after:";
-
 /// The data-set service.
 #[derive(Clone)]
 pub struct DatasetService {
@@ -35,34 +31,6 @@ impl DatasetService {
             max_dataset_bytes,
         }
     }
-}
-
-/// Checks a requested page size (0 means the default). Shared by every `List`.
-pub(super) fn page_size(requested: u32) -> Result<u32, Error> {
-    match requested {
-        0 => Ok(DEFAULT_PAGE_SIZE),
-        n if n <= MAX_PAGE_SIZE => Ok(n),
-        n => Err(Error::invalid(
-            "page_size",
-            format!("{n} is above the maximum of {MAX_PAGE_SIZE}"),
-        )),
-    }
-}
-
-/// The token for the page after position `seq`.
-pub(super) fn page_token(seq: i64) -> String {
-    format!("{PAGE_TOKEN_PREFIX}{seq}")
-}
-
-pub(super) fn parse_page_token(token: &str) -> Result<i64, Error> {
-    if token.is_empty() {
-        return Ok(0);
-    }
-    token
-        .strip_prefix(PAGE_TOKEN_PREFIX)
-        .and_then(|n| n.parse::<i64>().ok())
-        .filter(|&n| n > 0)
-        .ok_or_else(|| Error::invalid("page_token", "not a token returned by List"))
 }
 
 /// Every value of a data set, row-major. Resampling needs them all (a spline is a global

@@ -11,7 +11,8 @@ mod model_codec;
 mod sources;
 pub mod status;
 
-pub use alignment::{AlignmentService, model_from_proto, select_columns};
+pub use alignment::{AlignmentService, model_from_proto};
+pub use convert::select_columns;
 pub use dataset::DatasetService;
 pub use model::ModelService;
 pub use model_codec::{fitted_to_proto as model_to_proto, model_from_proto as gp_model_from_proto};

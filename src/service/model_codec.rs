@@ -5,7 +5,7 @@
 //! what users read); the standardizers and the matrices live beside it. A stored model that
 //! does not rebuild is a server bug, so every decoding failure here is INTERNAL.
 
-use super::alignment::{matrix_from_proto, matrix_to_proto};
+use super::convert::{matrix_from_proto, matrix_to_proto};
 use crate::error::Error;
 use crate::gp::{
     ExactState, GpModel, GpState, Regressor, SeArdParams, SogpSettings, SogpState, Standardizer,

@@ -1,0 +1,314 @@
+//! The Learn stream: one session owns its model, learns and predicts in memory, and writes
+//! it back every `persist_every` samples and when the stream ends. One stream per model.
+
+use super::predict::{
+    check_answer_size, predict_blocks, predict_options, prediction_to_proto, rows_of,
+};
+use super::train::basis_vectors;
+use super::{INLINE_WORK, LEARN_IDLE_TIMEOUT, LEARN_SEND_TIMEOUT, encode, join_error, lock};
+use crate::error::Error;
+use crate::gp::{self, ExactGp, GpModel, Prediction, Regressor};
+use crate::ids::ModelId;
+use crate::proto;
+use crate::store::{Store, now_rfc3339};
+use std::collections::HashSet;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use tokio::sync::mpsc;
+use tokio_stream::Stream;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Status, Streaming};
+
+pub type LearnStream = Pin<Box<dyn Stream<Item = Result<proto::LearnResponse, Status>> + Send>>;
+
+/// Releases the model's Learn claim when the stream's task ends, however it ends.
+pub(super) struct LearnLease {
+    pub(super) set: Arc<Mutex<HashSet<String>>>,
+    pub(super) id: String,
+}
+
+impl Drop for LearnLease {
+    fn drop(&mut self) {
+        lock(&self.set).remove(&self.id);
+    }
+}
+
+/// Learns `rows` samples and returns how many were applied, with the failure if one stopped
+/// it: sparse updates one by one (a failure leaves the earlier ones applied); an exact GP
+/// appends them all and refactors, or applies none (FAILED_PRECONDITION past its row limit,
+/// which it keeps in `info.max_rows`).
+pub(super) fn learn_rows(
+    model: &mut GpModel,
+    info: &proto::ModelInfo,
+    x: &[f64],
+    y: &[f64],
+) -> (usize, Result<(), Error>) {
+    let (n_in, n_out) = (model.input_dim(), model.output_dim());
+    match model {
+        GpModel::Sparse(m) => {
+            for (i, (xr, yr)) in x.chunks_exact(n_in).zip(y.chunks_exact(n_out)).enumerate() {
+                if let Err(e) = m.update(xr, yr) {
+                    return (i, Err(e.into()));
+                }
+            }
+            (x.len() / n_in, Ok(()))
+        }
+        GpModel::Exact(m) => match learn_exact(m, info, x, y) {
+            Ok(()) => (x.len() / n_in, Ok(())),
+            Err(e) => (0, Err(e)),
+        },
+    }
+}
+
+/// Appends rows to an exact GP (standardized with its own statistics) and refactors; the
+/// jitter grows tenfold up to five times if the extended kernel matrix is not positive
+/// definite with the trained one (near-duplicate samples).
+pub(super) fn learn_exact(
+    m: &mut ExactGp,
+    info: &proto::ModelInfo,
+    x: &[f64],
+    y: &[f64],
+) -> Result<(), Error> {
+    let rows = x.len() / m.input_dim();
+    let limit = info.max_rows as usize;
+    if m.rows() + rows > limit {
+        return Err(Error::FailedPrecondition(format!(
+            "exact model {} holds {} rows and its limit is {limit}; {rows} more would exceed it \
+             (train a sogp model to learn without bound)",
+            info.id,
+            m.rows()
+        )));
+    }
+    let mut state = m.to_state();
+    let (xs, ys) = m.scalers();
+    state.inputs_std.extend(xs.apply(x));
+    state.outputs_std.extend(ys.apply(y));
+    let floor = 1e-10 * state.kernel.signal_var;
+    let mut last = None;
+    for _ in 0..6 {
+        match ExactGp::from_state(state.clone()) {
+            Ok(rebuilt) => {
+                *m = rebuilt;
+                return Ok(());
+            }
+            Err(e @ gp::GpError::NotPositiveDefinite { .. }) => {
+                last = Some(e);
+                state.jitter = (state.jitter * 10.0).max(floor);
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
+    Err(last
+        .map(Error::from)
+        .unwrap_or_else(|| Error::Internal("the exact refit neither succeeded nor failed".into())))
+}
+
+/// One Learn stream's model and bookkeeping.
+pub(super) struct LearnSession {
+    pub(super) store: Store,
+    pub(super) id: ModelId,
+    pub(super) info: proto::ModelInfo,
+    /// `None` only while a blocking step holds it.
+    pub(super) model: Option<GpModel>,
+    pub(super) persist_every: u64,
+    pub(super) since_persist: u64,
+    pub(super) persisted_version: u64,
+}
+
+impl LearnSession {
+    pub(super) async fn step(
+        &mut self,
+        msg: proto::LearnRequest,
+    ) -> Result<proto::LearnResponse, Error> {
+        if !msg.model_id.is_empty() && msg.model_id != self.id.as_str() {
+            return Err(Error::invalid(
+                "model_id",
+                format!(
+                    "a Learn stream serves one model: {} after {}",
+                    msg.model_id, self.id
+                ),
+            ));
+        }
+        let (n_in, n_out) = (self.info.inputs.len(), self.info.outputs.len());
+        let x = rows_of(msg.inputs.as_ref(), "inputs", n_in, &self.info.inputs)?;
+        let y = rows_of(msg.outputs.as_ref(), "outputs", n_out, &self.info.outputs)?;
+        let query = rows_of(msg.query.as_ref(), "query", n_in, &self.info.inputs)?;
+        let rows = x.len() / n_in;
+        if y.len() / n_out != rows {
+            return Err(Error::invalid(
+                "outputs",
+                format!(
+                    "{} rows of outputs for {rows} rows of inputs",
+                    y.len() / n_out
+                ),
+            ));
+        }
+        let q_rows = query.len() / n_in;
+        check_answer_size(q_rows, n_in, n_out, msg.jacobian, "query")?;
+        let opts = predict_options(msg.jacobian, msg.include_noise);
+        let mut model = self
+            .model
+            .take()
+            .ok_or_else(|| Error::Internal("the Learn stream lost its model".into()))?;
+        let info = self.info.clone();
+        // An exact refit is O(n³); otherwise each row costs about B² (sparse update or
+        // variance) or n² (exact variance).
+        let b = basis_vectors(&model) as usize;
+        let heavy = matches!(model, GpModel::Exact(_) if rows > 0)
+            || (rows + q_rows).saturating_mul(b * b) > INLINE_WORK;
+        let work = move |model: &mut GpModel| -> (usize, Result<Option<Prediction>, Error>) {
+            let (applied, learned) = learn_rows(model, &info, &x, &y);
+            if let Err(e) = learned {
+                return (applied, Err(e));
+            }
+            if query.is_empty() {
+                return (applied, Ok(None));
+            }
+            (applied, predict_blocks(model, &query, opts).map(Some))
+        };
+        let (model, (applied, result)) = if heavy {
+            tokio::task::spawn_blocking(move || {
+                let r = work(&mut model);
+                (model, r)
+            })
+            .await
+            .map_err(join_error)?
+        } else {
+            let r = work(&mut model);
+            (model, r)
+        };
+        let bvs = basis_vectors(&model);
+        self.model = Some(model);
+        // Count what was applied even when a failure ends the stream, so the persisted
+        // version always matches the persisted state.
+        self.info.version += applied as u64;
+        self.info.samples_seen += applied as u64;
+        self.info.basis_vectors = bvs;
+        self.since_persist += applied as u64;
+        let prediction = result?;
+        if self.since_persist >= self.persist_every {
+            self.persist().await?;
+        }
+        let (mean, variance, jacobian) = match &prediction {
+            Some(p) => {
+                let (m, v, j) = prediction_to_proto(p);
+                (Some(m), Some(v), j)
+            }
+            None => (None, None, None),
+        };
+        Ok(proto::LearnResponse {
+            mean,
+            variance,
+            jacobian,
+            version: self.info.version,
+            learned: rows as u32,
+            basis_vectors: bvs,
+            persisted_version: self.persisted_version,
+        })
+    }
+
+    /// Writes the current version back, if it is newer than the stored one.
+    pub(super) async fn persist(&mut self) -> Result<(), Error> {
+        if self.info.version == self.persisted_version {
+            return Ok(());
+        }
+        let Some(model) = self.model.take() else {
+            return Ok(());
+        };
+        self.info.updated_at = now_rfc3339();
+        // Forming C and Q for the portable form is O(B³): off the runtime.
+        let info = self.info.clone();
+        let (model, (info, bytes)) = tokio::task::spawn_blocking(move || {
+            let encoded = encode(&info, &model);
+            (model, encoded)
+        })
+        .await
+        .map_err(join_error)?;
+        self.model = Some(model);
+        self.store
+            .update_model(
+                &self.id,
+                self.info.version,
+                &info,
+                &bytes,
+                &self.info.updated_at,
+            )
+            .await?;
+        self.persisted_version = self.info.version;
+        self.since_persist = 0;
+        Ok(())
+    }
+}
+
+/// Runs the stream on its own task, starting with the already-read `first` message, and
+/// returns the response stream. The lease is released before the last message goes out.
+pub(super) fn serve(
+    mut session: LearnSession,
+    first: proto::LearnRequest,
+    mut inbound: Streaming<proto::LearnRequest>,
+    lease: LearnLease,
+    mut shutdown: tokio::sync::watch::Receiver<bool>,
+) -> LearnStream {
+    let (tx, rx) = mpsc::channel(16);
+    tokio::spawn(async move {
+        let mut next = Some(first);
+        let failure = loop {
+            let msg = match next.take() {
+                Some(m) => m,
+                None => {
+                    let received = tokio::select! {
+                        r = tokio::time::timeout(LEARN_IDLE_TIMEOUT, inbound.message()) => r,
+                        _ = shutdown.wait_for(|down| *down) => {
+                            break Some(Error::Aborted(
+                                "the server is shutting down; the model was persisted, \
+                                 reconnect to continue".into(),
+                            ));
+                        }
+                    };
+                    match received {
+                        Ok(Ok(Some(m))) => m,
+                        Ok(Ok(None)) => break None,
+                        // The client went away or broke the stream: keep what was learned.
+                        Ok(Err(status)) => {
+                            tracing::debug!(%status, "Learn stream ended by the client");
+                            break None;
+                        }
+                        Err(_) => {
+                            break Some(Error::Aborted(format!(
+                                "no message for {} s; the Learn stream was closed and its \
+                                 model persisted",
+                                LEARN_IDLE_TIMEOUT.as_secs()
+                            )));
+                        }
+                    }
+                }
+            };
+            match session.step(msg).await {
+                Ok(response) => {
+                    // A client that stops reading must not hold the model forever.
+                    if tx
+                        .send_timeout(Ok(response), LEARN_SEND_TIMEOUT)
+                        .await
+                        .is_err()
+                    {
+                        break None;
+                    }
+                }
+                Err(e) => break Some(e),
+            }
+        };
+        let persisted = session.persist().await;
+        // Free the model before the last message, so a client that reconnects at once
+        // is not refused.
+        drop(lease);
+        let outcome = match (failure, persisted) {
+            (Some(e), _) | (None, Err(e)) => Err(Status::from(e)),
+            (None, Ok(())) => Ok(()),
+        };
+        if let Err(status) = outcome {
+            let _ = tx.send_timeout(Err(status), LEARN_SEND_TIMEOUT).await;
+        }
+        tracing::info!(id = %session.id, version = session.info.version, "Learn stream ended");
+    });
+    Box::pin(ReceiverStream::new(rx))
+}

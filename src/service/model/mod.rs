@@ -1,0 +1,366 @@
+//! `mantra.v1.ModelService`: train, query, teach online and manage forward-kinematics GPs.
+//!
+//! Training reads the selected columns of the stored data sets on the blocking pool, fits the
+//! hyperparameters unless they are given, and stores the portable `FittedModel`. Predict
+//! answers from the stored version (decoded models are cached by id and version, because
+//! rebuilding an exact GP refactors its kernel matrix). A Learn stream owns its model: it
+//! loads it once, learns and predicts in memory, and writes it back every `persist_every`
+//! samples and when the stream ends; a second stream on the same model is ABORTED.
+//!
+//! The handlers live here; the request planning, training, prediction, the Learn loop and the
+//! decoded-model cache have a module each.
+
+mod cache;
+mod learn;
+mod plan;
+mod predict;
+mod train;
+
+use super::convert::{page_size, page_token, parse_page_token};
+use super::model_codec::{
+    fitted_to_proto, hyper_from_proto, hyper_to_proto, kind_name, model_from_proto,
+};
+use super::sources::StoredRows;
+use crate::align::Side;
+use crate::error::Error;
+use crate::gp::GpModel;
+use crate::ids::ModelId;
+use crate::proto;
+use crate::store::{ModelRecord, Store, now_rfc3339};
+use cache::{Decoded, ModelCache};
+use learn::{LearnLease, LearnSession};
+use plan::{TrainPlan, resolve_training_sets};
+use predict::{check_answer_size, predict_blocks, predict_options, prediction_to_proto, rows_of};
+use prost::Message;
+use std::collections::HashSet;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tonic::{Request, Response, Status, Streaming};
+use train::{basis_vectors, kernel_of, train_blocking};
+
+/// Sparse GP budget when the request leaves it unset.
+pub const DEFAULT_CAPACITY: u32 = 200;
+/// Sparse GP novelty tolerance (relative to σ_f²) when the request leaves it unset.
+pub const DEFAULT_TOLERANCE: f64 = 1e-6;
+/// Exact GP row limit when the request leaves it unset.
+pub const DEFAULT_EXACT_MAX_ROWS: u32 = 5000;
+/// The largest exact GP the server builds: its kernel matrix alone is 800 MB at 10 000 rows.
+pub const EXACT_MAX_ROWS_LIMIT: u32 = 10_000;
+/// Hyperparameter-fit defaults and limit on the rows it uses.
+pub const DEFAULT_HYPER_ROWS: u32 = 2000;
+pub const MAX_HYPER_ROWS: u32 = 5000;
+pub const DEFAULT_RESTARTS: u32 = 3;
+pub const MAX_RESTARTS: u32 = 50;
+/// A Learn stream persists after this many samples unless told otherwise.
+pub const DEFAULT_PERSIST_EVERY: u32 = 1000;
+/// `train_nmse` is measured on at most this many training rows, evenly spaced.
+pub const TRAIN_NMSE_ROWS: usize = 10_000;
+const MAX_NAME_BYTES: usize = 256;
+/// The largest sparse GP budget: its whitened posterior and factor are 2·B² f64 (1.6 GB at
+/// this size), and an update costs O(B²).
+pub const MAX_CAPACITY: u32 = 10_000;
+/// Rows predicted per block: bounds the exact GP's cross-kernel matrix (block × training
+/// rows) whatever the batch size.
+const PREDICT_BLOCK_ROWS: usize = 1024;
+/// Budget for decoded models kept for Predict, by their estimated size.
+const CACHE_BYTES: usize = 1 << 30;
+/// A Learn stream that sends nothing for this long is ended (its model persisted first).
+pub const LEARN_IDLE_TIMEOUT: Duration = Duration::from_secs(600);
+/// How long a Learn stream waits for its client to take a response before giving up.
+const LEARN_SEND_TIMEOUT: Duration = Duration::from_secs(60);
+/// Work (in multiply-adds, roughly) above which a Learn message runs on the blocking pool.
+const INLINE_WORK: usize = 10_000_000;
+
+/// The model service.
+#[derive(Clone)]
+pub struct ModelService {
+    store: Store,
+    /// Ids with an open Learn stream.
+    learning: Arc<Mutex<HashSet<String>>>,
+    /// Decoded models by id, with the version they hold.
+    cache: ModelCache,
+    /// Turns true when the server shuts down: open Learn streams persist and end.
+    shutdown: tokio::sync::watch::Receiver<bool>,
+}
+
+impl ModelService {
+    /// `shutdown` turning true ends every open Learn stream after persisting its model.
+    pub fn new(store: Store, shutdown: tokio::sync::watch::Receiver<bool>) -> Self {
+        ModelService {
+            store,
+            learning: Arc::default(),
+            cache: ModelCache::default(),
+            shutdown,
+        }
+    }
+
+    /// The stored version of `id`, decoded (from the cache when it holds that version).
+    async fn load(&self, id: &ModelId) -> Result<Decoded, Error> {
+        let stored_version = self.store.model_version(id).await?;
+        if let Some(hit) = self.cache.get(id.as_str(), stored_version) {
+            return Ok(hit);
+        }
+        let record = self.store.model(id).await?;
+        let version = record.version;
+        let decoded = tokio::task::spawn_blocking(move || decode(&record))
+            .await
+            .map_err(join_error)??;
+        let decoded = Arc::new(decoded);
+        self.cache.insert(id.as_str(), version, decoded.clone());
+        Ok(decoded)
+    }
+
+    /// Claims `id` for one Learn stream.
+    fn lease(&self, id: &ModelId) -> Result<LearnLease, Error> {
+        if !lock(&self.learning).insert(id.to_string()) {
+            return Err(Error::Aborted(format!(
+                "model {id} is being learned by another stream; one Learn stream per model"
+            )));
+        }
+        Ok(LearnLease {
+            set: self.learning.clone(),
+            id: id.to_string(),
+        })
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn join_error(e: tokio::task::JoinError) -> Error {
+    Error::Internal(format!("the model task failed: {e}"))
+}
+
+fn decode_info(bytes: &[u8]) -> Result<proto::ModelInfo, Error> {
+    proto::ModelInfo::decode(bytes)
+        .map_err(|e| Error::Internal(format!("stored model info does not decode: {e}")))
+}
+
+fn decode(record: &ModelRecord) -> Result<(proto::ModelInfo, GpModel), Error> {
+    let fitted = proto::FittedModel::decode(&record.model[..])
+        .map_err(|e| Error::Internal(format!("stored model does not decode: {e}")))?;
+    model_from_proto(&fitted)
+}
+
+fn encode(info: &proto::ModelInfo, model: &GpModel) -> (Vec<u8>, Vec<u8>) {
+    (
+        info.encode_to_vec(),
+        fitted_to_proto(info, model).encode_to_vec(),
+    )
+}
+
+#[tonic::async_trait]
+impl proto::model_service_server::ModelService for ModelService {
+    async fn train(
+        &self,
+        request: Request<proto::TrainModelRequest>,
+    ) -> Result<Response<proto::ModelInfo>, Status> {
+        let req = request.into_inner();
+        let plan = TrainPlan::from_request(&req)?;
+        let sets = resolve_training_sets(&self.store, &req).await?;
+        let (n_in, n_out) = (sets.inputs.len(), sets.outputs.len());
+        let given = plan
+            .hyper
+            .as_ref()
+            .map(|h| hyper_from_proto(h, n_in, "hyperparameters"))
+            .transpose()?;
+        let total: u64 = sets.records.iter().map(|r| r.rows).sum();
+        if total == 0 {
+            return Err(Error::invalid("dataset_ids", "the data sets hold no rows").into());
+        }
+        if plan.kind == proto::ModelKind::Exact && total > u64::from(plan.max_rows) {
+            return Err(Error::invalid(
+                "max_rows",
+                format!(
+                    "the exact GP takes at most {} rows and the data sets hold {total}; raise \
+                     max_rows (up to {EXACT_MAX_ROWS_LIMIT}, O(n³) time) or train kind sogp",
+                    plan.max_rows
+                ),
+            )
+            .into());
+        }
+        let mut sources = Vec::new();
+        for (record, select) in sets.records.iter().zip(&sets.selects) {
+            sources
+                .push(StoredRows::open(&self.store, record, select.clone(), Side::Source).await?);
+        }
+        tracing::info!(
+            kind = kind_name(plan.kind),
+            rows = total,
+            "training a model"
+        );
+        let (plan, trained) = tokio::task::spawn_blocking(move || {
+            let trained = train_blocking(&plan, given, &sources, n_in, n_out);
+            (plan, trained)
+        })
+        .await
+        .map_err(join_error)?;
+        let trained = trained?;
+        let id = ModelId::generate();
+        let now = now_rfc3339();
+        let info = proto::ModelInfo {
+            id: id.to_string(),
+            name: req.name.clone(),
+            kind: plan.kind as i32,
+            inputs: sets.inputs,
+            outputs: sets.outputs,
+            hyperparameters: Some(hyper_to_proto(kernel_of(&trained.model))),
+            hyper_fit: trained.hyper_fit,
+            capacity: plan.capacity,
+            tolerance: plan.tolerance,
+            max_rows: plan.max_rows,
+            basis_vectors: basis_vectors(&trained.model),
+            samples_seen: total,
+            training: sets
+                .records
+                .iter()
+                .map(|r| proto::TrainingSource {
+                    dataset_id: r.id.to_string(),
+                    dataset_sha256: r.sha256.clone(),
+                    rows: r.rows,
+                })
+                .collect(),
+            train_nmse: Some(trained.train_nmse),
+            version: 0,
+            created_at: now.clone(),
+            updated_at: now.clone(),
+            train_seconds: trained.seconds,
+        };
+        let (info_bytes, model_bytes) = encode(&info, &trained.model);
+        self.store
+            .insert_model(&ModelRecord {
+                id: id.clone(),
+                kind: kind_name(plan.kind).into(),
+                version: 0,
+                info: info_bytes,
+                model: model_bytes,
+                created_at: now.clone(),
+                updated_at: now,
+            })
+            .await?;
+        tracing::info!(%id, seconds = trained.seconds, nmse = trained.train_nmse, "model trained");
+        Ok(Response::new(info))
+    }
+
+    async fn predict(
+        &self,
+        request: Request<proto::PredictRequest>,
+    ) -> Result<Response<proto::PredictResponse>, Status> {
+        let req = request.into_inner();
+        let id = ModelId::parse(&req.model_id, "model_id")?;
+        let loaded = self.load(&id).await?;
+        let (info, _) = &*loaded;
+        let x = rows_of(
+            req.inputs.as_ref(),
+            "inputs",
+            info.inputs.len(),
+            &info.inputs,
+        )?;
+        if x.is_empty() {
+            return Err(Error::invalid("inputs", "give at least one row to predict").into());
+        }
+        let (n_in, n_out) = (info.inputs.len(), info.outputs.len());
+        check_answer_size(x.len() / n_in, n_in, n_out, req.jacobian, "inputs")?;
+        let version = info.version;
+        let opts = predict_options(req.jacobian, req.include_noise);
+        let prediction = tokio::task::spawn_blocking(move || predict_blocks(&loaded.1, &x, opts))
+            .await
+            .map_err(join_error)??;
+        let (mean, variance, jacobian) = prediction_to_proto(&prediction);
+        Ok(Response::new(proto::PredictResponse {
+            mean: Some(mean),
+            variance: Some(variance),
+            jacobian,
+            version,
+        }))
+    }
+
+    type LearnStream = learn::LearnStream;
+
+    async fn learn(
+        &self,
+        request: Request<Streaming<proto::LearnRequest>>,
+    ) -> Result<Response<Self::LearnStream>, Status> {
+        let mut inbound = request.into_inner();
+        let first = inbound.message().await?.ok_or_else(|| {
+            Error::invalid("model_id", "the stream ended before its first message")
+        })?;
+        let id = ModelId::parse(&first.model_id, "model_id")?;
+        let lease = self.lease(&id)?;
+        let record = self.store.model(&id).await?;
+        let (info, model) = tokio::task::spawn_blocking(move || decode(&record))
+            .await
+            .map_err(join_error)??;
+        let persist_every = match first.persist_every {
+            0 => DEFAULT_PERSIST_EVERY,
+            n => n,
+        };
+        let session = LearnSession {
+            store: self.store.clone(),
+            id,
+            persisted_version: info.version,
+            info,
+            model: Some(model),
+            persist_every: u64::from(persist_every),
+            since_persist: 0,
+        };
+        let stream = learn::serve(session, first, inbound, lease, self.shutdown.clone());
+        Ok(Response::new(stream))
+    }
+
+    async fn get(
+        &self,
+        request: Request<proto::GetModelRequest>,
+    ) -> Result<Response<proto::ModelInfo>, Status> {
+        let id = ModelId::parse(&request.get_ref().id, "id")?;
+        Ok(Response::new(decode_info(
+            &self.store.model_info(&id).await?,
+        )?))
+    }
+
+    async fn list(
+        &self,
+        request: Request<proto::ListModelsRequest>,
+    ) -> Result<Response<proto::ListModelsResponse>, Status> {
+        let req = request.into_inner();
+        let size = page_size(req.page_size)?;
+        let after = parse_page_token(&req.page_token)?;
+        let (infos, last) = self.store.list_model_infos(after, size).await?;
+        let models = infos
+            .iter()
+            .map(|b| decode_info(b))
+            .collect::<Result<_, _>>()?;
+        Ok(Response::new(proto::ListModelsResponse {
+            models,
+            next_page_token: last.map(page_token).unwrap_or_default(),
+        }))
+    }
+
+    async fn delete(
+        &self,
+        request: Request<proto::DeleteModelRequest>,
+    ) -> Result<Response<proto::DeleteModelResponse>, Status> {
+        let id = ModelId::parse(&request.get_ref().id, "id")?;
+        if lock(&self.learning).contains(id.as_str()) {
+            return Err(Error::FailedPrecondition(format!(
+                "model {id} has an open Learn stream; end it before deleting the model"
+            ))
+            .into());
+        }
+        self.store.delete_model(&id).await?;
+        self.cache.remove(id.as_str());
+        Ok(Response::new(proto::DeleteModelResponse {}))
+    }
+
+    async fn export(
+        &self,
+        request: Request<proto::ExportModelRequest>,
+    ) -> Result<Response<proto::ExportModelResponse>, Status> {
+        let id = ModelId::parse(&request.get_ref().id, "id")?;
+        let record = self.store.model(&id).await?;
+        Ok(Response::new(proto::ExportModelResponse {
+            data: record.model,
+        }))
+    }
+}

@@ -1,0 +1,251 @@
+//! Validating a Train request and resolving its data sets and columns.
+
+use super::{
+    DEFAULT_CAPACITY, DEFAULT_EXACT_MAX_ROWS, DEFAULT_HYPER_ROWS, DEFAULT_RESTARTS,
+    DEFAULT_TOLERANCE, EXACT_MAX_ROWS_LIMIT, MAX_CAPACITY, MAX_HYPER_ROWS, MAX_NAME_BYTES,
+    MAX_RESTARTS,
+};
+use crate::dataset::Role;
+use crate::error::Error;
+use crate::gp::HyperFitSettings;
+use crate::ids::DatasetId;
+use crate::proto;
+use crate::service::convert::{column_to_proto, role_to_proto, select_columns};
+use crate::store::{DatasetRecord, Store};
+
+/// The validated settings of a Train request.
+pub(super) struct TrainPlan {
+    pub(super) kind: proto::ModelKind,
+    pub(super) capacity: u32,
+    pub(super) tolerance: f64,
+    pub(super) max_rows: u32,
+    pub(super) hyper: Option<proto::Hyperparameters>,
+    pub(super) hyper_fit: HyperFitSettings,
+}
+
+impl TrainPlan {
+    pub(super) fn from_request(req: &proto::TrainModelRequest) -> Result<Self, Error> {
+        let kind = match proto::ModelKind::try_from(req.kind) {
+            Ok(proto::ModelKind::Unspecified | proto::ModelKind::Sogp) => proto::ModelKind::Sogp,
+            Ok(proto::ModelKind::Exact) => proto::ModelKind::Exact,
+            Err(_) => {
+                return Err(Error::invalid(
+                    "kind",
+                    format!("unknown model kind {}; choose exact or sogp", req.kind),
+                ));
+            }
+        };
+        let sogp_only = |field: &str| {
+            Error::invalid(
+                field,
+                "applies to kind sogp only; the exact GP keeps every row",
+            )
+        };
+        let (capacity, tolerance) = match kind {
+            proto::ModelKind::Sogp => {
+                let capacity = req.capacity.unwrap_or(DEFAULT_CAPACITY);
+                if capacity == 0 {
+                    return Err(Error::invalid(
+                        "capacity",
+                        "must be at least 1 basis vector",
+                    ));
+                }
+                if capacity > MAX_CAPACITY {
+                    return Err(Error::invalid(
+                        "capacity",
+                        format!(
+                            "{capacity} is above the maximum of {MAX_CAPACITY} basis vectors \
+                             (memory grows with its square)"
+                        ),
+                    ));
+                }
+                let tolerance = req.tolerance.unwrap_or(DEFAULT_TOLERANCE);
+                if !(tolerance.is_finite() && tolerance >= 0.0) {
+                    return Err(Error::invalid(
+                        "tolerance",
+                        format!("must be finite and >= 0, got {tolerance}"),
+                    ));
+                }
+                (capacity, tolerance)
+            }
+            _ => {
+                if req.capacity.is_some() {
+                    return Err(sogp_only("capacity"));
+                }
+                if req.tolerance.is_some() {
+                    return Err(sogp_only("tolerance"));
+                }
+                (0, 0.0)
+            }
+        };
+        let max_rows = match (kind, req.max_rows) {
+            (proto::ModelKind::Exact, None) => DEFAULT_EXACT_MAX_ROWS,
+            (proto::ModelKind::Exact, Some(n)) if (1..=EXACT_MAX_ROWS_LIMIT).contains(&n) => n,
+            (proto::ModelKind::Exact, Some(n)) => {
+                return Err(Error::invalid(
+                    "max_rows",
+                    format!("must be 1..={EXACT_MAX_ROWS_LIMIT}, got {n}"),
+                ));
+            }
+            (_, Some(_)) => {
+                return Err(Error::invalid(
+                    "max_rows",
+                    "applies to kind exact only; a sparse GP is bounded by its capacity",
+                ));
+            }
+            (_, None) => 0,
+        };
+        let fit = req.hyper_fit.unwrap_or_default();
+        let hyper_rows = match fit.max_rows {
+            0 => DEFAULT_HYPER_ROWS,
+            n if n <= MAX_HYPER_ROWS => n,
+            n => {
+                return Err(Error::invalid(
+                    "hyper_fit.max_rows",
+                    format!("{n} is above the maximum of {MAX_HYPER_ROWS} (the fit is O(n³))"),
+                ));
+            }
+        };
+        let restarts = match fit.restarts {
+            0 => DEFAULT_RESTARTS,
+            n if n <= MAX_RESTARTS => n,
+            n => {
+                return Err(Error::invalid(
+                    "hyper_fit.restarts",
+                    format!("{n} is above the maximum of {MAX_RESTARTS}"),
+                ));
+            }
+        };
+        if req.name.len() > MAX_NAME_BYTES {
+            return Err(Error::invalid(
+                "name",
+                format!(
+                    "{} bytes is longer than the limit of {MAX_NAME_BYTES}",
+                    req.name.len()
+                ),
+            ));
+        }
+        Ok(TrainPlan {
+            kind,
+            capacity,
+            tolerance,
+            max_rows,
+            hyper: req.hyperparameters.clone(),
+            hyper_fit: HyperFitSettings {
+                restarts: restarts as usize,
+                max_rows: hyper_rows as usize,
+                seed: fit.seed,
+                ..HyperFitSettings::default()
+            },
+        })
+    }
+}
+
+/// The training data sets with the indices of their input and output columns.
+pub(super) struct TrainingSets {
+    pub(super) records: Vec<DatasetRecord>,
+    /// Per data set: input column indices, then output column indices.
+    pub(super) selects: Vec<Vec<usize>>,
+    pub(super) inputs: Vec<proto::Column>,
+    pub(super) outputs: Vec<proto::Column>,
+}
+
+pub(super) fn default_roles(
+    sel: Option<&proto::ColumnSelection>,
+    role: Role,
+) -> proto::ColumnSelection {
+    match sel {
+        Some(s) if !s.roles.is_empty() || !s.names.is_empty() => s.clone(),
+        _ => proto::ColumnSelection {
+            roles: vec![role_to_proto(role) as i32],
+            names: Vec::new(),
+        },
+    }
+}
+
+/// Resolves the selections on the first data set, then finds the same column names in the
+/// others (the column mapping: transferred data sets carry the target's names).
+pub(super) async fn resolve_training_sets(
+    store: &Store,
+    req: &proto::TrainModelRequest,
+) -> Result<TrainingSets, Error> {
+    if req.dataset_ids.is_empty() {
+        return Err(Error::invalid("dataset_ids", "give at least one data set"));
+    }
+    let mut records = Vec::new();
+    for (i, raw) in req.dataset_ids.iter().enumerate() {
+        let id = DatasetId::parse(raw, &format!("dataset_ids[{i}]"))?;
+        if records.iter().any(|r: &DatasetRecord| r.id == id) {
+            return Err(Error::invalid(
+                format!("dataset_ids[{i}]"),
+                format!("data set {id} is listed twice"),
+            ));
+        }
+        records.push(store.dataset(&id).await?);
+    }
+    let first = &records[0];
+    let in_sel = default_roles(req.inputs.as_ref(), Role::JointPosition);
+    let out_sel = default_roles(req.outputs.as_ref(), Role::EndEffectorPosition);
+    let in_idx = select_columns(first, Some(&in_sel), "inputs")?;
+    let out_idx = select_columns(first, Some(&out_sel), "outputs")?;
+    for (field, idx) in [("inputs", &in_idx), ("outputs", &out_idx)] {
+        if let Some((_, &twice)) = idx.iter().enumerate().find(|(k, i)| idx[..*k].contains(i)) {
+            return Err(Error::invalid(
+                field,
+                format!("column '{}' is listed twice", first.columns[twice].name),
+            ));
+        }
+    }
+    if let Some(&both) = in_idx.iter().find(|i| out_idx.contains(i)) {
+        return Err(Error::invalid(
+            "outputs",
+            format!(
+                "column '{}' is selected as an input and as an output",
+                first.columns[both].name
+            ),
+        ));
+    }
+    let names: Vec<&str> = in_idx
+        .iter()
+        .chain(&out_idx)
+        .map(|&i| first.columns[i].name.as_str())
+        .collect();
+    let mut selects = Vec::new();
+    for record in &records {
+        let select = names
+            .iter()
+            .enumerate()
+            .map(|(k, name)| {
+                record
+                    .columns
+                    .iter()
+                    .position(|c| c.name == *name)
+                    .ok_or_else(|| {
+                        let field = if k < in_idx.len() {
+                            "inputs"
+                        } else {
+                            "outputs"
+                        };
+                        Error::invalid(
+                            field,
+                            format!(
+                                "data set {} has no column '{name}' (the model's columns come \
+                                 from {}: {})",
+                                record.id,
+                                first.id,
+                                names.join(", ")
+                            ),
+                        )
+                    })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        selects.push(select);
+    }
+    let column = |i: &usize| column_to_proto(&first.columns[*i]);
+    Ok(TrainingSets {
+        inputs: in_idx.iter().map(column).collect(),
+        outputs: out_idx.iter().map(column).collect(),
+        selects,
+        records,
+    })
+}

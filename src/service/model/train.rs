@@ -1,0 +1,130 @@
+//! The blocking part of Train: read the selected rows, fit the hyperparameters unless they
+//! are given, train the model and measure its training error.
+
+use super::TRAIN_NMSE_ROWS;
+use super::plan::TrainPlan;
+use super::predict::predict_blocks;
+use crate::align::RowSource;
+use crate::error::Error;
+use crate::gp::{
+    self, Dataset, ExactGpParams, GpModel, PredictOptions, SeArdParams, SogpParams, SogpSettings,
+};
+use crate::proto;
+use crate::service::model_codec::kind_name;
+use crate::service::sources::StoredRows;
+use std::time::Instant;
+
+/// What the blocking part of Train produces.
+pub(super) struct Trained {
+    pub(super) model: GpModel,
+    pub(super) hyper_fit: Option<proto::HyperFitReport>,
+    pub(super) train_nmse: f64,
+    pub(super) seconds: f64,
+}
+
+/// Reads every selected row, fits the hyperparameters if needed and trains the model.
+/// `given` holds the request's hyperparameters, already validated for `n_in` inputs.
+pub(super) fn train_blocking(
+    plan: &TrainPlan,
+    given: Option<SeArdParams>,
+    sources: &[StoredRows],
+    n_in: usize,
+    n_out: usize,
+) -> Result<Trained, Error> {
+    let started = Instant::now();
+    let width = n_in + n_out;
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    for source in sources {
+        let read = source.for_each_chunk(&mut |chunk| {
+            for row in chunk.chunks_exact(width) {
+                x.extend_from_slice(&row[..n_in]);
+                y.extend_from_slice(&row[n_in..]);
+            }
+            Ok(())
+        });
+        StoredRows::core_result(read, &[source])?;
+    }
+    let data =
+        Dataset::new(&x, n_in, &y, n_out).map_err(|e| Error::invalid("data", e.to_string()))?;
+    let (kernel, hyper_fit) = match given {
+        Some(k) => (k, None),
+        None => {
+            let t = Instant::now();
+            let fit = gp::fit_hyperparameters(&plan.hyper_fit, &data)?;
+            let report = proto::HyperFitReport {
+                log_marginal_likelihood: fit.log_marginal_likelihood,
+                rows_used: fit.rows_used as u64,
+                restarts: plan.hyper_fit.restarts as u32,
+                fit_seconds: t.elapsed().as_secs_f64(),
+            };
+            (fit.params, Some(report))
+        }
+    };
+    let model = match plan.kind {
+        proto::ModelKind::Exact => {
+            let params = ExactGpParams {
+                max_rows: plan.max_rows as usize,
+                ..ExactGpParams::new(kernel)
+            };
+            GpModel::Exact(params.fit(&data)?)
+        }
+        _ => {
+            let params = SogpParams {
+                kernel,
+                settings: SogpSettings {
+                    novelty_tol: plan.tolerance,
+                    ..SogpSettings::with_capacity(plan.capacity as usize)
+                },
+            };
+            GpModel::Sparse(params.fit(&data)?)
+        }
+    };
+    let train_nmse = training_nmse(&model, &x, &y, n_in, n_out)?;
+    if !train_nmse.is_finite() {
+        // A model that cannot predict its own training rows is a numerical breakdown of the
+        // core, not something to store and serve.
+        return Err(Error::Internal(format!(
+            "the trained {} model predicts non-finite values on its training rows",
+            kind_name(plan.kind)
+        )));
+    }
+    Ok(Trained {
+        model,
+        hyper_fit,
+        train_nmse,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// nMSE on at most [`TRAIN_NMSE_ROWS`] evenly spaced training rows.
+pub(super) fn training_nmse(
+    model: &GpModel,
+    x: &[f64],
+    y: &[f64],
+    n_in: usize,
+    n_out: usize,
+) -> Result<f64, Error> {
+    let rows = x.len() / n_in;
+    let step = rows.div_ceil(TRAIN_NMSE_ROWS).max(1);
+    let (mut xs, mut ys) = (Vec::new(), Vec::new());
+    for r in (0..rows).step_by(step) {
+        xs.extend_from_slice(&x[r * n_in..(r + 1) * n_in]);
+        ys.extend_from_slice(&y[r * n_out..(r + 1) * n_out]);
+    }
+    let p = predict_blocks(model, &xs, PredictOptions::default())?;
+    Ok(gp::nmse(&p.mean, &ys, n_out))
+}
+
+pub(super) fn basis_vectors(model: &GpModel) -> u32 {
+    match model {
+        GpModel::Exact(m) => m.rows() as u32,
+        GpModel::Sparse(m) => m.len() as u32,
+    }
+}
+
+pub(super) fn kernel_of(model: &GpModel) -> &SeArdParams {
+    match model {
+        GpModel::Exact(m) => m.kernel(),
+        GpModel::Sparse(m) => m.kernel(),
+    }
+}
