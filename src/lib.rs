@@ -13,6 +13,7 @@
 //! | [`proto`] | the generated `mantra.v1` messages, clients and servers |
 //! | [`error`] | the domain error type; mapped to gRPC codes once, in [`service::status`] |
 //! | [`ids`] | typed, self-describing ids (`ds_…`, `al_…`) |
+//! | [`names`] | the one lower-case name of each wire enum (method, sign policy, model kind) |
 //! | [`codec`] | the one matrix codec: row-major little-endian f64 bytes, re-cut into whole rows |
 //! | [`dataset`] | column roles, the naming convention, header validation |
 //! | [`store`] | sqlx on SQLite: chunked data sets, atomic uploads, fitted alignments |
@@ -41,6 +42,7 @@ pub mod gp;
 pub mod ids;
 pub mod ingest;
 pub mod linalg;
+pub mod names;
 pub mod robot;
 pub mod server;
 pub mod service;

@@ -3,9 +3,12 @@
 use super::client::{CliError, collect_pages, connect, report_deleted, selection, write_export};
 use super::files::CsvWriter;
 use super::{AlignAction, ClientOpts};
+use crate::align::{Method, SignPolicy};
 use crate::codec::decode_f64s;
+use crate::names::Named;
 use crate::proto::{self, alignment_service_client::AlignmentServiceClient};
 use crate::server::MAX_MESSAGE_BYTES;
+use crate::service::convert::method_from_proto;
 use serde_json::{Value, json};
 use std::path::PathBuf;
 use tonic::transport::Channel;
@@ -50,14 +53,7 @@ fn parse_pairs(raw: Option<Vec<String>>) -> Result<Vec<proto::RowPair>, CliError
 }
 
 fn method_name(raw: i32) -> &'static str {
-    match proto::AlignmentMethod::try_from(raw) {
-        Ok(proto::AlignmentMethod::Direct) => "direct",
-        Ok(proto::AlignmentMethod::Rough) => "rough",
-        Ok(proto::AlignmentMethod::Bounded) => "bounded",
-        Ok(proto::AlignmentMethod::Sparse) => "sparse",
-        Ok(proto::AlignmentMethod::RoughBounded) => "rough-bounded",
-        _ => "unspecified",
-    }
+    method_from_proto(raw).map_or("unspecified", Named::name)
 }
 
 /// `--bound NAME=LO:HI` (the server checks the name, finiteness and `lo < hi`).
@@ -137,29 +133,8 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
             bounds_from_robot,
             l1,
         } => {
-            let method = match method.as_str() {
-                "direct" => proto::AlignmentMethod::Direct,
-                "rough" => proto::AlignmentMethod::Rough,
-                "bounded" => proto::AlignmentMethod::Bounded,
-                "sparse" => proto::AlignmentMethod::Sparse,
-                "rough-bounded" => proto::AlignmentMethod::RoughBounded,
-                other => {
-                    return Err(CliError::local(format!(
-                        "--method: expected direct, rough, bounded, sparse or rough-bounded, \
-                         got '{other}'"
-                    )));
-                }
-            };
-            let sign_policy = match sign_policy.as_deref() {
-                None | Some("skewness") => proto::SignPolicy::Skewness,
-                Some("pairs") => proto::SignPolicy::Pairs,
-                Some("positive") => proto::SignPolicy::Positive,
-                Some(other) => {
-                    return Err(CliError::local(format!(
-                        "--sign-policy: expected skewness, pairs or positive, got '{other}'"
-                    )));
-                }
-            };
+            let method = proto::AlignmentMethod::from(method);
+            let sign_policy = proto::SignPolicy::from(sign_policy.unwrap_or(SignPolicy::Skewness));
             let request = proto::FitAlignmentRequest {
                 source_dataset_id: source,
                 target_dataset_id: target,
@@ -190,7 +165,7 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
             source_columns,
             target_columns,
         } => {
-            if method != "direct" {
+            if method != Method::Direct {
                 return Err(CliError::local(
                     "--method: a sweep needs paired rows; only direct is supported",
                 ));

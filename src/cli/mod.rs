@@ -10,7 +10,10 @@ mod files;
 mod models;
 mod progress;
 mod sim;
+mod values;
 
+use crate::align::{Method, SignPolicy};
+use crate::gp::ModelKind;
 use crate::server::{Application, DEFAULT_MAX_DATASET_BYTES, ServerConfig, shutdown_signal};
 use clap::{Args, Parser, Subcommand};
 pub use client::CliError;
@@ -67,8 +70,8 @@ pub enum ModelAction {
         #[arg(long, value_delimiter = ',')]
         outputs: Option<Vec<String>>,
         /// sogp (sparse online GP, bounded memory, learns online) or exact.
-        #[arg(long, default_value = "sogp")]
-        kind: String,
+        #[arg(long, value_enum, default_value = "sogp")]
+        kind: ModelKind,
         /// sogp: the basis-vector budget (default 200).
         #[arg(long)]
         capacity: Option<u32>,
@@ -257,8 +260,8 @@ pub enum AlignAction {
         target: String,
         /// direct (paired rows), rough (no pairs needed), or the constrained bounded, sparse
         /// (paired) and rough-bounded (unpaired), solved with clarabel; these print "solver".
-        #[arg(long)]
-        method: String,
+        #[arg(long, value_enum)]
+        method: Method,
         /// Latent dimension J, or auto (direct: the sweep's rule; rough: the smallest J
         /// keeping 99% of the standardized variance on both sides).
         #[arg(long, default_value = "auto")]
@@ -271,8 +274,8 @@ pub enum AlignAction {
         #[arg(long, value_delimiter = ',')]
         target_columns: Option<Vec<String>>,
         /// Rough only: skewness (default), pairs or positive.
-        #[arg(long)]
-        sign_policy: Option<String>,
+        #[arg(long, value_enum)]
+        sign_policy: Option<SignPolicy>,
         /// Known pairs SOURCE_ROW:TARGET_ROW for --sign-policy pairs, comma-separated.
         #[arg(long, value_delimiter = ',')]
         pairs: Option<Vec<String>>,
@@ -299,8 +302,9 @@ pub enum AlignAction {
         source: String,
         #[arg(long)]
         target: String,
-        #[arg(long, default_value = "direct")]
-        method: String,
+        /// Only direct: a held-out error needs paired rows.
+        #[arg(long, value_enum, default_value = "direct")]
+        method: Method,
         /// Largest J (default: the smallest rank of the two sides).
         #[arg(long)]
         max_dim: Option<u32>,

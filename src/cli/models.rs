@@ -4,8 +4,10 @@ use super::client::{CliError, collect_pages, connect, report_deleted, selection,
 use super::files::{CsvWriter, open_matrix};
 use super::{ClientOpts, ModelAction};
 use crate::codec::{decode_f64s, encode_f64s};
+use crate::names::Named;
 use crate::proto::{self, model_service_client::ModelServiceClient};
 use crate::server::MAX_MESSAGE_BYTES;
+use crate::service::convert::model_kind_from_proto;
 use serde_json::{Value, json};
 use std::io::IsTerminal;
 use std::path::Path;
@@ -22,9 +24,8 @@ async fn client(opts: &ClientOpts) -> Result<ModelServiceClient<Channel>, CliErr
 }
 
 fn kind_name(raw: i32) -> &'static str {
-    match proto::ModelKind::try_from(raw) {
-        Ok(proto::ModelKind::Exact) => "exact",
-        Ok(proto::ModelKind::Sogp) => "sogp",
+    match model_kind_from_proto(raw) {
+        Ok(Some(kind)) => kind.name(),
         _ => "unspecified",
     }
 }
@@ -161,15 +162,7 @@ pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError>
             seed,
             name,
         } => {
-            let kind = match kind.as_str() {
-                "sogp" => proto::ModelKind::Sogp,
-                "exact" => proto::ModelKind::Exact,
-                other => {
-                    return Err(CliError::local(format!(
-                        "--kind: expected sogp or exact, got '{other}'"
-                    )));
-                }
-            };
+            let kind = proto::ModelKind::from(kind);
             if hyper_rows == Some(0) {
                 return Err(CliError::local("--hyper-rows must be at least 1"));
             }

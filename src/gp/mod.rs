@@ -64,6 +64,15 @@ pub enum GpState {
     Sparse(SogpState),
 }
 
+/// The two kinds of model: the exact GP and the sparse online GP.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModelKind {
+    /// [`ExactGp`]: every training row kept, O(n³) to fit.
+    Exact,
+    /// [`Sogp`]: a budget of basis vectors, O(B²) per sample.
+    Sogp,
+}
+
 /// A model rebuilt from a [`GpState`].
 #[derive(Debug, Clone)]
 #[allow(clippy::large_enum_variant)] // one model per id; a box would buy nothing
@@ -73,6 +82,14 @@ pub enum GpModel {
 }
 
 impl GpModel {
+    /// Which kind of model this is.
+    pub fn kind(&self) -> ModelKind {
+        match self {
+            GpModel::Exact(_) => ModelKind::Exact,
+            GpModel::Sparse(_) => ModelKind::Sogp,
+        }
+    }
+
     /// Validates and rebuilds.
     pub fn from_state(state: GpState) -> Result<Self, GpError> {
         Ok(match state {

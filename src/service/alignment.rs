@@ -5,34 +5,33 @@
 //! starve). A fitted model is stored as its portable encoding, `FittedAlignment`, which is
 //! also what `Get` decodes and `Export` returns, so there is one serialized form.
 
-use super::constraints::{self, BoundPlan, Origin, bound_to_proto, report_to_proto};
-use super::convert::{
-    column_to_proto, dataset_info, matrix_from_proto, matrix_to_proto, role_from_proto,
-    select_columns,
+use super::alignment_codec::{
+    Constrained, SideMeta, corrupt, fitted_to_proto, model_from_proto, spec_from_proto, summary,
 };
-use super::convert::{page_size, page_token, parse_page_token};
+use super::constraints;
+use super::convert::{
+    column_to_proto, dataset_info, matrix_from_proto, method_from_proto, page_size, page_token,
+    parse_page_token, select_columns, sign_policy_from_proto,
+};
 use super::sources::{StoredPair, StoredRows};
 use crate::align::{
-    self, AlignError, AlignmentModel, ColumnBound, ConstraintParams, DirectParams, InverseKind,
-    Method, PcaModel, PcaParams, RoughParams, Side, SliceSource, SolverReport, SolverSettings,
-    SweepParams,
+    self, AlignError, ConstraintParams, DirectParams, Method, PcaModel, PcaParams, RoughParams,
+    Side, SliceSource, SolverReport, SolverSettings, SweepParams,
 };
 use crate::codec::encode_f64s;
-use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn, infer_role};
+use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn};
 use crate::error::Error;
 use crate::ids::{AlignmentId, DatasetId};
 use crate::ingest::UploadWriter;
+use crate::names::Named;
 use crate::proto;
-use crate::store::{AlignmentRecord, DatasetRecord, Store, now_rfc3339};
+use crate::store::{AlignmentRecord, Store, now_rfc3339};
 use prost::Message;
 use std::pin::Pin;
 use tokio::sync::mpsc;
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
-
-/// Layout version of `FittedAlignment` written by this server.
-pub const FORMAT_VERSION: u32 = 1;
 
 /// Rough `auto`: the smallest `J` keeping this fraction of the standardized variance on both
 /// sides (rough alignment has no pairs, so no held-out error to minimize).
@@ -52,251 +51,6 @@ impl AlignmentService {
             max_dataset_bytes,
         }
     }
-}
-
-fn spec_from_proto(c: &proto::Column) -> ColumnSpec {
-    let role = role_from_proto(c.role, "role")
-        .ok()
-        .flatten()
-        .unwrap_or_else(|| infer_role(&c.name).0);
-    ColumnSpec {
-        name: c.name.clone(),
-        role,
-        joint_index: c.joint_index,
-    }
-}
-
-/// Where one side of a fit came from.
-struct SideMeta {
-    record: DatasetRecord,
-    select: Vec<usize>,
-}
-
-impl SideMeta {
-    fn columns(&self) -> Vec<ColumnSpec> {
-        self.select
-            .iter()
-            .map(|&i| self.record.columns[i].clone())
-            .collect()
-    }
-    fn names(&self) -> Vec<String> {
-        self.columns().into_iter().map(|c| c.name).collect()
-    }
-}
-
-fn side_to_proto(
-    p: &PcaModel,
-    meta: &SideMeta,
-    explained_variance: f64,
-    condition: f64,
-) -> proto::AlignmentSide {
-    proto::AlignmentSide {
-        dataset_id: meta.record.id.to_string(),
-        dataset_sha256: meta.record.sha256.clone(),
-        robot: meta.record.robot.clone(),
-        columns: meta.columns().iter().map(column_to_proto).collect(),
-        mean: p.mean.clone(),
-        scale: p.scale.clone(),
-        constant: p.constant.clone(),
-        eigenvalues: p.eigenvalues.clone(),
-        components: Some(matrix_to_proto(&p.components)),
-        rank: p.rank as u32,
-        rows: p.n_rows,
-        explained_variance,
-        condition_number: condition,
-    }
-}
-
-fn method_to_proto(m: Method) -> proto::AlignmentMethod {
-    match m {
-        Method::Direct => proto::AlignmentMethod::Direct,
-        Method::Rough => proto::AlignmentMethod::Rough,
-        Method::Bounded => proto::AlignmentMethod::Bounded,
-        Method::Sparse => proto::AlignmentMethod::Sparse,
-        Method::RoughBounded => proto::AlignmentMethod::RoughBounded,
-    }
-}
-
-fn method_from_proto(raw: i32) -> Option<Method> {
-    match proto::AlignmentMethod::try_from(raw) {
-        Ok(proto::AlignmentMethod::Direct) => Some(Method::Direct),
-        Ok(proto::AlignmentMethod::Rough) => Some(Method::Rough),
-        Ok(proto::AlignmentMethod::Bounded) => Some(Method::Bounded),
-        Ok(proto::AlignmentMethod::Sparse) => Some(Method::Sparse),
-        Ok(proto::AlignmentMethod::RoughBounded) => Some(Method::RoughBounded),
-        _ => None,
-    }
-}
-
-/// The constraints and solver report of a constrained fit, for the stored model.
-struct Constrained {
-    bounds: Vec<(ColumnBound, Origin)>,
-    plan: BoundPlan,
-    l1: f64,
-    tolerance: f64,
-    report: SolverReport,
-}
-
-fn constraints_to_proto(c: &Constrained) -> proto::AlignmentConstraints {
-    proto::AlignmentConstraints {
-        bounds: c.bounds.iter().map(bound_to_proto).collect(),
-        l1: c.l1,
-        bounds_from_target_margin: c.plan.margin,
-        bounds_from_robot: c.plan.robot.clone(),
-        guarantee: "training_rows".into(),
-        tolerance: c.tolerance,
-    }
-}
-
-fn sign_policy_to_proto(p: Option<align::SignPolicy>) -> proto::SignPolicy {
-    match p {
-        None => proto::SignPolicy::Unspecified,
-        Some(align::SignPolicy::Skewness) => proto::SignPolicy::Skewness,
-        Some(align::SignPolicy::Pairs) => proto::SignPolicy::Pairs,
-        Some(align::SignPolicy::Positive) => proto::SignPolicy::Positive,
-    }
-}
-
-fn fitted_to_proto(
-    model: &AlignmentModel,
-    id: &AlignmentId,
-    source: &SideMeta,
-    target: &SideMeta,
-    created_at: String,
-    latent_dim_auto: bool,
-    constrained: Option<&Constrained>,
-) -> proto::FittedAlignment {
-    proto::FittedAlignment {
-        format_version: FORMAT_VERSION,
-        id: id.to_string(),
-        method: method_to_proto(model.method) as i32,
-        latent_dim: model.j as u32,
-        source: Some(side_to_proto(
-            &model.source,
-            source,
-            model.explained_variance_source,
-            model.condition_source,
-        )),
-        target: Some(side_to_proto(
-            &model.target,
-            target,
-            model.explained_variance_target,
-            model.condition_target,
-        )),
-        a: Some(matrix_to_proto(&model.a)),
-        a_inverse: Some(matrix_to_proto(&model.a_inverse)),
-        ridge: model.ridge,
-        eigen_floor: model.eigen_floor,
-        floored: model.floored as u32,
-        sign_policy: sign_policy_to_proto(model.sign_policy) as i32,
-        signs: model.signs.clone(),
-        source_skewness: model.source_skewness.clone(),
-        target_skewness: model.target_skewness.clone(),
-        pairs: model
-            .pairs
-            .iter()
-            .map(|&(s, t)| proto::RowPair {
-                source_row: s,
-                target_row: t,
-            })
-            .collect(),
-        train_mse: model.train_mse,
-        created_at,
-        latent_dim_auto,
-        constraints: constrained.map(constraints_to_proto),
-        solver: constrained.map(|c| report_to_proto(&c.report)),
-    }
-}
-
-fn corrupt(reason: impl std::fmt::Display) -> Error {
-    Error::Internal(format!("stored alignment does not decode: {reason}"))
-}
-
-fn pca_from_proto(side: Option<&proto::AlignmentSide>) -> Result<PcaModel, Error> {
-    let s = side.ok_or_else(|| corrupt("a side is missing"))?;
-    let components = matrix_from_proto(
-        s.components
-            .as_ref()
-            .ok_or_else(|| corrupt("components missing"))?,
-        "components",
-    )
-    .map_err(corrupt)?;
-    let total: f64 = s.eigenvalues.iter().sum();
-    Ok(PcaModel {
-        mean: s.mean.clone(),
-        scale: s.scale.clone(),
-        constant: s.constant.clone(),
-        eigenvalues: s.eigenvalues.clone(),
-        components,
-        explained_variance_ratio: s
-            .eigenvalues
-            .iter()
-            .map(|v| if total > 0.0 { v / total } else { 0.0 })
-            .collect(),
-        rank: s.rank as usize,
-        n_rows: s.rows,
-    })
-}
-
-/// Rebuilds the core model from its portable form (validated: shapes, finiteness, ranks).
-pub fn model_from_proto(f: &proto::FittedAlignment) -> Result<AlignmentModel, Error> {
-    if f.format_version != FORMAT_VERSION {
-        return Err(corrupt(format!(
-            "unknown format_version {}",
-            f.format_version
-        )));
-    }
-    let Some(method) = method_from_proto(f.method) else {
-        return Err(corrupt(format!("method {}", f.method)));
-    };
-    let sign_policy = match proto::SignPolicy::try_from(f.sign_policy) {
-        Ok(proto::SignPolicy::Skewness) => Some(align::SignPolicy::Skewness),
-        Ok(proto::SignPolicy::Pairs) => Some(align::SignPolicy::Pairs),
-        Ok(proto::SignPolicy::Positive) => Some(align::SignPolicy::Positive),
-        _ => None,
-    };
-    let matrix = |m: Option<&proto::Matrix>, name: &str| {
-        matrix_from_proto(m.ok_or_else(|| corrupt(format!("{name} missing")))?, name)
-            .map_err(corrupt)
-    };
-    let side = |s: Option<&proto::AlignmentSide>| {
-        s.map(|s| (s.explained_variance, s.condition_number))
-            .unwrap_or_default()
-    };
-    let (ev_s, cond_s) = side(f.source.as_ref());
-    let (ev_t, cond_t) = side(f.target.as_ref());
-    let model = AlignmentModel {
-        method,
-        j: f.latent_dim as usize,
-        source: pca_from_proto(f.source.as_ref())?,
-        target: pca_from_proto(f.target.as_ref())?,
-        a: matrix(f.a.as_ref(), "a")?,
-        a_inverse: matrix(f.a_inverse.as_ref(), "a_inverse")?,
-        inverse_kind: if method.is_rough() {
-            InverseKind::DiagonalInverse
-        } else {
-            InverseKind::ReverseRegression
-        },
-        ridge: f.ridge,
-        eigen_floor: f.eigen_floor,
-        floored: f.floored as usize,
-        sign_policy,
-        signs: f.signs.clone(),
-        source_skewness: f.source_skewness.clone(),
-        target_skewness: f.target_skewness.clone(),
-        pairs: f
-            .pairs
-            .iter()
-            .map(|p| (p.source_row, p.target_row))
-            .collect(),
-        condition_source: cond_s,
-        condition_target: cond_t,
-        explained_variance_source: ev_s,
-        explained_variance_target: ev_t,
-        train_mse: f.train_mse,
-    };
-    model.validate().map_err(corrupt)?;
-    Ok(model)
 }
 
 /// Smallest `J ≤ min(rank)` keeping [`ROUGH_AUTO_VARIANCE`] of the variance on both sides.
@@ -398,27 +152,6 @@ fn unequal_rows(s: &SideMeta, t: &SideMeta) -> Result<(), Error> {
     Ok(())
 }
 
-fn summary(r: &AlignmentRecord) -> proto::AlignmentSummary {
-    let method = [
-        Method::Direct,
-        Method::Bounded,
-        Method::Sparse,
-        Method::RoughBounded,
-    ]
-    .into_iter()
-    .find(|m| m.name() == r.method)
-    .map_or(proto::AlignmentMethod::Rough, method_to_proto);
-    proto::AlignmentSummary {
-        id: r.id.to_string(),
-        method: method as i32,
-        latent_dim: r.latent_dim,
-        source_dataset_id: r.source_id.clone(),
-        target_dataset_id: r.target_id.clone(),
-        train_mse: r.train_mse,
-        created_at: r.created_at.clone(),
-    }
-}
-
 type TransformStream = Pin<Box<dyn Stream<Item = Result<proto::TransformResponse, Status>> + Send>>;
 
 /// Rows per inline-input chunk of a transform.
@@ -440,20 +173,9 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         };
         check_ridge(req.ridge)?;
         check_constraint_fields(&req, method)?;
-        let sign_policy = match proto::SignPolicy::try_from(req.sign_policy) {
-            Ok(proto::SignPolicy::Unspecified | proto::SignPolicy::Skewness) => {
-                align::SignPolicy::Skewness
-            }
-            Ok(proto::SignPolicy::Pairs) => align::SignPolicy::Pairs,
-            Ok(proto::SignPolicy::Positive) => align::SignPolicy::Positive,
-            Err(_) => {
-                return Err(Error::invalid(
-                    "sign_policy",
-                    format!("unknown sign policy {}", req.sign_policy),
-                )
-                .into());
-            }
-        };
+        let sign_policy = sign_policy_from_proto(req.sign_policy)
+            .map_err(|raw| Error::invalid("sign_policy", format!("unknown sign policy {raw}")))?
+            .unwrap_or(align::SignPolicy::Skewness);
         let (s, t) = resolve_pair(
             &self.store,
             &req.source_dataset_id,
@@ -581,7 +303,7 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
             "latent_dim": if auto { serde_json::json!("auto") } else { serde_json::json!(requested) },
             "ridge": ridge,
             "sign_policy": if method.is_rough() {
-                serde_json::json!(format!("{sign_policy:?}").to_lowercase())
+                serde_json::json!(sign_policy.name())
             } else {
                 serde_json::Value::Null
             },

@@ -1,8 +1,10 @@
 //! Conversions between protobuf messages and domain types.
 
+use crate::align::{Method, SignPolicy};
 use crate::codec::{decode_f64s, encode_f64s};
 use crate::dataset::{ColumnSpec, RawColumn, Role};
 use crate::error::Error;
+use crate::gp::ModelKind;
 use crate::linalg::Matrix;
 use crate::proto;
 use crate::store::DatasetRecord;
@@ -214,4 +216,69 @@ pub fn parse_page_token(token: &str) -> Result<i64, Error> {
         .and_then(|n| n.parse::<i64>().ok())
         .filter(|&n| n > 0)
         .ok_or_else(|| Error::invalid("page_token", "not a token returned by List"))
+}
+
+// The wire enums: one conversion each way. `UNSPECIFIED` and unknown numbers are `None`; the
+// caller decides whether that means a default or an error naming its field.
+
+impl From<Method> for proto::AlignmentMethod {
+    fn from(m: Method) -> Self {
+        match m {
+            Method::Direct => proto::AlignmentMethod::Direct,
+            Method::Rough => proto::AlignmentMethod::Rough,
+            Method::Bounded => proto::AlignmentMethod::Bounded,
+            Method::Sparse => proto::AlignmentMethod::Sparse,
+            Method::RoughBounded => proto::AlignmentMethod::RoughBounded,
+        }
+    }
+}
+
+/// The method of a request or stored field.
+pub fn method_from_proto(raw: i32) -> Option<Method> {
+    match proto::AlignmentMethod::try_from(raw).ok()? {
+        proto::AlignmentMethod::Unspecified => None,
+        proto::AlignmentMethod::Direct => Some(Method::Direct),
+        proto::AlignmentMethod::Rough => Some(Method::Rough),
+        proto::AlignmentMethod::Bounded => Some(Method::Bounded),
+        proto::AlignmentMethod::Sparse => Some(Method::Sparse),
+        proto::AlignmentMethod::RoughBounded => Some(Method::RoughBounded),
+    }
+}
+
+impl From<SignPolicy> for proto::SignPolicy {
+    fn from(p: SignPolicy) -> Self {
+        match p {
+            SignPolicy::Skewness => proto::SignPolicy::Skewness,
+            SignPolicy::Pairs => proto::SignPolicy::Pairs,
+            SignPolicy::Positive => proto::SignPolicy::Positive,
+        }
+    }
+}
+
+/// The sign policy of a request or stored field; `Err` for a number outside the enum.
+pub fn sign_policy_from_proto(raw: i32) -> Result<Option<SignPolicy>, i32> {
+    match proto::SignPolicy::try_from(raw).map_err(|_| raw)? {
+        proto::SignPolicy::Unspecified => Ok(None),
+        proto::SignPolicy::Skewness => Ok(Some(SignPolicy::Skewness)),
+        proto::SignPolicy::Pairs => Ok(Some(SignPolicy::Pairs)),
+        proto::SignPolicy::Positive => Ok(Some(SignPolicy::Positive)),
+    }
+}
+
+impl From<ModelKind> for proto::ModelKind {
+    fn from(k: ModelKind) -> Self {
+        match k {
+            ModelKind::Exact => proto::ModelKind::Exact,
+            ModelKind::Sogp => proto::ModelKind::Sogp,
+        }
+    }
+}
+
+/// The model kind of a request or stored field; `Err` for a number outside the enum.
+pub fn model_kind_from_proto(raw: i32) -> Result<Option<ModelKind>, i32> {
+    match proto::ModelKind::try_from(raw).map_err(|_| raw)? {
+        proto::ModelKind::Unspecified => Ok(None),
+        proto::ModelKind::Exact => Ok(Some(ModelKind::Exact)),
+        proto::ModelKind::Sogp => Ok(Some(ModelKind::Sogp)),
+    }
 }

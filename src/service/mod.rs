@@ -3,6 +3,7 @@
 //! in one place, [`status`].
 
 mod alignment;
+mod alignment_codec;
 mod constraints;
 pub mod convert;
 mod dataset;
@@ -11,7 +12,8 @@ mod model_codec;
 mod sources;
 pub mod status;
 
-pub use alignment::{AlignmentService, model_from_proto};
+pub use alignment::AlignmentService;
+pub use alignment_codec::model_from_proto;
 pub use convert::select_columns;
 pub use dataset::DatasetService;
 pub use model::ModelService;

@@ -211,11 +211,3 @@ pub fn model_from_proto(f: &proto::FittedModel) -> Result<(proto::ModelInfo, GpM
     let model = GpModel::from_state(state).map_err(corrupt)?;
     Ok((info, model))
 }
-
-/// The kind as stored in the `models.kind` column.
-pub fn kind_name(kind: proto::ModelKind) -> &'static str {
-    match kind {
-        proto::ModelKind::Exact => "exact",
-        _ => "sogp",
-    }
-}

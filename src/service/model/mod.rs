@@ -17,14 +17,13 @@ mod predict;
 mod train;
 
 use super::convert::{page_size, page_token, parse_page_token};
-use super::model_codec::{
-    fitted_to_proto, hyper_from_proto, hyper_to_proto, kind_name, model_from_proto,
-};
+use super::model_codec::{fitted_to_proto, hyper_from_proto, hyper_to_proto, model_from_proto};
 use super::sources::StoredRows;
 use crate::align::Side;
 use crate::error::Error;
-use crate::gp::GpModel;
+use crate::gp::{GpModel, ModelKind};
 use crate::ids::ModelId;
+use crate::names::Named;
 use crate::proto;
 use crate::store::{ModelRecord, Store, now_rfc3339};
 use cache::{Decoded, ModelCache};
@@ -169,7 +168,7 @@ impl proto::model_service_server::ModelService for ModelService {
         if total == 0 {
             return Err(Error::invalid("dataset_ids", "the data sets hold no rows").into());
         }
-        if plan.kind == proto::ModelKind::Exact && total > u64::from(plan.max_rows) {
+        if plan.kind == ModelKind::Exact && total > u64::from(plan.max_rows) {
             return Err(Error::invalid(
                 "max_rows",
                 format!(
@@ -185,11 +184,7 @@ impl proto::model_service_server::ModelService for ModelService {
             sources
                 .push(StoredRows::open(&self.store, record, select.clone(), Side::Source).await?);
         }
-        tracing::info!(
-            kind = kind_name(plan.kind),
-            rows = total,
-            "training a model"
-        );
+        tracing::info!(kind = plan.kind.name(), rows = total, "training a model");
         let (plan, trained) = tokio::task::spawn_blocking(move || {
             let trained = train_blocking(&plan, given, &sources, n_in, n_out);
             (plan, trained)
@@ -202,7 +197,7 @@ impl proto::model_service_server::ModelService for ModelService {
         let info = proto::ModelInfo {
             id: id.to_string(),
             name: req.name.clone(),
-            kind: plan.kind as i32,
+            kind: proto::ModelKind::from(plan.kind) as i32,
             inputs: sets.inputs,
             outputs: sets.outputs,
             hyperparameters: Some(hyper_to_proto(kernel_of(&trained.model))),
@@ -231,7 +226,7 @@ impl proto::model_service_server::ModelService for ModelService {
         self.store
             .insert_model(&ModelRecord {
                 id: id.clone(),
-                kind: kind_name(plan.kind).into(),
+                kind: plan.kind.name().into(),
                 version: 0,
                 info: info_bytes,
                 model: model_bytes,

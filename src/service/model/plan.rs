@@ -7,15 +7,17 @@ use super::{
 };
 use crate::dataset::Role;
 use crate::error::Error;
-use crate::gp::HyperFitSettings;
+use crate::gp::{HyperFitSettings, ModelKind};
 use crate::ids::DatasetId;
 use crate::proto;
-use crate::service::convert::{column_to_proto, role_to_proto, select_columns};
+use crate::service::convert::{
+    column_to_proto, model_kind_from_proto, role_to_proto, select_columns,
+};
 use crate::store::{DatasetRecord, Store};
 
 /// The validated settings of a Train request.
 pub(super) struct TrainPlan {
-    pub(super) kind: proto::ModelKind,
+    pub(super) kind: ModelKind,
     pub(super) capacity: u32,
     pub(super) tolerance: f64,
     pub(super) max_rows: u32,
@@ -25,16 +27,14 @@ pub(super) struct TrainPlan {
 
 impl TrainPlan {
     pub(super) fn from_request(req: &proto::TrainModelRequest) -> Result<Self, Error> {
-        let kind = match proto::ModelKind::try_from(req.kind) {
-            Ok(proto::ModelKind::Unspecified | proto::ModelKind::Sogp) => proto::ModelKind::Sogp,
-            Ok(proto::ModelKind::Exact) => proto::ModelKind::Exact,
-            Err(_) => {
-                return Err(Error::invalid(
+        let kind = model_kind_from_proto(req.kind)
+            .map_err(|raw| {
+                Error::invalid(
                     "kind",
-                    format!("unknown model kind {}; choose exact or sogp", req.kind),
-                ));
-            }
-        };
+                    format!("unknown model kind {raw}; choose exact or sogp"),
+                )
+            })?
+            .unwrap_or(ModelKind::Sogp);
         let sogp_only = |field: &str| {
             Error::invalid(
                 field,
@@ -42,7 +42,7 @@ impl TrainPlan {
             )
         };
         let (capacity, tolerance) = match kind {
-            proto::ModelKind::Sogp => {
+            ModelKind::Sogp => {
                 let capacity = req.capacity.unwrap_or(DEFAULT_CAPACITY);
                 if capacity == 0 {
                     return Err(Error::invalid(
@@ -79,9 +79,9 @@ impl TrainPlan {
             }
         };
         let max_rows = match (kind, req.max_rows) {
-            (proto::ModelKind::Exact, None) => DEFAULT_EXACT_MAX_ROWS,
-            (proto::ModelKind::Exact, Some(n)) if (1..=EXACT_MAX_ROWS_LIMIT).contains(&n) => n,
-            (proto::ModelKind::Exact, Some(n)) => {
+            (ModelKind::Exact, None) => DEFAULT_EXACT_MAX_ROWS,
+            (ModelKind::Exact, Some(n)) if (1..=EXACT_MAX_ROWS_LIMIT).contains(&n) => n,
+            (ModelKind::Exact, Some(n)) => {
                 return Err(Error::invalid(
                     "max_rows",
                     format!("must be 1..={EXACT_MAX_ROWS_LIMIT}, got {n}"),

@@ -7,10 +7,11 @@ use super::predict::predict_blocks;
 use crate::align::RowSource;
 use crate::error::Error;
 use crate::gp::{
-    self, Dataset, ExactGpParams, GpModel, PredictOptions, SeArdParams, SogpParams, SogpSettings,
+    self, Dataset, ExactGpParams, GpModel, ModelKind, PredictOptions, SeArdParams, SogpParams,
+    SogpSettings,
 };
+use crate::names::Named;
 use crate::proto;
-use crate::service::model_codec::kind_name;
 use crate::service::sources::StoredRows;
 use std::time::Instant;
 
@@ -61,14 +62,14 @@ pub(super) fn train_blocking(
         }
     };
     let model = match plan.kind {
-        proto::ModelKind::Exact => {
+        ModelKind::Exact => {
             let params = ExactGpParams {
                 max_rows: plan.max_rows as usize,
                 ..ExactGpParams::new(kernel)
             };
             GpModel::Exact(params.fit(&data)?)
         }
-        _ => {
+        ModelKind::Sogp => {
             let params = SogpParams {
                 kernel,
                 settings: SogpSettings {
@@ -85,7 +86,7 @@ pub(super) fn train_blocking(
         // core, not something to store and serve.
         return Err(Error::Internal(format!(
             "the trained {} model predicts non-finite values on its training rows",
-            kind_name(plan.kind)
+            plan.kind.name()
         )));
     }
     Ok(Trained {
