@@ -6,6 +6,7 @@
 //! * [`direct`]: paired rows, `A = Σ_ts (Σ_ss + λI)⁻¹` from one pass of joint moments.
 //! * [`rough`]: unpaired, `A = diag(sign_i sqrt(λ_t,i/λ_s,i))` with an explicit sign policy.
 //! * [`model`]: the plain-data [`AlignmentModel`] and the chunked [`Transformer`].
+//! * [`mod@fit`]: the one entry point over every method, with `J = auto` resolved by its rule.
 //! * [`constrained`]: bounded, sparse and rough-bounded alignments as QPs solved with clarabel.
 //! * [`sweep`]: held-out MSE over `J` with contiguous blocks, and the `auto` rule.
 //! * [`mod@resample`]: not-a-knot cubic-spline resampling onto a rate or a time grid.
@@ -16,6 +17,7 @@ pub mod constrained;
 pub mod data;
 pub mod direct;
 pub mod error;
+pub mod fit;
 pub mod model;
 pub mod pca;
 pub mod resample;
@@ -35,6 +37,7 @@ pub use constrained::{
 pub use data::{FnPairedSource, FnSource, PairedSlices, PairedSource, RowSource, SliceSource};
 pub use direct::{DirectParams, fit_direct, fit_direct_from_moments, joint_moments};
 pub use error::{AlignError, Result, Side};
+pub use fit::{FitData, FitSpec, Fitted, LatentDim, ROUGH_AUTO_VARIANCE, fit, rough_auto_j};
 pub use model::{AlignmentModel, InverseKind, Method, SignPolicy, Transformer};
 pub use pca::{PcaModel, PcaParams};
 pub use resample::{Grid, Resampled, resample};

@@ -44,6 +44,11 @@ impl Method {
         }
     }
 
+    /// Whether the method solves a constrained program (bounded, sparse, rough-bounded).
+    pub fn is_constrained(self) -> bool {
+        !matches!(self, Method::Direct | Method::Rough)
+    }
+
     /// Whether the method fits unpaired data with a sign policy (rough and rough-bounded).
     pub fn is_rough(self) -> bool {
         matches!(self, Method::Rough | Method::RoughBounded)

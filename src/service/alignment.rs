@@ -15,8 +15,8 @@ use super::convert::{
 };
 use super::sources::{StoredPair, StoredRows};
 use crate::align::{
-    self, AlignError, ConstraintParams, DirectParams, Method, PcaModel, PcaParams, RoughParams,
-    Side, SliceSource, SolverReport, SolverSettings, SweepParams,
+    self, AlignError, ConstraintParams, FitData, FitSpec, LatentDim, Method, Side, SliceSource,
+    SolverSettings, SweepParams,
 };
 use crate::codec::encode_f64s;
 use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn};
@@ -33,10 +33,6 @@ use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 
-/// Rough `auto`: the smallest `J` keeping this fraction of the standardized variance on both
-/// sides (rough alignment has no pairs, so no held-out error to minimize).
-pub const ROUGH_AUTO_VARIANCE: f64 = 0.99;
-
 /// The alignment service.
 #[derive(Clone)]
 pub struct AlignmentService {
@@ -51,17 +47,6 @@ impl AlignmentService {
             max_dataset_bytes,
         }
     }
-}
-
-/// Smallest `J ≤ min(rank)` keeping [`ROUGH_AUTO_VARIANCE`] of the variance on both sides.
-pub fn rough_auto_j(ps: &PcaModel, pt: &PcaModel) -> usize {
-    let max = ps.rank.min(pt.rank).max(1);
-    (1..=max)
-        .find(|&j| {
-            ps.explained_variance(j) >= ROUGH_AUTO_VARIANCE
-                && pt.explained_variance(j) >= ROUGH_AUTO_VARIANCE
-        })
-        .unwrap_or(max)
 }
 
 fn join_error(e: tokio::task::JoinError) -> Error {
@@ -209,83 +194,46 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
             .iter()
             .map(|p| (p.source_row, p.target_row))
             .collect();
-        let pairs_for_fit = pairs.clone();
+        let latent_dim = match requested {
+            0 => LatentDim::Auto,
+            j => LatentDim::Fixed(j),
+        };
+        let mut spec = FitSpec::new(method, latent_dim);
+        spec.ridge = ridge;
+        spec.sign_policy = sign_policy;
+        spec.pairs = pairs.clone();
         let plan_for_fit = bound_plan.clone();
-        let (model, auto, constrained) =
-            tokio::task::spawn_blocking(move || -> Result<_, Error> {
-                let sources = [&pair.source, &pair.target];
-                let bounds = if method == Method::Direct || method == Method::Rough {
-                    Vec::new()
-                } else {
-                    let b = plan_for_fit.resolve(&pair.target, &target_names);
-                    StoredRows::core_result(b, &sources)?
-                };
-                let cparams = ConstraintParams {
-                    bounds: bounds.iter().map(|(b, _)| b.clone()).collect(),
-                    l1,
-                    solver: SolverSettings::default(),
-                };
-                let constrained = |report: SolverReport| Constrained {
-                    bounds: bounds.clone(),
-                    plan: plan_for_fit.clone(),
-                    l1,
-                    tolerance: cparams.solver.tolerance,
-                    report,
-                };
-                if method.is_rough() {
-                    let pca = PcaParams::default();
-                    let ps = PcaModel::fit(&pair.source, &pca, Side::Source);
-                    let ps = StoredRows::core_result(ps, &sources)?;
-                    let pt = PcaModel::fit(&pair.target, &pca, Side::Target);
-                    let pt = StoredRows::core_result(pt, &sources)?;
-                    let (j, auto) = if requested == 0 {
-                        (rough_auto_j(&ps, &pt), true)
-                    } else {
-                        (requested, false)
-                    };
-                    let mut params = RoughParams::new(j, sign_policy);
-                    params.pairs = pairs_for_fit;
-                    if method == Method::Rough {
-                        let model =
-                            align::fit_rough_with_pcas(ps, pt, &pair.source, &pair.target, &params);
-                        return Ok((StoredRows::core_result(model, &sources)?, auto, None));
-                    }
-                    let fit = align::fit_rough_bounded_with_pcas(
-                        ps,
-                        pt,
-                        &pair.source,
-                        &pair.target,
-                        &params,
-                        &cparams,
-                    );
-                    let fit = StoredRows::core_result(fit, &sources)?;
-                    return Ok((fit.model, auto, Some(constrained(fit.report))));
-                }
-                let (j, auto) = if requested == 0 {
-                    let params = SweepParams {
-                        ridge,
-                        ..SweepParams::default()
-                    };
-                    let sweep = align::sweep_direct(&pair, &params);
-                    (StoredRows::core_result(sweep, &sources)?.auto_j, true)
-                } else {
-                    (requested, false)
-                };
-                let params = DirectParams {
-                    j,
-                    ridge,
-                    pca: PcaParams::default(),
-                };
-                if method == Method::Direct {
-                    let model = align::fit_direct(&pair, &params);
-                    return Ok((StoredRows::core_result(model, &sources)?, auto, None));
-                }
-                let fit = align::fit_direct_constrained(&pair, &params, method, &cparams);
-                let fit = StoredRows::core_result(fit, &sources)?;
-                Ok((fit.model, auto, Some(constrained(fit.report))))
-            })
-            .await
-            .map_err(join_error)??;
+        let (fitted, bounds, tolerance) = tokio::task::spawn_blocking(move || {
+            let sources = [&pair.source, &pair.target];
+            let bounds = if method.is_constrained() {
+                let b = plan_for_fit.resolve(&pair.target, &target_names);
+                StoredRows::core_result(b, &sources)?
+            } else {
+                Vec::new()
+            };
+            spec.constraints = ConstraintParams {
+                bounds: bounds.iter().map(|(b, _)| b.clone()).collect(),
+                l1,
+                solver: SolverSettings::default(),
+            };
+            let data = FitData {
+                source: &pair.source,
+                target: &pair.target,
+                paired: &pair,
+            };
+            let fitted = StoredRows::core_result(align::fit(data, &spec), &sources)?;
+            Ok::<_, Error>((fitted, bounds, spec.constraints.solver.tolerance))
+        })
+        .await
+        .map_err(join_error)??;
+        let (model, auto) = (fitted.model, fitted.auto);
+        let constrained = fitted.report.map(|report| Constrained {
+            bounds,
+            plan: bound_plan.clone(),
+            l1,
+            tolerance,
+            report,
+        });
 
         let id = AlignmentId::generate();
         let created_at = now_rfc3339();

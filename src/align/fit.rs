@@ -1,0 +1,161 @@
+//! One entry point for every alignment method: [`fit`] takes a [`FitSpec`] (method, latent
+//! dimension, ridge, sign policy, constraints) and dispatches to the direct, rough or
+//! constrained fit, resolving `J = auto` by the method's rule first.
+//!
+//! The `auto` rules (the policy lives here, not in the service):
+//! * paired methods (`direct`, `bounded`, `sparse`): the held-out sweep's suggestion
+//!   ([`super::sweep`], whose module docs state the rule);
+//! * unpaired methods (`rough`, `rough-bounded`): there is no held-out error without pairs, so
+//!   the smallest `J ≤ min(rank_s, rank_t)` keeping [`ROUGH_AUTO_VARIANCE`] of the
+//!   standardized variance on both sides.
+
+use super::constrained::{
+    ConstraintParams, SolverReport, fit_direct_constrained, fit_rough_bounded_with_pcas,
+};
+use super::data::{PairedSource, RowSource};
+use super::direct::{DirectParams, fit_direct};
+use super::error::{AlignError, Result, Side};
+use super::model::{AlignmentModel, Method, SignPolicy};
+use super::pca::{PcaModel, PcaParams};
+use super::rough::{RoughParams, fit_rough_with_pcas};
+use super::sweep::{SweepParams, sweep_direct};
+
+/// Rough `auto`: the fraction of the standardized variance both sides must keep.
+pub const ROUGH_AUTO_VARIANCE: f64 = 0.99;
+
+/// The latent dimension of a fit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LatentDim {
+    /// Chosen by the method's `auto` rule (module docs).
+    Auto,
+    /// Exactly this `J ≥ 1`.
+    Fixed(usize),
+}
+
+/// Everything a fit needs besides the data.
+#[derive(Debug, Clone)]
+pub struct FitSpec {
+    pub method: Method,
+    pub latent_dim: LatentDim,
+    /// Ridge `λ ≥ 0` of the paired methods.
+    pub ridge: f64,
+    /// Sign policy of the unpaired methods.
+    pub sign_policy: SignPolicy,
+    /// Known `(source row, target row)` pairs for [`SignPolicy::Pairs`] (and rough `train_mse`).
+    pub pairs: Vec<(u64, u64)>,
+    /// Bounds and L1 weight of the constrained methods (empty for direct and rough).
+    pub constraints: ConstraintParams,
+    pub pca: PcaParams,
+}
+
+impl FitSpec {
+    /// A spec with the defaults: no ridge, skewness signs, no pairs, no constraints.
+    pub fn new(method: Method, latent_dim: LatentDim) -> Self {
+        FitSpec {
+            method,
+            latent_dim,
+            ridge: 0.0,
+            sign_policy: SignPolicy::Skewness,
+            pairs: Vec::new(),
+            constraints: ConstraintParams::bounds(Vec::new()),
+            pca: PcaParams::default(),
+        }
+    }
+}
+
+/// The data of a fit: both sides as row sources and, for the paired methods, their pairing
+/// (row `i` of the source with row `i` of the target).
+#[derive(Clone, Copy)]
+pub struct FitData<'a> {
+    pub source: &'a dyn RowSource,
+    pub target: &'a dyn RowSource,
+    pub paired: &'a dyn PairedSource,
+}
+
+/// A fitted alignment, whether `J` came from the `auto` rule, and the solver's report of a
+/// constrained fit.
+#[derive(Debug, Clone)]
+pub struct Fitted {
+    pub model: AlignmentModel,
+    pub auto: bool,
+    pub report: Option<SolverReport>,
+}
+
+/// Smallest `J ≤ min(rank)` keeping [`ROUGH_AUTO_VARIANCE`] of the variance on both sides.
+pub fn rough_auto_j(ps: &PcaModel, pt: &PcaModel) -> usize {
+    let max = ps.rank.min(pt.rank).max(1);
+    (1..=max)
+        .find(|&j| {
+            ps.explained_variance(j) >= ROUGH_AUTO_VARIANCE
+                && pt.explained_variance(j) >= ROUGH_AUTO_VARIANCE
+        })
+        .unwrap_or(max)
+}
+
+/// Fits `spec.method` on `data` (see the module docs for `auto`).
+pub fn fit(data: FitData<'_>, spec: &FitSpec) -> Result<Fitted> {
+    if let LatentDim::Fixed(0) = spec.latent_dim {
+        return Err(AlignError::LatentDimZero);
+    }
+    if spec.method.is_rough() {
+        let ps = PcaModel::fit(data.source, &spec.pca, Side::Source)?;
+        let pt = PcaModel::fit(data.target, &spec.pca, Side::Target)?;
+        let (j, auto) = match spec.latent_dim {
+            LatentDim::Auto => (rough_auto_j(&ps, &pt), true),
+            LatentDim::Fixed(j) => (j, false),
+        };
+        let mut params = RoughParams::new(j, spec.sign_policy);
+        params.pairs = spec.pairs.clone();
+        params.pca = spec.pca;
+        if spec.method == Method::Rough {
+            let model = fit_rough_with_pcas(ps, pt, data.source, data.target, &params)?;
+            return Ok(Fitted {
+                model,
+                auto,
+                report: None,
+            });
+        }
+        let fit = fit_rough_bounded_with_pcas(
+            ps,
+            pt,
+            data.source,
+            data.target,
+            &params,
+            &spec.constraints,
+        )?;
+        return Ok(Fitted {
+            model: fit.model,
+            auto,
+            report: Some(fit.report),
+        });
+    }
+    let (j, auto) = match spec.latent_dim {
+        LatentDim::Auto => {
+            let params = SweepParams {
+                ridge: spec.ridge,
+                pca: spec.pca,
+                ..SweepParams::default()
+            };
+            (sweep_direct(data.paired, &params)?.auto_j, true)
+        }
+        LatentDim::Fixed(j) => (j, false),
+    };
+    let params = DirectParams {
+        j,
+        ridge: spec.ridge,
+        pca: spec.pca,
+    };
+    if spec.method == Method::Direct {
+        return Ok(Fitted {
+            model: fit_direct(data.paired, &params)?,
+            auto,
+            report: None,
+        });
+    }
+    let fit = fit_direct_constrained(data.paired, &params, spec.method, &spec.constraints)?;
+    Ok(Fitted {
+        model: fit.model,
+        auto,
+        report: Some(fit.report),
+    })
+}
