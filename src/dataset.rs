@@ -53,6 +53,19 @@ impl Role {
         Role::ALL.into_iter().find(|r| r.as_str() == s)
     }
 
+    /// A role's full name or its short alias: `q`, `dq`, `ddq`, `tau`, and `ee` for the
+    /// end-effector position.
+    pub fn parse_alias(s: &str) -> Option<Role> {
+        match s {
+            "q" => Some(Role::JointPosition),
+            "dq" => Some(Role::JointVelocity),
+            "ddq" => Some(Role::JointAcceleration),
+            "tau" => Some(Role::JointTorque),
+            "ee" => Some(Role::EndEffectorPosition),
+            _ => Role::parse(s),
+        }
+    }
+
     /// Whether columns of this role belong to a joint and carry a joint index.
     pub fn is_joint(self) -> bool {
         matches!(

@@ -378,6 +378,7 @@ async fn an_unknown_column_or_role_is_invalid_argument_naming_it() {
     request.source_columns = Some(proto::ColumnSelection {
         names: vec!["q1".into(), "elbow".into()],
         roles: vec![],
+        ..Default::default()
     });
     assert_status(client.fit(request).await, Code::InvalidArgument, "'elbow'");
 
@@ -385,6 +386,7 @@ async fn an_unknown_column_or_role_is_invalid_argument_naming_it() {
     request.target_columns = Some(proto::ColumnSelection {
         names: vec![],
         roles: vec![proto::ColumnRole::JointTorque as i32],
+        ..Default::default()
     });
     assert_status(
         client.fit(request).await,
@@ -396,10 +398,66 @@ async fn an_unknown_column_or_role_is_invalid_argument_naming_it() {
     request.source_columns = Some(proto::ColumnSelection {
         names: vec![],
         roles: vec![proto::ColumnRole::JointPosition as i32],
+        ..Default::default()
     });
     assert!(
         client.fit(request).await.is_ok(),
         "a present role selects its columns"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_column_list_may_mix_roles_and_names_and_keeps_its_order() {
+    let app = spawn_app().await;
+    let p = upload_pair(&app, spec(100, 3, 3, 2, 0.01, 1)).await;
+    let mut client = app.alignments().await;
+    let entries = |e: &[&str]| {
+        Some(proto::ColumnSelection {
+            entries: e.iter().map(|s| s.to_string()).collect(),
+            ..Default::default()
+        })
+    };
+    // The synthetic source has columns q1, q2, q3: a name, then the rest by role, is the
+    // role's columns after the named one, each once.
+    let mut request = fit_request(&p, proto::AlignmentMethod::Direct, 1);
+    request.source_columns = entries(&["q3", "q1", "q2"]);
+    let fitted = client.fit(request).await.unwrap().into_inner();
+    let names: Vec<String> = fitted
+        .source
+        .unwrap()
+        .columns
+        .into_iter()
+        .map(|c| c.name)
+        .collect();
+    assert_eq!(names, ["q3", "q1", "q2"]);
+
+    let mut request = fit_request(&p, proto::AlignmentMethod::Direct, 1);
+    request.source_columns = entries(&["q"]);
+    let fitted = client.fit(request).await.unwrap().into_inner();
+    assert_eq!(fitted.source.unwrap().columns.len(), 3);
+
+    let mut request = fit_request(&p, proto::AlignmentMethod::Direct, 1);
+    request.source_columns = entries(&["q2", "q"]);
+    assert_status(
+        client.fit(request).await,
+        Code::InvalidArgument,
+        "'q2' is selected twice",
+    );
+
+    let mut request = fit_request(&p, proto::AlignmentMethod::Direct, 1);
+    request.source_columns = entries(&["q1", "elbow"]);
+    assert_status(
+        client.fit(request).await,
+        Code::InvalidArgument,
+        "source_columns.entries: 'elbow' is neither a column",
+    );
+
+    let mut request = fit_request(&p, proto::AlignmentMethod::Direct, 1);
+    request.source_columns = entries(&["ee"]);
+    assert_status(
+        client.fit(request).await,
+        Code::InvalidArgument,
+        "end_effector_position",
     );
 }
 

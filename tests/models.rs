@@ -629,6 +629,7 @@ async fn bad_requests_get_statuses_that_name_the_field_and_store_nothing() {
                 inputs: Some(proto::ColumnSelection {
                     names: vec!["q1".into(), "q7".into()],
                     roles: vec![],
+                    ..Default::default()
                 }),
                 ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
             },
@@ -650,6 +651,7 @@ async fn bad_requests_get_statuses_that_name_the_field_and_store_nothing() {
                 inputs: Some(proto::ColumnSelection {
                     names: vec!["q1".into(), "q2".into(), "q1".into()],
                     roles: vec![],
+                    ..Default::default()
                 }),
                 ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
             },
@@ -694,6 +696,7 @@ async fn bad_requests_get_statuses_that_name_the_field_and_store_nothing() {
                 outputs: Some(proto::ColumnSelection {
                     names: vec!["q1".into()],
                     roles: vec![],
+                    ..Default::default()
                 }),
                 ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
             },

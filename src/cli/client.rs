@@ -1,12 +1,10 @@
 //! Connecting to a server, and reporting failures the same way for every command.
 
 use super::ClientOpts;
-use crate::dataset::Role;
 use crate::error::Error;
 use crate::proto;
 use crate::proto::dataset_service_client::DatasetServiceClient;
 use crate::server::MAX_MESSAGE_BYTES;
-use crate::service::convert::role_to_proto;
 use crate::service::status::code_of;
 use crate::transport::client_endpoint;
 use std::fmt;
@@ -148,30 +146,13 @@ pub async fn health(opts: &ClientOpts) -> Result<(), CliError> {
 
 /// A role given on the command line: its full name (`joint_position`, `joint_torque`, …) or
 /// the short form of its column prefix (`q`, `dq`, `ddq`, `tau`).
-fn cli_role(s: &str) -> Option<Role> {
-    match s {
-        "q" => Some(Role::JointPosition),
-        "dq" => Some(Role::JointVelocity),
-        "ddq" => Some(Role::JointAcceleration),
-        "tau" => Some(Role::JointTorque),
-        _ => Role::parse(s),
-    }
-}
-
-/// A comma-separated column list (`--inputs`, `--source-columns`, …): when every entry is a
-/// role it selects by role, otherwise by column name.
+/// A comma-separated column list (`--inputs`, `--source-columns`, …), sent as it is: the
+/// server reads each entry as a column name or a role (`q`, `dq`, `ddq`, `tau`, `ee`, or a full
+/// role name) and keeps the order, so `q,x,y,z` and `tau,ee` both work.
 pub fn selection(list: Option<Vec<String>>) -> Option<proto::ColumnSelection> {
-    let list = list?;
-    let roles: Option<Vec<Role>> = list.iter().map(|s| cli_role(s)).collect();
-    Some(match roles {
-        Some(roles) => proto::ColumnSelection {
-            roles: roles.into_iter().map(|r| role_to_proto(r) as i32).collect(),
-            names: Vec::new(),
-        },
-        None => proto::ColumnSelection {
-            roles: Vec::new(),
-            names: list,
-        },
+    Some(proto::ColumnSelection {
+        entries: list?,
+        ..Default::default()
     })
 }
 

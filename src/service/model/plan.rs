@@ -155,10 +155,10 @@ pub(super) fn default_roles(
     role: Role,
 ) -> proto::ColumnSelection {
     match sel {
-        Some(s) if !s.roles.is_empty() || !s.names.is_empty() => s.clone(),
+        Some(s) if !s.roles.is_empty() || !s.names.is_empty() || !s.entries.is_empty() => s.clone(),
         _ => proto::ColumnSelection {
             roles: vec![role_to_proto(role) as i32],
-            names: Vec::new(),
+            ..Default::default()
         },
     }
 }
