@@ -289,8 +289,9 @@ pub fn fit_direct_constrained(
     }
     check_l1(params.l1)?;
     check_settings(&params.solver)?;
+    let (ds, dt) = data.cols();
+    super::direct::check_j_against_columns(direct.j, ds, dt, "latent_dim")?;
     let joint = joint_moments(data)?;
-    let ds = data.cols().0;
     let base = fit_direct_from_moments(&joint, ds, direct)?;
     check_bounds(&params.bounds, &base.target)?;
     let j = base.j;

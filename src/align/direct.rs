@@ -57,11 +57,38 @@ pub fn joint_moments(data: &dyn PairedSource) -> Result<Moments> {
 
 /// Fits a direct-correspondence alignment with one pass over the pairs.
 pub fn fit_direct(data: &dyn PairedSource, params: &DirectParams) -> Result<AlignmentModel> {
+    let (ds, dt) = data.cols();
+    check_j_against_columns(params.j, ds, dt, "latent_dim")?;
     if let Some(n) = data.rows_hint() {
         check_rows(n, params.j)?;
     }
     let joint = joint_moments(data)?;
     fit_direct_from_moments(&joint, data.cols().0, params)
+}
+
+/// `1 ≤ j ≤ min(ds, dt)`, checked before `j` sizes anything (rows needed, bases): the rank
+/// is at most the column count, so a larger `j` can never be met, and the message must be about
+/// `j`, not about the rows a huge `j` would need. `field` names the caller's parameter.
+pub(crate) fn check_j_against_columns(
+    j: usize,
+    ds: usize,
+    dt: usize,
+    field: &'static str,
+) -> Result<()> {
+    if j == 0 {
+        return Err(AlignError::LatentDimZero { field });
+    }
+    for (side, cols) in [(Side::Source, ds), (Side::Target, dt)] {
+        if j > cols {
+            return Err(AlignError::LatentDimAboveColumns {
+                field,
+                side,
+                j,
+                cols,
+            });
+        }
+    }
+    Ok(())
 }
 
 fn check_rows(n: u64, j: usize) -> Result<()> {
@@ -83,9 +110,14 @@ pub fn fit_direct_from_moments(
     params: &DirectParams,
 ) -> Result<AlignmentModel> {
     let j = params.j;
-    if j == 0 {
-        return Err(AlignError::LatentDimZero);
+    let d = joint.dim();
+    if ds == 0 || ds >= d {
+        return Err(AlignError::BadChunk {
+            side: Side::Source,
+            reason: format!("{ds} source columns out of {d} joint columns"),
+        });
     }
+    check_j_against_columns(j, ds, d - ds, "latent_dim")?;
     if !(params.ridge.is_finite() && params.ridge >= 0.0) {
         return Err(AlignError::InvalidParameter {
             name: "ridge",
@@ -93,22 +125,15 @@ pub fn fit_direct_from_moments(
         });
     }
     check_rows(joint.count(), j)?;
-    let d = joint.dim();
     let source = PcaModel::from_moments(&joint.sub(0..ds), &params.pca, Side::Source)?;
     let target = PcaModel::from_moments(&joint.sub(ds..d), &params.pca, Side::Target)?;
     for (side, p) in [(Side::Source, &source), (Side::Target, &target)] {
         if j > p.rank {
             return Err(AlignError::LatentDimAboveRank {
+                field: "latent_dim",
                 side,
                 j,
                 rank: p.rank,
-            });
-        }
-        if j > p.dim() {
-            return Err(AlignError::LatentDimAboveRank {
-                side,
-                j,
-                rank: p.dim(),
             });
         }
     }

@@ -26,10 +26,26 @@ impl fmt::Display for Side {
 pub enum AlignError {
     /// Direct correspondence needs paired rows.
     UnequalRowCounts { source: u64, target: u64 },
-    /// The requested latent dimension exceeds a data set's numerical rank.
-    LatentDimAboveRank { side: Side, j: usize, rank: usize },
-    /// The latent dimension must be at least 1.
-    LatentDimZero,
+    /// The requested latent dimension exceeds a data set's numerical rank. `field` names the
+    /// parameter the caller set (`latent_dim` for a fit).
+    LatentDimAboveRank {
+        field: &'static str,
+        side: Side,
+        j: usize,
+        rank: usize,
+    },
+    /// The requested latent dimension exceeds a data set's column count (checked before
+    /// anything is sized from it).
+    LatentDimAboveColumns {
+        field: &'static str,
+        side: Side,
+        j: usize,
+        cols: usize,
+    },
+    /// The latent dimension must be at least 1; `field` names the parameter the caller set.
+    LatentDimZero { field: &'static str },
+    /// A column's values are so large that its variance (a sum of squares) overflows `f64`.
+    ColumnOverflow { side: Side, column: usize },
     /// Not enough rows for the operation.
     TooFewRows { side: Side, needed: u64, got: u64 },
     /// A chunk's length is not a multiple of the column count, or paired chunks disagree.
@@ -46,6 +62,28 @@ pub enum AlignError {
     BadTimeColumn { index: usize, cols: usize },
     /// Time is not strictly increasing at this row.
     NonIncreasingTime { row: usize },
+    /// A time step so small (relative to the values) that the spline's divided differences
+    /// overflow `f64`; `row` is the row that ends the smallest step.
+    TimeStepTooSmall {
+        time_col: usize,
+        row: usize,
+        step: f64,
+    },
+    /// The spline produced a non-finite value in `column` although the data are finite.
+    SplineNonFinite {
+        column: usize,
+        time_col: usize,
+        min_step: f64,
+        max_step: f64,
+    },
+    /// The requested output would have more values than the caller's limit allows. `field`
+    /// names the request parameter that sized it; `rows` saturates at `u64::MAX`.
+    GridTooLarge {
+        field: &'static str,
+        rows: u64,
+        cols: usize,
+        max_values: u64,
+    },
     /// Too few samples for a not-a-knot cubic spline.
     TooFewPoints { needed: usize, got: usize },
     /// The requested time grid does not overlap the data's time range.
@@ -74,12 +112,33 @@ impl fmt::Display for AlignError {
                  the target {target}; resample both onto a common time grid first (or use rough \
                  alignment)"
             ),
-            LatentDimAboveRank { side, j, rank } => write!(
+            LatentDimAboveRank {
+                field,
+                side,
+                j,
+                rank,
+            } => write!(
                 f,
-                "latent dimension J = {j} exceeds the numerical rank of the {side} data ({rank}); \
-                 choose J <= {rank}"
+                "latent dimension {field} = {j} exceeds the numerical rank of the {side} data \
+                 ({rank}); choose {field} <= {rank}"
             ),
-            LatentDimZero => write!(f, "latent dimension J must be at least 1"),
+            LatentDimAboveColumns {
+                field,
+                side,
+                j,
+                cols,
+            } => write!(
+                f,
+                "latent dimension {field} = {j} exceeds the {cols} columns of the {side} data; \
+                 it can be at most the smaller numerical rank of the two data sets (<= {cols})"
+            ),
+            LatentDimZero { field } => write!(f, "latent dimension {field} must be at least 1"),
+            ColumnOverflow { side, column } => write!(
+                f,
+                "column {column} of the {side} data has values too large for its variance to be \
+                 computed (the sum of squared deviations overflows f64, |x| >~ 1e150); rescale \
+                 that column"
+            ),
             TooFewRows { side, needed, got } => {
                 write!(
                     f,
@@ -100,6 +159,38 @@ impl fmt::Display for AlignError {
             NonIncreasingTime { row } => {
                 write!(f, "time is not strictly increasing at row {row}")
             }
+            TimeStepTooSmall {
+                time_col,
+                row,
+                step,
+            } => write!(
+                f,
+                "time column {time_col}: the step of {step:.3e} ending at row {row} is too small \
+                 for cubic-spline resampling (the spline's second derivatives, ~ value / step², \
+                 overflow f64); rescale the time column (e.g. to seconds)"
+            ),
+            SplineNonFinite {
+                column,
+                time_col,
+                min_step,
+                max_step,
+            } => write!(
+                f,
+                "cubic-spline resampling of column {column} produced non-finite values from \
+                 finite data: the steps of time column {time_col} range from {min_step:.3e} to \
+                 {max_step:.3e}, too extreme for f64 arithmetic; rescale the time column (e.g. to \
+                 seconds) or the values"
+            ),
+            GridTooLarge {
+                field,
+                rows,
+                cols,
+                max_values,
+            } => write!(
+                f,
+                "{field} asks for {rows} output rows x {cols} columns, more than the limit of \
+                 {max_values} values"
+            ),
             TooFewPoints { needed, got } => write!(
                 f,
                 "cubic-spline resampling needs at least {needed} samples, got {got}"

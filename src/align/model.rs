@@ -128,11 +128,14 @@ impl AlignmentModel {
         self.target.validate(Side::Target)?;
         let j = self.j;
         if j == 0 {
-            return Err(AlignError::LatentDimZero);
+            return Err(AlignError::LatentDimZero {
+                field: "latent_dim",
+            });
         }
         for (side, p) in [(Side::Source, &self.source), (Side::Target, &self.target)] {
             if j > p.rank {
                 return Err(AlignError::LatentDimAboveRank {
+                    field: "latent_dim",
                     side,
                     j,
                     rank: p.rank,

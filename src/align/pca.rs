@@ -107,6 +107,9 @@ impl PcaModel {
                 got: m.count(),
             });
         }
+        if let Some(column) = m.overflowed_column() {
+            return Err(AlignError::ColumnOverflow { side, column });
+        }
         let d = m.dim();
         let (mean, scale, constant) = standardization(m, params);
         let corr = standardized_block(m, 0..d, 0..d, &scale, &constant);

@@ -104,6 +104,17 @@ impl Moments {
             .collect()
     }
 
+    /// The first column whose mean or co-moment entries are no longer finite, if any. Finite
+    /// rows can only get here by overflow: values of magnitude `~1e154` and above square past
+    /// `f64::MAX`, so the variance of such a column cannot be represented. Callers report the
+    /// column as bad data instead of letting the infinities turn into NaN correlations.
+    pub fn overflowed_column(&self) -> Option<usize> {
+        (0..self.dim).find(|&j| {
+            !(self.shift[j] + self.mean[j]).is_finite()
+                || (0..self.dim).any(|k| !self.comoment[(j, k)].is_finite())
+        })
+    }
+
     /// Adds a row-major chunk of `chunk.len() / dim` rows.
     pub fn push_chunk(&mut self, chunk: &[f64]) -> Result<(), ChunkError> {
         let d = self.dim;

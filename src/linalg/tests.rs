@@ -194,3 +194,23 @@ fn projected_skewness_of_an_exponential_latent_is_close_to_two() {
     // Flipping the direction flips the skewness; sampling error of skew at N = 2e5 is ≈ 0.03.
     assert!((sk.skewness()[0] + 2.0).abs() < 0.15, "{:?}", sk.skewness());
 }
+
+#[test]
+fn the_first_column_whose_squares_overflow_is_named_and_finite_columns_are_not() {
+    // Column 1 holds values of 1e200: (1e200)² = ∞ in the co-moment; 1e150 still squares fine.
+    let rows: Vec<f64> = (0..50)
+        .flat_map(|i| {
+            let s = if i % 2 == 0 { 1.0 } else { -1.0 };
+            [i as f64, s * 1e200, s * 1e150]
+        })
+        .collect();
+    let mut m = Moments::new(3);
+    m.push_chunk(&rows).unwrap();
+    assert_eq!(m.overflowed_column(), Some(1));
+    let mut ok = Moments::new(2);
+    let finite: Vec<f64> = rows.chunks_exact(3).flat_map(|r| [r[0], r[2]]).collect();
+    ok.push_chunk(&finite).unwrap();
+    assert_eq!(ok.overflowed_column(), None);
+    // 1e150 with ±1 signs: σ = 1e150 exactly (to rounding).
+    assert!((ok.std()[1] / 1e150 - 1.0).abs() < 1e-12);
+}
