@@ -26,6 +26,8 @@ pub mod synthetic;
 #[cfg(test)]
 mod constrained_tests;
 #[cfg(test)]
+mod hardening_tests;
+#[cfg(test)]
 mod tests;
 
 pub use constrained::{
@@ -37,6 +39,8 @@ pub use direct::{DirectParams, fit_direct, fit_direct_from_moments, joint_moment
 pub use error::{AlignError, Result, Side};
 pub use model::{AlignmentModel, InverseKind, Method, SignPolicy, Transformer};
 pub use pca::{PcaModel, PcaParams};
-pub use resample::{Grid, Resampled, resample};
-pub use rough::{RoughParams, fit_rough, fit_rough_with_pcas};
-pub use sweep::{Holdout, SweepParams, SweepPoint, SweepResult, auto_j, sweep_direct};
+pub use resample::{DEFAULT_MAX_VALUES, Grid, Resampled, resample, resample_limited};
+pub use rough::{ROUGH_AUTO_VARIANCE, RoughParams, fit_rough, fit_rough_with_pcas, rough_auto_j};
+pub use sweep::{
+    AutoRule, Holdout, MAX_FOLDS, SweepParams, SweepPoint, SweepResult, auto_j, sweep_direct,
+};

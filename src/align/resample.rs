@@ -20,6 +20,12 @@
 //!   reported. An empty overlap is an error.
 //! * The output has the same columns; its time column holds the grid times.
 //! * The input is held in memory (a spline is a global fit), `O(N·D)`.
+//! * The output size is computed **before** anything is allocated, in `f64` (so a rate of
+//!   1e12 Hz or times of 1e300 cannot overflow an integer), and checked against the caller's
+//!   `max_values` ([`resample_limited`]; [`resample`] uses [`DEFAULT_MAX_VALUES`]).
+//! * Time steps so small that the spline's second derivatives (`~ |y| / h²`) would overflow are
+//!   refused up front ([`AlignError::TimeStepTooSmall`]); any other non-finite spline value from
+//!   finite data is reported as [`AlignError::SplineNonFinite`], never as bad data.
 
 use super::error::{AlignError, Result, Side};
 use super::pca::check_chunk;
@@ -44,8 +50,27 @@ pub struct Resampled {
     pub clipped: usize,
 }
 
-/// Resamples row-major `data` (`cols` columns, time in column `time_col`) onto `grid`.
+/// Output limit of [`resample`]: 2²⁷ values (1 GiB of `f64`).
+pub const DEFAULT_MAX_VALUES: u64 = 1 << 27;
+
+/// Largest `24 · max|y| / h_min²` accepted (a margin below `f64::MAX` for the spline's sums).
+const SPLINE_MAGNITUDE_LIMIT: f64 = 1e300;
+
+/// [`resample_limited`] with the limit [`DEFAULT_MAX_VALUES`].
 pub fn resample(data: &[f64], cols: usize, time_col: usize, grid: &Grid) -> Result<Resampled> {
+    resample_limited(data, cols, time_col, grid, DEFAULT_MAX_VALUES)
+}
+
+/// Resamples row-major `data` (`cols` columns, time in column `time_col`) onto `grid`, refusing
+/// (before allocating it) an output of more than `max_values` values
+/// ([`AlignError::GridTooLarge`], naming `rate_hz` or `grid`).
+pub fn resample_limited(
+    data: &[f64],
+    cols: usize,
+    time_col: usize,
+    grid: &Grid,
+    max_values: u64,
+) -> Result<Resampled> {
     if time_col >= cols {
         return Err(AlignError::BadTimeColumn {
             index: time_col,
@@ -60,16 +85,36 @@ pub fn resample(data: &[f64], cols: usize, time_col: usize, grid: &Grid) -> Resu
     if let Some(row) = (1..n).find(|&i| t[i] <= t[i - 1]) {
         return Err(AlignError::NonIncreasingTime { row });
     }
+    check_time_steps(data, cols, time_col, &t)?;
     let (t0, t1) = (t[0], t[n - 1]);
+    let too_large = |field: &'static str, rows: f64| AlignError::GridTooLarge {
+        field,
+        // `as` saturates: ∞ and anything above u64::MAX become u64::MAX.
+        rows: rows as u64,
+        cols,
+        max_values,
+    };
     let (times, clipped) = match grid {
         Grid::Rate(r) => {
             if !(r.is_finite() && *r > 0.0) {
                 return Err(AlignError::InvalidParameter {
-                    name: "rate",
+                    name: "rate_hz",
                     reason: format!("must be finite and > 0, got {r}"),
                 });
             }
-            let kmax = ((t1 - t0) * r * (1.0 + 1e-12)).floor() as usize;
+            // Whole number of periods up to a relative 1e-12 of rounding (t_end itself is on
+            // the grid when the span is a multiple of 1/r).
+            let periods = (t1 - t0) * r;
+            let kmax = if periods.ceil() - periods <= 1e-12 * periods {
+                periods.ceil()
+            } else {
+                periods.floor()
+            };
+            let rows = kmax + 1.0;
+            if !(rows.is_finite() && rows * cols as f64 <= max_values as f64) {
+                return Err(too_large("rate_hz", rows));
+            }
+            let kmax = kmax as usize;
             (
                 (0..=kmax)
                     .map(|k| (t0 + k as f64 / r).min(t1))
@@ -83,6 +128,10 @@ pub fn resample(data: &[f64], cols: usize, time_col: usize, grid: &Grid) -> Resu
                     name: "grid",
                     reason: "times must be finite and non-decreasing".into(),
                 });
+            }
+            let kept = g.iter().filter(|x| **x >= t0 && **x <= t1).count();
+            if (kept as f64) * cols as f64 > max_values as f64 {
+                return Err(too_large("grid", kept as f64));
             }
             let kept: Vec<f64> = g.iter().copied().filter(|x| *x >= t0 && *x <= t1).collect();
             let clipped = g.len() - kept.len();
@@ -118,12 +167,54 @@ pub fn resample(data: &[f64], cols: usize, time_col: usize, grid: &Grid) -> Resu
             out[k * cols + c] = spline.eval(&y, &second, seg, x);
         }
     }
+    if let Some(i) = out.iter().position(|v| !v.is_finite()) {
+        let (min_step, max_step) = step_range(&t);
+        return Err(AlignError::SplineNonFinite {
+            column: i % cols,
+            time_col,
+            min_step,
+            max_step,
+        });
+    }
     Ok(Resampled {
         rows: times.len(),
         data: out,
         cols,
         clipped,
     })
+}
+
+/// Smallest and largest time step (`t` strictly increasing, at least 2 entries).
+fn step_range(t: &[f64]) -> (f64, f64) {
+    t.windows(2)
+        .map(|w| w[1] - w[0])
+        .fold((f64::INFINITY, 0.0), |(lo, hi), h| (lo.min(h), hi.max(h)))
+}
+
+/// Refuses time steps `h` for which the spline's second derivatives `M ~ 6·Δ(Δy/h)/h`, bounded
+/// by `24 · max|y| / h_min²`, would overflow: e.g. `t = k · 1e-300` with values of order 1.
+fn check_time_steps(data: &[f64], cols: usize, time_col: usize, t: &[f64]) -> Result<()> {
+    let (row, step) = t
+        .windows(2)
+        .enumerate()
+        .map(|(i, w)| (i + 1, w[1] - w[0]))
+        .fold(
+            (1, f64::INFINITY),
+            |best, cur| if cur.1 < best.1 { cur } else { best },
+        );
+    let ymax = data
+        .chunks_exact(cols)
+        .flat_map(|r| r.iter().enumerate().filter(|(c, _)| *c != time_col))
+        .fold(0.0f64, |m, (_, v)| m.max(v.abs()));
+    let magnitude = 24.0 * (ymax / step) / step;
+    if magnitude > SPLINE_MAGNITUDE_LIMIT {
+        return Err(AlignError::TimeStepTooSmall {
+            time_col,
+            row,
+            step,
+        });
+    }
+    Ok(())
 }
 
 /// Factorized not-a-knot system for fixed knots.

@@ -55,6 +55,23 @@ impl RoughParams {
     }
 }
 
+/// Share of the standardized variance the rough `auto` rule keeps on both sides.
+pub const ROUGH_AUTO_VARIANCE: f64 = 0.99;
+
+/// The `auto` latent dimension of a rough alignment. Without pairs there is no held-out
+/// transfer error to sweep, so the rule works on what both PCAs know: the **smallest
+/// `J ≤ min(rank_s, rank_t)` whose first `J` components explain at least `share` of the
+/// standardized variance on both sides** (`share` = [`ROUGH_AUTO_VARIANCE`] = 99 % by default);
+/// `min(rank_s, rank_t)` (at least 1) if no smaller `J` does. Components beyond it carry under
+/// 1 % of either data set's variance, mostly noise, whose variances rough alignment would
+/// otherwise match dimension by dimension.
+pub fn rough_auto_j(ps: &PcaModel, pt: &PcaModel, share: f64) -> usize {
+    let max = ps.rank.min(pt.rank).max(1);
+    (1..=max)
+        .find(|&j| ps.explained_variance(j) >= share && pt.explained_variance(j) >= share)
+        .unwrap_or(max)
+}
+
 /// Fits PCA on both sides (one pass each), then the signs (one more pass each for `Skewness`
 /// and `Pairs`).
 pub fn fit_rough(
@@ -77,7 +94,9 @@ pub fn fit_rough_with_pcas(
 ) -> Result<AlignmentModel> {
     let j = params.j;
     if j == 0 {
-        return Err(AlignError::LatentDimZero);
+        return Err(AlignError::LatentDimZero {
+            field: "latent_dim",
+        });
     }
     if !(params.eigen_floor_rel.is_finite() && params.eigen_floor_rel >= 0.0) {
         return Err(AlignError::InvalidParameter {
@@ -95,6 +114,7 @@ pub fn fit_rough_with_pcas(
         }
         if j > p.rank {
             return Err(AlignError::LatentDimAboveRank {
+                field: "latent_dim",
                 side,
                 j,
                 rank: p.rank,

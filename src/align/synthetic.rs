@@ -1,7 +1,7 @@
 //! Seeded synthetic paired data with a true latent linear relation (tests, benchmarks, demos).
 //!
 //! Latents `x ∈ R^r` have independent, skewed coordinates (centred exponentials) with
-//! decreasing scales `r, r−1, …, 1`. Source rows are `d_s = P_s x + b_s + ε_s`, target rows
+//! decreasing scales `r, r−1, …, 1` (or given ones, [`LatentLinear::with_latent_scales`]). Source rows are `d_s = P_s x + b_s + ε_s`, target rows
 //! `d_t = P_t x + b_t + ε_t`, with `P` standard normal, offsets `b ~ offset · N(0, 1)` and noise
 //! `ε ~ N(0, noise_sd²)`. Chunks are regenerated identically from the seed on every call, so a
 //! pass over `N` rows never holds them all.
@@ -32,6 +32,8 @@ pub struct LatentLinear {
     pub p_t: Vec<f64>,
     pub b_s: Vec<f64>,
     pub b_t: Vec<f64>,
+    /// Scale of each latent coordinate (`r` entries).
+    pub latent_scales: Vec<f64>,
 }
 
 fn normal(rng: &mut ChaCha8Rng) -> f64 {
@@ -60,6 +62,17 @@ impl LatentLinear {
             p_t,
             b_s,
             b_t,
+            latent_scales: (0..r).map(|k| (r - k) as f64).collect(),
+        }
+    }
+
+    /// The generator with the latent scales replaced (e.g. a weak last latent, to test rules
+    /// that must find it). `scales` must have `latent_dim` entries.
+    pub fn with_latent_scales(spec: LatentLinearSpec, scales: &[f64]) -> Self {
+        assert_eq!(scales.len(), spec.latent_dim, "one scale per latent");
+        Self {
+            latent_scales: scales.to_vec(),
+            ..Self::new(spec)
         }
     }
 
@@ -82,7 +95,7 @@ impl LatentLinear {
             for _ in 0..m {
                 for (k, xk) in x.iter_mut().enumerate() {
                     let e: f64 = exp.sample(&mut rng);
-                    *xk = (r - k) as f64 * (e - 1.0);
+                    *xk = self.latent_scales[k] * (e - 1.0);
                 }
                 for c in 0..ds {
                     let v: f64 = (0..r).map(|k| x[k] * self.p_s[k * ds + c]).sum();

@@ -8,7 +8,14 @@ use super::synthetic::{LatentLinear, LatentLinearSpec};
 use super::*;
 use crate::linalg::Moments;
 
-fn spec(rows: usize, ds: usize, dt: usize, r: usize, noise: f64, seed: u64) -> LatentLinearSpec {
+pub(super) fn spec(
+    rows: usize,
+    ds: usize,
+    dt: usize,
+    r: usize,
+    noise: f64,
+    seed: u64,
+) -> LatentLinearSpec {
     LatentLinearSpec {
         rows,
         source_cols: ds,
@@ -73,6 +80,7 @@ fn asking_for_j_above_the_rank_says_what_the_rank_is() {
     assert_eq!(
         err,
         AlignError::LatentDimAboveRank {
+            field: "latent_dim",
             side: Side::Source,
             j: 4,
             rank: 3
@@ -111,7 +119,12 @@ fn too_few_rows_and_zero_j_are_rejected() {
     let g = LatentLinear::new(spec(50, 3, 3, 2, 0.1, 14));
     let (s, t) = g.generate();
     let err = fit_direct(&PairedSlices::new(&s, 3, &t, 3), &DirectParams::new(0)).unwrap_err();
-    assert_eq!(err, AlignError::LatentDimZero);
+    assert_eq!(
+        err,
+        AlignError::LatentDimZero {
+            field: "latent_dim"
+        }
+    );
 }
 
 #[test]
@@ -496,22 +509,6 @@ fn a_sweep_on_rank_r_data_plus_noise_suggests_r() {
         assert!(res.points[2].mse > 2.0 * res.points[3].mse);
         assert!(res.baseline_mse > 0.9);
     }
-}
-
-#[test]
-fn the_auto_rule_picks_the_smallest_j_within_one_percent_of_the_possible_improvement() {
-    // Baseline (J = 0) 1.1, minimum 0.1: the threshold is 0.1 + 0.01 · 1.0 = 0.11.
-    let pts: Vec<SweepPoint> = [1.0, 0.5, 0.1105, 0.1095, 0.1, 0.1001]
-        .iter()
-        .enumerate()
-        .map(|(i, mse)| SweepPoint {
-            j: i + 1,
-            mse: *mse,
-        })
-        .collect();
-    assert_eq!(auto_j(&pts, 1.1, 0.01), Some(4));
-    assert_eq!(auto_j(&pts, 1.1, 0.0), Some(5));
-    assert_eq!(auto_j(&[], 1.0, 0.01), None);
 }
 
 // ----- streaming -----
