@@ -58,7 +58,10 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 /// the user fixes by resampling (FAILED_PRECONDITION); a stored model that does not decode
 /// is a bug (INTERNAL); a factorization that fails even after regularization, and bounds that
 /// no map can meet, are properties of the data (FAILED_PRECONDITION); a solver stopped at its
-/// iteration or time limit is over a limit (RESOURCE_EXHAUSTED); everything else is bad input (INVALID_ARGUMENT).
+/// iteration or time limit, and a resample output above the caller's size limit, are over a limit
+/// (RESOURCE_EXHAUSTED); everything else is bad input (INVALID_ARGUMENT), under the field the
+/// error names (`latent_dim` or `max_dim` for latent dimensions, `time` for time columns whose
+/// steps break the spline, `data` for values that overflow).
 impl From<crate::align::AlignError> for Error {
     fn from(e: crate::align::AlignError) -> Self {
         use crate::align::AlignError as A;
@@ -67,10 +70,14 @@ impl From<crate::align::AlignError> for Error {
             A::UnequalRowCounts { .. } | A::Numerical { .. } | A::Infeasible { .. } => {
                 Error::FailedPrecondition(message)
             }
-            A::SolverLimit { .. } => Error::ResourceExhausted(message),
+            A::SolverLimit { .. } | A::GridTooLarge { .. } => Error::ResourceExhausted(message),
             A::InvalidModel { .. } => Error::Internal(message),
-            A::LatentDimAboveRank { .. } | A::LatentDimZero => {
-                Error::invalid("latent_dim", message)
+            A::LatentDimAboveRank { field, .. }
+            | A::LatentDimAboveColumns { field, .. }
+            | A::LatentDimZero { field } => Error::invalid(field, message),
+            A::ColumnOverflow { .. } => Error::invalid("data", message),
+            A::TimeStepTooSmall { .. } | A::SplineNonFinite { .. } => {
+                Error::invalid("time", message)
             }
             A::TooFewRows { .. } | A::TooFewPoints { .. } => Error::invalid("rows", message),
             A::BadChunk { .. } | A::NonFinite { .. } => Error::invalid("data", message),
@@ -89,7 +96,8 @@ impl From<crate::align::AlignError> for Error {
 /// before calling the core, so what reaches this is mostly data-dependent: a training set
 /// too large for the exact GP or a kernel matrix that stays indefinite is a state the user
 /// changes (FAILED_PRECONDITION); a stored model that does not rebuild is a bug (INTERNAL);
-/// the rest is bad input (INVALID_ARGUMENT) naming the offending value.
+/// the rest is bad input (INVALID_ARGUMENT) naming the offending value, with the field once (the
+/// reason is [`crate::gp::GpError::reason`], which does not repeat it).
 impl From<crate::gp::GpError> for Error {
     fn from(e: crate::gp::GpError) -> Self {
         use crate::gp::GpError as G;
@@ -99,9 +107,9 @@ impl From<crate::gp::GpError> for Error {
                 Error::FailedPrecondition(message)
             }
             G::InvalidState { .. } => Error::Internal(message),
-            G::DimensionMismatch { what, .. } | G::NonFinite { what, .. } => {
-                Error::invalid(what, message)
-            }
+            G::DimensionMismatch { what, .. }
+            | G::NonFinite { what, .. }
+            | G::ColumnOverflow { what, .. } => Error::invalid(what, e.reason()),
             G::InvalidParameter { name, reason } => Error::invalid(name, reason),
             G::ZeroCapacity => Error::invalid("capacity", message),
             G::EmptyData => Error::invalid("dataset_ids", message),

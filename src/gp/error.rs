@@ -14,6 +14,10 @@ pub enum GpError {
     },
     /// A NaN or infinity was found in `what` at flat index `index`.
     NonFinite { what: &'static str, index: usize },
+    /// Column `column` of `what` (`inputs` or `outputs`) is finite but so spread out that its
+    /// standard deviation exceeds [`crate::gp::scale::MAX_SCALE`] (or its sum of squares
+    /// overflows `f64`), so standardized variances could not be brought back to raw units.
+    ColumnOverflow { what: &'static str, column: usize },
     /// A fit was asked for with no rows.
     EmptyData,
     /// A sparse GP was configured with a basis-vector budget of zero.
@@ -28,29 +32,54 @@ pub enum GpError {
     InvalidState { reason: String },
 }
 
+impl GpError {
+    /// The field a bad-input error is about, if it names one (`what` or `name`).
+    pub fn field(&self) -> Option<&'static str> {
+        match self {
+            GpError::DimensionMismatch { what, .. }
+            | GpError::NonFinite { what, .. }
+            | GpError::ColumnOverflow { what, .. } => Some(what),
+            GpError::InvalidParameter { name, .. } => Some(name),
+            _ => None,
+        }
+    }
+
+    /// The message without the leading field name: `Display` is `"{field}: {reason}"` for
+    /// errors with a [`GpError::field`], so a caller that reports the field separately (the
+    /// domain error does) uses this and does not repeat it.
+    pub fn reason(&self) -> String {
+        match self {
+            GpError::DimensionMismatch { expected, got, .. } => {
+                format!("expected {expected}, got {got}")
+            }
+            GpError::NonFinite { index, .. } => format!("non-finite value at index {index}"),
+            GpError::ColumnOverflow { column, .. } => format!(
+                "column {column} is too spread out: its standard deviation exceeds {:e} (or its \
+                 sum of squares overflows f64), so variances in raw units (variance x scale²) \
+                 would not be finite; rescale that column",
+                crate::gp::scale::MAX_SCALE
+            ),
+            GpError::InvalidParameter { reason, .. } => reason.clone(),
+            GpError::EmptyData => "no training rows".into(),
+            GpError::ZeroCapacity => "sparse GP capacity must be at least 1".into(),
+            GpError::TooManyRows { rows, limit } => {
+                format!("exact GP limited to {limit} rows, got {rows}; use the sparse GP")
+            }
+            GpError::NotPositiveDefinite { max_jitter } => format!(
+                "kernel matrix not positive definite even with jitter {max_jitter:e}; the \
+                 inputs are (near) duplicates at these length scales: raise noise_var or the \
+                 length scales"
+            ),
+            GpError::InvalidState { reason } => format!("invalid GP state: {reason}"),
+        }
+    }
+}
+
 impl fmt::Display for GpError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            GpError::DimensionMismatch {
-                what,
-                expected,
-                got,
-            } => write!(f, "{what}: expected {expected}, got {got}"),
-            GpError::NonFinite { what, index } => {
-                write!(f, "{what}: non-finite value at index {index}")
-            }
-            GpError::EmptyData => write!(f, "no training rows"),
-            GpError::ZeroCapacity => write!(f, "sparse GP capacity must be at least 1"),
-            GpError::InvalidParameter { name, reason } => write!(f, "{name}: {reason}"),
-            GpError::TooManyRows { rows, limit } => write!(
-                f,
-                "exact GP limited to {limit} rows, got {rows}; use the sparse GP"
-            ),
-            GpError::NotPositiveDefinite { max_jitter } => write!(
-                f,
-                "kernel matrix not positive definite even with jitter {max_jitter:e}"
-            ),
-            GpError::InvalidState { reason } => write!(f, "invalid GP state: {reason}"),
+        match self.field() {
+            Some(field) => write!(f, "{field}: {}", self.reason()),
+            None => f.write_str(&self.reason()),
         }
     }
 }

@@ -36,6 +36,26 @@ pub struct JitterPolicy {
     pub max: f64,
 }
 
+impl JitterPolicy {
+    /// `initial` and `max` finite and ≥ 0, `factor` finite (values ≤ 1.5 are raised to 1.5
+    /// by the schedule, so it always ends).
+    pub fn validate(&self) -> Result<(), GpError> {
+        for (name, v) in [
+            ("jitter.initial", self.initial),
+            ("jitter.factor", self.factor),
+            ("jitter.max", self.max),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(GpError::InvalidParameter {
+                    name,
+                    reason: format!("must be finite and >= 0, got {v}"),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Default for JitterPolicy {
     fn default() -> Self {
         Self {
@@ -46,11 +66,17 @@ impl Default for JitterPolicy {
     }
 }
 
+/// Hard ceiling on the rows of any exact-GP factorization (a fit's `max_rows`, a hyperparameter
+/// fit's subset): the kernel matrix is n² doubles, 3.2 GB at 20 000 rows, so a caller-given limit
+/// above this could only end in an aborted allocation.
+pub const MAX_EXACT_ROWS: usize = 20_000;
+
 /// Settings of an exact GP: the (frozen) kernel, the row limit and the jitter schedule.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ExactGpParams {
     pub kernel: SeArdParams,
-    /// Largest training set accepted (O(n³) time, O(n²) memory). Default 5000.
+    /// Largest training set accepted (O(n³) time, O(n²) memory). Default 5000; never more
+    /// than [`MAX_EXACT_ROWS`] whatever this says.
     pub max_rows: usize,
     pub jitter: JitterPolicy,
 }
@@ -128,7 +154,8 @@ fn factor(
     fixed: Option<f64>,
 ) -> Result<(faer::linalg::solvers::Llt<f64>, f64), GpError> {
     let n = kf.nrows();
-    let mean_diag = (0..n).map(|i| kf[(i, i)]).sum::<f64>() / n.max(1) as f64 + noise;
+    // Mean of the diagonal as a sum of d_i / n, which cannot overflow where the sum would.
+    let mean_diag = (0..n).map(|i| kf[(i, i)] / n.max(1) as f64).sum::<f64>() + noise;
     let try_with = |delta: f64| {
         let mut k = kf.clone();
         for i in 0..n {
@@ -146,16 +173,21 @@ fn factor(
     }
     // Guard against a zero or negative initial jitter (which would never grow).
     let mut rel = policy.initial.max(1e-16);
+    let mut tried = 0.0;
     while rel <= policy.max * (1.0 + 1e-12) {
         let delta = rel * mean_diag;
+        // Validated hyperparameters keep δ finite; a non-finite δ would only "succeed" on a
+        // matrix of infinities, so the schedule stops instead of reaching ∞.
+        if !delta.is_finite() {
+            break;
+        }
+        tried = delta;
         if let Some(l) = try_with(delta) {
             return Ok((l, delta));
         }
         rel *= policy.factor.max(1.5);
     }
-    Err(GpError::NotPositiveDefinite {
-        max_jitter: policy.max * mean_diag,
-    })
+    Err(GpError::NotPositiveDefinite { max_jitter: tried })
 }
 
 /// Log marginal likelihood (summed over outputs) and, if `want_grad`, its gradient w.r.t.
@@ -237,15 +269,17 @@ impl ExactGp {
         if data.rows == 0 {
             return Err(GpError::EmptyData);
         }
-        if data.rows > params.max_rows {
+        let limit = params.max_rows.min(MAX_EXACT_ROWS);
+        if data.rows > limit {
             return Err(GpError::TooManyRows {
                 rows: data.rows,
-                limit: params.max_rows,
+                limit,
             });
         }
+        params.jitter.validate()?;
         params.kernel.validate(data.n_in)?;
-        let x_scaler = Standardizer::fit(data.x, data.n_in)?;
-        let y_scaler = Standardizer::fit(data.y, data.n_out)?;
+        let x_scaler = Standardizer::fit_named("inputs", data.x, data.n_in)?;
+        let y_scaler = Standardizer::fit_named("outputs", data.y, data.n_out)?;
         let z = x_scaler.apply(data.x);
         let ys = y_scaler.apply(data.y);
         Self::build(

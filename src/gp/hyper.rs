@@ -21,7 +21,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::gp::error::GpError;
-use crate::gp::exact::{JitterPolicy, log_marginal_likelihood};
+use crate::gp::exact::{JitterPolicy, MAX_EXACT_ROWS, log_marginal_likelihood};
 use crate::gp::kernel::{Dataset, SeArdParams};
 use crate::gp::scale::Standardizer;
 
@@ -44,6 +44,10 @@ impl Default for HyperBounds {
         }
     }
 }
+
+/// Most restarts [`fit_hyperparameters`] accepts (each is a full L-BFGS run on up to
+/// `max_rows` rows; the outcome list is sized from it).
+pub const MAX_RESTARTS: usize = 1000;
 
 /// Settings of [`fit_hyperparameters`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -102,26 +106,32 @@ pub fn fit_hyperparameters(
     settings: &HyperFitSettings,
     data: &Dataset<'_>,
 ) -> Result<HyperFit, GpError> {
-    if settings.restarts == 0 {
+    if settings.restarts == 0 || settings.restarts > MAX_RESTARTS {
         return Err(GpError::InvalidParameter {
             name: "restarts",
-            reason: "must be ≥ 1".into(),
+            reason: format!("must be in 1..={MAX_RESTARTS}, got {}", settings.restarts),
         });
     }
-    if settings.max_rows == 0 {
+    if settings.max_rows == 0 || settings.max_rows > MAX_EXACT_ROWS {
         return Err(GpError::InvalidParameter {
             name: "max_rows",
-            reason: "must be ≥ 1".into(),
+            reason: format!("must be in 1..={MAX_EXACT_ROWS}, got {}", settings.max_rows),
         });
     }
+    settings.jitter.validate()?;
     if data.rows == 0 {
         return Err(GpError::EmptyData);
     }
     let bounds = settings.bounds;
-    for (name, (lo, hi)) in [
-        ("bounds.length_scale", bounds.length_scale),
-        ("bounds.signal_var", bounds.signal_var),
-        ("bounds.noise_var", bounds.noise_var),
+    use crate::gp::kernel::{LENGTH_SCALE_RANGE, NOISE_VAR_MAX, SIGNAL_VAR_RANGE};
+    for (name, (lo, hi), (min, max)) in [
+        (
+            "bounds.length_scale",
+            bounds.length_scale,
+            LENGTH_SCALE_RANGE,
+        ),
+        ("bounds.signal_var", bounds.signal_var, SIGNAL_VAR_RANGE),
+        ("bounds.noise_var", bounds.noise_var, (0.0, NOISE_VAR_MAX)),
     ] {
         if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && lo < hi) {
             return Err(GpError::InvalidParameter {
@@ -129,10 +139,18 @@ pub fn fit_hyperparameters(
                 reason: format!("need 0 < lo < hi, got ({lo}, {hi})"),
             });
         }
+        // The box must lie inside the ranges a model accepts (SeArdParams::validate), or the
+        // fit could end on hyperparameters no model can be built with.
+        if lo < min || hi > max {
+            return Err(GpError::InvalidParameter {
+                name,
+                reason: format!("({lo:e}, {hi:e}) must lie within [{min:e}, {max:e}]"),
+            });
+        }
     }
     let (d, m) = (data.n_in, data.n_out);
-    let x_scaler = Standardizer::fit(data.x, d)?;
-    let y_scaler = Standardizer::fit(data.y, m)?;
+    let x_scaler = Standardizer::fit_named("inputs", data.x, d)?;
+    let y_scaler = Standardizer::fit_named("outputs", data.y, m)?;
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let rows: Vec<usize> = if data.rows > settings.max_rows {
         let mut idx = rand::seq::index::sample(&mut rng, data.rows, settings.max_rows).into_vec();

@@ -9,6 +9,13 @@
 
 use crate::gp::error::{GpError, check_finite};
 
+/// Accepted range of each length scale ℓ_d (standardized input units, see [`SeArdParams::validate`]).
+pub const LENGTH_SCALE_RANGE: (f64, f64) = (1e-4, 1e4);
+/// Accepted range of the signal variance σ_f² (standardized output units).
+pub const SIGNAL_VAR_RANGE: (f64, f64) = (1e-6, 1e6);
+/// Largest accepted noise variance σ_n² (standardized output units); the lower end is open (> 0).
+pub const NOISE_VAR_MAX: f64 = 1e4;
+
 /// Hyperparameters of the SE-ARD kernel plus the Gaussian noise variance.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SeArdParams {
@@ -35,7 +42,19 @@ impl SeArdParams {
         self.length_scales.len()
     }
 
-    /// Checks that every hyperparameter is finite and positive and the width is `dim`.
+    /// Checks the width and that every hyperparameter lies in its documented range. The ranges
+    /// are in the model's standardized units, where inputs and outputs have unit variance and
+    /// fitted values sit near 1 (the fit's default box is ℓ ∈ [1e-2, 1e3], σ_f² ∈ [1e-3, 1e3],
+    /// σ_n² ∈ [1e-6, 10]):
+    /// * ℓ_d ∈ [1e-4, 1e4] ([`LENGTH_SCALE_RANGE`]): below, the kernel decorrelates within 1e-4
+    ///   standard deviations, i.e. it is white noise on any data set, and 1/ℓ² heads for
+    ///   overflow (ℓ = 1e-300 gives 1/ℓ² = ∞ and ∞ · 0 = NaN on the diagonal); above, it is
+    ///   constant to within 1e-8 over ±20 σ, a rank-one kernel matrix.
+    /// * σ_f² ∈ [1e-6, 1e6] ([`SIGNAL_VAR_RANGE`]): a signal a million times below or above the
+    ///   output's variance is no model of it; the bound also keeps kernel sums, the jitter
+    ///   schedule (relative to the mean diagonal) and raw-unit variances finite.
+    /// * σ_n² ∈ (0, 1e4] ([`NOISE_VAR_MAX`]): tiny noise is legitimate (noise-free data; the
+    ///   jitter schedule takes over), noise 1e4 times the output's variance explains nothing.
     pub fn validate(&self, dim: usize) -> Result<(), GpError> {
         if self.length_scales.len() != dim {
             return Err(GpError::DimensionMismatch {
@@ -44,20 +63,30 @@ impl SeArdParams {
                 got: self.length_scales.len(),
             });
         }
-        let bad = |name: &'static str, v: f64| -> Result<(), GpError> {
-            if v.is_finite() && v > 0.0 {
+        let within = |name: &'static str, v: f64, (lo, hi): (f64, f64)| -> Result<(), GpError> {
+            // A hair of slack: exp(ln(bound)) from the optimizer's log space may round past it.
+            if v.is_finite() && v >= lo * (1.0 - 1e-12) && v <= hi * (1.0 + 1e-12) {
                 Ok(())
             } else {
                 Err(GpError::InvalidParameter {
                     name,
-                    reason: format!("must be finite and > 0, got {v}"),
+                    reason: format!("must be in [{lo:e}, {hi:e}] (standardized units), got {v:e}"),
                 })
             }
         };
-        bad("signal_var", self.signal_var)?;
-        bad("noise_var", self.noise_var)?;
+        within("signal_var", self.signal_var, SIGNAL_VAR_RANGE)?;
+        if !(self.noise_var.is_finite() && self.noise_var > 0.0 && self.noise_var <= NOISE_VAR_MAX)
+        {
+            return Err(GpError::InvalidParameter {
+                name: "noise_var",
+                reason: format!(
+                    "must be in (0, {NOISE_VAR_MAX:e}] (standardized units), got {:e}",
+                    self.noise_var
+                ),
+            });
+        }
         for l in &self.length_scales {
-            bad("length_scales", *l)?;
+            within("length_scales", *l, LENGTH_SCALE_RANGE)?;
         }
         Ok(())
     }

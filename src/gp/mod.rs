@@ -32,11 +32,16 @@ pub mod sogp;
 mod tests;
 
 pub use error::GpError;
-pub use exact::{ExactGp, ExactGpParams, ExactState, JitterPolicy};
-pub use hyper::{HyperBounds, HyperFit, HyperFitSettings, RestartOutcome, fit_hyperparameters};
-pub use kernel::{Dataset, PredictOptions, Prediction, SeArdParams};
+pub use exact::{ExactGp, ExactGpParams, ExactState, JitterPolicy, MAX_EXACT_ROWS};
+pub use hyper::{
+    HyperBounds, HyperFit, HyperFitSettings, MAX_RESTARTS, RestartOutcome, fit_hyperparameters,
+};
+pub use kernel::{
+    Dataset, LENGTH_SCALE_RANGE, NOISE_VAR_MAX, PredictOptions, Prediction, SIGNAL_VAR_RANGE,
+    SeArdParams,
+};
 pub use metrics::nmse;
-pub use scale::Standardizer;
+pub use scale::{MAX_SCALE, Standardizer};
 pub use sogp::{Invariants, Sogp, SogpParams, SogpSettings, SogpState, UpdateKind};
 
 /// What every GP model of this module offers: batch prediction in raw units.

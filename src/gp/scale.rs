@@ -2,11 +2,20 @@
 
 use crate::gp::error::{GpError, check_finite, check_rows};
 
+/// Largest column scale σ a fitted standardizer accepts. Predictive variances are reported in raw
+/// units as `v · σ_y²` with `v ≤ σ_f² + σ_n² ≤ 1e6 + 1e4` ([`crate::gp::SeArdParams::validate`]),
+/// so `σ ≤ 1e150` keeps them below `1e306 < f64::MAX`; a column spread over more than 1e150 is
+/// a unit or encoding error, and is refused by name rather than turned into infinities.
+pub const MAX_SCALE: f64 = 1e150;
+
 /// z = (x − μ) / σ per column, fitted from training data.
 ///
 /// σ is the population standard deviation (divide by N, as numpy's `std` and scikit-learn's
 /// `normalize_y`). A constant column (σ ≤ 1e-12·max(1, |μ|)) gets σ = 1: it is centred but not
-/// divided, so it maps to 0 and contributes nothing to the kernel distance.
+/// divided, so it maps to 0 and contributes nothing to the kernel distance. A column whose σ
+/// exceeds [`MAX_SCALE`] or whose sum of squared deviations overflows is refused
+/// ([`GpError::ColumnOverflow`]), for inputs and outputs alike, so the exact and the sparse GP
+/// (which share this type) reject the same data with the same error.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Standardizer {
     /// Column means μ.
@@ -25,9 +34,15 @@ impl Standardizer {
     }
 
     /// Fits μ and σ from a row-major `data` matrix of `width` columns in one streaming pass
-    /// (Welford's update, O(width) memory).
+    /// (Welford's update, O(width) memory). Errors name the data `standardizer data`; models
+    /// use [`Standardizer::fit_named`].
     pub fn fit(data: &[f64], width: usize) -> Result<Self, GpError> {
-        let rows = check_rows("standardizer data", data, width)?;
+        Self::fit_named("standardizer data", data, width)
+    }
+
+    /// [`Standardizer::fit`] with errors naming the data `what` (`inputs`, `outputs`).
+    pub fn fit_named(what: &'static str, data: &[f64], width: usize) -> Result<Self, GpError> {
+        let rows = check_rows(what, data, width)?;
         if rows == 0 {
             return Err(GpError::EmptyData);
         }
@@ -41,18 +56,20 @@ impl Standardizer {
                 m2[d] += delta * (row[d] - mean[d]);
             }
         }
-        let scale = mean
-            .iter()
-            .zip(&m2)
-            .map(|(mu, s2)| {
-                let sd = (s2 / rows as f64).max(0.0).sqrt();
-                if sd <= 1e-12 * mu.abs().max(1.0) {
-                    1.0
-                } else {
-                    sd
-                }
-            })
-            .collect();
+        let mut scale = Vec::with_capacity(width);
+        for (column, (mu, s2)) in mean.iter().zip(&m2).enumerate() {
+            // Finite data overflow only here: a delta beyond f64::MAX (mean not finite) or a
+            // sum of squares beyond it (m2 = ∞, then NaN once ∞ − ∞ appears).
+            let sd = (s2 / rows as f64).max(0.0).sqrt();
+            if !(mu.is_finite() && s2.is_finite() && sd <= MAX_SCALE) {
+                return Err(GpError::ColumnOverflow { what, column });
+            }
+            scale.push(if sd <= 1e-12 * mu.abs().max(1.0) {
+                1.0
+            } else {
+                sd
+            });
+        }
         Ok(Self { mean, scale })
     }
 

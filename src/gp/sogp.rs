@@ -137,8 +137,8 @@ impl SogpParams {
         if data.rows == 0 {
             return Err(GpError::EmptyData);
         }
-        let xs = Standardizer::fit(data.x, data.n_in)?;
-        let ys = Standardizer::fit(data.y, data.n_out)?;
+        let xs = Standardizer::fit_named("inputs", data.x, data.n_in)?;
+        let ys = Standardizer::fit_named("outputs", data.y, data.n_out)?;
         let mut model = Sogp::new(self, xs, ys)?;
         model.update_batch(data.x, data.y)?;
         Ok(model)

@@ -1161,3 +1161,237 @@ fn budgeted_sparse_gp_learns_the_four_joint_wam_and_improves_with_capacity() {
     }
     assert!(scores[1] < scores[0] && scores[2] < scores[1], "{scores:?}");
 }
+
+// ----- hardening (issue 11): bad input is named, never turned into INTERNAL -----
+
+#[test]
+fn a_column_spread_over_1e300_is_refused_by_name_by_the_exact_and_the_sparse_gp_alike() {
+    let d = 3;
+    let (x, y) = synthetic(90, 60, d, 0.05);
+    let mut wide_x = x.clone();
+    for row in wide_x.chunks_exact_mut(d) {
+        row[1] *= 1e300;
+    }
+    let mut wide_y = y.clone();
+    for row in wide_y.chunks_exact_mut(3) {
+        row[0] *= 1e300;
+    }
+    for (xs, ys, what, column) in [(&wide_x, &y, "inputs", 1), (&x, &wide_y, "outputs", 0)] {
+        let data = Dataset::new(xs, d, ys, 3).unwrap();
+        let expected = GpError::ColumnOverflow { what, column };
+        let exact = ExactGpParams::new(kernel(d)).fit(&data).unwrap_err();
+        let sparse = SogpParams {
+            kernel: kernel(d),
+            settings: SogpSettings::with_capacity(20),
+        }
+        .fit(&data)
+        .unwrap_err();
+        let hyper = fit_hyperparameters(&HyperFitSettings::default(), &data).unwrap_err();
+        assert_eq!(exact, expected);
+        assert_eq!(sparse, expected);
+        assert_eq!(hyper, expected);
+        match crate::error::Error::from(exact) {
+            crate::error::Error::InvalidArgument { field, reason } => {
+                assert_eq!(field, what);
+                assert!(reason.starts_with(&format!("column {column} ")), "{reason}");
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+}
+
+#[test]
+fn an_output_column_spread_over_1e100_still_gives_finite_predictions_in_raw_units() {
+    // Below MAX_SCALE = 1e150 the standardization is exact and variance · σ_y² ≤ ~1e200.
+    let d = 2;
+    let (x, mut y) = synthetic(91, 80, d, 0.05);
+    for row in y.chunks_exact_mut(3) {
+        row[2] *= 1e100;
+    }
+    let data = Dataset::new(&x, d, &y, 3).unwrap();
+    let gp = ExactGpParams::new(kernel(d)).fit(&data).unwrap();
+    let p = gp.predict(&x[..4 * d], NOISY).unwrap();
+    assert!(p.mean.iter().chain(&p.variance).all(|v| v.is_finite()));
+    // Training rows are reproduced to the noise level: |error| < 1 output std (1e100 scale).
+    let sd = gp.scalers().1.scale[2];
+    for r in 0..4 {
+        assert!((p.mean[r * 3 + 2] - y[r * 3 + 2]).abs() < sd, "row {r}");
+    }
+}
+
+#[test]
+fn hyperparameters_outside_their_ranges_are_refused_naming_the_field() {
+    let d = 2;
+    let (x, y) = synthetic(92, 40, d, 0.05);
+    let data = Dataset::new(&x, d, &y, 3).unwrap();
+    let cases = [
+        (
+            SeArdParams {
+                length_scales: vec![1e-300, 1.0],
+                ..kernel(d)
+            },
+            "length_scales",
+        ),
+        (
+            SeArdParams {
+                signal_var: 1e308,
+                ..kernel(d)
+            },
+            "signal_var",
+        ),
+        (
+            SeArdParams {
+                noise_var: 1e5,
+                ..kernel(d)
+            },
+            "noise_var",
+        ),
+        (
+            SeArdParams {
+                length_scales: vec![1.0, 1e5],
+                ..kernel(d)
+            },
+            "length_scales",
+        ),
+    ];
+    for (k, field) in cases {
+        let exact = ExactGpParams::new(k.clone()).fit(&data).unwrap_err();
+        let sparse = SogpParams {
+            kernel: k,
+            settings: SogpSettings::with_capacity(10),
+        }
+        .fit(&data)
+        .unwrap_err();
+        for e in [exact, sparse] {
+            assert!(
+                matches!(&e, GpError::InvalidParameter { name, .. } if *name == field),
+                "{e:?}"
+            );
+            assert!(e.to_string().contains("standardized units"), "{e}");
+        }
+    }
+    // The ends of the ranges are accepted and give finite predictions.
+    for k in [
+        SeArdParams {
+            length_scales: vec![1e-4, 1e4],
+            signal_var: 1e6,
+            noise_var: 1e4,
+        },
+        SeArdParams {
+            length_scales: vec![1e4, 1e-4],
+            signal_var: 1e-6,
+            noise_var: 1e-300,
+        },
+    ] {
+        let gp = ExactGpParams::new(k).fit(&data).unwrap();
+        let p = gp.predict(&x[..2 * d], NOISY).unwrap();
+        assert!(p.mean.iter().chain(&p.variance).all(|v| v.is_finite()));
+    }
+}
+
+#[test]
+fn a_jitter_schedule_up_to_f64_max_stops_at_a_finite_jitter() {
+    // Duplicated inputs without noise need jitter; a schedule whose maximum is f64::MAX must
+    // still end with a finite δ (it succeeds long before), and a non-finite policy is refused.
+    let x = vec![0.5; 20 * 2];
+    let y: Vec<f64> = (0..20).map(|i| i as f64).collect();
+    let data = Dataset::new(&x, 2, &y, 1).unwrap();
+    let k = SeArdParams {
+        signal_var: 1.0,
+        length_scales: vec![1.0, 1.0],
+        noise_var: 1e-300,
+    };
+    let wide = ExactGpParams {
+        jitter: JitterPolicy {
+            initial: 1e-10,
+            factor: 10.0,
+            max: f64::MAX,
+        },
+        ..ExactGpParams::new(k.clone())
+    };
+    let gp = wide.fit(&data).unwrap();
+    assert!(
+        gp.jitter() > 0.0 && gp.jitter().is_finite(),
+        "{}",
+        gp.jitter()
+    );
+    let nan = ExactGpParams {
+        jitter: JitterPolicy {
+            max: f64::NAN,
+            ..JitterPolicy::default()
+        },
+        ..ExactGpParams::new(k)
+    };
+    assert!(matches!(
+        nan.fit(&data).unwrap_err(),
+        GpError::InvalidParameter {
+            name: "jitter.max",
+            ..
+        }
+    ));
+}
+
+#[test]
+fn a_field_named_error_states_its_field_once_in_the_domain_error() {
+    let d = 2;
+    let bad = Standardizer {
+        mean: vec![0.0; d],
+        scale: vec![f64::NAN, 1.0],
+    };
+    let e = SogpParams {
+        kernel: kernel(d),
+        settings: SogpSettings::with_capacity(5),
+    }
+    .empty(bad, Standardizer::identity(3))
+    .unwrap_err();
+    let domain = crate::error::Error::from(e);
+    assert_eq!(
+        domain.to_string(),
+        "standardizer scale: non-finite value at index 0"
+    );
+}
+
+#[test]
+fn caller_given_sizes_are_bounded_before_they_size_an_allocation() {
+    let d = 2;
+    let (x, y) = synthetic(93, 30, d, 0.05);
+    let data = Dataset::new(&x, d, &y, 3).unwrap();
+    for (settings, name) in [
+        (
+            HyperFitSettings {
+                restarts: usize::MAX,
+                ..HyperFitSettings::default()
+            },
+            "restarts",
+        ),
+        (
+            HyperFitSettings {
+                max_rows: usize::MAX,
+                ..HyperFitSettings::default()
+            },
+            "max_rows",
+        ),
+    ] {
+        let e = fit_hyperparameters(&settings, &data).unwrap_err();
+        assert!(
+            matches!(&e, GpError::InvalidParameter { name: n, .. } if *n == name),
+            "{e:?}"
+        );
+    }
+    // An exact GP's max_rows above the hard ceiling is capped at it, before any n² matrix.
+    let n = MAX_EXACT_ROWS + 1;
+    let big_x: Vec<f64> = (0..n).map(|i| i as f64).collect();
+    let big_y = vec![0.0; n];
+    let big = Dataset::new(&big_x, 1, &big_y, 1).unwrap();
+    let params = ExactGpParams {
+        max_rows: usize::MAX,
+        ..ExactGpParams::new(kernel(1))
+    };
+    assert_eq!(
+        params.fit(&big).unwrap_err(),
+        GpError::TooManyRows {
+            rows: n,
+            limit: MAX_EXACT_ROWS
+        }
+    );
+}
