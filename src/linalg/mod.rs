@@ -6,17 +6,22 @@
 //!   sign convention.
 //! * [`solve`]: regularized symmetric positive-definite solves (Cholesky, LU fallback); never an
 //!   explicit inverse.
+//! * [`pool`]: a fixed set of threads for matrix work ([`ComputePool`], [`pool::global`]):
+//!   faer keeps a per-thread packing buffer of 2 · L3 (960 MiB of address space on the build
+//!   machine), so the number of threads that multiply matrices must be bounded.
 //! * [`Matrix`]: a plain-data, row-major matrix used in fitted-model structs (easy to convert to
 //!   protobuf or numpy bytes), with conversions to and from `faer::Mat`.
 
 pub mod eigen;
 pub mod matrix;
 pub mod moments;
+pub mod pool;
 pub mod solve;
 
 pub use eigen::{SortedEigen, sorted_symmetric_eigen};
 pub use matrix::Matrix;
 pub use moments::{ChunkError, Moments, ProjectedSkewness};
+pub use pool::ComputePool;
 pub use solve::{SolveError, condition_number, spd_solve};
 
 #[cfg(test)]

@@ -214,3 +214,42 @@ fn the_first_column_whose_squares_overflow_is_named_and_finite_columns_are_not()
     // 1e150 with ±1 signs: σ = 1e150 exactly (to rounding).
     assert!((ok.std()[1] / 1e150 - 1.0).abs() < 1e-12);
 }
+
+#[test]
+fn the_compute_pool_runs_every_job_on_its_fixed_threads_and_contains_panics() {
+    let pool = ComputePool::new(2);
+    assert_eq!(pool.threads(), 2);
+    let names: Vec<String> = (0..16)
+        .map(|i| {
+            pool.run(move || {
+                let s = Mat::<f64>::from_fn(40, 40, |r, c| ((r * 7 + c * 3 + i) % 11) as f64);
+                let p = s.transpose() * &s;
+                assert!(p[(0, 0)] >= 0.0);
+                std::thread::current().name().unwrap_or("").to_string()
+            })
+            .unwrap()
+        })
+        .collect();
+    let mut distinct = names.clone();
+    distinct.sort();
+    distinct.dedup();
+    assert!(distinct.len() <= 2, "{distinct:?}");
+    assert!(
+        distinct.iter().all(|n| n.starts_with("mantra-compute-")),
+        "{distinct:?}"
+    );
+    let err = pool.run(|| -> u32 { panic!("bad job") }).unwrap_err();
+    assert_eq!(err, "bad job");
+    // The worker survived the panic.
+    assert_eq!(pool.run(|| 7).unwrap(), 7);
+    // submit delivers on the worker; dropping the pool drains the queue first.
+    let (tx, rx) = std::sync::mpsc::channel();
+    for i in 0..5 {
+        let tx = tx.clone();
+        pool.submit(move || i * i, move |r| tx.send(r.unwrap()).unwrap());
+    }
+    drop(pool);
+    let mut got: Vec<i32> = rx.try_iter().collect();
+    got.sort();
+    assert_eq!(got, [0, 1, 4, 9, 16]);
+}
