@@ -1060,14 +1060,18 @@ impl Sogp {
         let (d, m) = (state.n_in, state.n_out);
         let b = state.basis.len() / d.max(1);
         let whitened = !state.chol.is_empty();
+        // b² from a stored (client-uploadable) snapshot: checked, so a huge b cannot wrap.
+        let Some(bb) = b.checked_mul(b) else {
+            return Err(invalid(format!("{b} basis vectors: b² overflows")));
+        };
         if state.basis.len() != b * d
             || state.alpha.len() != b * m
-            || state.c.len() != b * b
-            || state.q.len() != b * b
+            || state.c.len() != bb
+            || state.q.len() != bb
             || (whitened
-                && (state.chol.len() != b * b
+                && (state.chol.len() != bb
                     || state.beta.len() != b * m
-                    || state.sigma.len() != b * b
+                    || state.sigma.len() != bb
                     || state.p_diag.len() != b))
         {
             return Err(invalid(format!(
