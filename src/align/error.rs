@@ -186,11 +186,19 @@ impl fmt::Display for AlignError {
                 rows,
                 cols,
                 max_values,
-            } => write!(
-                f,
-                "{field} asks for {rows} output rows x {cols} columns, more than the limit of \
-                 {max_values} values"
-            ),
+            } => {
+                // `rows` saturates at u64::MAX (times of 1e300, rates of 1e300 Hz).
+                let rows = if *rows == u64::MAX {
+                    format!("more than {:e}", u64::MAX as f64)
+                } else {
+                    rows.to_string()
+                };
+                write!(
+                    f,
+                    "{field} asks for {rows} output rows x {cols} columns, more than the limit \
+                     of {max_values} values"
+                )
+            }
             TooFewPoints { needed, got } => write!(
                 f,
                 "cubic-spline resampling needs at least {needed} samples, got {got}"

@@ -419,6 +419,11 @@ fn times_reaching_1e300_are_refused_instead_of_overflowing_a_capacity() {
         matches!(err, AlignError::GridTooLarge { rows: u64::MAX, .. }),
         "{err:?}"
     );
+    assert!(
+        err.to_string()
+            .contains("asks for more than 1.8446744073709552e19 output rows"),
+        "{err}"
+    );
     // On the data's own times the steps of 1e300 square past f64::MAX inside the spline: that
     // is named as the time column's fault, never as NaN in the data.
     let times: Vec<f64> = (0..10).map(|k| k as f64 * 1e300).collect();
