@@ -194,3 +194,62 @@ fn projected_skewness_of_an_exponential_latent_is_close_to_two() {
     // Flipping the direction flips the skewness; sampling error of skew at N = 2e5 is ≈ 0.03.
     assert!((sk.skewness()[0] + 2.0).abs() < 0.15, "{:?}", sk.skewness());
 }
+
+#[test]
+fn the_first_column_whose_squares_overflow_is_named_and_finite_columns_are_not() {
+    // Column 1 holds values of 1e200: (1e200)² = ∞ in the co-moment; 1e150 still squares fine.
+    let rows: Vec<f64> = (0..50)
+        .flat_map(|i| {
+            let s = if i % 2 == 0 { 1.0 } else { -1.0 };
+            [i as f64, s * 1e200, s * 1e150]
+        })
+        .collect();
+    let mut m = Moments::new(3);
+    m.push_chunk(&rows).unwrap();
+    assert_eq!(m.overflowed_column(), Some(1));
+    let mut ok = Moments::new(2);
+    let finite: Vec<f64> = rows.chunks_exact(3).flat_map(|r| [r[0], r[2]]).collect();
+    ok.push_chunk(&finite).unwrap();
+    assert_eq!(ok.overflowed_column(), None);
+    // 1e150 with ±1 signs: σ = 1e150 exactly (to rounding).
+    assert!((ok.std()[1] / 1e150 - 1.0).abs() < 1e-12);
+}
+
+#[test]
+fn the_compute_pool_runs_every_job_on_its_fixed_threads_and_contains_panics() {
+    let pool = ComputePool::new(2);
+    assert_eq!(pool.threads(), 2);
+    let names: Vec<String> = (0..16)
+        .map(|i| {
+            pool.run(move || {
+                let s = Mat::<f64>::from_fn(40, 40, |r, c| ((r * 7 + c * 3 + i) % 11) as f64);
+                let p = s.transpose() * &s;
+                assert!(p[(0, 0)] >= 0.0);
+                std::thread::current().name().unwrap_or("").to_string()
+            })
+            .unwrap()
+        })
+        .collect();
+    let mut distinct = names.clone();
+    distinct.sort();
+    distinct.dedup();
+    assert!(distinct.len() <= 2, "{distinct:?}");
+    assert!(
+        distinct.iter().all(|n| n.starts_with("mantra-compute-")),
+        "{distinct:?}"
+    );
+    let err = pool.run(|| -> u32 { panic!("bad job") }).unwrap_err();
+    assert_eq!(err, "bad job");
+    // The worker survived the panic.
+    assert_eq!(pool.run(|| 7).unwrap(), 7);
+    // submit delivers on the worker; dropping the pool drains the queue first.
+    let (tx, rx) = std::sync::mpsc::channel();
+    for i in 0..5 {
+        let tx = tx.clone();
+        pool.submit(move || i * i, move |r| tx.send(r.unwrap()).unwrap());
+    }
+    drop(pool);
+    let mut got: Vec<i32> = rx.try_iter().collect();
+    got.sort();
+    assert_eq!(got, [0, 1, 4, 9, 16]);
+}
