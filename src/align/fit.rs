@@ -6,8 +6,8 @@
 //! * paired methods (`direct`, `bounded`, `sparse`): the held-out sweep's suggestion
 //!   ([`super::sweep`], whose module docs state the rule);
 //! * unpaired methods (`rough`, `rough-bounded`): there is no held-out error without pairs, so
-//!   the smallest `J ≤ min(rank_s, rank_t)` keeping [`ROUGH_AUTO_VARIANCE`] of the
-//!   standardized variance on both sides.
+//!   [`rough_auto_j`] with [`ROUGH_AUTO_VARIANCE`]: the smallest `J ≤ min(rank_s, rank_t)`
+//!   keeping that share of the standardized variance on both sides.
 
 use super::constrained::{
     ConstraintParams, SolverReport, fit_direct_constrained, fit_rough_bounded_with_pcas,
@@ -17,11 +17,8 @@ use super::direct::{DirectParams, fit_direct};
 use super::error::{AlignError, Result, Side};
 use super::model::{AlignmentModel, Method, SignPolicy};
 use super::pca::{PcaModel, PcaParams};
-use super::rough::{RoughParams, fit_rough_with_pcas};
+use super::rough::{ROUGH_AUTO_VARIANCE, RoughParams, fit_rough_with_pcas, rough_auto_j};
 use super::sweep::{SweepParams, sweep_direct};
-
-/// Rough `auto`: the fraction of the standardized variance both sides must keep.
-pub const ROUGH_AUTO_VARIANCE: f64 = 0.99;
 
 /// The latent dimension of a fit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -81,27 +78,18 @@ pub struct Fitted {
     pub report: Option<SolverReport>,
 }
 
-/// Smallest `J ≤ min(rank)` keeping [`ROUGH_AUTO_VARIANCE`] of the variance on both sides.
-pub fn rough_auto_j(ps: &PcaModel, pt: &PcaModel) -> usize {
-    let max = ps.rank.min(pt.rank).max(1);
-    (1..=max)
-        .find(|&j| {
-            ps.explained_variance(j) >= ROUGH_AUTO_VARIANCE
-                && pt.explained_variance(j) >= ROUGH_AUTO_VARIANCE
-        })
-        .unwrap_or(max)
-}
-
 /// Fits `spec.method` on `data` (see the module docs for `auto`).
 pub fn fit(data: FitData<'_>, spec: &FitSpec) -> Result<Fitted> {
     if let LatentDim::Fixed(0) = spec.latent_dim {
-        return Err(AlignError::LatentDimZero);
+        return Err(AlignError::LatentDimZero {
+            field: "latent_dim",
+        });
     }
     if spec.method.is_rough() {
         let ps = PcaModel::fit(data.source, &spec.pca, Side::Source)?;
         let pt = PcaModel::fit(data.target, &spec.pca, Side::Target)?;
         let (j, auto) = match spec.latent_dim {
-            LatentDim::Auto => (rough_auto_j(&ps, &pt), true),
+            LatentDim::Auto => (rough_auto_j(&ps, &pt, ROUGH_AUTO_VARIANCE), true),
             LatentDim::Fixed(j) => (j, false),
         };
         let mut params = RoughParams::new(j, spec.sign_policy);

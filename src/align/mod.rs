@@ -39,7 +39,7 @@ pub use constrained::{
 pub use data::{FnPairedSource, FnSource, PairedSlices, PairedSource, RowSource, SliceSource};
 pub use direct::{DirectParams, fit_direct, fit_direct_from_moments, joint_moments};
 pub use error::{AlignError, Result, Side};
-pub use fit::{FitData, FitSpec, Fitted, LatentDim, ROUGH_AUTO_VARIANCE, fit, rough_auto_j};
+pub use fit::{FitData, FitSpec, Fitted, LatentDim, fit};
 pub use model::{AlignmentModel, InverseKind, Method, SignPolicy, Transformer};
 pub use pca::{PcaModel, PcaParams};
 pub use resample::{DEFAULT_MAX_VALUES, Grid, Resampled, resample, resample_limited};
