@@ -9,7 +9,8 @@
 //! `h_i = x_{i+1} − x_i`, the interior equations
 //! `h_{i−1} M_{i−1} + 2(h_{i−1} + h_i) M_i + h_i M_{i+1} = 6(Δ_i − Δ_{i−1})` plus the two
 //! not-a-knot equations are reduced to a diagonally dominant tridiagonal system in
-//! `M_1 … M_{n−2}` (eliminating `M_0` and `M_{n−1}`), solved once for all columns (Thomas).
+//! `M_1 … M_{n−2}` (eliminating `M_0` and `M_{n−1}`), solved once for all columns (Thomas);
+//! the spline is the crate's one, [`crate::linalg::spline`].
 //!
 //! # Rules
 //!
@@ -23,6 +24,7 @@
 
 use super::error::{AlignError, Result, Side};
 use super::pca::check_chunk;
+use crate::linalg::spline::NotAKnot;
 
 /// The grid to resample onto.
 #[derive(Debug, Clone, PartialEq)]
@@ -95,7 +97,11 @@ pub fn resample(data: &[f64], cols: usize, time_col: usize, grid: &Grid) -> Resu
             data_end: t1,
         });
     }
-    let spline = NotAKnot::new(&t);
+    // The checks above are the spline's own preconditions, so this cannot fail.
+    let spline = NotAKnot::new(&t).map_err(|e| AlignError::InvalidParameter {
+        name: "time",
+        reason: e.to_string(),
+    })?;
     let mut out = vec![0.0; times.len() * cols];
     let mut second = vec![0.0; n];
     let mut y = vec![0.0; n];
@@ -124,91 +130,4 @@ pub fn resample(data: &[f64], cols: usize, time_col: usize, grid: &Grid) -> Resu
         cols,
         clipped,
     })
-}
-
-/// Factorized not-a-knot system for fixed knots.
-struct NotAKnot<'a> {
-    x: &'a [f64],
-    h: Vec<f64>,
-    /// Tridiagonal system on M_1..M_{n-2}: sub, diag (after elimination), super.
-    sub: Vec<f64>,
-    cprime: Vec<f64>,
-    denom: Vec<f64>,
-}
-
-impl<'a> NotAKnot<'a> {
-    fn new(x: &'a [f64]) -> Self {
-        let n = x.len();
-        let h: Vec<f64> = x.windows(2).map(|w| w[1] - w[0]).collect();
-        let m = n - 2;
-        let mut sub = vec![0.0; m];
-        let mut diag = vec![0.0; m];
-        let mut sup = vec![0.0; m];
-        for k in 0..m {
-            let i = k + 1;
-            sub[k] = h[i - 1];
-            diag[k] = 2.0 * (h[i - 1] + h[i]);
-            sup[k] = h[i];
-        }
-        // M_0 = ((h0+h1) M_1 − h0 M_2) / h1 substituted into the first interior row.
-        let (h0, h1) = (h[0], h[1]);
-        diag[0] = (h0 + h1) * (h0 + 2.0 * h1) / h1;
-        sup[0] = (h1 * h1 - h0 * h0) / h1;
-        // M_{n−1} = ((a+b) M_{n−2} − b M_{n−3}) / a with a = h_{n−3}, b = h_{n−2}.
-        let (a, b) = (h[n - 3], h[n - 2]);
-        diag[m - 1] = (a + b) * (2.0 * a + b) / a;
-        sub[m - 1] = (a * a - b * b) / a;
-        let mut cprime = vec![0.0; m];
-        let mut denom = vec![0.0; m];
-        for k in 0..m {
-            let d = diag[k] - if k > 0 { sub[k] * cprime[k - 1] } else { 0.0 };
-            denom[k] = d;
-            cprime[k] = if k + 1 < m { sup[k] / d } else { 0.0 };
-        }
-        Self {
-            x,
-            h,
-            sub,
-            cprime,
-            denom,
-        }
-    }
-
-    fn second_derivatives(&self, y: &[f64], mm: &mut [f64]) {
-        let n = y.len();
-        let m = n - 2;
-        let h = &self.h;
-        let mut dprime = vec![0.0; m];
-        for k in 0..m {
-            let i = k + 1;
-            let r = 6.0 * ((y[i + 1] - y[i]) / h[i] - (y[i] - y[i - 1]) / h[i - 1]);
-            let prev = if k > 0 {
-                self.sub[k] * dprime[k - 1]
-            } else {
-                0.0
-            };
-            dprime[k] = (r - prev) / self.denom[k];
-        }
-        for k in (0..m).rev() {
-            let next = if k + 1 < m {
-                self.cprime[k] * mm[k + 2]
-            } else {
-                0.0
-            };
-            mm[k + 1] = dprime[k] - next;
-        }
-        let (h0, h1) = (h[0], h[1]);
-        mm[0] = ((h0 + h1) * mm[1] - h0 * mm[2]) / h1;
-        let (a, b) = (h[n - 3], h[n - 2]);
-        mm[n - 1] = ((a + b) * mm[n - 2] - b * mm[n - 3]) / a;
-    }
-
-    fn eval(&self, y: &[f64], mm: &[f64], i: usize, x: f64) -> f64 {
-        let h = self.h[i];
-        let (a, b) = (self.x[i + 1] - x, x - self.x[i]);
-        mm[i] * a * a * a / (6.0 * h)
-            + mm[i + 1] * b * b * b / (6.0 * h)
-            + (y[i] / h - mm[i] * h / 6.0) * a
-            + (y[i + 1] / h - mm[i + 1] * h / 6.0) * b
-    }
 }

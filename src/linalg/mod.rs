@@ -6,6 +6,8 @@
 //!   sign convention.
 //! * [`solve`]: regularized symmetric positive-definite solves (Cholesky, LU fallback); never an
 //!   explicit inverse.
+//! * [`spline`]: the one not-a-knot cubic spline (value, first and second derivative), used
+//!   by resampling and by joint trajectories.
 //! * [`Matrix`]: a plain-data, row-major matrix used in fitted-model structs (easy to convert to
 //!   protobuf or numpy bytes), with conversions to and from `faer::Mat`.
 
@@ -13,11 +15,13 @@ pub mod eigen;
 pub mod matrix;
 pub mod moments;
 pub mod solve;
+pub mod spline;
 
 pub use eigen::{SortedEigen, sorted_symmetric_eigen};
 pub use matrix::Matrix;
 pub use moments::{ChunkError, Moments, ProjectedSkewness};
 pub use solve::{SolveError, condition_number, spd_solve};
+pub use spline::{CubicSpline, NotAKnot, SplineError};
 
 #[cfg(test)]
 mod tests;

@@ -39,6 +39,12 @@ pub trait ForwardModel {
     fn position(&self, q: &[f64]) -> [f64; 3];
     /// Position Jacobian ∂x/∂q, 3 rows of length n.
     fn jacobian(&self, q: &[f64]) -> [Vec<f64>; 3];
+    /// The plant's measured sample `(q, x)` of the current control tick, shown once per tick
+    /// by [`crate::robot::record_with_model`] before the controller asks about the tick. A
+    /// model that learns online (a served GP) may learn from it; the default ignores it, as
+    /// the analytic chain does. It takes `&self` like the queries: a learning model keeps
+    /// its state behind interior mutability.
+    fn observe(&self, _q: &[f64], _x: [f64; 3]) {}
 }
 
 impl ForwardModel for Chain {

@@ -11,6 +11,8 @@
 //! - [`control`]: resolved-rate IK + inverse-dynamics PD controllers, generic over a
 //!   [`ForwardModel`] so a learned model can replace the analytic kinematics.
 //! - [`tasks`]: trefoil knot, Gerono figure eight, quasi-random joint motion.
+//! - [`trajectory`]: a cubic-spline joint trajectory through given rows ([`JointTrajectory`]),
+//!   clamped to the joint limits.
 //! - [`record`](mod@record): simulate an arm doing a task and return the data set rows (pure, no I/O).
 //!
 //! Units are SI throughout (m, rad, s, kg, N·m). Gravity is (0, 0, −9.81) m/s² in the base frame.
@@ -23,6 +25,7 @@ pub mod dynamics;
 pub mod math;
 pub mod record;
 pub mod tasks;
+pub mod trajectory;
 
 pub use arms::{
     MASTER_CONTROL_HZ, WAM_CONTROL_HZ, master, master_start_posture, master_trefoil, wam,
@@ -37,6 +40,7 @@ pub use tasks::{
     CartesianPath, CartesianRef, FigureEight, JointPath, JointRef, JointSines, JointSinesParams,
     Task, Trefoil,
 };
+pub use trajectory::{ClampCount, JointTrajectory};
 
 use std::fmt;
 

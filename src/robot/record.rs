@@ -12,6 +12,13 @@
 //! sample and column, drawn from a ChaCha8 generator seeded with [`RecordConfig::seed`]:
 //! σ_q = 1e-4 rad, σ_dq = 1e-3 rad/s, σ_ddq = 1e-2 rad/s², σ_τ = 1e-2 N·m, σ_x = 1e-4 m. Time is
 //! not perturbed. The controller always sees the true state.
+//!
+//! **Learning models.** At the start of every tick, before the controller asks its
+//! [`ForwardModel`] about that tick, the model is shown the tick's *measured* sample
+//! `(q_k, x_k)` (the recorded, noisy values) through [`ForwardModel::observe`], so a model
+//! that learns online sees exactly what the data set records. The noise of a row is drawn
+//! before the controller runs, in the same order as the columns, so recordings are unchanged
+//! by the hook.
 
 use crate::robot::chain::Chain;
 use crate::robot::control::{
@@ -112,6 +119,9 @@ pub struct Recording {
     pub max_limit_violation: f64,
     /// Control ticks at which a torque was clipped at its limit.
     pub saturated_steps: usize,
+    /// RMS over all samples and joints of the true joint position minus the controller's
+    /// desired position q_d (rad): how well the plant followed its joint reference.
+    pub joint_rmse: f64,
 }
 
 impl Recording {
@@ -176,10 +186,9 @@ pub fn record_with_model(
             reason: "need control_hz > 0 and substeps ≥ 1".into(),
         });
     }
-    let q_start = match task {
-        Task::JointSines(j) => j.q0.clone(),
-        _ => cfg.q_start.clone(),
-    };
+    let q_start = task
+        .joint_start()
+        .map_or_else(|| cfg.q_start.clone(), <[f64]>::to_vec);
     check_len("q_start", &q_start, n)?;
     let dt = 1.0 / cfg.control_hz;
     let gains = match &cfg.gains {
@@ -219,6 +228,8 @@ pub fn record_with_model(
     let mut max_error: f64 = 0.0;
     let mut max_limit_violation: f64 = 0.0;
     let mut saturated_steps = 0;
+    let mut sq_joint_err = 0.0;
+    let mut noise_row = vec![0.0; cols - 1];
 
     let mut task_ctl = match task.cartesian() {
         Some(_) => Some(TaskSpaceController::new(
@@ -235,9 +246,21 @@ pub fn record_with_model(
     let report_every = (rows / 100).max(1);
     for k in 0..rows {
         let t = k as f64 * dt;
-        let (cmd, x_ref) = match (task, task_ctl.as_mut()) {
-            (Task::JointSines(js), _) => {
-                let cmd = joint_ctl.step(js, t, &q, &qd)?;
+        // the row's noise, blocks q, dq, ddq, tau (n each), then x (3)
+        if let Some(nd) = &normals {
+            for (j, v) in noise_row.iter_mut().enumerate() {
+                *v = nd[(j / n).min(4)].sample(&mut rng);
+            }
+        }
+        let x = chain.ee_unchecked(&q).p;
+        {
+            let q_meas: Vec<f64> = q.iter().zip(&noise_row).map(|(a, e)| a + e).collect();
+            let x_meas: [f64; 3] = std::array::from_fn(|i| x[i] + noise_row[4 * n + i]);
+            model.observe(&q_meas, x_meas);
+        }
+        let (cmd, x_ref) = match (task.joint(), task_ctl.as_mut()) {
+            (Some(path), _) => {
+                let cmd = joint_ctl.step(path, t, &q, &qd)?;
                 let x_ref = chain.ee_position(&cmd.q_d)?;
                 (cmd, x_ref)
             }
@@ -259,8 +282,12 @@ pub fn record_with_model(
             saturated_steps += 1;
         }
         let qdd = chain.forward_dynamics_unchecked(&q, &qd, &cmd.tau)?;
-        let x = chain.ee_unchecked(&q).p;
         let e = norm(sub(x, x_ref));
+        sq_joint_err += q
+            .iter()
+            .zip(&cmd.q_d)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f64>();
         sq_err += e * e;
         max_error = max_error.max(e);
         max_limit_violation = max_limit_violation.max(chain.limit_violation(&q));
@@ -272,11 +299,9 @@ pub fn record_with_model(
         data.extend_from_slice(&qdd);
         data.extend_from_slice(&cmd.tau);
         data.extend_from_slice(&x);
-        if let Some(nd) = &normals {
-            let row = &mut data[start + 1..];
-            // blocks q, dq, ddq, tau (n each), then x (3)
-            for (j, v) in row.iter_mut().enumerate() {
-                *v += nd[(j / n).min(4)].sample(&mut rng);
+        if normals.is_some() {
+            for (v, e) in data[start + 1..].iter_mut().zip(&noise_row) {
+                *v += e;
             }
         }
 
@@ -294,6 +319,11 @@ pub fn record_with_model(
     } else {
         0.0
     };
+    let joint_rmse = if rows > 0 {
+        (sq_joint_err / (rows * n) as f64).sqrt()
+    } else {
+        0.0
+    };
     Ok(Recording {
         columns,
         data,
@@ -302,6 +332,7 @@ pub fn record_with_model(
         max_error,
         max_limit_violation,
         saturated_steps,
+        joint_rmse,
     })
 }
 
@@ -309,8 +340,9 @@ pub fn record_with_model(
 mod tests {
     use super::*;
     use crate::robot::{
-        FigureEight, JointSines, JointSinesParams, MASTER_CONTROL_HZ, WAM_CONTROL_HZ, master,
-        master_start_posture, master_trefoil, wam, wam_start_posture, wam_trefoil,
+        FigureEight, JointSines, JointSinesParams, JointTrajectory, MASTER_CONTROL_HZ,
+        WAM_CONTROL_HZ, master, master_start_posture, master_trefoil, wam, wam_start_posture,
+        wam_trefoil,
     };
 
     /// Trefoil tracking bound (m): the target of the issue is 2 mm; measured ≈ 0.01 mm.
@@ -567,6 +599,79 @@ mod tests {
         )
         .unwrap();
         assert!((biased.rmse - 1e-3).abs() < 1e-4, "rmse {}", biased.rmse);
+    }
+
+    /// 1 mm, the bound of the issue; measured ≈ see the test's output.
+    const REPLAY_BOUND: f64 = 1e-3;
+
+    #[test]
+    fn a_recorded_trefoil_followed_as_a_joint_trajectory_reproduces_the_hand_motion_within_1_mm() {
+        let chain = wam();
+        let q0 = wam_start_posture();
+        let tr = wam_trefoil(&chain, &q0).unwrap();
+        let cfg = RecordConfig::new(9.0, WAM_CONTROL_HZ, q0.clone()).without_noise();
+        let original = record(&chain, &Task::Trefoil(tr), &cfg, |_| {}).unwrap();
+        // its (t, q) rows are the first 1 + n columns of every row
+        let traj = JointTrajectory::from_rows(&chain, &original.data, original.cols()).unwrap();
+        assert_eq!(traj.clamped().samples, 0);
+        let replay_cfg = RecordConfig::new(9.0, WAM_CONTROL_HZ, vec![]).without_noise();
+        let replay = record(&chain, &Task::JointTrajectory(traj), &replay_cfg, |_| {}).unwrap();
+        assert_eq!(replay.rows, original.rows);
+        let x = original.column_index("x").unwrap();
+        let mut worst: f64 = 0.0;
+        for r in 0..original.rows {
+            let (a, b) = (original.row(r).unwrap(), replay.row(r).unwrap());
+            assert_eq!(a[0], b[0]);
+            let d = ((a[x] - b[x]).powi(2)
+                + (a[x + 1] - b[x + 1]).powi(2)
+                + (a[x + 2] - b[x + 2]).powi(2))
+            .sqrt();
+            worst = worst.max(d);
+        }
+        println!(
+            "trefoil replayed as a joint trajectory: max hand deviation {:.4} mm, joint RMSE              {:.3e} rad",
+            worst * 1e3,
+            replay.joint_rmse
+        );
+        assert!(worst < REPLAY_BOUND, "max deviation {worst} m");
+        assert_eq!(replay.max_limit_violation, 0.0);
+    }
+
+    /// Remembers what it was shown; otherwise the analytic chain.
+    struct Watching<'a>(&'a Chain, std::cell::RefCell<Vec<(Vec<f64>, [f64; 3])>>);
+
+    impl ForwardModel for Watching<'_> {
+        fn dof(&self) -> usize {
+            self.0.dof()
+        }
+        fn position(&self, q: &[f64]) -> [f64; 3] {
+            ForwardModel::position(self.0, q)
+        }
+        fn jacobian(&self, q: &[f64]) -> [Vec<f64>; 3] {
+            ForwardModel::jacobian(self.0, q)
+        }
+        fn observe(&self, q: &[f64], x: [f64; 3]) {
+            self.1.borrow_mut().push((q.to_vec(), x));
+        }
+    }
+
+    #[test]
+    fn the_model_is_shown_each_ticks_measured_sample_and_the_recording_is_unchanged() {
+        let chain = wam().subset(4, &wam_start_posture()).unwrap();
+        let q0 = wam_start_posture()[..4].to_vec();
+        let task = Task::Trefoil(wam_trefoil(&chain, &q0).unwrap());
+        let cfg = RecordConfig::new(0.5, WAM_CONTROL_HZ, q0);
+        let watching = Watching(&chain, Default::default());
+        let rec = record_with_model(&chain, &watching, &task, &cfg, |_| {}).unwrap();
+        assert_eq!(rec, record(&chain, &task, &cfg, |_| {}).unwrap());
+        let seen = watching.1.into_inner();
+        assert_eq!(seen.len(), rec.rows);
+        let x = rec.column_index("x").unwrap();
+        for (r, (q, p)) in seen.iter().enumerate() {
+            let row = rec.row(r).unwrap();
+            assert_eq!(&q[..], &row[1..5], "row {r}");
+            assert_eq!(&p[..], &row[x..x + 3], "row {r}");
+        }
     }
 
     #[test]

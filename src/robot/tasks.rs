@@ -1,4 +1,5 @@
-//! Task references with analytic velocities and accelerations.
+//! Task references with analytic velocities and accelerations (joint trajectories through
+//! given rows are in [`crate::robot::trajectory`]).
 //!
 //! Every path starts at rest: time is warped by a smooth ramp-in `σ(t)` whose rate
 //! `σ'(t) = h(t/T_r)`, `h(x) = 10x³ − 15x⁴ + 6x⁵`, rises from 0 to 1 over `T_r` seconds
@@ -8,6 +9,7 @@
 
 use crate::robot::chain::Chain;
 use crate::robot::math::{Vec3, add, cross, dot, norm, scale, sub};
+use crate::robot::trajectory::JointTrajectory;
 use crate::robot::{Result, RobotError, check_len};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -403,6 +405,9 @@ pub enum Task {
     FigureEight(FigureEight),
     /// Follow quasi-random joint motion.
     JointSines(JointSines),
+    /// Follow a cubic-spline joint trajectory through given rows; it starts at its first
+    /// row's (clamped) posture.
+    JointTrajectory(JointTrajectory),
 }
 
 impl Task {
@@ -411,16 +416,38 @@ impl Task {
         match self {
             Task::Trefoil(p) => Some(p),
             Task::FigureEight(p) => Some(p),
-            Task::JointSines(_) => None,
+            Task::JointSines(_) | Task::JointTrajectory(_) => None,
+        }
+    }
+
+    /// The joint path, if the task is in joint space (followed by the joint-space controller).
+    pub fn joint(&self) -> Option<&dyn JointPath> {
+        match self {
+            Task::JointSines(p) => Some(p),
+            Task::JointTrajectory(p) => Some(p),
+            Task::Trefoil(_) | Task::FigureEight(_) => None,
+        }
+    }
+
+    /// The posture a joint task starts at (`None` for Cartesian tasks, which start at
+    /// [`crate::robot::RecordConfig::q_start`]).
+    pub fn joint_start(&self) -> Option<&[f64]> {
+        match self {
+            Task::JointSines(j) => Some(&j.q0),
+            Task::JointTrajectory(j) => Some(j.start_posture()),
+            Task::Trefoil(_) | Task::FigureEight(_) => None,
         }
     }
 
     /// Check the task against a chain's dimension.
     pub fn check(&self, chain: &Chain) -> Result<()> {
-        if let Task::JointSines(j) = self {
-            check_len("task q0", &j.q0, chain.dof())?;
+        match self {
+            Task::JointSines(j) => check_len("task q0", &j.q0, chain.dof()),
+            Task::JointTrajectory(j) => {
+                check_len("task trajectory", j.start_posture(), chain.dof())
+            }
+            Task::Trefoil(_) | Task::FigureEight(_) => Ok(()),
         }
-        Ok(())
     }
 }
 
