@@ -68,7 +68,8 @@ pub struct RecordConfig {
     pub control_hz: f64,
     /// RK4 plant substeps per control period (default 4).
     pub substeps: usize,
-    /// Start posture; the plant starts at rest there. For joint tasks the task's `q0` is used.
+    /// Start posture; the plant starts at rest there. Joint tasks start at their own posture
+    /// instead ([`Task::joint_start`]: the sines' `q0`, a trajectory's first row).
     pub q_start: Vec<f64>,
     /// Measurement noise, `None` = off. Default on with [`NoiseLevels::default`].
     pub noise: Option<NoiseLevels>,
