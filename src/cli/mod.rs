@@ -36,7 +36,8 @@ pub enum Command {
     Align(AlignCommand),
     /// Train, query, show, list, delete and export forward-kinematics models (GPs).
     Model(ModelCommand),
-    /// Simulate the WAM or the Master arm and record data sets.
+    /// Simulate the WAM or the Master arm and record data sets: tasks, joint trajectories,
+    /// and control with a served GP.
     Sim(SimCommand),
 }
 
@@ -140,6 +141,10 @@ pub enum SimAction {
     /// Record an arm doing a task at its own rate (WAM 500 Hz, Master 480 Hz), with columns
     /// t, q1..qn, dq1..dqn, ddq1..ddqn, tau1..taun, x, y, z.
     Record(sim::RecordArgs),
+    /// Follow a joint trajectory (columns t, q1..qK of a CSV file or a stored data set) with
+    /// the joint-space controller and record it like `record`. Targets outside the joint
+    /// limits are clamped (counted in "clamped"); time starts at 0 at the first row.
+    Track(sim::TrackArgs),
 }
 
 #[derive(Debug, Args)]
@@ -347,6 +352,7 @@ pub async fn run(cli: Cli) -> Result<(), CliError> {
         Command::Model(cmd) => models::run(&cmd.opts, cmd.action).await,
         Command::Sim(cmd) => match cmd.action {
             SimAction::Record(args) => sim::record(&cmd.opts, args).await,
+            SimAction::Track(args) => sim::track(&cmd.opts, args).await,
         },
     }
 }

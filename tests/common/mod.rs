@@ -223,3 +223,62 @@ impl SplitMix {
         }
     }
 }
+
+/// Runs the `mantra` binary with `args` (off the runtime) and returns its output.
+pub async fn mantra(args: Vec<String>) -> std::process::Output {
+    tokio::task::spawn_blocking(move || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_mantra"))
+            .args(&args)
+            .env_remove("MANTRA_SERVER")
+            .output()
+            .expect("runs mantra")
+    })
+    .await
+    .unwrap()
+}
+
+/// `rest` followed by `--server URL`.
+pub fn cli_args(server: &str, rest: &[&str]) -> Vec<String> {
+    let mut v: Vec<String> = rest.iter().map(|s| s.to_string()).collect();
+    v.extend(["--server".to_string(), server.to_string()]);
+    v
+}
+
+/// Parses stdout, which `--json` makes exactly one JSON object; fails with stderr otherwise.
+pub fn json_of(out: &std::process::Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout.clone()).unwrap();
+    assert_eq!(text.trim().lines().count(), 1, "one line of JSON: {text}");
+    serde_json::from_str(text.trim()).expect("valid JSON")
+}
+
+/// A CSV file's header and rows of numbers.
+pub fn read_csv(path: &std::path::Path) -> (Vec<String>, Vec<Vec<f64>>) {
+    let text = std::fs::read_to_string(path).expect("reads the CSV");
+    let mut lines = text.lines();
+    let header = lines
+        .next()
+        .expect("a header")
+        .split(',')
+        .map(String::from)
+        .collect();
+    let rows = lines
+        .map(|l| l.split(',').map(|v| v.parse().expect("a number")).collect())
+        .collect();
+    (header, rows)
+}
+
+/// Writes `rows` under `names` as CSV (shortest round-trip representation).
+pub fn write_csv(path: &std::path::Path, names: &[&str], rows: &[Vec<f64>]) {
+    let mut buf = ryu::Buffer::new();
+    let mut text = names.join(",") + "\n";
+    for row in rows {
+        let cells: Vec<String> = row.iter().map(|v| buf.format(*v).to_string()).collect();
+        text += &(cells.join(",") + "\n");
+    }
+    std::fs::write(path, &text).unwrap();
+}
