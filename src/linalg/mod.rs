@@ -9,6 +9,8 @@
 //! * [`pool`]: a fixed set of threads for matrix work ([`ComputePool`], [`pool::global`]):
 //!   faer keeps a per-thread packing buffer of 2 · L3 (960 MiB of address space on the build
 //!   machine), so the number of threads that multiply matrices must be bounded.
+//! * [`spline`]: the one not-a-knot cubic spline (value, first and second derivative), used
+//!   by resampling and by joint trajectories.
 //! * [`Matrix`]: a plain-data, row-major matrix used in fitted-model structs (easy to convert to
 //!   protobuf or numpy bytes), with conversions to and from `faer::Mat`.
 
@@ -17,12 +19,14 @@ pub mod matrix;
 pub mod moments;
 pub mod pool;
 pub mod solve;
+pub mod spline;
 
 pub use eigen::{SortedEigen, sorted_symmetric_eigen};
 pub use matrix::Matrix;
 pub use moments::{ChunkError, Moments, ProjectedSkewness};
 pub use pool::ComputePool;
 pub use solve::{SolveError, condition_number, spd_solve};
+pub use spline::{CubicSpline, NotAKnot, SplineError};
 
 #[cfg(test)]
 mod tests;
