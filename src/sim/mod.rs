@@ -1,3 +1,5 @@
 //! The simulator client: it drives the simulated arms through a running mantra server, exactly
 //! as a remote user would, and reproduces the paper's experiments (Section III) with a report
 //! and plots. Unlike the numeric core, this module is a gRPC client and may use tonic and tokio.
+
+pub mod summary;

@@ -1,0 +1,325 @@
+//! The numbers of `mantra demo`: the serde types of `DIR/summary.json`, and the plot data
+//! (traces) that the experiments hand to [`super::report::write_outputs`] beside them.
+//!
+//! `summary.json` has one key per experiment (`inverse_dynamics`, `figure_transfer`,
+//! `tracking_speedup`), each omitted when that experiment did not run (`mantra sim
+//! experiment NAME` writes only its own), and `timings_s`, the wall-clock seconds of each
+//! stage. Units are in the field names (`_rad`, `_nm`, `_m`, `_s`, `_us`); `standardized`
+//! means "in the target training data's standardized units" (each column centred and divided
+//! by its standard deviation), so an MSE of 1 is as bad as predicting the mean.
+//!
+//! The traces are plot data only: they are never serialized, and a missing trace only means
+//! that its plot is not drawn.
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// Everything `summary.json` holds.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Summary {
+    /// III-A: inverse dynamics with direct correspondence (and rough alignment for contrast).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inverse_dynamics: Option<InverseDynamics>,
+    /// III-B: a figure eight transferred directly from the Master to the WAM.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub figure_transfer: Option<FigureTransfer>,
+    /// III-C: speeding up the learning of a tracking controller with transferred samples.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracking_speedup: Option<TrackingSpeedup>,
+    /// Wall-clock seconds per stage (`"record_master"`, `"fit_direct"`, …), sorted by name.
+    #[serde(default)]
+    pub timings_s: BTreeMap<String, f64>,
+}
+
+/// The alignment method of one III-A fit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FitMethod {
+    /// Direct correspondence (paired rows), the paper's Eq. (3).
+    Direct,
+    /// Rough alignment: matching the latent Gaussians, no pairs.
+    Rough,
+}
+
+impl FitMethod {
+    /// The name used in `summary.json` and in the report.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FitMethod::Direct => "direct",
+            FitMethod::Rough => "rough",
+        }
+    }
+}
+
+/// III-A: the Master's inverse-dynamics data (q, q̇, q̈, τ of 8 joints) transferred into the
+/// WAM's (7 joints).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InverseDynamics {
+    /// Columns of the source data set (32 = 4 × 8 joints).
+    pub source_dims: usize,
+    /// Columns of the target data set (28 = 4 × 7 joints).
+    pub target_dims: usize,
+    /// Paired rows after resampling to common times.
+    pub rows: u64,
+    /// One entry per fitted alignment (e.g. direct at the paper's J = 18, direct at the
+    /// `auto` J, rough at J = 18).
+    pub fits: Vec<IdFit>,
+    /// The held-out sweep over `J` (the paper's Fig. 5).
+    pub sweep: Sweep,
+}
+
+/// The error of one III-A alignment, measured on the transferred source rows against the
+/// target's own rows at the same times.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IdFit {
+    pub method: FitMethod,
+    /// Latent dimension `J`.
+    pub latent_dim: usize,
+    /// Whether `J` was chosen by the service's `auto` rule.
+    pub auto: bool,
+    /// The fitted alignment's id (`al_…`).
+    pub alignment_id: String,
+    /// Mean over rows and target columns of the squared error, in standardized units.
+    pub mse_standardized: f64,
+    /// Root-mean-square error of each target joint position, rad (7 values for the WAM).
+    pub rmse_q_rad: Vec<f64>,
+    /// Root-mean-square error of each target joint torque, N·m.
+    pub rmse_tau_nm: Vec<f64>,
+    /// Mean over target columns of |mean of the transferred column − mean of the target
+    /// column| / the target column's standard deviation: 0 = every mean recovered.
+    pub mean_abs_error_standardized: f64,
+    /// Smallest, over target columns, of std(transferred) / std(target): 1 = variance
+    /// recovered.
+    pub std_ratio_min: f64,
+    /// Largest, over target columns, of std(transferred) / std(target).
+    pub std_ratio_max: f64,
+}
+
+/// The held-out sweep over the latent dimension.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Sweep {
+    /// `J = 0..=J_max`; `J = 0` is the baseline of predicting the target mean (≈ 1).
+    pub points: Vec<SweepPoint>,
+    /// The `J` the rule picks.
+    pub suggested_latent_dim: usize,
+    /// The rule, in words (e.g. "smallest J within 1% of the possible improvement").
+    pub rule: String,
+}
+
+/// One point of the sweep.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SweepPoint {
+    pub latent_dim: usize,
+    /// Held-out MSE, standardized units.
+    pub mse_standardized: f64,
+}
+
+/// A path error: the distance between an achieved and a desired end-effector path, sample by
+/// sample at equal times.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PathError {
+    /// Root-mean-square distance, m.
+    pub rmse_m: f64,
+    /// Largest distance, m.
+    pub max_error_m: f64,
+}
+
+/// III-B: the Master's figure eight, transferred joint by joint and played on the WAM.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FigureTransfer {
+    /// Joints enabled on the Master (5).
+    pub source_joints: usize,
+    /// Joints enabled on the WAM (4).
+    pub target_joints: usize,
+    /// Latent dimension (7).
+    pub latent_dim: usize,
+    /// Transferred samples that had to be clamped to the WAM's joint limits.
+    pub clamped: u64,
+    /// Against the Master's eight mapped by the similarity (scale and offset) between the
+    /// two arms' trefoils.
+    pub desired_similarity: PathError,
+    /// Against the paper's definition: the eight the WAM's analytic controller draws from
+    /// its trefoil's start posture.
+    pub desired_literal: PathError,
+}
+
+/// The condition names of III-C, in the order the report lists them.
+pub const CONDITION_NAMES: [&str; 5] = [
+    "no_transfer_stopped",
+    "no_transfer_continued",
+    "transfer_stopped",
+    "transfer_continued",
+    "analytic",
+];
+
+/// III-C: tracking a figure eight with the learned forward-kinematics model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrackingSpeedup {
+    /// Seconds of quasi-random motion before the model is used (3 in the paper).
+    pub burn_in_s: f64,
+    /// One entry per condition ([`CONDITION_NAMES`]).
+    pub conditions: Vec<Condition>,
+    /// Tracking error against burn-in length, with and without transfer.
+    pub learning_curve: Vec<CurvePoint>,
+}
+
+impl TrackingSpeedup {
+    /// The condition of that name, if it ran.
+    pub fn condition(&self, name: &str) -> Option<&Condition> {
+        self.conditions.iter().find(|c| c.name == name)
+    }
+}
+
+/// One III-C condition.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Condition {
+    /// One of [`CONDITION_NAMES`].
+    pub name: String,
+    /// Root-mean-square tracking error, m.
+    pub rmse_m: f64,
+    /// Largest tracking error, m.
+    pub max_error_m: f64,
+    /// 99th percentile of the Learn stream's round trip, µs; `None` for `analytic`, which
+    /// has no Learn stream.
+    pub learn_p99_us: Option<f64>,
+}
+
+/// One point of the learning curve.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CurvePoint {
+    /// Seconds of quasi-random burn-in.
+    pub burn_in_s: f64,
+    /// Whether transferred samples were added after the burn-in.
+    pub transfer: bool,
+    /// Tracking error of the figure eight afterwards, m.
+    pub rmse_m: f64,
+}
+
+impl Summary {
+    /// `Ok` if every number is finite; otherwise the path of the first non-finite one, e.g.
+    /// `inverse_dynamics.fits[2].rmse_q_rad[3] is NaN`.
+    pub fn check_finite(&self) -> Result<(), String> {
+        fn num(path: &dyn Fn() -> String, v: f64) -> Result<(), String> {
+            if v.is_finite() {
+                Ok(())
+            } else {
+                Err(format!("{} is {v}", path()))
+            }
+        }
+        fn nums(path: &dyn Fn() -> String, vs: &[f64]) -> Result<(), String> {
+            for (i, &v) in vs.iter().enumerate() {
+                num(&|| format!("{}[{i}]", path()), v)?;
+            }
+            Ok(())
+        }
+        fn path_error(path: &dyn Fn() -> String, e: &PathError) -> Result<(), String> {
+            num(&|| format!("{}.rmse_m", path()), e.rmse_m)?;
+            num(&|| format!("{}.max_error_m", path()), e.max_error_m)
+        }
+
+        if let Some(id) = &self.inverse_dynamics {
+            for (i, f) in id.fits.iter().enumerate() {
+                let p = |field: &str| format!("inverse_dynamics.fits[{i}].{field}");
+                num(&|| p("mse_standardized"), f.mse_standardized)?;
+                nums(&|| p("rmse_q_rad"), &f.rmse_q_rad)?;
+                nums(&|| p("rmse_tau_nm"), &f.rmse_tau_nm)?;
+                num(
+                    &|| p("mean_abs_error_standardized"),
+                    f.mean_abs_error_standardized,
+                )?;
+                num(&|| p("std_ratio_min"), f.std_ratio_min)?;
+                num(&|| p("std_ratio_max"), f.std_ratio_max)?;
+            }
+            for (i, pt) in id.sweep.points.iter().enumerate() {
+                num(
+                    &|| format!("inverse_dynamics.sweep.points[{i}].mse_standardized"),
+                    pt.mse_standardized,
+                )?;
+            }
+        }
+        if let Some(ft) = &self.figure_transfer {
+            path_error(
+                &|| "figure_transfer.desired_similarity".into(),
+                &ft.desired_similarity,
+            )?;
+            path_error(
+                &|| "figure_transfer.desired_literal".into(),
+                &ft.desired_literal,
+            )?;
+        }
+        if let Some(ts) = &self.tracking_speedup {
+            num(&|| "tracking_speedup.burn_in_s".into(), ts.burn_in_s)?;
+            for (i, c) in ts.conditions.iter().enumerate() {
+                let p = |field: &str| format!("tracking_speedup.conditions[{i}].{field}");
+                num(&|| p("rmse_m"), c.rmse_m)?;
+                num(&|| p("max_error_m"), c.max_error_m)?;
+                if let Some(v) = c.learn_p99_us {
+                    num(&|| p("learn_p99_us"), v)?;
+                }
+            }
+            for (i, c) in ts.learning_curve.iter().enumerate() {
+                let p = |field: &str| format!("tracking_speedup.learning_curve[{i}].{field}");
+                num(&|| p("burn_in_s"), c.burn_in_s)?;
+                num(&|| p("rmse_m"), c.rmse_m)?;
+            }
+        }
+        for (stage, &v) in &self.timings_s {
+            num(&|| format!("timings_s.{stage}"), v)?;
+        }
+        Ok(())
+    }
+}
+
+/// Per-joint curves of one quantity (joint positions or torques), indexed `[joint][sample]`,
+/// all at the times of [`IdTraces::t`].
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Traces {
+    /// The Master's own rows (8 joints).
+    pub source: Vec<Vec<f64>>,
+    /// The WAM's own rows (7 joints).
+    pub target: Vec<Vec<f64>>,
+    /// The Master's rows transferred by direct correspondence (7 joints).
+    pub direct: Vec<Vec<f64>>,
+    /// The Master's rows transferred by rough alignment (7 joints).
+    pub rough: Vec<Vec<f64>>,
+}
+
+/// III-A plot data (the paper's Figs. 3 and 4). The plots draw the whole span of `t`
+/// (downsampled to at most [`super::plots::MAX_LINE_POINTS`] points per line); hand over a
+/// window of a period or two for legible panels.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct IdTraces {
+    /// Sample times, s.
+    pub t: Vec<f64>,
+    /// Joints of the target arm (one panel each).
+    pub target_joints: usize,
+    /// Joint positions, rad.
+    pub q: Traces,
+    /// Joint torques, N·m.
+    pub tau: Traces,
+}
+
+/// III-B plot data: WAM end-effector paths (base frame, m).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct FigureTraces {
+    pub desired_similarity: Vec<[f64; 3]>,
+    pub desired_literal: Vec<[f64; 3]>,
+    pub achieved: Vec<[f64; 3]>,
+}
+
+/// III-C plot data: the desired eight and each condition's achieved path (base frame, m).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct TrackingTraces {
+    pub desired: Vec<[f64; 3]>,
+    /// `(condition name, achieved path)`.
+    pub conditions: Vec<(String, Vec<[f64; 3]>)>,
+}
+
+/// What [`super::report::write_outputs`] needs: the summary and whatever traces exist.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ReportInput {
+    pub summary: Summary,
+    pub inverse_dynamics: Option<IdTraces>,
+    pub figure_transfer: Option<FigureTraces>,
+    pub tracking: Option<TrackingTraces>,
+}
