@@ -2,4 +2,6 @@
 //! as a remote user would, and reproduces the paper's experiments (Section III) with a report
 //! and plots. Unlike the numeric core, this module is a gRPC client and may use tonic and tokio.
 
+pub mod plots;
+pub mod report;
 pub mod summary;
