@@ -443,8 +443,14 @@ fn claim_direct_accurate(id: &InverseDynamics) -> Claim {
     } else {
         Verdict::DoesNotAgree
     };
-    let reason = (verdict != Verdict::Agrees).then(|| match sweep_shape(&id.sweep) {
-        Some(s) if s.best > th::DIRECT_ACCURATE_MSE => format!(
+    let at_fit_j = id
+        .sweep
+        .points
+        .iter()
+        .find(|p| p.latent_dim == fit.latent_dim)
+        .map(|p| p.mse_standardized);
+    let reason = (verdict != Verdict::Agrees).then(|| match (sweep_shape(&id.sweep), at_fit_j) {
+        (Some(s), _) if s.best > th::DIRECT_ACCURATE_MSE => format!(
             "even the best held-out MSE of the sweep is {} (at J = {}), so no choice of J \
              reaches the threshold: on these data a linear map between the latent spaces \
              leaves more than {} of the target variance unexplained",
@@ -452,14 +458,26 @@ fn claim_direct_accurate(id: &InverseDynamics) -> Claim {
             s.best_j,
             pct(th::DIRECT_ACCURATE_MSE)
         ),
-        Some(s) => format!(
-            "the sweep reaches a held-out MSE of {} at J = {}, below the threshold, so J = {} \
-             is too small for these data",
-            num(s.best),
-            s.best_j,
+        (Some(s), Some(m)) if m > th::DIRECT_ACCURATE_MSE && s.best_j > fit.latent_dim => {
+            format!(
+                "the sweep's held-out MSE is {} at J = {} but {} at J = {}, below the \
+                 threshold: J = {} is too small for these data",
+                num(m),
+                fit.latent_dim,
+                num(s.best),
+                s.best_j,
+                fit.latent_dim
+            )
+        }
+        (Some(_), Some(m)) => format!(
+            "the held-out sweep reaches {} at this same J = {}, so the fit's larger error is \
+             not a matter of J; the cause is not determined by these numbers",
+            num(m),
             fit.latent_dim
         ),
-        None => "the cause is not determined by these numbers (no sweep to compare)".into(),
+        _ => {
+            "the cause is not determined by these numbers (the sweep does not cover this J)".into()
+        }
     });
     Claim {
         number: 1,
@@ -726,32 +744,29 @@ fn claim_transfer_tracks(ts: &TrackingSpeedup) -> Claim {
     };
     let mut reasons = Vec::new();
     if verdict != Verdict::Agrees {
-        if tracks(nc) || tracks(ns) {
+        let already: Vec<String> = [("no_transfer_stopped", ns), ("no_transfer_continued", nc)]
+            .iter()
+            .filter(|(_, v)| tracks(*v))
+            .map(|(n, v)| format!("{n} {} m", num(*v)))
+            .collect();
+        if !already.is_empty() {
             reasons.push(format!(
-                "learning without transfer already tracks after {} s here (no_transfer_stopped \
-                 {} m, no_transfer_continued {} m, limit {} m): in this simulation the \
-                 burn-in data suffice, so the Master data are not needed",
+                "learning without transfer already tracks after {} s here ({}; limit {} m): in \
+                 this simulation the burn-in data suffice, so the Master data are not needed",
                 num(ts.burn_in_s),
-                num(ns),
-                num(nc),
+                already.join(", "),
                 num(limit)
             ));
         }
         if !tracks(tc) {
             reasons.push(format!(
-                "transfer_continued misses the limit ({} m > {} m); {}; the cause is not \
-                 determined by these numbers",
+                "transfer_continued misses the limit ({} m > {} m); the RMSE without transfer \
+                 is {}× the RMSE with it when learning stops and {}× when it continues; the \
+                 cause is not determined by these numbers",
                 num(tc),
                 num(limit),
-                if helps {
-                    format!(
-                        "transfer still lowers the error (stopped {}×, continued {}×)",
-                        num(ns / tsr),
-                        num(nc / tc)
-                    )
-                } else {
-                    "transfer does not lower the error by the help factor".to_string()
-                }
+                num(ns / tsr),
+                num(nc / tc)
             ));
         }
     }
@@ -1649,8 +1664,13 @@ mod tests {
         id(&mut s).fits[0].mse_standardized = 0.4;
         let c = claim(&s, 1);
         assert_eq!(c.verdict, Verdict::DoesNotAgree);
-        // The sweep's best (1e-3) is below the threshold: J is too small.
-        assert!(c.reason.unwrap().contains("too small"));
+        // The held-out sweep is fine at this J (3.7e-4): J is not the cause.
+        assert!(c.reason.unwrap().contains("not a matter of J"));
+        // At J = 5 the sweep is still at 0.11 and reaches 1e-4 at J = 21: J is too small.
+        id(&mut s).fits[0].latent_dim = 5;
+        let c = claim(&s, 1);
+        assert_eq!(c.verdict, Verdict::DoesNotAgree);
+        assert!(c.reason.unwrap().contains("J = 5 is too small"));
         // If no J reaches the threshold, the reason says so.
         for p in &mut id(&mut s).sweep.points {
             p.mse_standardized += 0.2;
