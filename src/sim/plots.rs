@@ -512,6 +512,24 @@ fn sweep_plot(path: &Path, sweep: &Sweep) -> DrawResult {
     chart
         .draw_series(points.iter().map(|&p| Circle::new(p, 4, TARGET.filled())))
         .map_err(err)?;
+    let paper_j = super::report::paper::FLAT_ABOVE_J as f64;
+    if paper_j <= j_max {
+        chart
+            .draw_series(DashedLineSeries::new(
+                vec![(paper_j, lo), (paper_j, hi)],
+                3,
+                4,
+                GREY.stroke_width(2),
+            ))
+            .map_err(err)?
+            .label(format!(
+                "paper: flat above J = {}",
+                super::report::paper::FLAT_ABOVE_J
+            ))
+            .legend(|(x, y)| {
+                DashedPathElement::new(vec![(x, y), (x + 24, y)], 3, 3, GREY.stroke_width(2))
+            });
+    }
     let j = sweep.suggested_latent_dim as f64;
     chart
         .draw_series(DashedLineSeries::new(
