@@ -792,8 +792,9 @@ fn eights_plot(path: &Path, panels: &[EightPanel<'_>]) -> DrawResult {
     root.present().map_err(err)
 }
 
-/// Tracking RMSE against burn-in length: one line with transfer, one without, and the
-/// analytic controller's RMSE as a horizontal reference.
+/// Tracking RMSE against burn-in length: one line with transfer, one without, the analytic
+/// controller's RMSE and the report's tracking limit ([`super::report::track_limit`]) as
+/// horizontal references.
 fn learning_curve_plot(path: &Path, ts: &TrackingSpeedup) -> DrawResult {
     let line = |transfer: bool| {
         let mut pts: Vec<(f64, f64)> = ts
@@ -810,7 +811,13 @@ fn learning_curve_plot(path: &Path, ts: &TrackingSpeedup) -> DrawResult {
         .condition("analytic")
         .map(|c| c.rmse_m)
         .filter(|v| v.is_finite() && *v > 0.0);
-    let ys = with.iter().chain(&without).map(|p| p.1).chain(analytic);
+    let limit = super::report::track_limit(analytic);
+    let ys = with
+        .iter()
+        .chain(&without)
+        .map(|p| p.1)
+        .chain(analytic)
+        .chain(std::iter::once(limit));
     let (lo, hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), y| {
         (lo.min(y), hi.max(y))
     });
@@ -879,6 +886,18 @@ fn learning_curve_plot(path: &Path, ts: &TrackingSpeedup) -> DrawResult {
                 DashedPathElement::new(vec![(x, y), (x + 24, y)], 6, 3, GREY.stroke_width(2))
             });
     }
+    chart
+        .draw_series(DashedLineSeries::new(
+            vec![(0.0, limit), (x_hi * 1.05, limit)],
+            3,
+            4,
+            ACCENT.stroke_width(2),
+        ))
+        .map_err(err)?
+        .label(format!("tracking limit of the report ({limit:.3} m)"))
+        .legend(|(x, y)| {
+            DashedPathElement::new(vec![(x, y), (x + 24, y)], 3, 3, ACCENT.stroke_width(2))
+        });
     chart
         .configure_series_labels()
         .position(SeriesLabelPosition::UpperRight)

@@ -251,8 +251,9 @@ fn claim3_fit(id: &InverseDynamics) -> Option<&IdFit> {
         .or_else(|| rough().next())
 }
 
-/// The threshold of "tracks" given the analytic RMSE (claims 4 and 5).
-fn track_limit(analytic: Option<f64>) -> f64 {
+/// The RMSE at or below which a controller "tracks" the eight, given the analytic
+/// controller's RMSE (claims 4 and 5): `max(TRACK_FACTOR × analytic, TRACK_FLOOR_M)`.
+pub fn track_limit(analytic: Option<f64>) -> f64 {
     analytic
         .map(|a| (th::TRACK_FACTOR * a).max(th::TRACK_FLOOR_M))
         .unwrap_or(th::TRACK_FLOOR_M)
