@@ -522,6 +522,11 @@ async fn resampling_a_cubic_from_480_to_500_hz_is_exact_and_stored_as_a_new_data
         .await
         .unwrap()
         .into_inner();
+    // 481 samples at 480 Hz span exactly 1 s: 501 grid times at 500 Hz, the last one on the
+    // last sample, so nothing is lost.
+    assert_eq!(by_rate.loss, Some(proto::ResampleLoss::default()));
+    assert_eq!(by_rate.clipped_grid_points, 0);
+    let by_rate = by_rate.dataset.unwrap();
     assert_eq!(by_rate.name, "master-resampled");
     assert_eq!(by_rate.sample_rate_hz, 500.0);
     assert!((500..=501).contains(&by_rate.rows), "{}", by_rate.rows);
@@ -550,6 +555,20 @@ async fn resampling_a_cubic_from_480_to_500_hz_is_exact_and_stored_as_a_new_data
         .await
         .unwrap()
         .into_inner();
+    // The WAM's times end at 399/500 s; the master's samples after that are lost, counted
+    // here independently: i/480 > 399/500.
+    let after = (0..481)
+        .filter(|i| *i as f64 / 480.0 > 399.0 / 500.0)
+        .count() as u64;
+    assert_eq!(
+        like.loss,
+        Some(proto::ResampleLoss {
+            rows_before: 0,
+            rows_after: after
+        })
+    );
+    assert_eq!(like.clipped_grid_points, 0);
+    let like = like.dataset.unwrap();
     assert_eq!((like.name.as_str(), like.rows), ("master@wam", 400));
 }
 

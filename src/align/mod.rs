@@ -42,7 +42,10 @@ pub use error::{AlignError, Result, Side};
 pub use fit::{FitData, FitSpec, Fitted, LatentDim, fit};
 pub use model::{AlignmentModel, InverseKind, Method, SignPolicy, Transformer};
 pub use pca::{PcaModel, PcaParams};
-pub use resample::{DEFAULT_MAX_VALUES, Grid, Resampled, resample, resample_limited};
+pub use resample::{
+    DEFAULT_MAX_VALUES, Grid, Resampled, median_step, rate_grid, resample, resample_limited,
+    rows_outside, time_span,
+};
 pub use rough::{ROUGH_AUTO_VARIANCE, RoughParams, fit_rough, fit_rough_with_pcas, rough_auto_j};
 pub use sweep::{
     AutoRule, Holdout, MAX_FOLDS, SweepParams, SweepPoint, SweepResult, auto_j, sweep_direct,

@@ -16,6 +16,10 @@
 //!
 //! * Time must be strictly increasing; at least 4 samples are needed.
 //! * `Grid::Rate(r)`: times `t_0 + k / r` for `k = 0, 1, …` while `≤ t_end`.
+//! * Two data sets go onto one grid with [`rate_grid`] over the overlap of their time ranges
+//!   (then `Grid::Times`): equal times, equal row counts.
+//! * Input rows outside the output's span are counted at each end (`rows_before`,
+//!   `rows_after`): a grid that stops short of the last sample says so.
 //! * `Grid::Times(g)`: `g` must be non-decreasing; times outside `[t_0, t_end]` are dropped
 //!   (the grid is **clipped to the overlap**, never extrapolated); the number dropped is
 //!   reported. An empty overlap is an error.
@@ -50,6 +54,10 @@ pub struct Resampled {
     pub cols: usize,
     /// Requested grid times dropped because they lay outside the data's time range.
     pub clipped: usize,
+    /// Input rows before the output's first time (not covered by the output grid).
+    pub rows_before: usize,
+    /// Input rows after the output's last time.
+    pub rows_after: usize,
 }
 
 /// Output limit of [`resample`]: 2²⁷ values (1 GiB of `f64`).
@@ -80,15 +88,9 @@ pub fn resample_limited(
         });
     }
     let n = check_chunk(data, cols, Side::Source)?;
-    if n < 4 {
-        return Err(AlignError::TooFewPoints { needed: 4, got: n });
-    }
     let t: Vec<f64> = (0..n).map(|i| data[i * cols + time_col]).collect();
-    if let Some(row) = (1..n).find(|&i| t[i] <= t[i - 1]) {
-        return Err(AlignError::NonIncreasingTime { row });
-    }
+    let (t0, t1) = time_span(&t)?;
     check_time_steps(data, cols, time_col, &t)?;
-    let (t0, t1) = (t[0], t[n - 1]);
     let too_large = |field: &'static str, rows: f64| AlignError::GridTooLarge {
         field,
         // `as` saturates: ∞ and anything above u64::MAX become u64::MAX.
@@ -104,14 +106,7 @@ pub fn resample_limited(
                     reason: format!("must be finite and > 0, got {r}"),
                 });
             }
-            // Whole number of periods up to a relative 1e-12 of rounding (t_end itself is on
-            // the grid when the span is a multiple of 1/r).
-            let periods = (t1 - t0) * r;
-            let kmax = if periods.ceil() - periods <= 1e-12 * periods {
-                periods.ceil()
-            } else {
-                periods.floor()
-            };
+            let kmax = last_period(t0, t1, *r);
             let rows = kmax + 1.0;
             if !(rows.is_finite() && rows * cols as f64 <= max_values as f64) {
                 return Err(too_large("rate_hz", rows));
@@ -182,12 +177,100 @@ pub fn resample_limited(
             max_step,
         });
     }
+    let (rows_before, rows_after) = rows_outside(&t, times[0], times[times.len() - 1]);
     Ok(Resampled {
         rows: times.len(),
         data: out,
         cols,
         clipped,
+        rows_before,
+        rows_after,
     })
+}
+
+/// First and last time of a time column a spline can be fitted to: at least 4 samples,
+/// strictly increasing (the row of the first violation is reported).
+pub fn time_span(t: &[f64]) -> Result<(f64, f64)> {
+    let n = t.len();
+    if n < 4 {
+        return Err(AlignError::TooFewPoints { needed: 4, got: n });
+    }
+    if let Some(row) = (1..n).find(|&i| t[i] <= t[i - 1] || !t[i].is_finite()) {
+        return Err(AlignError::NonIncreasingTime { row });
+    }
+    Ok((t[0], t[n - 1]))
+}
+
+/// The largest `k` with `t0 + k / r ≤ t1`, as `f64`: a whole number of periods up to a relative
+/// 1e-12 of rounding (so `t1` itself is on the grid when the span is a multiple of `1 / r`).
+/// Computed in `f64` so that no rate or span can overflow an integer.
+fn last_period(t0: f64, t1: f64, r: f64) -> f64 {
+    let periods = (t1 - t0) * r;
+    if periods.ceil() - periods <= 1e-12 * periods {
+        periods.ceil()
+    } else {
+        periods.floor()
+    }
+}
+
+/// Number of `t` (sorted) strictly before `start` and strictly after `end`.
+pub fn rows_outside(t: &[f64], start: f64, end: f64) -> (usize, usize) {
+    let before = t.partition_point(|x| *x < start);
+    let after = t.len() - t.partition_point(|x| *x <= end);
+    (before, after)
+}
+
+/// Median of the steps of a strictly increasing time column (at least 2 entries), the sample
+/// period of a recording whose rate was not declared.
+pub fn median_step(t: &[f64]) -> Option<f64> {
+    let mut steps: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).collect();
+    if steps.is_empty() {
+        return None;
+    }
+    steps.sort_by(f64::total_cmp);
+    let m = steps.len() / 2;
+    Some(if steps.len() % 2 == 1 {
+        steps[m]
+    } else {
+        0.5 * (steps[m - 1] + steps[m])
+    })
+}
+
+/// The grid `start + k / rate` for `k = 0, 1, …` while `≤ end` (the rounding rule of
+/// [`Grid::Rate`]; every time is clamped to `end`), refused before it is allocated when
+/// `rows × cols` would exceed `max_values` ([`AlignError::GridTooLarge`] naming `rate_hz`).
+/// `start > end` gives an empty grid.
+///
+/// Two data sets resampled onto this grid over the overlap of their time ranges get exactly
+/// the same times, hence equal row counts: the pairing a direct fit needs.
+pub fn rate_grid(
+    start: f64,
+    end: f64,
+    rate: f64,
+    cols: usize,
+    max_values: u64,
+) -> Result<Vec<f64>> {
+    if !(rate.is_finite() && rate > 0.0) {
+        return Err(AlignError::InvalidParameter {
+            name: "rate_hz",
+            reason: format!("must be finite and > 0, got {rate}"),
+        });
+    }
+    if !(start.is_finite() && end.is_finite()) || start > end {
+        return Ok(Vec::new());
+    }
+    let rows = last_period(start, end, rate) + 1.0;
+    if !(rows.is_finite() && rows * cols as f64 <= max_values as f64) {
+        return Err(AlignError::GridTooLarge {
+            field: "rate_hz",
+            rows: rows as u64,
+            cols,
+            max_values,
+        });
+    }
+    Ok((0..rows as usize)
+        .map(|k| (start + k as f64 / rate).min(end))
+        .collect())
 }
 
 /// Smallest and largest time step (`t` strictly increasing, at least 2 entries).

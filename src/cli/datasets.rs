@@ -1,9 +1,9 @@
-//! `mantra dataset …`: upload, list, show, download, delete.
+//! `mantra dataset …`: upload, list, show, download, delete, resample, resample-common.
 
 use super::client::{CliError, collect_pages, dataset_client, report_deleted};
 use super::files::{CsvWriter, RowSource, open_matrix};
 use super::progress::Progress;
-use super::{ClientOpts, DatasetAction};
+use super::{ClientOpts, DatasetAction, RateOf};
 use crate::codec::{decode_f64s, encode_f64s};
 use crate::dataset::{ColumnSpec, Role};
 use crate::ingest::STORE_CHUNK_BYTES;
@@ -47,7 +47,7 @@ pub async fn run(opts: &ClientOpts, action: DatasetAction) -> Result<(), CliErro
                 (None, None) => return Err(CliError::local("give --rate or --like")),
             };
             let mut client = dataset_client(opts).await?;
-            let info = client
+            let reply = client
                 .resample(proto::ResampleDatasetRequest {
                     id,
                     grid: Some(grid),
@@ -55,9 +55,15 @@ pub async fn run(opts: &ClientOpts, action: DatasetAction) -> Result<(), CliErro
                 })
                 .await?
                 .into_inner();
-            print_info(opts, &info);
-            Ok(())
+            print_resampled(opts, &reply)
         }
+        DatasetAction::ResampleCommon {
+            first,
+            second,
+            rate,
+            rate_of,
+            names,
+        } => resample_common(opts, first, second, rate, rate_of, names).await,
         DatasetAction::Delete { id } => {
             let mut client = dataset_client(opts).await?;
             client
@@ -117,6 +123,126 @@ fn print_info(opts: &ClientOpts, info: &proto::DatasetInfo) {
         let names: Vec<&str> = info.columns.iter().map(|c| c.name.as_str()).collect();
         println!("columns:     {}", names.join(", "));
     }
+}
+
+fn missing(what: &str) -> CliError {
+    CliError::local(format!("the server's reply has no {what}"))
+}
+
+fn lost_json(loss: Option<&proto::ResampleLoss>) -> Value {
+    let l = loss.copied().unwrap_or_default();
+    json!({ "before": l.rows_before, "after": l.rows_after })
+}
+
+/// "lost 0 rows before and 1 after" style text, empty when nothing was lost.
+fn lost_text(loss: Option<&proto::ResampleLoss>) -> Option<String> {
+    let l = loss.copied().unwrap_or_default();
+    (l.rows_before + l.rows_after > 0).then(|| {
+        format!(
+            "{} input row(s) before the grid's first time and {} after its last were not kept",
+            l.rows_before, l.rows_after
+        )
+    })
+}
+
+fn print_resampled(opts: &ClientOpts, reply: &proto::ResampleResponse) -> Result<(), CliError> {
+    let info = reply.dataset.as_ref().ok_or_else(|| missing("data set"))?;
+    if opts.json {
+        let mut v = info_json(info);
+        v["lost"] = lost_json(reply.loss.as_ref());
+        v["clipped"] = json!(reply.clipped_grid_points);
+        println!("{v}");
+    } else {
+        print_info(opts, info);
+        if let Some(text) = lost_text(reply.loss.as_ref()) {
+            println!("lost:        {text}");
+        }
+        if reply.clipped_grid_points > 0 {
+            println!(
+                "clipped:     {} grid time(s) outside the data's time range",
+                reply.clipped_grid_points
+            );
+        }
+    }
+    Ok(())
+}
+
+async fn resample_common(
+    opts: &ClientOpts,
+    first_dataset_id: String,
+    second_dataset_id: String,
+    rate: Option<f64>,
+    rate_of: Option<RateOf>,
+    names: Option<Vec<String>>,
+) -> Result<(), CliError> {
+    let (first_name, second_name) = match names.as_deref() {
+        None => (String::new(), String::new()),
+        Some([a, b]) => (a.clone(), b.clone()),
+        Some(other) => {
+            return Err(CliError::local(format!(
+                "--names takes two names, FIRST,SECOND; got {}",
+                other.len()
+            )));
+        }
+    };
+    let rate_of = match rate_of {
+        None => "",
+        Some(RateOf::First) => "first",
+        Some(RateOf::Second) => "second",
+    };
+    let mut client = dataset_client(opts).await?;
+    let reply = client
+        .resample_common(proto::ResampleCommonRequest {
+            first_dataset_id,
+            second_dataset_id,
+            rate_hz: rate.unwrap_or(0.0),
+            rate_of: rate_of.into(),
+            first_name,
+            second_name,
+        })
+        .await?
+        .into_inner();
+    let first = reply
+        .first
+        .as_ref()
+        .ok_or_else(|| missing("first data set"))?;
+    let second = reply
+        .second
+        .as_ref()
+        .ok_or_else(|| missing("second data set"))?;
+    if opts.json {
+        println!(
+            "{}",
+            json!({
+                "first": info_json(first),
+                "second": info_json(second),
+                "start_s": reply.start_s,
+                "end_s": reply.end_s,
+                "rate_hz": reply.rate_hz,
+                "rows": first.rows,
+                "first_lost": lost_json(reply.first_loss.as_ref()),
+                "second_lost": lost_json(reply.second_loss.as_ref()),
+            })
+        );
+    } else {
+        println!(
+            "grid:   {} rows at {} Hz on [{}, {}] s",
+            first.rows, reply.rate_hz, reply.start_s, reply.end_s
+        );
+        for (label, info, loss) in [
+            ("first: ", first, reply.first_loss.as_ref()),
+            ("second:", second, reply.second_loss.as_ref()),
+        ] {
+            println!(
+                "{label} {} ({}) {} × {}",
+                info.id, info.name, info.rows, info.cols
+            );
+            if let Some(text) = lost_text(loss) {
+                println!("        {text}");
+            }
+        }
+    }
+    Ok(())
 }
 
 async fn upload(

@@ -239,6 +239,32 @@ pub enum DatasetAction {
         #[arg(long, default_value = "")]
         name: String,
     },
+    /// Resample two data sets onto one time grid, start + k / rate over the overlap of their
+    /// time ranges (not-a-knot cubic spline, every column), and store both: equal times, equal
+    /// row counts, ready for a direct fit. Prints both data sets, the grid and the input rows
+    /// each side lost outside it.
+    ResampleCommon {
+        /// First data set id.
+        first: String,
+        /// Second data set id.
+        second: String,
+        /// The grid's rate in Hz.
+        #[arg(long, conflicts_with = "rate_of", required_unless_present = "rate_of")]
+        rate: Option<f64>,
+        /// Take the rate of one side: its sample rate, else its median time step.
+        #[arg(long, value_enum)]
+        rate_of: Option<RateOf>,
+        /// Names of the two new data sets, FIRST,SECOND (default: "<name>-common").
+        #[arg(long, value_delimiter = ',', num_args = 1)]
+        names: Option<Vec<String>>,
+    },
+}
+
+/// The side whose rate a common grid takes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RateOf {
+    First,
+    Second,
 }
 
 #[derive(Debug, Args)]

@@ -15,11 +15,11 @@ use super::convert::{
 };
 use super::sources::{StoredPair, StoredRows};
 use crate::align::{
-    self, AlignError, ConstraintParams, FitData, FitSpec, LatentDim, Method, Side, SliceSource,
-    SolverSettings, SweepParams,
+    self, AlignError, ConstraintParams, FitData, FitSpec, LatentDim, Method, RowSource, Side,
+    SliceSource, SolverSettings, SweepParams,
 };
 use crate::codec::encode_f64s;
-use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn};
+use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn, Role};
 use crate::error::Error;
 use crate::ids::{AlignmentId, DatasetId};
 use crate::ingest::UploadWriter;
@@ -352,9 +352,12 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         let out_columns: Vec<ColumnSpec> = out_side.columns.iter().map(spec_from_proto).collect();
 
         enum Input {
+            /// The selected input columns, then (if `carry_time`) the data set's time column.
             Stored(StoredRows),
             Inline(Vec<f64>),
         }
+        // The time column of a stored input, carried through to the output (proto).
+        let mut carried_time: Option<ColumnSpec> = None;
         let (input, sample_rate) = match req.input {
             Some(proto::transform_request::Input::DatasetId(raw)) => {
                 let did = DatasetId::parse(&raw, "dataset_id")?;
@@ -374,6 +377,18 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
                         })
                     })
                     .collect::<Result<Vec<_>, _>>()?;
+                let mut select = select;
+                // Carried unless an output column already has its name (or is a time column).
+                if let Some(tc) = rec.columns.iter().position(|c| c.role == Role::Time) {
+                    let time = &rec.columns[tc];
+                    if !out_columns
+                        .iter()
+                        .any(|c| c.name == time.name || c.role == Role::Time)
+                    {
+                        select.push(tc);
+                        carried_time = Some(time.clone());
+                    }
+                }
                 let side = if req.inverse {
                     Side::Target
                 } else {
@@ -405,6 +420,9 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
             }
         };
 
+        let out_columns: Vec<ColumnSpec> =
+            carried_time.iter().cloned().chain(out_columns).collect();
+        let carry_time = carried_time.is_some();
         let mut writer = if req.store_as.is_empty() {
             None
         } else {
@@ -461,6 +479,34 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
                 Ok(())
             };
             let result = match &input {
+                Input::Stored(rows) if carry_time => {
+                    // One output chunk per input chunk: the time column (last of the input)
+                    // first, untouched, then the mapped columns.
+                    let in_cols = rows.cols();
+                    let mut mapped_in = Vec::new();
+                    let mut joined = Vec::new();
+                    let r = rows.for_each_chunk(&mut |chunk| {
+                        mapped_in.clear();
+                        for row in chunk.chunks_exact(in_cols) {
+                            mapped_in.extend_from_slice(&row[..in_cols - 1]);
+                        }
+                        let mapped = if inverse {
+                            transformer.inverse_chunk(&mapped_in)?
+                        } else {
+                            transformer.transfer_chunk(&mapped_in)?
+                        };
+                        joined.clear();
+                        for (row, out) in chunk
+                            .chunks_exact(in_cols)
+                            .zip(mapped.chunks_exact(out_cols - 1))
+                        {
+                            joined.push(row[in_cols - 1]);
+                            joined.extend_from_slice(out);
+                        }
+                        sink(&joined)
+                    });
+                    StoredRows::core_result(r, &[rows])
+                }
                 Input::Stored(rows) => {
                     let r = if inverse {
                         transformer.inverse_target(rows, &mut sink)

@@ -35,7 +35,7 @@ impl DatasetService {
 
 /// Every value of a data set, row-major. Resampling needs them all (a spline is a global
 /// fit), so this is bounded by the server's data-set size limit.
-async fn read_all(store: &Store, record: &DatasetRecord) -> Result<Vec<f64>, Error> {
+pub(super) async fn read_all(store: &Store, record: &DatasetRecord) -> Result<Vec<f64>, Error> {
     let mut values = Vec::with_capacity((record.rows as usize).saturating_mul(record.cols()));
     for chunk in store.dataset_chunks(&record.id).await? {
         values.extend(decode_f64s(
@@ -45,7 +45,7 @@ async fn read_all(store: &Store, record: &DatasetRecord) -> Result<Vec<f64>, Err
     Ok(values)
 }
 
-fn time_column(record: &DatasetRecord, field: &str) -> Result<usize, Error> {
+pub(super) fn time_column(record: &DatasetRecord, field: &str) -> Result<usize, Error> {
     record
         .columns
         .iter()
@@ -177,7 +177,7 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
     async fn resample(
         &self,
         request: Request<proto::ResampleDatasetRequest>,
-    ) -> Result<Response<proto::DatasetInfo>, Status> {
+    ) -> Result<Response<proto::ResampleResponse>, Status> {
         use proto::resample_dataset_request::Grid as G;
         let request = request.into_inner();
         let id = DatasetId::parse(&request.id, "id")?;
@@ -238,7 +238,27 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         }
         let stored = writer.finish().await?;
         tracing::info!(%id, new = %stored.id, rows = stored.rows, clipped = out.clipped, "data set resampled");
-        Ok(Response::new(dataset_info(&stored)))
+        Ok(Response::new(proto::ResampleResponse {
+            dataset: Some(dataset_info(&stored)),
+            loss: Some(proto::ResampleLoss {
+                rows_before: out.rows_before as u64,
+                rows_after: out.rows_after as u64,
+            }),
+            clipped_grid_points: out.clipped as u64,
+        }))
+    }
+
+    async fn resample_common(
+        &self,
+        request: Request<proto::ResampleCommonRequest>,
+    ) -> Result<Response<proto::ResampleCommonResponse>, Status> {
+        let reply = super::resample_common::resample_common(
+            &self.store,
+            self.max_dataset_bytes,
+            request.into_inner(),
+        )
+        .await?;
+        Ok(Response::new(reply))
     }
 
     async fn delete(

@@ -9,6 +9,7 @@ pub mod convert;
 mod dataset;
 mod model;
 mod model_codec;
+mod resample_common;
 mod sources;
 pub mod status;
 
