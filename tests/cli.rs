@@ -597,6 +597,171 @@ async fn dataset_resample_by_rate_prints_the_new_data_set() {
     assert_eq!(out["name"], "m500");
     assert_eq!(out["sample_rate_hz"], 500.0);
     assert!(out["id"].as_str().unwrap() != id);
+    // 48 samples end at 47/480 s; the 500 Hz grid's last time is 48/500 s, so the last sample
+    // (47/480 > 48/500) is lost, and the reply says so.
+    assert_eq!(out["rows"], 49);
+    assert_eq!(out["lost"], serde_json::json!({ "before": 0, "after": 1 }));
+    assert_eq!(out["clipped"], 0);
+    let text = mantra(args(
+        &app.url,
+        &["dataset", "resample", id, "--rate", "500"],
+    ))
+    .await;
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(
+        text.contains("0 input row(s) before the grid's first time and 1 after"),
+        "{text}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dataset_resample_common_prints_both_data_sets_the_grid_and_the_losses_and_transform_writes_t()
+ {
+    let app = spawn_app().await;
+    let mut ids = Vec::new();
+    // A 480 Hz master from 0.01 s and a 500 Hz WAM from 0 s, one second each.
+    for (file, rate, t0, names) in [
+        ("m.csv", 480.0, 0.01, vec!["t", "q1", "q2"]),
+        ("w.csv", 500.0, 0.0, vec!["t", "q1", "q2", "q3"]),
+    ] {
+        let rows: Vec<Vec<f64>> = (0..480)
+            .map(|i| {
+                let t = t0 + i as f64 / rate;
+                let mut row = vec![t];
+                row.extend((1..names.len()).map(|c| (t * c as f64).powi(3) - t));
+                row
+            })
+            .collect();
+        let path = app.dir().join(file);
+        write_csv(&path, &names, &rows);
+        let up = json_of(
+            &mantra(args(
+                &app.url,
+                &[
+                    "dataset",
+                    "upload",
+                    path.to_str().unwrap(),
+                    "--name",
+                    file,
+                    "--sample-rate",
+                    &rate.to_string(),
+                    "--json",
+                ],
+            ))
+            .await,
+        );
+        ids.push(up["id"].as_str().unwrap().to_string());
+    }
+    let out = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "dataset",
+                "resample-common",
+                &ids[0],
+                &ids[1],
+                "--rate-of",
+                "second",
+                "--names",
+                "m-common,w-common",
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    let keys: Vec<&str> = out
+        .as_object()
+        .unwrap()
+        .keys()
+        .map(String::as_str)
+        .collect();
+    let mut want = [
+        "end_s",
+        "first",
+        "first_lost",
+        "rate_hz",
+        "rows",
+        "second",
+        "second_lost",
+        "start_s",
+    ];
+    want.sort();
+    let mut keys = keys;
+    keys.sort();
+    assert_eq!(keys, want);
+    assert_eq!(out["rate_hz"], 500.0);
+    assert_eq!(out["start_s"], 0.01);
+    assert_eq!(out["end_s"], 479.0 / 500.0);
+    assert_eq!(out["first"]["name"], "m-common");
+    assert_eq!(out["second"]["name"], "w-common");
+    assert_eq!(out["first"]["rows"], out["rows"]);
+    assert_eq!(out["second"]["rows"], out["rows"]);
+    // The WAM's samples before 0.01 s: j / 500 < 0.01, j = 0..=4.
+    assert_eq!(out["second_lost"]["before"], 5);
+    assert_eq!(out["first_lost"]["before"], 0);
+    assert!(out["first_lost"]["after"].as_u64().unwrap() > 0);
+
+    let bad = mantra(args(
+        &app.url,
+        &["dataset", "resample-common", &ids[0], &ids[1]],
+    ))
+    .await;
+    assert!(!bad.status.success(), "--rate or --rate-of is required");
+
+    // A direct fit on the two outputs, and its transform writes the time column too.
+    let (first, second) = (
+        out["first"]["id"].as_str().unwrap(),
+        out["second"]["id"].as_str().unwrap(),
+    );
+    let fit = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "align",
+                "fit",
+                "--source",
+                first,
+                "--target",
+                second,
+                "--method",
+                "direct",
+                "--latent-dim",
+                "1",
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    let csv = app.dir().join("tr.csv");
+    let tr = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "align",
+                "transform",
+                fit["id"].as_str().unwrap(),
+                "--dataset",
+                first,
+                "-o",
+                csv.to_str().unwrap(),
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(tr["cols"], 4);
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("t,q1,q2,q3"));
+    let first_t: f64 = lines
+        .next()
+        .unwrap()
+        .split(',')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert_eq!(first_t, 0.01);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

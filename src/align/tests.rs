@@ -653,6 +653,64 @@ fn resampling_clips_the_grid_to_the_data_range() {
     assert_eq!(out.clipped, 2);
     assert_eq!(out.rows, 3);
     assert!((out.data[3] - 9.0).abs() < 1e-12);
+    // The kept grid spans [0, 9]: no input row lies outside it.
+    assert_eq!((out.rows_before, out.rows_after), (0, 0));
+}
+
+#[test]
+fn resampling_counts_the_input_rows_outside_the_output_span_at_each_end() {
+    let data: Vec<f64> = (0..10).flat_map(|i| [i as f64, 2.0 * i as f64]).collect();
+    let inner = resample(&data, 2, 0, &Grid::Times(vec![2.5, 3.0, 6.0])).unwrap();
+    // Rows at t = 0, 1, 2 precede 2.5; rows at t = 7, 8, 9 follow 6.
+    assert_eq!((inner.rows_before, inner.rows_after), (3, 3));
+    // 3 Hz from t = 0 ends at 9 exactly (27 periods): nothing lost. At 0.4 Hz the last grid
+    // time is 7.5, so the rows at t = 8 and 9 are lost.
+    let exact = resample(&data, 2, 0, &Grid::Rate(3.0)).unwrap();
+    assert_eq!(
+        (exact.rows, exact.rows_before, exact.rows_after),
+        (28, 0, 0)
+    );
+    let short = resample(&data, 2, 0, &Grid::Rate(0.4)).unwrap();
+    assert_eq!((short.rows, short.rows_before, short.rows_after), (4, 0, 2));
+}
+
+#[test]
+fn a_rate_grid_lies_on_start_plus_k_over_rate_up_to_the_end_and_refuses_oversized_grids() {
+    let g = rate_grid(0.25, 1.0, 4.0, 3, 1000).unwrap();
+    assert_eq!(g, [0.25, 0.5, 0.75, 1.0]);
+    let g = rate_grid(0.1, 0.35, 10.0, 3, 1000).unwrap();
+    assert_eq!(g.len(), 3);
+    assert!(
+        rate_grid(2.0, 1.0, 10.0, 3, 1000).unwrap().is_empty(),
+        "no overlap"
+    );
+    assert!(matches!(
+        rate_grid(0.0, 1.0, 1e12, 3, 1000).unwrap_err(),
+        AlignError::GridTooLarge {
+            field: "rate_hz",
+            ..
+        }
+    ));
+    assert!(matches!(
+        rate_grid(0.0, 1.0, 0.0, 3, 1000).unwrap_err(),
+        AlignError::InvalidParameter {
+            name: "rate_hz",
+            ..
+        }
+    ));
+    assert_eq!(rows_outside(&[0.0, 1.0, 2.0, 3.0], 1.0, 2.0), (1, 1));
+}
+
+#[test]
+fn the_median_time_step_ignores_a_single_dropout() {
+    let mut t: Vec<f64> = (0..9).map(|i| i as f64 / 480.0).collect();
+    t.push(1.0); // one long gap
+    assert!((median_step(&t).unwrap() - 1.0 / 480.0).abs() < 1e-15);
+    assert_eq!(median_step(&[1.0]), None);
+    assert!(matches!(
+        time_span(&[0.0, 1.0, 1.0, 2.0]).unwrap_err(),
+        AlignError::NonIncreasingTime { row: 2 }
+    ));
 }
 
 #[test]
