@@ -43,7 +43,7 @@ fn rate_from_request(rate_hz: f64, rate_of: &str) -> Result<Rate, Error> {
         }
     };
     match (rate_hz, of) {
-        (r, None) if r == 0.0 => Err(Error::invalid(
+        (0.0, None) => Err(Error::invalid(
             "rate_hz",
             "missing: give rate_hz > 0, or rate_of = \"first\" | \"second\"",
         )),
