@@ -6,6 +6,7 @@
 mod alignments;
 mod client;
 mod datasets;
+mod demo;
 mod files;
 mod models;
 mod progress;
@@ -42,6 +43,9 @@ pub enum Command {
     /// Simulate the WAM or the Master arm and record data sets: tasks, joint trajectories,
     /// and control with a served GP.
     Sim(SimCommand),
+    /// Reproduce the paper's three experiments on an embedded server (a fresh SQLite file in
+    /// --out) and write summary.json, report.md and the plots there.
+    Demo(demo::DemoArgs),
 }
 
 #[derive(Debug, Args)]
@@ -148,6 +152,9 @@ pub enum SimAction {
     /// the joint-space controller and record it like `record`. Targets outside the joint
     /// limits are clamped (counted in "clamped"); time starts at 0 at the first row.
     Track(sim::TrackArgs),
+    /// Run one of the paper's experiments against --server and write summary.json,
+    /// report.md and its plots to --out.
+    Experiment(demo::ExperimentArgs),
 }
 
 #[derive(Debug, Args)]
@@ -383,7 +390,9 @@ pub async fn run(cli: Cli) -> Result<(), CliError> {
         Command::Sim(cmd) => match cmd.action {
             SimAction::Record(args) => sim::record(&cmd.opts, args).await,
             SimAction::Track(args) => sim::track(&cmd.opts, args).await,
+            SimAction::Experiment(args) => demo::experiment(&cmd.opts, args).await,
         },
+        Command::Demo(args) => demo::demo(args).await,
     }
 }
 

@@ -4,11 +4,15 @@
 //!
 //! - [`served`]: task-space control with a served GP as the kinematic model, over one
 //!   `ModelService.Learn` stream (one message per control tick, optional online learning).
+//! - [`client`]: thin calls over one channel, matrices as f64 bytes.
+//! - [`experiments`]: the paper's three experiments through the service.
 //! - [`summary`]: the types of `summary.json` and of the traces the plots draw.
 //! - [`plots`]: the PNG figures (plotters, text rendered with an embedded DejaVu font).
 //! - [`report`]: `summary.json`, `report.md` with a discussion generated from the numbers, and
 //!   the summary table.
 
+pub mod client;
+pub mod experiments;
 pub mod plots;
 pub mod report;
 pub mod served;

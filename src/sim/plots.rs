@@ -996,6 +996,7 @@ mod tests {
                         rmse_m: 0.0,
                         max_error_m: 0.0,
                         learn_p99_us: None,
+                        model_rmse_m: None,
                     }],
                     learning_curve: vec![CurvePoint {
                         burn_in_s: 3.0,

@@ -390,7 +390,129 @@ pub fn discussion(summary: &Summary) -> Vec<Claim> {
     if let Some(ft) = &summary.figure_transfer {
         claims.push(claim_figure_transfer(ft));
     }
+    for claim in &mut claims {
+        if let Some(note) = diagnostic(summary, claim.number) {
+            claim.ours.push_str(&format!("; {}", note.measured));
+            if claim.verdict != Verdict::Agrees
+                && let Some(why) = note.explains
+            {
+                add_explanation(claim.reason.get_or_insert_with(String::new), &why);
+            }
+        }
+    }
     claims
+}
+
+/// Appends a measured explanation to a claim's reason; it replaces a "not determined".
+fn add_explanation(reason: &mut String, why: &str) {
+    const UNDETERMINED: &str = "the cause is not determined by these numbers";
+    if let Some(at) = reason.find(UNDETERMINED) {
+        let end = reason[at..].find('.').map_or(reason.len(), |e| at + e);
+        reason.replace_range(at..end, "");
+    }
+    let kept = reason.trim_end_matches([' ', ';', ',', '.']).len();
+    reason.truncate(kept);
+    if !reason.is_empty() {
+        reason.push_str(". ");
+    }
+    let mut chars = why.chars();
+    if let Some(first) = chars.next() {
+        reason.extend(first.to_uppercase());
+        reason.push_str(chars.as_str());
+    }
+}
+
+/// A diagnostic number beside a claim, and what it explains when it points one way.
+struct Diagnostic {
+    measured: String,
+    explains: Option<String>,
+}
+
+/// Diagnostics the experiments measure beyond the paper's numbers: the raw MSE and the
+/// columns that dominate the standardized one (claim 1), the models' own kinematic error
+/// (claim 4), and the same figure transfer without measurement noise (claim 6). Each
+/// explanation is given only when the numbers support it (thresholds in the text).
+fn diagnostic(summary: &Summary, claim: u8) -> Option<Diagnostic> {
+    match claim {
+        1 => {
+            let fit = claim1_fit(summary.inverse_dynamics.as_ref()?)?;
+            let (worst, worst_mse) = fit.worst_columns.first()?;
+            let names: Vec<&str> = fit
+                .worst_columns
+                .iter()
+                .filter(|(_, m)| *m >= 0.5)
+                .map(|(n, _)| n.as_str())
+                .collect();
+            let measured = format!(
+                "raw MSE {} (the paper's measure); largest standardized column errors {}",
+                num(fit.mse_raw),
+                fit.worst_columns
+                    .iter()
+                    .map(|(n, m)| format!("{n} {}", num(*m)))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            let explains =
+                (*worst_mse >= 0.5 && fit.mse_raw <= 10.0 * paper::DIRECT_MSE).then(|| {
+                    format!(
+                        "in raw units the error ({}) is at the paper's level (about {:.0e}); the \
+                     standardized MSE is dominated by columns such as {} (worst: {worst}, {}) \
+                     whose error is at least half their whole spread: those joints barely \
+                     move in this task, so their spread is measurement noise that no map can \
+                     predict (the paper's footnote 2 notes such joints from the other side)",
+                        num(fit.mse_raw),
+                        paper::DIRECT_MSE,
+                        names.join(", "),
+                        num(*worst_mse)
+                    )
+                });
+            Some(Diagnostic { measured, explains })
+        }
+        4 => {
+            let ts = summary.tracking_speedup.as_ref()?;
+            let plain = ts.condition("no_transfer_stopped")?.model_rmse_m?;
+            let moved = ts.condition("transfer_stopped")?.model_rmse_m?;
+            let measured = format!(
+                "the models' own end-effector error on the eight's postures: {} m trained on \
+                 the burn-in only, {} m with the transferred rows",
+                num(plain),
+                num(moved)
+            );
+            let explains = (moved > 2.0 * plain).then(|| {
+                format!(
+                    "the transferred rows make the model's kinematics worse ({} m against {} \
+                     m without them): rough alignment matches only the mean and covariance of \
+                     the two data sets (claim 3), so the transferred (q, x) pairs do not follow \
+                     the WAM's kinematics, and they outnumber the burn-in's own rows; and the \
+                     burn-in alone already covers the eight's postures here (both start at the \
+                     same posture)",
+                    num(moved),
+                    num(plain)
+                )
+            });
+            Some(Diagnostic { measured, explains })
+        }
+        6 => {
+            let ft = summary.figure_transfer.as_ref()?;
+            let clean = ft.noise_free_similarity?;
+            let measured = format!(
+                "the same transfer of a noise-free Master eight: RMSE {} m (max {} m)",
+                num(clean.rmse_m),
+                num(clean.max_error_m)
+            );
+            let explains = (clean.rmse_m < 0.5 * ft.desired_similarity.rmse_m).then(|| {
+                format!(
+                    "without measurement noise the transferred eight is within {} m RMSE of \
+                     the similarity eight: most of the error is the recording's noise (1e-4 \
+                     per value) amplified by the map A and then by the joint controller \
+                     following it",
+                    num(clean.rmse_m)
+                )
+            });
+            Some(Diagnostic { measured, explains })
+        }
+        _ => None,
+    }
 }
 
 fn claim_direct_accurate(id: &InverseDynamics) -> Claim {
@@ -1366,6 +1488,8 @@ mod tests {
             },
             std_ratio_min: 0.93,
             std_ratio_max: 1.05,
+            mse_raw: 1e-3,
+            worst_columns: Vec::new(),
         }
     }
 
@@ -1375,6 +1499,7 @@ mod tests {
             rmse_m: rmse,
             max_error_m: 2.5 * rmse,
             learn_p99_us: (name != "analytic").then_some(850.0),
+            model_rmse_m: None,
         }
     }
 
@@ -1411,6 +1536,7 @@ mod tests {
                     rmse_m: 0.021,
                     max_error_m: 0.05,
                 },
+                noise_free_similarity: None,
             }),
             tracking_speedup: Some(TrackingSpeedup {
                 burn_in_s: 3.0,

@@ -93,6 +93,13 @@ pub struct IdFit {
     pub std_ratio_min: f64,
     /// Largest, over target columns, of std(transferred) / std(target).
     pub std_ratio_max: f64,
+    /// Mean over rows and target columns of the raw squared error (rad², (rad/s)², …, N²m²),
+    /// the paper's footnote measure, which small-motion joints pull towards zero.
+    #[serde(default)]
+    pub mse_raw: f64,
+    /// The three target columns with the largest standardized MSE, with that MSE.
+    #[serde(default)]
+    pub worst_columns: Vec<(String, f64)>,
 }
 
 /// The held-out sweep over the latent dimension.
@@ -141,6 +148,10 @@ pub struct FigureTransfer {
     /// Against the paper's definition: the eight the WAM's analytic controller draws from
     /// its trefoil's start posture.
     pub desired_literal: PathError,
+    /// The same transfer of the Master's eight recorded without measurement noise, against the
+    /// similarity eight: how much of the error is noise carried through the map.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_free_similarity: Option<PathError>,
 }
 
 /// The condition names of III-C, in the order the report lists them.
@@ -182,6 +193,11 @@ pub struct Condition {
     /// 99th percentile of the Learn stream's round trip, µs; `None` for `analytic`, which
     /// has no Learn stream.
     pub learn_p99_us: Option<f64>,
+    /// The served model's RMSE (m, over x, y, z) predicting the end effector from the joint
+    /// positions of the analytic controller's eight, before tracking: how well it knows the
+    /// kinematics it is asked about.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_rmse_m: Option<f64>,
 }
 
 /// One point of the learning curve.
