@@ -191,14 +191,32 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
                     .collect();
                 println!(
                     "{}",
-                    json!({ "points": points, "suggested_latent_dim": response.suggested_latent_dim })
+                    json!({
+                        "points": points,
+                        "suggested_latent_dim": response.suggested_latent_dim,
+                        "baseline_mse": response.baseline_mse,
+                        "rule": response.rule,
+                        "threshold": response.rule_threshold,
+                        "rule_description": response.rule_description,
+                        "max_dim": response.max_dim_used,
+                        "capped_by": response.capped_by,
+                        "source_rank": response.source_rank,
+                        "target_rank": response.target_rank,
+                        "note": sweep_note(&response),
+                    })
                 );
             } else {
                 println!("{:>4}  held-out mse", "J");
                 for p in &response.points {
                     println!("{:>4}  {:.6e}", p.latent_dim, p.mse);
                 }
-                println!("suggested J = {}", response.suggested_latent_dim);
+                println!(
+                    "suggested J = {} (rule {}: {})",
+                    response.suggested_latent_dim, response.rule, response.rule_description
+                );
+                if let Some(note) = sweep_note(&response) {
+                    println!("{note}");
+                }
             }
             Ok(())
         }
@@ -370,4 +388,10 @@ async fn transform(
         }
     }
     Ok(())
+}
+
+/// "capped at 28 by the target's rank" when a side's rank lowered the requested `max_dim`.
+fn sweep_note(r: &proto::SweepResponse) -> Option<String> {
+    (!r.capped_by.is_empty())
+        .then(|| format!("capped at {} by the {}'s rank", r.max_dim_used, r.capped_by))
 }

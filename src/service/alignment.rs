@@ -8,6 +8,7 @@
 use super::alignment_codec::{
     Constrained, SideMeta, corrupt, fitted_to_proto, model_from_proto, spec_from_proto, summary,
 };
+use super::compute;
 use super::constraints;
 use super::convert::{
     column_to_proto, dataset_info, matrix_from_proto, method_from_proto, page_size, page_token,
@@ -49,8 +50,23 @@ impl AlignmentService {
     }
 }
 
-fn join_error(e: tokio::task::JoinError) -> Error {
-    Error::Internal(format!("the fit task failed: {e}"))
+/// A column overflow named by the data set's column name (the core knows only its index
+/// within the selection) under the side's column field; every other core error unchanged.
+fn named_columns(e: AlignError, source: &[String], target: &[String]) -> AlignError {
+    match e {
+        AlignError::ColumnOverflow { side, column } => {
+            let (name, names) = match side {
+                Side::Source => ("source_columns", source),
+                Side::Target => ("target_columns", target),
+            };
+            let column_name = names.get(column).map_or("?", String::as_str);
+            AlignError::InvalidParameter {
+                name,
+                reason: format!("column '{column_name}': {e}"),
+            }
+        }
+        other => other,
+    }
 }
 
 /// Resolves both data sets and their column selections.
@@ -185,6 +201,7 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
             unequal_rows(&s, &t)?;
         }
         let target_names = t.names();
+        let (s_names, t_names) = (s.names(), target_names.clone());
         let l1 = req.l1;
         let pair = open_sides(&self.store, &s, &t).await?;
         let requested = req.latent_dim as usize;
@@ -203,7 +220,7 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         spec.sign_policy = sign_policy;
         spec.pairs = pairs.clone();
         let plan_for_fit = bound_plan.clone();
-        let (fitted, bounds, tolerance) = tokio::task::spawn_blocking(move || {
+        let (fitted, bounds, tolerance) = compute::try_run("fit", move || {
             let sources = [&pair.source, &pair.target];
             let bounds = if method.is_constrained() {
                 let b = plan_for_fit.resolve(&pair.target, &target_names);
@@ -221,11 +238,11 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
                 target: &pair.target,
                 paired: &pair,
             };
-            let fitted = StoredRows::core_result(align::fit(data, &spec), &sources)?;
+            let fitted = align::fit(data, &spec).map_err(|e| named_columns(e, &s_names, &t_names));
+            let fitted = StoredRows::core_result(fitted, &sources)?;
             Ok::<_, Error>((fitted, bounds, spec.constraints.solver.tolerance))
         })
-        .await
-        .map_err(join_error)??;
+        .await?;
         let (model, auto) = (fitted.model, fitted.auto);
         let constrained = fitted.report.map(|report| Constrained {
             bounds,
@@ -433,84 +450,92 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         let inverse = req.inverse;
         let columns_proto: Vec<proto::Column> = out_columns.iter().map(column_to_proto).collect();
         let out_cols = out_columns.len();
+        let on_panic = tx.clone();
         tokio::task::spawn_blocking(move || {
-            let transformer = model.transformer();
-            let mut first = Some(columns_proto);
-            let mut gone = false;
-            let mut sink = |out: &[f64]| -> Result<(), AlignError> {
-                let data = encode_f64s(out);
-                if let Some(w) = writer.as_mut()
-                    && let Err(e) = handle.block_on(w.write(&data))
-                {
-                    let _ = tx.blocking_send(Err(Status::from(e)));
-                    gone = true;
-                }
-                let message = proto::TransformResponse {
-                    columns: first.take().unwrap_or_default(),
-                    rows: (out.len() / out_cols) as u64,
-                    data,
-                    stored: None,
-                };
-                if gone || tx.blocking_send(Ok(message)).is_err() {
-                    gone = true;
-                    return Err(AlignError::InvalidParameter {
-                        name: "stream",
-                        reason: "ended".into(),
-                    });
-                }
-                Ok(())
-            };
-            let result = match &input {
-                Input::Stored(rows) => {
-                    let r = if inverse {
-                        transformer.inverse_target(rows, &mut sink)
-                    } else {
-                        transformer.transfer_source(rows, &mut sink)
-                    };
-                    StoredRows::core_result(r, &[rows])
-                }
-                Input::Inline(data) => {
-                    let src = SliceSource {
-                        data,
-                        cols: if inverse {
-                            model.target.dim()
-                        } else {
-                            model.source.dim()
-                        },
-                        chunk_rows: INLINE_CHUNK_ROWS,
-                    };
-                    let r = if inverse {
-                        transformer.inverse_target(&src, &mut sink)
-                    } else {
-                        transformer.transfer_source(&src, &mut sink)
-                    };
-                    r.map_err(Error::from)
-                }
-            };
-            if gone {
-                return; // the client went away, or storing failed and was reported
-            }
-            if let Err(e) = result {
-                let _ = tx.blocking_send(Err(Status::from(e)));
-                return;
-            }
-            let stored = match writer {
-                Some(w) => match handle.block_on(w.finish()) {
-                    Ok(record) => Some(dataset_info(&record)),
-                    Err(e) => {
+            // The transfer multiplies matrices: on the compute pool (`service::compute`).
+            let job = crate::linalg::pool::global().run(move || {
+                let transformer = model.transformer();
+                let mut first = Some(columns_proto);
+                let mut gone = false;
+                let mut sink = |out: &[f64]| -> Result<(), AlignError> {
+                    let data = encode_f64s(out);
+                    if let Some(w) = writer.as_mut()
+                        && let Err(e) = handle.block_on(w.write(&data))
+                    {
                         let _ = tx.blocking_send(Err(Status::from(e)));
-                        return;
+                        gone = true;
                     }
-                },
-                None => None,
-            };
-            if first.is_some() || stored.is_some() {
-                let _ = tx.blocking_send(Ok(proto::TransformResponse {
-                    columns: first.take().unwrap_or_default(),
-                    rows: 0,
-                    data: Vec::new(),
-                    stored,
-                }));
+                    let message = proto::TransformResponse {
+                        columns: first.take().unwrap_or_default(),
+                        rows: (out.len() / out_cols) as u64,
+                        data,
+                        stored: None,
+                    };
+                    if gone || tx.blocking_send(Ok(message)).is_err() {
+                        gone = true;
+                        return Err(AlignError::InvalidParameter {
+                            name: "stream",
+                            reason: "ended".into(),
+                        });
+                    }
+                    Ok(())
+                };
+                let result = match &input {
+                    Input::Stored(rows) => {
+                        let r = if inverse {
+                            transformer.inverse_target(rows, &mut sink)
+                        } else {
+                            transformer.transfer_source(rows, &mut sink)
+                        };
+                        StoredRows::core_result(r, &[rows])
+                    }
+                    Input::Inline(data) => {
+                        let src = SliceSource {
+                            data,
+                            cols: if inverse {
+                                model.target.dim()
+                            } else {
+                                model.source.dim()
+                            },
+                            chunk_rows: INLINE_CHUNK_ROWS,
+                        };
+                        let r = if inverse {
+                            transformer.inverse_target(&src, &mut sink)
+                        } else {
+                            transformer.transfer_source(&src, &mut sink)
+                        };
+                        r.map_err(Error::from)
+                    }
+                };
+                if gone {
+                    return; // the client went away, or storing failed and was reported
+                }
+                if let Err(e) = result {
+                    let _ = tx.blocking_send(Err(Status::from(e)));
+                    return;
+                }
+                let stored = match writer {
+                    Some(w) => match handle.block_on(w.finish()) {
+                        Ok(record) => Some(dataset_info(&record)),
+                        Err(e) => {
+                            let _ = tx.blocking_send(Err(Status::from(e)));
+                            return;
+                        }
+                    },
+                    None => None,
+                };
+                if first.is_some() || stored.is_some() {
+                    let _ = tx.blocking_send(Ok(proto::TransformResponse {
+                        columns: first.take().unwrap_or_default(),
+                        rows: 0,
+                        data: Vec::new(),
+                        stored,
+                    }));
+                }
+            });
+            if let Err(panic) = job {
+                let e = Error::Internal(format!("the transform task panicked: {panic}"));
+                let _ = on_panic.blocking_send(Err(Status::from(e)));
             }
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
@@ -560,12 +585,13 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
             ridge: req.ridge,
             ..SweepParams::default()
         };
-        let result = tokio::task::spawn_blocking(move || {
-            let r = align::sweep_direct(&pair, &params);
+        let (s_names, t_names) = (s.names(), t.names());
+        let result = compute::try_run("sweep", move || {
+            let r = align::sweep_direct(&pair, &params)
+                .map_err(|e| named_columns(e, &s_names, &t_names));
             StoredRows::core_result(r, &[&pair.source, &pair.target])
         })
-        .await
-        .map_err(join_error)??;
+        .await?;
         Ok(Response::new(proto::SweepResponse {
             points: result
                 .points
@@ -577,6 +603,16 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
                 .collect(),
             suggested_latent_dim: result.auto_j as u32,
             baseline_mse: result.baseline_mse,
+            rule: align::AutoRule::NAME.into(),
+            rule_threshold: result.rule.threshold(),
+            rule_description: result.rule.description(),
+            max_dim_used: result.j_max as u32,
+            capped_by: result
+                .capped_by
+                .map(|side| side.to_string())
+                .unwrap_or_default(),
+            source_rank: result.source_rank as u32,
+            target_rank: result.target_rank as u32,
         }))
     }
 }

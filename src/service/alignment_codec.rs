@@ -4,7 +4,7 @@
 
 use super::constraints::{BoundPlan, Origin, bound_to_proto, report_to_proto};
 use super::convert::{
-    column_to_proto, matrix_from_proto, matrix_to_proto, method_from_proto, role_from_proto,
+    column_to_proto, matrix_from_proto, matrix_ref_to_proto, method_from_proto, role_from_proto,
     sign_policy_from_proto,
 };
 use crate::align::{AlignmentModel, ColumnBound, InverseKind, Method, PcaModel, SolverReport};
@@ -62,7 +62,7 @@ pub(super) fn side_to_proto(
         scale: p.scale.clone(),
         constant: p.constant.clone(),
         eigenvalues: p.eigenvalues.clone(),
-        components: Some(matrix_to_proto(&p.components)),
+        components: Some(matrix_ref_to_proto(&p.components)),
         rank: p.rank as u32,
         rows: p.n_rows,
         explained_variance,
@@ -116,8 +116,8 @@ pub(super) fn fitted_to_proto(
             model.explained_variance_target,
             model.condition_target,
         )),
-        a: Some(matrix_to_proto(&model.a)),
-        a_inverse: Some(matrix_to_proto(&model.a_inverse)),
+        a: Some(matrix_ref_to_proto(&model.a)),
+        a_inverse: Some(matrix_ref_to_proto(&model.a_inverse)),
         ridge: model.ridge,
         eigen_floor: model.eigen_floor,
         floored: model.floored as u32,

@@ -204,12 +204,20 @@ pub fn select_columns(
     Ok(picked)
 }
 
-pub fn matrix_to_proto(m: &Matrix) -> proto::Matrix {
+/// A row-major `rows × cols` matrix for the wire, encoded straight from the borrowed values
+/// (no intermediate [`Matrix`]).
+pub fn matrix_to_proto(rows: usize, cols: usize, data: &[f64]) -> proto::Matrix {
+    debug_assert_eq!(rows * cols, data.len());
     proto::Matrix {
-        rows: m.rows as u32,
-        cols: m.cols as u32,
-        data: encode_f64s(&m.data),
+        rows: rows as u32,
+        cols: cols as u32,
+        data: encode_f64s(data),
     }
+}
+
+/// [`matrix_to_proto`] of a core [`Matrix`].
+pub fn matrix_ref_to_proto(m: &Matrix) -> proto::Matrix {
+    matrix_to_proto(m.rows, m.cols, &m.data)
 }
 
 /// Decodes a matrix; errors name `field` (client input) and are INVALID_ARGUMENT.

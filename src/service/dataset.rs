@@ -1,7 +1,8 @@
 //! `mantra.v1.DatasetService`: thin handlers over the store and the upload writer.
 
+use super::compute;
 use super::convert::{columns_from_proto, dataset_info, page_size, page_token, parse_page_token};
-use crate::align::{Grid, resample};
+use crate::align::{Grid, resample_limited};
 use crate::codec::{decode_f64s, encode_f64s};
 use crate::dataset::{DatasetHeader, RawColumn, Role};
 use crate::error::Error;
@@ -224,20 +225,31 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
                 other => other,
             },
         )?;
-        let data = read_all(&self.store, &record).await?;
         let cols = record.cols();
-        let out = tokio::task::spawn_blocking(move || resample(&data, cols, time_col, &grid))
-            .await
-            .map_err(|e| Error::Internal(format!("the resample task failed: {e}")))?
-            .map_err(Error::from)?;
+        // The output may hold at most what a stored data set may (8 bytes a value).
+        let max_values = self.max_dataset_bytes / 8;
+        let (store, handle) = (self.store.clone(), tokio::runtime::Handle::current());
+        // Reading, the spline and encoding are O(N·D) work: off the runtime, on the compute pool.
+        let (blocks, clipped) = compute::try_run("resample", move || {
+            let data = handle.block_on(read_all(&store, &record))?;
+            let out = resample_limited(&data, cols, time_col, &grid, max_values)?;
+            drop(data);
+            let rows_per_block = (STORE_CHUNK_BYTES / (8 * cols)).max(1);
+            let blocks: Vec<Vec<u8>> = out
+                .data
+                .chunks(rows_per_block * cols)
+                .map(encode_f64s)
+                .collect();
+            Ok((blocks, out.clipped))
+        })
+        .await?;
         let mut writer =
             UploadWriter::begin(self.store.clone(), header, self.max_dataset_bytes).await?;
-        let rows_per_block = (STORE_CHUNK_BYTES / (8 * cols)).max(1);
-        for block in out.data.chunks(rows_per_block * cols) {
-            writer.write(&encode_f64s(block)).await?;
+        for block in &blocks {
+            writer.write(block).await?;
         }
         let stored = writer.finish().await?;
-        tracing::info!(%id, new = %stored.id, rows = stored.rows, clipped = out.clipped, "data set resampled");
+        tracing::info!(%id, new = %stored.id, rows = stored.rows, clipped, "data set resampled");
         Ok(Response::new(dataset_info(&stored)))
     }
 

@@ -4,6 +4,7 @@
 
 mod alignment;
 mod alignment_codec;
+mod compute;
 mod constraints;
 pub mod convert;
 mod dataset;

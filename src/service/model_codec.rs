@@ -10,7 +10,6 @@ use crate::error::Error;
 use crate::gp::{
     ExactState, GpModel, GpState, Regressor, SeArdParams, SogpSettings, SogpState, Standardizer,
 };
-use crate::linalg::Matrix;
 use crate::proto;
 
 /// Layout version of `FittedModel` written by this server.
@@ -28,7 +27,10 @@ pub fn hyper_to_proto(k: &SeArdParams) -> proto::Hyperparameters {
     }
 }
 
-/// Client-supplied hyperparameters for `inputs` inputs; errors name `field`.
+/// Client-supplied hyperparameters for `inputs` inputs, within the kernel's ranges
+/// ([`SeArdParams::validate`]: a length scale of 1e-300 or a signal variance of 1e308 is no
+/// model of standardized data); errors name `field` and the member (`{field}.length_scales`,
+/// `{field}.signal_variance`, `{field}.noise_variance`).
 pub fn hyper_from_proto(
     h: &proto::Hyperparameters,
     inputs: usize,
@@ -43,26 +45,32 @@ pub fn hyper_from_proto(
             ),
         ));
     }
-    let positive = |name: &str, v: f64| {
-        if v.is_finite() && v > 0.0 {
-            Ok(())
-        } else {
-            Err(Error::invalid(
-                format!("{field}.{name}"),
-                format!("must be finite and > 0, got {v}"),
-            ))
-        }
-    };
-    for &l in &h.length_scales {
-        positive("length_scales", l)?;
-    }
-    positive("signal_variance", h.signal_variance)?;
-    positive("noise_variance", h.noise_variance)?;
-    Ok(SeArdParams {
+    let params = kernel_of(h);
+    params.validate(inputs).map_err(|e| {
+        let member = match e.field() {
+            Some("signal_var") => "signal_variance",
+            Some("noise_var") => "noise_variance",
+            _ => "length_scales",
+        };
+        Error::invalid(format!("{field}.{member}"), e.reason())
+    })?;
+    Ok(params)
+}
+
+fn kernel_of(h: &proto::Hyperparameters) -> SeArdParams {
+    SeArdParams {
         signal_var: h.signal_variance,
         length_scales: h.length_scales.clone(),
         noise_var: h.noise_variance,
-    })
+    }
+}
+
+/// An upper bound of the encoded size of a sparse model's matrices and standardizers with
+/// `b` basis vectors: four `b × b` matrices (C, Q, the Cholesky factor, Σ̃), the `b × n_in`
+/// basis, two `b × n_out` (α, β), the `b` diagonal and four standardizer vectors, 8 bytes a
+/// value plus 32 bytes of tags, lengths and shape per field.
+pub const fn sparse_encoded_bytes(b: usize, n_in: usize, n_out: usize) -> usize {
+    8 * (4 * b * b + b * n_in + 2 * b * n_out + b + 2 * (n_in + n_out)) + 32 * 12
 }
 
 fn scaler_to_proto(s: &Standardizer) -> proto::Standardization {
@@ -80,14 +88,6 @@ fn scaler_from_proto(s: Option<&proto::Standardization>) -> Result<Standardizer,
     })
 }
 
-fn flat(rows: usize, cols: usize, data: &[f64]) -> proto::Matrix {
-    matrix_to_proto(&Matrix {
-        rows,
-        cols,
-        data: data.to_vec(),
-    })
-}
-
 fn unflat(m: Option<&proto::Matrix>, name: &str, cols: usize) -> Result<Vec<f64>, Error> {
     let m = m.ok_or_else(|| corrupt(format!("{name} missing")))?;
     let m = matrix_from_proto(m, name).map_err(corrupt)?;
@@ -102,7 +102,7 @@ fn unflat(m: Option<&proto::Matrix>, name: &str, cols: usize) -> Result<Vec<f64>
 
 /// A whitened matrix, absent when the core left it empty (it then rebuilds it).
 fn whitened(rows: usize, cols: usize, data: &[f64]) -> Option<proto::Matrix> {
-    (!data.is_empty()).then(|| flat(rows, cols, data))
+    (!data.is_empty()).then(|| matrix_to_proto(rows, cols, data))
 }
 
 /// An optional matrix: absent means empty (the core rebuilds it).
@@ -120,8 +120,8 @@ pub fn fitted_to_proto(info: &proto::ModelInfo, model: &GpModel) -> proto::Fitte
         GpState::Exact(s) => {
             let rows = s.inputs_std.len() / n_in;
             let state = proto::fitted_model::State::Exact(proto::ExactGpState {
-                inputs: Some(flat(rows, n_in, &s.inputs_std)),
-                outputs: Some(flat(rows, n_out, &s.outputs_std)),
+                inputs: Some(matrix_to_proto(rows, n_in, &s.inputs_std)),
+                outputs: Some(matrix_to_proto(rows, n_out, &s.outputs_std)),
                 jitter: s.jitter,
             });
             (s.x_scaler, s.y_scaler, state)
@@ -129,10 +129,10 @@ pub fn fitted_to_proto(info: &proto::ModelInfo, model: &GpModel) -> proto::Fitte
         GpState::Sparse(s) => {
             let b = s.basis.len() / n_in;
             let state = proto::fitted_model::State::Sparse(proto::SparseGpState {
-                basis: Some(flat(b, n_in, &s.basis)),
-                alpha: Some(flat(b, n_out, &s.alpha)),
-                c: Some(flat(b, b, &s.c)),
-                q: Some(flat(b, b, &s.q)),
+                basis: Some(matrix_to_proto(b, n_in, &s.basis)),
+                alpha: Some(matrix_to_proto(b, n_out, &s.alpha)),
+                c: Some(matrix_to_proto(b, b, &s.c)),
+                q: Some(matrix_to_proto(b, b, &s.q)),
                 refresh_every: s.settings.refresh_every as u32,
                 min_noise_variance: s.settings.min_noise_var,
                 updates_since_refresh: s.updates_since_refresh as u64,
@@ -167,7 +167,8 @@ pub fn model_from_proto(f: &proto::FittedModel) -> Result<(proto::ModelInfo, GpM
         .hyperparameters
         .as_ref()
         .ok_or_else(|| corrupt("hyperparameters missing"))?;
-    let kernel = hyper_from_proto(h, n_in, "hyperparameters").map_err(corrupt)?;
+    // The core checks a stored kernel when it rebuilds the model.
+    let kernel = kernel_of(h);
     let x_scaler = scaler_from_proto(f.input_standardization.as_ref())?;
     let y_scaler = scaler_from_proto(f.output_standardization.as_ref())?;
     let state = match f.state.as_ref().ok_or_else(|| corrupt("state missing"))? {
@@ -210,4 +211,80 @@ pub fn model_from_proto(f: &proto::FittedModel) -> Result<(proto::ModelInfo, GpM
     };
     let model = GpModel::from_state(state).map_err(corrupt)?;
     Ok((info, model))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::service::model::MAX_CAPACITY;
+    use prost::Message;
+
+    fn column(name: &str) -> proto::Column {
+        proto::Column {
+            name: name.into(),
+            role: 0,
+            joint_index: None,
+        }
+    }
+
+    /// A sparse model at [`MAX_CAPACITY`] with the WAM's 7 joint inputs and 3 end-effector
+    /// outputs, every matrix present, encoded as `Export` sends it.
+    fn sparse_at_capacity(n_in: usize, n_out: usize) -> proto::FittedModel {
+        let b = MAX_CAPACITY as usize;
+        let m =
+            |rows: usize, cols: usize| Some(matrix_to_proto(rows, cols, &vec![0.5; rows * cols]));
+        let info = proto::ModelInfo {
+            inputs: (0..n_in).map(|i| column(&format!("q{}", i + 1))).collect(),
+            outputs: (0..n_out)
+                .map(|i| column(&format!("ee{}", i + 1)))
+                .collect(),
+            capacity: MAX_CAPACITY,
+            basis_vectors: MAX_CAPACITY,
+            ..Default::default()
+        };
+        proto::FittedModel {
+            format_version: FORMAT_VERSION,
+            info: Some(info),
+            input_standardization: Some(proto::Standardization {
+                mean: vec![0.5; n_in],
+                scale: vec![0.5; n_in],
+            }),
+            output_standardization: Some(proto::Standardization {
+                mean: vec![0.5; n_out],
+                scale: vec![0.5; n_out],
+            }),
+            state: Some(proto::fitted_model::State::Sparse(proto::SparseGpState {
+                basis: m(b, n_in),
+                alpha: m(b, n_out),
+                c: m(b, b),
+                q: m(b, b),
+                chol: m(b, b),
+                beta: m(b, n_out),
+                sigma: m(b, b),
+                p_diag: vec![0.5; b],
+                refresh_every: 100,
+                min_noise_variance: 1e-6,
+                updates_since_refresh: 7,
+            })),
+        }
+    }
+
+    #[test]
+    fn a_sparse_model_at_the_capacity_limit_fits_in_one_export_message() {
+        let encoded = sparse_at_capacity(7, 3).encoded_len();
+        assert!(
+            encoded < crate::transport::MAX_MESSAGE_BYTES - (16 << 20),
+            "{encoded} bytes"
+        );
+    }
+
+    #[test]
+    fn the_encoded_size_bound_is_never_below_the_encoded_size() {
+        for (n_in, n_out) in [(1, 1), (7, 3), (64, 32)] {
+            let encoded = sparse_at_capacity(n_in, n_out).encoded_len();
+            let bound = sparse_encoded_bytes(MAX_CAPACITY as usize, n_in, n_out);
+            let info = 1024 + 16 * (n_in + n_out);
+            assert!(encoded <= bound + info, "{encoded} > {bound} + {info}");
+        }
+    }
 }

@@ -5,11 +5,12 @@ use super::predict::{
     check_answer_size, predict_blocks, predict_options, prediction_to_proto, rows_of,
 };
 use super::train::basis_vectors;
-use super::{INLINE_WORK, LEARN_IDLE_TIMEOUT, LEARN_SEND_TIMEOUT, encode, join_error, lock};
+use super::{INLINE_WORK, LEARN_IDLE_TIMEOUT, LEARN_SEND_TIMEOUT, encode, lock};
 use crate::error::Error;
 use crate::gp::{self, ExactGp, GpModel, Prediction, Regressor};
 use crate::ids::ModelId;
 use crate::proto;
+use crate::service::compute;
 use crate::store::{Store, now_rfc3339};
 use std::collections::HashSet;
 use std::pin::Pin;
@@ -167,12 +168,11 @@ impl LearnSession {
             (applied, predict_blocks(model, &query, opts).map(Some))
         };
         let (model, (applied, result)) = if heavy {
-            tokio::task::spawn_blocking(move || {
+            compute::run("learn", move || {
                 let r = work(&mut model);
                 (model, r)
             })
-            .await
-            .map_err(join_error)?
+            .await?
         } else {
             let r = work(&mut model);
             (model, r)
@@ -218,12 +218,11 @@ impl LearnSession {
         self.info.updated_at = now_rfc3339();
         // Forming C and Q for the portable form is O(B³): off the runtime.
         let info = self.info.clone();
-        let (model, (info, bytes)) = tokio::task::spawn_blocking(move || {
+        let (model, (info, bytes)) = compute::run("model encode", move || {
             let encoded = encode(&info, &model);
             (model, encoded)
         })
-        .await
-        .map_err(join_error)?;
+        .await?;
         self.model = Some(model);
         self.store
             .update_model(

@@ -16,8 +16,11 @@ mod plan;
 mod predict;
 mod train;
 
+use super::compute;
 use super::convert::{page_size, page_token, parse_page_token};
-use super::model_codec::{fitted_to_proto, hyper_from_proto, hyper_to_proto, model_from_proto};
+use super::model_codec::{
+    self, fitted_to_proto, hyper_from_proto, hyper_to_proto, model_from_proto,
+};
 use super::sources::StoredRows;
 use crate::align::Side;
 use crate::error::Error;
@@ -55,9 +58,17 @@ pub const DEFAULT_PERSIST_EVERY: u32 = 1000;
 /// `train_nmse` is measured on at most this many training rows, evenly spaced.
 pub const TRAIN_NMSE_ROWS: usize = 10_000;
 const MAX_NAME_BYTES: usize = 256;
-/// The largest sparse GP budget: its whitened posterior and factor are 2·B² f64 (1.6 GB at
-/// this size), and an update costs O(B²).
-pub const MAX_CAPACITY: u32 = 10_000;
+/// The largest sparse GP budget. A stored sparse model is one `FittedModel` message, which
+/// `Export` returns whole under the gRPC limit ([`crate::transport::MAX_MESSAGE_BYTES`], 64 MiB),
+/// and it holds four B × B matrices (C, Q, the Cholesky factor and Σ̃): 32·B² bytes, 46 MB at
+/// 1200, leaving about 18 MiB for the B × (inputs + 2·outputs) rows and the metadata. A larger
+/// model could be trained but never exported. (The bound with the widths is checked per request,
+/// [`model_codec::sparse_encoded_bytes`]; a unit test encodes a model at this capacity.)
+pub const MAX_CAPACITY: u32 = 1200;
+const _: () = assert!(
+    model_codec::sparse_encoded_bytes(MAX_CAPACITY as usize, 0, 0)
+        < crate::transport::MAX_MESSAGE_BYTES - (16 << 20)
+);
 /// Rows predicted per block: bounds the exact GP's cross-kernel matrix (block × training
 /// rows) whatever the batch size.
 const PREDICT_BLOCK_ROWS: usize = 1024;
@@ -101,9 +112,7 @@ impl ModelService {
         }
         let record = self.store.model(id).await?;
         let version = record.version;
-        let decoded = tokio::task::spawn_blocking(move || decode(&record))
-            .await
-            .map_err(join_error)??;
+        let decoded = compute::try_run("model decode", move || decode(&record)).await?;
         let decoded = Arc::new(decoded);
         self.cache.insert(id.as_str(), version, decoded.clone());
         Ok(decoded)
@@ -125,10 +134,6 @@ impl ModelService {
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
-}
-
-fn join_error(e: tokio::task::JoinError) -> Error {
-    Error::Internal(format!("the model task failed: {e}"))
 }
 
 fn decode_info(bytes: &[u8]) -> Result<proto::ModelInfo, Error> {
@@ -159,6 +164,7 @@ impl proto::model_service_server::ModelService for ModelService {
         let plan = TrainPlan::from_request(&req)?;
         let sets = resolve_training_sets(&self.store, &req).await?;
         let (n_in, n_out) = (sets.inputs.len(), sets.outputs.len());
+        plan.check_encoded_size(n_in, n_out)?;
         let given = plan
             .hyper
             .as_ref()
@@ -185,12 +191,12 @@ impl proto::model_service_server::ModelService for ModelService {
                 .push(StoredRows::open(&self.store, record, select.clone(), Side::Source).await?);
         }
         tracing::info!(kind = plan.kind.name(), rows = total, "training a model");
-        let (plan, trained) = tokio::task::spawn_blocking(move || {
-            let trained = train_blocking(&plan, given, &sources, n_in, n_out);
+        let columns = (sets.inputs.clone(), sets.outputs.clone());
+        let (plan, trained) = compute::run("train", move || {
+            let trained = train_blocking(&plan, given, &sources, &columns.0, &columns.1);
             (plan, trained)
         })
-        .await
-        .map_err(join_error)?;
+        .await?;
         let trained = trained?;
         let id = ModelId::generate();
         let now = now_rfc3339();
@@ -222,7 +228,12 @@ impl proto::model_service_server::ModelService for ModelService {
             updated_at: now.clone(),
             train_seconds: trained.seconds,
         };
-        let (info_bytes, model_bytes) = encode(&info, &trained.model);
+        // Forming a sparse GP's C and Q for the portable form is O(B³): on the compute pool.
+        let (info, info_bytes, model_bytes) = compute::run("model encode", move || {
+            let (info_bytes, model_bytes) = encode(&info, &trained.model);
+            (info, info_bytes, model_bytes)
+        })
+        .await?;
         self.store
             .insert_model(&ModelRecord {
                 id: id.clone(),
@@ -234,7 +245,7 @@ impl proto::model_service_server::ModelService for ModelService {
                 updated_at: now,
             })
             .await?;
-        tracing::info!(%id, seconds = trained.seconds, nmse = trained.train_nmse, "model trained");
+        tracing::info!(%id, seconds = info.train_seconds, nmse = ?info.train_nmse, "model trained");
         Ok(Response::new(info))
     }
 
@@ -259,9 +270,8 @@ impl proto::model_service_server::ModelService for ModelService {
         check_answer_size(x.len() / n_in, n_in, n_out, req.jacobian, "inputs")?;
         let version = info.version;
         let opts = predict_options(req.jacobian, req.include_noise);
-        let prediction = tokio::task::spawn_blocking(move || predict_blocks(&loaded.1, &x, opts))
-            .await
-            .map_err(join_error)??;
+        let prediction =
+            compute::try_run("predict", move || predict_blocks(&loaded.1, &x, opts)).await?;
         let (mean, variance, jacobian) = prediction_to_proto(&prediction);
         Ok(Response::new(proto::PredictResponse {
             mean: Some(mean),
@@ -284,9 +294,7 @@ impl proto::model_service_server::ModelService for ModelService {
         let id = ModelId::parse(&first.model_id, "model_id")?;
         let lease = self.lease(&id)?;
         let record = self.store.model(&id).await?;
-        let (info, model) = tokio::task::spawn_blocking(move || decode(&record))
-            .await
-            .map_err(join_error)??;
+        let (info, model) = compute::try_run("model decode", move || decode(&record)).await?;
         let persist_every = match first.persist_every {
             0 => DEFAULT_PERSIST_EVERY,
             n => n,

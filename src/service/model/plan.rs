@@ -13,6 +13,7 @@ use crate::proto;
 use crate::service::convert::{
     column_to_proto, model_kind_from_proto, role_to_proto, select_columns,
 };
+use crate::service::model_codec::sparse_encoded_bytes;
 use crate::store::{DatasetRecord, Store};
 
 /// The validated settings of a Train request.
@@ -54,8 +55,10 @@ impl TrainPlan {
                     return Err(Error::invalid(
                         "capacity",
                         format!(
-                            "{capacity} is above the maximum of {MAX_CAPACITY} basis vectors \
-                             (memory grows with its square)"
+                            "{capacity} is above the maximum of {MAX_CAPACITY} basis vectors: \
+                             a sparse model stores four B x B matrices and is exported as one \
+                             message of at most {} MiB",
+                            crate::transport::MAX_MESSAGE_BYTES >> 20
                         ),
                     ));
                 }
@@ -140,6 +143,35 @@ impl TrainPlan {
         })
     }
 }
+
+impl TrainPlan {
+    /// INVALID_ARGUMENT naming `capacity` when a sparse model of this budget with `n_in`
+    /// inputs and `n_out` outputs could not be exported as one message.
+    pub(super) fn check_encoded_size(&self, n_in: usize, n_out: usize) -> Result<(), Error> {
+        if self.kind != ModelKind::Sogp {
+            return Ok(());
+        }
+        let bytes = sparse_encoded_bytes(self.capacity as usize, n_in, n_out);
+        let limit = crate::transport::MAX_MESSAGE_BYTES - ENCODED_MARGIN_BYTES;
+        if bytes > limit {
+            return Err(Error::invalid(
+                "capacity",
+                format!(
+                    "{} basis vectors with {n_in} inputs and {n_out} outputs encode to about {} \
+                     MiB, above the {} MiB a model may take to be exported as one message; \
+                     lower the capacity or select fewer columns",
+                    self.capacity,
+                    bytes >> 20,
+                    limit >> 20
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Room left in a message for the model's metadata (names, hyperparameters, sources).
+pub(super) const ENCODED_MARGIN_BYTES: usize = 1 << 20;
 
 /// The training data sets with the indices of their input and output columns.
 pub(super) struct TrainingSets {

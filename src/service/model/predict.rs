@@ -4,7 +4,6 @@
 use super::PREDICT_BLOCK_ROWS;
 use crate::error::Error;
 use crate::gp::{GpModel, PredictOptions, Prediction, Regressor};
-use crate::linalg::Matrix;
 use crate::proto;
 use crate::service::convert::{matrix_from_proto, matrix_to_proto};
 
@@ -40,13 +39,7 @@ pub(super) fn rows_of(
 pub(super) fn prediction_to_proto(
     p: &Prediction,
 ) -> (proto::Matrix, proto::Matrix, Option<proto::Matrix>) {
-    let m = |cols: usize, data: &[f64]| {
-        matrix_to_proto(&Matrix {
-            rows: p.rows,
-            cols,
-            data: data.to_vec(),
-        })
-    };
+    let m = |cols: usize, data: &[f64]| matrix_to_proto(p.rows, cols, data);
     (
         m(p.n_out, &p.mean),
         m(p.n_out, &p.variance),

@@ -6,6 +6,7 @@ use super::plan::TrainPlan;
 use super::predict::predict_blocks;
 use crate::align::RowSource;
 use crate::error::Error;
+use crate::gp::GpError;
 use crate::gp::{
     self, Dataset, ExactGpParams, GpModel, ModelKind, PredictOptions, SeArdParams, SogpParams,
     SogpSettings,
@@ -24,14 +25,17 @@ pub(super) struct Trained {
 }
 
 /// Reads every selected row, fits the hyperparameters if needed and trains the model.
-/// `given` holds the request's hyperparameters, already validated for `n_in` inputs.
+/// `given` holds the request's hyperparameters, already validated for the `inputs`. A column
+/// the core refuses is named by its data-set name ([`named_column`]).
 pub(super) fn train_blocking(
     plan: &TrainPlan,
     given: Option<SeArdParams>,
     sources: &[StoredRows],
-    n_in: usize,
-    n_out: usize,
+    inputs: &[proto::Column],
+    outputs: &[proto::Column],
 ) -> Result<Trained, Error> {
+    let named = |e: GpError| named_column(e, inputs, outputs);
+    let (n_in, n_out) = (inputs.len(), outputs.len());
     let started = Instant::now();
     let width = n_in + n_out;
     let (mut x, mut y) = (Vec::new(), Vec::new());
@@ -45,13 +49,12 @@ pub(super) fn train_blocking(
         });
         StoredRows::core_result(read, &[source])?;
     }
-    let data =
-        Dataset::new(&x, n_in, &y, n_out).map_err(|e| Error::invalid("data", e.to_string()))?;
+    let data = Dataset::new(&x, n_in, &y, n_out).map_err(named)?;
     let (kernel, hyper_fit) = match given {
         Some(k) => (k, None),
         None => {
             let t = Instant::now();
-            let fit = gp::fit_hyperparameters(&plan.hyper_fit, &data)?;
+            let fit = gp::fit_hyperparameters(&plan.hyper_fit, &data).map_err(named)?;
             let report = proto::HyperFitReport {
                 log_marginal_likelihood: fit.log_marginal_likelihood,
                 rows_used: fit.rows_used as u64,
@@ -67,7 +70,7 @@ pub(super) fn train_blocking(
                 max_rows: plan.max_rows as usize,
                 ..ExactGpParams::new(kernel)
             };
-            GpModel::Exact(params.fit(&data)?)
+            GpModel::Exact(params.fit(&data).map_err(named)?)
         }
         ModelKind::Sogp => {
             let params = SogpParams {
@@ -77,13 +80,14 @@ pub(super) fn train_blocking(
                     ..SogpSettings::with_capacity(plan.capacity as usize)
                 },
             };
-            GpModel::Sparse(params.fit(&data)?)
+            GpModel::Sparse(params.fit(&data).map_err(named)?)
         }
     };
     let train_nmse = training_nmse(&model, &x, &y, n_in, n_out)?;
     if !train_nmse.is_finite() {
         // A model that cannot predict its own training rows is a numerical breakdown of the
-        // core, not something to store and serve.
+        // core, not something to store and serve. Bad input never gets here: the kernel's
+        // ranges and the standardizer's column check refuse it first, so this guards bugs.
         return Err(Error::Internal(format!(
             "the trained {} model predicts non-finite values on its training rows",
             plan.kind.name()
@@ -127,5 +131,22 @@ pub(super) fn kernel_of(model: &GpModel) -> &SeArdParams {
     match model {
         GpModel::Exact(m) => m.kernel(),
         GpModel::Sparse(m) => m.kernel(),
+    }
+}
+
+/// The core's column overflow, with the column named as in the data set under the field it
+/// was selected by (`inputs` or `outputs`); every other error through the one map.
+pub(super) fn named_column(
+    e: GpError,
+    inputs: &[proto::Column],
+    outputs: &[proto::Column],
+) -> Error {
+    match e {
+        GpError::ColumnOverflow { what, column } => {
+            let columns = if what == "outputs" { outputs } else { inputs };
+            let name = columns.get(column).map_or("?", |c| c.name.as_str());
+            Error::invalid(what, format!("'{name}': {}", e.reason()))
+        }
+        other => other.into(),
     }
 }
