@@ -644,7 +644,7 @@ async fn bad_requests_get_statuses_that_name_the_field_and_store_nothing() {
                 capacity: Some(20_000),
                 ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
             },
-            "capacity: 20000 is above the maximum of 10000",
+            "capacity: 20000 is above the maximum of 1200",
         ),
         (
             proto::TrainModelRequest {
