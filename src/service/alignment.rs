@@ -451,89 +451,89 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         let columns_proto: Vec<proto::Column> = out_columns.iter().map(column_to_proto).collect();
         let out_cols = out_columns.len();
         let on_panic = tx.clone();
-        tokio::task::spawn_blocking(move || {
-            // The transfer multiplies matrices: on the compute pool (`service::compute`).
-            let job = crate::linalg::pool::global().run(move || {
-                let transformer = model.transformer();
-                let mut first = Some(columns_proto);
-                let mut gone = false;
-                let mut sink = |out: &[f64]| -> Result<(), AlignError> {
-                    let data = encode_f64s(out);
-                    if let Some(w) = writer.as_mut()
-                        && let Err(e) = handle.block_on(w.write(&data))
-                    {
-                        let _ = tx.blocking_send(Err(Status::from(e)));
-                        gone = true;
-                    }
-                    let message = proto::TransformResponse {
-                        columns: first.take().unwrap_or_default(),
-                        rows: (out.len() / out_cols) as u64,
-                        data,
-                        stored: None,
-                    };
-                    if gone || tx.blocking_send(Ok(message)).is_err() {
-                        gone = true;
-                        return Err(AlignError::InvalidParameter {
-                            name: "stream",
-                            reason: "ended".into(),
-                        });
-                    }
-                    Ok(())
-                };
-                let result = match &input {
-                    Input::Stored(rows) => {
-                        let r = if inverse {
-                            transformer.inverse_target(rows, &mut sink)
-                        } else {
-                            transformer.transfer_source(rows, &mut sink)
-                        };
-                        StoredRows::core_result(r, &[rows])
-                    }
-                    Input::Inline(data) => {
-                        let src = SliceSource {
-                            data,
-                            cols: if inverse {
-                                model.target.dim()
-                            } else {
-                                model.source.dim()
-                            },
-                            chunk_rows: INLINE_CHUNK_ROWS,
-                        };
-                        let r = if inverse {
-                            transformer.inverse_target(&src, &mut sink)
-                        } else {
-                            transformer.transfer_source(&src, &mut sink)
-                        };
-                        r.map_err(Error::from)
-                    }
-                };
-                if gone {
-                    return; // the client went away, or storing failed and was reported
-                }
-                if let Err(e) = result {
+        // The transfer multiplies matrices: on the compute pool (`service::compute`).
+        let job = move || {
+            let transformer = model.transformer();
+            let mut first = Some(columns_proto);
+            let mut gone = false;
+            let mut sink = |out: &[f64]| -> Result<(), AlignError> {
+                let data = encode_f64s(out);
+                if let Some(w) = writer.as_mut()
+                    && let Err(e) = handle.block_on(w.write(&data))
+                {
                     let _ = tx.blocking_send(Err(Status::from(e)));
-                    return;
+                    gone = true;
                 }
-                let stored = match writer {
-                    Some(w) => match handle.block_on(w.finish()) {
-                        Ok(record) => Some(dataset_info(&record)),
-                        Err(e) => {
-                            let _ = tx.blocking_send(Err(Status::from(e)));
-                            return;
-                        }
-                    },
-                    None => None,
+                let message = proto::TransformResponse {
+                    columns: first.take().unwrap_or_default(),
+                    rows: (out.len() / out_cols) as u64,
+                    data,
+                    stored: None,
                 };
-                if first.is_some() || stored.is_some() {
-                    let _ = tx.blocking_send(Ok(proto::TransformResponse {
-                        columns: first.take().unwrap_or_default(),
-                        rows: 0,
-                        data: Vec::new(),
-                        stored,
-                    }));
+                if gone || tx.blocking_send(Ok(message)).is_err() {
+                    gone = true;
+                    return Err(AlignError::InvalidParameter {
+                        name: "stream",
+                        reason: "ended".into(),
+                    });
                 }
-            });
-            if let Err(panic) = job {
+                Ok(())
+            };
+            let result = match &input {
+                Input::Stored(rows) => {
+                    let r = if inverse {
+                        transformer.inverse_target(rows, &mut sink)
+                    } else {
+                        transformer.transfer_source(rows, &mut sink)
+                    };
+                    StoredRows::core_result(r, &[rows])
+                }
+                Input::Inline(data) => {
+                    let src = SliceSource {
+                        data,
+                        cols: if inverse {
+                            model.target.dim()
+                        } else {
+                            model.source.dim()
+                        },
+                        chunk_rows: INLINE_CHUNK_ROWS,
+                    };
+                    let r = if inverse {
+                        transformer.inverse_target(&src, &mut sink)
+                    } else {
+                        transformer.transfer_source(&src, &mut sink)
+                    };
+                    r.map_err(Error::from)
+                }
+            };
+            if gone {
+                return; // the client went away, or storing failed and was reported
+            }
+            if let Err(e) = result {
+                let _ = tx.blocking_send(Err(Status::from(e)));
+                return;
+            }
+            let stored = match writer {
+                Some(w) => match handle.block_on(w.finish()) {
+                    Ok(record) => Some(dataset_info(&record)),
+                    Err(e) => {
+                        let _ = tx.blocking_send(Err(Status::from(e)));
+                        return;
+                    }
+                },
+                None => None,
+            };
+            if first.is_some() || stored.is_some() {
+                let _ = tx.blocking_send(Ok(proto::TransformResponse {
+                    columns: first.take().unwrap_or_default(),
+                    rows: 0,
+                    data: Vec::new(),
+                    stored,
+                }));
+            }
+        };
+        tokio::task::spawn_blocking(move || {
+            if let Err(panic) = crate::linalg::pool::global().run(job) {
                 let e = Error::Internal(format!("the transform task panicked: {panic}"));
                 let _ = on_panic.blocking_send(Err(Status::from(e)));
             }

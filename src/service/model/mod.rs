@@ -60,8 +60,8 @@ pub const TRAIN_NMSE_ROWS: usize = 10_000;
 const MAX_NAME_BYTES: usize = 256;
 /// The largest sparse GP budget. A stored sparse model is one `FittedModel` message, which
 /// `Export` returns whole under the gRPC limit ([`crate::transport::MAX_MESSAGE_BYTES`], 64 MiB),
-/// and it holds four B × B matrices (C, Q, the Cholesky factor and Σ̃): 32·B² bytes, 46 MB at
-/// 1200, leaving about 18 MiB for the B × (inputs + 2·outputs) rows and the metadata. A larger
+/// and it holds four B × B matrices (C, Q, the Cholesky factor and Σ̃): 32·B² bytes, 44 MiB at
+/// 1200, leaving about 20 MiB for the B × (inputs + 2·outputs) rows and the metadata. A larger
 /// model could be trained but never exported. (The bound with the widths is checked per request,
 /// [`model_codec::sparse_encoded_bytes`]; a unit test encodes a model at this capacity.)
 pub const MAX_CAPACITY: u32 = 1200;

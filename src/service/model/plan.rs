@@ -142,9 +142,7 @@ impl TrainPlan {
             },
         })
     }
-}
 
-impl TrainPlan {
     /// INVALID_ARGUMENT naming `capacity` when a sparse model of this budget with `n_in`
     /// inputs and `n_out` outputs could not be exported as one message.
     pub(super) fn check_encoded_size(&self, n_in: usize, n_out: usize) -> Result<(), Error> {
