@@ -473,8 +473,12 @@ pub async fn inverse_dynamics(
 }
 
 /// The sweep's stated rule.
-fn sweep_rule(_sweep: &proto::SweepResponse) -> String {
-    "TEMP".into()
+fn sweep_rule(sweep: &proto::SweepResponse) -> String {
+    if sweep.rule_description.is_empty() {
+        sweep.rule.clone()
+    } else {
+        format!("{}: {}", sweep.rule, sweep.rule_description)
+    }
 }
 
 /// The kinematic data of III-B and III-C: Master-5 and WAM-4 trefoils on one grid, with
