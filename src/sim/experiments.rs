@@ -679,6 +679,8 @@ pub async fn figure_transfer(
             desired_similarity: path_error(&achieved_path, &sim_path),
             desired_literal: path_error(&achieved_path, &lit_path),
             noise_free_similarity: Some(path_error(&noise_free_path, &sim_path)),
+            saturated_steps: achieved.saturated_steps as u64,
+            followed_steps: achieved.rows as u64,
         },
         traces: FigureTraces {
             desired_similarity: sim_path,

@@ -496,17 +496,24 @@ fn diagnostic(summary: &Summary, claim: u8) -> Option<Diagnostic> {
             let ft = summary.figure_transfer.as_ref()?;
             let clean = ft.noise_free_similarity?;
             let measured = format!(
-                "the same transfer of a noise-free Master eight: RMSE {} m (max {} m)",
+                "the same transfer of a noise-free Master eight: RMSE {} m (max {} m); the WAM \
+                 following the noisy one hit a torque limit in {} of {} control ticks",
                 num(clean.rmse_m),
-                num(clean.max_error_m)
+                num(clean.max_error_m),
+                ft.saturated_steps,
+                ft.followed_steps
             );
             let explains = (clean.rmse_m < 0.5 * ft.desired_similarity.rmse_m).then(|| {
                 format!(
                     "without measurement noise the transferred eight is within {} m RMSE of \
                      the similarity eight: most of the error is the recording's noise (1e-4 \
-                     per value) amplified by the map A and then by the joint controller \
-                     following it",
-                    num(clean.rmse_m)
+                     per value), carried through the map A into the joint trajectory, whose \
+                     interpolating spline turns it into large accelerations, so the \
+                     feed-forward torques saturate ({} of {} ticks); the linear map itself \
+                     transfers the eight",
+                    num(clean.rmse_m),
+                    ft.saturated_steps,
+                    ft.followed_steps
                 )
             });
             Some(Diagnostic { measured, explains })
@@ -1537,6 +1544,8 @@ mod tests {
                     max_error_m: 0.05,
                 },
                 noise_free_similarity: None,
+                saturated_steps: 0,
+                followed_steps: 0,
             }),
             tracking_speedup: Some(TrackingSpeedup {
                 burn_in_s: 3.0,

@@ -152,6 +152,12 @@ pub struct FigureTransfer {
     /// similarity eight: how much of the error is noise carried through the map.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub noise_free_similarity: Option<PathError>,
+    /// Control ticks in which the WAM following the (noisy) transferred trajectory hit a
+    /// torque limit, out of `followed_steps`.
+    #[serde(default)]
+    pub saturated_steps: u64,
+    #[serde(default)]
+    pub followed_steps: u64,
 }
 
 /// The condition names of III-C, in the order the report lists them.
