@@ -21,17 +21,18 @@
 //! | [`service`] | thin tonic handlers; store-backed chunk sources for the core |
 //! | [`transport`] | message limits and HTTP/2 windows shared by server and clients |
 //! | [`server`] | start-up: bind, assemble services (health, reflection), graceful shutdown |
-//! | [`cli`] | the `mantra` command line: `serve`, `health`, `dataset …`, `align …` |
+//! | [`sim`] | the simulator client: the paper's experiments through a server, the report and plots, GP-driven control over `Learn` |
+//! | [`cli`] | the `mantra` command line: `serve`, `health`, `dataset`, `align`, `model`, `sim`, `demo` |
 //!
 //! The numeric core never depends on tonic, sqlx or tokio (`tests/core_is_pure.rs` keeps it
 //! so):
 //!
 //! | module | what it holds |
 //! |---|---|
-//! | [`linalg`] | streaming moments (Chan et al. merge), sorted symmetric eigen, SPD solves |
-//! | [`align`] | PCA, direct and rough alignment, sign policies, sweeps over J, spline resampling |
+//! | [`linalg`] | streaming moments (Chan et al. merge), sorted symmetric eigen, SPD solves, the one spline, the bounded compute pool |
+//! | [`align`] | PCA, direct, rough and constrained alignment behind one `fit`, sign policies, sweeps over J, resampling |
 //! | [`gp`] | SE-ARD kernel, exact GP with LML gradient and hyperparameter fit, sparse online GP |
-//! | [`robot`] | DH chains, the WAM and the Master stand-in, RNEA, controllers, tasks, recording |
+//! | [`robot`] | DH chains, the WAM and the Master stand-in, RNEA, controllers, tasks, joint trajectories, recording |
 
 pub mod align;
 pub mod cli;
