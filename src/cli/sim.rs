@@ -4,12 +4,10 @@
 //! stored data set) with the joint-space controller and record it the same way.
 
 use super::ClientOpts;
-use super::client::{CliError, connect, dataset_client};
+use super::client::{CliError, connect};
 use super::datasets::upload_source;
 use super::files::{CsvWriter, MemorySource, open_matrix};
 use super::progress::Progress;
-use crate::codec::decode_f64s;
-use crate::proto;
 use crate::robot::{
     self, Chain, FigureEight, JointSines, JointSinesParams, JointTrajectory, RecordConfig,
     Recording, Task,
@@ -399,28 +397,14 @@ pub async fn record(opts: &ClientOpts, args: RecordArgs) -> Result<(), CliError>
 
 /// A stored data set's column names and row-major values.
 async fn download_rows(opts: &ClientOpts, id: &str) -> Result<(Vec<String>, Vec<f64>), CliError> {
-    let mut client = dataset_client(opts).await?;
-    let mut stream = client
-        .download(proto::DownloadDatasetRequest { id: id.to_owned() })
-        .await?
-        .into_inner();
-    let mut info = None;
-    let mut values = Vec::new();
-    while let Some(m) = stream.message().await? {
-        if info.is_none() {
-            info = m.info;
-        }
-        values.extend(decode_f64s(&m.data)?);
-    }
-    let info = info.ok_or_else(|| CliError::local("the server's download carried no metadata"))?;
-    if values.len() as u64 * 8 != info.byte_size {
-        return Err(CliError::local(format!(
-            "download of {id} ended after {} of {} bytes",
-            values.len() * 8,
-            info.byte_size
-        )));
-    }
-    Ok((info.columns.into_iter().map(|c| c.name).collect(), values))
+    let table = crate::sim::client::Client::new(connect(opts).await?)
+        .download(id)
+        .await
+        .map_err(|e| match e {
+            crate::sim::client::ExperimentError::Status(status) => CliError::from(status),
+            other => CliError::local(other.to_string()),
+        })?;
+    Ok((table.columns, table.data))
 }
 
 /// Every row of a CSV (or .npy with no names: refused) file.
