@@ -242,19 +242,14 @@ pub(super) async fn resample_common(
     a.header(&request.first_name, "first_name", 0.0)?;
     b.header(&request.second_name, "second_name", 0.0)?;
     let max_values = max_dataset_bytes / 8;
-    let (a, b, common) = tokio::task::spawn_blocking(move || {
-        crate::linalg::pool::global()
-            .run(move || {
-                let (mut a, mut b) = (a, b);
-                let common = compute(&a, &b, rate, max_values);
-                // The inputs are no longer needed while the outputs are stored.
-                (a.values, b.values) = (Vec::new(), Vec::new());
-                (a, b, common)
-            })
-            .map_err(|p| Error::Internal(format!("the resample job panicked: {p}")))
+    let (a, b, common) = super::compute::run("resample", move || {
+        let (mut a, mut b) = (a, b);
+        let common = compute(&a, &b, rate, max_values);
+        // The inputs are no longer needed while the outputs are stored.
+        (a.values, b.values) = (Vec::new(), Vec::new());
+        (a, b, common)
     })
-    .await
-    .map_err(|e| Error::Internal(format!("the resample task failed: {e}")))??;
+    .await?;
     let common = common?;
     let first = store_values(
         store,

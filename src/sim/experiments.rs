@@ -588,7 +588,7 @@ pub async fn figure_transfer(
         )
         .await?;
     let m_eight = master.eight()?;
-    let (transferred, m_eight_rec) = timings
+    let transferred = timings
         .stage("III-B Master figure eight, transferred", async {
             let rec = record(
                 master,
@@ -602,10 +602,9 @@ pub async fn figure_transfer(
             let (transferred, _) = client
                 .transform(&fitted.id, &info.id, "master5-eight-as-wam4")
                 .await?;
-            Ok((transferred, rec))
+            Ok(transferred)
         })
         .await?;
-    let _ = m_eight_rec;
     // The same eight without measurement noise, transferred and followed the same way.
     let noise_free = timings
         .stage("III-B noise-free eight, transferred and followed", async {
