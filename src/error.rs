@@ -18,6 +18,8 @@ pub enum Error {
     Aborted(String),
     /// A bug or an infrastructure failure; never caused by client input alone.
     Internal(String),
+    /// The work was cancelled by its owner (a cancelled job).
+    Cancelled,
 }
 
 impl Error {
@@ -45,6 +47,7 @@ impl fmt::Display for Error {
             | Error::ResourceExhausted(m)
             | Error::Aborted(m)
             | Error::Internal(m) => f.write_str(m),
+            Error::Cancelled => f.write_str("cancelled"),
         }
     }
 }
@@ -88,6 +91,7 @@ impl From<crate::align::AlignError> for Error {
             A::EmptyGrid { .. } => Error::invalid("grid", message),
             A::InvalidParameter { name, reason } => Error::invalid(name, reason),
             A::PairIndexOutOfRange { .. } => Error::invalid("pairs", message),
+            A::Cancelled => Error::Cancelled,
         }
     }
 }
@@ -113,6 +117,7 @@ impl From<crate::gp::GpError> for Error {
             G::InvalidParameter { name, reason } => Error::invalid(name, reason),
             G::ZeroCapacity => Error::invalid("capacity", message),
             G::EmptyData => Error::invalid("dataset_ids", message),
+            G::Cancelled => Error::Cancelled,
         }
     }
 }

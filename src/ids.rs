@@ -81,6 +81,10 @@ typed_id!(
     /// The id of a trained forward-kinematics model, `gp_…`.
     ModelId, "gp_", "model"
 );
+typed_id!(
+    /// The id of a batch job, `job_…`.
+    JobId, "job_", "job"
+);
 
 #[cfg(test)]
 mod tests {

@@ -22,6 +22,7 @@
 //! | [`transport`] | message limits and HTTP/2 windows shared by server and clients |
 //! | [`server`] | start-up: bind, assemble services (health, reflection), graceful shutdown |
 //! | [`sim`] | the simulator client: the paper's experiments through a server, the report and plots, GP-driven control over `Learn` |
+//! | [`work`] | progress and cooperative cancellation handed to long core loops (jobs) |
 //! | [`cli`] | the `mantra` command line: `serve`, `health`, `dataset`, `align`, `model`, `sim`, `demo` |
 //!
 //! The numeric core never depends on tonic, sqlx or tokio (`tests/core_is_pure.rs` keeps it
@@ -50,6 +51,7 @@ pub mod service;
 pub mod sim;
 pub mod store;
 pub mod transport;
+pub mod work;
 
 /// Generated protobuf types and gRPC stubs for `mantra.v1`.
 #[allow(clippy::all, missing_docs)]

@@ -18,11 +18,15 @@ fn rust_files(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
 fn the_numeric_core_never_names_tonic_sqlx_or_tokio() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
     let mut offenders = Vec::new();
-    for module in ["linalg", "align", "gp", "robot"] {
+    for module in ["linalg", "align", "gp", "robot", "work.rs"] {
         let dir = root.join(module);
-        assert!(dir.is_dir(), "{module} exists");
         let mut files = Vec::new();
-        rust_files(&dir, &mut files);
+        if dir.is_file() {
+            files.push(dir);
+        } else {
+            assert!(dir.is_dir(), "{module} exists");
+            rust_files(&dir, &mut files);
+        }
         for file in files {
             let text = std::fs::read_to_string(&file).unwrap();
             for (n, line) in text.lines().enumerate() {

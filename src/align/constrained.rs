@@ -105,6 +105,7 @@ use super::model::{AlignmentModel, Method, residual_mse_from_moments};
 use super::pca::{PcaModel, check_chunk, moments_of};
 use super::rough::{RoughParams, fit_rough_with_pcas};
 use crate::linalg::Matrix;
+use crate::work::Work;
 
 /// A bound `lo ≤ d̂_c ≤ hi` on one target column, in the target's data units.
 #[derive(Debug, Clone, PartialEq)]
@@ -145,13 +146,23 @@ impl Default for SolverSettings {
 }
 
 /// What to add to the unconstrained fit.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct ConstraintParams {
     /// Bounds on target columns (each column at most once).
     pub bounds: Vec<ColumnBound>,
     /// L1 weight `ℓ ≥ 0` on the entries of `A` (direct-correspondence methods only).
     pub l1: f64,
     pub solver: SolverSettings,
+    /// Checked before each constraint-generation round (and reported to): a cancelled fit
+    /// stops with [`AlignError::Cancelled`] after the solve in progress.
+    pub work: Work,
+}
+
+/// Equal problems: the progress handle is not part of the problem.
+impl PartialEq for ConstraintParams {
+    fn eq(&self, other: &Self) -> bool {
+        self.bounds == other.bounds && self.l1 == other.l1 && self.solver == other.solver
+    }
 }
 
 impl ConstraintParams {
@@ -160,6 +171,7 @@ impl ConstraintParams {
             bounds,
             l1: 0.0,
             solver: SolverSettings::default(),
+            work: Work::none(),
         }
     }
     pub fn l1(l1: f64) -> Self {
@@ -167,6 +179,7 @@ impl ConstraintParams {
             bounds: Vec::new(),
             l1,
             solver: SolverSettings::default(),
+            work: Work::none(),
         }
     }
 }
@@ -585,6 +598,16 @@ fn solve_generated(
     let mut solve_ms = 0.0;
     let mut almost = false;
     for round in 1..=settings.max_rounds {
+        if params.work.is_cancelled() {
+            return Err(AlignError::Cancelled);
+        }
+        params.work.report(
+            (round - 1) as f64 / settings.max_rounds as f64,
+            format!(
+                "constraint generation: round {round}, {} bound rows",
+                rows.len()
+            ),
+        );
         let qp = build_qp(objective, &bounds, &rows, settings.tolerance);
         let sol = match solve_qp(&qp, settings) {
             Ok(sol) => sol,

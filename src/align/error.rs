@@ -100,6 +100,8 @@ pub enum AlignError {
     Infeasible { reason: String },
     /// A solver stopped at an iteration or time limit before converging (never a success).
     SolverLimit { what: String, iterations: u32 },
+    /// The caller cancelled the work ([`crate::work::Work::cancel`]).
+    Cancelled,
 }
 
 impl fmt::Display for AlignError {
@@ -223,6 +225,7 @@ impl fmt::Display for AlignError {
                 f,
                 "not solved: {what} (after {iterations} interior-point iterations in all)"
             ),
+            Cancelled => f.write_str("cancelled"),
         }
     }
 }

@@ -18,7 +18,8 @@ use super::error::{AlignError, Result, Side};
 use super::model::{AlignmentModel, Method, SignPolicy};
 use super::pca::{PcaModel, PcaParams};
 use super::rough::{ROUGH_AUTO_VARIANCE, RoughParams, fit_rough_with_pcas, rough_auto_j};
-use super::sweep::{SweepParams, sweep_direct};
+use super::sweep::{SweepParams, sweep_direct_with};
+use crate::work::Work;
 
 /// The latent dimension of a fit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -43,6 +44,9 @@ pub struct FitSpec {
     /// Bounds and L1 weight of the constrained methods (empty for direct and rough).
     pub constraints: ConstraintParams,
     pub pca: PcaParams,
+    /// Progress and cancellation of the long parts: the sweep of `J = auto` (direct) and the
+    /// constrained solve, which gets this handle in place of `constraints.work`.
+    pub work: Work,
 }
 
 impl FitSpec {
@@ -56,6 +60,7 @@ impl FitSpec {
             pairs: Vec::new(),
             constraints: ConstraintParams::bounds(Vec::new()),
             pca: PcaParams::default(),
+            work: Work::none(),
         }
     }
 }
@@ -103,14 +108,10 @@ pub fn fit(data: FitData<'_>, spec: &FitSpec) -> Result<Fitted> {
                 report: None,
             });
         }
-        let fit = fit_rough_bounded_with_pcas(
-            ps,
-            pt,
-            data.source,
-            data.target,
-            &params,
-            &spec.constraints,
-        )?;
+        let mut constraints = spec.constraints.clone();
+        constraints.work = spec.work.clone();
+        let fit =
+            fit_rough_bounded_with_pcas(ps, pt, data.source, data.target, &params, &constraints)?;
         return Ok(Fitted {
             model: fit.model,
             auto,
@@ -124,7 +125,15 @@ pub fn fit(data: FitData<'_>, spec: &FitSpec) -> Result<Fitted> {
                 pca: spec.pca,
                 ..SweepParams::default()
             };
-            (sweep_direct(data.paired, &params)?.auto_j, true)
+            let sweep_work = if spec.method.is_constrained() {
+                spec.work.part(0.0, 0.3)
+            } else {
+                spec.work.clone()
+            };
+            (
+                sweep_direct_with(data.paired, &params, &sweep_work)?.auto_j,
+                true,
+            )
         }
         LatentDim::Fixed(j) => (j, false),
     };
@@ -140,7 +149,9 @@ pub fn fit(data: FitData<'_>, spec: &FitSpec) -> Result<Fitted> {
             report: None,
         });
     }
-    let fit = fit_direct_constrained(data.paired, &params, spec.method, &spec.constraints)?;
+    let mut constraints = spec.constraints.clone();
+    constraints.work = spec.work.part(if auto { 0.3 } else { 0.0 }, 1.0);
+    let fit = fit_direct_constrained(data.paired, &params, spec.method, &constraints)?;
     Ok(Fitted {
         model: fit.model,
         auto,

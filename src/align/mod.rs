@@ -49,4 +49,5 @@ pub use resample::{
 pub use rough::{ROUGH_AUTO_VARIANCE, RoughParams, fit_rough, fit_rough_with_pcas, rough_auto_j};
 pub use sweep::{
     AutoRule, Holdout, MAX_FOLDS, SweepParams, SweepPoint, SweepResult, auto_j, sweep_direct,
+    sweep_direct_with,
 };

@@ -56,6 +56,7 @@ use super::error::{AlignError, Result, Side};
 use super::model::residual_mse_from_moments;
 use super::pca::{PcaModel, PcaParams};
 use crate::linalg::Moments;
+use crate::work::Work;
 
 /// Which rows are held out.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -236,6 +237,17 @@ pub fn auto_j(points: &[SweepPoint], baseline: f64, rule: &AutoRule) -> Option<u
 
 /// Runs the sweep (one counting pass if the source gives no row hint, plus one data pass).
 pub fn sweep_direct(data: &dyn PairedSource, params: &SweepParams) -> Result<SweepResult> {
+    sweep_direct_with(data, params, &Work::none())
+}
+
+/// [`sweep_direct`] that reports its progress to `work` (the data pass, then each J) and
+/// stops with [`AlignError::Cancelled`] at the next chunk or J once `work` is cancelled.
+pub fn sweep_direct_with(
+    data: &dyn PairedSource,
+    params: &SweepParams,
+    work: &Work,
+) -> Result<SweepResult> {
+    const DATA_PASS: f64 = 0.6;
     let (ds, dt) = data.cols();
     params.auto.validate()?;
     if params.j_max == Some(0) {
@@ -292,6 +304,9 @@ pub fn sweep_direct(data: &dyn PairedSource, params: &SweepParams) -> Result<Swe
     let mut blocks: Vec<Moments> = (0..nblocks).map(|_| Moments::new(ds + dt)).collect();
     let mut row0 = 0u64;
     data.for_each_pair_chunk(&mut |a, b| {
+        if work.is_cancelled() {
+            return Err(AlignError::Cancelled);
+        }
         let m = (a.len() / ds.max(1)) as u64;
         let mut r = 0u64;
         while r < m {
@@ -308,6 +323,10 @@ pub fn sweep_direct(data: &dyn PairedSource, params: &SweepParams) -> Result<Swe
             r = end;
         }
         row0 += m;
+        work.report(
+            DATA_PASS * row0 as f64 / n as f64,
+            format!("sweep: read {row0} of {n} rows"),
+        );
         Ok(())
     })?;
     let trains: Vec<Moments> = evals
@@ -348,6 +367,13 @@ pub fn sweep_direct(data: &dyn PairedSource, params: &SweepParams) -> Result<Swe
     let mut points = Vec::with_capacity(j_max);
     let (mut num0, mut den0) = (0.0, 0.0);
     for j in 1..=j_max {
+        if work.is_cancelled() {
+            return Err(AlignError::Cancelled);
+        }
+        work.report(
+            DATA_PASS + (1.0 - DATA_PASS) * (j - 1) as f64 / j_max as f64,
+            format!("sweep: J = {j} of {j_max}"),
+        );
         let (mut num, mut den) = (0.0, 0.0);
         for ((_, test), train) in evals.iter().zip(&trains) {
             let p = DirectParams {

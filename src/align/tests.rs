@@ -746,3 +746,46 @@ fn streamed_pairs_with_mismatched_chunks_are_rejected() {
         "{err}"
     );
 }
+
+#[test]
+fn a_sweep_reports_its_progress_and_stops_when_cancelled() {
+    let g = LatentLinear::new(spec(2_000, 6, 5, 3, 0.2, 52));
+    let (s, t) = g.generate();
+    let data = PairedSlices::new(&s, 6, &t, 5);
+    let params = SweepParams {
+        j_max: Some(5),
+        ..SweepParams::default()
+    };
+    let work = crate::work::Work::tracked();
+    let watched = sweep_direct_with(&data, &params, &work).unwrap();
+    let last = work.latest().expect("the sweep reports");
+    assert!(last.fraction > 0.6 && last.fraction <= 1.0, "{last:?}");
+    assert!(last.message.contains("J = 5 of 5"), "{last:?}");
+    // Reporting changes nothing.
+    assert_eq!(watched.points, sweep_direct(&data, &params).unwrap().points);
+
+    // Cancelled while its data pass reads the second chunk.
+    let work = crate::work::Work::tracked();
+    let chunks = Cell::new(0);
+    let streamed = FnPairedSource {
+        cols: (6, 5),
+        make: || {
+            chunks.set(chunks.get() + 1);
+            if chunks.get() == 2 {
+                work.cancel();
+            }
+            g.chunks(500)
+        },
+    };
+    let cancelled = crate::work::Work::tracked();
+    cancelled.cancel();
+    assert_eq!(
+        sweep_direct_with(&data, &params, &cancelled).unwrap_err(),
+        AlignError::Cancelled
+    );
+    // The streamed source is opened once to count rows, then once for the data pass.
+    assert_eq!(
+        sweep_direct_with(&streamed, &params, &work).unwrap_err(),
+        AlignError::Cancelled
+    );
+}

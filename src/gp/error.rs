@@ -30,6 +30,8 @@ pub enum GpError {
     NotPositiveDefinite { max_jitter: f64 },
     /// A `GpState` snapshot is inconsistent (shapes, symmetry, positivity).
     InvalidState { reason: String },
+    /// The caller cancelled the work ([`crate::work::Work::cancel`]).
+    Cancelled,
 }
 
 impl GpError {
@@ -71,6 +73,7 @@ impl GpError {
                  length scales"
             ),
             GpError::InvalidState { reason } => format!("invalid GP state: {reason}"),
+            GpError::Cancelled => "cancelled".into(),
         }
     }
 }

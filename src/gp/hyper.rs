@@ -24,6 +24,7 @@ use crate::gp::error::GpError;
 use crate::gp::exact::{JitterPolicy, MAX_EXACT_ROWS, log_marginal_likelihood};
 use crate::gp::kernel::{Dataset, SeArdParams};
 use crate::gp::scale::Standardizer;
+use crate::work::Work;
 
 /// Box on the hyperparameters (natural units, standardized space). Defaults: ℓ ∈ [1e-2, 1e3],
 /// σ_f² ∈ [1e-3, 1e3], σ_n² ∈ [1e-6, 10] (the noise floor matches the sparse GP's
@@ -106,6 +107,17 @@ pub fn fit_hyperparameters(
     settings: &HyperFitSettings,
     data: &Dataset<'_>,
 ) -> Result<HyperFit, GpError> {
+    fit_hyperparameters_with(settings, data, &Work::none())
+}
+
+/// [`fit_hyperparameters`] that reports each restart's progress (its objective evaluations
+/// against `max_iter`) to `work`, and stops with [`GpError::Cancelled`] at the next
+/// evaluation of the marginal likelihood once `work` is cancelled.
+pub fn fit_hyperparameters_with(
+    settings: &HyperFitSettings,
+    data: &Dataset<'_>,
+    work: &Work,
+) -> Result<HyperFit, GpError> {
     if settings.restarts == 0 || settings.restarts > MAX_RESTARTS {
         return Err(GpError::InvalidParameter {
             name: "restarts",
@@ -178,7 +190,25 @@ pub fn fit_hyperparameters(
     hi.push(b.signal_var.1.ln());
     lo.push(b.noise_var.0.ln());
     hi.push(b.noise_var.1.ln());
+    let evaluations = std::cell::Cell::new(0usize);
+    let restart = std::cell::Cell::new(0usize);
     let objective = |theta: &[f64]| -> Option<(f64, Vec<f64>)> {
+        // A cancelled fit fails every evaluation, which ends the line search at once; the
+        // loop below then reports the cancellation rather than a result.
+        if work.is_cancelled() {
+            return None;
+        }
+        let e = evaluations.get() + 1;
+        evaluations.set(e);
+        let within = (e as f64 / settings.max_iter.max(1) as f64).min(1.0);
+        work.report(
+            (restart.get() as f64 + within) / settings.restarts as f64,
+            format!(
+                "hyperparameter fit: restart {} of {}, evaluation {e}",
+                restart.get() + 1,
+                settings.restarts
+            ),
+        );
         let p = SeArdParams::from_log(theta);
         let (lml, g, _) =
             log_marginal_likelihood(&p, &z, &ys, d, m, &settings.jitter, true).ok()?;
@@ -189,6 +219,11 @@ pub fn fit_hyperparameters(
     };
     let mut outcomes = Vec::with_capacity(settings.restarts);
     for r in 0..settings.restarts {
+        if work.is_cancelled() {
+            return Err(GpError::Cancelled);
+        }
+        restart.set(r);
+        evaluations.set(0);
         let mut theta0 = if r == 0 {
             SeArdParams::default_for(d).to_log()
         } else {
@@ -213,6 +248,9 @@ pub fn fit_hyperparameters(
         ) else {
             continue;
         };
+        if work.is_cancelled() {
+            return Err(GpError::Cancelled);
+        }
         outcomes.push(RestartOutcome {
             start,
             params: SeArdParams::from_log(&res.x),
@@ -220,6 +258,9 @@ pub fn fit_hyperparameters(
             iterations: res.iterations,
             converged: res.converged,
         });
+    }
+    if work.is_cancelled() {
+        return Err(GpError::Cancelled);
     }
     let best = outcomes
         .iter()

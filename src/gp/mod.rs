@@ -35,6 +35,7 @@ pub use error::GpError;
 pub use exact::{ExactGp, ExactGpParams, ExactState, JitterPolicy, MAX_EXACT_ROWS};
 pub use hyper::{
     HyperBounds, HyperFit, HyperFitSettings, MAX_RESTARTS, RestartOutcome, fit_hyperparameters,
+    fit_hyperparameters_with,
 };
 pub use kernel::{
     Dataset, LENGTH_SCALE_RANGE, NOISE_VAR_MAX, PredictOptions, Prediction, SIGNAL_VAR_RANGE,

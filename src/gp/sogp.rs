@@ -57,6 +57,7 @@ use crate::gp::kernel::{
 };
 use crate::gp::scale::Standardizer;
 use crate::gp::{OnlineRegressor, Regressor, emit_raw};
+use crate::work::Work;
 
 /// Budget and numerical settings of the sparse GP.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -124,6 +125,10 @@ pub struct SogpParams {
     pub settings: SogpSettings,
 }
 
+/// Rows [`SogpParams::fit_with`] streams between two looks at its [`Work`] handle (at
+/// capacity 1200 a row costs about 10 µs, so a few tens of milliseconds).
+pub const FIT_CHECK_ROWS: usize = 2048;
+
 impl SogpParams {
     /// An empty model with given standardizers (e.g. [`Standardizer::identity`] or fitted on a
     /// first batch), ready for [`Sogp::update`].
@@ -134,13 +139,35 @@ impl SogpParams {
     /// Batch training: fits the standardizers on `data` (one pass), then streams its rows
     /// through [`Sogp::update`] in order.
     pub fn fit(&self, data: &Dataset<'_>) -> Result<Sogp, GpError> {
+        self.fit_with(data, &Work::none())
+    }
+
+    /// [`SogpParams::fit`] that reports the rows streamed to `work` and stops with
+    /// [`GpError::Cancelled`] within [`FIT_CHECK_ROWS`] rows of `work` being cancelled.
+    pub fn fit_with(&self, data: &Dataset<'_>, work: &Work) -> Result<Sogp, GpError> {
         if data.rows == 0 {
             return Err(GpError::EmptyData);
         }
         let xs = Standardizer::fit_named("inputs", data.x, data.n_in)?;
         let ys = Standardizer::fit_named("outputs", data.y, data.n_out)?;
         let mut model = Sogp::new(self, xs, ys)?;
-        model.update_batch(data.x, data.y)?;
+        let (d, m) = (data.n_in, data.n_out);
+        for (block, (x, y)) in data
+            .x
+            .chunks(FIT_CHECK_ROWS * d)
+            .zip(data.y.chunks(FIT_CHECK_ROWS * m))
+            .enumerate()
+        {
+            if work.is_cancelled() {
+                return Err(GpError::Cancelled);
+            }
+            model.update_batch(x, y)?;
+            let done = (block * FIT_CHECK_ROWS + x.len() / d).min(data.rows);
+            work.report(
+                done as f64 / data.rows as f64,
+                format!("sparse GP: {done} of {} rows", data.rows),
+            );
+        }
         Ok(model)
     }
 }

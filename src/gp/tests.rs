@@ -1395,3 +1395,66 @@ fn caller_given_sizes_are_bounded_before_they_size_an_allocation() {
         }
     );
 }
+
+#[test]
+fn a_watched_hyperparameter_fit_reports_progress_and_a_cancelled_one_stops() {
+    let (x, y) = gp_prior_sample(16, 200, &[0.7, 1.2, 1.5]);
+    let data = Dataset::new(&x, 3, &y, 1).unwrap();
+    let settings = HyperFitSettings {
+        restarts: 2,
+        seed: 3,
+        ..HyperFitSettings::default()
+    };
+    let work = crate::work::Work::tracked();
+    let watched = crate::gp::fit_hyperparameters_with(&settings, &data, &work).unwrap();
+    let last = work.latest().expect("the fit reports");
+    assert!(last.fraction > 0.5 && last.fraction <= 1.0, "{last:?}");
+    assert!(last.message.contains("restart 2 of 2"), "{last:?}");
+    assert_eq!(
+        watched.params,
+        fit_hyperparameters(&settings, &data).unwrap().params
+    );
+
+    let cancelled = crate::work::Work::tracked();
+    cancelled.cancel();
+    assert_eq!(
+        crate::gp::fit_hyperparameters_with(&settings, &data, &cancelled).unwrap_err(),
+        GpError::Cancelled
+    );
+    // Cancelled from another thread once the first evaluation has reported.
+    let work = crate::work::Work::tracked();
+    let watcher = {
+        let work = work.clone();
+        std::thread::spawn(move || {
+            while work.latest().is_none() {
+                std::thread::yield_now();
+            }
+            work.cancel();
+        })
+    };
+    let r = crate::gp::fit_hyperparameters_with(&settings, &data, &work);
+    watcher.join().unwrap();
+    assert_eq!(r.unwrap_err(), GpError::Cancelled);
+}
+
+#[test]
+fn a_watched_sparse_fit_equals_the_plain_fit_and_a_cancelled_one_stops() {
+    let (x, y) = synthetic(17, 5000, 3, 0.05);
+    let data = Dataset::new(&x, 3, &y, 3).unwrap();
+    let params = SogpParams {
+        kernel: kernel(3),
+        settings: SogpSettings::with_capacity(40),
+    };
+    let work = crate::work::Work::tracked();
+    let watched = params.fit_with(&data, &work).unwrap();
+    let last = work.latest().unwrap();
+    assert_eq!(last.fraction, 1.0);
+    assert!(last.message.contains("5000 of 5000"), "{last:?}");
+    assert_eq!(watched.to_state(), params.fit(&data).unwrap().to_state());
+    let cancelled = crate::work::Work::tracked();
+    cancelled.cancel();
+    assert_eq!(
+        params.fit_with(&data, &cancelled).unwrap_err(),
+        GpError::Cancelled
+    );
+}

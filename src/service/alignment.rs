@@ -27,6 +27,7 @@ use crate::ingest::UploadWriter;
 use crate::names::Named;
 use crate::proto;
 use crate::store::{AlignmentRecord, Store, now_rfc3339};
+use crate::work::Work;
 use prost::Message;
 use std::pin::Pin;
 use tokio::sync::mpsc;
@@ -48,6 +49,183 @@ impl AlignmentService {
             max_dataset_bytes,
         }
     }
+
+    /// Validates a Fit request and resolves its data sets and columns (no fitting yet).
+    pub(crate) async fn prepare_fit(
+        &self,
+        req: proto::FitAlignmentRequest,
+    ) -> Result<PreparedFit, Error> {
+        let Some(method) = method_from_proto(req.method) else {
+            return Err(Error::invalid(
+                "method",
+                "choose direct, rough, bounded, sparse or rough-bounded",
+            ));
+        };
+        check_ridge(req.ridge)?;
+        check_constraint_fields(&req, method)?;
+        let sign_policy = sign_policy_from_proto(req.sign_policy)
+            .map_err(|raw| Error::invalid("sign_policy", format!("unknown sign policy {raw}")))?
+            .unwrap_or(align::SignPolicy::Skewness);
+        let (s, t) = resolve_pair(
+            &self.store,
+            &req.source_dataset_id,
+            &req.target_dataset_id,
+            req.source_columns.as_ref(),
+            req.target_columns.as_ref(),
+        )
+        .await?;
+        let bound_plan = constraints::plan(&req, &t.columns())?;
+        if matches!(method, Method::Bounded | Method::RoughBounded) && bound_plan.is_empty() {
+            return Err(Error::invalid(
+                "bounds",
+                format!(
+                    "{} needs bounds: give bounds, bounds_from_target_margin or \
+                     bounds_from_robot",
+                    method.name()
+                ),
+            ));
+        }
+        if !method.is_rough() {
+            unequal_rows(&s, &t)?;
+        }
+        Ok(PreparedFit {
+            req,
+            method,
+            sign_policy,
+            s,
+            t,
+            bound_plan,
+        })
+    }
+
+    /// Fits a prepared request on the compute pool, reporting to `work`, and stores the
+    /// alignment.
+    pub(crate) async fn run_fit(
+        &self,
+        prepared: PreparedFit,
+        work: Work,
+    ) -> Result<proto::FittedAlignment, Error> {
+        let PreparedFit {
+            req,
+            method,
+            sign_policy,
+            s,
+            t,
+            bound_plan,
+        } = prepared;
+        let target_names = t.names();
+        let (s_names, t_names) = (s.names(), target_names.clone());
+        let l1 = req.l1;
+        let pair = open_sides(&self.store, &s, &t).await?;
+        let requested = req.latent_dim as usize;
+        let ridge = req.ridge;
+        let pairs: Vec<(u64, u64)> = req
+            .pairs
+            .iter()
+            .map(|p| (p.source_row, p.target_row))
+            .collect();
+        let latent_dim = match requested {
+            0 => LatentDim::Auto,
+            j => LatentDim::Fixed(j),
+        };
+        let mut spec = FitSpec::new(method, latent_dim);
+        spec.ridge = ridge;
+        spec.sign_policy = sign_policy;
+        spec.pairs = pairs.clone();
+        spec.work = work;
+        let plan_for_fit = bound_plan.clone();
+        let (fitted, bounds, tolerance) = compute::try_run("fit", move || {
+            let sources = [&pair.source, &pair.target];
+            let bounds = if method.is_constrained() {
+                let b = plan_for_fit.resolve(&pair.target, &target_names);
+                StoredRows::core_result(b, &sources)?
+            } else {
+                Vec::new()
+            };
+            spec.constraints = ConstraintParams {
+                bounds: bounds.iter().map(|(b, _)| b.clone()).collect(),
+                l1,
+                solver: SolverSettings::default(),
+                work: Work::none(),
+            };
+            let data = FitData {
+                source: &pair.source,
+                target: &pair.target,
+                paired: &pair,
+            };
+            let fitted = align::fit(data, &spec).map_err(|e| named_columns(e, &s_names, &t_names));
+            let fitted = StoredRows::core_result(fitted, &sources)?;
+            Ok::<_, Error>((fitted, bounds, spec.constraints.solver.tolerance))
+        })
+        .await?;
+        let (model, auto) = (fitted.model, fitted.auto);
+        let constrained = fitted.report.map(|report| Constrained {
+            bounds,
+            plan: bound_plan.clone(),
+            l1,
+            tolerance,
+            report,
+        });
+
+        let id = AlignmentId::generate();
+        let created_at = now_rfc3339();
+        let fitted = fitted_to_proto(
+            &model,
+            &id,
+            &s,
+            &t,
+            created_at.clone(),
+            auto,
+            constrained.as_ref(),
+        );
+        let params_json = serde_json::json!({
+            "method": method.name(),
+            "latent_dim": if auto { serde_json::json!("auto") } else { serde_json::json!(requested) },
+            "ridge": ridge,
+            "sign_policy": if method.is_rough() {
+                serde_json::json!(sign_policy.name())
+            } else {
+                serde_json::Value::Null
+            },
+            "bounds": req.bounds.iter().map(|b| serde_json::json!({
+                "column": b.column, "lo": b.lo, "hi": b.hi,
+            })).collect::<Vec<_>>(),
+            "bounds_from_target_margin": req.bounds_from_target_margin,
+            "bounds_from_robot": bound_plan.robot,
+            "l1": req.l1,
+            "pairs": pairs,
+            "source_columns": s.names(),
+            "target_columns": t.names(),
+        })
+        .to_string();
+        self.store
+            .insert_alignment(&AlignmentRecord {
+                id: id.clone(),
+                source_id: s.record.id.to_string(),
+                source_sha256: s.record.sha256.clone(),
+                target_id: t.record.id.to_string(),
+                target_sha256: t.record.sha256.clone(),
+                method: method.name().into(),
+                latent_dim: model.j as u32,
+                train_mse: model.train_mse,
+                params_json,
+                model: fitted.encode_to_vec(),
+                created_at,
+            })
+            .await?;
+        tracing::info!(%id, j = model.j, "alignment fitted");
+        Ok(fitted)
+    }
+}
+
+/// A validated Fit request with its resolved sides ([`AlignmentService::prepare_fit`]).
+pub(crate) struct PreparedFit {
+    req: proto::FitAlignmentRequest,
+    method: Method,
+    sign_policy: align::SignPolicy,
+    s: SideMeta,
+    t: SideMeta,
+    bound_plan: constraints::BoundPlan,
 }
 
 /// A column overflow named by the data set's column name (the core knows only its index
@@ -164,142 +342,8 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         &self,
         request: Request<proto::FitAlignmentRequest>,
     ) -> Result<Response<proto::FittedAlignment>, Status> {
-        let req = request.into_inner();
-        let Some(method) = method_from_proto(req.method) else {
-            return Err(Error::invalid(
-                "method",
-                "choose direct, rough, bounded, sparse or rough-bounded",
-            )
-            .into());
-        };
-        check_ridge(req.ridge)?;
-        check_constraint_fields(&req, method)?;
-        let sign_policy = sign_policy_from_proto(req.sign_policy)
-            .map_err(|raw| Error::invalid("sign_policy", format!("unknown sign policy {raw}")))?
-            .unwrap_or(align::SignPolicy::Skewness);
-        let (s, t) = resolve_pair(
-            &self.store,
-            &req.source_dataset_id,
-            &req.target_dataset_id,
-            req.source_columns.as_ref(),
-            req.target_columns.as_ref(),
-        )
-        .await?;
-        let bound_plan = constraints::plan(&req, &t.columns())?;
-        if matches!(method, Method::Bounded | Method::RoughBounded) && bound_plan.is_empty() {
-            return Err(Error::invalid(
-                "bounds",
-                format!(
-                    "{} needs bounds: give bounds, bounds_from_target_margin or \
-                     bounds_from_robot",
-                    method.name()
-                ),
-            )
-            .into());
-        }
-        if !method.is_rough() {
-            unequal_rows(&s, &t)?;
-        }
-        let target_names = t.names();
-        let (s_names, t_names) = (s.names(), target_names.clone());
-        let l1 = req.l1;
-        let pair = open_sides(&self.store, &s, &t).await?;
-        let requested = req.latent_dim as usize;
-        let ridge = req.ridge;
-        let pairs: Vec<(u64, u64)> = req
-            .pairs
-            .iter()
-            .map(|p| (p.source_row, p.target_row))
-            .collect();
-        let latent_dim = match requested {
-            0 => LatentDim::Auto,
-            j => LatentDim::Fixed(j),
-        };
-        let mut spec = FitSpec::new(method, latent_dim);
-        spec.ridge = ridge;
-        spec.sign_policy = sign_policy;
-        spec.pairs = pairs.clone();
-        let plan_for_fit = bound_plan.clone();
-        let (fitted, bounds, tolerance) = compute::try_run("fit", move || {
-            let sources = [&pair.source, &pair.target];
-            let bounds = if method.is_constrained() {
-                let b = plan_for_fit.resolve(&pair.target, &target_names);
-                StoredRows::core_result(b, &sources)?
-            } else {
-                Vec::new()
-            };
-            spec.constraints = ConstraintParams {
-                bounds: bounds.iter().map(|(b, _)| b.clone()).collect(),
-                l1,
-                solver: SolverSettings::default(),
-            };
-            let data = FitData {
-                source: &pair.source,
-                target: &pair.target,
-                paired: &pair,
-            };
-            let fitted = align::fit(data, &spec).map_err(|e| named_columns(e, &s_names, &t_names));
-            let fitted = StoredRows::core_result(fitted, &sources)?;
-            Ok::<_, Error>((fitted, bounds, spec.constraints.solver.tolerance))
-        })
-        .await?;
-        let (model, auto) = (fitted.model, fitted.auto);
-        let constrained = fitted.report.map(|report| Constrained {
-            bounds,
-            plan: bound_plan.clone(),
-            l1,
-            tolerance,
-            report,
-        });
-
-        let id = AlignmentId::generate();
-        let created_at = now_rfc3339();
-        let fitted = fitted_to_proto(
-            &model,
-            &id,
-            &s,
-            &t,
-            created_at.clone(),
-            auto,
-            constrained.as_ref(),
-        );
-        let params_json = serde_json::json!({
-            "method": method.name(),
-            "latent_dim": if auto { serde_json::json!("auto") } else { serde_json::json!(requested) },
-            "ridge": ridge,
-            "sign_policy": if method.is_rough() {
-                serde_json::json!(sign_policy.name())
-            } else {
-                serde_json::Value::Null
-            },
-            "bounds": req.bounds.iter().map(|b| serde_json::json!({
-                "column": b.column, "lo": b.lo, "hi": b.hi,
-            })).collect::<Vec<_>>(),
-            "bounds_from_target_margin": req.bounds_from_target_margin,
-            "bounds_from_robot": bound_plan.robot,
-            "l1": req.l1,
-            "pairs": pairs,
-            "source_columns": s.names(),
-            "target_columns": t.names(),
-        })
-        .to_string();
-        self.store
-            .insert_alignment(&AlignmentRecord {
-                id: id.clone(),
-                source_id: s.record.id.to_string(),
-                source_sha256: s.record.sha256.clone(),
-                target_id: t.record.id.to_string(),
-                target_sha256: t.record.sha256.clone(),
-                method: method.name().into(),
-                latent_dim: model.j as u32,
-                train_mse: model.train_mse,
-                params_json,
-                model: fitted.encode_to_vec(),
-                created_at,
-            })
-            .await?;
-        tracing::info!(%id, j = model.j, "alignment fitted");
-        Ok(Response::new(fitted))
+        let prepared = self.prepare_fit(request.into_inner()).await?;
+        Ok(Response::new(self.run_fit(prepared, Work::none()).await?))
     }
 
     async fn get(

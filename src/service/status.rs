@@ -12,6 +12,7 @@ pub fn code_of(error: &Error) -> Code {
         Error::ResourceExhausted(_) => Code::ResourceExhausted,
         Error::Aborted(_) => Code::Aborted,
         Error::Internal(_) => Code::Internal,
+        Error::Cancelled => Code::Cancelled,
     }
 }
 

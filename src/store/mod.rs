@@ -1,5 +1,5 @@
-//! Persistence with sqlx on SQLite: data sets (chunked), fitted alignments and trained
-//! models. Opening a store runs the embedded migrations and turns on WAL and a busy timeout.
+//! Persistence with sqlx on SQLite: data sets (chunked), fitted alignments, trained
+//! models and batch jobs. Opening a store runs the embedded migrations and turns on WAL and a busy timeout.
 //!
 //! Opening a store does not touch pending uploads: the server calls
 //! [`Store::remove_pending_uploads`] once at start-up, when none of its uploads can be in
@@ -11,10 +11,16 @@
 
 mod alignments;
 mod datasets;
+mod jobs;
 mod models;
 
 pub use alignments::AlignmentRecord;
 pub use datasets::{ChunkRef, DatasetRecord, PendingUpload};
+pub(crate) use jobs::now_ms;
+pub use jobs::{
+    ATTEMPTS_EXHAUSTED, CancelRequest, ClaimedJob, Heartbeat, JobOutcome, JobRecord, JobState,
+    Lease, NewJob, Requeued,
+};
 pub use models::ModelRecord;
 
 use crate::error::Error;
