@@ -80,6 +80,7 @@ async fn main() {
         addr: "127.0.0.1:0".into(),
         db_url: format!("sqlite://{}", dir.path().join("bench.db").display()),
         max_dataset_bytes: DEFAULT_MAX_DATASET_BYTES,
+        jobs: mantra::service::JobConfig::default(),
     })
     .await
     .unwrap();

@@ -5,8 +5,11 @@
 use crate::error::Error;
 use crate::proto::alignment_service_server::AlignmentServiceServer;
 use crate::proto::dataset_service_server::DatasetServiceServer;
+use crate::proto::job_service_server::JobServiceServer;
 use crate::proto::model_service_server::ModelServiceServer;
-use crate::service::{AlignmentService, DatasetService, ModelService};
+use crate::service::{
+    AlignmentService, DatasetService, JobConfig, JobHub, JobService, ModelService,
+};
 use crate::store::Store;
 use std::future::Future;
 use std::net::SocketAddr;
@@ -29,6 +32,7 @@ const SERVICE_NAMES: &[&str] = &[
     "mantra.v1.DatasetService",
     "mantra.v1.AlignmentService",
     "mantra.v1.ModelService",
+    "mantra.v1.JobService",
 ];
 
 /// How the server is configured.
@@ -39,6 +43,8 @@ pub struct ServerConfig {
     /// e.g. `sqlite://mantra.db`.
     pub db_url: String,
     pub max_dataset_bytes: u64,
+    /// Batch jobs: workers, attempts, lease.
+    pub jobs: JobConfig,
 }
 
 /// A bound, ready-to-run server.
@@ -47,6 +53,7 @@ pub struct Application {
     local_addr: SocketAddr,
     store: Store,
     max_dataset_bytes: u64,
+    jobs: JobConfig,
 }
 
 impl Application {
@@ -56,6 +63,20 @@ impl Application {
         let removed = store.remove_pending_uploads().await?;
         if removed > 0 {
             tracing::info!(removed, "removed uploads left incomplete by an earlier run");
+        }
+        // This server owns its SQLite file: every job still marked running was running in an
+        // earlier process that is gone. Back on the queue with the attempt counted (or failed
+        // past the attempt limit, or cancelled if Cancel had been called).
+        let moved = store
+            .requeue_expired_jobs(i64::MAX, &crate::store::now_rfc3339())
+            .await?;
+        if !moved.is_empty() {
+            tracing::warn!(
+                queued = moved.queued.len(),
+                failed = moved.failed.len(),
+                cancelled = moved.cancelled.len(),
+                "jobs that were running when the last server stopped were recovered"
+            );
         }
         let listener = tokio::net::TcpListener::bind(&config.addr)
             .await
@@ -71,6 +92,7 @@ impl Application {
             local_addr,
             store,
             max_dataset_bytes: config.max_dataset_bytes,
+            jobs: config.jobs,
         })
     }
 
@@ -96,14 +118,26 @@ impl Application {
         ))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
-        let alignments = AlignmentServiceServer::new(AlignmentService::new(
-            self.store.clone(),
-            self.max_dataset_bytes,
-        ))
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let alignment_service = AlignmentService::new(self.store.clone(), self.max_dataset_bytes);
+        let alignments = AlignmentServiceServer::new(alignment_service.clone())
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
         let (models_down, models_down_rx) = tokio::sync::watch::channel(false);
-        let models = ModelServiceServer::new(ModelService::new(self.store.clone(), models_down_rx))
+        let model_service = ModelService::new(self.store.clone(), models_down_rx);
+        let models = ModelServiceServer::new(model_service.clone())
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        // Jobs run through the same services as the RPCs (one Learn-lease set, one cache).
+        let hub = JobHub::new(
+            self.store.clone(),
+            alignment_service,
+            model_service,
+            self.jobs.clone(),
+            self_url(self.local_addr),
+        );
+        let (jobs_down, jobs_down_rx) = tokio::sync::watch::channel(false);
+        let job_tasks = crate::service::jobs::runner::spawn(hub.clone(), jobs_down_rx);
+        let jobs = JobServiceServer::new(JobService::new(hub))
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
 
@@ -113,8 +147,10 @@ impl Application {
             shutdown.await;
             tracing::info!("shutting down: health NOT_SERVING, draining requests");
             set_health(&reporter, ServingStatus::NotServing).await;
-            // Open Learn streams persist their models and end.
+            // Open Learn streams persist their models and end; running jobs go back on the
+            // queue (uncounted) for the next start.
             let _ = models_down.send(true);
+            let _ = jobs_down.send(true);
             draining.notify_one();
         };
         let serve = Server::builder()
@@ -129,6 +165,7 @@ impl Application {
             .add_service(datasets)
             .add_service(alignments)
             .add_service(models)
+            .add_service(jobs)
             .serve_with_incoming_shutdown(self.incoming, signal);
         let served = tokio::select! {
             served = serve => served,
@@ -140,9 +177,25 @@ impl Application {
                 Ok(())
             }
         };
+        // The workers have returned their jobs (or their leases will expire).
+        let _ = jobs_down.send(true);
+        for task in job_tasks {
+            let _ = tokio::time::timeout(DRAIN_TIMEOUT, task).await;
+        }
         self.store.close().await;
         served.map_err(|e| Error::Internal(format!("server failed: {e}")))
     }
+}
+
+/// The URL a job uses to reach this server (experiment jobs run as its client): the bound
+/// address, with an unspecified IP replaced by loopback.
+fn self_url(addr: SocketAddr) -> String {
+    let ip = match addr.ip() {
+        std::net::IpAddr::V4(ip) if ip.is_unspecified() => std::net::Ipv4Addr::LOCALHOST.into(),
+        std::net::IpAddr::V6(ip) if ip.is_unspecified() => std::net::Ipv6Addr::LOCALHOST.into(),
+        ip => ip,
+    };
+    format!("http://{}", SocketAddr::new(ip, addr.port()))
 }
 
 fn reflection_builder() -> tonic_reflection::server::Builder<'static> {

@@ -431,6 +431,7 @@ async fn a_pending_upload_left_by_a_crash_is_removed_at_the_next_start() {
         addr: "127.0.0.1:0".into(),
         db_url: url.clone(),
         max_dataset_bytes: 1 << 20,
+        jobs: mantra::service::JobConfig::default(),
     })
     .await
     .unwrap();

@@ -20,9 +20,21 @@ async fn every_experiment_runs_through_the_service_and_writes_a_finite_summary_a
         Experiment::FigureTransfer,
         Experiment::TrackingSpeedup,
     ];
-    let input = experiments::run(&client, &cfg, &all).await.unwrap();
+    let work = mantra::work::Work::tracked();
+    let input = experiments::run_with(&client, &cfg, &all, work.clone())
+        .await
+        .unwrap();
     let s = &input.summary;
     s.check_finite().unwrap();
+    // The progress a job reports counts the stages the run really has.
+    let planned = experiments::planned_stages(&cfg, &all);
+    assert_eq!(s.timings_s.len(), planned + 1, "{:?}", s.timings_s.keys());
+    let last = work.latest().unwrap();
+    assert!(
+        last.message
+            .starts_with(&format!("stage {planned} of {planned}:")),
+        "{last:?}"
+    );
 
     let id = s.inverse_dynamics.as_ref().unwrap();
     assert_eq!((id.source_dims, id.target_dims), (32, 28));

@@ -8,7 +8,7 @@ use crate::codec::decode_f64s;
 use crate::names::Named;
 use crate::proto::{self, alignment_service_client::AlignmentServiceClient};
 use crate::server::MAX_MESSAGE_BYTES;
-use crate::service::convert::method_from_proto;
+use crate::service::convert::{method_from_proto, sweep_json, sweep_note};
 use serde_json::{Value, json};
 use std::path::PathBuf;
 use tonic::transport::Channel;
@@ -31,23 +31,24 @@ fn parse_latent_dim(raw: &str) -> Result<u32, CliError> {
     }
 }
 
+/// One `SOURCE_ROW:TARGET_ROW` pair.
+pub(super) fn parse_pair(p: &str) -> Option<proto::RowPair> {
+    let (a, b) = p.split_once(':')?;
+    Some(proto::RowPair {
+        source_row: a.trim().parse().ok()?,
+        target_row: b.trim().parse().ok()?,
+    })
+}
+
 fn parse_pairs(raw: Option<Vec<String>>) -> Result<Vec<proto::RowPair>, CliError> {
     raw.unwrap_or_default()
         .iter()
         .map(|p| {
-            let parsed = p
-                .split_once(':')
-                .and_then(|(a, b)| Some((a.trim().parse().ok()?, b.trim().parse().ok()?)));
-            parsed
-                .map(|(source_row, target_row)| proto::RowPair {
-                    source_row,
-                    target_row,
-                })
-                .ok_or_else(|| {
-                    CliError::local(format!(
-                        "--pairs: expected SOURCE_ROW:TARGET_ROW, got '{p}'"
-                    ))
-                })
+            parse_pair(p).ok_or_else(|| {
+                CliError::local(format!(
+                    "--pairs: expected SOURCE_ROW:TARGET_ROW, got '{p}'"
+                ))
+            })
         })
         .collect()
 }
@@ -56,27 +57,27 @@ fn method_name(raw: i32) -> &'static str {
     method_from_proto(raw).map_or("unspecified", Named::name)
 }
 
-/// `--bound NAME=LO:HI` (the server checks the name, finiteness and `lo < hi`).
+/// A bound `NAME=LO:HI` (the server checks the name, finiteness and `lo < hi`).
+pub(super) fn parse_bound_spec(raw: &str) -> Option<proto::ColumnBound> {
+    let (name, range) = raw.split_once('=')?;
+    let (lo, hi) = range.split_once(':')?;
+    let name = name.trim();
+    (!name.is_empty()).then_some(())?;
+    Some(proto::ColumnBound {
+        column: name.to_string(),
+        lo: lo.trim().parse().ok()?,
+        hi: hi.trim().parse().ok()?,
+        origin: String::new(),
+    })
+}
+
+/// `--bound NAME=LO:HI`.
 fn parse_bound(raw: &str) -> Result<proto::ColumnBound, CliError> {
-    let parsed = raw.split_once('=').and_then(|(name, range)| {
-        let (lo, hi) = range.split_once(':')?;
-        Some((
-            name.trim(),
-            lo.trim().parse().ok()?,
-            hi.trim().parse().ok()?,
-        ))
-    });
-    match parsed {
-        Some((name, lo, hi)) if !name.is_empty() => Ok(proto::ColumnBound {
-            column: name.to_string(),
-            lo,
-            hi,
-            origin: String::new(),
-        }),
-        _ => Err(CliError::local(format!(
+    parse_bound_spec(raw).ok_or_else(|| {
+        CliError::local(format!(
             "--bound: expected NAME=LO:HI (for example q1=-2.6:2.6), got '{raw}'"
-        ))),
-    }
+        ))
+    })
 }
 
 /// The JSON printed by `fit` and `show`.
@@ -184,27 +185,7 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
                 .await?
                 .into_inner();
             if opts.json {
-                let points: Vec<Value> = response
-                    .points
-                    .iter()
-                    .map(|p| json!({ "latent_dim": p.latent_dim, "mse": p.mse }))
-                    .collect();
-                println!(
-                    "{}",
-                    json!({
-                        "points": points,
-                        "suggested_latent_dim": response.suggested_latent_dim,
-                        "baseline_mse": response.baseline_mse,
-                        "rule": response.rule,
-                        "threshold": response.rule_threshold,
-                        "rule_description": response.rule_description,
-                        "max_dim": response.max_dim_used,
-                        "capped_by": response.capped_by,
-                        "source_rank": response.source_rank,
-                        "target_rank": response.target_rank,
-                        "note": sweep_note(&response),
-                    })
-                );
+                println!("{}", sweep_json(&response));
             } else {
                 println!("{:>4}  held-out mse", "J");
                 for p in &response.points {
@@ -388,10 +369,4 @@ async fn transform(
         }
     }
     Ok(())
-}
-
-/// "capped at 28 by the target's rank" when a side's rank lowered the requested `max_dim`.
-fn sweep_note(r: &proto::SweepResponse) -> Option<String> {
-    (!r.capped_by.is_empty())
-        .then(|| format!("capped at {} by the {}'s rank", r.max_dim_used, r.capped_by))
 }

@@ -108,6 +108,7 @@ pub async fn demo(args: DemoArgs) -> Result<(), CliError> {
         addr: "127.0.0.1:0".into(),
         db_url: format!("sqlite://{}", db.display()),
         max_dataset_bytes: DEFAULT_MAX_DATASET_BYTES,
+        jobs: crate::service::JobConfig::default(),
     })
     .await?;
     let url = format!("http://{}", app.local_addr());

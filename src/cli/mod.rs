@@ -8,6 +8,8 @@ mod client;
 mod datasets;
 mod demo;
 mod files;
+pub mod jobfile;
+mod jobs;
 mod models;
 mod progress;
 mod sim;
@@ -16,6 +18,7 @@ mod values;
 use crate::align::{Method, SignPolicy};
 use crate::gp::ModelKind;
 use crate::server::{Application, DEFAULT_MAX_DATASET_BYTES, ServerConfig, shutdown_signal};
+use crate::service::JobConfig;
 use clap::{Args, Parser, Subcommand};
 pub use client::CliError;
 use std::path::PathBuf;
@@ -43,6 +46,9 @@ pub enum Command {
     /// Simulate the WAM or the Master arm and record data sets: tasks, joint trajectories,
     /// and control with a served GP.
     Sim(SimCommand),
+    /// Submit files of batch jobs (fits, sweeps, transforms, trainings, experiments), and
+    /// list, show, watch and cancel jobs.
+    Job(JobCommand),
     /// Reproduce the paper's three experiments on an embedded server (a fresh SQLite file in
     /// --out) and write summary.json, report.md and the plots there.
     Demo(demo::DemoArgs),
@@ -136,6 +142,44 @@ pub enum ModelAction {
 }
 
 #[derive(Debug, Args)]
+pub struct JobCommand {
+    #[command(flatten)]
+    pub opts: ClientOpts,
+    #[command(subcommand)]
+    pub action: JobAction,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum JobAction {
+    /// Submit a job file: .toml with [[jobs]] tables or .json with {"jobs": [...]}; each job
+    /// has a kind (fit_alignment, sweep, transform, train_model, experiment) and the fields of
+    /// the matching command's flags, with underscores (see the README). Every job is checked
+    /// before any is stored. Prints {"jobs": [{id, kind, state}]}.
+    Submit {
+        file: PathBuf,
+        /// Then follow the jobs to their end, as `job watch` does.
+        #[arg(long)]
+        watch: bool,
+    },
+    /// List jobs, oldest first. Prints {"jobs": [...]}.
+    List {
+        /// Only jobs in this state: queued, running, finished, failed or cancelled.
+        #[arg(long)]
+        state: Option<String>,
+    },
+    /// Show one job: id, kind, state, progress, attempts, result_id, result, error.
+    Show { id: String },
+    /// Follow jobs until every one has ended, with progress bars on stderr; then print their
+    /// final states. Exits 1 if any did not finish.
+    Watch {
+        #[arg(required = true)]
+        ids: Vec<String>,
+    },
+    /// Cancel a queued job, or stop a running one at its next check (within a second).
+    Cancel { id: String },
+}
+
+#[derive(Debug, Args)]
 pub struct SimCommand {
     #[command(flatten)]
     pub opts: ClientOpts,
@@ -168,6 +212,12 @@ pub struct ServeArgs {
     /// Largest accepted data set, in bytes (default 2 GiB).
     #[arg(long, env = "MANTRA_MAX_DATASET_BYTES", default_value_t = DEFAULT_MAX_DATASET_BYTES)]
     pub max_dataset_bytes: u64,
+    /// Batch jobs run at once (default: the number of cores).
+    #[arg(long, env = "MANTRA_JOB_WORKERS")]
+    pub job_workers: Option<usize>,
+    /// Attempts a job gets when servers die under it before it fails (default 3).
+    #[arg(long, env = "MANTRA_JOB_ATTEMPTS", default_value_t = 3)]
+    pub job_attempts: u32,
 }
 
 /// Options shared by every client command.
@@ -392,8 +442,28 @@ pub async fn run(cli: Cli) -> Result<(), CliError> {
             SimAction::Track(args) => sim::track(&cmd.opts, args).await,
             SimAction::Experiment(args) => demo::experiment(&cmd.opts, args).await,
         },
+        Command::Job(cmd) => jobs::run(&cmd.opts, cmd.action).await,
         Command::Demo(args) => demo::demo(args).await,
     }
+}
+
+fn job_config(workers: Option<usize>, attempts: u32) -> Result<JobConfig, CliError> {
+    let mut config = JobConfig::default();
+    if let Some(w) = workers {
+        if w == 0 || w > 256 {
+            return Err(CliError::local(format!(
+                "--job-workers: must be in 1..=256, got {w}"
+            )));
+        }
+        config.workers = w;
+    }
+    if attempts == 0 || attempts > 100 {
+        return Err(CliError::local(format!(
+            "--job-attempts: must be in 1..=100, got {attempts}"
+        )));
+    }
+    config.max_attempts = attempts;
+    Ok(config)
 }
 
 async fn serve(args: ServeArgs) -> Result<(), CliError> {
@@ -401,6 +471,7 @@ async fn serve(args: ServeArgs) -> Result<(), CliError> {
         addr: args.addr,
         db_url: args.db,
         max_dataset_bytes: args.max_dataset_bytes,
+        jobs: job_config(args.job_workers, args.job_attempts)?,
     })
     .await?;
     println!("mantra listening on {}", app.local_addr());

@@ -117,7 +117,7 @@ fn print_info(opts: &ClientOpts, m: &proto::ModelInfo) {
 
 /// `--hyper auto` (fit) or a JSON file with length_scales, signal_variance, noise_variance
 /// (the shape `model show --json` prints under "hyperparameters").
-fn read_hyper(raw: &str) -> Result<Option<proto::Hyperparameters>, CliError> {
+pub(super) fn read_hyper(raw: &str) -> Result<Option<proto::Hyperparameters>, CliError> {
     if raw == "auto" {
         return Ok(None);
     }

@@ -50,6 +50,364 @@ impl AlignmentService {
         }
     }
 
+    /// Validates a Sweep request and resolves its data sets and columns.
+    pub(crate) async fn prepare_sweep(
+        &self,
+        req: proto::SweepRequest,
+    ) -> Result<PreparedSweep, Error> {
+        match proto::AlignmentMethod::try_from(req.method) {
+            Ok(proto::AlignmentMethod::Unspecified | proto::AlignmentMethod::Direct) => {}
+            _ => {
+                return Err(Error::invalid(
+                    "method",
+                    "a sweep needs a held-out error, which needs paired rows: use direct",
+                ));
+            }
+        }
+        check_ridge(req.ridge)?;
+        let fraction = if req.holdout_fraction == 0.0 {
+            0.2
+        } else {
+            req.holdout_fraction
+        };
+        if !(fraction > 0.0 && fraction < 1.0) {
+            return Err(Error::invalid(
+                "holdout_fraction",
+                format!("must be in (0, 1), got {fraction}"),
+            ));
+        }
+        let (s, t) = resolve_pair(
+            &self.store,
+            &req.source_dataset_id,
+            &req.target_dataset_id,
+            req.source_columns.as_ref(),
+            req.target_columns.as_ref(),
+        )
+        .await?;
+        unequal_rows(&s, &t)?;
+        Ok(PreparedSweep {
+            s,
+            t,
+            ridge: req.ridge,
+            max_dim: req.max_dim,
+            fraction,
+        })
+    }
+
+    /// Runs a prepared sweep on the compute pool, reporting to `work`.
+    pub(crate) async fn run_sweep(
+        &self,
+        prepared: PreparedSweep,
+        work: Work,
+    ) -> Result<proto::SweepResponse, Error> {
+        let PreparedSweep {
+            s,
+            t,
+            ridge,
+            max_dim,
+            fraction,
+        } = prepared;
+        let pair = open_sides(&self.store, &s, &t).await?;
+        let params = SweepParams {
+            j_max: (max_dim > 0).then_some(max_dim as usize),
+            holdout: align::Holdout::LastFraction(fraction),
+            ridge,
+            ..SweepParams::default()
+        };
+        let (s_names, t_names) = (s.names(), t.names());
+        let result = compute::try_run("sweep", move || {
+            let r = align::sweep_direct_with(&pair, &params, &work)
+                .map_err(|e| named_columns(e, &s_names, &t_names));
+            StoredRows::core_result(r, &[&pair.source, &pair.target])
+        })
+        .await?;
+        Ok(proto::SweepResponse {
+            points: result
+                .points
+                .iter()
+                .map(|p| proto::SweepPoint {
+                    latent_dim: p.j as u32,
+                    mse: p.mse,
+                })
+                .collect(),
+            suggested_latent_dim: result.auto_j as u32,
+            baseline_mse: result.baseline_mse,
+            rule: align::AutoRule::NAME.into(),
+            rule_threshold: result.rule.threshold(),
+            rule_description: result.rule.description(),
+            max_dim_used: result.j_max as u32,
+            capped_by: result
+                .capped_by
+                .map(|side| side.to_string())
+                .unwrap_or_default(),
+            source_rank: result.source_rank as u32,
+            target_rank: result.target_rank as u32,
+        })
+    }
+
+    /// Validates a Transform request: the alignment, the input and the name to store as (no
+    /// upload is begun yet).
+    pub(crate) async fn prepare_transform(
+        &self,
+        req: proto::TransformRequest,
+    ) -> Result<PreparedTransform, Error> {
+        let id = AlignmentId::parse(&req.alignment_id, "alignment_id")?;
+        let record = self.store.alignment(&id).await?;
+        let fitted = proto::FittedAlignment::decode(&record.model[..]).map_err(corrupt)?;
+        let model = model_from_proto(&fitted)?;
+        let (in_side, out_side) = if req.inverse {
+            (fitted.target.as_ref(), fitted.source.as_ref())
+        } else {
+            (fitted.source.as_ref(), fitted.target.as_ref())
+        };
+        let (in_side, out_side) = (
+            in_side.ok_or_else(|| corrupt("a side is missing"))?,
+            out_side.ok_or_else(|| corrupt("a side is missing"))?,
+        );
+        let out_columns: Vec<ColumnSpec> = out_side.columns.iter().map(spec_from_proto).collect();
+
+        // The time column of a stored input, carried through to the output (proto).
+        let mut carried_time: Option<ColumnSpec> = None;
+        let (input, sample_rate) = match req.input {
+            Some(proto::transform_request::Input::DatasetId(raw)) => {
+                let did = DatasetId::parse(&raw, "dataset_id")?;
+                let rec = self.store.dataset(&did).await?;
+                let select = in_side
+                    .columns
+                    .iter()
+                    .map(|c| {
+                        rec.columns.iter().position(|d| d.name == c.name).ok_or_else(|| {
+                            Error::invalid(
+                                "dataset_id",
+                                format!(
+                                    "unknown column '{}': data set {did} lacks this column of the alignment's input",
+                                    c.name
+                                ),
+                            )
+                        })
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                let mut select = select;
+                // Carried unless an output column already has its name (or is a time column).
+                if let Some(tc) = rec.columns.iter().position(|c| c.role == Role::Time) {
+                    let time = &rec.columns[tc];
+                    if !out_columns
+                        .iter()
+                        .any(|c| c.name == time.name || c.role == Role::Time)
+                    {
+                        select.push(tc);
+                        carried_time = Some(time.clone());
+                    }
+                }
+                let side = if req.inverse {
+                    Side::Target
+                } else {
+                    Side::Source
+                };
+                let rate = rec.sample_rate_hz;
+                (
+                    Input::Stored(StoredRows::open(&self.store, &rec, select, side).await?),
+                    rate,
+                )
+            }
+            Some(proto::transform_request::Input::Rows(m)) => {
+                let m = matrix_from_proto(&m, "rows")?;
+                if m.cols != in_side.columns.len() {
+                    return Err(Error::invalid(
+                        "rows",
+                        format!(
+                            "{} columns, but the alignment's input has {}",
+                            m.cols,
+                            in_side.columns.len()
+                        ),
+                    ));
+                }
+                (Input::Inline(m.data), 0.0)
+            }
+            None => {
+                return Err(Error::invalid("input", "give dataset_id or rows"));
+            }
+        };
+
+        let out_columns: Vec<ColumnSpec> =
+            carried_time.iter().cloned().chain(out_columns).collect();
+        let carry_time = carried_time.is_some();
+        let header = if req.store_as.is_empty() {
+            None
+        } else {
+            let header = DatasetHeader::validate(
+                &req.store_as,
+                &out_side.robot,
+                sample_rate,
+                out_columns
+                    .iter()
+                    .map(|c| RawColumn {
+                        name: c.name.clone(),
+                        role: Some(c.role),
+                        joint_index: c.joint_index,
+                    })
+                    .collect(),
+            )
+            .map_err(|e| match e {
+                Error::InvalidArgument { reason, .. } => Error::invalid("store_as", reason),
+                other => other,
+            })?;
+            Some(header)
+        };
+        Ok(PreparedTransform {
+            model,
+            input,
+            out_columns,
+            carry_time,
+            inverse: req.inverse,
+            header,
+        })
+    }
+
+    /// Starts a prepared transform on the compute pool: the stream of its output messages
+    /// (the last one holds the stored data set, with `store_as`).
+    pub(crate) async fn start_transform(
+        &self,
+        prepared: PreparedTransform,
+    ) -> Result<mpsc::Receiver<Result<proto::TransformResponse, Status>>, Error> {
+        let PreparedTransform {
+            model,
+            input,
+            out_columns,
+            carry_time,
+            inverse,
+            header,
+        } = prepared;
+        let mut writer = match header {
+            Some(header) => {
+                Some(UploadWriter::begin(self.store.clone(), header, self.max_dataset_bytes).await?)
+            }
+            None => None,
+        };
+
+        let (tx, rx) = mpsc::channel(2);
+        let handle = tokio::runtime::Handle::current();
+        let columns_proto: Vec<proto::Column> = out_columns.iter().map(column_to_proto).collect();
+        let out_cols = out_columns.len();
+        let on_panic = tx.clone();
+        // The transfer multiplies matrices: on the compute pool (`service::compute`).
+        let job = move || {
+            let transformer = model.transformer();
+            let mut first = Some(columns_proto);
+            let mut gone = false;
+            let mut sink = |out: &[f64]| -> Result<(), AlignError> {
+                let data = encode_f64s(out);
+                if let Some(w) = writer.as_mut()
+                    && let Err(e) = handle.block_on(w.write(&data))
+                {
+                    let _ = tx.blocking_send(Err(Status::from(e)));
+                    gone = true;
+                }
+                let message = proto::TransformResponse {
+                    columns: first.take().unwrap_or_default(),
+                    rows: (out.len() / out_cols) as u64,
+                    data,
+                    stored: None,
+                };
+                if gone || tx.blocking_send(Ok(message)).is_err() {
+                    gone = true;
+                    return Err(AlignError::InvalidParameter {
+                        name: "stream",
+                        reason: "ended".into(),
+                    });
+                }
+                Ok(())
+            };
+            let result = match &input {
+                Input::Stored(rows) if carry_time => {
+                    // One output chunk per input chunk: the time column (last of the input)
+                    // first, untouched, then the mapped columns.
+                    let in_cols = rows.cols();
+                    let mut mapped_in = Vec::new();
+                    let mut joined = Vec::new();
+                    let r = rows.for_each_chunk(&mut |chunk| {
+                        mapped_in.clear();
+                        for row in chunk.chunks_exact(in_cols) {
+                            mapped_in.extend_from_slice(&row[..in_cols - 1]);
+                        }
+                        let mapped = if inverse {
+                            transformer.inverse_chunk(&mapped_in)?
+                        } else {
+                            transformer.transfer_chunk(&mapped_in)?
+                        };
+                        joined.clear();
+                        for (row, out) in chunk
+                            .chunks_exact(in_cols)
+                            .zip(mapped.chunks_exact(out_cols - 1))
+                        {
+                            joined.push(row[in_cols - 1]);
+                            joined.extend_from_slice(out);
+                        }
+                        sink(&joined)
+                    });
+                    StoredRows::core_result(r, &[rows])
+                }
+                Input::Stored(rows) => {
+                    let r = if inverse {
+                        transformer.inverse_target(rows, &mut sink)
+                    } else {
+                        transformer.transfer_source(rows, &mut sink)
+                    };
+                    StoredRows::core_result(r, &[rows])
+                }
+                Input::Inline(data) => {
+                    let src = SliceSource {
+                        data,
+                        cols: if inverse {
+                            model.target.dim()
+                        } else {
+                            model.source.dim()
+                        },
+                        chunk_rows: INLINE_CHUNK_ROWS,
+                    };
+                    let r = if inverse {
+                        transformer.inverse_target(&src, &mut sink)
+                    } else {
+                        transformer.transfer_source(&src, &mut sink)
+                    };
+                    r.map_err(Error::from)
+                }
+            };
+            if gone {
+                return; // the client went away, or storing failed and was reported
+            }
+            if let Err(e) = result {
+                let _ = tx.blocking_send(Err(Status::from(e)));
+                return;
+            }
+            let stored = match writer {
+                Some(w) => match handle.block_on(w.finish()) {
+                    Ok(record) => Some(dataset_info(&record)),
+                    Err(e) => {
+                        let _ = tx.blocking_send(Err(Status::from(e)));
+                        return;
+                    }
+                },
+                None => None,
+            };
+            if first.is_some() || stored.is_some() {
+                let _ = tx.blocking_send(Ok(proto::TransformResponse {
+                    columns: first.take().unwrap_or_default(),
+                    rows: 0,
+                    data: Vec::new(),
+                    stored,
+                }));
+            }
+        };
+        tokio::task::spawn_blocking(move || {
+            if let Err(panic) = crate::linalg::pool::global().run(job) {
+                let e = Error::Internal(format!("the transform task panicked: {panic}"));
+                let _ = on_panic.blocking_send(Err(Status::from(e)));
+            }
+        });
+        Ok(rx)
+    }
+
     /// Validates a Fit request and resolves its data sets and columns (no fitting yet).
     pub(crate) async fn prepare_fit(
         &self,
@@ -228,6 +586,44 @@ pub(crate) struct PreparedFit {
     bound_plan: constraints::BoundPlan,
 }
 
+/// A validated Sweep request ([`AlignmentService::prepare_sweep`]).
+pub(crate) struct PreparedSweep {
+    s: SideMeta,
+    t: SideMeta,
+    ridge: f64,
+    max_dim: u32,
+    fraction: f64,
+}
+
+/// The input of a transform.
+enum Input {
+    /// The selected input columns, then (if `carry_time`) the data set's time column.
+    Stored(StoredRows),
+    Inline(Vec<f64>),
+}
+
+/// A validated Transform request ([`AlignmentService::prepare_transform`]).
+pub(crate) struct PreparedTransform {
+    model: align::AlignmentModel,
+    input: Input,
+    /// The output columns: the carried time column first, if any.
+    out_columns: Vec<ColumnSpec>,
+    carry_time: bool,
+    inverse: bool,
+    /// The validated header of the data set to store the output as (`store_as`).
+    header: Option<DatasetHeader>,
+}
+
+impl PreparedTransform {
+    /// Input rows, when known (a stored input).
+    pub(crate) fn input_rows(&self) -> Option<u64> {
+        match &self.input {
+            Input::Stored(rows) => rows.rows_hint(),
+            Input::Inline(_) => None,
+        }
+    }
+}
+
 /// A column overflow named by the data set's column name (the core knows only its index
 /// within the selection) under the side's column field; every other core error unchanged.
 fn named_columns(e: AlignError, source: &[String], target: &[String]) -> AlignError {
@@ -396,238 +792,8 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         &self,
         request: Request<proto::TransformRequest>,
     ) -> Result<Response<Self::TransformStream>, Status> {
-        let req = request.into_inner();
-        let id = AlignmentId::parse(&req.alignment_id, "alignment_id")?;
-        let record = self.store.alignment(&id).await?;
-        let fitted = proto::FittedAlignment::decode(&record.model[..]).map_err(corrupt)?;
-        let model = model_from_proto(&fitted)?;
-        let (in_side, out_side) = if req.inverse {
-            (fitted.target.as_ref(), fitted.source.as_ref())
-        } else {
-            (fitted.source.as_ref(), fitted.target.as_ref())
-        };
-        let (in_side, out_side) = (
-            in_side.ok_or_else(|| corrupt("a side is missing"))?,
-            out_side.ok_or_else(|| corrupt("a side is missing"))?,
-        );
-        let out_columns: Vec<ColumnSpec> = out_side.columns.iter().map(spec_from_proto).collect();
-
-        enum Input {
-            /// The selected input columns, then (if `carry_time`) the data set's time column.
-            Stored(StoredRows),
-            Inline(Vec<f64>),
-        }
-        // The time column of a stored input, carried through to the output (proto).
-        let mut carried_time: Option<ColumnSpec> = None;
-        let (input, sample_rate) = match req.input {
-            Some(proto::transform_request::Input::DatasetId(raw)) => {
-                let did = DatasetId::parse(&raw, "dataset_id")?;
-                let rec = self.store.dataset(&did).await?;
-                let select = in_side
-                    .columns
-                    .iter()
-                    .map(|c| {
-                        rec.columns.iter().position(|d| d.name == c.name).ok_or_else(|| {
-                            Error::invalid(
-                                "dataset_id",
-                                format!(
-                                    "unknown column '{}': data set {did} lacks this column of the alignment's input",
-                                    c.name
-                                ),
-                            )
-                        })
-                    })
-                    .collect::<Result<Vec<_>, _>>()?;
-                let mut select = select;
-                // Carried unless an output column already has its name (or is a time column).
-                if let Some(tc) = rec.columns.iter().position(|c| c.role == Role::Time) {
-                    let time = &rec.columns[tc];
-                    if !out_columns
-                        .iter()
-                        .any(|c| c.name == time.name || c.role == Role::Time)
-                    {
-                        select.push(tc);
-                        carried_time = Some(time.clone());
-                    }
-                }
-                let side = if req.inverse {
-                    Side::Target
-                } else {
-                    Side::Source
-                };
-                let rate = rec.sample_rate_hz;
-                (
-                    Input::Stored(StoredRows::open(&self.store, &rec, select, side).await?),
-                    rate,
-                )
-            }
-            Some(proto::transform_request::Input::Rows(m)) => {
-                let m = matrix_from_proto(&m, "rows")?;
-                if m.cols != in_side.columns.len() {
-                    return Err(Error::invalid(
-                        "rows",
-                        format!(
-                            "{} columns, but the alignment's input has {}",
-                            m.cols,
-                            in_side.columns.len()
-                        ),
-                    )
-                    .into());
-                }
-                (Input::Inline(m.data), 0.0)
-            }
-            None => {
-                return Err(Error::invalid("input", "give dataset_id or rows").into());
-            }
-        };
-
-        let out_columns: Vec<ColumnSpec> =
-            carried_time.iter().cloned().chain(out_columns).collect();
-        let carry_time = carried_time.is_some();
-        let mut writer = if req.store_as.is_empty() {
-            None
-        } else {
-            let header = DatasetHeader::validate(
-                &req.store_as,
-                &out_side.robot,
-                sample_rate,
-                out_columns
-                    .iter()
-                    .map(|c| RawColumn {
-                        name: c.name.clone(),
-                        role: Some(c.role),
-                        joint_index: c.joint_index,
-                    })
-                    .collect(),
-            )
-            .map_err(|e| match e {
-                Error::InvalidArgument { reason, .. } => Error::invalid("store_as", reason),
-                other => other,
-            })?;
-            Some(UploadWriter::begin(self.store.clone(), header, self.max_dataset_bytes).await?)
-        };
-
-        let (tx, rx) = mpsc::channel(2);
-        let handle = tokio::runtime::Handle::current();
-        let inverse = req.inverse;
-        let columns_proto: Vec<proto::Column> = out_columns.iter().map(column_to_proto).collect();
-        let out_cols = out_columns.len();
-        let on_panic = tx.clone();
-        // The transfer multiplies matrices: on the compute pool (`service::compute`).
-        let job = move || {
-            let transformer = model.transformer();
-            let mut first = Some(columns_proto);
-            let mut gone = false;
-            let mut sink = |out: &[f64]| -> Result<(), AlignError> {
-                let data = encode_f64s(out);
-                if let Some(w) = writer.as_mut()
-                    && let Err(e) = handle.block_on(w.write(&data))
-                {
-                    let _ = tx.blocking_send(Err(Status::from(e)));
-                    gone = true;
-                }
-                let message = proto::TransformResponse {
-                    columns: first.take().unwrap_or_default(),
-                    rows: (out.len() / out_cols) as u64,
-                    data,
-                    stored: None,
-                };
-                if gone || tx.blocking_send(Ok(message)).is_err() {
-                    gone = true;
-                    return Err(AlignError::InvalidParameter {
-                        name: "stream",
-                        reason: "ended".into(),
-                    });
-                }
-                Ok(())
-            };
-            let result = match &input {
-                Input::Stored(rows) if carry_time => {
-                    // One output chunk per input chunk: the time column (last of the input)
-                    // first, untouched, then the mapped columns.
-                    let in_cols = rows.cols();
-                    let mut mapped_in = Vec::new();
-                    let mut joined = Vec::new();
-                    let r = rows.for_each_chunk(&mut |chunk| {
-                        mapped_in.clear();
-                        for row in chunk.chunks_exact(in_cols) {
-                            mapped_in.extend_from_slice(&row[..in_cols - 1]);
-                        }
-                        let mapped = if inverse {
-                            transformer.inverse_chunk(&mapped_in)?
-                        } else {
-                            transformer.transfer_chunk(&mapped_in)?
-                        };
-                        joined.clear();
-                        for (row, out) in chunk
-                            .chunks_exact(in_cols)
-                            .zip(mapped.chunks_exact(out_cols - 1))
-                        {
-                            joined.push(row[in_cols - 1]);
-                            joined.extend_from_slice(out);
-                        }
-                        sink(&joined)
-                    });
-                    StoredRows::core_result(r, &[rows])
-                }
-                Input::Stored(rows) => {
-                    let r = if inverse {
-                        transformer.inverse_target(rows, &mut sink)
-                    } else {
-                        transformer.transfer_source(rows, &mut sink)
-                    };
-                    StoredRows::core_result(r, &[rows])
-                }
-                Input::Inline(data) => {
-                    let src = SliceSource {
-                        data,
-                        cols: if inverse {
-                            model.target.dim()
-                        } else {
-                            model.source.dim()
-                        },
-                        chunk_rows: INLINE_CHUNK_ROWS,
-                    };
-                    let r = if inverse {
-                        transformer.inverse_target(&src, &mut sink)
-                    } else {
-                        transformer.transfer_source(&src, &mut sink)
-                    };
-                    r.map_err(Error::from)
-                }
-            };
-            if gone {
-                return; // the client went away, or storing failed and was reported
-            }
-            if let Err(e) = result {
-                let _ = tx.blocking_send(Err(Status::from(e)));
-                return;
-            }
-            let stored = match writer {
-                Some(w) => match handle.block_on(w.finish()) {
-                    Ok(record) => Some(dataset_info(&record)),
-                    Err(e) => {
-                        let _ = tx.blocking_send(Err(Status::from(e)));
-                        return;
-                    }
-                },
-                None => None,
-            };
-            if first.is_some() || stored.is_some() {
-                let _ = tx.blocking_send(Ok(proto::TransformResponse {
-                    columns: first.take().unwrap_or_default(),
-                    rows: 0,
-                    data: Vec::new(),
-                    stored,
-                }));
-            }
-        };
-        tokio::task::spawn_blocking(move || {
-            if let Err(panic) = crate::linalg::pool::global().run(job) {
-                let e = Error::Internal(format!("the transform task panicked: {panic}"));
-                let _ = on_panic.blocking_send(Err(Status::from(e)));
-            }
-        });
+        let prepared = self.prepare_transform(request.into_inner()).await?;
+        let rx = self.start_transform(prepared).await?;
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
@@ -635,74 +801,7 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         &self,
         request: Request<proto::SweepRequest>,
     ) -> Result<Response<proto::SweepResponse>, Status> {
-        let req = request.into_inner();
-        match proto::AlignmentMethod::try_from(req.method) {
-            Ok(proto::AlignmentMethod::Unspecified | proto::AlignmentMethod::Direct) => {}
-            _ => {
-                return Err(Error::invalid(
-                    "method",
-                    "a sweep needs a held-out error, which needs paired rows: use direct",
-                )
-                .into());
-            }
-        }
-        check_ridge(req.ridge)?;
-        let fraction = if req.holdout_fraction == 0.0 {
-            0.2
-        } else {
-            req.holdout_fraction
-        };
-        if !(fraction > 0.0 && fraction < 1.0) {
-            return Err(Error::invalid(
-                "holdout_fraction",
-                format!("must be in (0, 1), got {fraction}"),
-            )
-            .into());
-        }
-        let (s, t) = resolve_pair(
-            &self.store,
-            &req.source_dataset_id,
-            &req.target_dataset_id,
-            req.source_columns.as_ref(),
-            req.target_columns.as_ref(),
-        )
-        .await?;
-        unequal_rows(&s, &t)?;
-        let pair = open_sides(&self.store, &s, &t).await?;
-        let params = SweepParams {
-            j_max: (req.max_dim > 0).then_some(req.max_dim as usize),
-            holdout: align::Holdout::LastFraction(fraction),
-            ridge: req.ridge,
-            ..SweepParams::default()
-        };
-        let (s_names, t_names) = (s.names(), t.names());
-        let result = compute::try_run("sweep", move || {
-            let r = align::sweep_direct(&pair, &params)
-                .map_err(|e| named_columns(e, &s_names, &t_names));
-            StoredRows::core_result(r, &[&pair.source, &pair.target])
-        })
-        .await?;
-        Ok(Response::new(proto::SweepResponse {
-            points: result
-                .points
-                .iter()
-                .map(|p| proto::SweepPoint {
-                    latent_dim: p.j as u32,
-                    mse: p.mse,
-                })
-                .collect(),
-            suggested_latent_dim: result.auto_j as u32,
-            baseline_mse: result.baseline_mse,
-            rule: align::AutoRule::NAME.into(),
-            rule_threshold: result.rule.threshold(),
-            rule_description: result.rule.description(),
-            max_dim_used: result.j_max as u32,
-            capped_by: result
-                .capped_by
-                .map(|side| side.to_string())
-                .unwrap_or_default(),
-            source_rank: result.source_rank as u32,
-            target_rank: result.target_rank as u32,
-        }))
+        let prepared = self.prepare_sweep(request.into_inner()).await?;
+        Ok(Response::new(self.run_sweep(prepared, Work::none()).await?))
     }
 }

@@ -338,3 +338,32 @@ pub fn model_kind_from_proto(raw: i32) -> Result<Option<ModelKind>, i32> {
         proto::ModelKind::Sogp => Ok(Some(ModelKind::Sogp)),
     }
 }
+
+/// The JSON of a sweep, as `mantra align sweep --json` prints it and a finished sweep job
+/// stores it (`Job.result_json`).
+pub fn sweep_json(r: &proto::SweepResponse) -> serde_json::Value {
+    let points: Vec<serde_json::Value> = r
+        .points
+        .iter()
+        .map(|p| serde_json::json!({ "latent_dim": p.latent_dim, "mse": p.mse }))
+        .collect();
+    serde_json::json!({
+        "points": points,
+        "suggested_latent_dim": r.suggested_latent_dim,
+        "baseline_mse": r.baseline_mse,
+        "rule": r.rule,
+        "threshold": r.rule_threshold,
+        "rule_description": r.rule_description,
+        "max_dim": r.max_dim_used,
+        "capped_by": r.capped_by,
+        "source_rank": r.source_rank,
+        "target_rank": r.target_rank,
+        "note": sweep_note(r),
+    })
+}
+
+/// Why a sweep stopped below the requested `max_dim`, if it did.
+pub fn sweep_note(r: &proto::SweepResponse) -> Option<String> {
+    (!r.capped_by.is_empty())
+        .then(|| format!("capped at {} by the {}'s rank", r.max_dim_used, r.capped_by))
+}

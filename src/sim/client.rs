@@ -21,6 +21,8 @@ use tonic::transport::Channel;
 pub enum ExperimentError {
     Status(Status),
     Invalid(String),
+    /// The run's [`crate::work::Work`] was cancelled (a cancelled job).
+    Cancelled,
 }
 
 impl fmt::Display for ExperimentError {
@@ -28,6 +30,7 @@ impl fmt::Display for ExperimentError {
         match self {
             ExperimentError::Status(s) => write!(f, "{:?}: {}", s.code(), s.message()),
             ExperimentError::Invalid(m) => f.write_str(m),
+            ExperimentError::Cancelled => f.write_str("cancelled"),
         }
     }
 }

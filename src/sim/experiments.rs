@@ -33,6 +33,7 @@ use crate::robot::{
     self, CartesianPath, Chain, FigureEight, JointSines, JointSinesParams, JointTrajectory,
     RecordConfig, Recording, Task, Trefoil,
 };
+use crate::work::Work;
 use std::time::Instant;
 
 /// Sizes of the experiments: the paper's (`full`) or a few seconds for the tests (`quick`).
@@ -82,10 +83,15 @@ impl ExperimentConfig {
     }
 }
 
-/// Stage timings, in the order the stages ran.
+/// Stage timings, in the order the stages ran, and the run's progress handle.
 #[derive(Debug, Default)]
 pub struct Timings {
     pub stages: Vec<(String, f64)>,
+    /// Reported to before each stage (stages done / [`Timings::planned`]); a cancelled handle
+    /// stops the run at the next stage.
+    pub work: Work,
+    /// How many stages the run has ([`planned_stages`]).
+    pub planned: usize,
 }
 
 impl Timings {
@@ -95,6 +101,17 @@ impl Timings {
         name: &str,
         f: impl std::future::Future<Output = Result<T>>,
     ) -> Result<T> {
+        if self.work.is_cancelled() {
+            return Err(ExperimentError::Cancelled);
+        }
+        self.work.report(
+            self.stages.len() as f64 / self.planned.max(1) as f64,
+            format!(
+                "stage {} of {}: {name}",
+                self.stages.len() + 1,
+                self.planned
+            ),
+        );
         eprintln!("[{name}] …");
         let started = Instant::now();
         let out = f.await;
@@ -956,6 +973,30 @@ pub enum Experiment {
     TrackingSpeedup,
 }
 
+/// The number of [`Timings::stage`]s a run of `which` has (the progress a job reports is
+/// stages done over this; `tests/experiments.rs` checks it against the stages a run times).
+pub fn planned_stages(cfg: &ExperimentConfig, which: &[Experiment]) -> usize {
+    let mut n = 0;
+    if which.contains(&Experiment::InverseDynamics) {
+        // Record, upload and grid, download, four fits, the sweep.
+        n += 8;
+    }
+    let b = which.contains(&Experiment::FigureTransfer);
+    let c = which.contains(&Experiment::TrackingSpeedup);
+    if b || c {
+        // The kinematic pair of trefoils.
+        n += 1;
+    }
+    if b {
+        n += 5;
+    }
+    if c {
+        // Burn-in, transfer, GPs, the analytic run, four conditions, the learning curve.
+        n += 8 + cfg.curve_burn_ins_s.len();
+    }
+    n
+}
+
 /// Runs `which` in order through `client` and gathers the summary, the traces and the stage
 /// timings (the kinematic trefoils are recorded once when both III-B and III-C run).
 pub async fn run(
@@ -963,8 +1004,23 @@ pub async fn run(
     cfg: &ExperimentConfig,
     which: &[Experiment],
 ) -> Result<ReportInput> {
+    run_with(client, cfg, which, Work::none()).await
+}
+
+/// [`run`] that reports each stage to `work` and stops before the next stage once `work` is
+/// cancelled ([`ExperimentError::Cancelled`]).
+pub async fn run_with(
+    client: &Client,
+    cfg: &ExperimentConfig,
+    which: &[Experiment],
+    work: Work,
+) -> Result<ReportInput> {
     let started = Instant::now();
-    let mut timings = Timings::default();
+    let mut timings = Timings {
+        work,
+        planned: planned_stages(cfg, which),
+        ..Timings::default()
+    };
     let mut input = ReportInput::default();
     if which.contains(&Experiment::InverseDynamics) {
         let r = inverse_dynamics(client, cfg, &mut timings).await?;

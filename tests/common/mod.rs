@@ -41,6 +41,7 @@ async fn start(dir: TempDir, max_dataset_bytes: u64) -> TestApp {
         addr: "127.0.0.1:0".into(),
         db_url: db_url.clone(),
         max_dataset_bytes,
+        jobs: mantra::service::JobConfig::default(),
     })
     .await
     .expect("server builds");

@@ -29,6 +29,7 @@ use crate::ids::ModelId;
 use crate::names::Named;
 use crate::proto;
 use crate::store::{ModelRecord, Store, now_rfc3339};
+use crate::work::Work;
 use cache::{Decoded, ModelCache};
 use learn::{LearnLease, LearnSession};
 use plan::{TrainPlan, resolve_training_sets};
@@ -81,6 +82,15 @@ const LEARN_SEND_TIMEOUT: Duration = Duration::from_secs(60);
 /// Work (in multiply-adds, roughly) above which a Learn message runs on the blocking pool.
 const INLINE_WORK: usize = 10_000_000;
 
+/// A validated Train request with its resolved data sets ([`ModelService::prepare_train`]).
+pub(crate) struct PreparedTrain {
+    req: proto::TrainModelRequest,
+    plan: TrainPlan,
+    sets: plan::TrainingSets,
+    given: Option<crate::gp::SeArdParams>,
+    total: u64,
+}
+
 /// The model service.
 #[derive(Clone)]
 pub struct ModelService {
@@ -118,49 +128,11 @@ impl ModelService {
         Ok(decoded)
     }
 
-    /// Claims `id` for one Learn stream.
-    fn lease(&self, id: &ModelId) -> Result<LearnLease, Error> {
-        if !lock(&self.learning).insert(id.to_string()) {
-            return Err(Error::Aborted(format!(
-                "model {id} is being learned by another stream; one Learn stream per model"
-            )));
-        }
-        Ok(LearnLease {
-            set: self.learning.clone(),
-            id: id.to_string(),
-        })
-    }
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
-}
-
-fn decode_info(bytes: &[u8]) -> Result<proto::ModelInfo, Error> {
-    proto::ModelInfo::decode(bytes)
-        .map_err(|e| Error::Internal(format!("stored model info does not decode: {e}")))
-}
-
-fn decode(record: &ModelRecord) -> Result<(proto::ModelInfo, GpModel), Error> {
-    let fitted = proto::FittedModel::decode(&record.model[..])
-        .map_err(|e| Error::Internal(format!("stored model does not decode: {e}")))?;
-    model_from_proto(&fitted)
-}
-
-fn encode(info: &proto::ModelInfo, model: &GpModel) -> (Vec<u8>, Vec<u8>) {
-    (
-        info.encode_to_vec(),
-        fitted_to_proto(info, model).encode_to_vec(),
-    )
-}
-
-#[tonic::async_trait]
-impl proto::model_service_server::ModelService for ModelService {
-    async fn train(
+    /// Validates a Train request and resolves its data sets and columns (no training yet).
+    pub(crate) async fn prepare_train(
         &self,
-        request: Request<proto::TrainModelRequest>,
-    ) -> Result<Response<proto::ModelInfo>, Status> {
-        let req = request.into_inner();
+        req: proto::TrainModelRequest,
+    ) -> Result<PreparedTrain, Error> {
         let plan = TrainPlan::from_request(&req)?;
         let sets = resolve_training_sets(&self.store, &req).await?;
         let (n_in, n_out) = (sets.inputs.len(), sets.outputs.len());
@@ -172,7 +144,7 @@ impl proto::model_service_server::ModelService for ModelService {
             .transpose()?;
         let total: u64 = sets.records.iter().map(|r| r.rows).sum();
         if total == 0 {
-            return Err(Error::invalid("dataset_ids", "the data sets hold no rows").into());
+            return Err(Error::invalid("dataset_ids", "the data sets hold no rows"));
         }
         if plan.kind == ModelKind::Exact && total > u64::from(plan.max_rows) {
             return Err(Error::invalid(
@@ -182,9 +154,31 @@ impl proto::model_service_server::ModelService for ModelService {
                      max_rows (up to {EXACT_MAX_ROWS_LIMIT}, O(n³) time) or train kind sogp",
                     plan.max_rows
                 ),
-            )
-            .into());
+            ));
         }
+        Ok(PreparedTrain {
+            req,
+            plan,
+            sets,
+            given,
+            total,
+        })
+    }
+
+    /// Trains a prepared request on the compute pool, reporting to `work`, and stores the
+    /// model.
+    pub(crate) async fn run_train(
+        &self,
+        prepared: PreparedTrain,
+        work: Work,
+    ) -> Result<proto::ModelInfo, Error> {
+        let PreparedTrain {
+            req,
+            plan,
+            sets,
+            given,
+            total,
+        } = prepared;
         let mut sources = Vec::new();
         for (record, select) in sets.records.iter().zip(&sets.selects) {
             sources
@@ -193,7 +187,7 @@ impl proto::model_service_server::ModelService for ModelService {
         tracing::info!(kind = plan.kind.name(), rows = total, "training a model");
         let columns = (sets.inputs.clone(), sets.outputs.clone());
         let (plan, trained) = compute::run("train", move || {
-            let trained = train_blocking(&plan, given, &sources, &columns.0, &columns.1);
+            let trained = train_blocking(&plan, given, &sources, &columns.0, &columns.1, &work);
             (plan, trained)
         })
         .await?;
@@ -246,7 +240,53 @@ impl proto::model_service_server::ModelService for ModelService {
             })
             .await?;
         tracing::info!(%id, seconds = info.train_seconds, nmse = ?info.train_nmse, "model trained");
-        Ok(Response::new(info))
+        Ok(info)
+    }
+
+    /// Claims `id` for one Learn stream.
+    fn lease(&self, id: &ModelId) -> Result<LearnLease, Error> {
+        if !lock(&self.learning).insert(id.to_string()) {
+            return Err(Error::Aborted(format!(
+                "model {id} is being learned by another stream; one Learn stream per model"
+            )));
+        }
+        Ok(LearnLease {
+            set: self.learning.clone(),
+            id: id.to_string(),
+        })
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn decode_info(bytes: &[u8]) -> Result<proto::ModelInfo, Error> {
+    proto::ModelInfo::decode(bytes)
+        .map_err(|e| Error::Internal(format!("stored model info does not decode: {e}")))
+}
+
+fn decode(record: &ModelRecord) -> Result<(proto::ModelInfo, GpModel), Error> {
+    let fitted = proto::FittedModel::decode(&record.model[..])
+        .map_err(|e| Error::Internal(format!("stored model does not decode: {e}")))?;
+    model_from_proto(&fitted)
+}
+
+fn encode(info: &proto::ModelInfo, model: &GpModel) -> (Vec<u8>, Vec<u8>) {
+    (
+        info.encode_to_vec(),
+        fitted_to_proto(info, model).encode_to_vec(),
+    )
+}
+
+#[tonic::async_trait]
+impl proto::model_service_server::ModelService for ModelService {
+    async fn train(
+        &self,
+        request: Request<proto::TrainModelRequest>,
+    ) -> Result<Response<proto::ModelInfo>, Status> {
+        let prepared = self.prepare_train(request.into_inner()).await?;
+        Ok(Response::new(self.run_train(prepared, Work::none()).await?))
     }
 
     async fn predict(

@@ -14,7 +14,13 @@ use crate::gp::{
 use crate::names::Named;
 use crate::proto;
 use crate::service::sources::StoredRows;
+use crate::work::Work;
 use std::time::Instant;
+
+/// Shares of a job's progress: reading the rows, the hyperparameter fit, then training.
+const READ_SHARE: f64 = 0.05;
+const HYPER_UNTIL: f64 = 0.85;
+const FIT_UNTIL: f64 = 0.97;
 
 /// What the blocking part of Train produces.
 pub(super) struct Trained {
@@ -33,6 +39,7 @@ pub(super) fn train_blocking(
     sources: &[StoredRows],
     inputs: &[proto::Column],
     outputs: &[proto::Column],
+    work: &Work,
 ) -> Result<Trained, Error> {
     let named = |e: GpError| named_column(e, inputs, outputs);
     let (n_in, n_out) = (inputs.len(), outputs.len());
@@ -49,12 +56,26 @@ pub(super) fn train_blocking(
         });
         StoredRows::core_result(read, &[source])?;
     }
+    if work.is_cancelled() {
+        return Err(Error::Cancelled);
+    }
+    work.report(READ_SHARE, format!("read {} rows", x.len() / n_in.max(1)));
     let data = Dataset::new(&x, n_in, &y, n_out).map_err(named)?;
+    let fit_from = if given.is_some() {
+        READ_SHARE
+    } else {
+        HYPER_UNTIL
+    };
     let (kernel, hyper_fit) = match given {
         Some(k) => (k, None),
         None => {
             let t = Instant::now();
-            let fit = gp::fit_hyperparameters(&plan.hyper_fit, &data).map_err(named)?;
+            let fit = gp::fit_hyperparameters_with(
+                &plan.hyper_fit,
+                &data,
+                &work.part(READ_SHARE, HYPER_UNTIL),
+            )
+            .map_err(named)?;
             let report = proto::HyperFitReport {
                 log_marginal_likelihood: fit.log_marginal_likelihood,
                 rows_used: fit.rows_used as u64,
@@ -80,9 +101,17 @@ pub(super) fn train_blocking(
                     ..SogpSettings::with_capacity(plan.capacity as usize)
                 },
             };
-            GpModel::Sparse(params.fit(&data).map_err(named)?)
+            GpModel::Sparse(
+                params
+                    .fit_with(&data, &work.part(fit_from, FIT_UNTIL))
+                    .map_err(named)?,
+            )
         }
     };
+    if work.is_cancelled() {
+        return Err(Error::Cancelled);
+    }
+    work.report(FIT_UNTIL, "measuring the training error");
     let train_nmse = training_nmse(&model, &x, &y, n_in, n_out)?;
     if !train_nmse.is_finite() {
         // A model that cannot predict its own training rows is a numerical breakdown of the

@@ -1,0 +1,510 @@
+//! Job files for `mantra job submit`: TOML (an array of tables `[[jobs]]`) or JSON
+//! (`{"jobs": [{…}, …]}`). Each job has a `kind` and the fields of the matching command's flags,
+//! spelled with underscores:
+//!
+//! | kind | fields (required in bold) | as |
+//! |---|---|---|
+//! | `fit_alignment` | **source**, **target**, **method**, latent_dim, source_columns, target_columns, sign_policy, pairs, ridge, bounds, bounds_from_target, bounds_from_robot, l1 | `mantra align fit` |
+//! | `sweep` | **source**, **target**, method, max_dim, source_columns, target_columns, ridge, holdout_fraction | `mantra align sweep` |
+//! | `transform` | **alignment**, **dataset**, **store_as**, inverse | `mantra align transform` |
+//! | `train_model` | **datasets** (or dataset), inputs, outputs, model_kind, capacity, tolerance, hyper, max_rows, hyper_rows, seed, name | `mantra model train` |
+//! | `experiment` | **experiment**, quick | `mantra sim experiment` |
+//!
+//! Lists (columns, data sets, pairs, bounds) are arrays or comma-separated strings.
+//! `latent_dim` is a positive integer or `"auto"`; `hyper` is `"auto"`, a path to a JSON file
+//! (relative to the job file) or an inline table with `length_scales`, `signal_variance` and
+//! `noise_variance`. Unknown fields are errors, so a misspelt field never passes silently.
+//! Every error names the job by its index, as `jobs[2].latent_dim: …`.
+
+use super::alignments::{parse_bound_spec, parse_pair};
+use super::models::read_hyper;
+use crate::align::{Method, SignPolicy};
+use crate::gp::ModelKind;
+use crate::proto::{self, job_spec::Kind};
+use crate::service::jobs::spec::{EXPERIMENT_NAMES, KIND_NAMES};
+use serde::Deserialize;
+use serde_json::Value;
+use std::path::Path;
+use std::str::FromStr;
+
+/// A list given as an array of strings or as one comma-separated string.
+#[derive(Debug, Deserialize)]
+#[serde(untagged)]
+enum List {
+    Many(Vec<String>),
+    Joined(String),
+}
+
+impl List {
+    fn into_vec(self) -> Vec<String> {
+        match self {
+            List::Many(v) => v,
+            List::Joined(s) => s
+                .split(',')
+                .map(|p| p.trim().to_string())
+                .filter(|p| !p.is_empty())
+                .collect(),
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(untagged)]
+enum LatentDim {
+    Number(i64),
+    Text(String),
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FitJob {
+    source: String,
+    target: String,
+    method: String,
+    latent_dim: Option<LatentDim>,
+    source_columns: Option<List>,
+    target_columns: Option<List>,
+    sign_policy: Option<String>,
+    pairs: Option<List>,
+    ridge: Option<f64>,
+    bounds: Option<List>,
+    bounds_from_target: Option<f64>,
+    bounds_from_robot: Option<String>,
+    l1: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SweepJob {
+    source: String,
+    target: String,
+    method: Option<String>,
+    max_dim: Option<u32>,
+    source_columns: Option<List>,
+    target_columns: Option<List>,
+    ridge: Option<f64>,
+    holdout_fraction: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TransformJob {
+    #[serde(alias = "alignment_id", alias = "id")]
+    alignment: String,
+    dataset: String,
+    store_as: String,
+    inverse: Option<bool>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(untagged)]
+enum Hyper {
+    Text(String),
+    Given {
+        length_scales: Vec<f64>,
+        signal_variance: f64,
+        noise_variance: f64,
+    },
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrainJob {
+    datasets: Option<List>,
+    dataset: Option<List>,
+    inputs: Option<List>,
+    outputs: Option<List>,
+    model_kind: Option<String>,
+    capacity: Option<u32>,
+    tolerance: Option<f64>,
+    hyper: Option<Hyper>,
+    max_rows: Option<u32>,
+    hyper_rows: Option<u32>,
+    seed: Option<u64>,
+    name: Option<String>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ExperimentJob {
+    experiment: String,
+    quick: Option<bool>,
+}
+
+fn selection(list: Option<List>) -> Option<proto::ColumnSelection> {
+    super::client::selection(list.map(List::into_vec))
+}
+
+fn named<T: FromStr>(field: &str, raw: &str, choices: &str) -> Result<T, String> {
+    T::from_str(raw).map_err(|_| format!("{field}: unknown value '{raw}'; choose {choices}"))
+}
+
+fn fit_spec(job: FitJob) -> Result<proto::FitAlignmentRequest, String> {
+    let method: Method = named(
+        "method",
+        &job.method,
+        "direct, rough, bounded, sparse or rough-bounded",
+    )?;
+    let latent_dim = match job.latent_dim {
+        None => 0,
+        Some(LatentDim::Text(t)) if t == "auto" => 0,
+        Some(LatentDim::Number(n)) if n >= 1 && n <= i64::from(u32::MAX) => n as u32,
+        Some(other) => {
+            return Err(format!(
+                "latent_dim: expected a positive integer or \"auto\", got {other:?}"
+            ));
+        }
+    };
+    let sign_policy: SignPolicy = match &job.sign_policy {
+        Some(raw) => named("sign_policy", raw, "skewness, pairs or positive")?,
+        None => SignPolicy::Skewness,
+    };
+    let pairs = job
+        .pairs
+        .map(List::into_vec)
+        .unwrap_or_default()
+        .iter()
+        .map(|p| {
+            parse_pair(p).ok_or_else(|| format!("pairs: expected SOURCE_ROW:TARGET_ROW, got '{p}'"))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let bounds = job
+        .bounds
+        .map(List::into_vec)
+        .unwrap_or_default()
+        .iter()
+        .map(|b| {
+            parse_bound_spec(b)
+                .ok_or_else(|| format!("bounds: expected NAME=LO:HI (e.g. q1=-2.6:2.6), got '{b}'"))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(proto::FitAlignmentRequest {
+        source_dataset_id: job.source,
+        target_dataset_id: job.target,
+        source_columns: selection(job.source_columns),
+        target_columns: selection(job.target_columns),
+        method: proto::AlignmentMethod::from(method) as i32,
+        latent_dim,
+        ridge: job.ridge.unwrap_or(0.0),
+        sign_policy: proto::SignPolicy::from(sign_policy) as i32,
+        pairs,
+        bounds,
+        bounds_from_target_margin: job.bounds_from_target,
+        bounds_from_robot: job.bounds_from_robot.unwrap_or_default(),
+        l1: job.l1.unwrap_or(0.0),
+    })
+}
+
+fn sweep_spec(job: SweepJob) -> Result<proto::SweepRequest, String> {
+    if let Some(m) = &job.method {
+        let method: Method = named("method", m, "direct")?;
+        if method != Method::Direct {
+            return Err("method: a sweep needs paired rows; only direct is supported".into());
+        }
+    }
+    Ok(proto::SweepRequest {
+        source_dataset_id: job.source,
+        target_dataset_id: job.target,
+        source_columns: selection(job.source_columns),
+        target_columns: selection(job.target_columns),
+        method: proto::AlignmentMethod::Direct as i32,
+        max_dim: job.max_dim.unwrap_or(0),
+        ridge: job.ridge.unwrap_or(0.0),
+        holdout_fraction: job.holdout_fraction.unwrap_or(0.0),
+    })
+}
+
+fn train_spec(job: TrainJob, base: &Path) -> Result<proto::TrainModelRequest, String> {
+    let datasets = match (job.datasets, job.dataset) {
+        (Some(_), Some(_)) => return Err("datasets: give datasets or dataset, not both".into()),
+        (Some(d), None) | (None, Some(d)) => d.into_vec(),
+        (None, None) => return Err("datasets: missing (the data set ids to train on)".into()),
+    };
+    let kind: ModelKind = match &job.model_kind {
+        Some(raw) => named("model_kind", raw, "sogp or exact")?,
+        None => ModelKind::Sogp,
+    };
+    if job.hyper_rows == Some(0) {
+        return Err("hyper_rows: must be at least 1".into());
+    }
+    let hyperparameters = match job.hyper {
+        None => None,
+        Some(Hyper::Text(t)) if t == "auto" => None,
+        Some(Hyper::Text(path)) => {
+            let path = base.join(path);
+            read_hyper(&path.to_string_lossy()).map_err(|e| format!("hyper: {}", e.message))?
+        }
+        Some(Hyper::Given {
+            length_scales,
+            signal_variance,
+            noise_variance,
+        }) => Some(proto::Hyperparameters {
+            length_scales,
+            signal_variance,
+            noise_variance,
+        }),
+    };
+    Ok(proto::TrainModelRequest {
+        dataset_ids: datasets,
+        inputs: selection(job.inputs),
+        outputs: selection(job.outputs),
+        kind: proto::ModelKind::from(kind) as i32,
+        capacity: job.capacity,
+        tolerance: job.tolerance,
+        hyperparameters,
+        hyper_fit: Some(proto::HyperFitOptions {
+            seed: job.seed.unwrap_or(0),
+            max_rows: job.hyper_rows.unwrap_or(0),
+            ..Default::default()
+        }),
+        name: job.name.unwrap_or_default(),
+        max_rows: job.max_rows,
+    })
+}
+
+fn experiment_spec(job: ExperimentJob) -> Result<proto::ExperimentJob, String> {
+    if !EXPERIMENT_NAMES.contains(&job.experiment.as_str()) {
+        return Err(format!(
+            "experiment: unknown experiment '{}'; choose {}",
+            job.experiment,
+            EXPERIMENT_NAMES.join(", ")
+        ));
+    }
+    Ok(proto::ExperimentJob {
+        experiment: job.experiment,
+        quick: job.quick.unwrap_or(false),
+    })
+}
+
+/// Deserializes a job's fields; a missing or unknown field is named first (`target: missing`),
+/// other errors start with ": " (no field to name).
+fn fields<T: serde::de::DeserializeOwned>(value: Value) -> Result<T, String> {
+    serde_json::from_value(value).map_err(|e| {
+        let m = e.to_string();
+        let quoted = |rest: &str| {
+            rest.split_once('`')
+                .map(|(n, tail)| (n.to_string(), tail.to_string()))
+        };
+        if let Some((name, _)) = m.strip_prefix("missing field `").and_then(quoted) {
+            format!("{name}: missing")
+        } else if let Some((name, tail)) = m.strip_prefix("unknown field `").and_then(quoted) {
+            format!("{name}: unknown field{tail}")
+        } else {
+            format!(": {m}")
+        }
+    })
+}
+
+/// One job's table.
+fn job_spec(mut value: Value, base: &Path) -> Result<proto::JobSpec, String> {
+    let Some(table) = value.as_object_mut() else {
+        return Err("expected a table of fields".into());
+    };
+    let kind = match table.remove("kind") {
+        Some(Value::String(k)) => k,
+        Some(other) => return Err(format!("kind: expected a string, got {other}")),
+        None => return Err(format!("kind: missing; choose {}", KIND_NAMES.join(", "))),
+    };
+    let kind = match kind.as_str() {
+        "fit_alignment" => Kind::FitAlignment(fit_spec(fields(value)?)?),
+        "sweep" => Kind::Sweep(sweep_spec(fields(value)?)?),
+        "transform" => {
+            let t: TransformJob = fields(value)?;
+            Kind::Transform(proto::TransformRequest {
+                alignment_id: t.alignment,
+                input: Some(proto::transform_request::Input::DatasetId(t.dataset)),
+                inverse: t.inverse.unwrap_or(false),
+                store_as: t.store_as,
+            })
+        }
+        "train_model" => Kind::TrainModel(train_spec(fields(value)?, base)?),
+        "experiment" => Kind::Experiment(experiment_spec(fields(value)?)?),
+        other => {
+            return Err(format!(
+                "kind: unknown kind '{other}'; choose {}",
+                KIND_NAMES.join(", ")
+            ));
+        }
+    };
+    Ok(proto::JobSpec { kind: Some(kind) })
+}
+
+/// Parses a job file's text; `name` (the file name) picks TOML (`.toml`) or JSON (`.json`),
+/// and relative paths in it are taken from `base`.
+pub fn parse(text: &str, name: &str, base: &Path) -> Result<Vec<proto::JobSpec>, String> {
+    let document: Value = if name.ends_with(".toml") {
+        toml::from_str(text).map_err(|e| format!("{name} is not valid TOML: {e}"))?
+    } else if name.ends_with(".json") {
+        serde_json::from_str(text).map_err(|e| format!("{name} is not valid JSON: {e}"))?
+    } else {
+        return Err(format!(
+            "{name}: a job file is .toml ([[jobs]] tables) or .json ({{\"jobs\": [...]}})"
+        ));
+    };
+    let Some(jobs) = document.get("jobs").and_then(Value::as_array) else {
+        return Err(format!(
+            "{name}: no jobs: expected [[jobs]] tables (TOML) or a \"jobs\" array (JSON)"
+        ));
+    };
+    if let Some(extra) = document
+        .as_object()
+        .and_then(|o| o.keys().find(|k| *k != "jobs"))
+    {
+        return Err(format!(
+            "{name}: unknown top-level key '{extra}' (only \"jobs\")"
+        ));
+    }
+    if jobs.is_empty() {
+        return Err(format!("{name}: the jobs list is empty"));
+    }
+    jobs.iter()
+        .enumerate()
+        .map(|(i, job)| {
+            job_spec(job.clone(), base).map_err(|e| {
+                if e.starts_with(':') {
+                    format!("jobs[{i}]{e}")
+                } else {
+                    format!("jobs[{i}].{e}")
+                }
+            })
+        })
+        .collect()
+}
+
+/// Reads and parses a job file.
+pub fn read(path: &Path) -> Result<Vec<proto::JobSpec>, String> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let name = path.to_string_lossy();
+    let base = path.parent().unwrap_or(Path::new("."));
+    parse(&text, &name, base)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn toml_jobs(text: &str) -> Result<Vec<proto::JobSpec>, String> {
+        parse(text, "jobs.toml", Path::new("."))
+    }
+
+    #[test]
+    fn a_toml_file_of_every_kind_becomes_the_requests_the_commands_send() {
+        let specs = toml_jobs(
+            r#"
+[[jobs]]
+kind = "sweep"
+source = "ds_a"
+target = "ds_b"
+max_dim = 28
+
+[[jobs]]
+kind = "fit_alignment"
+source = "ds_a"
+target = "ds_b"
+method = "rough"
+latent_dim = 7
+source_columns = "q,dq"
+target_columns = ["q"]
+bounds = ["q1=-1:1"]
+pairs = "0:0, 5:6"
+
+[[jobs]]
+kind = "transform"
+alignment = "al_x"
+dataset = "ds_a"
+store_as = "moved"
+
+[[jobs]]
+kind = "train_model"
+datasets = ["ds_a", "ds_b"]
+model_kind = "exact"
+hyper_rows = 300
+hyper = { length_scales = [1.0, 2.0], signal_variance = 1.0, noise_variance = 0.01 }
+
+[[jobs]]
+kind = "experiment"
+experiment = "figure-transfer"
+quick = true
+"#,
+        )
+        .unwrap();
+        assert_eq!(specs.len(), 5);
+        let Some(Kind::Sweep(s)) = &specs[0].kind else {
+            panic!("{:?}", specs[0])
+        };
+        assert_eq!((s.max_dim, s.source_dataset_id.as_str()), (28, "ds_a"));
+        let Some(Kind::FitAlignment(f)) = &specs[1].kind else {
+            panic!()
+        };
+        assert_eq!(f.latent_dim, 7);
+        assert_eq!(f.method, proto::AlignmentMethod::Rough as i32);
+        assert_eq!(f.source_columns.as_ref().unwrap().entries, ["q", "dq"]);
+        assert_eq!(f.bounds[0].column, "q1");
+        assert_eq!((f.pairs[1].source_row, f.pairs[1].target_row), (5, 6));
+        let Some(Kind::Transform(t)) = &specs[2].kind else {
+            panic!()
+        };
+        assert_eq!(t.store_as, "moved");
+        let Some(Kind::TrainModel(m)) = &specs[3].kind else {
+            panic!()
+        };
+        assert_eq!(m.kind, proto::ModelKind::Exact as i32);
+        assert_eq!(m.hyper_fit.as_ref().unwrap().max_rows, 300);
+        assert_eq!(
+            m.hyperparameters.as_ref().unwrap().length_scales,
+            [1.0, 2.0]
+        );
+        let Some(Kind::Experiment(e)) = &specs[4].kind else {
+            panic!()
+        };
+        assert!(e.quick);
+    }
+
+    #[test]
+    fn json_files_work_the_same() {
+        let text = r#"{"jobs": [{"kind": "sweep", "source": "ds_a", "target": "ds_b"}]}"#;
+        let specs = parse(text, "j.json", Path::new(".")).unwrap();
+        assert!(matches!(specs[0].kind, Some(Kind::Sweep(_))));
+    }
+
+    #[test]
+    fn bad_files_name_the_job_and_the_field() {
+        let err = |t: &str| toml_jobs(t).unwrap_err();
+        let e = err("[[jobs]]\nkind = \"sweep\"\nsource = \"a\"\n");
+        assert_eq!(e, "jobs[0].target: missing");
+        let e = err(
+            "[[jobs]]\nkind = \"sweep\"\nsource = \"a\"\ntarget = \"b\"\n[[jobs]]\nkind = \"sweep\"\nsource = \"a\"\ntarget = \"b\"\nmax_dimm = 3\n",
+        );
+        assert!(e.starts_with("jobs[1].max_dimm: unknown field"), "{e}");
+        let e = err("[[jobs]]\nkind = \"sweep\"\nsource = 3\ntarget = \"b\"\n");
+        assert!(e.starts_with("jobs[0]: invalid type"), "{e}");
+        let e = err(
+            "[[jobs]]\nkind = \"fit_alignment\"\nsource = \"a\"\ntarget = \"b\"\nmethod = \"direct\"\nlatent_dim = 0\n",
+        );
+        assert!(e.starts_with("jobs[0].latent_dim:"), "{e}");
+        let e = err(
+            "[[jobs]]\nkind = \"fit_alignment\"\nsource = \"a\"\ntarget = \"b\"\nmethod = \"sideways\"\n",
+        );
+        assert!(
+            e.starts_with("jobs[0].method:") && e.contains("sideways"),
+            "{e}"
+        );
+        let e = err("[[jobs]]\nkind = \"bake\"\n");
+        assert!(e.starts_with("jobs[0].kind:") && e.contains("sweep"), "{e}");
+        let e = err("[[jobs]]\nsource = \"a\"\n");
+        assert!(e.starts_with("jobs[0].kind: missing"), "{e}");
+        let e = err("[[jobs]]\nkind = \"experiment\"\nexperiment = \"IV-D\"\n");
+        assert!(e.starts_with("jobs[0].experiment:"), "{e}");
+        let e = err("[[jobs]]\nkind = \"train_model\"\n");
+        assert!(e.starts_with("jobs[0].datasets:"), "{e}");
+        assert!(err("jobs = []").contains("empty"));
+        assert!(err("[[job]]\nkind = \"sweep\"\n").contains("no jobs"));
+        assert!(err("not toml [").contains("not valid TOML"));
+        assert!(
+            parse("{}", "jobs.yaml", Path::new("."))
+                .unwrap_err()
+                .contains(".toml")
+        );
+    }
+}
