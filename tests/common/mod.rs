@@ -4,9 +4,11 @@
 
 use mantra::proto::alignment_service_client::AlignmentServiceClient;
 use mantra::proto::dataset_service_client::DatasetServiceClient;
+use mantra::proto::job_service_client::JobServiceClient;
 use mantra::proto::model_service_client::ModelServiceClient;
 use mantra::proto::{self, upload_request::Kind};
 use mantra::server::{Application, DEFAULT_MAX_DATASET_BYTES, MAX_MESSAGE_BYTES, ServerConfig};
+use mantra::service::JobConfig;
 use mantra::store::Store;
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -22,6 +24,7 @@ pub struct TestApp {
     pub db_url: String,
     dir: TempDir,
     max_dataset_bytes: u64,
+    jobs: JobConfig,
     shutdown: Option<oneshot::Sender<()>>,
     server: Option<JoinHandle<()>>,
 }
@@ -32,16 +35,22 @@ pub async fn spawn_app() -> TestApp {
 
 pub async fn spawn_app_with_limit(max_dataset_bytes: u64) -> TestApp {
     let dir = tempfile::tempdir().expect("temp dir");
-    start(dir, max_dataset_bytes).await
+    start(dir, max_dataset_bytes, JobConfig::default()).await
 }
 
-async fn start(dir: TempDir, max_dataset_bytes: u64) -> TestApp {
+/// A server whose job system is configured by `jobs`.
+pub async fn spawn_app_with_jobs(jobs: JobConfig) -> TestApp {
+    let dir = tempfile::tempdir().expect("temp dir");
+    start(dir, DEFAULT_MAX_DATASET_BYTES, jobs).await
+}
+
+async fn start(dir: TempDir, max_dataset_bytes: u64, jobs: JobConfig) -> TestApp {
     let db_url = format!("sqlite://{}", dir.path().join("mantra.db").display());
     let app = Application::build(ServerConfig {
         addr: "127.0.0.1:0".into(),
         db_url: db_url.clone(),
         max_dataset_bytes,
-        jobs: mantra::service::JobConfig::default(),
+        jobs: jobs.clone(),
     })
     .await
     .expect("server builds");
@@ -60,6 +69,7 @@ async fn start(dir: TempDir, max_dataset_bytes: u64) -> TestApp {
         db_url,
         dir,
         max_dataset_bytes,
+        jobs,
         shutdown: Some(tx),
         server: Some(server),
     }
@@ -97,7 +107,12 @@ impl TestApp {
     }
 
     /// Stops the server gracefully and waits for it.
-    pub async fn stop(mut self) -> (TempDir, u64) {
+    pub async fn stop(self) -> (TempDir, u64) {
+        let (dir, limit, _) = self.stop_keeping_config().await;
+        (dir, limit)
+    }
+
+    async fn stop_keeping_config(mut self) -> (TempDir, u64, JobConfig) {
         if let Some(tx) = self.shutdown.take() {
             let _ = tx.send(());
         }
@@ -105,13 +120,19 @@ impl TestApp {
             server.await.expect("server task");
         }
         let dir = std::mem::replace(&mut self.dir, tempfile::tempdir().unwrap());
-        (dir, self.max_dataset_bytes)
+        (dir, self.max_dataset_bytes, self.jobs.clone())
     }
 
     /// Stops the server and starts a new one on the same database.
     pub async fn restart(self) -> TestApp {
-        let (dir, limit) = self.stop().await;
-        start(dir, limit).await
+        let (dir, limit, jobs) = self.stop_keeping_config().await;
+        start(dir, limit, jobs).await
+    }
+
+    pub async fn jobs(&self) -> JobServiceClient<Channel> {
+        JobServiceClient::new(self.channel().await)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES)
     }
 
     /// A second handle on the database, to look beneath the API.
