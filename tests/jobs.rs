@@ -524,3 +524,93 @@ async fn a_failing_job_stores_the_error_and_code_of_the_synchronous_rpc() {
     assert_eq!(finals[0].error_code, "INVALID_ARGUMENT");
     assert_eq!(sync_err.code(), Code::InvalidArgument);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_cli_submits_a_job_file_watches_it_and_rejects_bad_files() {
+    let app = spawn_app().await;
+    let (s, t) = paired(&app, 1000, 6).await;
+    let file = app.dir().join("sweeps.toml");
+    std::fs::write(
+        &file,
+        format!(
+            "[[jobs]]\nkind = \"sweep\"\nsource = \"{s}\"\ntarget = \"{t}\"\nmax_dim = 4\n\n\
+             [[jobs]]\nkind = \"fit_alignment\"\nsource = \"{s}\"\ntarget = \"{t}\"\n\
+             method = \"direct\"\nlatent_dim = 3\n"
+        ),
+    )
+    .unwrap();
+    let path = file.to_string_lossy().to_string();
+    let out = common::mantra(common::cli_args(
+        &app.url,
+        &["job", "--json", "submit", &path, "--watch"],
+    ))
+    .await;
+    let v = common::json_of(&out);
+    let jobs = v["jobs"].as_array().unwrap();
+    assert_eq!(jobs.len(), 2);
+    for j in jobs {
+        assert_eq!(j["state"], "finished", "{v}");
+    }
+    assert_eq!(jobs[0]["kind"], "sweep");
+    assert!(jobs[1]["result_id"].as_str().unwrap().starts_with("al_"));
+    // show: the sweep's points are its result, as `align sweep --json` prints them.
+    let id = jobs[0]["id"].as_str().unwrap();
+    let shown = common::json_of(
+        &common::mantra(common::cli_args(&app.url, &["job", "--json", "show", id])).await,
+    );
+    assert_eq!(shown["result"]["points"].as_array().unwrap().len(), 4);
+    assert_eq!(shown["attempts"], 1);
+    let sync = common::json_of(
+        &common::mantra(common::cli_args(
+            &app.url,
+            &[
+                "align",
+                "--json",
+                "sweep",
+                "--source",
+                &s,
+                "--target",
+                &t,
+                "--max-dim",
+                "4",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(shown["result"], sync);
+    let listed = common::json_of(
+        &common::mantra(common::cli_args(
+            &app.url,
+            &["job", "--json", "list", "--state", "finished"],
+        ))
+        .await,
+    );
+    assert_eq!(listed["jobs"].as_array().unwrap().len(), 2);
+
+    // A misspelt field: rejected before anything is sent, naming the job and the field.
+    std::fs::write(
+        &file,
+        format!("[[jobs]]\nkind = \"sweep\"\nsource = \"{s}\"\ntarget = \"{t}\"\nmax_dimm = 4\n"),
+    )
+    .unwrap();
+    let out = common::mantra(common::cli_args(&app.url, &["job", "submit", &path])).await;
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("jobs[0].max_dimm: unknown field"), "{err}");
+    // An unknown data set: rejected by the server, nothing stored.
+    std::fs::write(
+        &file,
+        format!("[[jobs]]\nkind = \"sweep\"\nsource = \"{s}\"\ntarget = \"ds_00000000000000000000000000\"\n"),
+    )
+    .unwrap();
+    let out = common::mantra(common::cli_args(&app.url, &["job", "submit", &path])).await;
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("INVALID_ARGUMENT: jobs[0].target_dataset_id: data set ds_00000000000000000000000000 not found"),
+        "{err}"
+    );
+    let listed = common::json_of(
+        &common::mantra(common::cli_args(&app.url, &["job", "--json", "list"])).await,
+    );
+    assert_eq!(listed["jobs"].as_array().unwrap().len(), 2);
+}
