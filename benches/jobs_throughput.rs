@@ -4,7 +4,8 @@
 //! `Submit`, watched until the last one ends. The server runs in-process on 127.0.0.1:0 over a
 //! temporary SQLite file with the default worker count (the number of cores).
 //!
-//! `cargo bench --bench jobs_throughput` (see README, "Benchmarks"); `JOBS_BENCH_N` sets N.
+//! `cargo bench --bench jobs_throughput` (see README, "Benchmarks"); `JOBS_BENCH_N` sets N and
+//! `JOBS_BENCH_WORKERS` the worker count.
 //! Prints one JSON object.
 
 use mantra::align::synthetic::{LatentLinear, LatentLinearSpec};
@@ -52,7 +53,13 @@ async fn main() {
         .and_then(|v| v.parse().ok())
         .unwrap_or(1000);
     let dir = tempfile::tempdir().unwrap();
-    let jobs_config = JobConfig::default();
+    let mut jobs_config = JobConfig::default();
+    if let Some(w) = std::env::var("JOBS_BENCH_WORKERS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        jobs_config.workers = w;
+    }
     let workers = jobs_config.workers;
     let app = Application::build(ServerConfig {
         addr: "127.0.0.1:0".into(),

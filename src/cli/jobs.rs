@@ -102,8 +102,15 @@ fn print_table(jobs: &[proto::Job]) {
     for j in jobs {
         let result = if !j.error.is_empty() {
             format!("{}: {}", j.error_code, j.error)
-        } else {
+        } else if !j.result_id.is_empty() {
             j.result_id.clone()
+        } else if let Ok(v) = serde_json::from_str::<Value>(&j.result_json) {
+            match v.get("suggested_latent_dim") {
+                Some(jv) => format!("suggested J = {jv} (points: mantra job show {})", j.id),
+                None => format!("summary: mantra job show {}", j.id),
+            }
+        } else {
+            String::new()
         };
         println!(
             "{:<30}  {:<13}  {:<9}  {:>4.0}%  {result}",
@@ -221,16 +228,35 @@ async fn watch_jobs(opts: &ClientOpts, ids: Vec<String>) -> Result<(), CliError>
             .progress_chars("=> "),
     );
     overall.set_prefix("all");
+    overall.enable_steady_tick(std::time::Duration::from_millis(250));
     let job_style = ProgressStyle::with_template("{prefix:>8} [{bar:30}] {percent:>3}% {wide_msg}")
         .unwrap_or_else(|_| ProgressStyle::default_bar())
         .progress_chars("=> ");
     let mut running: HashMap<String, ProgressBar> = HashMap::new();
     let mut last: HashMap<String, proto::Job> = HashMap::new();
+    let mut quarters: HashMap<String, i64> = HashMap::new();
     while let Some(event) = stream.message().await? {
         let Some(job) = event.job else { continue };
         let kind = proto::JobEventType::try_from(event.r#type).unwrap_or_default();
         let short = job.id.chars().rev().take(6).collect::<String>();
         let short: String = short.chars().rev().collect();
+        // Without a terminal: a line per state change and per quarter of progress.
+        let quarter = (job.progress * 4.0).floor() as i64;
+        let new_quarter = kind == proto::JobEventType::Progress
+            && quarter > *quarters.get(&job.id).unwrap_or(&0)
+            && quarter < 4;
+        if new_quarter {
+            quarters.insert(job.id.clone(), quarter);
+            if !tty {
+                eprintln!(
+                    "{} {} {:.0}% {}",
+                    job.id,
+                    job.kind,
+                    100.0 * job.progress,
+                    job.message
+                );
+            }
+        }
         if !tty && kind != proto::JobEventType::Progress {
             eprintln!(
                 "{} {} {}{}",

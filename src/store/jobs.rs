@@ -180,6 +180,11 @@ const COLUMNS: &str = "seq, id, kind, spec, state, attempts, max_attempts, progr
      cancel_requested, lease_owner, result_id, result_json, error, error_code, created_at, \
      started_at, finished_at, revision";
 
+/// [`COLUMNS`] without the spec (read back as empty).
+const COLUMNS_NO_SPEC: &str = "seq, id, kind, state, attempts, max_attempts, progress, \
+     message, cancel_requested, lease_owner, result_id, result_json, error, error_code, \
+     created_at, started_at, finished_at, revision";
+
 fn record(row: &SqliteRow) -> Result<JobRecord> {
     let get_err = |c: &'static str| db_error(c);
     let state: String = row.try_get("state").map_err(get_err("state"))?;
@@ -187,7 +192,8 @@ fn record(row: &SqliteRow) -> Result<JobRecord> {
         seq: row.try_get("seq").map_err(get_err("seq"))?,
         id: row.try_get("id").map_err(get_err("id"))?,
         kind: row.try_get("kind").map_err(get_err("kind"))?,
-        spec: row.try_get("spec").map_err(get_err("spec"))?,
+        // Absent when the query leaves it out (COLUMNS_NO_SPEC).
+        spec: row.try_get("spec").unwrap_or_default(),
         state: JobState::parse(&state)
             .ok_or_else(|| Error::Internal(format!("unknown job state '{state}' stored")))?,
         attempts: row
@@ -249,14 +255,15 @@ impl Store {
         record(&row)
     }
 
-    /// The jobs among `ids` that exist, in no particular order.
+    /// The jobs among `ids` that exist, in no particular order, without their specs (`spec`
+    /// is empty: what watchers and lists need).
     pub async fn jobs_by_ids(&self, ids: &[String]) -> Result<Vec<JobRecord>> {
         let mut out = Vec::with_capacity(ids.len());
         // A bounded IN list per statement (SQLite allows 32 766 parameters; PostgreSQL 65 535).
         for batch in ids.chunks(500) {
             let marks: Vec<String> = (1..=batch.len()).map(|i| format!("${i}")).collect();
             let sql = format!(
-                "SELECT {COLUMNS} FROM jobs WHERE id IN ({})",
+                "SELECT {COLUMNS_NO_SPEC} FROM jobs WHERE id IN ({})",
                 marks.join(", ")
             );
             let mut q = sqlx::query(AssertSqlSafe(sql));
@@ -274,8 +281,8 @@ impl Store {
         Ok(out)
     }
 
-    /// Up to `limit` jobs after sequence number `after`, oldest first, optionally in one
-    /// state; with the last one's sequence number when more may follow.
+    /// Up to `limit` jobs (without their specs) after sequence number `after`, oldest first,
+    /// optionally in one state; with the last one's sequence number when more may follow.
     pub async fn list_jobs(
         &self,
         state: Option<JobState>,
@@ -284,13 +291,13 @@ impl Store {
     ) -> Result<(Vec<JobRecord>, Option<i64>)> {
         let rows = match state {
             Some(s) => sqlx::query(AssertSqlSafe(format!(
-                "SELECT {COLUMNS} FROM jobs WHERE state = $1 AND seq > $2 ORDER BY seq LIMIT $3"
+                "SELECT {COLUMNS_NO_SPEC} FROM jobs WHERE state = $1 AND seq > $2 ORDER BY seq LIMIT $3"
             )))
             .bind(s.as_str())
             .bind(after)
             .bind(i64::from(limit) + 1),
             None => sqlx::query(AssertSqlSafe(format!(
-                "SELECT {COLUMNS} FROM jobs WHERE seq > $1 ORDER BY seq LIMIT $2"
+                "SELECT {COLUMNS_NO_SPEC} FROM jobs WHERE seq > $1 ORDER BY seq LIMIT $2"
             )))
             .bind(after)
             .bind(i64::from(limit) + 1),

@@ -230,7 +230,14 @@ impl proto::job_service_server::JobService for JobService {
         }
         tracing::info!(jobs = ids.len(), "jobs submitted");
         Ok(Response::new(proto::SubmitJobsResponse {
-            jobs: stored.iter().map(|r| job_to_proto(r, true)).collect(),
+            jobs: stored
+                .iter()
+                .zip(specs)
+                .map(|(r, spec)| proto::Job {
+                    spec: Some(spec),
+                    ..job_to_proto(r, false)
+                })
+                .collect(),
         }))
     }
 

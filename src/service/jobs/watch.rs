@@ -125,13 +125,17 @@ pub async fn watch(
                 return;
             }
             let watched: HashSet<&str> = open.iter().map(String::as_str).collect();
-            // Wait for a change to one of them (or the poll), then read them all.
+            // Wait for a change to one of them (or the poll). What changed here is read again;
+            // at the poll, or when changes were missed, all of them are (another server may
+            // have moved them).
+            let mut dirty: HashSet<String> = HashSet::new();
+            let mut read_all = false;
             let woke = tokio::time::timeout(POLL, async {
                 loop {
                     match changes.recv().await {
-                        Ok(id) if watched.contains(id.as_str()) => return,
+                        Ok(id) if watched.contains(id.as_str()) => return Some(id),
                         Ok(_) => {}
-                        Err(broadcast::error::RecvError::Lagged(_)) => return,
+                        Err(broadcast::error::RecvError::Lagged(_)) => return None,
                         Err(broadcast::error::RecvError::Closed) => {
                             std::future::pending::<()>().await
                         }
@@ -139,11 +143,30 @@ pub async fn watch(
                 }
             });
             tokio::select! {
-                _ = woke => {}
+                woke = woke => match woke {
+                    Ok(Some(id)) => { dirty.insert(id); }
+                    Ok(None) | Err(_) => read_all = true,
+                },
                 () = tx.closed() => return,
             }
             tokio::time::sleep(MIN_GAP).await;
-            current = match hub.store.jobs_by_ids(&open).await {
+            loop {
+                match changes.try_recv() {
+                    Ok(id) => {
+                        if watched.contains(id.as_str()) {
+                            dirty.insert(id);
+                        }
+                    }
+                    Err(broadcast::error::TryRecvError::Lagged(_)) => read_all = true,
+                    Err(_) => break,
+                }
+            }
+            let to_read: Vec<String> = if read_all {
+                open
+            } else {
+                open.into_iter().filter(|id| dirty.contains(id)).collect()
+            };
+            current = match hub.store.jobs_by_ids(&to_read).await {
                 Ok(mut records) => {
                     records.sort_by_key(|r| order[&r.id]);
                     records
