@@ -16,14 +16,14 @@
 //! | [`names`] | the one lower-case name of each wire enum (method, sign policy, model kind) |
 //! | [`codec`] | the one matrix codec: row-major little-endian f64 bytes, re-cut into whole rows |
 //! | [`dataset`] | column roles, the naming convention, header validation |
-//! | [`store`] | sqlx on SQLite: chunked data sets, atomic uploads, fitted alignments |
+//! | [`store`] | sqlx on SQLite: chunked data sets, atomic uploads, fitted alignments, models, the job queue with leases |
 //! | [`ingest`] | validating, hashing and storing an upload stream |
-//! | [`service`] | thin tonic handlers; store-backed chunk sources for the core |
+//! | [`service`] | thin tonic handlers; store-backed chunk sources for the core; the job workers (`service::jobs`) |
 //! | [`transport`] | message limits and HTTP/2 windows shared by server and clients |
 //! | [`server`] | start-up: bind, assemble services (health, reflection), graceful shutdown |
 //! | [`sim`] | the simulator client: the paper's experiments through a server, the report and plots, GP-driven control over `Learn` |
 //! | [`work`] | progress and cooperative cancellation handed to long core loops (jobs) |
-//! | [`cli`] | the `mantra` command line: `serve`, `health`, `dataset`, `align`, `model`, `sim`, `demo` |
+//! | [`cli`] | the `mantra` command line: `serve`, `health`, `dataset`, `align`, `model`, `job`, `sim`, `demo` |
 //!
 //! The numeric core never depends on tonic, sqlx or tokio (`tests/core_is_pure.rs` keeps it
 //! so):

@@ -79,7 +79,6 @@ fn train(
             max_rows: 300,
             restarts,
             seed: 1,
-            ..Default::default()
         }),
         ..Default::default()
     }

@@ -97,7 +97,6 @@ fn long_train(dataset: &str) -> proto::JobSpec {
                 max_rows: 800,
                 restarts: 4,
                 seed: 3,
-                ..Default::default()
             }),
             ..Default::default()
         })),

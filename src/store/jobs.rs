@@ -731,7 +731,10 @@ mod tests {
     async fn the_result_is_written_only_under_the_lease() {
         let (_dir, store) = store().await;
         let job = new_job("train_model", 3);
-        store.insert_jobs(&[job.clone()], "t").await.unwrap();
+        store
+            .insert_jobs(std::slice::from_ref(&job), "t")
+            .await
+            .unwrap();
         let claimed = store.claim_job("a", 0, 100, "t").await.unwrap().unwrap();
         // Another owner cannot heartbeat or finish it.
         assert_eq!(
@@ -790,7 +793,10 @@ mod tests {
     async fn expired_leases_requeue_until_the_attempt_limit_then_fail() {
         let (_dir, store) = store().await;
         let job = new_job("sweep", 2);
-        store.insert_jobs(&[job.clone()], "t").await.unwrap();
+        store
+            .insert_jobs(std::slice::from_ref(&job), "t")
+            .await
+            .unwrap();
         let first = store.claim_job("a", 0, 100, "t").await.unwrap().unwrap();
         // Not expired yet.
         assert!(
@@ -870,7 +876,10 @@ mod tests {
     async fn a_released_job_goes_back_without_counting_the_attempt() {
         let (_dir, store) = store().await;
         let job = new_job("experiment", 1);
-        store.insert_jobs(&[job.clone()], "t").await.unwrap();
+        store
+            .insert_jobs(std::slice::from_ref(&job), "t")
+            .await
+            .unwrap();
         let claimed = store.claim_job("w", 0, 1000, "t").await.unwrap().unwrap();
         assert!(store.release_job(lease(&claimed, "w"), 5).await.unwrap());
         let r = store.job(&job.id).await.unwrap();
