@@ -5,15 +5,17 @@
 //! With `M = V_{t,J} A V_{s,J}ᵀ` (`D_t × D_s`), a source row is transferred as
 //! `d̂_t = μ_t + σ_t ∘ (M z_s)`, `z_s = (d_s − μ_s) / σ_s`. The inverse map uses
 //! `M⁻ = V_{s,J} A⁻ V_{t,J}ᵀ` with the model's `a_inverse` (see [`InverseKind`]).
-//! [`Transformer`] precomputes `M` and `M⁻` and works chunk by chunk: an input chunk of `m` rows
-//! gives an output chunk of `m` rows; nothing of size `N × J` is ever held.
+//! [`Transformer`] precomputes `M` and `M⁻` with the standardizations folded in, and works chunk
+//! by chunk in one pass ([`crate::linalg::CentredMap`]: one GEMM per cache-sized block, both
+//! cores): an input chunk of `m` rows gives an output chunk of `m` rows; nothing of size `N × J`
+//! is ever held.
 
 use faer::Mat;
 
 use super::data::RowSource;
 use super::error::{AlignError, Result, Side};
-use super::pca::{PcaModel, check_chunk};
-use crate::linalg::{Matrix, Moments};
+use super::pca::{PcaModel, check_chunk_shape};
+use crate::linalg::{CentredMap, Matrix, Moments};
 
 /// How `A` was obtained.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -181,37 +183,46 @@ impl AlignmentModel {
     pub fn transformer(&self) -> Transformer<'_> {
         Transformer {
             model: self,
-            forward_t: self.forward_matrix().transpose().to_owned(),
-            inverse_t: self.inverse_matrix().transpose().to_owned(),
+            forward: data_space_map(&self.source, &self.forward_matrix(), &self.target),
+            inverse: data_space_map(&self.target, &self.inverse_matrix(), &self.source),
         }
     }
+}
+
+/// `d_out = μ_out + σ_out ∘ (M (d_in − μ_in) / σ_in)` as the row map `(x − μ_in) W + μ_out`,
+/// `W = diag(1/σ_in) Mᵀ diag(σ_out)`.
+fn data_space_map(from: &PcaModel, m: &Mat<f64>, to: &PcaModel) -> CentredMap {
+    let w = Mat::from_fn(from.dim(), to.dim(), |i, k| {
+        m[(k, i)] / from.scale[i] * to.scale[k]
+    });
+    CentredMap::new(from.mean.clone(), w, to.mean.clone())
 }
 
 /// Chunk-by-chunk transfer with a fitted model.
 #[derive(Debug)]
 pub struct Transformer<'a> {
     model: &'a AlignmentModel,
-    /// `Mᵀ` (`D_s × D_t`), so that `Z_t = Z_s Mᵀ`.
-    forward_t: Mat<f64>,
-    /// `(M⁻)ᵀ` (`D_t × D_s`).
-    inverse_t: Mat<f64>,
+    /// Source rows → target rows, standardization folded in (`linalg::rowmap`).
+    forward: CentredMap,
+    /// Target rows → source rows.
+    inverse: CentredMap,
 }
 
 impl Transformer<'_> {
     /// Source rows → transferred target rows (`m × D_s` in, `m × D_t` out, row-major).
     pub fn transfer_chunk(&self, source_chunk: &[f64]) -> Result<Vec<f64>> {
-        let p = &self.model.source;
-        check_chunk(source_chunk, p.dim(), Side::Source)?;
-        let zt = p.standardize(source_chunk) * &self.forward_t;
-        Ok(self.model.target.destandardize(&zt))
+        check_chunk_shape(source_chunk, self.forward.cols_in(), Side::Source)?;
+        self.forward
+            .apply(source_chunk)
+            .map_err(|e| AlignError::from_chunk(Side::Source, e))
     }
 
     /// Target rows → source rows (`m × D_t` in, `m × D_s` out).
     pub fn inverse_chunk(&self, target_chunk: &[f64]) -> Result<Vec<f64>> {
-        let p = &self.model.target;
-        check_chunk(target_chunk, p.dim(), Side::Target)?;
-        let zs = p.standardize(target_chunk) * &self.inverse_t;
-        Ok(self.model.source.destandardize(&zs))
+        check_chunk_shape(target_chunk, self.inverse.cols_in(), Side::Target)?;
+        self.inverse
+            .apply(target_chunk)
+            .map_err(|e| AlignError::from_chunk(Side::Target, e))
     }
 
     /// Streams a whole source through [`Self::transfer_chunk`], one output chunk per input chunk.

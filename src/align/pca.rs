@@ -251,14 +251,20 @@ pub fn moments_of(data: &dyn RowSource, side: Side) -> Result<Moments> {
     Ok(m)
 }
 
-/// Checks that a chunk is a whole number of rows of `cols` columns and finite.
-pub fn check_chunk(chunk: &[f64], cols: usize, side: Side) -> Result<usize> {
+/// Checks that a chunk is a whole number of rows of `cols` columns; returns the rows.
+pub fn check_chunk_shape(chunk: &[f64], cols: usize, side: Side) -> Result<usize> {
     if cols == 0 || !chunk.len().is_multiple_of(cols) {
         return Err(AlignError::BadChunk {
             side,
             reason: format!("length {} is not a multiple of {cols} columns", chunk.len()),
         });
     }
+    Ok(chunk.len() / cols)
+}
+
+/// Checks that a chunk is a whole number of rows of `cols` columns and finite.
+pub fn check_chunk(chunk: &[f64], cols: usize, side: Side) -> Result<usize> {
+    check_chunk_shape(chunk, cols, side)?;
     if chunk.iter().any(|x| !x.is_finite()) {
         return Err(AlignError::NonFinite { side });
     }

@@ -9,6 +9,8 @@
 //! * [`pool`]: a fixed set of threads for matrix work ([`ComputePool`], [`pool::global`]):
 //!   faer keeps a per-thread packing buffer of 2 · L3 (960 MiB of address space on the build
 //!   machine), so the number of threads that multiply matrices must be bounded.
+//! * [`rowmap`]: the affine row map `(x − c) W + b` of the transfer and the latent projections
+//!   ([`CentredMap`]), one GEMM per cache-sized block, on both cores for large chunks.
 //! * [`spline`]: the one not-a-knot cubic spline (value, first and second derivative), used
 //!   by resampling and by joint trajectories.
 //! * [`Matrix`]: a plain-data, row-major matrix used in fitted-model structs (easy to convert to
@@ -18,6 +20,7 @@ pub mod eigen;
 pub mod matrix;
 pub mod moments;
 pub mod pool;
+pub mod rowmap;
 pub mod solve;
 pub mod spline;
 
@@ -25,6 +28,7 @@ pub use eigen::{SortedEigen, sorted_symmetric_eigen};
 pub use matrix::Matrix;
 pub use moments::{ChunkError, Moments, ProjectedSkewness};
 pub use pool::ComputePool;
+pub use rowmap::CentredMap;
 pub use solve::{SolveError, condition_number, spd_solve};
 pub use spline::{CubicSpline, NotAKnot, SplineError};
 

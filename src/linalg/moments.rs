@@ -20,10 +20,23 @@
 //! The covariance is `M / n` (population, ddof = 0; [`Moments::sample_covariance`] gives
 //! `M / (n − 1)`). State is `O(D²)` whatever the number of rows. The cross-covariance of two
 //! paired data sets is the off-diagonal block of the moments of their column concatenation:
-//! [`Moments::push_pair_chunk`] concatenates one chunk at a time (a chunk-sized copy), so there is
-//! a single moments routine for single and paired data.
+//! [`Moments::push_pair_chunk`] reads both sides in place, so there is a single moments routine
+//! for single and paired data.
+//!
+//! # How it runs
+//!
+//! The chunk is read from memory once, in blocks of 256 rows: the block mean, then the centred
+//! block written to a buffer that stays in cache (this is where the two sides of a paired chunk
+//! are put side by side), then a rank-k update of only the lower triangle of `M` (faer's
+//! triangular matmul: half the flops of `YᵀY`), mirrored once per chunk. The chunk mean of
+//! the math above is the block mean here, a finer centring. A large chunk is split in two
+//! halves at a fixed row, accumulated at the same time on the caller and a
+//! [`crate::linalg::pool`] thread ([`crate::linalg::pool::join`]) and merged in order, so the
+//! result does not depend on which thread ran what.
 
 use faer::Mat;
+
+use super::rowmap::CentredMap;
 
 /// Error for malformed chunks.
 #[derive(Debug, Clone, PartialEq)]
@@ -124,47 +137,19 @@ impl Moments {
                 cols: d,
             });
         }
-        let m = chunk.len() / d;
-        if m == 0 {
-            return Ok(());
-        }
-        if chunk.iter().any(|x| !x.is_finite()) {
-            return Err(ChunkError::NonFinite);
-        }
-        if self.n == 0 {
-            self.shift.copy_from_slice(&chunk[..d]);
-        }
-        let shift = &self.shift;
-        let mut mean_b = vec![0.0; d];
-        for row in chunk.chunks_exact(d) {
-            for ((acc, x), k) in mean_b.iter_mut().zip(row).zip(shift) {
-                *acc += x - k;
-            }
-        }
-        for v in &mut mean_b {
-            *v /= m as f64;
-        }
-        let xc = Mat::from_fn(m, d, |i, j| (chunk[i * d + j] - shift[j]) - mean_b[j]);
-        // Second pass on the centred chunk removes the first-order rounding of the chunk mean.
-        let mut corr = vec![0.0; d];
-        for j in 0..d {
-            let mut s = 0.0;
-            for i in 0..m {
-                s += xc[(i, j)];
-            }
-            corr[j] = s / m as f64;
-        }
-        let xc = Mat::from_fn(m, d, |i, j| xc[(i, j)] - corr[j]);
-        for j in 0..d {
-            mean_b[j] += corr[j];
-        }
-        let m_b = xc.transpose() * &xc;
-        self.merge_parts(m as u64, &mean_b, &m_b);
-        Ok(())
+        self.push_rows(Rows {
+            left: chunk,
+            left_cols: d,
+            right: &[],
+            right_cols: 0,
+            n: chunk.len() / d,
+        })
     }
 
     /// Adds a chunk of paired rows: row `i` of the pair is `left[i] ++ right[i]`, with
     /// `left_cols` columns on the left (the accumulator has `left_cols + right_cols` columns).
+    /// The two sides are read in place; only a cache-sized block of centred rows is ever
+    /// written (module docs).
     pub fn push_pair_chunk(
         &mut self,
         left: &[f64],
@@ -192,15 +177,44 @@ impl Moments {
                 right: mr,
             });
         }
-        let mut joint = Vec::with_capacity(ml * d);
-        for (l, r) in left
-            .chunks_exact(left_cols)
-            .zip(right.chunks_exact(right_cols))
-        {
-            joint.extend_from_slice(l);
-            joint.extend_from_slice(r);
+        self.push_rows(Rows {
+            left,
+            left_cols,
+            right,
+            right_cols,
+            n: ml,
+        })
+    }
+
+    /// Accumulates `rows` into a partial result (split across two threads when large) and
+    /// merges it; on error nothing is changed.
+    fn push_rows(&mut self, rows: Rows<'_>) -> Result<(), ChunkError> {
+        if rows.n == 0 {
+            return Ok(());
         }
-        self.push_chunk(&joint)
+        let shift = if self.n == 0 {
+            rows.row(0)
+        } else {
+            self.shift.clone()
+        };
+        let d = self.dim;
+        if rows.n >= 2 * BLOCK_ROWS && rows.n * d * d >= PARALLEL_MIN_WORK {
+            let (a, b) = rows.split(rows.n / 2);
+            let (pa, pb) = crate::linalg::pool::join(
+                || Part::accumulate(a, &shift),
+                || Part::accumulate(b, &shift),
+            );
+            let (pa, pb) = (pa?, pb?);
+            self.shift = shift;
+            self.merge_parts(pa.n, &pa.mean, &pa.lower);
+            self.merge_parts(pb.n, &pb.mean, &pb.lower);
+        } else {
+            let p = Part::accumulate(rows, &shift)?;
+            self.shift = shift;
+            self.merge_parts(p.n, &p.mean, &p.lower);
+        }
+        mirror_lower(&mut self.comoment);
+        Ok(())
     }
 
     /// Merges another accumulator of the same dimension (Chan et al. update).
@@ -214,8 +228,12 @@ impl Moments {
             .map(|j| (other.shift[j] - self.shift[j]) + other.mean[j])
             .collect();
         self.merge_parts(other.n, &mean_b, &other.comoment);
+        mirror_lower(&mut self.comoment);
     }
 
+    /// Chan et al. update of the **lower triangle** of the co-moment with a part of `n_b` rows,
+    /// mean `mean_b` (relative to this shift) and co-moment `m_b` (its lower triangle is read).
+    /// Callers restore the upper triangle with [`mirror_lower`].
     fn merge_parts(&mut self, n_b: u64, mean_b: &[f64], m_b: &Mat<f64>) {
         if n_b == 0 {
             return;
@@ -226,17 +244,16 @@ impl Moments {
             self.comoment = m_b.clone();
             return;
         }
-        let (na, nb) = (self.n as f64, n_b as f64);
-        let n = na + nb;
         let delta: Vec<f64> = mean_b.iter().zip(&self.mean).map(|(b, a)| b - a).collect();
-        let w = na * nb / n;
-        for i in 0..self.dim {
-            for j in 0..self.dim {
+        let w = chan_weight(self.n, n_b);
+        for j in 0..self.dim {
+            for i in j..self.dim {
                 self.comoment[(i, j)] += m_b[(i, j)] + delta[i] * delta[j] * w;
             }
         }
+        let share = n_b as f64 / (self.n + n_b) as f64;
         for (m, d) in self.mean.iter_mut().zip(&delta) {
-            *m += d * nb / n;
+            *m += d * share;
         }
         self.n += n_b;
     }
@@ -267,6 +284,178 @@ impl Moments {
     }
 }
 
+/// Rows per block of the accumulation: a block of centred rows (`BLOCK_ROWS × D` values, 120 KiB
+/// at `D = 60`) stays in the L2 cache between the centring and the rank-k update.
+const BLOCK_ROWS: usize = 256;
+
+/// Below `rows · D²` multiply-adds of this size a chunk is accumulated on one thread: the
+/// hand-off to a second thread costs a few microseconds.
+const PARALLEL_MIN_WORK: usize = 1 << 20;
+
+/// `n_a n_b / (n_a + n_b)`, the weight of `δ δᵀ` in the Chan update.
+fn chan_weight(n_a: u64, n_b: u64) -> f64 {
+    let (na, nb) = (n_a as f64, n_b as f64);
+    na * nb / (na + nb)
+}
+
+/// Copies the lower triangle of a square matrix onto its upper triangle.
+fn mirror_lower(m: &mut Mat<f64>) {
+    for j in 0..m.ncols() {
+        for i in j + 1..m.nrows() {
+            m[(j, i)] = m[(i, j)];
+        }
+    }
+}
+
+/// `n` row-major rows, each `left[i] ++ right[i]` (`right` empty for a single data set).
+#[derive(Clone, Copy)]
+struct Rows<'a> {
+    left: &'a [f64],
+    left_cols: usize,
+    right: &'a [f64],
+    right_cols: usize,
+    n: usize,
+}
+
+impl<'a> Rows<'a> {
+    fn row(&self, i: usize) -> Vec<f64> {
+        let (lc, rc) = (self.left_cols, self.right_cols);
+        let mut r = self.left[i * lc..(i + 1) * lc].to_vec();
+        r.extend_from_slice(&self.right[i * rc..(i + 1) * rc]);
+        r
+    }
+
+    /// Rows `start..start + n`.
+    fn range(&self, start: usize, n: usize) -> Rows<'a> {
+        let (lc, rc) = (self.left_cols, self.right_cols);
+        Rows {
+            left: &self.left[start * lc..(start + n) * lc],
+            right: &self.right[start * rc..(start + n) * rc],
+            n,
+            ..*self
+        }
+    }
+
+    fn split(&self, at: usize) -> (Rows<'a>, Rows<'a>) {
+        (self.range(0, at), self.range(at, self.n - at))
+    }
+}
+
+/// Moments of some rows relative to a given shift `K`; only the lower triangle of `lower` is
+/// meaningful.
+struct Part {
+    n: u64,
+    mean: Vec<f64>,
+    lower: Mat<f64>,
+}
+
+impl Part {
+    /// One read of `rows` from memory, block by block ([`BLOCK_ROWS`]):
+    ///
+    /// 1. the block mean `m_B` of `x − K` (a non-finite `x` makes its column sum non-finite,
+    ///    so the block's values are checked only then);
+    /// 2. the centred block `Y = (x − K) − m_B`, written into a cache-resident buffer, with its
+    ///    column means `c` (the rounding left in `m_B`);
+    /// 3. the rank-k update of the lower triangle, `M += Yᵀ Y − n_B c cᵀ` (exactly the co-moment
+    ///    of `Y − c`, without a third pass), then the Chan update with mean `m_B + c`.
+    fn accumulate(rows: Rows<'_>, shift: &[f64]) -> Result<Part, ChunkError> {
+        use faer::linalg::matmul::triangular::{BlockStructure, matmul};
+        let (lc, rc) = (rows.left_cols, rows.right_cols);
+        let d = lc + rc;
+        let mut part = Part {
+            n: 0,
+            mean: vec![0.0; d],
+            lower: Mat::zeros(d, d),
+        };
+        let mut buf = vec![0.0; BLOCK_ROWS.min(rows.n) * d];
+        let (mut mean_b, mut corr) = (vec![0.0; d], vec![0.0; d]);
+        for start in (0..rows.n).step_by(BLOCK_ROWS) {
+            let nb = BLOCK_ROWS.min(rows.n - start);
+            let block = rows.range(start, nb);
+            let (left, right) = (block.left, block.right);
+            mean_b.fill(0.0);
+            for i in 0..nb {
+                for ((acc, x), k) in mean_b[..lc]
+                    .iter_mut()
+                    .zip(&left[i * lc..(i + 1) * lc])
+                    .zip(&shift[..lc])
+                {
+                    *acc += x - k;
+                }
+                for ((acc, x), k) in mean_b[lc..]
+                    .iter_mut()
+                    .zip(&right[i * rc..(i + 1) * rc])
+                    .zip(&shift[lc..])
+                {
+                    *acc += x - k;
+                }
+            }
+            // A non-finite value (or the shift of one) makes its column sum non-finite; so can
+            // an overflow of finite values, which is not an error here (`overflowed_column`).
+            if mean_b.iter().any(|v| !v.is_finite())
+                && left.iter().chain(right).any(|x| !x.is_finite())
+            {
+                return Err(ChunkError::NonFinite);
+            }
+            let inv = 1.0 / nb as f64;
+            mean_b.iter_mut().for_each(|v| *v *= inv);
+            corr.fill(0.0);
+            let y = &mut buf[..nb * d];
+            for (i, yr) in y.chunks_exact_mut(d).enumerate() {
+                let (yl, yrt) = yr.split_at_mut(lc);
+                for (((out, x), k), m) in yl
+                    .iter_mut()
+                    .zip(&left[i * lc..(i + 1) * lc])
+                    .zip(&shift[..lc])
+                    .zip(&mean_b[..lc])
+                {
+                    *out = (x - k) - m;
+                }
+                for (((out, x), k), m) in yrt
+                    .iter_mut()
+                    .zip(&right[i * rc..(i + 1) * rc])
+                    .zip(&shift[lc..])
+                    .zip(&mean_b[lc..])
+                {
+                    *out = (x - k) - m;
+                }
+                for (c, v) in corr.iter_mut().zip(yr.iter()) {
+                    *c += v;
+                }
+            }
+            corr.iter_mut().for_each(|v| *v *= inv);
+            // The row-major block is `Yᵀ` in column-major order (D × n_B, column stride D).
+            let yt = faer::MatRef::from_column_major_slice(y, d, nb);
+            matmul(
+                part.lower.as_mut(),
+                BlockStructure::TriangularLower,
+                faer::Accum::Add,
+                yt,
+                BlockStructure::Rectangular,
+                yt.transpose(),
+                BlockStructure::Rectangular,
+                1.0,
+                faer::Par::Seq,
+            );
+            let (na, nbu) = (part.n, nb as u64);
+            let w = if na == 0 { 0.0 } else { chan_weight(na, nbu) };
+            let share = nb as f64 / (na + nbu) as f64;
+            for j in 0..d {
+                let dj = (mean_b[j] + corr[j]) - part.mean[j];
+                for i in j..d {
+                    let di = (mean_b[i] + corr[i]) - part.mean[i];
+                    part.lower[(i, j)] += di * dj * w - nb as f64 * corr[i] * corr[j];
+                }
+            }
+            for ((m, b), c) in part.mean.iter_mut().zip(&mean_b).zip(&corr) {
+                *m += ((b + c) - *m) * share;
+            }
+            part.n += nbu;
+        }
+        Ok(part)
+    }
+}
+
 /// Streaming skewness of latent projections `s = Vᵀ z`, `z = (d − μ) / σ`.
 ///
 /// Accumulates the power sums `Σ s`, `Σ s²`, `Σ s³` per latent coordinate. Because `μ` comes from
@@ -275,23 +464,24 @@ impl Moments {
 /// `m2 = E s² − (E s)²`, `m3 = E s³ − 3 E s E s² + 2 (E s)³`.
 #[derive(Debug, Clone)]
 pub struct ProjectedSkewness {
-    mean: Vec<f64>,
-    scale: Vec<f64>,
-    basis: Mat<f64>,
+    /// `s = (d − μ) W`, `W = diag(1/σ) V` (`D × J`).
+    project: CentredMap,
     n: u64,
     s1: Vec<f64>,
     s2: Vec<f64>,
     s3: Vec<f64>,
 }
 
+/// Power sums `Σ s`, `Σ s²`, `Σ s³` per column of some projected rows.
+type PowerSums = (Vec<f64>, Vec<f64>, Vec<f64>);
+
 impl ProjectedSkewness {
     /// `basis` is `D × J` (columns are the latent directions).
     pub fn new(mean: &[f64], scale: &[f64], basis: Mat<f64>) -> Self {
         let j = basis.ncols();
+        let w = Mat::from_fn(basis.nrows(), j, |r, c| basis[(r, c)] / scale[r]);
         Self {
-            mean: mean.to_vec(),
-            scale: scale.to_vec(),
-            basis,
+            project: CentredMap::new(mean.to_vec(), w, vec![0.0; j]),
             n: 0,
             s1: vec![0.0; j],
             s2: vec![0.0; j],
@@ -299,9 +489,9 @@ impl ProjectedSkewness {
         }
     }
 
-    /// Adds a row-major chunk with `D` columns.
+    /// Adds a row-major chunk with `D` columns (one read; two threads for a large chunk).
     pub fn push_chunk(&mut self, chunk: &[f64]) -> Result<(), ChunkError> {
-        let d = self.mean.len();
+        let d = self.project.cols_in();
         if d == 0 || !chunk.len().is_multiple_of(d) {
             return Err(ChunkError::Ragged {
                 len: chunk.len(),
@@ -309,20 +499,39 @@ impl ProjectedSkewness {
             });
         }
         let m = chunk.len() / d;
-        let z = Mat::from_fn(m, d, |i, j| {
-            (chunk[i * d + j] - self.mean[j]) / self.scale[j]
-        });
-        let s = &z * &self.basis;
-        for i in 0..m {
-            for k in 0..self.basis.ncols() {
-                let v = s[(i, k)];
-                self.s1[k] += v;
-                self.s2[k] += v * v;
-                self.s3[k] += v * v * v;
+        let parts = if self.project.worth_splitting(m) {
+            let (a, b) = chunk.split_at(m / 2 * d);
+            let (pa, pb) = crate::linalg::pool::join(|| self.power_sums(a), || self.power_sums(b));
+            vec![pa?, pb?]
+        } else {
+            vec![self.power_sums(chunk)?]
+        };
+        for (p1, p2, p3) in parts {
+            for k in 0..p1.len() {
+                self.s1[k] += p1[k];
+                self.s2[k] += p2[k];
+                self.s3[k] += p3[k];
             }
         }
         self.n += m as u64;
         Ok(())
+    }
+
+    fn power_sums(&self, rows: &[f64]) -> Result<PowerSums, ChunkError> {
+        let j = self.project.cols_out();
+        let m = rows.len() / self.project.cols_in();
+        let mut s = vec![0.0; m * j];
+        self.project.apply_into(rows, &mut s)?;
+        let (mut p1, mut p2, mut p3) = (vec![0.0; j], vec![0.0; j], vec![0.0; j]);
+        for row in s.chunks_exact(j) {
+            for k in 0..j {
+                let v = row[k];
+                p1[k] += v;
+                p2[k] += v * v;
+                p3[k] += v * v * v;
+            }
+        }
+        Ok((p1, p2, p3))
     }
 
     /// Skewness per latent coordinate (0 where the variance is 0).

@@ -25,7 +25,7 @@
 //! is then bounded by `threads × 2 · L3` whatever the load.
 
 use std::sync::mpsc::{Receiver, Sender, channel};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::thread::JoinHandle;
 
 type Job = Box<dyn FnOnce() + Send + 'static>;
@@ -144,4 +144,96 @@ pub fn global() -> &'static ComputePool {
         let n = std::thread::available_parallelism().map_or(1, |n| n.get());
         ComputePool::new(n)
     })
+}
+
+/// Runs `a` on the calling thread and `b` on the [`global`] pool at the same time, and returns
+/// both results (a panic in either is resumed on the caller once both are finished).
+///
+/// If no pool thread has started `b` by the time `a` is done, the caller takes `b` back and
+/// runs it itself. So a job that joins from inside the pool never waits on a queue that its
+/// own thread should be serving (no deadlock however many jobs join at once), and on a busy
+/// machine the pair degrades to running one after the other on the caller. Which thread runs
+/// `b` never changes what it computes: callers split their work at fixed points.
+pub fn join<A, B, RA, RB>(a: A, b: B) -> (RA, RB)
+where
+    A: FnOnce() -> RA,
+    B: FnOnce() -> RB + Send,
+    RB: Send,
+{
+    struct Task<B, R> {
+        job: Option<B>,
+        out: Option<std::thread::Result<R>>,
+    }
+    /// Runs the task behind `ptr` (a `*mut Task<B, R>`).
+    unsafe fn run<B: FnOnce() -> R, R>(ptr: *mut ()) {
+        // SAFETY: `ptr` points to the caller's `Task<B, R>`, which outlives the run (below).
+        let task = unsafe { &mut *(ptr as *mut Task<B, R>) };
+        if let Some(job) = task.job.take() {
+            task.out = Some(std::panic::catch_unwind(std::panic::AssertUnwindSafe(job)));
+        }
+    }
+    #[derive(PartialEq)]
+    enum State {
+        Queued,
+        Running,
+        Done,
+        Taken,
+    }
+    struct Erased(*mut (), unsafe fn(*mut ()));
+    // SAFETY: the pointee is only touched by the one thread that moved the state to `Running`
+    // (or by the caller after `Taken`/`Done`), and `B` and `R` are `Send`.
+    unsafe impl Send for Erased {}
+
+    let pool = global();
+    if pool.threads() < 2 {
+        return (a(), b());
+    }
+    let mut task = Task {
+        job: Some(b),
+        out: None,
+    };
+    let shared = Arc::new((Mutex::new(State::Queued), Condvar::new()));
+    let erased = Erased((&mut task as *mut Task<B, RB>).cast(), run::<B, RB>);
+    let remote = Arc::clone(&shared);
+    pool.submit(
+        move || {
+            let erased = erased;
+            let (state, cv) = &*remote;
+            {
+                let mut s = state.lock().unwrap_or_else(|e| e.into_inner());
+                if *s != State::Queued {
+                    return;
+                }
+                *s = State::Running;
+            }
+            // SAFETY: the caller waits for `Done` before `task` goes out of scope.
+            unsafe { (erased.1)(erased.0) };
+            *state.lock().unwrap_or_else(|e| e.into_inner()) = State::Done;
+            cv.notify_all();
+        },
+        |_| {},
+    );
+    let ra = std::panic::catch_unwind(std::panic::AssertUnwindSafe(a));
+    let take_back = {
+        let (state, cv) = &*shared;
+        let mut s = state.lock().unwrap_or_else(|e| e.into_inner());
+        if *s == State::Queued {
+            *s = State::Taken;
+            true
+        } else {
+            while *s != State::Done {
+                s = cv.wait(s).unwrap_or_else(|e| e.into_inner());
+            }
+            false
+        }
+    };
+    if take_back {
+        // SAFETY: the state is `Taken`, so no pool thread will touch `task`.
+        unsafe { run::<B, RB>((&mut task as *mut Task<B, RB>).cast()) };
+    }
+    let rb = task.out.take().expect("the joined job ran");
+    match (ra, rb) {
+        (Ok(ra), Ok(rb)) => (ra, rb),
+        (Err(p), _) | (_, Err(p)) => std::panic::resume_unwind(p),
+    }
 }

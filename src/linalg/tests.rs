@@ -253,3 +253,105 @@ fn the_compute_pool_runs_every_job_on_its_fixed_threads_and_contains_panics() {
     got.sort();
     assert_eq!(got, [0, 1, 4, 9, 16]);
 }
+
+/// `n × d` rows with column `j` of mean `offset · (j + 1)` (alternating signs), unit-scale
+/// correlated spread, and a slow drift, so block means differ from the first row.
+fn wide_offset_data(n: usize, d: usize, offset: f64, seed: u64) -> Vec<f64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::with_capacity(n * d);
+    for i in 0..n {
+        let common: f64 = StandardNormal.sample(&mut rng);
+        for j in 0..d {
+            let e: f64 = StandardNormal.sample(&mut rng);
+            let sign = if j % 2 == 0 { 1.0 } else { -1.0 };
+            let drift = 3.0 * (i as f64 / n as f64);
+            out.push(sign * offset * (j + 1) as f64 + drift + 0.5 * common * (j % 3) as f64 + e);
+        }
+    }
+    out
+}
+
+#[test]
+fn blocked_two_thread_and_paired_accumulation_match_a_two_pass_reference_at_a_1e8_offset() {
+    // 3000 × 40 with an offset of 1e8: one chunk of it is split across two threads (3000 · 40²
+    // multiply-adds is above the parallel threshold) and into blocks of 256 rows; the same
+    // rows as a paired chunk (25 + 15 columns) must give the same moments.
+    let (n, d, lc) = (3000, 40, 25);
+    let data = wide_offset_data(n, d, 1e8, 11);
+    let (mean, cov) = two_pass(&data, d);
+    let left: Vec<f64> = data
+        .chunks_exact(d)
+        .flat_map(|r| r[..lc].to_vec())
+        .collect();
+    let right: Vec<f64> = data
+        .chunks_exact(d)
+        .flat_map(|r| r[lc..].to_vec())
+        .collect();
+    let mut whole = Moments::new(d);
+    whole.push_chunk(&data).unwrap();
+    let mut paired = Moments::new(d);
+    paired.push_pair_chunk(&left, lc, &right).unwrap();
+    let mut small = Moments::new(d);
+    for (l, r) in left.chunks(97 * lc).zip(right.chunks(97 * (d - lc))) {
+        small.push_pair_chunk(l, lc, r).unwrap();
+    }
+    for (name, m) in [("whole", &whole), ("paired", &paired), ("small", &small)] {
+        assert_eq!(m.count(), n as u64);
+        for (got, want) in m.mean().iter().zip(&mean) {
+            // Relative tolerance 1e-15 on the means (|mean| ≥ 1e8).
+            let e = (got - want).abs() / want.abs();
+            assert!(e <= 1e-15, "{name}: mean relative error {e}");
+        }
+        // Relative tolerance 1e-12 on the covariance (scaled by its largest entry, O(1)).
+        let e = max_rel_diff(&m.covariance(), &cov);
+        assert!(e < 1e-12, "{name}: covariance relative error {e}");
+        let c = m.comoment();
+        assert!(
+            (0..d).all(|i| (0..d).all(|j| c[(i, j)] == c[(j, i)])),
+            "{name}"
+        );
+    }
+}
+
+#[test]
+fn a_non_finite_value_in_a_later_block_rejects_the_chunk_and_leaves_the_moments_unchanged() {
+    let (n, d) = (3000, 40);
+    let mut data = wide_offset_data(n, d, 10.0, 12);
+    let mut m = Moments::new(d);
+    m.push_chunk(&data[..100 * d]).unwrap();
+    let before = (m.count(), m.mean(), m.comoment().clone());
+    data[2900 * d + 7] = f64::NAN;
+    assert_eq!(m.push_chunk(&data), Err(ChunkError::NonFinite));
+    data[2900 * d + 7] = 1.0;
+    data[2950 * d + 35] = f64::INFINITY;
+    let left: Vec<f64> = data
+        .chunks_exact(d)
+        .flat_map(|r| r[..30].to_vec())
+        .collect();
+    let right: Vec<f64> = data
+        .chunks_exact(d)
+        .flat_map(|r| r[30..].to_vec())
+        .collect();
+    assert_eq!(
+        m.push_pair_chunk(&left, 30, &right),
+        Err(ChunkError::NonFinite)
+    );
+    assert_eq!((m.count(), m.mean(), m.comoment().clone()), before);
+}
+
+#[test]
+fn join_runs_both_halves_and_resumes_a_panic_of_either() {
+    let v: Vec<u64> = (0..10_000).collect();
+    let (a, b) = v.split_at(5_000);
+    let (sa, sb) = pool::join(|| a.iter().sum::<u64>(), || b.iter().sum::<u64>());
+    assert_eq!(sa + sb, v.iter().sum::<u64>());
+    // Joins nested inside pool jobs (both pool threads busy joining) finish: the caller takes
+    // a job back when no thread has started it.
+    let outer = pool::join(
+        || pool::global().run(|| pool::join(|| 1, || 2)).unwrap(),
+        || pool::global().run(|| pool::join(|| 3, || 4)).unwrap(),
+    );
+    assert_eq!(outer, ((1, 2), (3, 4)));
+    let r = std::panic::catch_unwind(|| pool::join(|| 1, || -> u32 { panic!("right half") }));
+    assert!(r.is_err());
+}

@@ -1,0 +1,119 @@
+//! The affine row map of the transfer and of the latent projections, in one pass.
+//!
+//! # Math
+//!
+//! For row-major rows `x` (`m × D_in`), `out = (x − c) W + b` (`m × D_out`) with a centre `c`,
+//! a `D_in × D_out` matrix `W` and an offset `b`. Standardization and de-standardization fold
+//! into `W`: the transfer `μ_t + σ_t ∘ (M (x − μ_s) / σ_s)` is `c = μ_s`,
+//! `W = diag(1/σ_s) Mᵀ diag(σ_t)`, `b = μ_t`. The centre is subtracted before the product, so
+//! a large common offset of the rows (1e8 with unit spread) never enters it.
+//!
+//! # How it runs
+//!
+//! Blocks of [`BLOCK_ROWS`] rows: `x − c` is written into a cache-resident buffer, the output
+//! rows are set to `b`, and one GEMM adds `(x − c) W` into them in place. A large chunk is split
+//! in two halves at a fixed row and mapped at the same time on the caller and a
+//! [`crate::linalg::pool`] thread. Nothing is allocated per row.
+
+use faer::{Accum, Mat, MatMut, MatRef, Par};
+
+use super::moments::ChunkError;
+
+/// Rows per block (`x − c` of 256 × 32 values is 64 KiB).
+const BLOCK_ROWS: usize = 256;
+
+/// Below `rows · D_in · D_out` multiply-adds of this size a chunk is mapped on one thread.
+const PARALLEL_MIN_WORK: usize = 1 << 20;
+
+/// `out = (x − c) W + b` (module docs).
+#[derive(Debug, Clone)]
+pub struct CentredMap {
+    centre: Vec<f64>,
+    w: Mat<f64>,
+    offset: Vec<f64>,
+}
+
+impl CentredMap {
+    /// `centre` has `w.nrows()` entries and `offset` has `w.ncols()`.
+    pub fn new(centre: Vec<f64>, w: Mat<f64>, offset: Vec<f64>) -> Self {
+        assert_eq!(centre.len(), w.nrows(), "centre length");
+        assert_eq!(offset.len(), w.ncols(), "offset length");
+        Self { centre, w, offset }
+    }
+
+    /// Input columns `D_in`.
+    pub fn cols_in(&self) -> usize {
+        self.w.nrows()
+    }
+
+    /// Output columns `D_out`.
+    pub fn cols_out(&self) -> usize {
+        self.w.ncols()
+    }
+
+    /// Whether `rows` rows are worth splitting across two threads.
+    pub fn worth_splitting(&self, rows: usize) -> bool {
+        rows >= 2 * BLOCK_ROWS && rows * self.w.nrows() * self.w.ncols() >= PARALLEL_MIN_WORK
+    }
+
+    /// Maps the whole rows of `x` (its length a multiple of `D_in`) into a new `m × D_out`
+    /// row-major vector, on two threads when large. `NonFinite` if any value of `x` is not
+    /// finite.
+    pub fn apply(&self, x: &[f64]) -> Result<Vec<f64>, ChunkError> {
+        let (din, dout) = (self.cols_in(), self.cols_out());
+        let m = x.len() / din.max(1);
+        let mut out = vec![0.0; m * dout];
+        if self.worth_splitting(m) {
+            let half = m / 2;
+            let (xa, xb) = x.split_at(half * din);
+            let (oa, ob) = out.split_at_mut(half * dout);
+            let (ra, rb) =
+                super::pool::join(|| self.apply_into(xa, oa), || self.apply_into(xb, ob));
+            ra.and(rb)?;
+        } else {
+            self.apply_into(x, &mut out)?;
+        }
+        Ok(out)
+    }
+
+    /// Maps the rows of `x` into `out` (`m × D_out`) on the calling thread.
+    pub fn apply_into(&self, x: &[f64], out: &mut [f64]) -> Result<(), ChunkError> {
+        let (din, dout) = (self.cols_in(), self.cols_out());
+        let m = x.len() / din.max(1);
+        assert_eq!(out.len(), m * dout, "output length");
+        let mut buf = vec![0.0; BLOCK_ROWS.min(m) * din];
+        let mut sums = vec![0.0; din];
+        for start in (0..m).step_by(BLOCK_ROWS) {
+            let nb = BLOCK_ROWS.min(m - start);
+            let xb = &x[start * din..(start + nb) * din];
+            let y = &mut buf[..nb * din];
+            for (yr, xr) in y.chunks_exact_mut(din).zip(xb.chunks_exact(din)) {
+                for (((o, v), c), s) in yr.iter_mut().zip(xr).zip(&self.centre).zip(&mut sums) {
+                    *o = v - c;
+                    *s += *o;
+                }
+            }
+            // A non-finite value makes its column sum non-finite; so can an overflow of finite
+            // values, which is not an error: then the block itself is checked.
+            if sums.iter().any(|s| !s.is_finite()) {
+                if xb.iter().any(|v| !v.is_finite()) {
+                    return Err(ChunkError::NonFinite);
+                }
+                sums.fill(0.0);
+            }
+            let ob = &mut out[start * dout..(start + nb) * dout];
+            for row in ob.chunks_exact_mut(dout) {
+                row.copy_from_slice(&self.offset);
+            }
+            faer::linalg::matmul::matmul(
+                MatMut::from_row_major_slice_mut(ob, nb, dout),
+                Accum::Add,
+                MatRef::from_row_major_slice(y, nb, din),
+                self.w.as_ref(),
+                1.0,
+                Par::Seq,
+            );
+        }
+        Ok(())
+    }
+}
