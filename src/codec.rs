@@ -33,6 +33,19 @@ pub fn decode_f64s(bytes: &[u8]) -> Result<Vec<f64>> {
         .collect())
 }
 
+/// The bytes as little-endian f64 values without a copy: `Some` when the target is
+/// little-endian, the length is a multiple of 8 and the address is 8-aligned (as a `Vec<u8>`
+/// of this size from the system allocator is); otherwise `None`, and [`decode_f64s`] copies.
+pub fn f64s_view(bytes: &[u8]) -> Option<&[f64]> {
+    if !cfg!(target_endian = "little") || !bytes.len().is_multiple_of(F64_BYTES) {
+        return None;
+    }
+    // SAFETY: every bit pattern of 8 bytes is a valid f64, and `align_to` only puts in the
+    // middle part what is correctly aligned.
+    let (head, values, tail) = unsafe { bytes.align_to::<f64>() };
+    (head.is_empty() && tail.is_empty()).then_some(values)
+}
+
 /// Finds the first value that is NaN or ±Inf in a block of whole rows starting at
 /// `first_row`, as `(row, col, value)`.
 pub fn first_non_finite(block: &[u8], cols: usize, first_row: u64) -> Option<(u64, usize, f64)> {
