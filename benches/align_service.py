@@ -1,11 +1,14 @@
 """Alignment through the service (not a test): fit and transform timings on 200k×32 → 200k×28
-paired data already uploaded, and the server's peak RSS (VmHWM) while it fits data sets of
-1M and 10M rows, to show whether memory grows with N.
+paired data already uploaded, beside the numpy in-memory pipelines on the same arrays in the same
+run (`numpy_peer` of scripts/align_bench.py), and the server's peak RSS (VmHWM) while it fits
+data sets of 1M and 10M rows, to show whether memory grows with N.
 
   mantra serve --addr 127.0.0.1:50600 --db sqlite:///tmp/bench.db &
   python benches/align_service.py --server 127.0.0.1:50600 --pid $!   (stubs on PYTHONPATH)
 """
 import argparse
+import os
+import sys
 import time
 
 import grpc
@@ -17,6 +20,9 @@ from mantra.v1 import dataset_pb2 as pb
 from mantra.v1 import dataset_pb2_grpc as pb_grpc
 
 CHUNK = 4 << 20
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "scripts"))
+from align_bench import numpy_peer  # noqa: E402
 
 
 def upload(stub, name, array):
@@ -59,6 +65,8 @@ def main():
 
     s, t = paired(200_000, 32, 28, 20, 1)
     sid, tid = upload(ds, "s200k", s), upload(ds, "t200k", t)
+    peer, _ = numpy_peer(s, t, 18)
+    service = {}
     for method, name in [(apb.ALIGNMENT_METHOD_DIRECT, "direct"), (apb.ALIGNMENT_METHOD_ROUGH, "rough")]:
         best = float("inf")
         for _ in range(3):
@@ -66,12 +74,19 @@ def main():
             fit = al.Fit(apb.FitAlignmentRequest(source_dataset_id=sid, target_dataset_id=tid, method=method, latent_dim=18))
             best = min(best, time.perf_counter() - t0)
         print(f"service {name} fit 200k×32→28, J=18: {best:.3f} s (best of 3)")
+        service[f"{name}_fit_s"] = best
     best = float("inf")
     for _ in range(3):
         t0 = time.perf_counter()
         n = sum(m.rows for m in al.Transform(apb.TransformRequest(alignment_id=fit.id, dataset_id=sid)))
         best = min(best, time.perf_counter() - t0)
     print(f"service transform 200k rows streamed back: {best:.3f} s (best of 3, {n} rows)")
+    service["transfer_s"] = best
+    for key in ("direct_fit_s", "rough_fit_s", "transfer_s"):
+        print(
+            f"numpy in-memory {key[:-2]} (same arrays, same run): {peer[key]:.3f} s; "
+            f"numpy / service = {peer[key] / service[key]:.2f}"
+        )
 
     for rows in (1_000_000, args.big_rows):
         s, t = paired(rows, 8, 7, 5, 2)

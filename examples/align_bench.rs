@@ -7,8 +7,8 @@
 //! `/tmp/align_bench_rust.json` so the Python peers can print the ratios of the same run.
 //!
 //! Floors measured in the same run: a memory copy of the paired data, and one covariance pass
-//! `XᵀX` done by faer's matmul on both cores over the same rows (no centring, no shift: the
-//! "BLAS pass"). Rates: GB/s counts the bytes of input read (transfer: read and written);
+//! `XᵀX` done by faer's matmul on both cores (one half of the rows each) over the same rows (no
+//! centring, no shift: the "BLAS pass"). Rates: GB/s counts the bytes of input read (transfer: read and written);
 //! GFLOP/s counts the flops of the moments (`N·D(D+1)` for a lower triangle) and of the products
 //! (`2·N·D_in·D_out`).
 
@@ -71,12 +71,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         cs.copy_from_slice(&s);
         ct.copy_from_slice(&t);
     });
-    let par = faer::Par::rayon(2);
-    let xtx = |data: &[f64], d: usize| {
-        let x = faer::MatRef::from_row_major_slice(data, n, d);
+    // faer's own rayon split of a tall XᵀX spends its time in barriers on this machine, so the
+    // rows are split in halves, one sequential faer matmul per core, and the two sums added.
+    let xtx_rows = |data: &[f64], d: usize| {
+        let x = faer::MatRef::from_row_major_slice(data, data.len() / d, d);
         let mut c = faer::Mat::<f64>::zeros(d, d);
-        faer::linalg::matmul::matmul(c.as_mut(), faer::Accum::Replace, x.transpose(), x, 1.0, par);
-        c[(0, 0)]
+        faer::linalg::matmul::matmul(
+            c.as_mut(),
+            faer::Accum::Replace,
+            x.transpose(),
+            x,
+            1.0,
+            faer::Par::Seq,
+        );
+        c
+    };
+    let xtx = |data: &[f64], d: usize| {
+        let (a, b) = data.split_at(data.len() / d / 2 * d);
+        let (ca, cb) = mantra::linalg::pool::join(|| xtx_rows(a, d), || xtx_rows(b, d));
+        ca[(0, 0)] + cb[(0, 0)]
     };
     let (t_blas_source, _) = best_of(3, || xtx(&s, ds));
     let joint: Vec<f64> = s

@@ -25,7 +25,7 @@
 //!
 //! # How it runs
 //!
-//! The chunk is read from memory once, in blocks of 256 rows: the block mean, then the centred
+//! The chunk is read from memory once, in blocks of 512 rows: the block mean, then the centred
 //! block written to a buffer that stays in cache (this is where the two sides of a paired chunk
 //! are put side by side), then a rank-k update of only the lower triangle of `M` (faer's
 //! triangular matmul: half the flops of `YᵀY`), mirrored once per chunk. The chunk mean of
@@ -284,9 +284,9 @@ impl Moments {
     }
 }
 
-/// Rows per block of the accumulation: a block of centred rows (`BLOCK_ROWS × D` values, 120 KiB
+/// Rows per block of the accumulation: a block of centred rows (`BLOCK_ROWS × D` values, 240 KiB
 /// at `D = 60`) stays in the L2 cache between the centring and the rank-k update.
-const BLOCK_ROWS: usize = 256;
+const BLOCK_ROWS: usize = 512;
 
 /// Below `rows · D²` multiply-adds of this size a chunk is accumulated on one thread: the
 /// hand-off to a second thread costs a few microseconds.
@@ -524,11 +524,10 @@ impl ProjectedSkewness {
         self.project.apply_into(rows, &mut s)?;
         let (mut p1, mut p2, mut p3) = (vec![0.0; j], vec![0.0; j], vec![0.0; j]);
         for row in s.chunks_exact(j) {
-            for k in 0..j {
-                let v = row[k];
-                p1[k] += v;
-                p2[k] += v * v;
-                p3[k] += v * v * v;
+            for (((v, a1), a2), a3) in row.iter().zip(&mut p1).zip(&mut p2).zip(&mut p3) {
+                *a1 += v;
+                *a2 += v * v;
+                *a3 += v * v * v;
             }
         }
         Ok((p1, p2, p3))

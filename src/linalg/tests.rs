@@ -274,7 +274,7 @@ fn wide_offset_data(n: usize, d: usize, offset: f64, seed: u64) -> Vec<f64> {
 #[test]
 fn blocked_two_thread_and_paired_accumulation_match_a_two_pass_reference_at_a_1e8_offset() {
     // 3000 × 40 with an offset of 1e8: one chunk of it is split across two threads (3000 · 40²
-    // multiply-adds is above the parallel threshold) and into blocks of 256 rows; the same
+    // multiply-adds is above the parallel threshold) and into blocks of 512 rows; the same
     // rows as a paired chunk (25 + 15 columns) must give the same moments.
     let (n, d, lc) = (3000, 40, 25);
     let data = wide_offset_data(n, d, 1e8, 11);
