@@ -2,7 +2,8 @@
 # Python interop checks: builds a venv with stock grpcio, generates stubs from proto/ only,
 # starts the release server on a free port with a temporary database, and runs interop.py
 # (data sets, errors, health, reflection), align_reference.py (alignments against numpy) and
-# model_reference.py (GP models against scikit-learn, and a Learn stream in a loop).
+# model_reference.py (GP models against scikit-learn, and a Learn stream in a loop) and
+# jobs_reference.py (batch jobs against the synchronous RPCs and numpy).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 
@@ -44,3 +45,4 @@ fi
 PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/interop.py --server "$addr"
 PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/align_reference.py --server "$addr"
 PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/model_reference.py --server "$addr"
+PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/jobs_reference.py --server "$addr"
