@@ -6,7 +6,9 @@
 //! (4800 rows), 2 other seeds held out (1200 rows); inputs q1..q4, outputs x, y, z.
 //!
 //! Reports, in one run:
-//! * hyperparameter fit time (L-BFGS, 2 starts, 600 rows);
+//! * hyperparameter fit time (L-BFGS, 2 starts, 600 rows), then the service's default fit (3
+//!   restarts, 2000 rows) timed, with the held-out nMSE of models frozen with its result
+//!   (`GP_BENCH_SKIP_HYPER` skips it);
 //! * SOGP at capacities 100/200/400: update latency p50/p99/max over the training stream
 //!   (all updates, and the mix of update kinds), then a control-loop pass over the held-out
 //!   stream: update + predict(1 row, mean + variance) of the next input, p50/p99/max, and
@@ -131,6 +133,45 @@ fn sogp(kernel: &SeArdParams, capacity: usize, x: &[f64], y: &[f64]) -> Result<S
     .empty(Standardizer::fit(x, 4)?, Standardizer::fit(y, 3)?)
 }
 
+/// The service's hyperparameter fit (`HyperFitSettings::default()`: 3 restarts, 2000 rows,
+/// seed 0) on the training stream, timed, and the held-out nMSE of an exact GP on the first
+/// 2000 training rows and of a capacity-200 SOGP on all of them with the fitted
+/// hyperparameters.
+fn hyper_bench(
+    train: &Dataset<'_>,
+    x: &[f64],
+    y: &[f64],
+    xt: &[f64],
+    yt: &[f64],
+) -> Result<(), GpError> {
+    let settings = HyperFitSettings::default();
+    let t = Instant::now();
+    let fit = fit_hyperparameters(&settings, train)?;
+    let secs = t.elapsed().as_secs_f64();
+    let iters: Vec<usize> = fit.restarts.iter().map(|r| r.iterations).collect();
+    let n_exact = 2000.min(x.len() / 4);
+    let exact = ExactGpParams::new(fit.params.clone()).fit(&Dataset::new(
+        &x[..n_exact * 4],
+        4,
+        &y[..n_exact * 3],
+        3,
+    )?)?;
+    let e_nmse = nmse(&exact.predict(xt, PredictOptions::default())?.mean, yt, 3);
+    let sparse = SogpParams {
+        kernel: fit.params.clone(),
+        settings: SogpSettings::with_capacity(200),
+    }
+    .fit(train)?;
+    let s_nmse = nmse(&sparse.predict(xt, PredictOptions::default())?.mean, yt, 3);
+    println!(
+        "hyperparameter fit ({} restarts, {} rows, service default): {secs:.2} s, \
+         LML {:.1}, iterations {iters:?}; held-out nMSE exact GP {e_nmse:.3e}, \
+         SOGP cap 200 {s_nmse:.3e}; {:?}",
+        settings.restarts, fit.rows_used, fit.log_marginal_likelihood, fit.params
+    );
+    Ok(())
+}
+
 fn main() -> Result<(), GpError> {
     let excursion: f64 = std::env::var("GP_BENCH_EXCURSION")
         .ok()
@@ -188,6 +229,9 @@ fn main() -> Result<(), GpError> {
         hyper.params
     );
     let k = &hyper.params;
+    if std::env::var_os("GP_BENCH_SKIP_HYPER").is_none() {
+        hyper_bench(&train, &x, &y, &xt, &yt)?;
+    }
 
     println!("--- SOGP latency (one sample at a time, in-process) ---");
     let mean_var = PredictOptions::default();
