@@ -144,11 +144,45 @@ fn hyper_bench(
     xt: &[f64],
     yt: &[f64],
 ) -> Result<(), GpError> {
-    let settings = HyperFitSettings::default();
+    // Before: every restart on all 2000 rows (`screen_rows: 0`, the algorithm before issue
+    // 12; `GP_BENCH_SKIP_OLD_HYPER` skips it). After: the default, screened fit.
+    let mut variants = vec![("screened (default)", HyperFitSettings::default())];
+    if std::env::var_os("GP_BENCH_SKIP_OLD_HYPER").is_none() {
+        variants.insert(
+            0,
+            (
+                "all restarts on all rows (screen_rows 0)",
+                HyperFitSettings {
+                    screen_rows: 0,
+                    ..HyperFitSettings::default()
+                },
+            ),
+        );
+    }
+    for (name, settings) in variants {
+        hyper_fit_line(name, &settings, train, x, y, xt, yt)?;
+    }
+    Ok(())
+}
+
+fn hyper_fit_line(
+    name: &str,
+    settings: &HyperFitSettings,
+    train: &Dataset<'_>,
+    x: &[f64],
+    y: &[f64],
+    xt: &[f64],
+    yt: &[f64],
+) -> Result<(), GpError> {
     let t = Instant::now();
-    let fit = fit_hyperparameters(&settings, train)?;
+    let fit = fit_hyperparameters(settings, train)?;
     let secs = t.elapsed().as_secs_f64();
-    let iters: Vec<usize> = fit.restarts.iter().map(|r| r.iterations).collect();
+    let iters: Vec<String> = fit
+        .restarts
+        .iter()
+        .chain(&fit.refinement)
+        .map(|r| format!("{}@{}", r.iterations, r.rows))
+        .collect();
     let n_exact = 2000.min(x.len() / 4);
     let exact = ExactGpParams::new(fit.params.clone()).fit(&Dataset::new(
         &x[..n_exact * 4],
@@ -164,10 +198,14 @@ fn hyper_bench(
     .fit(train)?;
     let s_nmse = nmse(&sparse.predict(xt, PredictOptions::default())?.mean, yt, 3);
     println!(
-        "hyperparameter fit ({} restarts, {} rows, service default): {secs:.2} s, \
-         LML {:.1}, iterations {iters:?}; held-out nMSE exact GP {e_nmse:.3e}, \
-         SOGP cap 200 {s_nmse:.3e}; {:?}",
-        settings.restarts, fit.rows_used, fit.log_marginal_likelihood, fit.params
+        "hyperparameter fit, {name}, {} restarts, {} rows: {secs:.2} s, LML {:.1}, \
+         iterations@rows {}; held-out nMSE exact GP {e_nmse:.3e}, SOGP cap 200 \
+         {s_nmse:.3e}; {:?}",
+        settings.restarts,
+        fit.rows_used,
+        fit.log_marginal_likelihood,
+        iters.join(" "),
+        fit.params
     );
     Ok(())
 }

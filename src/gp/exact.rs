@@ -202,65 +202,140 @@ pub fn log_marginal_likelihood(
     policy: &JitterPolicy,
     want_grad: bool,
 ) -> Result<(f64, Vec<f64>, f64), GpError> {
-    kernel.validate(d)?;
-    let n = crate::gp::error::check_rows("inputs", z, d)?;
-    let ny = crate::gp::error::check_rows("outputs", ys, m)?;
-    if n != ny {
-        return Err(GpError::DimensionMismatch {
-            what: "output rows",
-            expected: n,
-            got: ny,
-        });
-    }
-    if n == 0 {
-        return Err(GpError::EmptyData);
-    }
-    let inv_l2 = kernel.inv_sq_lengths();
-    let kf = gram(kernel, &inv_l2, z, n, d);
-    let (llt, jitter) = factor(&kf, kernel.noise_var, policy, None)?;
-    let y = Mat::<f64>::from_fn(n, m, |i, j| ys[i * m + j]);
-    let a = llt.solve(&y);
-    let l = llt.L();
-    let mut lml = 0.0;
-    for j in 0..m {
-        for i in 0..n {
-            lml -= 0.5 * y[(i, j)] * a[(i, j)];
+    let f = LmlFactor::new(kernel, z, ys, d, m, policy)?;
+    let g = if want_grad { f.gradient(z) } else { Vec::new() };
+    Ok((f.lml, g, f.jitter))
+}
+
+/// K_y factored for one θ: the log marginal likelihood, and what its gradient needs, so that
+/// a line search pays the O(n³/3) factorization for every trial point and the gradient's
+/// O(2n³/3) (K_y⁻¹ from the factor) only for the accepted one.
+pub(crate) struct LmlFactor {
+    pub(crate) lml: f64,
+    pub(crate) jitter: f64,
+    kernel: SeArdParams,
+    inv_l2: Vec<f64>,
+    kf: Mat<f64>,
+    llt: faer::linalg::solvers::Llt<f64>,
+    a: Mat<f64>,
+    d: usize,
+    m: usize,
+}
+
+impl LmlFactor {
+    /// Validates the inputs, builds K_f and factors K_y (jitter schedule `policy`).
+    pub(crate) fn new(
+        kernel: &SeArdParams,
+        z: &[f64],
+        ys: &[f64],
+        d: usize,
+        m: usize,
+        policy: &JitterPolicy,
+    ) -> Result<Self, GpError> {
+        kernel.validate(d)?;
+        let n = crate::gp::error::check_rows("inputs", z, d)?;
+        let ny = crate::gp::error::check_rows("outputs", ys, m)?;
+        if n != ny {
+            return Err(GpError::DimensionMismatch {
+                what: "output rows",
+                expected: n,
+                got: ny,
+            });
         }
-    }
-    let logdet_half: f64 = (0..n).map(|i| l[(i, i)].ln()).sum();
-    lml -= m as f64 * logdet_half;
-    lml -= 0.5 * (n * m) as f64 * (2.0 * std::f64::consts::PI).ln();
-    if !want_grad {
-        return Ok((lml, Vec::new(), jitter));
-    }
-    // W = A Aᵀ − m K_y⁻¹ (symmetric).
-    let kinv = llt.inverse();
-    let mut grad = vec![0.0; d + 2];
-    let mf = m as f64;
-    for i in 0..n {
-        for k in 0..=i {
-            let mut aa = 0.0;
-            for j in 0..m {
-                aa += a[(i, j)] * a[(k, j)];
+        if n == 0 {
+            return Err(GpError::EmptyData);
+        }
+        let inv_l2 = kernel.inv_sq_lengths();
+        let kf = gram(kernel, &inv_l2, z, n, d);
+        let (llt, jitter) = factor(&kf, kernel.noise_var, policy, None)?;
+        let y = Mat::<f64>::from_fn(n, m, |i, j| ys[i * m + j]);
+        let a = llt.solve(&y);
+        let l = llt.L();
+        let mut lml = 0.0;
+        for j in 0..m {
+            for i in 0..n {
+                lml -= 0.5 * y[(i, j)] * a[(i, j)];
             }
-            let w = aa - mf * kinv[(i, k)];
-            if i == k {
-                grad[d] += 0.5 * w * kf[(i, i)];
-                grad[d + 1] += 0.5 * w * kernel.noise_var;
-            } else {
-                // Off-diagonal entries appear twice in the trace.
-                let wk = w * kf[(i, k)];
-                grad[d] += wk;
-                let zi = &z[i * d..(i + 1) * d];
-                let zk = &z[k * d..(k + 1) * d];
-                for dd in 0..d {
-                    let diff = zi[dd] - zk[dd];
-                    grad[dd] += wk * diff * diff * inv_l2[dd];
+        }
+        let logdet_half: f64 = (0..n).map(|i| l[(i, i)].ln()).sum();
+        lml -= m as f64 * logdet_half;
+        lml -= 0.5 * (n * m) as f64 * (2.0 * std::f64::consts::PI).ln();
+        Ok(Self {
+            lml,
+            jitter,
+            kernel: kernel.clone(),
+            inv_l2,
+            kf,
+            llt,
+            a,
+            d,
+            m,
+        })
+    }
+
+    /// ∂ log p / ∂θ = ½ tr(W ∂K_y/∂θ) with W = A Aᵀ − m K_y⁻¹ (symmetric), summed over the
+    /// lower triangle column by column (contiguous in faer's column-major storage, so the
+    /// inner loops run over rows without index checks). `z` as given to [`LmlFactor::new`].
+    pub(crate) fn gradient(&self, z: &[f64]) -> Vec<f64> {
+        let (d, m) = (self.d, self.m);
+        let n = self.kf.nrows();
+        let kinv = self.llt.inverse();
+        let col = |mat: &Mat<f64>, k: usize| -> Vec<f64> {
+            (0..mat.nrows()).map(|i| mat[(i, k)]).collect::<Vec<_>>()
+        };
+        // Columns of A and of Z (one per output / input dimension).
+        let a_cols: Vec<Vec<f64>> = (0..m).map(|j| col(&self.a, j)).collect();
+        let z_cols: Vec<Vec<f64>> = (0..d)
+            .map(|dd| (0..n).map(|i| z[i * d + dd]).collect())
+            .collect();
+        let mf = m as f64;
+        let mut grad = vec![0.0; d + 2];
+        let mut w = vec![0.0; n];
+        for k in 0..n {
+            let kinv_k = &kinv
+                .col(k)
+                .try_as_col_major()
+                .expect("contiguous")
+                .as_slice()[k..];
+            let kf_k = &self
+                .kf
+                .col(k)
+                .try_as_col_major()
+                .expect("contiguous")
+                .as_slice()[k..];
+            let w = &mut w[..n - k];
+            // w_i = Σ_j a_ij a_kj − m K⁻¹_ik for i ≥ k.
+            for (wi, ki) in w.iter_mut().zip(kinv_k) {
+                *wi = -mf * ki;
+            }
+            for ac in &a_cols {
+                let akj = ac[k];
+                for (wi, ai) in w.iter_mut().zip(&ac[k..]) {
+                    *wi += ai * akj;
                 }
             }
+            // Diagonal entry (i = k): ∂K_ii/∂ln σ_f² = K_ii, ∂K_ii/∂ln σ_n² = σ_n².
+            grad[d] += 0.5 * w[0] * kf_k[0];
+            grad[d + 1] += 0.5 * w[0] * self.kernel.noise_var;
+            // Off-diagonal entries appear twice in the trace; w_i ← w_i K_ik.
+            let mut sf = 0.0;
+            for (wi, kik) in w[1..].iter_mut().zip(&kf_k[1..]) {
+                *wi *= kik;
+                sf += *wi;
+            }
+            grad[d] += sf;
+            for (dd, zc) in z_cols.iter().enumerate() {
+                let zk = zc[k];
+                let mut s = 0.0;
+                for (wi, zi) in w[1..].iter().zip(&zc[k + 1..]) {
+                    let diff = zi - zk;
+                    s += wi * diff * diff;
+                }
+                grad[dd] += s * self.inv_l2[dd];
+            }
         }
+        grad
     }
-    Ok((lml, grad, jitter))
 }
 
 impl ExactGp {

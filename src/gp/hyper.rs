@@ -9,11 +9,23 @@
 //!   are projected into the box; components at an active bound are frozen for that step).
 //! * L-BFGS: two-loop recursion with memory 8, initial scaling sᵀy/yᵀy, backtracking
 //!   (Armijo, c₁ = 1e-4) line search; pairs with sᵀy ≤ 1e-12‖s‖‖y‖ are skipped. Stops when the
-//!   projected gradient's ∞-norm is below `grad_tol`, the relative decrease is below 1e-12, or
-//!   after `max_iter` iterations.
+//!   projected gradient's ∞-norm is below `grad_tol`, the relative decrease is below 1e-12
+//!   (2.2e-9, scipy's default, for the screened fit below), or after `max_iter` iterations.
 //! * Restarts: the first start is ℓ = 1, σ_f² = 1, σ_n² = 0.01 (standardized units); the others
 //!   are drawn log-uniformly from ℓ ∈ [0.1, 10], σ_f² ∈ [0.1, 10], σ_n² ∈ [1e-4, 0.3]
 //!   (clipped to the box) by a ChaCha8 generator seeded with `seed`.
+//!
+//! * Screening (issue 12): when the subset has more than 2 × `screen_rows` rows, the restarts
+//!   run on a seeded `screen_rows`-row subsample of it (in parallel, one thread per core),
+//!   and only the best of them (ranked by its value on the first refinement stage's rows, as
+//!   few rows can rank the optima wrongly) is refined, on nested subsamples of doubling size up to the
+//!   whole subset (e.g. 500 → 1000 → 2000 rows), each stage starting from the previous
+//!   optimum with its L-BFGS curvature pairs (f is per row and output, so they carry over).
+//!   The full-size factorization, O(n³) per evaluation, is then paid for a few refinement
+//!   steps instead of every step of every restart. `screen_rows = 0` runs every restart on
+//!   the whole subset (the algorithm before screening).
+//! * Each trial point of the line search costs one Cholesky factorization (the value); the
+//!   gradient, which needs K_y⁻¹ from that same factor, is computed only for accepted points.
 //!
 //! The best restart wins; its hyperparameters are then frozen into an exact or sparse GP.
 
@@ -21,7 +33,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::gp::error::GpError;
-use crate::gp::exact::{JitterPolicy, MAX_EXACT_ROWS, log_marginal_likelihood};
+use crate::gp::exact::{JitterPolicy, LmlFactor, MAX_EXACT_ROWS};
 use crate::gp::kernel::{Dataset, SeArdParams};
 use crate::gp::scale::Standardizer;
 use crate::work::Work;
@@ -62,6 +74,10 @@ pub struct HyperFitSettings {
     pub grad_tol: f64,
     pub bounds: HyperBounds,
     pub jitter: JitterPolicy,
+    /// Rows of the screening subsample the restarts run on before the best is refined on the
+    /// whole subset (see the module docs). Default 500; screening happens only when the
+    /// subset has more than twice as many rows, and 0 turns it off.
+    pub screen_rows: usize,
 }
 
 impl Default for HyperFitSettings {
@@ -74,6 +90,7 @@ impl Default for HyperFitSettings {
             grad_tol: 1e-5,
             bounds: HyperBounds::default(),
             jitter: JitterPolicy::default(),
+            screen_rows: 500,
         }
     }
 }
@@ -83,7 +100,10 @@ impl Default for HyperFitSettings {
 pub struct RestartOutcome {
     pub start: SeArdParams,
     pub params: SeArdParams,
+    /// On the `rows` rows it was fitted on.
     pub log_marginal_likelihood: f64,
+    /// Rows of the objective: the whole subset, or the screening subsample.
+    pub rows: usize,
     pub iterations: usize,
     pub converged: bool,
 }
@@ -99,7 +119,11 @@ pub struct HyperFit {
     /// The standardizers the hyperparameters refer to.
     pub x_scaler: Standardizer,
     pub y_scaler: Standardizer,
+    /// One outcome per start (on the screening subsample when there was one).
     pub restarts: Vec<RestartOutcome>,
+    /// The refinement stages of the best screened start, smallest first (empty without
+    /// screening); the last one is the result, on all `rows_used` rows.
+    pub refinement: Vec<RestartOutcome>,
 }
 
 /// Fits shared SE-ARD hyperparameters to `data` (see module docs).
@@ -111,8 +135,10 @@ pub fn fit_hyperparameters(
 }
 
 /// [`fit_hyperparameters`] that reports each restart's progress (its objective evaluations
-/// against `max_iter`) to `work`, and stops with [`GpError::Cancelled`] at the next
-/// evaluation of the marginal likelihood once `work` is cancelled.
+/// against `max_iter`; with screening, "restart r of R on s of n rows", then "refining on s
+/// of n rows" for each refinement stage) to `work`, and stops with [`GpError::Cancelled`] at
+/// the next evaluation of the marginal likelihood (or of its gradient) once `work` is
+/// cancelled.
 pub fn fit_hyperparameters_with(
     settings: &HyperFitSettings,
     data: &Dataset<'_>,
@@ -182,7 +208,6 @@ pub fn fit_hyperparameters_with(
         ys.extend_from_slice(&buf_y);
     }
     let n = rows.len();
-    let scale = 1.0 / (n * m) as f64;
     let b = settings.bounds;
     let mut lo = vec![b.length_scale.0.ln(); d];
     let mut hi = vec![b.length_scale.1.ln(); d];
@@ -190,95 +215,382 @@ pub fn fit_hyperparameters_with(
     hi.push(b.signal_var.1.ln());
     lo.push(b.noise_var.0.ln());
     hi.push(b.noise_var.1.ln());
-    let evaluations = std::cell::Cell::new(0usize);
-    let restart = std::cell::Cell::new(0usize);
-    let objective = |theta: &[f64]| -> Option<(f64, Vec<f64>)> {
-        // A cancelled fit fails every evaluation, which ends the line search at once; the
-        // loop below then reports the cancellation rather than a result.
-        if work.is_cancelled() {
-            return None;
-        }
-        let e = evaluations.get() + 1;
-        evaluations.set(e);
-        let within = (e as f64 / settings.max_iter.max(1) as f64).min(1.0);
-        work.report(
-            (restart.get() as f64 + within) / settings.restarts as f64,
-            format!(
-                "hyperparameter fit: restart {} of {}, evaluation {e}",
-                restart.get() + 1,
-                settings.restarts
-            ),
-        );
-        let p = SeArdParams::from_log(theta);
-        let (lml, g, _) =
-            log_marginal_likelihood(&p, &z, &ys, d, m, &settings.jitter, true).ok()?;
-        if !lml.is_finite() {
-            return None;
-        }
-        Some((-lml * scale, g.iter().map(|v| -v * scale).collect()))
+    // The starts, drawn in order from the generator that drew the subset.
+    let starts: Vec<Vec<f64>> = (0..settings.restarts)
+        .map(|r| {
+            let mut theta0 = if r == 0 {
+                SeArdParams::default_for(d).to_log()
+            } else {
+                let mut t: Vec<f64> = (0..d)
+                    .map(|_| rng.random_range(0.1f64.ln()..10f64.ln()))
+                    .collect();
+                t.push(rng.random_range(0.1f64.ln()..10f64.ln()));
+                t.push(rng.random_range(1e-4f64.ln()..0.3f64.ln()));
+                t
+            };
+            for ((t, l), h) in theta0.iter_mut().zip(&lo).zip(&hi) {
+                *t = t.clamp(*l, *h);
+            }
+            theta0
+        })
+        .collect();
+    let problem = Problem {
+        settings,
+        work,
+        d,
+        m,
+        lo: &lo,
+        hi: &hi,
     };
-    let mut outcomes = Vec::with_capacity(settings.restarts);
-    for r in 0..settings.restarts {
-        if work.is_cancelled() {
-            return Err(GpError::Cancelled);
-        }
-        restart.set(r);
-        evaluations.set(0);
-        let mut theta0 = if r == 0 {
-            SeArdParams::default_for(d).to_log()
-        } else {
-            let mut t: Vec<f64> = (0..d)
-                .map(|_| rng.random_range(0.1f64.ln()..10f64.ln()))
-                .collect();
-            t.push(rng.random_range(0.1f64.ln()..10f64.ln()));
-            t.push(rng.random_range(1e-4f64.ln()..0.3f64.ln()));
-            t
-        };
-        for ((t, l), h) in theta0.iter_mut().zip(&lo).zip(&hi) {
-            *t = t.clamp(*l, *h);
-        }
-        let start = SeArdParams::from_log(&theta0);
-        let Some(res) = lbfgs(
-            &objective,
-            theta0,
-            &lo,
-            &hi,
-            settings.max_iter,
-            settings.grad_tol,
-        ) else {
-            continue;
-        };
-        if work.is_cancelled() {
-            return Err(GpError::Cancelled);
-        }
-        outcomes.push(RestartOutcome {
-            start,
-            params: SeArdParams::from_log(&res.x),
-            log_marginal_likelihood: -res.f / scale,
-            iterations: res.iterations,
-            converged: res.converged,
-        });
-    }
+    let screen = settings.screen_rows;
+    let (outcomes, refinement) = if screen == 0 || n <= 2 * screen {
+        let full = Rows { z: &z, ys: &ys };
+        (screen_sequential(&problem, &full, &starts)?, Vec::new())
+    } else {
+        screened(&problem, &z, &ys, &starts)?
+    };
     if work.is_cancelled() {
         return Err(GpError::Cancelled);
     }
-    let best = outcomes
-        .iter()
-        .max_by(|a, b| {
-            a.log_marginal_likelihood
-                .total_cmp(&b.log_marginal_likelihood)
-        })
-        .ok_or(GpError::NotPositiveDefinite {
-            max_jitter: settings.jitter.max,
-        })?;
+    let best = match refinement.last() {
+        Some(r) => r,
+        None => outcomes
+            .iter()
+            .max_by(|a, b| {
+                a.log_marginal_likelihood
+                    .total_cmp(&b.log_marginal_likelihood)
+            })
+            .ok_or(GpError::NotPositiveDefinite {
+                max_jitter: settings.jitter.max,
+            })?,
+    };
     Ok(HyperFit {
         params: best.params.clone(),
         log_marginal_likelihood: best.log_marginal_likelihood,
-        rows_used: n,
+        rows_used: best.rows,
         x_scaler,
         y_scaler,
         restarts: outcomes,
+        refinement,
     })
+}
+
+/// Relative decrease of f below which the screened fit's L-BFGS runs stop: scipy's L-BFGS-B
+/// default (factr 1e7 × machine ε), which scikit-learn's GP fit uses. Below it the decrease is
+/// within the rounding of an ill-conditioned log determinant, and the backtracking line search
+/// spends tens of factorizations chasing it.
+const FTOL: f64 = 1e7 * f64::EPSILON;
+/// The same tolerance of the unscreened fit (`screen_rows = 0`), as it always was.
+const FTOL_UNSCREENED: f64 = 1e-12;
+
+/// What every stage of a fit shares.
+struct Problem<'a> {
+    settings: &'a HyperFitSettings,
+    work: &'a Work,
+    d: usize,
+    m: usize,
+    lo: &'a [f64],
+    hi: &'a [f64],
+}
+
+/// Standardized rows of one stage's objective.
+struct Rows<'a> {
+    z: &'a [f64],
+    ys: &'a [f64],
+}
+
+impl Rows<'_> {
+    fn n(&self, d: usize) -> usize {
+        self.z.len() / d
+    }
+}
+
+/// f(θ) = −log p(Y | θ) / (n m) on `rows`, the last factor kept for its gradient. A
+/// cancelled fit fails every evaluation, which ends the line search at once; the callers
+/// then report the cancellation rather than a result. `report(e)` is told of evaluation e.
+struct LmlObjective<'a, R: Fn(usize)> {
+    problem: &'a Problem<'a>,
+    rows: &'a Rows<'a>,
+    report: R,
+    evaluations: usize,
+    last: Option<LmlFactor>,
+}
+
+impl<R: Fn(usize)> Objective for LmlObjective<'_, R> {
+    fn value(&mut self, theta: &[f64]) -> Option<f64> {
+        self.last = None;
+        if self.problem.work.is_cancelled() {
+            return None;
+        }
+        self.evaluations += 1;
+        (self.report)(self.evaluations);
+        let p = SeArdParams::from_log(theta);
+        let (d, m) = (self.problem.d, self.problem.m);
+        let f = LmlFactor::new(
+            &p,
+            self.rows.z,
+            self.rows.ys,
+            d,
+            m,
+            &self.problem.settings.jitter,
+        )
+        .ok()?;
+        if !f.lml.is_finite() {
+            return None;
+        }
+        let v = -f.lml * self.scale();
+        self.last = Some(f);
+        Some(v)
+    }
+
+    fn gradient(&mut self) -> Option<Vec<f64>> {
+        if self.problem.work.is_cancelled() {
+            return None;
+        }
+        let scale = self.scale();
+        let g = self.last.as_ref()?.gradient(self.rows.z);
+        g.iter()
+            .all(|v| v.is_finite())
+            .then(|| g.iter().map(|v| -v * scale).collect())
+    }
+}
+
+impl<R: Fn(usize)> LmlObjective<'_, R> {
+    fn scale(&self) -> f64 {
+        1.0 / (self.rows.n(self.problem.d) * self.problem.m) as f64
+    }
+}
+
+/// One L-BFGS run from `theta0` on `rows` (with curvature pairs `hist` to start from).
+fn run(
+    problem: &Problem<'_>,
+    rows: &Rows<'_>,
+    theta0: Vec<f64>,
+    hist: Vec<Pair>,
+    ftol: f64,
+    report: impl Fn(usize),
+) -> Option<(RestartOutcome, Vec<Pair>)> {
+    let mut obj = LmlObjective {
+        problem,
+        rows,
+        report,
+        evaluations: 0,
+        last: None,
+    };
+    let start = SeArdParams::from_log(&theta0);
+    let res = lbfgs(
+        &mut obj,
+        theta0,
+        problem.lo,
+        problem.hi,
+        problem.settings.max_iter,
+        problem.settings.grad_tol,
+        ftol,
+        hist,
+    )?;
+    let n = rows.n(problem.d);
+    Some((
+        RestartOutcome {
+            start,
+            params: SeArdParams::from_log(&res.x),
+            log_marginal_likelihood: -res.f * (n * problem.m) as f64,
+            rows: n,
+            iterations: res.iterations,
+            converged: res.converged,
+        },
+        res.hist,
+    ))
+}
+
+/// Every start on all rows, one after the other, reporting "restart r of R, evaluation e"
+/// (the algorithm without screening).
+fn screen_sequential(
+    problem: &Problem<'_>,
+    rows: &Rows<'_>,
+    starts: &[Vec<f64>],
+) -> Result<Vec<RestartOutcome>, GpError> {
+    let restarts = starts.len();
+    let max_iter = problem.settings.max_iter.max(1) as f64;
+    let mut outcomes = Vec::with_capacity(restarts);
+    for (r, theta0) in starts.iter().enumerate() {
+        if problem.work.is_cancelled() {
+            return Err(GpError::Cancelled);
+        }
+        let report = |e: usize| {
+            let within = (e as f64 / max_iter).min(1.0);
+            problem.work.report(
+                (r as f64 + within) / restarts as f64,
+                format!(
+                    "hyperparameter fit: restart {} of {restarts}, evaluation {e}",
+                    r + 1
+                ),
+            );
+        };
+        let Some((outcome, _)) = run(
+            problem,
+            rows,
+            theta0.clone(),
+            Vec::new(),
+            FTOL_UNSCREENED,
+            report,
+        ) else {
+            continue;
+        };
+        if problem.work.is_cancelled() {
+            return Err(GpError::Cancelled);
+        }
+        outcomes.push(outcome);
+    }
+    Ok(outcomes)
+}
+
+/// The screened fit: every start on a `screen_rows` subsample (in parallel, each thread
+/// taking the next start), then the best
+/// refined on nested subsamples doubling up to all rows. The screening covers the first
+/// fifth of the reported progress, the refinement stages the rest in proportion to n³.
+fn screened(
+    problem: &Problem<'_>,
+    z: &[f64],
+    ys: &[f64],
+    starts: &[Vec<f64>],
+) -> Result<(Vec<RestartOutcome>, Vec<RestartOutcome>), GpError> {
+    let (d, m) = (problem.d, problem.m);
+    let n = z.len() / d;
+    let settings = problem.settings;
+    // Nested subsamples: prefixes of one seeded permutation, each prefix's rows in order.
+    let mut perm_rng = ChaCha8Rng::seed_from_u64(settings.seed ^ 0x5c3e_e41e_d0c5_a11d);
+    let perm = rand::seq::index::sample(&mut perm_rng, n, n).into_vec();
+    let mut sizes = vec![settings.screen_rows];
+    while sizes.last().is_some_and(|&s| 2 * s < n) {
+        sizes.push(2 * sizes.last().copied().unwrap_or(n));
+    }
+    sizes.push(n);
+    let subset = |size: usize| -> (Vec<f64>, Vec<f64>) {
+        let mut idx = perm[..size].to_vec();
+        idx.sort_unstable();
+        let mut zs = Vec::with_capacity(size * d);
+        let mut yss = Vec::with_capacity(size * m);
+        for &r in &idx {
+            zs.extend_from_slice(&z[r * d..(r + 1) * d]);
+            yss.extend_from_slice(&ys[r * m..(r + 1) * m]);
+        }
+        (zs, yss)
+    };
+    let cost = |s: usize| (s as f64).powi(3);
+    let refine_cost: f64 = sizes[1..].iter().map(|&s| cost(s)).sum();
+    let screen_share = 0.2;
+    let restarts = starts.len();
+    let max_iter = settings.max_iter.max(1) as f64;
+
+    let screen_rows = sizes[0];
+    let (z0, y0) = subset(screen_rows);
+    let rows0 = Rows { z: &z0, ys: &y0 };
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |t| t.get())
+        .clamp(1, restarts);
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let mut screened: Vec<Option<(RestartOutcome, Vec<Pair>)>> = vec![None; restarts];
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|_| {
+                let (rows0, done, next) = (&rows0, &done, &next);
+                scope.spawn(move || {
+                    let mut mine = Vec::new();
+                    loop {
+                        let r = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        if r >= restarts || problem.work.is_cancelled() {
+                            break;
+                        }
+                        let report = |e: usize| {
+                            let finished = done.load(std::sync::atomic::Ordering::Relaxed);
+                            let within = (e as f64 / max_iter).min(1.0);
+                            problem.work.report(
+                                screen_share * (finished as f64 + within) / restarts as f64,
+                                format!(
+                                    "hyperparameter fit: restart {} of {restarts} on {} of \
+                                     {n} rows, evaluation {e}",
+                                    r + 1,
+                                    screen_rows
+                                ),
+                            );
+                        };
+                        let out = run(problem, rows0, starts[r].clone(), Vec::new(), FTOL, report);
+                        done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        mine.push((r, out));
+                    }
+                    mine
+                })
+            })
+            .collect();
+        for h in handles {
+            for (r, out) in h.join().expect("a screening thread panicked") {
+                screened[r] = out;
+            }
+        }
+    });
+    if problem.work.is_cancelled() {
+        return Err(GpError::Cancelled);
+    }
+    let outcomes: Vec<RestartOutcome> = screened.iter().flatten().map(|(o, _)| o.clone()).collect();
+    // The subsample can rank the optima wrongly (on few rows a white-noise fit can win), so
+    // they are ranked by their value on the first refinement stage's rows: one
+    // factorization each, no gradient.
+    let (z1, y1) = subset(sizes[1]);
+    let rows1 = Rows { z: &z1, ys: &y1 };
+    let mut ranker = LmlObjective {
+        problem,
+        rows: &rows1,
+        report: |_| {},
+        evaluations: 0,
+        last: None,
+    };
+    let Some((_, (best, hist))) = screened
+        .into_iter()
+        .flatten()
+        .filter_map(|s| Some((ranker.value(&s.0.params.to_log())?, s)))
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+    else {
+        if problem.work.is_cancelled() {
+            return Err(GpError::Cancelled);
+        }
+        return Ok((outcomes, Vec::new()));
+    };
+    let mut theta = best.params.to_log();
+    let mut hist = hist;
+    let mut refinement = Vec::new();
+    let mut before = 0.0;
+    for &size in &sizes[1..] {
+        if problem.work.is_cancelled() {
+            return Err(GpError::Cancelled);
+        }
+        let (zs, yss) = subset(size);
+        let rows = Rows { z: &zs, ys: &yss };
+        let (from, span) = (
+            screen_share + (1.0 - screen_share) * before / refine_cost,
+            (1.0 - screen_share) * cost(size) / refine_cost,
+        );
+        let report = |e: usize| {
+            problem.work.report(
+                from + span * (e as f64 / (e as f64 + 5.0)),
+                format!("hyperparameter fit: refining on {size} of {n} rows, evaluation {e}"),
+            );
+        };
+        let Some((outcome, h)) = run(problem, &rows, theta.clone(), hist.clone(), FTOL, report)
+        else {
+            // The larger subset cannot be factored where the smaller one could: keep what
+            // the last stage found, reported on the rows it was fitted on.
+            break;
+        };
+        if problem.work.is_cancelled() {
+            return Err(GpError::Cancelled);
+        }
+        theta = outcome.params.to_log();
+        hist = h;
+        refinement.push(outcome);
+        before += cost(size);
+    }
+    Ok((outcomes, refinement))
 }
 
 struct LbfgsResult {
@@ -286,28 +598,41 @@ struct LbfgsResult {
     f: f64,
     iterations: usize,
     converged: bool,
+    /// The curvature pairs at the end, for a next stage to start from.
+    hist: Vec<Pair>,
 }
+
+/// An L-BFGS curvature pair (s, y, 1/sᵀy).
+type Pair = (Vec<f64>, Vec<f64>, f64);
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-/// Box-projected L-BFGS with backtracking; `None` if the start itself cannot be evaluated.
-/// Objective: value and gradient, `None` where it cannot be evaluated.
-type Objective<'a> = &'a dyn Fn(&[f64]) -> Option<(f64, Vec<f64>)>;
+/// An objective in two calls, so that rejected line-search trials cost only the value.
+trait Objective {
+    /// f(x), `None` where it cannot be evaluated.
+    fn value(&mut self, x: &[f64]) -> Option<f64>;
+    /// ∇f at the point of the last successful [`Objective::value`].
+    fn gradient(&mut self) -> Option<Vec<f64>>;
+}
 
+/// Box-projected L-BFGS with backtracking, starting from the curvature pairs `hist`; `None`
+/// if the start itself cannot be evaluated.
 fn lbfgs(
-    f: Objective<'_>,
+    f: &mut dyn Objective,
     mut x: Vec<f64>,
     lo: &[f64],
     hi: &[f64],
     max_iter: usize,
     grad_tol: f64,
+    ftol: f64,
+    mut hist: Vec<Pair>,
 ) -> Option<LbfgsResult> {
     const MEMORY: usize = 8;
     let n = x.len();
-    let (mut fx, mut g) = f(&x)?;
-    let mut hist: Vec<(Vec<f64>, Vec<f64>, f64)> = Vec::new();
+    let mut fx = f.value(&x)?;
+    let mut g = f.gradient()?;
     let mut converged = false;
     let mut it = 0;
     while it < max_iter {
@@ -347,7 +672,7 @@ fn lbfgs(
             hist.clear();
             dir = pg.iter().map(|v| -v).collect();
         }
-        // Backtracking on the projected path.
+        // Backtracking on the projected path; the gradient only at the accepted point.
         let mut t = 1.0;
         let mut accepted = None;
         for _ in 0..40 {
@@ -355,10 +680,12 @@ fn lbfgs(
                 .map(|i| (x[i] + t * dir[i]).clamp(lo[i], hi[i]))
                 .collect();
             let step: Vec<f64> = xt.iter().zip(&x).map(|(a, b)| a - b).collect();
-            if let Some((ft, gt)) = f(&xt)
+            if let Some(ft) = f.value(&xt)
                 && ft <= fx + 1e-4 * dot(&g, &step)
             {
-                accepted = Some((xt, ft, gt, step));
+                if let Some(gt) = f.gradient() {
+                    accepted = Some((xt, ft, gt, step));
+                }
                 break;
             }
             t *= 0.5;
@@ -378,7 +705,7 @@ fn lbfgs(
         x = xt;
         fx = ft;
         g = gt;
-        if decrease.abs() <= 1e-12 * fx.abs().max(1.0) {
+        if decrease.abs() <= ftol * fx.abs().max(1.0) {
             converged = true;
             break;
         }
@@ -388,5 +715,6 @@ fn lbfgs(
         f: fx,
         iterations: it,
         converged,
+        hist,
     })
 }

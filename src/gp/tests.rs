@@ -1458,3 +1458,73 @@ fn a_watched_sparse_fit_equals_the_plain_fit_and_a_cancelled_one_stops() {
         GpError::Cancelled
     );
 }
+
+#[test]
+fn a_screened_hyperparameter_fit_refines_the_best_start_on_all_rows_and_reports_each_stage() {
+    let truth = [0.5, 1.0, 1.6];
+    let (x, y) = gp_prior_sample(15, 400, &truth);
+    let data = Dataset::new(&x, 3, &y, 1).unwrap();
+    // Starts on 100 rows, refined on 200, then on all 400.
+    let settings = HyperFitSettings {
+        restarts: 3,
+        seed: 7,
+        screen_rows: 100,
+        ..HyperFitSettings::default()
+    };
+    let work = crate::work::Work::tracked();
+    let fit = crate::gp::fit_hyperparameters_with(&settings, &data, &work).unwrap();
+    assert_eq!(fit.restarts.len(), 3);
+    assert!(
+        fit.restarts.iter().all(|r| r.rows == 100),
+        "{:?}",
+        fit.restarts
+    );
+    let stages: Vec<usize> = fit.refinement.iter().map(|r| r.rows).collect();
+    assert_eq!(stages, [200, 400]);
+    assert_eq!(fit.rows_used, 400);
+    let last = work.latest().expect("the fit reports");
+    assert!(last.fraction > 0.5 && last.fraction <= 1.0, "{last:?}");
+    assert!(
+        last.message.contains("refining on 400 of 400 rows"),
+        "{last:?}"
+    );
+    let raw = fit.params.length_scales_in_input_units(&fit.x_scaler.scale);
+    for (got, want) in raw.iter().zip(&truth) {
+        assert!(
+            (got / want - 1.0).abs() < 0.3,
+            "length scales {raw:?} vs {truth:?}"
+        );
+    }
+    // The reported LML is that of all rows, and the screened fit ends where the unscreened
+    // one does (to the optimizer's tolerance).
+    let gp = ExactGpParams::new(fit.params.clone()).fit(&data).unwrap();
+    assert_close(
+        &[gp.log_marginal_likelihood()],
+        &[fit.log_marginal_likelihood],
+        1e-9,
+        0.0,
+        "lml",
+    );
+    let unscreened = fit_hyperparameters(
+        &HyperFitSettings {
+            screen_rows: 0,
+            ..settings
+        },
+        &data,
+    )
+    .unwrap();
+    assert!(
+        (fit.log_marginal_likelihood - unscreened.log_marginal_likelihood).abs()
+            < 1e-4 * unscreened.log_marginal_likelihood.abs(),
+        "{} vs {}",
+        fit.log_marginal_likelihood,
+        unscreened.log_marginal_likelihood
+    );
+    assert_eq!(fit_hyperparameters(&settings, &data).unwrap(), fit);
+    let cancelled = crate::work::Work::tracked();
+    cancelled.cancel();
+    assert_eq!(
+        crate::gp::fit_hyperparameters_with(&settings, &data, &cancelled).unwrap_err(),
+        GpError::Cancelled
+    );
+}
