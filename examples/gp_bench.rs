@@ -107,11 +107,15 @@ fn pct(sorted: &[f64], p: f64) -> f64 {
 }
 
 fn summary(mut v: Vec<f64>) -> String {
+    if v.is_empty() {
+        return "none".into();
+    }
     v.sort_by(f64::total_cmp);
     format!(
-        "p50 {:>6.1} µs  p99 {:>6.1} µs  max {:>7.1} µs",
+        "p50 {:>6.1} µs  p99 {:>6.1} µs  p99.9 {:>6.1} µs  max {:>7.1} µs",
         pct(&v, 0.5),
         pct(&v, 0.99),
+        pct(&v, 0.999),
         v.last().copied().unwrap_or(0.0)
     )
 }
@@ -318,14 +322,23 @@ fn main() -> Result<(), GpError> {
             by_kind[kind as usize].push(u, pre);
             up.push((t2 - t).as_secs_f64() * 1e6, pre);
         }
+        // Steps whose update ran the O(B³) refresh (after every `refresh_every` deletions)
+        // are kept apart.
+        let mut refreshed = Vec::new();
         for r in 0..n_test - 1 {
             let (xr, yr) = (&xt[r * 4..(r + 1) * 4], &yt[r * 3..(r + 1) * 3]);
             let xn = &xt[(r + 1) * 4..(r + 2) * 4];
+            let before = gj.deletions_since_refresh();
             let c0 = preemptions();
             let t = Instant::now();
             gj.update(xr, yr)?;
             std::hint::black_box(gj.predict(xn, with_jac)?);
-            upj.push(t.elapsed().as_secs_f64() * 1e6, preemptions() != c0);
+            let us = t.elapsed().as_secs_f64() * 1e6;
+            if gj.deletions_since_refresh() < before {
+                refreshed.push(us);
+            } else {
+                upj.push(us, preemptions() != c0);
+            }
         }
         println!(
             "         held-out stream at {} BVs; update: {}",
@@ -339,6 +352,19 @@ fn main() -> Result<(), GpError> {
         }
         println!("         update + predict(mean,var)  {}", up.report());
         println!("         update + predict(+Jacobian) {}", upj.report());
+        let mut g = gj.clone();
+        let t = Instant::now();
+        g.refresh()?;
+        println!(
+            "         refresh steps in this pass: {} ({}); one refresh at {} BVs takes {:.0} µs \
+             (runs after every {} deletions; {} deletions since the last)",
+            refreshed.len(),
+            summary(refreshed),
+            g.len(),
+            t.elapsed().as_secs_f64() * 1e6,
+            gj.settings().refresh_every,
+            gj.deletions_since_refresh()
+        );
         let reps = 5;
         let t = Instant::now();
         for _ in 0..reps {

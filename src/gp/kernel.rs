@@ -125,20 +125,34 @@ impl SeArdParams {
     }
 }
 
-/// Dot product with four accumulators (lets the compiler vectorize; the summation order is
-/// fixed, so results are deterministic).
+/// Dot product with sixteen accumulators in four groups of four (with AVX2, four independent
+/// vector registers, so the loop is bound by load throughput rather than by the latency of one
+/// chain of additions), then four, then scalar for the tail. The summation order is fixed, so
+/// results are deterministic and the same with or without AVX2.
 #[inline(always)]
 pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
-    let mut acc = [0.0; 4];
-    let mut ca = a.chunks_exact(4);
-    let mut cb = b.chunks_exact(4);
+    let mut acc = [0.0; 16];
+    let mut ca = a.chunks_exact(16);
+    let mut cb = b.chunks_exact(16);
     for (x, y) in (&mut ca).zip(&mut cb) {
-        acc[0] += x[0] * y[0];
-        acc[1] += x[1] * y[1];
-        acc[2] += x[2] * y[2];
-        acc[3] += x[3] * y[3];
+        for k in 0..16 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let mut acc4 = [0.0; 4];
+    for k in 0..4 {
+        acc4[k] = (acc[k] + acc[k + 8]) + (acc[k + 4] + acc[k + 12]);
+    }
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    let mut ca = ra.chunks_exact(4);
+    let mut cb = rb.chunks_exact(4);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        acc4[0] += x[0] * y[0];
+        acc4[1] += x[1] * y[1];
+        acc4[2] += x[2] * y[2];
+        acc4[3] += x[3] * y[3];
     }
     let tail: f64 = ca
         .remainder()
@@ -146,7 +160,7 @@ pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
         .zip(cb.remainder())
         .map(|(x, y)| x * y)
         .sum();
-    (acc[0] + acc[2]) + (acc[1] + acc[3]) + tail
+    (acc4[0] + acc4[2]) + (acc4[1] + acc4[3]) + tail
 }
 
 /// e^x for kernel evaluations. Cody–Waite reduction x = k ln 2 + r with |r| ≤ ½ ln 2 (ln 2

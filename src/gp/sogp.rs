@@ -14,14 +14,20 @@
 //!
 //! * L, the lower **Cholesky factor of K_BB** (K_BB = L Lᵀ), is maintained: a new BV appends
 //!   the row [wᵀ, √γ] with w = L⁻¹k (forward substitution, backward stable), a deletion
-//!   re-triangularizes with Givens rotations, and every `refresh_every` updates it is
-//!   recomputed from the basis vectors;
+//!   re-triangularizes with Givens rotations, and after every `refresh_every` deletions it is
+//!   recomputed from the basis vectors (appends are exact Cholesky rows; only the rotations
+//!   accumulate rounding);
 //! * the posterior lives in **whitened coordinates** u = L⁻¹ f_B (prior N(0, I)): mean β
 //!   (B × m) and covariance Σ̃ (0 ≼ Σ̃ ≼ I, lower triangle stored). Then
 //!   γ = k** − ‖w‖², m_j(z) = wᵀβ_j, σ²(z) = γ + wᵀΣ̃w, and every quantity is O(1);
-//! * α = L⁻ᵀβ and diag(Q + C) = diag(L⁻ᵀΣ̃L⁻¹) are maintained for the deletion scores and
-//!   recomputed exactly at each refresh; C = L⁻ᵀ(Σ̃ − I)L⁻¹ and Q are formed only for
-//!   snapshots.
+//! * α = L⁻ᵀβ and diag(Q + C) = diag(L⁻ᵀΣ̃L⁻¹) are maintained for the deletion scores:
+//!   α is recomputed by every update (one back substitution with [v, β], which the update
+//!   needs anyway), diag(Q + C) is updated by r s² and one entry every second update is
+//!   recomputed exactly in turn, and both are recomputed at each refresh; C = L⁻ᵀ(Σ̃ − I)L⁻¹ and Q are
+//!   formed only for snapshots.
+//! * A one-row prediction leaves k, w and v = Σ̃w of its input in a small cache, and an
+//!   update at that same input (what a control loop does next) starts from them, so the
+//!   pair costs one kernel vector, one forward substitution and one product with Σ̃.
 //!
 //! **Update** with a sample (z, y) (standardized), k = k(B, z), k** = σ_f², w = L⁻¹k:
 //! novelty γ = k** − ‖w‖² (clamped at ≥ 0), σ_z² = γ + wᵀΣ̃w,
@@ -68,7 +74,10 @@ pub struct SogpSettings {
     /// is never below 1e-12·σ_f², the smallest pivot the Cholesky factor accepts).
     pub novelty_tol: f64,
     /// Recompute the Cholesky factor of K_BB from the basis vectors (and α, diag(Q + C) from
-    /// it) every this many updates (0 = never). O(B³) when it happens.
+    /// it) after every this many deletions (0 = never). O(B³) when it happens. Deletions are
+    /// the only updates that perturb the factor (Givens rotations): appending a BV adds the
+    /// exact Cholesky row, every update recomputes α = L⁻ᵀβ and re-anchors one entry of
+    /// diag(Q + C), so a model below its budget never pauses for a refresh.
     pub refresh_every: usize,
     /// Floor on the noise variance used by the updates (standardized units), default 1e-6.
     /// Each Kalman step on Σ̃ amplifies rounding by about σ_f²/σ_n², so the floor bounds that
@@ -78,7 +87,7 @@ pub struct SogpSettings {
 }
 
 impl SogpSettings {
-    /// `capacity` BVs, tolerance 1e-6, refresh every 256 updates.
+    /// `capacity` BVs, tolerance 1e-6, refresh after every 256 deletions.
     pub fn with_capacity(capacity: usize) -> Self {
         Self {
             capacity,
@@ -278,16 +287,6 @@ impl Square {
             out[i] = acc;
         }
     }
-    /// vᵀ A v = Σ_i v_i (A_ii v_i + 2 Σ_{j<i} A_ij v_j), reading only the lower triangle.
-    #[inline(always)]
-    fn quad(&self, v: &[f64]) -> f64 {
-        (0..self.n)
-            .map(|i| {
-                let row = self.lower(i);
-                v[i] * (row[i] * v[i] + 2.0 * dot(&row[..i], &v[..i]))
-            })
-            .sum()
-    }
     /// max |A_ij − A_ji| of the matrix as read through [`Square::at`]: 0 by construction.
     fn logical_asymmetry(&self) -> f64 {
         let mut m: f64 = 0.0;
@@ -365,6 +364,71 @@ fn backward_solve(l: &Square, x: &mut [f64]) {
     }
 }
 
+/// k, w = L⁻¹k and v = Σ̃w of the last one-row prediction, at its standardized input `z`,
+/// for an update at the same input (a control loop predicts at the state it will learn at
+/// next). Valid while the model is unchanged: every mutation clears it. A clone starts empty.
+#[derive(Default)]
+struct StepCache(std::sync::Mutex<Option<Projection>>);
+
+#[derive(Default)]
+struct Projection {
+    z: Vec<f64>,
+    k: Vec<f64>,
+    w: Vec<f64>,
+    v: Vec<f64>,
+}
+
+impl Clone for StepCache {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl std::fmt::Debug for StepCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("StepCache")
+    }
+}
+
+impl StepCache {
+    /// Drops the cached projection (the model is about to change).
+    #[inline]
+    fn clear(&mut self) {
+        if let Ok(c) = self.0.get_mut() {
+            *c = None;
+        }
+    }
+}
+
+/// X ← L⁻ᵀ X for 4 right-hand sides, each a contiguous column of `x` (`x.len()` = 4 n), in the
+/// row-oriented axpy form of [`backward_solve`]: each column sees exactly the operations
+/// `backward_solve` does, and one read of each row of L serves all four (contiguous axpys,
+/// so the inner loop vectorizes along the row).
+#[inline(always)]
+fn backward_solve_4(l: &Square, x: &mut [f64]) {
+    let n = l.n;
+    let (c0, rest) = x.split_at_mut(n);
+    let (c1, rest) = rest.split_at_mut(n);
+    let (c2, c3) = rest.split_at_mut(n);
+    for i in (0..n).rev() {
+        let row = l.lower(i);
+        let d = row[i];
+        let (x0, x1, x2, x3) = (c0[i] / d, c1[i] / d, c2[i] / d, c3[i] / d);
+        c0[i] = x0;
+        c1[i] = x1;
+        c2[i] = x2;
+        c3[i] = x3;
+        let (h0, h1, h2, h3) = (&mut c0[..i], &mut c1[..i], &mut c2[..i], &mut c3[..i]);
+        for j in 0..i {
+            let lij = row[j];
+            h0[j] -= lij * x0;
+            h1[j] -= lij * x1;
+            h2[j] -= lij * x2;
+            h3[j] -= lij * x3;
+        }
+    }
+}
+
 /// A fitted (and still learning) sparse online GP.
 ///
 /// Internally the posterior is kept in **whitened** coordinates: with L the lower Cholesky
@@ -409,6 +473,10 @@ pub struct Sogp {
     qv: Vec<f64>,
     t1: Vec<f64>,
     t2: Vec<f64>,
+    /// Right-hand sides [v, β] (column by column, padded to a multiple of 4 columns) of the
+    /// combined back substitution.
+    rhs: Vec<f64>,
+    cache: StepCache,
 }
 
 /// Plain-data snapshot of a [`Sogp`]; [`Sogp::from_state`] rebuilds it exactly.
@@ -433,6 +501,7 @@ pub struct SogpState {
     pub c: Vec<f64>,
     /// B × B, Q = K_BB⁻¹.
     pub q: Vec<f64>,
+    /// Deletions since the last refresh (see [`SogpSettings::refresh_every`]).
     pub updates_since_refresh: usize,
     pub samples_seen: u64,
     /// B × B, lower Cholesky factor L of K_BB (zeros above the diagonal); empty = rebuild.
@@ -498,6 +567,8 @@ impl Sogp {
             qv: vec![0.0; n_out],
             t1: Vec::new(),
             t2: Vec::new(),
+            rhs: Vec::new(),
+            cache: StepCache::default(),
         })
     }
 
@@ -524,6 +595,12 @@ impl Sogp {
     /// Input and output standardizers.
     pub fn scalers(&self) -> (&Standardizer, &Standardizer) {
         (&self.x_scaler, &self.y_scaler)
+    }
+
+    /// Deletions since the last refresh (it runs when this reaches
+    /// [`SogpSettings::refresh_every`], and then reads 0).
+    pub fn deletions_since_refresh(&self) -> usize {
+        self.since_refresh
     }
 
     /// Samples learned so far.
@@ -580,20 +657,35 @@ impl Sogp {
 
     /// For the standardized `self.z`: k = k(B, z), w = L⁻¹k, v = Σ̃w; returns (σ_z², γ) with
     /// γ = k** − ‖w‖² and σ_z² = γ + wᵀΣ̃w, each clamped at ≥ 0.
+    /// If the last one-row prediction was at this `z` and the model has not changed since,
+    /// its k, w and v are taken from the cache (computed by the same code, so bit for bit).
     #[inline(always)]
     fn project(&mut self) -> (f64, f64) {
         self.resize_scratch();
         let b = self.len();
-        kernel_vector(
-            self.kernel.signal_var,
-            &self.inv_l2,
-            &self.basis,
-            &self.z,
-            &mut self.k[..b],
-        );
-        self.w[..b].copy_from_slice(&self.k[..b]);
-        forward_solve(&self.l, &mut self.w[..b]);
-        self.sigma.mat_vec(&self.w[..b], &mut self.v[..b]);
+        let cached = match self.cache.0.get_mut() {
+            Ok(c) => c.take(),
+            Err(_) => None,
+        };
+        match cached {
+            Some(p) if p.z == self.z && p.w.len() == b => {
+                self.k[..b].copy_from_slice(&p.k);
+                self.w[..b].copy_from_slice(&p.w);
+                self.v[..b].copy_from_slice(&p.v);
+            }
+            _ => {
+                kernel_vector(
+                    self.kernel.signal_var,
+                    &self.inv_l2,
+                    &self.basis,
+                    &self.z,
+                    &mut self.k[..b],
+                );
+                self.w[..b].copy_from_slice(&self.k[..b]);
+                forward_solve(&self.l, &mut self.w[..b]);
+                self.sigma.mat_vec(&self.w[..b], &mut self.v[..b]);
+            }
+        }
         let ww = dot(&self.w[..b], &self.w[..b]);
         let wsw = dot(&self.w[..b], &self.v[..b]).max(0.0);
         let gamma = (self.kernel.signal_var - ww).max(0.0);
@@ -605,6 +697,7 @@ impl Sogp {
     /// v ← [v; √γ] are the whitened kernel vector and Σ̃w of z in the grown basis. Needs
     /// `project` first. diag(Q) grows by ê²/γ (ê = Q k = L⁻ᵀw), the new entry is 1/γ.
     fn append_bv(&mut self, gamma: f64) {
+        self.cache.clear();
         let b = self.len();
         self.e[..b].copy_from_slice(&self.w[..b]);
         backward_solve(&self.l, &mut self.e[..b]);
@@ -635,7 +728,10 @@ impl Sogp {
     /// Over the budget, the BV with the lowest score is deleted; if that is the new one, the
     /// result is the projection update and `Projected` is returned.
     pub fn update(&mut self, x: &[f64], y: &[f64]) -> Result<UpdateKind, GpError> {
-        with_simd(|| self.update_inner(x, y))
+        with_simd(
+            #[inline(always)]
+            || self.update_inner(x, y),
+        )
     }
 
     #[inline(always)]
@@ -691,9 +787,12 @@ impl Sogp {
                 UpdateKind::AddedAndDeleted
             };
             self.delete_index(worst);
+            // Only a deletion perturbs the factor (Givens rotations); appending a BV adds
+            // the exact Cholesky row, and α is recomputed by every update.
+            self.since_refresh += 1;
         }
+        self.reanchor_p_diag();
         self.samples_seen += 1;
-        self.since_refresh += 1;
         if self.settings.refresh_every > 0 && self.since_refresh >= self.settings.refresh_every {
             self.refresh()?;
         }
@@ -702,8 +801,14 @@ impl Sogp {
 
     /// β += v qᵀ, Σ̃ += r v vᵀ, s = L⁻ᵀv, α += s qᵀ, diag(Q + C) += r s² over the first `n`
     /// coordinates (`self.v`, `self.qv` set).
+    ///
+    /// s and α come from one back substitution with the 1 + n_out right-hand sides [v, β]
+    /// (one pass over L, 4 wide for 3 outputs), so α = L⁻ᵀβ is exact after every update
+    /// rather than accumulated; diag(Q + C) += r s² is re-anchored one entry every second update
+    /// ([`Sogp::reanchor_p_diag`]).
     #[inline(always)]
     fn kalman_step(&mut self, n: usize, r: f64) {
+        self.cache.clear();
         let m = self.n_out;
         for i in 0..n {
             let vi = self.v[i];
@@ -719,14 +824,54 @@ impl Sogp {
                 *d = 0.0;
             }
         }
-        self.s[..n].copy_from_slice(&self.v[..n]);
-        backward_solve(&self.l, &mut self.s[..n]);
+        // Columns [v, β_1, …, β_m], solved four at a time (a missing fourth is a zero column).
+        let cols = (m + 1).div_ceil(4) * 4;
+        self.rhs.clear();
+        self.rhs.resize(cols * n, 0.0);
+        self.rhs[..n].copy_from_slice(&self.v[..n]);
+        for j in 0..m {
+            let col = &mut self.rhs[(j + 1) * n..(j + 2) * n];
+            for (c, i) in col.iter_mut().zip(0..n) {
+                *c = self.beta[i * m + j];
+            }
+        }
+        for block in self.rhs.chunks_exact_mut(4 * n) {
+            backward_solve_4(&self.l, block);
+        }
         for i in 0..n {
-            let si = self.s[i];
+            let si = self.rhs[i];
+            self.s[i] = si;
             for j in 0..m {
-                self.alpha[i * m + j] += si * self.qv[j];
+                self.alpha[i * m + j] = self.rhs[(j + 1) * n + i];
             }
             self.p_diag[i] += r * si * si;
+        }
+    }
+
+    /// Recomputes diag(Q + C)_i = x_iᵀΣ̃x_i exactly, x_i = L⁻¹e_i (zero above i), at every
+    /// second update for one index i in turn (O((B − i)²)), so that the incremental updates
+    /// of the deletion scores never drift for more than 2B updates. A non-positive or non-finite
+    /// result (rounding at a near-singular pivot) keeps the incremental value.
+    #[inline(always)]
+    fn reanchor_p_diag(&mut self) {
+        let n = self.len();
+        if n == 0 || self.samples_seen % 2 == 1 {
+            return;
+        }
+        let i = ((self.samples_seen / 2) % n as u64) as usize;
+        let x = &mut self.t1[..n];
+        x[i] = 1.0 / self.l.lower(i)[i];
+        for r in i + 1..n {
+            let row = self.l.lower(r);
+            x[r] = -dot(&row[i..r], &x[i..r]) / row[r];
+        }
+        let mut p = 0.0;
+        for r in i..n {
+            let row = self.sigma.lower(r);
+            p += x[r] * (row[r] * x[r] + 2.0 * dot(&row[i..r], &x[i..r]));
+        }
+        if p.is_finite() && p > 0.0 {
+            self.p_diag[i] = p;
         }
     }
 
@@ -780,6 +925,7 @@ impl Sogp {
     /// equations with Q_{·i}/Q_ii = −K_rr⁻¹k_r = −L_r⁻ᵀl_r and (Q + C)_{·i} from the last
     /// column of the rotated Σ̃. O(B²).
     fn delete_index(&mut self, idx: usize) {
+        self.cache.clear();
         let n = self.len();
         let (d, m) = (self.n_in, self.n_out);
         self.resize_scratch();
@@ -945,6 +1091,7 @@ impl Sogp {
     /// then recomputes α = L⁻ᵀβ and diag(Q + C) = diag(L⁻ᵀΣ̃L⁻¹) exactly. If K_BB is not
     /// numerically positive definite, the incrementally maintained factor is kept. O(B³).
     pub fn refresh(&mut self) -> Result<(), GpError> {
+        self.cache.clear();
         self.since_refresh = 0;
         let b = self.len();
         if b == 0 {
@@ -1196,13 +1343,22 @@ impl Sogp {
     }
 
     /// Standardized mean (`mean`, n_out) and latent variance of one standardized input `z`,
-    /// with k and w = L⁻¹k left in `k`, `w`.
+    /// with k, w = L⁻¹k and v = Σ̃w left in `k`, `w`, `v`.
     #[inline(always)]
-    fn predict_std(&self, z: &[f64], k: &mut [f64], w: &mut [f64], mean: &mut [f64]) -> f64 {
+    fn predict_std(
+        &self,
+        z: &[f64],
+        k: &mut [f64],
+        w: &mut [f64],
+        v: &mut [f64],
+        mean: &mut [f64],
+    ) -> f64 {
         let (b, m) = (self.len(), self.n_out);
         kernel_vector(self.kernel.signal_var, &self.inv_l2, &self.basis, z, k);
         w.copy_from_slice(k);
         forward_solve(&self.l, w);
+        // v = Σ̃w as the update computes it (so an update at z can reuse it), wᵀΣ̃w = wᵀv.
+        self.sigma.mat_vec(w, v);
         mean.iter_mut().for_each(|v| *v = 0.0);
         for i in 0..b {
             let wi = w[i];
@@ -1211,7 +1367,7 @@ impl Sogp {
             }
         }
         let gamma = (self.kernel.signal_var - dot(w, w)).max(0.0);
-        (gamma + self.sigma.quad(w).max(0.0)).max(0.0)
+        (gamma + dot(w, v).max(0.0)).max(0.0)
     }
 
     /// α = L⁻ᵀβ computed afresh.
@@ -1246,7 +1402,10 @@ impl Regressor for Sogp {
     }
 
     fn predict(&self, x: &[f64], opts: PredictOptions) -> Result<Prediction, GpError> {
-        with_simd(|| self.predict_inner(x, opts))
+        with_simd(
+            #[inline(always)]
+            || self.predict_inner(x, opts),
+        )
     }
 }
 
@@ -1263,15 +1422,28 @@ impl Sogp {
             variance: vec![0.0; rows * m],
             jacobian: opts.jacobian.then(|| vec![0.0; rows * m * d]),
         };
-        let mut z = vec![0.0; d];
-        let mut k = vec![0.0; b];
-        let mut w = vec![0.0; b];
         let mut mean = vec![0.0; m];
         let mut jac = vec![0.0; m * d];
         let mut scratch = vec![0.0; m];
+        // One row: compute in the cache's buffers and leave them there for the next update.
+        let mut guard = if rows == 1 {
+            self.cache.0.try_lock().ok()
+        } else {
+            None
+        };
+        let mut local = Projection::default();
+        let p = match guard.as_deref_mut() {
+            Some(slot) => slot.get_or_insert_with(Projection::default),
+            None => &mut local,
+        };
+        p.z.resize(d, 0.0);
+        for v in [&mut p.k, &mut p.w, &mut p.v] {
+            v.resize(b, 0.0);
+        }
+        let Projection { z, k, w, v } = p;
         for r in 0..rows {
-            self.x_scaler.apply_into(&x[r * d..(r + 1) * d], &mut z);
-            let mut var = self.predict_std(&z, &mut k, &mut w, &mut mean);
+            self.x_scaler.apply_into(&x[r * d..(r + 1) * d], z);
+            let mut var = self.predict_std(z, k, w, v, &mut mean);
             if opts.jacobian {
                 // ∂m/∂z = (∂k/∂z)ᵀα with the maintained α = L⁻ᵀβ.
                 expansion_mean_jacobian(
@@ -1279,8 +1451,8 @@ impl Sogp {
                     &self.basis,
                     &self.alpha,
                     m,
-                    &z,
-                    &k,
+                    z,
+                    k,
                     &mut scratch,
                     Some(&mut jac[..]),
                 );

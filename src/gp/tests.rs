@@ -1528,3 +1528,45 @@ fn a_screened_hyperparameter_fit_refines_the_best_start_on_all_rows_and_reports_
         GpError::Cancelled
     );
 }
+
+#[test]
+fn an_update_after_a_prediction_at_the_same_input_equals_the_update_alone() {
+    let d = 4;
+    let (x, y) = synthetic(30, 300, d, 0.05);
+    let params = SogpParams {
+        kernel: kernel(d),
+        settings: SogpSettings {
+            refresh_every: 7,
+            ..SogpSettings::with_capacity(20)
+        },
+    };
+    let mut a = params
+        .empty(
+            Standardizer::fit(&x, d).unwrap(),
+            Standardizer::fit(&y, 3).unwrap(),
+        )
+        .unwrap();
+    let mut b = a.clone();
+    let opts = PredictOptions {
+        jacobian: true,
+        include_noise: false,
+    };
+    for (r, (xr, yr)) in x.chunks_exact(d).zip(y.chunks_exact(3)).enumerate() {
+        // b predicts at the input it learns next, so its update starts from the prediction's
+        // projection; a fresh clone of a (empty cache) predicts the same.
+        let pb = b.predict(xr, opts).unwrap();
+        assert_eq!(pb, a.clone().predict(xr, opts).unwrap());
+        if r % 3 == 1 {
+            // A prediction elsewhere replaces the cached projection.
+            b.predict(&x[..d], opts).unwrap();
+        }
+        if r % 5 == 2 {
+            // A change of the model in between invalidates it.
+            a.refresh().unwrap();
+            b.refresh().unwrap();
+        }
+        assert_eq!(a.update(xr, yr).unwrap(), b.update(xr, yr).unwrap());
+    }
+    assert_eq!(a.to_state(), b.to_state());
+    assert_eq!(a.len(), 20);
+}
