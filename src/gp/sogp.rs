@@ -74,9 +74,10 @@ pub struct SogpSettings {
     /// is never below 1e-12·σ_f², the smallest pivot the Cholesky factor accepts).
     pub novelty_tol: f64,
     /// Recompute the Cholesky factor of K_BB from the basis vectors (and α, diag(Q + C) from
-    /// it) after every this many deletions (0 = never). O(B³) when it happens. Deletions are
-    /// the only updates that perturb the factor (Givens rotations): appending a BV adds the
-    /// exact Cholesky row, every update recomputes α = L⁻ᵀβ and re-anchors one entry of
+    /// it) after every this many deletions of a BV other than the one just added (0 = never).
+    /// O(B³) when it happens. Those deletions are the only updates that perturb the factor
+    /// (Givens rotations): appending a BV adds the exact Cholesky row, deleting it again drops
+    /// that row, every update recomputes α = L⁻ᵀβ and every second one re-anchors an entry of
     /// diag(Q + C), so a model below its budget never pauses for a refresh.
     pub refresh_every: usize,
     /// Floor on the noise variance used by the updates (standardized units), default 1e-6.
@@ -501,7 +502,7 @@ pub struct SogpState {
     pub c: Vec<f64>,
     /// B × B, Q = K_BB⁻¹.
     pub q: Vec<f64>,
-    /// Deletions since the last refresh (see [`SogpSettings::refresh_every`]).
+    /// Deletions with rotations since the last refresh (see [`SogpSettings::refresh_every`]).
     pub updates_since_refresh: usize,
     pub samples_seen: u64,
     /// B × B, lower Cholesky factor L of K_BB (zeros above the diagonal); empty = rebuild.
@@ -597,8 +598,8 @@ impl Sogp {
         (&self.x_scaler, &self.y_scaler)
     }
 
-    /// Deletions since the last refresh (it runs when this reaches
-    /// [`SogpSettings::refresh_every`], and then reads 0).
+    /// Deletions (of a BV other than the one just added) since the last refresh; it runs when
+    /// this reaches [`SogpSettings::refresh_every`], and then reads 0.
     pub fn deletions_since_refresh(&self) -> usize {
         self.since_refresh
     }
@@ -786,10 +787,13 @@ impl Sogp {
             } else {
                 UpdateKind::AddedAndDeleted
             };
+            // Only a deletion with rotations perturbs the factor (deleting the BV just added
+            // drops its exact row; appending a BV adds the exact Cholesky row), and α is
+            // recomputed by every update.
+            if worst != self.len() - 1 {
+                self.since_refresh += 1;
+            }
             self.delete_index(worst);
-            // Only a deletion perturbs the factor (Givens rotations); appending a BV adds
-            // the exact Cholesky row, and α is recomputed by every update.
-            self.since_refresh += 1;
         }
         self.reanchor_p_diag();
         self.samples_seen += 1;
