@@ -381,8 +381,7 @@ fn run(
     let res = lbfgs(
         &mut obj,
         theta0,
-        problem.lo,
-        problem.hi,
+        (problem.lo, problem.hi),
         problem.settings.max_iter,
         problem.settings.grad_tol,
         ftol,
@@ -622,8 +621,7 @@ trait Objective {
 fn lbfgs(
     f: &mut dyn Objective,
     mut x: Vec<f64>,
-    lo: &[f64],
-    hi: &[f64],
+    (lo, hi): (&[f64], &[f64]),
     max_iter: usize,
     grad_tol: f64,
     ftol: f64,
