@@ -6,7 +6,9 @@
 //! (4800 rows), 2 other seeds held out (1200 rows); inputs q1..q4, outputs x, y, z.
 //!
 //! Reports, in one run:
-//! * hyperparameter fit time (L-BFGS, 2 starts, 600 rows);
+//! * hyperparameter fit time (L-BFGS, 2 starts, 600 rows), then the service's default fit (3
+//!   restarts, 2000 rows) timed, with the held-out nMSE of models frozen with its result
+//!   (`GP_BENCH_SKIP_HYPER` skips it);
 //! * SOGP at capacities 100/200/400: update latency p50/p99/max over the training stream
 //!   (all updates, and the mix of update kinds), then a control-loop pass over the held-out
 //!   stream: update + predict(1 row, mean + variance) of the next input, p50/p99/max, and
@@ -105,11 +107,15 @@ fn pct(sorted: &[f64], p: f64) -> f64 {
 }
 
 fn summary(mut v: Vec<f64>) -> String {
+    if v.is_empty() {
+        return "none".into();
+    }
     v.sort_by(f64::total_cmp);
     format!(
-        "p50 {:>6.1} µs  p99 {:>6.1} µs  max {:>7.1} µs",
+        "p50 {:>6.1} µs  p99 {:>6.1} µs  p99.9 {:>6.1} µs  max {:>7.1} µs",
         pct(&v, 0.5),
         pct(&v, 0.99),
+        pct(&v, 0.999),
         v.last().copied().unwrap_or(0.0)
     )
 }
@@ -129,6 +135,83 @@ fn sogp(kernel: &SeArdParams, capacity: usize, x: &[f64], y: &[f64]) -> Result<S
         settings,
     }
     .empty(Standardizer::fit(x, 4)?, Standardizer::fit(y, 3)?)
+}
+
+/// The service's hyperparameter fit (`HyperFitSettings::default()`: 3 restarts, 2000 rows,
+/// seed 0) on the training stream, timed, and the held-out nMSE of an exact GP on the first
+/// 2000 training rows and of a capacity-200 SOGP on all of them with the fitted
+/// hyperparameters.
+fn hyper_bench(
+    train: &Dataset<'_>,
+    x: &[f64],
+    y: &[f64],
+    xt: &[f64],
+    yt: &[f64],
+) -> Result<(), GpError> {
+    // Before: every restart on all 2000 rows (`screen_rows: 0`, the algorithm before issue
+    // 12; `GP_BENCH_SKIP_OLD_HYPER` skips it). After: the default, screened fit.
+    let mut variants = vec![("screened (default)", HyperFitSettings::default())];
+    if std::env::var_os("GP_BENCH_SKIP_OLD_HYPER").is_none() {
+        variants.insert(
+            0,
+            (
+                "all restarts on all rows (screen_rows 0)",
+                HyperFitSettings {
+                    screen_rows: 0,
+                    ..HyperFitSettings::default()
+                },
+            ),
+        );
+    }
+    for (name, settings) in variants {
+        hyper_fit_line(name, &settings, train, x, y, xt, yt)?;
+    }
+    Ok(())
+}
+
+fn hyper_fit_line(
+    name: &str,
+    settings: &HyperFitSettings,
+    train: &Dataset<'_>,
+    x: &[f64],
+    y: &[f64],
+    xt: &[f64],
+    yt: &[f64],
+) -> Result<(), GpError> {
+    let t = Instant::now();
+    let fit = fit_hyperparameters(settings, train)?;
+    let secs = t.elapsed().as_secs_f64();
+    let iters: Vec<String> = fit
+        .restarts
+        .iter()
+        .chain(&fit.refinement)
+        .map(|r| format!("{}@{}", r.iterations, r.rows))
+        .collect();
+    let n_exact = 2000.min(x.len() / 4);
+    let exact = ExactGpParams::new(fit.params.clone()).fit(&Dataset::new(
+        &x[..n_exact * 4],
+        4,
+        &y[..n_exact * 3],
+        3,
+    )?)?;
+    let e_nmse = nmse(&exact.predict(xt, PredictOptions::default())?.mean, yt, 3);
+    let sparse = SogpParams {
+        kernel: fit.params.clone(),
+        settings: SogpSettings::with_capacity(200),
+    }
+    .fit(train)?;
+    let s_nmse = nmse(&sparse.predict(xt, PredictOptions::default())?.mean, yt, 3);
+    println!(
+        "hyperparameter fit, {name}, {} restarts, {} rows: {secs:.2} s, LML {:.1}, \
+         iterations@rows {}; held-out nMSE exact GP {e_nmse:.3e}, SOGP cap 200 \
+         {s_nmse:.3e}; {:?}",
+        settings.restarts,
+        fit.rows_used,
+        fit.log_marginal_likelihood,
+        iters.join(" "),
+        fit.params
+    );
+    Ok(())
 }
 
 fn main() -> Result<(), GpError> {
@@ -188,6 +271,9 @@ fn main() -> Result<(), GpError> {
         hyper.params
     );
     let k = &hyper.params;
+    if std::env::var_os("GP_BENCH_SKIP_HYPER").is_none() {
+        hyper_bench(&train, &x, &y, &xt, &yt)?;
+    }
 
     println!("--- SOGP latency (one sample at a time, in-process) ---");
     let mean_var = PredictOptions::default();
@@ -236,14 +322,23 @@ fn main() -> Result<(), GpError> {
             by_kind[kind as usize].push(u, pre);
             up.push((t2 - t).as_secs_f64() * 1e6, pre);
         }
+        // Steps whose update ran the O(B³) refresh (after every `refresh_every` deletions)
+        // are kept apart.
+        let mut refreshed = Vec::new();
         for r in 0..n_test - 1 {
             let (xr, yr) = (&xt[r * 4..(r + 1) * 4], &yt[r * 3..(r + 1) * 3]);
             let xn = &xt[(r + 1) * 4..(r + 2) * 4];
+            let before = gj.deletions_since_refresh();
             let c0 = preemptions();
             let t = Instant::now();
             gj.update(xr, yr)?;
             std::hint::black_box(gj.predict(xn, with_jac)?);
-            upj.push(t.elapsed().as_secs_f64() * 1e6, preemptions() != c0);
+            let us = t.elapsed().as_secs_f64() * 1e6;
+            if gj.deletions_since_refresh() < before {
+                refreshed.push(us);
+            } else {
+                upj.push(us, preemptions() != c0);
+            }
         }
         println!(
             "         held-out stream at {} BVs; update: {}",
@@ -257,6 +352,19 @@ fn main() -> Result<(), GpError> {
         }
         println!("         update + predict(mean,var)  {}", up.report());
         println!("         update + predict(+Jacobian) {}", upj.report());
+        let mut g = gj.clone();
+        let t = Instant::now();
+        g.refresh()?;
+        println!(
+            "         refresh steps in this pass: {} ({}); one refresh at {} BVs takes {:.0} µs \
+             (runs after every {} deletions; {} deletions since the last)",
+            refreshed.len(),
+            summary(refreshed),
+            g.len(),
+            t.elapsed().as_secs_f64() * 1e6,
+            gj.settings().refresh_every,
+            gj.deletions_since_refresh()
+        );
         let reps = 5;
         let t = Instant::now();
         for _ in 0..reps {
