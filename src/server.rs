@@ -70,14 +70,7 @@ impl Application {
         let moved = store
             .requeue_expired_jobs(i64::MAX, &crate::store::now_rfc3339())
             .await?;
-        if !moved.is_empty() {
-            tracing::warn!(
-                queued = moved.queued.len(),
-                failed = moved.failed.len(),
-                cancelled = moved.cancelled.len(),
-                "jobs that were running when the last server stopped were recovered"
-            );
-        }
+        moved.log("jobs that were running when the last server stopped were recovered");
         let listener = tokio::net::TcpListener::bind(&config.addr)
             .await
             .map_err(|e| {

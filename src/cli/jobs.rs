@@ -4,6 +4,7 @@ use super::client::{CliError, collect_pages, connect};
 use super::{ClientOpts, JobAction, jobfile};
 use crate::proto::{self, job_service_client::JobServiceClient};
 use crate::server::MAX_MESSAGE_BYTES;
+use crate::service::jobs::{state_from_proto, state_to_proto};
 use crate::store::JobState;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde_json::{Value, json};
@@ -17,38 +18,27 @@ async fn client(opts: &ClientOpts) -> Result<JobServiceClient<Channel>, CliError
         .max_encoding_message_size(MAX_MESSAGE_BYTES))
 }
 
-/// The state's lower-case name, as job files, `--state` and the JSON output spell it.
+/// The state's lower-case name, as `--state` and the JSON output spell it.
 pub fn state_name(raw: i32) -> &'static str {
-    match proto::JobState::try_from(raw) {
-        Ok(proto::JobState::Queued) => "queued",
-        Ok(proto::JobState::Running) => "running",
-        Ok(proto::JobState::Finished) => "finished",
-        Ok(proto::JobState::Failed) => "failed",
-        Ok(proto::JobState::Cancelled) => "cancelled",
-        _ => "unspecified",
-    }
+    state_from_proto(raw)
+        .ok()
+        .flatten()
+        .map_or("unspecified", JobState::as_str)
 }
 
 fn is_terminal_state(raw: i32) -> bool {
-    matches!(
-        proto::JobState::try_from(raw),
-        Ok(proto::JobState::Finished | proto::JobState::Failed | proto::JobState::Cancelled)
-    )
+    state_from_proto(raw)
+        .ok()
+        .flatten()
+        .is_some_and(JobState::is_terminal)
 }
 
 fn state_from_name(raw: &str) -> Result<proto::JobState, CliError> {
-    Ok(match JobState::parse(raw) {
-        Some(JobState::Queued) => proto::JobState::Queued,
-        Some(JobState::Running) => proto::JobState::Running,
-        Some(JobState::Finished) => proto::JobState::Finished,
-        Some(JobState::Failed) => proto::JobState::Failed,
-        Some(JobState::Cancelled) => proto::JobState::Cancelled,
-        None => {
-            return Err(CliError::local(format!(
-                "--state: unknown state '{raw}'; choose queued, running, finished, failed or \
-                 cancelled"
-            )));
-        }
+    JobState::parse(raw).map(state_to_proto).ok_or_else(|| {
+        CliError::local(format!(
+            "--state: unknown state '{raw}'; choose queued, running, finished, failed or \
+             cancelled"
+        ))
     })
 }
 

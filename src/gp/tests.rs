@@ -562,6 +562,27 @@ fn gp_prior_sample(seed: u64, n: usize, ls: &[f64]) -> (Vec<f64>, Vec<f64>) {
     (x, y)
 }
 
+/// `fit`'s length scales are within 30% of `truth` (in input units), and its reported log
+/// marginal likelihood is that of an exact GP frozen with its hyperparameters on all of
+/// `data` (relative 1e-9).
+fn assert_recovers(fit: &HyperFit, truth: &[f64], data: &Dataset<'_>) {
+    let raw = fit.params.length_scales_in_input_units(&fit.x_scaler.scale);
+    for (got, want) in raw.iter().zip(truth) {
+        assert!(
+            (got / want - 1.0).abs() < 0.3,
+            "length scales {raw:?} vs {truth:?}"
+        );
+    }
+    let gp = ExactGpParams::new(fit.params.clone()).fit(data).unwrap();
+    assert_close(
+        &[gp.log_marginal_likelihood()],
+        &[fit.log_marginal_likelihood],
+        1e-9,
+        0.0,
+        "lml",
+    );
+}
+
 #[test]
 fn hyperparameter_fit_recovers_the_generating_length_scales() {
     let truth = [0.5, 1.0, 1.6];
@@ -573,24 +594,9 @@ fn hyperparameter_fit_recovers_the_generating_length_scales() {
         ..HyperFitSettings::default()
     };
     let fit = fit_hyperparameters(&settings, &data).unwrap();
-    let raw = fit.params.length_scales_in_input_units(&fit.x_scaler.scale);
-    for (got, want) in raw.iter().zip(&truth) {
-        // Within 30%.
-        assert!(
-            (got / want - 1.0).abs() < 0.3,
-            "length scales {raw:?} vs {truth:?}"
-        );
-    }
     // The best restart is at least as good as the default start's optimum, and the fitted
-    // LML is reproduced by an exact GP frozen with these hyperparameters (relative 1e-9).
-    let gp = ExactGpParams::new(fit.params.clone()).fit(&data).unwrap();
-    assert_close(
-        &[gp.log_marginal_likelihood()],
-        &[fit.log_marginal_likelihood],
-        1e-9,
-        0.0,
-        "lml",
-    );
+    // LML is reproduced by an exact GP frozen with these hyperparameters.
+    assert_recovers(&fit, &truth, &data);
     // Same seed, same answer.
     let again = fit_hyperparameters(&settings, &data).unwrap();
     assert_eq!(again.params, fit.params);
@@ -1488,23 +1494,9 @@ fn a_screened_hyperparameter_fit_refines_the_best_start_on_all_rows_and_reports_
         last.message.contains("refining on 400 of 400 rows"),
         "{last:?}"
     );
-    let raw = fit.params.length_scales_in_input_units(&fit.x_scaler.scale);
-    for (got, want) in raw.iter().zip(&truth) {
-        assert!(
-            (got / want - 1.0).abs() < 0.3,
-            "length scales {raw:?} vs {truth:?}"
-        );
-    }
     // The reported LML is that of all rows, and the screened fit ends where the unscreened
     // one does (to the optimizer's tolerance).
-    let gp = ExactGpParams::new(fit.params.clone()).fit(&data).unwrap();
-    assert_close(
-        &[gp.log_marginal_likelihood()],
-        &[fit.log_marginal_likelihood],
-        1e-9,
-        0.0,
-        "lml",
-    );
+    assert_recovers(&fit, &truth, &data);
     let unscreened = fit_hyperparameters(
         &HyperFitSettings {
             screen_rows: 0,

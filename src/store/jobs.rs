@@ -169,6 +169,26 @@ impl Requeued {
     pub fn is_empty(&self) -> bool {
         self.queued.is_empty() && self.failed.is_empty() && self.cancelled.is_empty()
     }
+
+    /// Every job moved, whatever it became.
+    pub fn ids(&self) -> impl Iterator<Item = &String> {
+        self.queued
+            .iter()
+            .chain(&self.failed)
+            .chain(&self.cancelled)
+    }
+
+    /// One warning with the counts, unless nothing moved.
+    pub fn log(&self, what: &str) {
+        if !self.is_empty() {
+            tracing::warn!(
+                queued = self.queued.len(),
+                failed = self.failed.len(),
+                cancelled = self.cancelled.len(),
+                "{what}"
+            );
+        }
+    }
 }
 
 /// The error of a job that used up its attempts on servers that died under it.
@@ -314,16 +334,6 @@ impl Store {
             None
         };
         Ok((jobs, last))
-    }
-
-    /// How many jobs are in `state`.
-    pub async fn count_jobs(&self, state: JobState) -> Result<u64> {
-        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = $1")
-            .bind(state.as_str())
-            .fetch_one(&self.pool)
-            .await
-            .map_err(db_error("count jobs"))?;
-        Ok(n as u64)
     }
 
     /// Claims the oldest queued job for `owner` with a lease until `now_ms + lease_ms`, and
@@ -697,7 +707,11 @@ mod tests {
         }
         let want: Vec<String> = jobs.iter().map(|j| j.id.to_string()).collect();
         assert_eq!(claimed, want);
-        assert_eq!(store.count_jobs(JobState::Running).await.unwrap(), 3);
+        let (running, _) = store
+            .list_jobs(Some(JobState::Running), 0, 10)
+            .await
+            .unwrap();
+        assert_eq!(running.len(), 3);
     }
 
     #[tokio::test]

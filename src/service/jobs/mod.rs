@@ -120,7 +120,7 @@ impl JobService {
     }
 }
 
-pub(crate) fn state_to_proto(s: JobState) -> proto::JobState {
+pub fn state_to_proto(s: JobState) -> proto::JobState {
     match s {
         JobState::Queued => proto::JobState::Queued,
         JobState::Running => proto::JobState::Running,
@@ -130,7 +130,8 @@ pub(crate) fn state_to_proto(s: JobState) -> proto::JobState {
     }
 }
 
-fn state_from_proto(raw: i32) -> Result<Option<JobState>, Error> {
+/// A wire state; `None` for unspecified (all states).
+pub fn state_from_proto(raw: i32) -> Result<Option<JobState>, Error> {
     match proto::JobState::try_from(raw) {
         Ok(proto::JobState::Unspecified) => Ok(None),
         Ok(proto::JobState::Queued) => Ok(Some(JobState::Queued)),
@@ -203,8 +204,7 @@ impl proto::job_service_server::JobService for JobService {
         }
         let mut new_jobs = Vec::with_capacity(specs.len());
         for (index, spec) in specs.iter().enumerate() {
-            let kind = spec::kind_name(spec).map_err(|e| at_index(index, spec, e))?;
-            spec::validate(&self.hub, spec)
+            let kind = spec::validate(&self.hub, spec)
                 .await
                 .map_err(|e| at_index(index, spec, e))?;
             new_jobs.push(NewJob {

@@ -235,18 +235,8 @@ async fn reaper(hub: Arc<JobHub>, mut shutdown: watch::Receiver<bool>) {
             .await
         {
             Ok(moved) if !moved.is_empty() => {
-                tracing::warn!(
-                    queued = moved.queued.len(),
-                    failed = moved.failed.len(),
-                    cancelled = moved.cancelled.len(),
-                    "jobs whose lease expired were moved"
-                );
-                for id in moved
-                    .queued
-                    .iter()
-                    .chain(&moved.failed)
-                    .chain(&moved.cancelled)
-                {
+                moved.log("jobs whose lease expired were moved");
+                for id in moved.ids() {
                     hub.changed(id);
                 }
                 hub.wake.notify_waiters();

@@ -76,9 +76,10 @@ fn check_transform(req: &proto::TransformRequest) -> Result<(), Error> {
     Ok(())
 }
 
-/// Checks a spec as its RPC would before doing any work: parameters, ids, columns.
-pub async fn validate(hub: &JobHub, spec: &proto::JobSpec) -> Result<(), Error> {
-    kind_name(spec)?;
+/// Checks a spec as its RPC would before doing any work (parameters, ids, columns); its
+/// kind's name.
+pub async fn validate(hub: &JobHub, spec: &proto::JobSpec) -> Result<&'static str, Error> {
+    let kind = kind_name(spec)?;
     match spec.kind.clone() {
         Some(Kind::FitAlignment(req)) => {
             hub.alignments.prepare_fit(req).await?;
@@ -98,7 +99,7 @@ pub async fn validate(hub: &JobHub, spec: &proto::JobSpec) -> Result<(), Error> 
         }
         None => unreachable!("kind_name refused a spec without a kind"),
     }
-    Ok(())
+    Ok(kind)
 }
 
 /// The field of `spec` that holds `id` (for naming an unknown id found at submit).
