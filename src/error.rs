@@ -14,6 +14,8 @@ pub enum Error {
     FailedPrecondition(String),
     /// A configured limit was exceeded.
     ResourceExhausted(String),
+    /// The caller's token may not do this (a read-only token that writes).
+    PermissionDenied(String),
     /// A concurrent change got in the way (for example, deleted mid-download).
     Aborted(String),
     /// A bug or an infrastructure failure; never caused by client input alone.
@@ -45,6 +47,7 @@ impl fmt::Display for Error {
             Error::NotFound { kind, id } => write!(f, "{kind} {id} not found"),
             Error::FailedPrecondition(m)
             | Error::ResourceExhausted(m)
+            | Error::PermissionDenied(m)
             | Error::Aborted(m)
             | Error::Internal(m) => f.write_str(m),
             Error::Cancelled => f.write_str("cancelled"),

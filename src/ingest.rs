@@ -10,6 +10,7 @@ use crate::codec::{RowAssembler, RowBlock, first_non_finite};
 use crate::dataset::DatasetHeader;
 use crate::error::{Error, Result};
 use crate::store::{DatasetRecord, PendingUpload, Store};
+use crate::tenant::Tenant;
 use sha2::{Digest, Sha256};
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
@@ -50,9 +51,14 @@ async fn store_blocks(
 
 impl UploadWriter {
     /// Registers a pending data set for `header`.
-    pub async fn begin(store: Store, header: DatasetHeader, max_bytes: u64) -> Result<Self> {
+    pub async fn begin(
+        store: Store,
+        tenant: &Tenant,
+        header: DatasetHeader,
+        max_bytes: u64,
+    ) -> Result<Self> {
         let cols = header.columns.len();
-        let pending = store.begin_upload(header).await?;
+        let pending = store.begin_upload(tenant, header).await?;
         let (tx, rx) = mpsc::channel(STORE_QUEUE);
         let storing = tokio::spawn(store_blocks(store.clone(), pending.id.clone(), rx));
         Ok(UploadWriter {

@@ -22,6 +22,8 @@
 //! | [`transport`] | message limits and HTTP/2 windows shared by server and clients |
 //! | [`server`] | start-up: bind, assemble services (health, reflection), graceful shutdown |
 //! | [`sim`] | the simulator client: the paper's experiments through a server, the report and plots, GP-driven control over `Learn` |
+//! | [`tenant`] | tenants and callers: whose data a request may see, and whether it may write |
+//! | [`auth`] | the token file (SHA-256 digests), the bearer-token layer that names each request's caller |
 //! | [`work`] | progress and cooperative cancellation handed to long core loops (jobs) |
 //! | [`cli`] | the `mantra` command line: `serve`, `health`, `dataset`, `align`, `model`, `job`, `sim`, `demo` |
 //!
@@ -36,6 +38,7 @@
 //! | [`robot`] | DH chains, the WAM and the Master stand-in, RNEA, controllers, tasks, joint trajectories, recording |
 
 pub mod align;
+pub mod auth;
 pub mod cli;
 pub mod codec;
 pub mod dataset;
@@ -50,6 +53,7 @@ pub mod server;
 pub mod service;
 pub mod sim;
 pub mod store;
+pub mod tenant;
 pub mod transport;
 pub mod work;
 

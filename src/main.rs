@@ -1,12 +1,11 @@
 //! The `mantra` binary: parse the command line, set up logging, run, report failures.
 
-use clap::Parser;
-use mantra::cli::{Cli, Command, run};
+use mantra::cli::{Command, parse, run};
 use std::process::ExitCode;
 
 #[tokio::main]
 async fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = parse();
     let default_level = if matches!(cli.command, Command::Serve(_)) {
         "info"
     } else {

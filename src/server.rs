@@ -2,6 +2,7 @@
 //! shutdown signal. Binding happens in [`Application::build`], so tests can ask for port 0
 //! and read the real address back before serving.
 
+use crate::auth::{AuthLayer, Authenticator, TokenTable};
 use crate::error::Error;
 use crate::proto::alignment_service_server::AlignmentServiceServer;
 use crate::proto::dataset_service_server::DatasetServiceServer;
@@ -11,10 +12,14 @@ use crate::service::{
     AlignmentService, DatasetService, JobConfig, JobHub, JobService, ModelService,
 };
 use crate::store::Store;
+use crate::transport::in_process_listener;
 use std::future::Future;
 use std::net::SocketAddr;
-use tonic::transport::Server;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
 use tonic::transport::server::TcpIncoming;
+use tonic::transport::{Identity, Server, ServerTlsConfig};
 use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
@@ -24,8 +29,13 @@ use crate::transport::{CONNECTION_WINDOW_BYTES, STREAM_WINDOW_BYTES};
 pub const DEFAULT_MAX_DATASET_BYTES: u64 = 2 << 30;
 
 /// After a shutdown signal, how long requests in flight (and open watch streams) may take
-/// before the server closes anyway.
-const DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(15);
+/// before the server closes anyway, unless configured.
+pub const DEFAULT_SHUTDOWN_GRACE: Duration = Duration::from_secs(15);
+/// HTTP/2 streams (concurrent RPCs) one connection may have open, unless configured.
+pub const DEFAULT_MAX_STREAMS_PER_CONNECTION: u32 = 64;
+/// How long one RPC's handler may run (unary, and client streams such as Upload), unless
+/// configured. Long work belongs in a job.
+pub const DEFAULT_REQUEST_TIMEOUT: Duration = Duration::from_secs(3600);
 
 /// Service names reported by the health service, besides the overall "" entry.
 const SERVICE_NAMES: &[&str] = &[
@@ -35,6 +45,13 @@ const SERVICE_NAMES: &[&str] = &[
     "mantra.v1.JobService",
 ];
 
+/// The certificate chain and private key the server presents (PEM files).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TlsFiles {
+    pub cert: PathBuf,
+    pub key: PathBuf,
+}
+
 /// How the server is configured.
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
@@ -42,9 +59,87 @@ pub struct ServerConfig {
     pub addr: String,
     /// e.g. `sqlite://mantra.db`.
     pub db_url: String,
+    /// Largest data set, in bytes (uploads, resamples and stored transforms).
     pub max_dataset_bytes: u64,
-    /// Batch jobs: workers, attempts, lease.
+    /// Largest gRPC message either way, in bytes.
+    pub max_message_bytes: usize,
+    /// Concurrent RPCs per connection (HTTP/2 streams); more are refused (UNAVAILABLE).
+    pub max_streams_per_connection: u32,
+    /// How long a handler may run; `None` for no limit.
+    pub request_timeout: Option<Duration>,
+    /// How long requests in flight may finish after a shutdown signal.
+    pub shutdown_grace: Duration,
+    /// Batch jobs: workers (the most running at once), attempts, lease, queue limit.
     pub jobs: JobConfig,
+    /// The token file; `None` runs open (every caller is the `default` tenant).
+    pub auth_tokens: Option<PathBuf>,
+    /// Serve TLS with these files.
+    pub tls: Option<TlsFiles>,
+}
+
+impl Default for ServerConfig {
+    /// Loopback on a free port, `mantra.db` in the working directory, the default limits,
+    /// open, plaintext.
+    fn default() -> Self {
+        ServerConfig {
+            addr: "127.0.0.1:0".into(),
+            db_url: "sqlite://mantra.db".into(),
+            max_dataset_bytes: DEFAULT_MAX_DATASET_BYTES,
+            max_message_bytes: MAX_MESSAGE_BYTES,
+            max_streams_per_connection: DEFAULT_MAX_STREAMS_PER_CONNECTION,
+            request_timeout: Some(DEFAULT_REQUEST_TIMEOUT),
+            shutdown_grace: DEFAULT_SHUTDOWN_GRACE,
+            jobs: JobConfig::default(),
+            auth_tokens: None,
+            tls: None,
+        }
+    }
+}
+
+impl ServerConfig {
+    /// The configuration as one log line's fields, with secrets redacted (a database
+    /// password); the token file and the key are named by path, never read out.
+    pub fn log_effective(&self) {
+        tracing::info!(
+            addr = %self.addr,
+            db = %redact_url(&self.db_url),
+            max_dataset_bytes = self.max_dataset_bytes,
+            max_message_bytes = self.max_message_bytes,
+            max_streams_per_connection = self.max_streams_per_connection,
+            request_timeout_s = self.request_timeout.map_or(0.0, |t| t.as_secs_f64()),
+            shutdown_grace_s = self.shutdown_grace.as_secs_f64(),
+            job_workers = self.jobs.workers,
+            job_attempts = self.jobs.max_attempts,
+            max_queued_jobs = self.jobs.max_queued,
+            auth_tokens = %self.auth_tokens.as_ref().map_or("none (open)".into(), |p| p.display().to_string()),
+            tls_cert = %self.tls.as_ref().map_or("none (plaintext)".into(), |t| t.cert.display().to_string()),
+            tls_key = %self.tls.as_ref().map_or("none".into(), |t| t.key.display().to_string()),
+            "effective configuration"
+        );
+    }
+}
+
+/// `scheme://user:password@host/…` with the password replaced by `***`.
+pub fn redact_url(url: &str) -> String {
+    let Some((scheme, rest)) = url.split_once("://") else {
+        return url.to_owned();
+    };
+    let (authority, tail) = match rest.find('/') {
+        Some(i) => rest.split_at(i),
+        None => (rest, ""),
+    };
+    match authority.rsplit_once('@') {
+        Some((userinfo, host)) => {
+            let user = userinfo.split_once(':').map_or(userinfo, |(u, _)| u);
+            let masked = if userinfo.contains(':') {
+                format!("{user}:***")
+            } else {
+                user.to_owned()
+            };
+            format!("{scheme}://{masked}@{host}{tail}")
+        }
+        None => url.to_owned(),
+    }
 }
 
 /// A bound, ready-to-run server.
@@ -52,13 +147,29 @@ pub struct Application {
     incoming: TcpIncoming,
     local_addr: SocketAddr,
     store: Store,
-    max_dataset_bytes: u64,
-    jobs: JobConfig,
+    config: ServerConfig,
+    auth: Authenticator,
+    tls: Option<ServerTlsConfig>,
 }
 
 impl Application {
-    /// Opens the database (running migrations) and binds the listening socket.
+    /// Opens the database (running migrations), reads the token file and the TLS files, and
+    /// binds the listening socket. Every configuration error names its setting.
     pub async fn build(config: ServerConfig) -> Result<Self, Error> {
+        check_limits(&config)?;
+        let auth = match &config.auth_tokens {
+            Some(path) => {
+                let table = TokenTable::load(path)?;
+                let (tokens, tenants) = table.summary();
+                tracing::info!(tokens, tenants, file = %path.display(), "bearer tokens loaded");
+                Authenticator::Tokens(Arc::new(table))
+            }
+            None => Authenticator::Open,
+        };
+        let tls = match &config.tls {
+            Some(files) => Some(load_tls(files)?),
+            None => None,
+        };
         let store = Store::open(&config.db_url).await?;
         let removed = store.remove_pending_uploads().await?;
         if removed > 0 {
@@ -84,8 +195,9 @@ impl Application {
             incoming,
             local_addr,
             store,
-            max_dataset_bytes: config.max_dataset_bytes,
-            jobs: config.jobs,
+            config,
+            auth,
+            tls,
         })
     }
 
@@ -93,9 +205,18 @@ impl Application {
         self.local_addr
     }
 
-    /// Serves until `shutdown` resolves; then health turns NOT_SERVING, new connections are
-    /// refused, and requests in flight finish.
+    /// Serves until `shutdown` resolves; then health turns NOT_SERVING, new connections and
+    /// new RPCs are refused, requests in flight get the grace period to finish, running jobs
+    /// go back on the queue, and the store is closed.
     pub async fn run_until(self, shutdown: impl Future<Output = ()> + Send) -> Result<(), Error> {
+        let Application {
+            incoming,
+            local_addr,
+            store,
+            config,
+            auth,
+            tls,
+        } = self;
         let (reporter, health_service) = tonic_health::server::health_reporter();
         set_health(&reporter, ServingStatus::Serving).await;
 
@@ -105,40 +226,73 @@ impl Application {
         let reflection_v1alpha = reflection_builder()
             .build_v1alpha()
             .map_err(|e| Error::Internal(format!("reflection: {e}")))?;
-        let datasets = DatasetServiceServer::new(DatasetService::new(
-            self.store.clone(),
-            self.max_dataset_bytes,
-        ))
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
-        let alignment_service = AlignmentService::new(self.store.clone(), self.max_dataset_bytes);
+        let max_message = config.max_message_bytes;
+        let datasets =
+            DatasetServiceServer::new(DatasetService::new(store.clone(), config.max_dataset_bytes))
+                .max_decoding_message_size(max_message)
+                .max_encoding_message_size(max_message);
+        let alignment_service = AlignmentService::new(store.clone(), config.max_dataset_bytes);
         let alignments = AlignmentServiceServer::new(alignment_service.clone())
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+            .max_decoding_message_size(max_message)
+            .max_encoding_message_size(max_message);
         let (models_down, models_down_rx) = tokio::sync::watch::channel(false);
-        let model_service = ModelService::new(self.store.clone(), models_down_rx);
+        let model_service = ModelService::new(store.clone(), models_down_rx);
         let models = ModelServiceServer::new(model_service.clone())
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+            .max_decoding_message_size(max_message)
+            .max_encoding_message_size(max_message);
+        // Experiment jobs run as clients of this server, over an in-process listener (no
+        // socket, no TLS, the job's tenant named by a header only this process can send).
+        let (connector, in_process_incoming) = in_process_listener();
         // Jobs run through the same services as the RPCs (one Learn-lease set, one cache).
         let hub = JobHub::new(
-            self.store.clone(),
+            store.clone(),
             alignment_service,
             model_service,
-            self.jobs.clone(),
-            self_url(self.local_addr),
+            config.jobs.clone(),
+            connector,
         );
         let (jobs_down, jobs_down_rx) = tokio::sync::watch::channel(false);
         let job_tasks = crate::service::jobs::runner::spawn(hub.clone(), jobs_down_rx);
         let jobs = JobServiceServer::new(JobService::new(hub))
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+            .max_decoding_message_size(max_message)
+            .max_encoding_message_size(max_message);
 
-        tracing::info!(addr = %self.local_addr, "mantra serving");
+        let mut builder = Server::builder();
+        if let Some(tls) = tls {
+            builder = builder
+                .tls_config(tls)
+                .map_err(|e| Error::invalid("tls_cert", format!("TLS setup failed: {e}")))?;
+        }
+        let public = tuned(builder, &config)
+            .layer(AuthLayer::new(auth))
+            .add_service(health_service)
+            .add_service(reflection_v1)
+            .add_service(reflection_v1alpha)
+            .add_service(datasets.clone())
+            .add_service(alignments.clone())
+            .add_service(models.clone())
+            .add_service(jobs.clone());
+        let (in_process_down, in_process_down_rx) = tokio::sync::oneshot::channel::<()>();
+        let in_process = tokio::spawn(
+            tuned(Server::builder(), &config)
+                .layer(AuthLayer::new(Authenticator::InProcess))
+                .add_service(datasets)
+                .add_service(alignments)
+                .add_service(models)
+                .add_service(jobs)
+                .serve_with_incoming_shutdown(in_process_incoming, async {
+                    let _ = in_process_down_rx.await;
+                }),
+        );
+
+        tracing::info!(addr = %local_addr, tls = config.tls.is_some(), "mantra serving");
         let draining = tokio::sync::Notify::new();
         let signal = async {
             shutdown.await;
-            tracing::info!("shutting down: health NOT_SERVING, draining requests");
+            tracing::info!(
+                grace_s = config.shutdown_grace.as_secs_f64(),
+                "shutting down: health NOT_SERVING, no new RPCs, draining requests"
+            );
             set_health(&reporter, ServingStatus::NotServing).await;
             // Open Learn streams persist their models and end; running jobs go back on the
             // queue (uncounted) for the next start.
@@ -146,49 +300,101 @@ impl Application {
             let _ = jobs_down.send(true);
             draining.notify_one();
         };
-        let serve = Server::builder()
-            // Find dead peers of long streams (a Learn stream holds its model).
-            .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
-            .http2_keepalive_timeout(Some(std::time::Duration::from_secs(20)))
-            .initial_stream_window_size(STREAM_WINDOW_BYTES)
-            .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
-            .add_service(health_service)
-            .add_service(reflection_v1)
-            .add_service(reflection_v1alpha)
-            .add_service(datasets)
-            .add_service(alignments)
-            .add_service(models)
-            .add_service(jobs)
-            .serve_with_incoming_shutdown(self.incoming, signal);
+        let serve = public.serve_with_incoming_shutdown(incoming, signal);
+        let grace = config.shutdown_grace;
         let served = tokio::select! {
             served = serve => served,
             () = async {
                 draining.notified().await;
-                tokio::time::sleep(DRAIN_TIMEOUT).await;
+                tokio::time::sleep(grace).await;
             } => {
-                tracing::warn!(timeout = ?DRAIN_TIMEOUT, "requests still open after the drain timeout; closing");
+                tracing::warn!(grace_s = grace.as_secs_f64(), "requests still open after the grace period; closing");
                 Ok(())
             }
         };
         // The workers have returned their jobs (or their leases will expire).
         let _ = jobs_down.send(true);
         for task in job_tasks {
-            let _ = tokio::time::timeout(DRAIN_TIMEOUT, task).await;
+            let _ = tokio::time::timeout(grace, task).await;
         }
-        self.store.close().await;
+        let _ = in_process_down.send(());
+        let _ = tokio::time::timeout(grace, in_process).await;
+        store.close().await;
+        tracing::info!("mantra stopped");
         served.map_err(|e| Error::Internal(format!("server failed: {e}")))
     }
 }
 
-/// The URL a job uses to reach this server (experiment jobs run as its client): the bound
-/// address, with an unspecified IP replaced by loopback.
-fn self_url(addr: SocketAddr) -> String {
-    let ip = match addr.ip() {
-        std::net::IpAddr::V4(ip) if ip.is_unspecified() => std::net::Ipv4Addr::LOCALHOST.into(),
-        std::net::IpAddr::V6(ip) if ip.is_unspecified() => std::net::Ipv6Addr::LOCALHOST.into(),
-        ip => ip,
+/// The HTTP/2 settings and limits shared by both listeners.
+fn tuned<L>(builder: Server<L>, config: &ServerConfig) -> Server<L> {
+    let builder = builder
+        // Find dead peers of long streams (a Learn stream holds its model).
+        .http2_keepalive_interval(Some(Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        .initial_stream_window_size(STREAM_WINDOW_BYTES)
+        .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
+        .max_concurrent_streams(config.max_streams_per_connection);
+    match config.request_timeout {
+        Some(timeout) => builder.timeout(timeout),
+        None => builder,
+    }
+}
+
+fn check_limits(config: &ServerConfig) -> Result<(), Error> {
+    if config.max_message_bytes < 1 << 20 || config.max_message_bytes > 1 << 30 {
+        return Err(Error::invalid(
+            "max_message_bytes",
+            format!(
+                "must be in 1 MiB..=1 GiB (matrices stream in messages of up to {} bytes), got {}",
+                crate::ingest::STORE_CHUNK_BYTES,
+                config.max_message_bytes
+            ),
+        ));
+    }
+    if config.max_dataset_bytes == 0 {
+        return Err(Error::invalid("max_dataset_bytes", "must be > 0"));
+    }
+    if config.max_streams_per_connection == 0 {
+        return Err(Error::invalid("max_streams_per_connection", "must be > 0"));
+    }
+    if config.request_timeout == Some(Duration::ZERO) {
+        return Err(Error::invalid(
+            "request_timeout",
+            "must be > 0 (leave it out for the default)",
+        ));
+    }
+    Ok(())
+}
+
+fn load_tls(files: &TlsFiles) -> Result<ServerTlsConfig, Error> {
+    let read = |path: &PathBuf, field: &str| {
+        std::fs::read(path)
+            .map_err(|e| Error::invalid(field, format!("cannot read {}: {e}", path.display())))
     };
-    format!("http://{}", SocketAddr::new(ip, addr.port()))
+    let cert = read(&files.cert, "tls_cert")?;
+    let key = read(&files.key, "tls_key")?;
+    if !String::from_utf8_lossy(&cert).contains("-----BEGIN CERTIFICATE-----") {
+        return Err(Error::invalid(
+            "tls_cert",
+            format!("{} holds no PEM certificate", files.cert.display()),
+        ));
+    }
+    if !String::from_utf8_lossy(&key).contains("PRIVATE KEY-----") {
+        return Err(Error::invalid(
+            "tls_key",
+            format!("{} holds no PEM private key", files.key.display()),
+        ));
+    }
+    let config = ServerTlsConfig::new().identity(Identity::from_pem(cert, key));
+    // Building the acceptor checks that the key matches and parses; fail at start, not at
+    // the first handshake.
+    Server::builder().tls_config(config.clone()).map_err(|e| {
+        Error::invalid(
+            "tls_cert",
+            format!("the certificate and key do not load: {e}"),
+        )
+    })?;
+    Ok(config)
 }
 
 fn reflection_builder() -> tonic_reflection::server::Builder<'static> {
@@ -204,30 +410,40 @@ async fn set_health(reporter: &HealthReporter, status: ServingStatus) {
     }
 }
 
-/// Resolves on Ctrl-C or SIGTERM.
-pub async fn shutdown_signal() {
-    let ctrl_c = async {
-        if let Err(e) = tokio::signal::ctrl_c().await {
-            tracing::warn!(error = %e, "cannot listen for Ctrl-C");
-            std::future::pending::<()>().await;
-        }
-    };
+/// Resolves on Ctrl-C or SIGTERM. The handlers are installed when this is called, not when
+/// the future is first polled, so a signal that arrives while the server starts up is not
+/// lost (nor does it kill the process with the default action). Call it from a runtime.
+pub fn shutdown_signal() -> impl Future<Output = ()> + Send + 'static {
     #[cfg(unix)]
-    let terminate = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        let interrupt = signal(SignalKind::interrupt());
+        let terminate = signal(SignalKind::terminate());
+        async move {
+            let wait = |s: std::io::Result<tokio::signal::unix::Signal>, name: &'static str| async move {
+                match s {
+                    Ok(mut s) => {
+                        s.recv().await;
+                    }
+                    Err(e) => {
+                        tracing::warn!(error = %e, "cannot listen for {name}");
+                        std::future::pending::<()>().await;
+                    }
+                }
+            };
+            tokio::select! {
+                () = wait(interrupt, "Ctrl-C") => {},
+                () = wait(terminate, "SIGTERM") => {},
             }
-            Err(e) => {
-                tracing::warn!(error = %e, "cannot listen for SIGTERM");
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        async {
+            if let Err(e) = tokio::signal::ctrl_c().await {
+                tracing::warn!(error = %e, "cannot listen for Ctrl-C");
                 std::future::pending::<()>().await;
             }
         }
-    };
-    #[cfg(not(unix))]
-    let terminate = std::future::pending::<()>();
-    tokio::select! {
-        () = ctrl_c => {},
-        () = terminate => {},
     }
 }

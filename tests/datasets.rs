@@ -411,7 +411,10 @@ async fn a_pending_upload_left_by_a_crash_is_removed_at_the_next_start() {
         }],
     )
     .unwrap();
-    let pending = store.begin_upload(header).await.unwrap();
+    let pending = store
+        .begin_upload(&mantra::tenant::Tenant::open(), header)
+        .await
+        .unwrap();
     store
         .append_chunk(&pending.id, 0, 0, 1, &[0u8; 8])
         .await
@@ -423,7 +426,10 @@ async fn a_pending_upload_left_by_a_crash_is_removed_at_the_next_start() {
         1,
         "opening alone keeps it"
     );
-    let (listed, _) = reopened.list_datasets(0, 10).await.unwrap();
+    let (listed, _) = reopened
+        .list_datasets(&mantra::tenant::Tenant::open(), 0, 10)
+        .await
+        .unwrap();
     assert!(listed.is_empty(), "a pending upload is never listed");
     reopened.close().await;
     // The server's start-up removes it.
@@ -431,14 +437,17 @@ async fn a_pending_upload_left_by_a_crash_is_removed_at_the_next_start() {
         addr: "127.0.0.1:0".into(),
         db_url: url.clone(),
         max_dataset_bytes: 1 << 20,
-        jobs: mantra::service::JobConfig::default(),
+        ..Default::default()
     })
     .await
     .unwrap();
     drop(app);
     let reopened = mantra::store::Store::open(&url).await.unwrap();
     assert_eq!(reopened.count_all_chunks().await.unwrap(), 0);
-    let (listed, _) = reopened.list_datasets(0, 10).await.unwrap();
+    let (listed, _) = reopened
+        .list_datasets(&mantra::tenant::Tenant::open(), 0, 10)
+        .await
+        .unwrap();
     assert!(listed.is_empty());
 }
 

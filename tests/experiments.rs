@@ -13,7 +13,7 @@ use mantra::sim::summary::CONDITION_NAMES;
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_experiment_runs_through_the_service_and_writes_a_finite_summary_and_report() {
     let app = spawn_app().await;
-    let client = Client::new(app.channel().await);
+    let client = Client::new(app.client_channel().await);
     let cfg = ExperimentConfig::quick();
     let all = [
         Experiment::InverseDynamics,

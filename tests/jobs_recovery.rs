@@ -11,48 +11,10 @@ use mantra::proto::job_service_client::JobServiceClient;
 use mantra::proto::{self, job_spec::Kind};
 use mantra::store::{ATTEMPTS_EXHAUSTED, Store};
 use std::collections::HashMap;
-use std::io::{BufRead, BufReader};
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use tonic::transport::Channel;
 
-/// The `mantra serve` binary on port 0 over `db`, with its stderr in `log`; returns the child
-/// and its URL (read from the "mantra listening on" line).
-fn serve(db: &Path, log: &Path, extra: &[&str]) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_mantra"))
-        .args(["serve", "--addr", "127.0.0.1:0", "--db"])
-        .arg(format!("sqlite://{}", db.display()))
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(log).unwrap())
-        .spawn()
-        .expect("mantra serve starts");
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .trim()
-        .strip_prefix("mantra listening on ")
-        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
-        .to_string();
-    (child, format!("http://{addr}"))
-}
-
-async fn connect(url: &str) -> Channel {
-    for _ in 0..100 {
-        if let Ok(c) = mantra::transport::client_endpoint(url)
-            .unwrap()
-            .connect()
-            .await
-        {
-            return c;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    panic!("cannot connect to {url}");
-}
+use common::{connect_url as connect, serve_binary as serve};
 
 async fn get(jobs: &mut JobServiceClient<Channel>, id: &str) -> proto::Job {
     jobs.get(proto::GetJobRequest { id: id.into() })

@@ -9,11 +9,11 @@ use crate::names::Named;
 use crate::proto::{self, alignment_service_client::AlignmentServiceClient};
 use crate::server::MAX_MESSAGE_BYTES;
 use crate::service::convert::{method_from_proto, sweep_json, sweep_note};
+use crate::transport::ClientChannel;
 use serde_json::{Value, json};
 use std::path::PathBuf;
-use tonic::transport::Channel;
 
-async fn client(opts: &ClientOpts) -> Result<AlignmentServiceClient<Channel>, CliError> {
+async fn client(opts: &ClientOpts) -> Result<AlignmentServiceClient<ClientChannel>, CliError> {
     Ok(AlignmentServiceClient::new(connect(opts).await?)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))

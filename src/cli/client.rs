@@ -6,10 +6,10 @@ use crate::proto;
 use crate::proto::dataset_service_client::DatasetServiceClient;
 use crate::server::MAX_MESSAGE_BYTES;
 use crate::service::status::code_of;
-use crate::transport::client_endpoint;
+use crate::transport::ClientChannel;
+use crate::transport::{Credentials, client_endpoint, client_tls, with_credentials};
 use std::fmt;
 use tonic::Code;
-use tonic::transport::Channel;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
@@ -78,17 +78,61 @@ where
 }
 
 /// Opens a channel to `--server`.
-pub async fn connect(opts: &ClientOpts) -> Result<Channel, CliError> {
-    let endpoint = client_endpoint(&opts.server)
+/// Opens a channel to `--server`, over TLS for an `https://` URL (trusting `--ca`), with the
+/// `--token` on every request.
+pub async fn connect(opts: &ClientOpts) -> Result<ClientChannel, CliError> {
+    let mut endpoint = client_endpoint(&opts.server)
         .map_err(|e| CliError::local(format!("--server: '{}' is not a URL: {e}", opts.server)))?;
-    endpoint.connect().await.map_err(|e| CliError {
+    let https = opts.server.starts_with("https://");
+    match (&opts.ca, https) {
+        (Some(ca), false) => {
+            return Err(CliError::local(format!(
+                "--ca {}: needs an https:// --server, got {}",
+                ca.display(),
+                opts.server
+            )));
+        }
+        (ca, true) => {
+            let pem = match ca {
+                Some(path) => Some(std::fs::read(path).map_err(|e| {
+                    CliError::local(format!("--ca: cannot read {}: {e}", path.display()))
+                })?),
+                None => None,
+            };
+            endpoint = endpoint
+                .tls_config(client_tls(pem.as_deref()))
+                .map_err(|e| CliError::local(format!("--ca: {e}")))?;
+        }
+        (None, false) => {}
+    }
+    let credentials = Credentials::bearer(opts.token.as_deref().unwrap_or(""))
+        .map_err(|e| CliError::local(format!("--token: {e}")))?;
+    let channel = endpoint.connect().await.map_err(|e| CliError {
         code: Some(Code::Unavailable),
-        message: format!("cannot connect to {}: {e}", opts.server),
-    })
+        message: format!("cannot connect to {}: {}", opts.server, error_chain(&e)),
+    })?;
+    Ok(with_credentials(channel, credentials))
+}
+
+/// An error with its causes, e.g. "transport error: invalid peer certificate: UnknownIssuer".
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(cause) = source {
+        let line = cause.to_string();
+        if !text.contains(&line) {
+            text.push_str(": ");
+            text.push_str(&line);
+        }
+        source = cause.source();
+    }
+    text
 }
 
 /// A data-set client with the message limits set explicitly.
-pub async fn dataset_client(opts: &ClientOpts) -> Result<DatasetServiceClient<Channel>, CliError> {
+pub async fn dataset_client(
+    opts: &ClientOpts,
+) -> Result<DatasetServiceClient<ClientChannel>, CliError> {
     Ok(DatasetServiceClient::new(connect(opts).await?)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))

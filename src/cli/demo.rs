@@ -7,7 +7,7 @@
 
 use super::ClientOpts;
 use super::client::{CliError, connect};
-use crate::server::{Application, DEFAULT_MAX_DATASET_BYTES, ServerConfig};
+use crate::server::{Application, ServerConfig};
 use crate::sim::client::Client;
 use crate::sim::experiments::{self, Experiment, ExperimentConfig};
 use crate::sim::report;
@@ -107,8 +107,7 @@ pub async fn demo(args: DemoArgs) -> Result<(), CliError> {
     let app = Application::build(ServerConfig {
         addr: "127.0.0.1:0".into(),
         db_url: format!("sqlite://{}", db.display()),
-        max_dataset_bytes: DEFAULT_MAX_DATASET_BYTES,
-        jobs: crate::service::JobConfig::default(),
+        ..ServerConfig::default()
     })
     .await?;
     let url = format!("http://{}", app.local_addr());
@@ -119,6 +118,8 @@ pub async fn demo(args: DemoArgs) -> Result<(), CliError> {
     }));
     let opts = ClientOpts {
         server: url,
+        token: None,
+        ca: None,
         json: args.json,
     };
     let client = Client::new(connect(&opts).await?);

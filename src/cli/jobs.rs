@@ -6,13 +6,13 @@ use crate::proto::{self, job_service_client::JobServiceClient};
 use crate::server::MAX_MESSAGE_BYTES;
 use crate::service::jobs::{state_from_proto, state_to_proto};
 use crate::store::JobState;
+use crate::transport::ClientChannel;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde_json::{Value, json};
 use std::collections::HashMap;
 use std::io::IsTerminal;
-use tonic::transport::Channel;
 
-async fn client(opts: &ClientOpts) -> Result<JobServiceClient<Channel>, CliError> {
+async fn client(opts: &ClientOpts) -> Result<JobServiceClient<ClientChannel>, CliError> {
     Ok(JobServiceClient::new(connect(opts).await?)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))

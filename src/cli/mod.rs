@@ -12,15 +12,15 @@ pub mod jobfile;
 mod jobs;
 mod models;
 mod progress;
+mod serve;
 mod sim;
 mod values;
 
 use crate::align::{Method, SignPolicy};
 use crate::gp::ModelKind;
-use crate::server::{Application, DEFAULT_MAX_DATASET_BYTES, ServerConfig, shutdown_signal};
-use crate::service::JobConfig;
 use clap::{Args, Parser, Subcommand};
 pub use client::CliError;
+pub use serve::{ServeArgs, parse};
 use std::path::PathBuf;
 
 /// mantra: alignment-based transfer learning for robot models, as a gRPC service.
@@ -33,8 +33,11 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Run the gRPC server.
-    Serve(ServeArgs),
+    /// Run the gRPC server. Every option also comes from its MANTRA_* environment variable
+    /// or a --config TOML file; flags win over the environment, which wins over the file.
+    Serve(Box<serve::ServeArgs>),
+    /// Make bearer tokens for the server's token file (--auth-tokens).
+    Token(serve::TokenCommand),
     /// Check that a server answers SERVING (exit 0) or not (exit 1).
     Health(ClientOpts),
     /// Upload, list, show, download and delete data sets.
@@ -201,25 +204,6 @@ pub enum SimAction {
     Experiment(demo::ExperimentArgs),
 }
 
-#[derive(Debug, Args)]
-pub struct ServeArgs {
-    /// Address to listen on; port 0 picks a free port.
-    #[arg(long, env = "MANTRA_ADDR", default_value = "127.0.0.1:50051")]
-    pub addr: String,
-    /// Database URL; the file is created if missing.
-    #[arg(long, env = "MANTRA_DB", default_value = "sqlite://mantra.db")]
-    pub db: String,
-    /// Largest accepted data set, in bytes (default 2 GiB).
-    #[arg(long, env = "MANTRA_MAX_DATASET_BYTES", default_value_t = DEFAULT_MAX_DATASET_BYTES)]
-    pub max_dataset_bytes: u64,
-    /// Batch jobs run at once (default: the number of cores).
-    #[arg(long, env = "MANTRA_JOB_WORKERS")]
-    pub job_workers: Option<usize>,
-    /// Attempts a job gets when servers die under it before it fails (default 3).
-    #[arg(long, env = "MANTRA_JOB_ATTEMPTS", default_value_t = 3)]
-    pub job_attempts: u32,
-}
-
 /// Options shared by every client command.
 #[derive(Debug, Clone, Args)]
 pub struct ClientOpts {
@@ -231,6 +215,13 @@ pub struct ClientOpts {
         default_value = "http://127.0.0.1:50051"
     )]
     pub server: String,
+    /// Bearer token for a server with a token file (see `mantra token new`).
+    #[arg(long, global = true, env = "MANTRA_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// PEM file of the CA (or the self-signed certificate) to trust for an https:// server;
+    /// without it, the web's public roots.
+    #[arg(long, global = true, env = "MANTRA_CA")]
+    pub ca: Option<PathBuf>,
     /// Print exactly one JSON object on stdout.
     #[arg(long, global = true)]
     pub json: bool,
@@ -432,7 +423,8 @@ pub enum AlignAction {
 /// Runs a parsed command line.
 pub async fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
-        Command::Serve(args) => serve(args).await,
+        Command::Serve(args) => serve::serve(*args).await,
+        Command::Token(cmd) => serve::token(cmd),
         Command::Health(opts) => client::health(&opts).await,
         Command::Dataset(cmd) => datasets::run(&cmd.opts, cmd.action).await,
         Command::Align(cmd) => alignments::run(&cmd.opts, cmd.action).await,
@@ -445,36 +437,4 @@ pub async fn run(cli: Cli) -> Result<(), CliError> {
         Command::Job(cmd) => jobs::run(&cmd.opts, cmd.action).await,
         Command::Demo(args) => demo::demo(args).await,
     }
-}
-
-fn job_config(workers: Option<usize>, attempts: u32) -> Result<JobConfig, CliError> {
-    let mut config = JobConfig::default();
-    if let Some(w) = workers {
-        if w == 0 || w > 256 {
-            return Err(CliError::local(format!(
-                "--job-workers: must be in 1..=256, got {w}"
-            )));
-        }
-        config.workers = w;
-    }
-    if attempts == 0 || attempts > 100 {
-        return Err(CliError::local(format!(
-            "--job-attempts: must be in 1..=100, got {attempts}"
-        )));
-    }
-    config.max_attempts = attempts;
-    Ok(config)
-}
-
-async fn serve(args: ServeArgs) -> Result<(), CliError> {
-    let app = Application::build(ServerConfig {
-        addr: args.addr,
-        db_url: args.db,
-        max_dataset_bytes: args.max_dataset_bytes,
-        jobs: job_config(args.job_workers, args.job_attempts)?,
-    })
-    .await?;
-    println!("mantra listening on {}", app.local_addr());
-    app.run_until(shutdown_signal()).await?;
-    Ok(())
 }

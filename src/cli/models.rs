@@ -8,16 +8,16 @@ use crate::names::Named;
 use crate::proto::{self, model_service_client::ModelServiceClient};
 use crate::server::MAX_MESSAGE_BYTES;
 use crate::service::convert::model_kind_from_proto;
+use crate::transport::ClientChannel;
 use serde_json::{Value, json};
 use std::io::IsTerminal;
 use std::path::Path;
-use tonic::transport::Channel;
 
 /// Rows sent per Predict request at most; fewer for wide models, so that the answer stays
 /// within half the message limit.
 const PREDICT_BATCH_ROWS: usize = 20_000;
 
-async fn client(opts: &ClientOpts) -> Result<ModelServiceClient<Channel>, CliError> {
+async fn client(opts: &ClientOpts) -> Result<ModelServiceClient<ClientChannel>, CliError> {
     Ok(ModelServiceClient::new(connect(opts).await?)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))

@@ -19,6 +19,7 @@ use crate::align::{
     self, AlignError, ConstraintParams, FitData, FitSpec, LatentDim, Method, RowSource, Side,
     SliceSource, SolverSettings, SweepParams,
 };
+use crate::auth::caller_of;
 use crate::codec::encode_f64s;
 use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn, Role};
 use crate::error::Error;
@@ -27,6 +28,7 @@ use crate::ingest::UploadWriter;
 use crate::names::Named;
 use crate::proto;
 use crate::store::{AlignmentRecord, Store, now_rfc3339};
+use crate::tenant::{Caller, Tenant};
 use crate::work::Work;
 use prost::Message;
 use std::pin::Pin;
@@ -53,6 +55,7 @@ impl AlignmentService {
     /// Validates a Sweep request and resolves its data sets and columns.
     pub(crate) async fn prepare_sweep(
         &self,
+        caller: &Caller,
         req: proto::SweepRequest,
     ) -> Result<PreparedSweep, Error> {
         match proto::AlignmentMethod::try_from(req.method) {
@@ -78,6 +81,7 @@ impl AlignmentService {
         }
         let (s, t) = resolve_pair(
             &self.store,
+            &caller.tenant,
             &req.source_dataset_id,
             &req.target_dataset_id,
             req.source_columns.as_ref(),
@@ -149,10 +153,14 @@ impl AlignmentService {
     /// upload is begun yet).
     pub(crate) async fn prepare_transform(
         &self,
+        caller: &Caller,
         req: proto::TransformRequest,
     ) -> Result<PreparedTransform, Error> {
+        if !req.store_as.is_empty() {
+            caller.require_write("Transform with store_as")?;
+        }
         let id = AlignmentId::parse(&req.alignment_id, "alignment_id")?;
-        let record = self.store.alignment(&id).await?;
+        let record = self.store.alignment(&caller.tenant, &id).await?;
         let fitted = proto::FittedAlignment::decode(&record.model[..]).map_err(corrupt)?;
         let model = model_from_proto(&fitted)?;
         let (in_side, out_side) = if req.inverse {
@@ -171,7 +179,7 @@ impl AlignmentService {
         let (input, sample_rate) = match req.input {
             Some(proto::transform_request::Input::DatasetId(raw)) => {
                 let did = DatasetId::parse(&raw, "dataset_id")?;
-                let rec = self.store.dataset(&did).await?;
+                let rec = self.store.dataset(&caller.tenant, &did).await?;
                 let select = in_side
                     .columns
                     .iter()
@@ -255,6 +263,7 @@ impl AlignmentService {
             Some(header)
         };
         Ok(PreparedTransform {
+            tenant: caller.tenant.clone(),
             model,
             input,
             out_columns,
@@ -271,6 +280,7 @@ impl AlignmentService {
         prepared: PreparedTransform,
     ) -> Result<mpsc::Receiver<Result<proto::TransformResponse, Status>>, Error> {
         let PreparedTransform {
+            tenant,
             model,
             input,
             out_columns,
@@ -279,9 +289,10 @@ impl AlignmentService {
             header,
         } = prepared;
         let mut writer = match header {
-            Some(header) => {
-                Some(UploadWriter::begin(self.store.clone(), header, self.max_dataset_bytes).await?)
-            }
+            Some(header) => Some(
+                UploadWriter::begin(self.store.clone(), &tenant, header, self.max_dataset_bytes)
+                    .await?,
+            ),
             None => None,
         };
 
@@ -411,6 +422,7 @@ impl AlignmentService {
     /// Validates a Fit request and resolves its data sets and columns (no fitting yet).
     pub(crate) async fn prepare_fit(
         &self,
+        caller: &Caller,
         req: proto::FitAlignmentRequest,
     ) -> Result<PreparedFit, Error> {
         let Some(method) = method_from_proto(req.method) else {
@@ -426,6 +438,7 @@ impl AlignmentService {
             .unwrap_or(align::SignPolicy::Skewness);
         let (s, t) = resolve_pair(
             &self.store,
+            &caller.tenant,
             &req.source_dataset_id,
             &req.target_dataset_id,
             req.source_columns.as_ref(),
@@ -447,6 +460,7 @@ impl AlignmentService {
             unequal_rows(&s, &t)?;
         }
         Ok(PreparedFit {
+            tenant: caller.tenant.clone(),
             req,
             method,
             sign_policy,
@@ -464,6 +478,7 @@ impl AlignmentService {
         work: Work,
     ) -> Result<proto::FittedAlignment, Error> {
         let PreparedFit {
+            tenant,
             req,
             method,
             sign_policy,
@@ -557,19 +572,22 @@ impl AlignmentService {
         })
         .to_string();
         self.store
-            .insert_alignment(&AlignmentRecord {
-                id: id.clone(),
-                source_id: s.record.id.to_string(),
-                source_sha256: s.record.sha256.clone(),
-                target_id: t.record.id.to_string(),
-                target_sha256: t.record.sha256.clone(),
-                method: method.name().into(),
-                latent_dim: model.j as u32,
-                train_mse: model.train_mse,
-                params_json,
-                model: fitted.encode_to_vec(),
-                created_at,
-            })
+            .insert_alignment(
+                &tenant,
+                &AlignmentRecord {
+                    id: id.clone(),
+                    source_id: s.record.id.to_string(),
+                    source_sha256: s.record.sha256.clone(),
+                    target_id: t.record.id.to_string(),
+                    target_sha256: t.record.sha256.clone(),
+                    method: method.name().into(),
+                    latent_dim: model.j as u32,
+                    train_mse: model.train_mse,
+                    params_json,
+                    model: fitted.encode_to_vec(),
+                    created_at,
+                },
+            )
             .await?;
         tracing::info!(%id, j = model.j, "alignment fitted");
         Ok(fitted)
@@ -578,6 +596,7 @@ impl AlignmentService {
 
 /// A validated Fit request with its resolved sides ([`AlignmentService::prepare_fit`]).
 pub(crate) struct PreparedFit {
+    tenant: Tenant,
     req: proto::FitAlignmentRequest,
     method: Method,
     sign_policy: align::SignPolicy,
@@ -604,6 +623,8 @@ enum Input {
 
 /// A validated Transform request ([`AlignmentService::prepare_transform`]).
 pub(crate) struct PreparedTransform {
+    /// Whose data set the output is stored as.
+    tenant: Tenant,
     model: align::AlignmentModel,
     input: Input,
     /// The output columns: the carried time column first, if any.
@@ -646,6 +667,7 @@ fn named_columns(e: AlignError, source: &[String], target: &[String]) -> AlignEr
 /// Resolves both data sets and their column selections.
 async fn resolve_pair(
     store: &Store,
+    tenant: &Tenant,
     source_id: &str,
     target_id: &str,
     source_sel: Option<&proto::ColumnSelection>,
@@ -653,8 +675,8 @@ async fn resolve_pair(
 ) -> Result<(SideMeta, SideMeta), Error> {
     let sid = DatasetId::parse(source_id, "source_dataset_id")?;
     let tid = DatasetId::parse(target_id, "target_dataset_id")?;
-    let srec = store.dataset(&sid).await?;
-    let trec = store.dataset(&tid).await?;
+    let srec = store.dataset(tenant, &sid).await?;
+    let trec = store.dataset(tenant, &tid).await?;
     let ssel = select_columns(&srec, source_sel, "source_columns")?;
     let tsel = select_columns(&trec, target_sel, "target_columns")?;
     Ok((
@@ -738,7 +760,8 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         &self,
         request: Request<proto::FitAlignmentRequest>,
     ) -> Result<Response<proto::FittedAlignment>, Status> {
-        let prepared = self.prepare_fit(request.into_inner()).await?;
+        let caller = caller_of(&request)?;
+        let prepared = self.prepare_fit(&caller, request.into_inner()).await?;
         Ok(Response::new(self.run_fit(prepared, Work::none()).await?))
     }
 
@@ -746,8 +769,9 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         &self,
         request: Request<proto::GetAlignmentRequest>,
     ) -> Result<Response<proto::FittedAlignment>, Status> {
+        let caller = caller_of(&request)?;
         let id = AlignmentId::parse(&request.get_ref().id, "id")?;
-        let record = self.store.alignment(&id).await?;
+        let record = self.store.alignment(&caller.tenant, &id).await?;
         let fitted = proto::FittedAlignment::decode(&record.model[..]).map_err(corrupt)?;
         Ok(Response::new(fitted))
     }
@@ -756,10 +780,14 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         &self,
         request: Request<proto::ListAlignmentsRequest>,
     ) -> Result<Response<proto::ListAlignmentsResponse>, Status> {
+        let caller = caller_of(&request)?;
         let req = request.into_inner();
         let size = page_size(req.page_size)?;
         let after = parse_page_token(&req.page_token)?;
-        let (records, last) = self.store.list_alignments(after, size).await?;
+        let (records, last) = self
+            .store
+            .list_alignments(&caller.tenant, after, size)
+            .await?;
         Ok(Response::new(proto::ListAlignmentsResponse {
             alignments: records.iter().map(summary).collect(),
             next_page_token: last.map(page_token).unwrap_or_default(),
@@ -770,8 +798,9 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         &self,
         request: Request<proto::DeleteAlignmentRequest>,
     ) -> Result<Response<proto::DeleteAlignmentResponse>, Status> {
+        let caller = caller_of(&request)?;
         let id = AlignmentId::parse(&request.get_ref().id, "id")?;
-        self.store.delete_alignment(&id).await?;
+        self.store.delete_alignment(&caller.tenant, &id).await?;
         Ok(Response::new(proto::DeleteAlignmentResponse {}))
     }
 
@@ -779,8 +808,9 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         &self,
         request: Request<proto::ExportAlignmentRequest>,
     ) -> Result<Response<proto::ExportAlignmentResponse>, Status> {
+        let caller = caller_of(&request)?;
         let id = AlignmentId::parse(&request.get_ref().id, "id")?;
-        let record = self.store.alignment(&id).await?;
+        let record = self.store.alignment(&caller.tenant, &id).await?;
         Ok(Response::new(proto::ExportAlignmentResponse {
             data: record.model,
         }))
@@ -792,7 +822,10 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         &self,
         request: Request<proto::TransformRequest>,
     ) -> Result<Response<Self::TransformStream>, Status> {
-        let prepared = self.prepare_transform(request.into_inner()).await?;
+        let caller = caller_of(&request)?;
+        let prepared = self
+            .prepare_transform(&caller, request.into_inner())
+            .await?;
         let rx = self.start_transform(prepared).await?;
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
@@ -801,7 +834,8 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         &self,
         request: Request<proto::SweepRequest>,
     ) -> Result<Response<proto::SweepResponse>, Status> {
-        let prepared = self.prepare_sweep(request.into_inner()).await?;
+        let caller = caller_of(&request)?;
+        let prepared = self.prepare_sweep(&caller, request.into_inner()).await?;
         Ok(Response::new(self.run_sweep(prepared, Work::none()).await?))
     }
 }

@@ -3,6 +3,7 @@
 use super::compute;
 use super::convert::{columns_from_proto, dataset_info, page_size, page_token, parse_page_token};
 use crate::align::{Grid, resample_limited};
+use crate::auth::caller_of;
 use crate::codec::{decode_f64s, encode_f64s};
 use crate::dataset::{DatasetHeader, RawColumn, Role};
 use crate::error::Error;
@@ -71,6 +72,7 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         &self,
         request: Request<Streaming<proto::UploadRequest>>,
     ) -> Result<Response<proto::DatasetInfo>, Status> {
+        let caller = caller_of(&request)?;
         let mut stream = request.into_inner();
         let header = match stream.message().await?.and_then(|m| m.kind) {
             Some(Kind::Header(h)) => h,
@@ -95,8 +97,13 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
             header.sample_rate_hz,
             columns_from_proto(header.columns)?,
         )?;
-        let mut writer =
-            UploadWriter::begin(self.store.clone(), header, self.max_dataset_bytes).await?;
+        let mut writer = UploadWriter::begin(
+            self.store.clone(),
+            &caller.tenant,
+            header,
+            self.max_dataset_bytes,
+        )
+        .await?;
         while let Some(message) = stream.message().await? {
             match message.kind {
                 Some(Kind::Data(bytes)) => writer.write(&bytes).await?,
@@ -123,8 +130,9 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         &self,
         request: Request<proto::GetDatasetRequest>,
     ) -> Result<Response<proto::DatasetInfo>, Status> {
+        let caller = caller_of(&request)?;
         let id = DatasetId::parse(&request.get_ref().id, "id")?;
-        let record = self.store.dataset(&id).await?;
+        let record = self.store.dataset(&caller.tenant, &id).await?;
         Ok(Response::new(dataset_info(&record)))
     }
 
@@ -132,10 +140,14 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         &self,
         request: Request<proto::ListDatasetsRequest>,
     ) -> Result<Response<proto::ListDatasetsResponse>, Status> {
+        let caller = caller_of(&request)?;
         let request = request.into_inner();
         let page_size = page_size(request.page_size)?;
         let after = parse_page_token(&request.page_token)?;
-        let (records, last) = self.store.list_datasets(after, page_size).await?;
+        let (records, last) = self
+            .store
+            .list_datasets(&caller.tenant, after, page_size)
+            .await?;
         Ok(Response::new(proto::ListDatasetsResponse {
             datasets: records.iter().map(dataset_info).collect(),
             next_page_token: last.map(page_token).unwrap_or_default(),
@@ -150,8 +162,9 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         &self,
         request: Request<proto::DownloadDatasetRequest>,
     ) -> Result<Response<Self::DownloadStream>, Status> {
+        let caller = caller_of(&request)?;
         let id = DatasetId::parse(&request.get_ref().id, "id")?;
-        let record = self.store.dataset(&id).await?;
+        let record = self.store.dataset(&caller.tenant, &id).await?;
         let chunks = self.store.dataset_chunks(&id).await?;
         let store = self.store.clone();
         let (tx, rx) = mpsc::channel(2);
@@ -180,9 +193,10 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         request: Request<proto::ResampleDatasetRequest>,
     ) -> Result<Response<proto::ResampleResponse>, Status> {
         use proto::resample_dataset_request::Grid as G;
+        let caller = caller_of(&request)?;
         let request = request.into_inner();
         let id = DatasetId::parse(&request.id, "id")?;
-        let record = self.store.dataset(&id).await?;
+        let record = self.store.dataset(&caller.tenant, &id).await?;
         let time_col = time_column(&record, "id")?;
         let (grid, rate) = match request.grid {
             Some(G::RateHz(r)) => {
@@ -194,7 +208,7 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
             Some(G::LikeDatasetId(raw)) => {
                 let like = self
                     .store
-                    .dataset(&DatasetId::parse(&raw, "like_dataset_id")?)
+                    .dataset(&caller.tenant, &DatasetId::parse(&raw, "like_dataset_id")?)
                     .await?;
                 let col = time_column(&like, "like_dataset_id")?;
                 let values = read_all(&self.store, &like).await?;
@@ -248,8 +262,13 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
             Ok((blocks, counts))
         })
         .await?;
-        let mut writer =
-            UploadWriter::begin(self.store.clone(), header, self.max_dataset_bytes).await?;
+        let mut writer = UploadWriter::begin(
+            self.store.clone(),
+            &caller.tenant,
+            header,
+            self.max_dataset_bytes,
+        )
+        .await?;
         for block in &blocks {
             writer.write(block).await?;
         }
@@ -269,8 +288,10 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         &self,
         request: Request<proto::ResampleCommonRequest>,
     ) -> Result<Response<proto::ResampleCommonResponse>, Status> {
+        let caller = caller_of(&request)?;
         let reply = super::resample_common::resample_common(
             &self.store,
+            &caller.tenant,
             self.max_dataset_bytes,
             request.into_inner(),
         )
@@ -282,8 +303,9 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         &self,
         request: Request<proto::DeleteDatasetRequest>,
     ) -> Result<Response<proto::DeleteDatasetResponse>, Status> {
+        let caller = caller_of(&request)?;
         let id = DatasetId::parse(&request.get_ref().id, "id")?;
-        self.store.delete_dataset(&id).await?;
+        self.store.delete_dataset(&caller.tenant, &id).await?;
         tracing::info!(%id, "data set deleted");
         Ok(Response::new(proto::DeleteDatasetResponse {}))
     }

@@ -19,6 +19,6 @@ pub use alignment::AlignmentService;
 pub use alignment_codec::model_from_proto;
 pub use convert::select_columns;
 pub use dataset::DatasetService;
-pub use jobs::{JobConfig, JobHub, JobService};
+pub use jobs::{DEFAULT_MAX_QUEUED_JOBS, JobConfig, JobHub, JobService};
 pub use model::ModelService;
 pub use model_codec::{fitted_to_proto as model_to_proto, model_from_proto as gp_model_from_proto};

@@ -17,6 +17,7 @@ use crate::ids::DatasetId;
 use crate::ingest::{STORE_CHUNK_BYTES, UploadWriter};
 use crate::proto;
 use crate::store::{DatasetRecord, Store};
+use crate::tenant::Tenant;
 
 /// Fewest grid points accepted: the not-a-knot spline's own minimum, so that the outputs can be
 /// resampled again.
@@ -69,8 +70,15 @@ struct Side {
 }
 
 impl Side {
-    async fn load(store: &Store, raw_id: &str, field: &'static str) -> Result<Self, Error> {
-        let record = store.dataset(&DatasetId::parse(raw_id, field)?).await?;
+    async fn load(
+        store: &Store,
+        tenant: &Tenant,
+        raw_id: &str,
+        field: &'static str,
+    ) -> Result<Self, Error> {
+        let record = store
+            .dataset(tenant, &DatasetId::parse(raw_id, field)?)
+            .await?;
         let time_col = time_column(&record, field)?;
         let values = read_all(store, &record).await?;
         Ok(Side {
@@ -206,12 +214,13 @@ fn compute(a: &Side, b: &Side, rate: Rate, max_values: u64) -> Result<Common, Er
 /// Stores row-major `values` under `header`, atomically (published only when complete).
 pub(super) async fn store_values(
     store: &Store,
+    tenant: &Tenant,
     header: DatasetHeader,
     values: &[f64],
     cols: usize,
     max_dataset_bytes: u64,
 ) -> Result<DatasetRecord, Error> {
-    let mut writer = UploadWriter::begin(store.clone(), header, max_dataset_bytes).await?;
+    let mut writer = UploadWriter::begin(store.clone(), tenant, header, max_dataset_bytes).await?;
     let rows_per_block = (STORE_CHUNK_BYTES / (8 * cols.max(1))).max(1);
     for block in values.chunks(rows_per_block * cols.max(1)) {
         writer.write(&encode_f64s(block)).await?;
@@ -229,6 +238,7 @@ fn loss(r: &Resampled) -> proto::ResampleLoss {
 /// The whole request: validate, load, compute on the pool, store both or neither.
 pub(super) async fn resample_common(
     store: &Store,
+    tenant: &Tenant,
     max_dataset_bytes: u64,
     request: proto::ResampleCommonRequest,
 ) -> Result<proto::ResampleCommonResponse, Error> {
@@ -236,8 +246,14 @@ pub(super) async fn resample_common(
     // Ids and names are checked before any data is read.
     DatasetId::parse(&request.first_dataset_id, "first_dataset_id")?;
     DatasetId::parse(&request.second_dataset_id, "second_dataset_id")?;
-    let a = Side::load(store, &request.first_dataset_id, "first_dataset_id").await?;
-    let b = Side::load(store, &request.second_dataset_id, "second_dataset_id").await?;
+    let a = Side::load(store, tenant, &request.first_dataset_id, "first_dataset_id").await?;
+    let b = Side::load(
+        store,
+        tenant,
+        &request.second_dataset_id,
+        "second_dataset_id",
+    )
+    .await?;
     // Validated with a placeholder rate (the real one may come from the data).
     a.header(&request.first_name, "first_name", 0.0)?;
     b.header(&request.second_name, "second_name", 0.0)?;
@@ -253,6 +269,7 @@ pub(super) async fn resample_common(
     let common = common?;
     let first = store_values(
         store,
+        tenant,
         a.header(&request.first_name, "first_name", common.rate)?,
         &common.first.data,
         common.first.cols,
@@ -263,6 +280,7 @@ pub(super) async fn resample_common(
         Ok(header) => {
             store_values(
                 store,
+                tenant,
                 header,
                 &common.second.data,
                 common.second.cols,
@@ -275,7 +293,7 @@ pub(super) async fn resample_common(
     let second = match second {
         Ok(s) => s,
         Err(e) => {
-            if let Err(undo) = store.delete_dataset(&first.id).await {
+            if let Err(undo) = store.delete_dataset(tenant, &first.id).await {
                 tracing::error!(id = %first.id, error = %undo, "could not remove the first half of a failed common resample");
             }
             return Err(e);

@@ -10,6 +10,7 @@ pub fn code_of(error: &Error) -> Code {
         Error::NotFound { .. } => Code::NotFound,
         Error::FailedPrecondition(_) => Code::FailedPrecondition,
         Error::ResourceExhausted(_) => Code::ResourceExhausted,
+        Error::PermissionDenied(_) => Code::PermissionDenied,
         Error::Aborted(_) => Code::Aborted,
         Error::Internal(_) => Code::Internal,
         Error::Cancelled => Code::Cancelled,

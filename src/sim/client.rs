@@ -11,10 +11,10 @@ use crate::proto::{
 };
 use crate::robot::Recording;
 use crate::service::convert::column_to_proto;
+use crate::transport::ClientChannel;
 use crate::transport::MAX_MESSAGE_BYTES;
 use std::fmt;
 use tonic::Status;
-use tonic::transport::Channel;
 
 /// Why an experiment step failed: the server refused a call, or its answer was unusable.
 #[derive(Debug)]
@@ -110,31 +110,31 @@ impl From<&Recording> for Table {
 /// One channel to the server, with a client per service.
 #[derive(Clone)]
 pub struct Client {
-    channel: Channel,
+    channel: ClientChannel,
 }
 
 impl Client {
-    pub fn new(channel: Channel) -> Self {
+    pub fn new(channel: ClientChannel) -> Self {
         Client { channel }
     }
 
-    pub fn channel(&self) -> Channel {
+    pub fn channel(&self) -> ClientChannel {
         self.channel.clone()
     }
 
-    fn datasets(&self) -> DatasetServiceClient<Channel> {
+    fn datasets(&self) -> DatasetServiceClient<ClientChannel> {
         DatasetServiceClient::new(self.channel.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES)
     }
 
-    pub fn alignments(&self) -> AlignmentServiceClient<Channel> {
+    pub fn alignments(&self) -> AlignmentServiceClient<ClientChannel> {
         AlignmentServiceClient::new(self.channel.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES)
     }
 
-    pub fn models(&self) -> ModelServiceClient<Channel> {
+    pub fn models(&self) -> ModelServiceClient<ClientChannel> {
         ModelServiceClient::new(self.channel.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES)

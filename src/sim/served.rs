@@ -34,6 +34,7 @@
 use crate::codec::{decode_f64s, encode_f64s};
 use crate::proto::{self, model_service_client::ModelServiceClient};
 use crate::robot::{self, Chain, ForwardModel, RecordConfig, Recording, RobotError, Task};
+use crate::transport::ClientChannel;
 use crate::transport::MAX_MESSAGE_BYTES;
 use std::cell::{Cell, RefCell};
 use std::fmt;
@@ -41,7 +42,6 @@ use std::time::Instant;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Status;
-use tonic::transport::Channel;
 
 /// Round trips of a served-model recording.
 #[derive(Clone, Debug, PartialEq)]
@@ -125,7 +125,7 @@ pub fn check_model_columns(info: &proto::ModelInfo, n: usize) -> Result<(), Serv
 /// measured sample is learned online. Dynamics, limits and the recorded end effector are the
 /// chain's. The simulation runs on a blocking thread, `progress` is called there.
 pub async fn record_with_served_model(
-    channel: Channel,
+    channel: ClientChannel,
     model_id: &str,
     chain: &Chain,
     task: &Task,

@@ -4,6 +4,7 @@
 use super::{Store, db_error};
 use crate::error::{Error, Result};
 use crate::ids::AlignmentId;
+use crate::tenant::Tenant;
 use sqlx::Row;
 use sqlx::sqlite::SqliteRow;
 
@@ -62,13 +63,14 @@ macro_rules! select_alignments {
 }
 
 impl Store {
-    /// Stores a fitted alignment.
-    pub async fn insert_alignment(&self, record: &AlignmentRecord) -> Result<()> {
+    /// Stores a fitted alignment of `tenant`.
+    pub async fn insert_alignment(&self, tenant: &Tenant, record: &AlignmentRecord) -> Result<()> {
         sqlx::query(
-            "INSERT INTO alignments (id, source_id, source_sha256, target_id, target_sha256, method, \
-             latent_dim, train_mse, params_json, model, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO alignments (id, tenant, source_id, source_sha256, target_id, target_sha256, method, \
+             latent_dim, train_mse, params_json, model, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(record.id.as_str())
+        .bind(tenant.as_str())
         .bind(&record.source_id)
         .bind(&record.source_sha256)
         .bind(&record.target_id)
@@ -85,9 +87,11 @@ impl Store {
         Ok(())
     }
 
-    pub async fn alignment(&self, id: &AlignmentId) -> Result<AlignmentRecord> {
-        let row = sqlx::query(select_alignments!("WHERE id = ?"))
+    /// One alignment of `tenant` (another tenant's is not found).
+    pub async fn alignment(&self, tenant: &Tenant, id: &AlignmentId) -> Result<AlignmentRecord> {
+        let row = sqlx::query(select_alignments!("WHERE id = ? AND tenant = ?"))
             .bind(id.as_str())
+            .bind(tenant.as_str())
             .fetch_optional(&self.pool)
             .await
             .map_err(db_error("get alignment"))?
@@ -99,15 +103,19 @@ impl Store {
     /// position of the last one if more may follow.
     pub async fn list_alignments(
         &self,
+        tenant: &Tenant,
         after: i64,
         limit: u32,
     ) -> Result<(Vec<AlignmentRecord>, Option<i64>)> {
-        let rows = sqlx::query(select_alignments!("WHERE seq > ? ORDER BY seq LIMIT ?"))
-            .bind(after)
-            .bind(i64::from(limit) + 1)
-            .fetch_all(&self.pool)
-            .await
-            .map_err(db_error("list alignments"))?;
+        let rows = sqlx::query(select_alignments!(
+            "WHERE tenant = ? AND seq > ? ORDER BY seq LIMIT ?"
+        ))
+        .bind(tenant.as_str())
+        .bind(after)
+        .bind(i64::from(limit) + 1)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(db_error("list alignments"))?;
         let more = rows.len() > limit as usize;
         let mut records = Vec::new();
         let mut last = after;
@@ -118,9 +126,10 @@ impl Store {
         Ok((records, more.then_some(last)))
     }
 
-    pub async fn delete_alignment(&self, id: &AlignmentId) -> Result<()> {
-        let done = sqlx::query("DELETE FROM alignments WHERE id = ?")
+    pub async fn delete_alignment(&self, tenant: &Tenant, id: &AlignmentId) -> Result<()> {
+        let done = sqlx::query("DELETE FROM alignments WHERE id = ? AND tenant = ?")
             .bind(id.as_str())
+            .bind(tenant.as_str())
             .execute(&self.pool)
             .await
             .map_err(db_error("delete alignment"))?;

@@ -7,6 +7,7 @@ use super::{Store, db_error, now_rfc3339};
 use crate::dataset::{ColumnSpec, DatasetHeader};
 use crate::error::{Error, Result};
 use crate::ids::DatasetId;
+use crate::tenant::Tenant;
 use sqlx::Row;
 use sqlx::sqlite::SqliteRow;
 
@@ -78,17 +79,22 @@ fn record_from_row(row: &SqliteRow) -> Result<DatasetRecord> {
 }
 
 impl Store {
-    /// Registers a new, invisible data set.
-    pub async fn begin_upload(&self, header: DatasetHeader) -> Result<PendingUpload> {
+    /// Registers a new, invisible data set of `tenant`.
+    pub async fn begin_upload(
+        &self,
+        tenant: &Tenant,
+        header: DatasetHeader,
+    ) -> Result<PendingUpload> {
         let id = DatasetId::generate();
         let created_at = now_rfc3339();
         let columns_json = serde_json::to_string(&header.columns)
             .map_err(|e| Error::Internal(format!("cannot encode columns: {e}")))?;
         sqlx::query(
-            "INSERT INTO datasets (id, state, name, robot, sample_rate_hz, rows, cols, columns_json, byte_size, sha256, created_at) \
-             VALUES (?, 'pending', ?, ?, ?, 0, ?, ?, 0, '', ?)",
+            "INSERT INTO datasets (id, tenant, state, name, robot, sample_rate_hz, rows, cols, columns_json, byte_size, sha256, created_at) \
+             VALUES (?, ?, 'pending', ?, ?, ?, 0, ?, ?, 0, '', ?)",
         )
         .bind(id.as_str())
+        .bind(tenant.as_str())
         .bind(&header.name)
         .bind(&header.robot)
         .bind(header.sample_rate_hz)
@@ -203,10 +209,11 @@ impl Store {
         Ok(done.rows_affected())
     }
 
-    /// Metadata of a published data set.
-    pub async fn dataset(&self, id: &DatasetId) -> Result<DatasetRecord> {
-        let row = sqlx::query(select_ready!("AND id = ?"))
+    /// Metadata of a published data set of `tenant` (another tenant's is not found).
+    pub async fn dataset(&self, tenant: &Tenant, id: &DatasetId) -> Result<DatasetRecord> {
+        let row = sqlx::query(select_ready!("AND id = ? AND tenant = ?"))
             .bind(id.as_str())
+            .bind(tenant.as_str())
             .fetch_optional(&self.pool)
             .await
             .map_err(db_error("get data set"))?
@@ -214,19 +221,23 @@ impl Store {
         record_from_row(&row)
     }
 
-    /// A page of published data sets, oldest first, after the position `after` (0 = start).
-    /// Returns the records and the position of the last one if more may follow.
+    /// A page of `tenant`'s published data sets, oldest first, after the position `after`
+    /// (0 = start). Returns the records and the position of the last one if more may follow.
     pub async fn list_datasets(
         &self,
+        tenant: &Tenant,
         after: i64,
         limit: u32,
     ) -> Result<(Vec<DatasetRecord>, Option<i64>)> {
-        let rows = sqlx::query(select_ready!("AND seq > ? ORDER BY seq LIMIT ?"))
-            .bind(after)
-            .bind(i64::from(limit) + 1)
-            .fetch_all(&self.pool)
-            .await
-            .map_err(db_error("list data sets"))?;
+        let rows = sqlx::query(select_ready!(
+            "AND tenant = ? AND seq > ? ORDER BY seq LIMIT ?"
+        ))
+        .bind(tenant.as_str())
+        .bind(after)
+        .bind(i64::from(limit) + 1)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(db_error("list data sets"))?;
         let more = rows.len() > limit as usize;
         let mut records = Vec::with_capacity(rows.len().min(limit as usize));
         let mut last = after;
@@ -237,7 +248,8 @@ impl Store {
         Ok((records, more.then_some(last)))
     }
 
-    /// Where each chunk of a published data set sits, in row order.
+    /// Where each chunk of a data set sits, in row order. By id alone: call it only for a
+    /// data set the caller's tenant was checked to own ([`Store::dataset`]).
     pub async fn dataset_chunks(&self, id: &DatasetId) -> Result<Vec<ChunkRef>> {
         let rows = sqlx::query(
             "SELECT chunk, row_start, row_count FROM dataset_chunks WHERE dataset_id = ? ORDER BY chunk",
@@ -272,13 +284,15 @@ impl Store {
             .ok_or_else(|| Error::Aborted(format!("data set {id} was deleted during the read")))
     }
 
-    /// Deletes a published data set and its chunks.
-    pub async fn delete_dataset(&self, id: &DatasetId) -> Result<()> {
-        let done = sqlx::query("DELETE FROM datasets WHERE id = ? AND state = 'ready'")
-            .bind(id.as_str())
-            .execute(&self.pool)
-            .await
-            .map_err(db_error("delete data set"))?;
+    /// Deletes a published data set of `tenant` and its chunks.
+    pub async fn delete_dataset(&self, tenant: &Tenant, id: &DatasetId) -> Result<()> {
+        let done =
+            sqlx::query("DELETE FROM datasets WHERE id = ? AND tenant = ? AND state = 'ready'")
+                .bind(id.as_str())
+                .bind(tenant.as_str())
+                .execute(&self.pool)
+                .await
+                .map_err(db_error("delete data set"))?;
         if done.rows_affected() == 0 {
             return Err(Error::not_found("data set", id.as_str()));
         }

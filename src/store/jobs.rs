@@ -15,6 +15,7 @@
 use super::{Store, db_error};
 use crate::error::{Error, Result};
 use crate::ids::JobId;
+use crate::tenant::Tenant;
 use sqlx::sqlite::SqliteRow;
 use sqlx::{AssertSqlSafe, Row};
 use std::fmt;
@@ -108,6 +109,8 @@ pub struct ClaimedJob {
     pub id: String,
     pub kind: String,
     pub spec: Vec<u8>,
+    /// Whose job it is: it runs with this tenant's data.
+    pub tenant: Tenant,
     /// This attempt's number (1 for the first).
     pub attempt: u32,
     pub max_attempts: u32,
@@ -241,19 +244,25 @@ fn record(row: &SqliteRow) -> Result<JobRecord> {
 }
 
 impl Store {
-    /// Stores `jobs`, all queued, in one transaction (all or none).
-    pub async fn insert_jobs(&self, jobs: &[NewJob], created_at: &str) -> Result<()> {
+    /// Stores `jobs` of `tenant`, all queued, in one transaction (all or none).
+    pub async fn insert_jobs(
+        &self,
+        tenant: &Tenant,
+        jobs: &[NewJob],
+        created_at: &str,
+    ) -> Result<()> {
         let mut tx = self.pool.begin().await.map_err(db_error("begin"))?;
         for job in jobs {
             sqlx::query(
-                "INSERT INTO jobs (id, kind, spec, state, max_attempts, message, created_at) \
-                 VALUES ($1, $2, $3, 'queued', $4, 'queued', $5)",
+                "INSERT INTO jobs (id, kind, spec, state, max_attempts, message, created_at, tenant) \
+                 VALUES ($1, $2, $3, 'queued', $4, 'queued', $5, $6)",
             )
             .bind(job.id.as_str())
             .bind(&job.kind)
             .bind(&job.spec)
             .bind(i64::from(job.max_attempts))
             .bind(created_at)
+            .bind(tenant.as_str())
             .execute(&mut *tx)
             .await
             .map_err(db_error("store job"))?;
@@ -262,12 +271,23 @@ impl Store {
         Ok(())
     }
 
-    /// One job.
-    pub async fn job(&self, id: &JobId) -> Result<JobRecord> {
+    /// How many jobs (of every tenant) are in `state`.
+    pub async fn count_jobs_in_state(&self, state: JobState) -> Result<u64> {
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = $1")
+            .bind(state.as_str())
+            .fetch_one(&self.pool)
+            .await
+            .map_err(db_error("count jobs"))?;
+        Ok(n as u64)
+    }
+
+    /// One job of `tenant` (another tenant's is not found).
+    pub async fn job(&self, tenant: &Tenant, id: &JobId) -> Result<JobRecord> {
         let row = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {COLUMNS} FROM jobs WHERE id = $1"
+            "SELECT {COLUMNS} FROM jobs WHERE id = $1 AND tenant = $2"
         )))
         .bind(id.as_str())
+        .bind(tenant.as_str())
         .fetch_optional(&self.pool)
         .await
         .map_err(db_error("get job"))?
@@ -275,18 +295,18 @@ impl Store {
         record(&row)
     }
 
-    /// The jobs among `ids` that exist, in no particular order, without their specs (`spec`
-    /// is empty: what watchers and lists need).
-    pub async fn jobs_by_ids(&self, ids: &[String]) -> Result<Vec<JobRecord>> {
+    /// The jobs of `tenant` among `ids` that exist, in no particular order, without their
+    /// specs (`spec` is empty: what watchers and lists need).
+    pub async fn jobs_by_ids(&self, tenant: &Tenant, ids: &[String]) -> Result<Vec<JobRecord>> {
         let mut out = Vec::with_capacity(ids.len());
         // A bounded IN list per statement (SQLite allows 32 766 parameters; PostgreSQL 65 535).
         for batch in ids.chunks(500) {
-            let marks: Vec<String> = (1..=batch.len()).map(|i| format!("${i}")).collect();
+            let marks: Vec<String> = (2..=batch.len() + 1).map(|i| format!("${i}")).collect();
             let sql = format!(
-                "SELECT {COLUMNS_NO_SPEC} FROM jobs WHERE id IN ({})",
+                "SELECT {COLUMNS_NO_SPEC} FROM jobs WHERE tenant = $1 AND id IN ({})",
                 marks.join(", ")
             );
-            let mut q = sqlx::query(AssertSqlSafe(sql));
+            let mut q = sqlx::query(AssertSqlSafe(sql)).bind(tenant.as_str());
             for id in batch {
                 q = q.bind(id);
             }
@@ -305,20 +325,24 @@ impl Store {
     /// optionally in one state; with the last one's sequence number when more may follow.
     pub async fn list_jobs(
         &self,
+        tenant: &Tenant,
         state: Option<JobState>,
         after: i64,
         limit: u32,
     ) -> Result<(Vec<JobRecord>, Option<i64>)> {
         let rows = match state {
             Some(s) => sqlx::query(AssertSqlSafe(format!(
-                "SELECT {COLUMNS_NO_SPEC} FROM jobs WHERE state = $1 AND seq > $2 ORDER BY seq LIMIT $3"
+                "SELECT {COLUMNS_NO_SPEC} FROM jobs WHERE tenant = $1 AND state = $2 AND seq > $3 \
+                 ORDER BY seq LIMIT $4"
             )))
+            .bind(tenant.as_str())
             .bind(s.as_str())
             .bind(after)
             .bind(i64::from(limit) + 1),
             None => sqlx::query(AssertSqlSafe(format!(
-                "SELECT {COLUMNS_NO_SPEC} FROM jobs WHERE seq > $1 ORDER BY seq LIMIT $2"
+                "SELECT {COLUMNS_NO_SPEC} FROM jobs WHERE tenant = $1 AND seq > $2 ORDER BY seq LIMIT $3"
             )))
+            .bind(tenant.as_str())
             .bind(after)
             .bind(i64::from(limit) + 1),
         }
@@ -353,7 +377,7 @@ impl Store {
              message = 'started', cancel_requested = 0, revision = revision + 1 \
              WHERE seq = (SELECT seq FROM jobs WHERE state = 'queued' ORDER BY seq LIMIT 1) \
              AND state = 'queued' \
-             RETURNING id, kind, spec, attempts, max_attempts",
+             RETURNING id, kind, spec, attempts, max_attempts, tenant",
         )
         .bind(owner)
         .bind(now_ms + lease_ms)
@@ -369,6 +393,12 @@ impl Store {
             id: row.try_get("id").map_err(db_error("id"))?,
             kind: row.try_get("kind").map_err(db_error("kind"))?,
             spec: row.try_get("spec").map_err(db_error("spec"))?,
+            tenant: Tenant::parse(
+                &row.try_get::<String, _>("tenant")
+                    .map_err(db_error("tenant"))?,
+                "tenant",
+            )
+            .map_err(|e| Error::Internal(format!("stored job: {e}")))?,
             attempt: row
                 .try_get::<i64, _>("attempts")
                 .map_err(db_error("attempts"))? as u32,
@@ -519,18 +549,24 @@ impl Store {
 
     /// Cancels a queued job at once, or flags a running one for its worker.
     /// NOT_FOUND for an unknown id; FAILED_PRECONDITION once the job has ended.
-    pub async fn cancel_job(&self, id: &JobId, now: &str) -> Result<CancelRequest> {
+    pub async fn cancel_job(
+        &self,
+        tenant: &Tenant,
+        id: &JobId,
+        now: &str,
+    ) -> Result<CancelRequest> {
         let row = sqlx::query(
             "UPDATE jobs SET \
              state = CASE WHEN state = 'queued' THEN 'cancelled' ELSE state END, \
              message = CASE WHEN state = 'queued' THEN 'cancelled' ELSE 'cancelling' END, \
              finished_at = CASE WHEN state = 'queued' THEN $1 ELSE finished_at END, \
              cancel_requested = 1, revision = revision + 1 \
-             WHERE id = $2 AND state IN ('queued', 'running') \
+             WHERE id = $2 AND tenant = $3 AND state IN ('queued', 'running') \
              RETURNING state",
         )
         .bind(now)
         .bind(id.as_str())
+        .bind(tenant.as_str())
         .fetch_optional(&self.pool)
         .await
         .map_err(db_error("cancel job"))?;
@@ -544,7 +580,7 @@ impl Store {
                 })
             }
             None => {
-                let job = self.job(id).await?;
+                let job = self.job(tenant, id).await?;
                 Err(Error::FailedPrecondition(format!(
                     "job {id} is already {}; only queued and running jobs can be cancelled",
                     job.state
@@ -670,6 +706,8 @@ pub(crate) fn now_ms() -> i64 {
 
 #[cfg(test)]
 mod tests {
+    /// The tenant of these tests' jobs.
+    static T: std::sync::LazyLock<Tenant> = std::sync::LazyLock::new(Tenant::open);
     use super::*;
 
     async fn store() -> (tempfile::TempDir, Store) {
@@ -700,7 +738,7 @@ mod tests {
     async fn jobs_are_claimed_oldest_first_and_once() {
         let (_dir, store) = store().await;
         let jobs: Vec<NewJob> = (0..3).map(|_| new_job("sweep", 3)).collect();
-        store.insert_jobs(&jobs, "t").await.unwrap();
+        store.insert_jobs(&T, &jobs, "t").await.unwrap();
         let mut claimed = Vec::new();
         while let Some(j) = store.claim_job("w", 1000, 500, "t").await.unwrap() {
             claimed.push(j.id);
@@ -708,7 +746,7 @@ mod tests {
         let want: Vec<String> = jobs.iter().map(|j| j.id.to_string()).collect();
         assert_eq!(claimed, want);
         let (running, _) = store
-            .list_jobs(Some(JobState::Running), 0, 10)
+            .list_jobs(&T, Some(JobState::Running), 0, 10)
             .await
             .unwrap();
         assert_eq!(running.len(), 3);
@@ -718,7 +756,7 @@ mod tests {
     async fn concurrent_claimers_never_share_a_job() {
         let (_dir, store) = store().await;
         let jobs: Vec<NewJob> = (0..60).map(|_| new_job("fit_alignment", 3)).collect();
-        store.insert_jobs(&jobs, "t").await.unwrap();
+        store.insert_jobs(&T, &jobs, "t").await.unwrap();
         let mut tasks = Vec::new();
         for w in 0..6 {
             let store = store.clone();
@@ -746,7 +784,7 @@ mod tests {
         let (_dir, store) = store().await;
         let job = new_job("train_model", 3);
         store
-            .insert_jobs(std::slice::from_ref(&job), "t")
+            .insert_jobs(&T, std::slice::from_ref(&job), "t")
             .await
             .unwrap();
         let claimed = store.claim_job("a", 0, 100, "t").await.unwrap().unwrap();
@@ -783,7 +821,7 @@ mod tests {
                 .await
                 .unwrap()
         );
-        let r = store.job(&job.id).await.unwrap();
+        let r = store.job(&T, &job.id).await.unwrap();
         assert_eq!(r.state, JobState::Finished);
         assert_eq!(r.result_id.as_deref(), Some("gp_x"));
         assert_eq!((r.progress, r.attempts), (1.0, 1));
@@ -795,7 +833,7 @@ mod tests {
                 .await
                 .unwrap()
         );
-        let err = store.cancel_job(&job.id, "t").await.unwrap_err();
+        let err = store.cancel_job(&T, &job.id, "t").await.unwrap_err();
         assert!(matches!(err, Error::FailedPrecondition(_)), "{err:?}");
         let attempts = store.job_attempts().await.unwrap();
         assert_eq!(attempts.len(), 1);
@@ -808,7 +846,7 @@ mod tests {
         let (_dir, store) = store().await;
         let job = new_job("sweep", 2);
         store
-            .insert_jobs(std::slice::from_ref(&job), "t")
+            .insert_jobs(&T, std::slice::from_ref(&job), "t")
             .await
             .unwrap();
         let first = store.claim_job("a", 0, 100, "t").await.unwrap().unwrap();
@@ -841,7 +879,7 @@ mod tests {
         );
         let moved = store.requeue_expired_jobs(i64::MAX, "t").await.unwrap();
         assert_eq!(moved.failed, vec![job.id.to_string()]);
-        let r = store.job(&job.id).await.unwrap();
+        let r = store.job(&T, &job.id).await.unwrap();
         assert_eq!(r.state, JobState::Failed);
         assert_eq!(r.error.as_deref(), Some(ATTEMPTS_EXHAUSTED));
         assert_eq!(r.error_code.as_deref(), Some("ABORTED"));
@@ -853,18 +891,21 @@ mod tests {
         let (_dir, store) = store().await;
         let (a, b) = (new_job("sweep", 3), new_job("sweep", 3));
         store
-            .insert_jobs(&[a.clone(), b.clone()], "t")
+            .insert_jobs(&T, &[a.clone(), b.clone()], "t")
             .await
             .unwrap();
         let running = store.claim_job("w", 0, 1000, "t").await.unwrap().unwrap();
         assert_eq!(running.id, a.id.to_string());
         assert_eq!(
-            store.cancel_job(&b.id, "t").await.unwrap(),
+            store.cancel_job(&T, &b.id, "t").await.unwrap(),
             CancelRequest::Cancelled
         );
-        assert_eq!(store.job(&b.id).await.unwrap().state, JobState::Cancelled);
         assert_eq!(
-            store.cancel_job(&a.id, "t").await.unwrap(),
+            store.job(&T, &b.id).await.unwrap().state,
+            JobState::Cancelled
+        );
+        assert_eq!(
+            store.cancel_job(&T, &a.id, "t").await.unwrap(),
             CancelRequest::Requested
         );
         assert_eq!(
@@ -881,7 +922,7 @@ mod tests {
         assert_eq!(moved.cancelled, vec![a.id.to_string()]);
         let missing = JobId::generate();
         assert!(matches!(
-            store.cancel_job(&missing, "t").await.unwrap_err(),
+            store.cancel_job(&T, &missing, "t").await.unwrap_err(),
             Error::NotFound { .. }
         ));
     }
@@ -891,12 +932,12 @@ mod tests {
         let (_dir, store) = store().await;
         let job = new_job("experiment", 1);
         store
-            .insert_jobs(std::slice::from_ref(&job), "t")
+            .insert_jobs(&T, std::slice::from_ref(&job), "t")
             .await
             .unwrap();
         let claimed = store.claim_job("w", 0, 1000, "t").await.unwrap().unwrap();
         assert!(store.release_job(lease(&claimed, "w"), 5).await.unwrap());
-        let r = store.job(&job.id).await.unwrap();
+        let r = store.job(&T, &job.id).await.unwrap();
         assert_eq!((r.state, r.attempts), (JobState::Queued, 0));
         let again = store.claim_job("w", 10, 1000, "t").await.unwrap().unwrap();
         assert_eq!(again.attempt, 1);
@@ -906,22 +947,25 @@ mod tests {
     async fn lists_page_by_state() {
         let (_dir, store) = store().await;
         let jobs: Vec<NewJob> = (0..5).map(|_| new_job("sweep", 3)).collect();
-        store.insert_jobs(&jobs, "t").await.unwrap();
+        store.insert_jobs(&T, &jobs, "t").await.unwrap();
         store.claim_job("w", 0, 1000, "t").await.unwrap().unwrap();
-        let (page, next) = store.list_jobs(Some(JobState::Queued), 0, 3).await.unwrap();
+        let (page, next) = store
+            .list_jobs(&T, Some(JobState::Queued), 0, 3)
+            .await
+            .unwrap();
         assert_eq!(page.len(), 3);
         let (rest, end) = store
-            .list_jobs(Some(JobState::Queued), next.unwrap(), 3)
+            .list_jobs(&T, Some(JobState::Queued), next.unwrap(), 3)
             .await
             .unwrap();
         assert_eq!((rest.len(), end), (1, None));
         let (running, _) = store
-            .list_jobs(Some(JobState::Running), 0, 10)
+            .list_jobs(&T, Some(JobState::Running), 0, 10)
             .await
             .unwrap();
         assert_eq!(running[0].id, jobs[0].id.to_string());
         let by_ids = store
-            .jobs_by_ids(&[jobs[1].id.to_string(), "job_missing".into()])
+            .jobs_by_ids(&T, &[jobs[1].id.to_string(), "job_missing".into()])
             .await
             .unwrap();
         assert_eq!(by_ids.len(), 1);

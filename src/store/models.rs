@@ -4,6 +4,7 @@
 use super::{Store, db_error};
 use crate::error::{Error, Result};
 use crate::ids::ModelId;
+use crate::tenant::Tenant;
 use sqlx::Row;
 
 /// One stored model; `info` is the encoded `mantra.v1.ModelInfo`, `model` the encoded
@@ -21,13 +22,14 @@ pub struct ModelRecord {
 }
 
 impl Store {
-    /// Stores a newly trained model.
-    pub async fn insert_model(&self, record: &ModelRecord) -> Result<()> {
+    /// Stores a newly trained model of `tenant`.
+    pub async fn insert_model(&self, tenant: &Tenant, record: &ModelRecord) -> Result<()> {
         sqlx::query(
-            "INSERT INTO models (id, kind, version, info, model, created_at, updated_at) \
-             VALUES (?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO models (id, tenant, kind, version, info, model, created_at, updated_at) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(record.id.as_str())
+        .bind(tenant.as_str())
         .bind(&record.kind)
         .bind(record.version as i64)
         .bind(&record.info)
@@ -40,12 +42,14 @@ impl Store {
         Ok(())
     }
 
-    /// A model with its state.
-    pub async fn model(&self, id: &ModelId) -> Result<ModelRecord> {
+    /// A model of `tenant` with its state (another tenant's is not found).
+    pub async fn model(&self, tenant: &Tenant, id: &ModelId) -> Result<ModelRecord> {
         let row = sqlx::query(
-            "SELECT id, kind, version, info, model, created_at, updated_at FROM models WHERE id = ?",
+            "SELECT id, kind, version, info, model, created_at, updated_at FROM models \
+             WHERE id = ? AND tenant = ?",
         )
         .bind(id.as_str())
+        .bind(tenant.as_str())
         .fetch_optional(&self.pool)
         .await
         .map_err(db_error("get model"))?
@@ -64,20 +68,23 @@ impl Store {
     }
 
     /// The stored version of a model (what the Predict cache is checked against).
-    pub async fn model_version(&self, id: &ModelId) -> Result<u64> {
-        let version: i64 = sqlx::query_scalar("SELECT version FROM models WHERE id = ?")
-            .bind(id.as_str())
-            .fetch_optional(&self.pool)
-            .await
-            .map_err(db_error("get model version"))?
-            .ok_or_else(|| Error::not_found("model", id.as_str()))?;
+    pub async fn model_version(&self, tenant: &Tenant, id: &ModelId) -> Result<u64> {
+        let version: i64 =
+            sqlx::query_scalar("SELECT version FROM models WHERE id = ? AND tenant = ?")
+                .bind(id.as_str())
+                .bind(tenant.as_str())
+                .fetch_optional(&self.pool)
+                .await
+                .map_err(db_error("get model version"))?
+                .ok_or_else(|| Error::not_found("model", id.as_str()))?;
         Ok(version as u64)
     }
 
     /// Just the encoded `ModelInfo` of a model.
-    pub async fn model_info(&self, id: &ModelId) -> Result<Vec<u8>> {
-        sqlx::query_scalar("SELECT info FROM models WHERE id = ?")
+    pub async fn model_info(&self, tenant: &Tenant, id: &ModelId) -> Result<Vec<u8>> {
+        sqlx::query_scalar("SELECT info FROM models WHERE id = ? AND tenant = ?")
             .bind(id.as_str())
+            .bind(tenant.as_str())
             .fetch_optional(&self.pool)
             .await
             .map_err(db_error("get model"))?
@@ -88,15 +95,19 @@ impl Store {
     /// returns the position of the last one if more may follow.
     pub async fn list_model_infos(
         &self,
+        tenant: &Tenant,
         after: i64,
         limit: u32,
     ) -> Result<(Vec<Vec<u8>>, Option<i64>)> {
-        let rows = sqlx::query("SELECT seq, info FROM models WHERE seq > ? ORDER BY seq LIMIT ?")
-            .bind(after)
-            .bind(i64::from(limit) + 1)
-            .fetch_all(&self.pool)
-            .await
-            .map_err(db_error("list models"))?;
+        let rows = sqlx::query(
+            "SELECT seq, info FROM models WHERE tenant = ? AND seq > ? ORDER BY seq LIMIT ?",
+        )
+        .bind(tenant.as_str())
+        .bind(after)
+        .bind(i64::from(limit) + 1)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(db_error("list models"))?;
         let more = rows.len() > limit as usize;
         let mut infos = Vec::new();
         let mut last = after;
@@ -112,6 +123,7 @@ impl Store {
     /// stored one, is ignored. NOT_FOUND if the model was deleted meanwhile.
     pub async fn update_model(
         &self,
+        tenant: &Tenant,
         id: &ModelId,
         version: u64,
         info: &[u8],
@@ -120,27 +132,29 @@ impl Store {
     ) -> Result<()> {
         let done = sqlx::query(
             "UPDATE models SET version = ?, info = ?, model = ?, updated_at = ? \
-             WHERE id = ? AND version < ?",
+             WHERE id = ? AND tenant = ? AND version < ?",
         )
         .bind(version as i64)
         .bind(info)
         .bind(model)
         .bind(updated_at)
         .bind(id.as_str())
+        .bind(tenant.as_str())
         .bind(version as i64)
         .execute(&self.pool)
         .await
         .map_err(db_error("update model"))?;
         if done.rows_affected() == 0 {
             // Either deleted or already at this version or newer.
-            self.model_version(id).await?;
+            self.model_version(tenant, id).await?;
         }
         Ok(())
     }
 
-    pub async fn delete_model(&self, id: &ModelId) -> Result<()> {
-        let done = sqlx::query("DELETE FROM models WHERE id = ?")
+    pub async fn delete_model(&self, tenant: &Tenant, id: &ModelId) -> Result<()> {
+        let done = sqlx::query("DELETE FROM models WHERE id = ? AND tenant = ?")
             .bind(id.as_str())
+            .bind(tenant.as_str())
             .execute(&self.pool)
             .await
             .map_err(db_error("delete model"))?;

@@ -23,8 +23,7 @@ pub struct TestApp {
     pub url: String,
     pub db_url: String,
     dir: TempDir,
-    max_dataset_bytes: u64,
-    jobs: JobConfig,
+    config: ServerConfig,
     shutdown: Option<oneshot::Sender<()>>,
     server: Option<JoinHandle<()>>,
 }
@@ -34,26 +33,30 @@ pub async fn spawn_app() -> TestApp {
 }
 
 pub async fn spawn_app_with_limit(max_dataset_bytes: u64) -> TestApp {
+    spawn_app_with_config(|c| c.max_dataset_bytes = max_dataset_bytes).await
+}
+
+/// A server on a fresh database, configured by `configure` (which must leave `addr` and
+/// `db_url` alone).
+pub async fn spawn_app_with_config(configure: impl FnOnce(&mut ServerConfig)) -> TestApp {
     let dir = tempfile::tempdir().expect("temp dir");
-    start(dir, max_dataset_bytes, JobConfig::default()).await
+    let mut config = ServerConfig::default();
+    configure(&mut config);
+    start(dir, config).await
 }
 
 /// A server whose job system is configured by `jobs`.
 pub async fn spawn_app_with_jobs(jobs: JobConfig) -> TestApp {
-    let dir = tempfile::tempdir().expect("temp dir");
-    start(dir, DEFAULT_MAX_DATASET_BYTES, jobs).await
+    spawn_app_with_config(|c| c.jobs = jobs).await
 }
 
-async fn start(dir: TempDir, max_dataset_bytes: u64, jobs: JobConfig) -> TestApp {
+async fn start(dir: TempDir, mut config: ServerConfig) -> TestApp {
     let db_url = format!("sqlite://{}", dir.path().join("mantra.db").display());
-    let app = Application::build(ServerConfig {
-        addr: "127.0.0.1:0".into(),
-        db_url: db_url.clone(),
-        max_dataset_bytes,
-        jobs: jobs.clone(),
-    })
-    .await
-    .expect("server builds");
+    config.addr = "127.0.0.1:0".into();
+    config.db_url = db_url.clone();
+    let app = Application::build(config.clone())
+        .await
+        .expect("server builds");
     let addr = app.local_addr();
     let (tx, rx) = oneshot::channel::<()>();
     let server = tokio::spawn(async move {
@@ -68,8 +71,7 @@ async fn start(dir: TempDir, max_dataset_bytes: u64, jobs: JobConfig) -> TestApp
         url: format!("http://{addr}"),
         db_url,
         dir,
-        max_dataset_bytes,
-        jobs,
+        config,
         shutdown: Some(tx),
         server: Some(server),
     }
@@ -82,6 +84,14 @@ impl TestApp {
             .connect()
             .await
             .expect("connects")
+    }
+
+    /// A channel with (empty) credentials, as the simulator client takes.
+    pub async fn client_channel(&self) -> mantra::transport::ClientChannel {
+        mantra::transport::with_credentials(
+            self.channel().await,
+            mantra::transport::Credentials::none(),
+        )
     }
 
     pub async fn datasets(&self) -> DatasetServiceClient<Channel> {
@@ -108,11 +118,11 @@ impl TestApp {
 
     /// Stops the server gracefully and waits for it.
     pub async fn stop(self) -> (TempDir, u64) {
-        let (dir, limit, _) = self.stop_keeping_config().await;
-        (dir, limit)
+        let (dir, config) = self.stop_keeping_config().await;
+        (dir, config.max_dataset_bytes)
     }
 
-    async fn stop_keeping_config(mut self) -> (TempDir, u64, JobConfig) {
+    async fn stop_keeping_config(mut self) -> (TempDir, ServerConfig) {
         if let Some(tx) = self.shutdown.take() {
             let _ = tx.send(());
         }
@@ -120,13 +130,13 @@ impl TestApp {
             server.await.expect("server task");
         }
         let dir = std::mem::replace(&mut self.dir, tempfile::tempdir().unwrap());
-        (dir, self.max_dataset_bytes, self.jobs.clone())
+        (dir, self.config.clone())
     }
 
     /// Stops the server and starts a new one on the same database.
     pub async fn restart(self) -> TestApp {
-        let (dir, limit, jobs) = self.stop_keeping_config().await;
-        start(dir, limit, jobs).await
+        let (dir, config) = self.stop_keeping_config().await;
+        start(dir, config).await
     }
 
     pub async fn jobs(&self) -> JobServiceClient<Channel> {
@@ -303,4 +313,77 @@ pub fn write_csv(path: &std::path::Path, names: &[&str], rows: &[Vec<f64>]) {
         text += &(cells.join(",") + "\n");
     }
     std::fs::write(path, &text).unwrap();
+}
+
+/// The `mantra serve` binary on port 0 over the SQLite file `db`, with its stderr in `log`
+/// and `extra` flags; returns the child and its URL (read from the "mantra listening on"
+/// line, so the server is bound when this returns).
+pub fn serve_binary(
+    db: &std::path::Path,
+    log: &std::path::Path,
+    extra: &[&str],
+) -> (std::process::Child, String) {
+    use std::io::{BufRead, BufReader};
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_mantra"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--db"])
+        .arg(format!("sqlite://{}", db.display()))
+        .args(extra)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::fs::File::create(log).unwrap())
+        .spawn()
+        .expect("mantra serve starts");
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .trim()
+        .strip_prefix("mantra listening on ")
+        .unwrap_or_else(|| {
+            panic!(
+                "unexpected first line {line:?}; log: {}",
+                std::fs::read_to_string(log).unwrap_or_default()
+            )
+        })
+        .to_string();
+    (child, format!("http://{addr}"))
+}
+
+/// A channel to `url`, retrying for up to 5 s.
+pub async fn connect_url(url: &str) -> Channel {
+    for _ in 0..100 {
+        if let Ok(c) = mantra::transport::client_endpoint(url)
+            .unwrap()
+            .connect()
+            .await
+        {
+            return c;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("cannot connect to {url}");
+}
+
+/// Sends SIGTERM to a child process.
+pub fn sigterm(child: &std::process::Child) {
+    let status = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .expect("kill runs");
+    assert!(status.success(), "kill -TERM failed");
+}
+
+/// Waits up to `limit` for a child to exit.
+pub fn wait_exit(child: &mut std::process::Child, limit: Duration) -> std::process::ExitStatus {
+    let deadline = std::time::Instant::now() + limit;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("the server did not exit within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }

@@ -17,10 +17,12 @@ pub mod watch;
 use super::convert::{page_size, page_token, parse_page_token};
 use super::status::code_name;
 use super::{AlignmentService, ModelService};
+use crate::auth::caller_of;
 use crate::error::Error;
 use crate::ids::JobId;
 use crate::proto;
 use crate::store::{CancelRequest, JobRecord, JobState, NewJob, Store, now_rfc3339};
+use crate::transport::InProcessConnector;
 use crate::work::Work;
 use prost::Message;
 use std::collections::HashMap;
@@ -45,7 +47,13 @@ pub struct JobConfig {
     pub lease: Duration,
     /// How often a running job's lease is renewed and its progress stored.
     pub heartbeat: Duration,
+    /// Most jobs queued at once (all tenants); a Submit that would pass it is
+    /// RESOURCE_EXHAUSTED, so the queue cannot grow without bound.
+    pub max_queued: u64,
 }
+
+/// Queued jobs allowed at once, unless configured.
+pub const DEFAULT_MAX_QUEUED_JOBS: u64 = 100_000;
 
 impl Default for JobConfig {
     fn default() -> Self {
@@ -54,6 +62,7 @@ impl Default for JobConfig {
             max_attempts: 3,
             lease: Duration::from_secs(15),
             heartbeat: Duration::from_secs(1),
+            max_queued: DEFAULT_MAX_QUEUED_JOBS,
         }
     }
 }
@@ -64,8 +73,8 @@ pub struct JobHub {
     pub(crate) alignments: AlignmentService,
     pub(crate) models: ModelService,
     pub(crate) config: JobConfig,
-    /// This server's gRPC URL, for experiment jobs (which run as a client of the server).
-    pub(crate) self_url: String,
+    /// Experiment jobs run as clients of this server, through its in-process listener.
+    pub(crate) connector: InProcessConnector,
     /// Names this process's workers in leases (`<prefix>/<n>`).
     pub(crate) owner_prefix: String,
     /// Wakes idle workers when jobs are queued.
@@ -82,7 +91,7 @@ impl JobHub {
         alignments: AlignmentService,
         models: ModelService,
         config: JobConfig,
-        self_url: String,
+        connector: InProcessConnector,
     ) -> Arc<JobHub> {
         let (changes, _) = broadcast::channel(4096);
         Arc::new(JobHub {
@@ -90,7 +99,7 @@ impl JobHub {
             alignments,
             models,
             config,
-            self_url,
+            connector,
             owner_prefix: format!("srv_{:016x}", rand::random::<u64>()),
             wake: Notify::new(),
             changes,
@@ -194,6 +203,7 @@ impl proto::job_service_server::JobService for JobService {
         &self,
         request: Request<proto::SubmitJobsRequest>,
     ) -> Result<Response<proto::SubmitJobsResponse>, Status> {
+        let caller = caller_of(&request)?;
         let specs = request.into_inner().jobs;
         if specs.is_empty() || specs.len() > MAX_JOBS_PER_REQUEST {
             return Err(Error::invalid(
@@ -202,9 +212,18 @@ impl proto::job_service_server::JobService for JobService {
             )
             .into());
         }
+        let queued = self.hub.store.count_jobs_in_state(JobState::Queued).await?;
+        if queued + specs.len() as u64 > self.hub.config.max_queued {
+            return Err(Error::ResourceExhausted(format!(
+                "the queue holds {queued} jobs and takes at most {}; submit again when it \
+                 has drained (or raise --max-queued-jobs)",
+                self.hub.config.max_queued
+            ))
+            .into());
+        }
         let mut new_jobs = Vec::with_capacity(specs.len());
         for (index, spec) in specs.iter().enumerate() {
-            let kind = spec::validate(&self.hub, spec)
+            let kind = spec::validate(&self.hub, &caller, spec)
                 .await
                 .map_err(|e| at_index(index, spec, e))?;
             new_jobs.push(NewJob {
@@ -215,10 +234,13 @@ impl proto::job_service_server::JobService for JobService {
             });
         }
         let created_at = now_rfc3339();
-        self.hub.store.insert_jobs(&new_jobs, &created_at).await?;
+        self.hub
+            .store
+            .insert_jobs(&caller.tenant, &new_jobs, &created_at)
+            .await?;
         self.hub.wake.notify_waiters();
         let ids: Vec<String> = new_jobs.iter().map(|j| j.id.to_string()).collect();
-        let mut stored = self.hub.store.jobs_by_ids(&ids).await?;
+        let mut stored = self.hub.store.jobs_by_ids(&caller.tenant, &ids).await?;
         let order: HashMap<&str, usize> = ids
             .iter()
             .enumerate()
@@ -245,8 +267,9 @@ impl proto::job_service_server::JobService for JobService {
         &self,
         request: Request<proto::GetJobRequest>,
     ) -> Result<Response<proto::Job>, Status> {
+        let caller = caller_of(&request)?;
         let id = JobId::parse(&request.get_ref().id, "id")?;
-        let record = self.hub.store.job(&id).await?;
+        let record = self.hub.store.job(&caller.tenant, &id).await?;
         Ok(Response::new(job_to_proto(&record, true)))
     }
 
@@ -254,11 +277,16 @@ impl proto::job_service_server::JobService for JobService {
         &self,
         request: Request<proto::ListJobsRequest>,
     ) -> Result<Response<proto::ListJobsResponse>, Status> {
+        let caller = caller_of(&request)?;
         let req = request.into_inner();
         let state = state_from_proto(req.state)?;
         let size = page_size(req.page_size)?;
         let after = parse_page_token(&req.page_token)?;
-        let (records, last) = self.hub.store.list_jobs(state, after, size).await?;
+        let (records, last) = self
+            .hub
+            .store
+            .list_jobs(&caller.tenant, state, after, size)
+            .await?;
         Ok(Response::new(proto::ListJobsResponse {
             jobs: records.iter().map(|r| job_to_proto(r, false)).collect(),
             next_page_token: last.map(page_token).unwrap_or_default(),
@@ -271,7 +299,9 @@ impl proto::job_service_server::JobService for JobService {
         &self,
         request: Request<proto::WatchJobsRequest>,
     ) -> Result<Response<Self::WatchStream>, Status> {
-        let stream = watch::watch(self.hub.clone(), request.into_inner().ids).await?;
+        let caller = caller_of(&request)?;
+        let stream =
+            watch::watch(self.hub.clone(), caller.tenant, request.into_inner().ids).await?;
         Ok(Response::new(Box::pin(stream)))
     }
 
@@ -279,8 +309,13 @@ impl proto::job_service_server::JobService for JobService {
         &self,
         request: Request<proto::CancelJobRequest>,
     ) -> Result<Response<proto::Job>, Status> {
+        let caller = caller_of(&request)?;
         let id = JobId::parse(&request.get_ref().id, "id")?;
-        let outcome = self.hub.store.cancel_job(&id, &now_rfc3339()).await?;
+        let outcome = self
+            .hub
+            .store
+            .cancel_job(&caller.tenant, &id, &now_rfc3339())
+            .await?;
         if outcome == CancelRequest::Requested
             && let Some(work) = self.hub.running().get(id.as_str())
         {
@@ -288,7 +323,7 @@ impl proto::job_service_server::JobService for JobService {
         }
         self.hub.changed(id.as_str());
         tracing::info!(%id, ?outcome, "job cancel");
-        let record = self.hub.store.job(&id).await?;
+        let record = self.hub.store.job(&caller.tenant, &id).await?;
         Ok(Response::new(job_to_proto(&record, false)))
     }
 }

@@ -22,6 +22,7 @@ use super::{JobHub, failure_of};
 use crate::error::Error;
 use crate::proto;
 use crate::store::{ClaimedJob, Heartbeat, JobOutcome, Lease, now_ms, now_rfc3339};
+use crate::tenant::Caller;
 use crate::work::Work;
 use prost::Message;
 use std::sync::Arc;
@@ -113,11 +114,16 @@ async fn run_claimed(
         let hub = hub.clone();
         let work = work.clone();
         let spec = job.spec.clone();
+        // A job runs with its tenant's data; its submitter could write (Submit writes).
+        let caller = Caller {
+            tenant: job.tenant.clone(),
+            read_only: false,
+        };
         async move {
             let spec = proto::JobSpec::decode(&spec[..]).map_err(|e| {
                 Status::internal(format!("the stored job spec does not decode: {e}"))
             })?;
-            spec::execute(&hub, spec, work).await
+            spec::execute(&hub, &caller, spec, work).await
         }
     };
     tokio::pin!(exec);

@@ -11,7 +11,7 @@ use crate::proto::{self, job_spec::Kind};
 use crate::service::convert::sweep_json;
 use crate::sim::client::{Client, ExperimentError};
 use crate::sim::experiments::{self, Experiment, ExperimentConfig};
-use crate::transport::client_endpoint;
+use crate::tenant::Caller;
 use crate::work::Work;
 use tonic::Status;
 
@@ -78,21 +78,25 @@ fn check_transform(req: &proto::TransformRequest) -> Result<(), Error> {
 
 /// Checks a spec as its RPC would before doing any work (parameters, ids, columns); its
 /// kind's name.
-pub async fn validate(hub: &JobHub, spec: &proto::JobSpec) -> Result<&'static str, Error> {
+pub async fn validate(
+    hub: &JobHub,
+    caller: &Caller,
+    spec: &proto::JobSpec,
+) -> Result<&'static str, Error> {
     let kind = kind_name(spec)?;
     match spec.kind.clone() {
         Some(Kind::FitAlignment(req)) => {
-            hub.alignments.prepare_fit(req).await?;
+            hub.alignments.prepare_fit(caller, req).await?;
         }
         Some(Kind::Sweep(req)) => {
-            hub.alignments.prepare_sweep(req).await?;
+            hub.alignments.prepare_sweep(caller, req).await?;
         }
         Some(Kind::Transform(req)) => {
             check_transform(&req)?;
-            hub.alignments.prepare_transform(req).await?;
+            hub.alignments.prepare_transform(caller, req).await?;
         }
         Some(Kind::TrainModel(req)) => {
-            hub.models.prepare_train(req).await?;
+            hub.models.prepare_train(caller, req).await?;
         }
         Some(Kind::Experiment(job)) => {
             experiment_of(&job)?;
@@ -135,12 +139,18 @@ pub fn field_holding(spec: &proto::JobSpec, id: &str) -> String {
         .unwrap_or_else(|| "id".into())
 }
 
-/// Runs a spec, reporting to `work`. A cancelled run ends with code CANCELLED.
-pub async fn execute(hub: &JobHub, spec: proto::JobSpec, work: Work) -> Result<JobOutput, Status> {
+/// Runs a spec for `caller` (the job's tenant), reporting to `work`. A cancelled run ends
+/// with code CANCELLED.
+pub async fn execute(
+    hub: &JobHub,
+    caller: &Caller,
+    spec: proto::JobSpec,
+    work: Work,
+) -> Result<JobOutput, Status> {
     match spec.kind {
         Some(Kind::FitAlignment(req)) => {
             work.report(0.0, "resolving the data sets");
-            let prepared = hub.alignments.prepare_fit(req).await?;
+            let prepared = hub.alignments.prepare_fit(caller, req).await?;
             let fitted = hub.alignments.run_fit(prepared, work).await?;
             Ok(JobOutput {
                 result_id: Some(fitted.id),
@@ -149,7 +159,7 @@ pub async fn execute(hub: &JobHub, spec: proto::JobSpec, work: Work) -> Result<J
         }
         Some(Kind::Sweep(req)) => {
             work.report(0.0, "resolving the data sets");
-            let prepared = hub.alignments.prepare_sweep(req).await?;
+            let prepared = hub.alignments.prepare_sweep(caller, req).await?;
             let response = hub.alignments.run_sweep(prepared, work).await?;
             Ok(JobOutput {
                 result_id: None,
@@ -158,18 +168,18 @@ pub async fn execute(hub: &JobHub, spec: proto::JobSpec, work: Work) -> Result<J
         }
         Some(Kind::Transform(req)) => {
             check_transform(&req)?;
-            transform(hub, req, work).await
+            transform(hub, caller, req, work).await
         }
         Some(Kind::TrainModel(req)) => {
             work.report(0.0, "resolving the data sets");
-            let prepared = hub.models.prepare_train(req).await?;
+            let prepared = hub.models.prepare_train(caller, req).await?;
             let info = hub.models.run_train(prepared, work).await?;
             Ok(JobOutput {
                 result_id: Some(info.id),
                 result_json: None,
             })
         }
-        Some(Kind::Experiment(job)) => experiment(hub, &job, work).await,
+        Some(Kind::Experiment(job)) => experiment(hub, caller, &job, work).await,
         None => Err(Error::invalid("kind", "missing").into()),
     }
 }
@@ -179,10 +189,11 @@ pub async fn execute(hub: &JobHub, spec: proto::JobSpec, work: Work) -> Result<J
 /// its next chunk, and the unfinished upload is removed.
 async fn transform(
     hub: &JobHub,
+    caller: &Caller,
     req: proto::TransformRequest,
     work: Work,
 ) -> Result<JobOutput, Status> {
-    let prepared = hub.alignments.prepare_transform(req).await?;
+    let prepared = hub.alignments.prepare_transform(caller, req).await?;
     let total = prepared.input_rows();
     let mut rx = hub.alignments.start_transform(prepared).await?;
     let mut rows = 0u64;
@@ -216,6 +227,7 @@ async fn transform(
 /// it; the result is its summary (what `--json` prints, without the files).
 async fn experiment(
     hub: &JobHub,
+    caller: &Caller,
     job: &proto::ExperimentJob,
     work: Work,
 ) -> Result<JobOutput, Status> {
@@ -225,12 +237,8 @@ async fn experiment(
     } else {
         ExperimentConfig::full()
     };
-    let channel = client_endpoint(&hub.self_url)
-        .map_err(|e| Status::internal(format!("bad self address {}: {e}", hub.self_url)))?
-        .connect()
-        .await
-        .map_err(|e| Status::unavailable(format!("cannot reach this server: {e}")))?;
-    let client = Client::new(channel);
+    // As the job's tenant, whatever the public listener's address, TLS and tokens.
+    let client = Client::new(hub.connector.connect(&caller.tenant).await?);
     let input = experiments::run_with(&client, &cfg, &[which], work)
         .await
         .map_err(|e| match e {

@@ -10,6 +10,7 @@ use crate::error::Error;
 use crate::ids::JobId;
 use crate::proto::{self, JobEventType};
 use crate::store::{JobRecord, JobState};
+use crate::tenant::Tenant;
 use std::collections::{HashMap, HashSet};
 use std::sync::Arc;
 use std::time::Duration;
@@ -79,12 +80,13 @@ fn parse_ids(raw: Vec<String>) -> Result<Vec<String>, Error> {
 /// Validates the ids (every one must exist: NOT_FOUND otherwise) and starts the stream.
 pub async fn watch(
     hub: Arc<JobHub>,
+    tenant: Tenant,
     raw_ids: Vec<String>,
 ) -> Result<ReceiverStream<Result<proto::JobEvent, Status>>, Error> {
     let ids = parse_ids(raw_ids)?;
     // Subscribe before the first read, so no change falls between the two.
     let mut changes = hub.changes.subscribe();
-    let first = hub.store.jobs_by_ids(&ids).await?;
+    let first = hub.store.jobs_by_ids(&tenant, &ids).await?;
     if first.len() < ids.len() {
         let found: HashSet<&str> = first.iter().map(|r| r.id.as_str()).collect();
         let missing = ids.iter().find(|id| !found.contains(id.as_str()));
@@ -166,7 +168,7 @@ pub async fn watch(
             } else {
                 open.into_iter().filter(|id| dirty.contains(id)).collect()
             };
-            current = match hub.store.jobs_by_ids(&to_read).await {
+            current = match hub.store.jobs_by_ids(&tenant, &to_read).await {
                 Ok(mut records) => {
                     records.sort_by_key(|r| order[&r.id]);
                     records

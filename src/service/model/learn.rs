@@ -107,6 +107,8 @@ pub(super) fn learn_exact(
 /// One Learn stream's model and bookkeeping.
 pub(super) struct LearnSession {
     pub(super) store: Store,
+    /// The model's tenant.
+    pub(super) tenant: crate::tenant::Tenant,
     pub(super) id: ModelId,
     pub(super) info: proto::ModelInfo,
     /// `None` only while a blocking step holds it.
@@ -226,6 +228,7 @@ impl LearnSession {
         self.model = Some(model);
         self.store
             .update_model(
+                &self.tenant,
                 &self.id,
                 self.info.version,
                 &info,

@@ -23,12 +23,14 @@ use super::model_codec::{
 };
 use super::sources::StoredRows;
 use crate::align::Side;
+use crate::auth::caller_of;
 use crate::error::Error;
 use crate::gp::{GpModel, ModelKind};
 use crate::ids::ModelId;
 use crate::names::Named;
 use crate::proto;
 use crate::store::{ModelRecord, Store, now_rfc3339};
+use crate::tenant::{Caller, Tenant};
 use crate::work::Work;
 use cache::{Decoded, ModelCache};
 use learn::{LearnLease, LearnSession};
@@ -84,6 +86,7 @@ const INLINE_WORK: usize = 10_000_000;
 
 /// A validated Train request with its resolved data sets ([`ModelService::prepare_train`]).
 pub(crate) struct PreparedTrain {
+    tenant: Tenant,
     req: proto::TrainModelRequest,
     plan: TrainPlan,
     sets: plan::TrainingSets,
@@ -115,12 +118,13 @@ impl ModelService {
     }
 
     /// The stored version of `id`, decoded (from the cache when it holds that version).
-    async fn load(&self, id: &ModelId) -> Result<Decoded, Error> {
-        let stored_version = self.store.model_version(id).await?;
+    /// The tenant check is the version lookup, before the cache (which is keyed by id).
+    async fn load(&self, tenant: &Tenant, id: &ModelId) -> Result<Decoded, Error> {
+        let stored_version = self.store.model_version(tenant, id).await?;
         if let Some(hit) = self.cache.get(id.as_str(), stored_version) {
             return Ok(hit);
         }
-        let record = self.store.model(id).await?;
+        let record = self.store.model(tenant, id).await?;
         let version = record.version;
         let decoded = compute::try_run("model decode", move || decode(&record)).await?;
         let decoded = Arc::new(decoded);
@@ -131,10 +135,11 @@ impl ModelService {
     /// Validates a Train request and resolves its data sets and columns (no training yet).
     pub(crate) async fn prepare_train(
         &self,
+        caller: &Caller,
         req: proto::TrainModelRequest,
     ) -> Result<PreparedTrain, Error> {
         let plan = TrainPlan::from_request(&req)?;
-        let sets = resolve_training_sets(&self.store, &req).await?;
+        let sets = resolve_training_sets(&self.store, &caller.tenant, &req).await?;
         let (n_in, n_out) = (sets.inputs.len(), sets.outputs.len());
         plan.check_encoded_size(n_in, n_out)?;
         let given = plan
@@ -157,6 +162,7 @@ impl ModelService {
             ));
         }
         Ok(PreparedTrain {
+            tenant: caller.tenant.clone(),
             req,
             plan,
             sets,
@@ -173,6 +179,7 @@ impl ModelService {
         work: Work,
     ) -> Result<proto::ModelInfo, Error> {
         let PreparedTrain {
+            tenant,
             req,
             plan,
             sets,
@@ -229,15 +236,18 @@ impl ModelService {
         })
         .await?;
         self.store
-            .insert_model(&ModelRecord {
-                id: id.clone(),
-                kind: plan.kind.name().into(),
-                version: 0,
-                info: info_bytes,
-                model: model_bytes,
-                created_at: now.clone(),
-                updated_at: now,
-            })
+            .insert_model(
+                &tenant,
+                &ModelRecord {
+                    id: id.clone(),
+                    kind: plan.kind.name().into(),
+                    version: 0,
+                    info: info_bytes,
+                    model: model_bytes,
+                    created_at: now.clone(),
+                    updated_at: now,
+                },
+            )
             .await?;
         tracing::info!(%id, seconds = info.train_seconds, nmse = ?info.train_nmse, "model trained");
         Ok(info)
@@ -285,7 +295,8 @@ impl proto::model_service_server::ModelService for ModelService {
         &self,
         request: Request<proto::TrainModelRequest>,
     ) -> Result<Response<proto::ModelInfo>, Status> {
-        let prepared = self.prepare_train(request.into_inner()).await?;
+        let caller = caller_of(&request)?;
+        let prepared = self.prepare_train(&caller, request.into_inner()).await?;
         Ok(Response::new(self.run_train(prepared, Work::none()).await?))
     }
 
@@ -293,9 +304,10 @@ impl proto::model_service_server::ModelService for ModelService {
         &self,
         request: Request<proto::PredictRequest>,
     ) -> Result<Response<proto::PredictResponse>, Status> {
+        let caller = caller_of(&request)?;
         let req = request.into_inner();
         let id = ModelId::parse(&req.model_id, "model_id")?;
-        let loaded = self.load(&id).await?;
+        let loaded = self.load(&caller.tenant, &id).await?;
         let (info, _) = &*loaded;
         let x = rows_of(
             req.inputs.as_ref(),
@@ -327,13 +339,17 @@ impl proto::model_service_server::ModelService for ModelService {
         &self,
         request: Request<Streaming<proto::LearnRequest>>,
     ) -> Result<Response<Self::LearnStream>, Status> {
+        let caller = caller_of(&request)?;
         let mut inbound = request.into_inner();
         let first = inbound.message().await?.ok_or_else(|| {
             Error::invalid("model_id", "the stream ended before its first message")
         })?;
         let id = ModelId::parse(&first.model_id, "model_id")?;
+        // The tenant check comes first, so another tenant's id is NOT_FOUND, never ABORTED;
+        // the state is read after the lease is held, so it is the latest.
+        self.store.model_version(&caller.tenant, &id).await?;
         let lease = self.lease(&id)?;
-        let record = self.store.model(&id).await?;
+        let record = self.store.model(&caller.tenant, &id).await?;
         let (info, model) = compute::try_run("model decode", move || decode(&record)).await?;
         let persist_every = match first.persist_every {
             0 => DEFAULT_PERSIST_EVERY,
@@ -341,6 +357,7 @@ impl proto::model_service_server::ModelService for ModelService {
         };
         let session = LearnSession {
             store: self.store.clone(),
+            tenant: caller.tenant.clone(),
             id,
             persisted_version: info.version,
             info,
@@ -356,9 +373,10 @@ impl proto::model_service_server::ModelService for ModelService {
         &self,
         request: Request<proto::GetModelRequest>,
     ) -> Result<Response<proto::ModelInfo>, Status> {
+        let caller = caller_of(&request)?;
         let id = ModelId::parse(&request.get_ref().id, "id")?;
         Ok(Response::new(decode_info(
-            &self.store.model_info(&id).await?,
+            &self.store.model_info(&caller.tenant, &id).await?,
         )?))
     }
 
@@ -366,10 +384,14 @@ impl proto::model_service_server::ModelService for ModelService {
         &self,
         request: Request<proto::ListModelsRequest>,
     ) -> Result<Response<proto::ListModelsResponse>, Status> {
+        let caller = caller_of(&request)?;
         let req = request.into_inner();
         let size = page_size(req.page_size)?;
         let after = parse_page_token(&req.page_token)?;
-        let (infos, last) = self.store.list_model_infos(after, size).await?;
+        let (infos, last) = self
+            .store
+            .list_model_infos(&caller.tenant, after, size)
+            .await?;
         let models = infos
             .iter()
             .map(|b| decode_info(b))
@@ -384,14 +406,17 @@ impl proto::model_service_server::ModelService for ModelService {
         &self,
         request: Request<proto::DeleteModelRequest>,
     ) -> Result<Response<proto::DeleteModelResponse>, Status> {
+        let caller = caller_of(&request)?;
         let id = ModelId::parse(&request.get_ref().id, "id")?;
+        // Another tenant's id is NOT_FOUND before anything else is said about it.
+        self.store.model_version(&caller.tenant, &id).await?;
         if lock(&self.learning).contains(id.as_str()) {
             return Err(Error::FailedPrecondition(format!(
                 "model {id} has an open Learn stream; end it before deleting the model"
             ))
             .into());
         }
-        self.store.delete_model(&id).await?;
+        self.store.delete_model(&caller.tenant, &id).await?;
         self.cache.remove(id.as_str());
         Ok(Response::new(proto::DeleteModelResponse {}))
     }
@@ -400,8 +425,9 @@ impl proto::model_service_server::ModelService for ModelService {
         &self,
         request: Request<proto::ExportModelRequest>,
     ) -> Result<Response<proto::ExportModelResponse>, Status> {
+        let caller = caller_of(&request)?;
         let id = ModelId::parse(&request.get_ref().id, "id")?;
-        let record = self.store.model(&id).await?;
+        let record = self.store.model(&caller.tenant, &id).await?;
         Ok(Response::new(proto::ExportModelResponse {
             data: record.model,
         }))

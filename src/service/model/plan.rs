@@ -197,6 +197,7 @@ pub(super) fn default_roles(
 /// others (the column mapping: transferred data sets carry the target's names).
 pub(super) async fn resolve_training_sets(
     store: &Store,
+    tenant: &crate::tenant::Tenant,
     req: &proto::TrainModelRequest,
 ) -> Result<TrainingSets, Error> {
     if req.dataset_ids.is_empty() {
@@ -211,7 +212,7 @@ pub(super) async fn resolve_training_sets(
                 format!("data set {id} is listed twice"),
             ));
         }
-        records.push(store.dataset(&id).await?);
+        records.push(store.dataset(tenant, &id).await?);
     }
     let first = &records[0];
     let in_sel = default_roles(req.inputs.as_ref(), Role::JointPosition);
