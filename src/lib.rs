@@ -24,6 +24,7 @@
 //! | [`sim`] | the simulator client: the paper's experiments through a server, the report and plots, GP-driven control over `Learn` |
 //! | [`tenant`] | tenants and callers: whose data a request may see, and whether it may write |
 //! | [`auth`] | the token file (SHA-256 digests), the bearer-token layer that names each request's caller |
+//! | [`limits`] | the server-wide limit on RPCs in flight (refused, never queued, past it) |
 //! | [`work`] | progress and cooperative cancellation handed to long core loops (jobs) |
 //! | [`cli`] | the `mantra` command line: `serve`, `health`, `dataset`, `align`, `model`, `job`, `sim`, `demo` |
 //!
@@ -46,6 +47,7 @@ pub mod error;
 pub mod gp;
 pub mod ids;
 pub mod ingest;
+pub mod limits;
 pub mod linalg;
 pub mod names;
 pub mod robot;

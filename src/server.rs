@@ -3,6 +3,7 @@
 //! and read the real address back before serving.
 
 use crate::auth::{AuthLayer, Authenticator, TokenTable};
+use crate::limits::InFlightLayer;
 use crate::error::Error;
 use crate::proto::alignment_service_server::AlignmentServiceServer;
 use crate::proto::dataset_service_server::DatasetServiceServer;
@@ -63,8 +64,10 @@ pub struct ServerConfig {
     pub max_dataset_bytes: u64,
     /// Largest gRPC message either way, in bytes.
     pub max_message_bytes: usize,
-    /// Concurrent RPCs per connection (HTTP/2 streams); more are refused (UNAVAILABLE).
+    /// Concurrent RPCs per connection (HTTP/2 streams); more wait on the client's side.
     pub max_streams_per_connection: u32,
+    /// RPCs in flight on the whole server; more are refused (RESOURCE_EXHAUSTED).
+    pub max_concurrent_requests: usize,
     /// How long a handler may run; `None` for no limit.
     pub request_timeout: Option<Duration>,
     /// How long requests in flight may finish after a shutdown signal.
@@ -87,6 +90,7 @@ impl Default for ServerConfig {
             max_dataset_bytes: DEFAULT_MAX_DATASET_BYTES,
             max_message_bytes: MAX_MESSAGE_BYTES,
             max_streams_per_connection: DEFAULT_MAX_STREAMS_PER_CONNECTION,
+            max_concurrent_requests: crate::limits::DEFAULT_MAX_CONCURRENT_REQUESTS,
             request_timeout: Some(DEFAULT_REQUEST_TIMEOUT),
             shutdown_grace: DEFAULT_SHUTDOWN_GRACE,
             jobs: JobConfig::default(),
@@ -106,6 +110,7 @@ impl ServerConfig {
             max_dataset_bytes = self.max_dataset_bytes,
             max_message_bytes = self.max_message_bytes,
             max_streams_per_connection = self.max_streams_per_connection,
+            max_concurrent_requests = self.max_concurrent_requests,
             request_timeout_s = self.request_timeout.map_or(0.0, |t| t.as_secs_f64()),
             shutdown_grace_s = self.shutdown_grace.as_secs_f64(),
             job_workers = self.jobs.workers,
@@ -265,6 +270,7 @@ impl Application {
         }
         let public = tuned(builder, &config)
             .layer(AuthLayer::new(auth))
+            .layer(InFlightLayer::new(config.max_concurrent_requests))
             .add_service(health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
@@ -353,6 +359,9 @@ fn check_limits(config: &ServerConfig) -> Result<(), Error> {
     }
     if config.max_dataset_bytes == 0 {
         return Err(Error::invalid("max_dataset_bytes", "must be > 0"));
+    }
+    if config.max_concurrent_requests == 0 {
+        return Err(Error::invalid("max_concurrent_requests", "must be > 0"));
     }
     if config.max_streams_per_connection == 0 {
         return Err(Error::invalid("max_streams_per_connection", "must be > 0"));

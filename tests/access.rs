@@ -632,6 +632,26 @@ async fn missing_and_bad_tokens_are_unauthenticated_and_read_only_tokens_cannot_
         })
         .await
         .unwrap();
+    {
+        use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+        use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+        use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+        let mut reflection = ServerReflectionClient::new(app.channel().await);
+        let request = tonic_reflection::pb::v1::ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut answers = reflection
+            .server_reflection_info(tokio_stream::iter(vec![request]))
+            .await
+            .unwrap()
+            .into_inner();
+        let answer = answers.message().await.unwrap().unwrap();
+        let Some(MessageResponse::ListServicesResponse(list)) = answer.message_response else {
+            panic!("no service list: {answer:?}");
+        };
+        assert!(list.service.iter().any(|s| s.name == "mantra.v1.JobService"));
+    }
 
     // The read-only token of team A reads team A's data...
     let mut ro = client(&app, Some(&tokens.a_read_only)).await;
@@ -815,5 +835,79 @@ async fn an_experiment_job_stores_its_data_as_its_tenant() {
         .into_inner()
         .datasets;
     assert!(b_sets.is_empty(), "{b_sets:?}");
+    app.stop().await;
+}
+
+/// Past the in-flight limit a call is refused at once (health never is); past the queue
+/// limit a Submit is refused; neither queues without bound.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn overload_is_refused_with_resource_exhausted_not_queued() {
+    let app = spawn_app_with_config(|c| {
+        c.max_concurrent_requests = 1;
+        c.jobs.workers = 1;
+        c.jobs.max_queued = 2;
+    })
+    .await;
+    // An upload that holds its handler (the only place in flight).
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(common::header("held", &["a"])).await.unwrap();
+    let mut holder = DatasetServiceClient::new(app.channel().await);
+    let held = tokio::spawn(async move {
+        holder
+            .upload(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .map(|r| r.into_inner())
+    });
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let mut other = app.datasets().await;
+    let e = other
+        .list(proto::ListDatasetsRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("--max-concurrent-requests"), "{e:?}");
+    let mut health = tonic_health::pb::health_client::HealthClient::new(app.channel().await);
+    health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .expect("health answers under overload");
+    tx.send(common::data(mantra::codec::encode_f64s(&[1.0, 2.0])))
+        .await
+        .unwrap();
+    drop(tx);
+    let stored = held.await.unwrap().unwrap();
+    assert_eq!(stored.rows, 2);
+    other
+        .list(proto::ListDatasetsRequest::default())
+        .await
+        .expect("a free place again");
+
+    // The queue limit: three jobs do not fit under two.
+    let (s, t) = pair(5);
+    let mut ds = app.datasets().await;
+    let s_id = common::upload(&mut ds, "s", &SOURCE_COLS, &s, 1 << 16)
+        .await
+        .unwrap()
+        .id;
+    let t_id = common::upload(&mut ds, "t", &TARGET_COLS, &t, 1 << 16)
+        .await
+        .unwrap()
+        .id;
+    let mut jobs = app.jobs().await;
+    let e = jobs
+        .submit(proto::SubmitJobsRequest {
+            jobs: vec![sweep_spec(&s_id, &t_id); 3],
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("--max-queued-jobs"), "{e:?}");
+    jobs.submit(proto::SubmitJobsRequest {
+        jobs: vec![sweep_spec(&s_id, &t_id); 2],
+    })
+    .await
+    .expect("two fit");
     app.stop().await;
 }

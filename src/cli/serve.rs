@@ -42,9 +42,14 @@ pub struct ServeArgs {
     /// moves in chunks well below it; it bounds one Predict or Transform batch.
     #[arg(long, env = "MANTRA_MAX_MESSAGE_BYTES", default_value_t = MAX_MESSAGE_BYTES)]
     pub max_message_bytes: usize,
-    /// Concurrent RPCs one connection may have open; more are refused with UNAVAILABLE.
+    /// Concurrent RPCs one connection may have open (HTTP/2 streams); a client waits for a
+    /// free one.
     #[arg(long, env = "MANTRA_MAX_STREAMS_PER_CONNECTION", default_value_t = crate::server::DEFAULT_MAX_STREAMS_PER_CONNECTION)]
     pub max_streams_per_connection: u32,
+    /// RPCs in flight on the whole server; past it calls are refused at once with
+    /// RESOURCE_EXHAUSTED (health checks never are).
+    #[arg(long, env = "MANTRA_MAX_CONCURRENT_REQUESTS", default_value_t = crate::limits::DEFAULT_MAX_CONCURRENT_REQUESTS)]
+    pub max_concurrent_requests: usize,
     /// Seconds one RPC's handler may run (unary calls and uploads; 0 for no limit). Longer
     /// work belongs in a job. A client's own deadline applies too.
     #[arg(long, env = "MANTRA_REQUEST_TIMEOUT", default_value_t = crate::server::DEFAULT_REQUEST_TIMEOUT.as_secs_f64())]
@@ -198,6 +203,7 @@ pub fn server_config(args: &ServeArgs) -> Result<ServerConfig, CliError> {
         max_dataset_bytes: args.max_dataset_bytes,
         max_message_bytes: args.max_message_bytes,
         max_streams_per_connection: args.max_streams_per_connection,
+        max_concurrent_requests: args.max_concurrent_requests,
         request_timeout: seconds(args.request_timeout, "request-timeout", true)?,
         shutdown_grace: seconds(args.shutdown_grace, "shutdown-grace", false)?.unwrap_or_default(),
         jobs: job_config(args)?,

@@ -1,0 +1,96 @@
+//! The server-wide limit on RPCs in flight: past it a call is refused at once with
+//! RESOURCE_EXHAUSTED instead of waiting in a queue that could grow without bound (compute
+//! work queues for the bounded compute pool). Health checks are never refused, so an
+//! overloaded server still says it is alive.
+//!
+//! A call holds its place until its handler returns: for unary calls and uploads that is the
+//! whole call; a streaming response (Download, Transform, Watch, Learn) holds it while the
+//! handler sets the stream up, and each such stream is itself bounded by its channel.
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::task::{Context, Poll};
+use tokio::sync::Semaphore;
+
+/// RPCs in flight allowed at once, unless configured.
+pub const DEFAULT_MAX_CONCURRENT_REQUESTS: usize = 256;
+
+/// The tower layer; see the module docs.
+#[derive(Debug, Clone)]
+pub struct InFlightLayer {
+    permits: Arc<Semaphore>,
+    limit: usize,
+}
+
+impl InFlightLayer {
+    pub fn new(limit: usize) -> Self {
+        InFlightLayer {
+            permits: Arc::new(Semaphore::new(limit)),
+            limit,
+        }
+    }
+}
+
+impl<S> tower::Layer<S> for InFlightLayer {
+    type Service = InFlight<S>;
+
+    fn layer(&self, inner: S) -> Self::Service {
+        InFlight {
+            inner,
+            permits: self.permits.clone(),
+            limit: self.limit,
+        }
+    }
+}
+
+/// See [`InFlightLayer`].
+#[derive(Debug, Clone)]
+pub struct InFlight<S> {
+    inner: S,
+    permits: Arc<Semaphore>,
+    limit: usize,
+}
+
+type BoxFuture<T> = Pin<Box<dyn Future<Output = T> + Send + 'static>>;
+
+impl<S, B> tower::Service<http::Request<B>> for InFlight<S>
+where
+    S: tower::Service<http::Request<B>, Response = http::Response<tonic::body::Body>>
+        + Clone
+        + Send
+        + 'static,
+    S::Future: Send + 'static,
+    B: Send + 'static,
+{
+    type Response = S::Response;
+    type Error = S::Error;
+    type Future = BoxFuture<Result<S::Response, S::Error>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), S::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, request: http::Request<B>) -> Self::Future {
+        let clone = self.inner.clone();
+        let mut inner = std::mem::replace(&mut self.inner, clone);
+        if request.uri().path().starts_with("/grpc.health.v1.Health/") {
+            return Box::pin(inner.call(request));
+        }
+        match self.permits.clone().try_acquire_owned() {
+            Ok(permit) => Box::pin(async move {
+                let response = inner.call(request).await;
+                drop(permit);
+                response
+            }),
+            Err(_) => {
+                let status = tonic::Status::resource_exhausted(format!(
+                    "the server is busy: {} calls are in flight, its limit \
+                     (--max-concurrent-requests); retry with backoff",
+                    self.limit
+                ));
+                Box::pin(async move { Ok(status.into_http()) })
+            }
+        }
+    }
+}
