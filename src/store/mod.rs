@@ -13,6 +13,7 @@ mod alignments;
 mod datasets;
 mod jobs;
 mod models;
+mod stats;
 
 pub use alignments::AlignmentRecord;
 pub use datasets::{ChunkRef, DatasetRecord, PendingUpload};
