@@ -2,23 +2,17 @@
 
 use clap::Parser;
 use mantra::cli::{Cli, Command, run};
+use mantra::observe::logging::{self, LogFormat};
 use std::process::ExitCode;
 
 #[tokio::main]
 async fn main() -> ExitCode {
     let cli = Cli::parse();
-    let default_level = if matches!(cli.command, Command::Serve(_)) {
-        "info"
-    } else {
-        "warn"
+    let (format, default_level) = match &cli.command {
+        Command::Serve(args) => (args.log_format, "info"),
+        _ => (LogFormat::Text, "warn"),
     };
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_level)),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    logging::init(format, default_level);
     match run(cli).await {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

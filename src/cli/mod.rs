@@ -17,6 +17,7 @@ mod values;
 
 use crate::align::{Method, SignPolicy};
 use crate::gp::ModelKind;
+use crate::observe::logging::LogFormat;
 use crate::server::{Application, DEFAULT_MAX_DATASET_BYTES, ServerConfig, shutdown_signal};
 use crate::service::JobConfig;
 use clap::{Args, Parser, Subcommand};
@@ -218,6 +219,9 @@ pub struct ServeArgs {
     /// Attempts a job gets when servers die under it before it fails (default 3).
     #[arg(long, env = "MANTRA_JOB_ATTEMPTS", default_value_t = 3)]
     pub job_attempts: u32,
+    /// Log format: text (colour only on a terminal) or json (one object per line).
+    #[arg(long, env = "MANTRA_LOG_FORMAT", value_enum, default_value = "text")]
+    pub log_format: LogFormat,
 }
 
 /// Options shared by every client command.

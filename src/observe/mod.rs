@@ -1,0 +1,3 @@
+//! Observability: how the server logs ([`logging`]).
+
+pub mod logging;
