@@ -54,6 +54,7 @@ async fn main() {
         db_url: format!("sqlite://{}", dir.path().join("bench.db").display()),
         max_dataset_bytes: DEFAULT_MAX_DATASET_BYTES,
         jobs: mantra::service::JobConfig::default(),
+        metrics_addr: None,
     })
     .await
     .unwrap();

@@ -20,7 +20,7 @@
 //! | [`ingest`] | validating, hashing and storing an upload stream |
 //! | [`service`] | thin tonic handlers; store-backed chunk sources for the core; the job workers (`service::jobs`) |
 //! | [`transport`] | message limits and HTTP/2 windows shared by server and clients |
-//! | [`observe`] | logging: text (colour only on a terminal) or JSON, on stderr |
+//! | [`observe`] | logging (text or JSON), one log line and metric sample per request, Prometheus metrics on `/metrics` |
 //! | [`server`] | start-up: bind, assemble services (health, reflection), graceful shutdown |
 //! | [`sim`] | the simulator client: the paper's experiments through a server, the report and plots, GP-driven control over `Learn` |
 //! | [`work`] | progress and cooperative cancellation handed to long core loops (jobs) |

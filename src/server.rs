@@ -3,6 +3,8 @@
 //! and read the real address back before serving.
 
 use crate::error::Error;
+use crate::observe::layer::RpcLayer;
+use crate::observe::metrics::{Metrics, MetricsListener};
 use crate::proto::alignment_service_server::AlignmentServiceServer;
 use crate::proto::dataset_service_server::DatasetServiceServer;
 use crate::proto::job_service_server::JobServiceServer;
@@ -45,6 +47,8 @@ pub struct ServerConfig {
     pub max_dataset_bytes: u64,
     /// Batch jobs: workers, attempts, lease.
     pub jobs: JobConfig,
+    /// `HOST:PORT` for Prometheus metrics on `GET /metrics`; `None` serves none.
+    pub metrics_addr: Option<String>,
 }
 
 /// A bound, ready-to-run server.
@@ -54,6 +58,7 @@ pub struct Application {
     store: Store,
     max_dataset_bytes: u64,
     jobs: JobConfig,
+    metrics_listener: Option<MetricsListener>,
 }
 
 impl Application {
@@ -80,12 +85,17 @@ impl Application {
             .local_addr()
             .map_err(|e| Error::Internal(format!("no local address: {e}")))?;
         let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+        let metrics_listener = match &config.metrics_addr {
+            Some(addr) => Some(MetricsListener::bind(addr).await?),
+            None => None,
+        };
         Ok(Application {
             incoming,
             local_addr,
             store,
             max_dataset_bytes: config.max_dataset_bytes,
             jobs: config.jobs,
+            metrics_listener,
         })
     }
 
@@ -93,9 +103,15 @@ impl Application {
         self.local_addr
     }
 
+    /// The bound metrics address, when metrics are served.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics_listener.as_ref().map(|l| l.local_addr())
+    }
+
     /// Serves until `shutdown` resolves; then health turns NOT_SERVING, new connections are
     /// refused, and requests in flight finish.
     pub async fn run_until(self, shutdown: impl Future<Output = ()> + Send) -> Result<(), Error> {
+        let metrics = Metrics::new()?;
         let (reporter, health_service) = tonic_health::server::health_reporter();
         set_health(&reporter, ServingStatus::Serving).await;
 
@@ -128,12 +144,16 @@ impl Application {
             self.jobs.clone(),
             self_url(self.local_addr),
         );
+        let _ = hub.metrics.set(metrics.clone());
         let (jobs_down, jobs_down_rx) = tokio::sync::watch::channel(false);
         let job_tasks = crate::service::jobs::runner::spawn(hub.clone(), jobs_down_rx);
         let jobs = JobServiceServer::new(JobService::new(hub))
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
 
+        let metrics_server = self
+            .metrics_listener
+            .map(|l| l.serve(metrics.clone(), self.store.clone()));
         tracing::info!(addr = %self.local_addr, "mantra serving");
         let draining = tokio::sync::Notify::new();
         let signal = async {
@@ -152,6 +172,7 @@ impl Application {
             .http2_keepalive_timeout(Some(std::time::Duration::from_secs(20)))
             .initial_stream_window_size(STREAM_WINDOW_BYTES)
             .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
+            .layer(RpcLayer::new(metrics))
             .add_service(health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
@@ -174,6 +195,9 @@ impl Application {
         let _ = jobs_down.send(true);
         for task in job_tasks {
             let _ = tokio::time::timeout(DRAIN_TIMEOUT, task).await;
+        }
+        if let Some(m) = metrics_server {
+            m.stop().await;
         }
         self.store.close().await;
         served.map_err(|e| Error::Internal(format!("server failed: {e}")))

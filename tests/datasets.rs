@@ -432,6 +432,7 @@ async fn a_pending_upload_left_by_a_crash_is_removed_at_the_next_start() {
         db_url: url.clone(),
         max_dataset_bytes: 1 << 20,
         jobs: mantra::service::JobConfig::default(),
+        metrics_addr: None,
     })
     .await
     .unwrap();

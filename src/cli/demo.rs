@@ -109,6 +109,7 @@ pub async fn demo(args: DemoArgs) -> Result<(), CliError> {
         db_url: format!("sqlite://{}", db.display()),
         max_dataset_bytes: DEFAULT_MAX_DATASET_BYTES,
         jobs: crate::service::JobConfig::default(),
+        metrics_addr: None,
     })
     .await?;
     let url = format!("http://{}", app.local_addr());

@@ -222,6 +222,10 @@ pub struct ServeArgs {
     /// Log format: text (colour only on a terminal) or json (one object per line).
     #[arg(long, env = "MANTRA_LOG_FORMAT", value_enum, default_value = "text")]
     pub log_format: LogFormat,
+    /// Serve Prometheus metrics on GET /metrics at HOST:PORT (default: off; port 0 picks a
+    /// free port).
+    #[arg(long, env = "MANTRA_METRICS_ADDR")]
+    pub metrics_addr: Option<String>,
 }
 
 /// Options shared by every client command.
@@ -476,9 +480,13 @@ async fn serve(args: ServeArgs) -> Result<(), CliError> {
         db_url: args.db,
         max_dataset_bytes: args.max_dataset_bytes,
         jobs: job_config(args.job_workers, args.job_attempts)?,
+        metrics_addr: args.metrics_addr,
     })
     .await?;
     println!("mantra listening on {}", app.local_addr());
+    if let Some(addr) = app.metrics_addr() {
+        println!("mantra metrics on http://{addr}/metrics");
+    }
     app.run_until(shutdown_signal()).await?;
     Ok(())
 }

@@ -1,3 +1,7 @@
-//! Observability: how the server logs ([`logging`]).
+//! Observability: how the server logs ([`logging`]), one log line and two metric samples per
+//! request ([`layer`]), and the Prometheus metrics with their `/metrics` endpoint
+//! ([`metrics`]).
 
+pub mod layer;
 pub mod logging;
+pub mod metrics;

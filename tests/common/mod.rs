@@ -20,6 +20,8 @@ use tonic::transport::Channel;
 
 pub struct TestApp {
     pub addr: SocketAddr,
+    /// Prometheus metrics (`GET /metrics`); every test server serves them.
+    pub metrics_addr: SocketAddr,
     pub url: String,
     pub db_url: String,
     dir: TempDir,
@@ -51,10 +53,12 @@ async fn start(dir: TempDir, max_dataset_bytes: u64, jobs: JobConfig) -> TestApp
         db_url: db_url.clone(),
         max_dataset_bytes,
         jobs: jobs.clone(),
+        metrics_addr: Some("127.0.0.1:0".into()),
     })
     .await
     .expect("server builds");
     let addr = app.local_addr();
+    let metrics_addr = app.metrics_addr().expect("metrics are served");
     let (tx, rx) = oneshot::channel::<()>();
     let server = tokio::spawn(async move {
         app.run_until(async {
@@ -65,6 +69,7 @@ async fn start(dir: TempDir, max_dataset_bytes: u64, jobs: JobConfig) -> TestApp
     });
     TestApp {
         addr,
+        metrics_addr,
         url: format!("http://{addr}"),
         db_url,
         dir,

@@ -19,13 +19,14 @@ use super::status::code_name;
 use super::{AlignmentService, ModelService};
 use crate::error::Error;
 use crate::ids::JobId;
+use crate::observe::metrics::Metrics;
 use crate::proto;
 use crate::store::{CancelRequest, JobRecord, JobState, NewJob, Store, now_rfc3339};
 use crate::work::Work;
 use prost::Message;
 use std::collections::HashMap;
 use std::pin::Pin;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Duration;
 use tokio::sync::{Notify, broadcast};
 use tokio_stream::Stream;
@@ -74,6 +75,9 @@ pub struct JobHub {
     pub(crate) changes: broadcast::Sender<String>,
     /// The progress handles of the jobs running here, by id.
     pub(crate) running: Mutex<HashMap<String, Work>>,
+    /// Where job durations are recorded; set once by the server (a hub without it records
+    /// none).
+    pub(crate) metrics: OnceLock<Metrics>,
 }
 
 impl JobHub {
@@ -95,6 +99,7 @@ impl JobHub {
             wake: Notify::new(),
             changes,
             running: Mutex::new(HashMap::new()),
+            metrics: OnceLock::new(),
         })
     }
 

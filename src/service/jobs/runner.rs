@@ -199,11 +199,14 @@ async fn run_claimed(
                 JobOutcome::Failed { .. } => "failed",
                 JobOutcome::Cancelled => "cancelled",
             };
-            match hub
+            let stored = hub
                 .store
                 .finish_job(lease, &outcome, now_ms(), &now_rfc3339())
-                .await
-            {
+                .await;
+            if let (Ok(true), Some(metrics)) = (&stored, hub.metrics.get()) {
+                metrics.record_job(&job.kind, state, started.elapsed());
+            }
+            match stored {
                 Ok(true) => tracing::info!(
                     %id,
                     state,
