@@ -81,26 +81,14 @@ async fn until_one_runs(jobs: &mut JobServiceClient<Channel>, ids: &[String]) ->
 }
 
 fn long_train(dataset: &str) -> proto::JobSpec {
-    proto::JobSpec {
-        kind: Some(Kind::TrainModel(proto::TrainModelRequest {
-            dataset_ids: vec![dataset.into()],
-            inputs: Some(proto::ColumnSelection {
-                entries: vec!["s1".into(), "s2".into(), "s3".into()],
-                ..Default::default()
-            }),
-            outputs: Some(proto::ColumnSelection {
-                entries: vec!["s4".into()],
-                ..Default::default()
-            }),
-            capacity: Some(40),
-            hyper_fit: Some(proto::HyperFitOptions {
-                max_rows: 800,
-                restarts: 4,
-                seed: 3,
-            }),
-            ..Default::default()
-        })),
-    }
+    common::train_job(
+        dataset,
+        proto::HyperFitOptions {
+            max_rows: 800,
+            restarts: 4,
+            seed: 3,
+        },
+    )
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -309,3 +309,26 @@ pub fn write_csv(path: &std::path::Path, names: &[&str], rows: &[Vec<f64>]) {
     }
     std::fs::write(path, &text).unwrap();
 }
+
+/// A training job on `dataset` (inputs s1–s3, output s4, 40 basis vectors) whose
+/// hyperparameter fit takes as long as `hyper_fit` makes it.
+pub fn train_job(dataset: &str, hyper_fit: proto::HyperFitOptions) -> proto::JobSpec {
+    proto::JobSpec {
+        kind: Some(proto::job_spec::Kind::TrainModel(
+            proto::TrainModelRequest {
+                dataset_ids: vec![dataset.into()],
+                inputs: Some(proto::ColumnSelection {
+                    entries: vec!["s1".into(), "s2".into(), "s3".into()],
+                    ..Default::default()
+                }),
+                outputs: Some(proto::ColumnSelection {
+                    entries: vec!["s4".into()],
+                    ..Default::default()
+                }),
+                capacity: Some(40),
+                hyper_fit: Some(hyper_fit),
+                ..Default::default()
+            },
+        )),
+    }
+}
