@@ -3,8 +3,10 @@
 //! and read the real address back before serving.
 
 use crate::auth::{AuthLayer, Authenticator, TokenTable};
-use crate::limits::InFlightLayer;
 use crate::error::Error;
+use crate::limits::InFlightLayer;
+use crate::observe::layer::RpcLayer;
+use crate::observe::metrics::{Metrics, MetricsListener};
 use crate::proto::alignment_service_server::AlignmentServiceServer;
 use crate::proto::dataset_service_server::DatasetServiceServer;
 use crate::proto::job_service_server::JobServiceServer;
@@ -78,6 +80,8 @@ pub struct ServerConfig {
     pub auth_tokens: Option<PathBuf>,
     /// Serve TLS with these files.
     pub tls: Option<TlsFiles>,
+    /// `HOST:PORT` for Prometheus metrics on `GET /metrics`; `None` serves none.
+    pub metrics_addr: Option<String>,
 }
 
 impl Default for ServerConfig {
@@ -96,6 +100,7 @@ impl Default for ServerConfig {
             jobs: JobConfig::default(),
             auth_tokens: None,
             tls: None,
+            metrics_addr: None,
         }
     }
 }
@@ -119,6 +124,7 @@ impl ServerConfig {
             auth_tokens = %self.auth_tokens.as_ref().map_or("none (open)".into(), |p| p.display().to_string()),
             tls_cert = %self.tls.as_ref().map_or("none (plaintext)".into(), |t| t.cert.display().to_string()),
             tls_key = %self.tls.as_ref().map_or("none".into(), |t| t.key.display().to_string()),
+            metrics_addr = %self.metrics_addr.as_deref().unwrap_or("none"),
             "effective configuration"
         );
     }
@@ -155,6 +161,7 @@ pub struct Application {
     config: ServerConfig,
     auth: Authenticator,
     tls: Option<ServerTlsConfig>,
+    metrics_listener: Option<MetricsListener>,
 }
 
 impl Application {
@@ -196,6 +203,10 @@ impl Application {
             .local_addr()
             .map_err(|e| Error::Internal(format!("no local address: {e}")))?;
         let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+        let metrics_listener = match &config.metrics_addr {
+            Some(addr) => Some(MetricsListener::bind(addr).await?),
+            None => None,
+        };
         Ok(Application {
             incoming,
             local_addr,
@@ -203,7 +214,13 @@ impl Application {
             config,
             auth,
             tls,
+            metrics_listener,
         })
+    }
+
+    /// The bound metrics address, when metrics are served.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics_listener.as_ref().map(|l| l.local_addr())
     }
 
     pub fn local_addr(&self) -> SocketAddr {
@@ -221,7 +238,9 @@ impl Application {
             config,
             auth,
             tls,
+            metrics_listener,
         } = self;
+        let metrics = Metrics::new()?;
         let (reporter, health_service) = tonic_health::server::health_reporter();
         set_health(&reporter, ServingStatus::Serving).await;
 
@@ -256,6 +275,7 @@ impl Application {
             config.jobs.clone(),
             connector,
         );
+        let _ = hub.metrics.set(metrics.clone());
         let (jobs_down, jobs_down_rx) = tokio::sync::watch::channel(false);
         let job_tasks = crate::service::jobs::runner::spawn(hub.clone(), jobs_down_rx);
         let jobs = JobServiceServer::new(JobService::new(hub))
@@ -268,7 +288,9 @@ impl Application {
                 .tls_config(tls)
                 .map_err(|e| Error::invalid("tls_cert", format!("TLS setup failed: {e}")))?;
         }
+        // Outermost first: every call is counted and logged, refusals included.
         let public = tuned(builder, &config)
+            .layer(RpcLayer::new(metrics.clone()))
             .layer(AuthLayer::new(auth))
             .layer(InFlightLayer::new(config.max_concurrent_requests))
             .add_service(health_service)
@@ -291,6 +313,7 @@ impl Application {
                 }),
         );
 
+        let metrics_server = metrics_listener.map(|l| l.serve(metrics, store.clone()));
         tracing::info!(addr = %local_addr, tls = config.tls.is_some(), "mantra serving");
         let draining = tokio::sync::Notify::new();
         let signal = async {
@@ -325,6 +348,9 @@ impl Application {
         }
         let _ = in_process_down.send(());
         let _ = tokio::time::timeout(grace, in_process).await;
+        if let Some(m) = metrics_server {
+            m.stop().await;
+        }
         store.close().await;
         tracing::info!("mantra stopped");
         served.map_err(|e| Error::Internal(format!("server failed: {e}")))

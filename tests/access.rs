@@ -650,7 +650,11 @@ async fn missing_and_bad_tokens_are_unauthenticated_and_read_only_tokens_cannot_
         let Some(MessageResponse::ListServicesResponse(list)) = answer.message_response else {
             panic!("no service list: {answer:?}");
         };
-        assert!(list.service.iter().any(|s| s.name == "mantra.v1.JobService"));
+        assert!(
+            list.service
+                .iter()
+                .any(|s| s.name == "mantra.v1.JobService")
+        );
     }
 
     // The read-only token of team A reads team A's data...

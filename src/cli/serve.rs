@@ -11,6 +11,7 @@
 use super::client::CliError;
 use super::{Cli, Command};
 use crate::auth::{new_token, token_digest_hex, token_file_entry};
+use crate::observe::logging::LogFormat;
 use crate::server::{
     Application, DEFAULT_MAX_DATASET_BYTES, MAX_MESSAGE_BYTES, ServerConfig, TlsFiles,
     shutdown_signal,
@@ -77,6 +78,13 @@ pub struct ServeArgs {
     /// PEM private key of --tls-cert.
     #[arg(long, env = "MANTRA_TLS_KEY", requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+    /// Log format: text (colour only on a terminal) or json (one object per line).
+    #[arg(long, env = "MANTRA_LOG_FORMAT", value_enum, default_value = "text")]
+    pub log_format: LogFormat,
+    /// Serve Prometheus metrics on GET /metrics at HOST:PORT (default: off; port 0 picks a
+    /// free port).
+    #[arg(long, env = "MANTRA_METRICS_ADDR")]
+    pub metrics_addr: Option<String>,
 }
 
 /// Parses the command line, with `serve`'s --config file applied under its flags and
@@ -215,6 +223,7 @@ pub fn server_config(args: &ServeArgs) -> Result<ServerConfig, CliError> {
             }),
             _ => None,
         },
+        metrics_addr: args.metrics_addr.clone(),
     })
 }
 
@@ -235,6 +244,9 @@ pub async fn serve(args: ServeArgs) -> Result<(), CliError> {
     let signal = shutdown_signal();
     let app = Application::build(config).await?;
     println!("mantra listening on {}", app.local_addr());
+    if let Some(addr) = app.metrics_addr() {
+        println!("mantra metrics on http://{addr}/metrics");
+    }
     app.run_until(signal).await?;
     Ok(())
 }

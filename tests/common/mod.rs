@@ -20,6 +20,8 @@ use tonic::transport::Channel;
 
 pub struct TestApp {
     pub addr: SocketAddr,
+    /// Prometheus metrics (`GET /metrics`); every test server serves them.
+    pub metrics_addr: SocketAddr,
     pub url: String,
     pub db_url: String,
     dir: TempDir,
@@ -54,10 +56,15 @@ async fn start(dir: TempDir, mut config: ServerConfig) -> TestApp {
     let db_url = format!("sqlite://{}", dir.path().join("mantra.db").display());
     config.addr = "127.0.0.1:0".into();
     config.db_url = db_url.clone();
+    // Every test server serves metrics too, so starting and stopping them is exercised.
+    if config.metrics_addr.is_none() {
+        config.metrics_addr = Some("127.0.0.1:0".into());
+    }
     let app = Application::build(config.clone())
         .await
         .expect("server builds");
     let addr = app.local_addr();
+    let metrics_addr = app.metrics_addr().expect("metrics are served");
     let (tx, rx) = oneshot::channel::<()>();
     let server = tokio::spawn(async move {
         app.run_until(async {
@@ -68,6 +75,7 @@ async fn start(dir: TempDir, mut config: ServerConfig) -> TestApp {
     });
     TestApp {
         addr,
+        metrics_addr,
         url: format!("http://{addr}"),
         db_url,
         dir,
@@ -385,5 +393,28 @@ pub fn wait_exit(child: &mut std::process::Child, limit: Duration) -> std::proce
             panic!("the server did not exit within {limit:?}");
         }
         std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// A training job on `dataset` (inputs s1–s3, output s4, 40 basis vectors) whose
+/// hyperparameter fit takes as long as `hyper_fit` makes it.
+pub fn train_job(dataset: &str, hyper_fit: proto::HyperFitOptions) -> proto::JobSpec {
+    proto::JobSpec {
+        kind: Some(proto::job_spec::Kind::TrainModel(
+            proto::TrainModelRequest {
+                dataset_ids: vec![dataset.into()],
+                inputs: Some(proto::ColumnSelection {
+                    entries: vec!["s1".into(), "s2".into(), "s3".into()],
+                    ..Default::default()
+                }),
+                outputs: Some(proto::ColumnSelection {
+                    entries: vec!["s4".into()],
+                    ..Default::default()
+                }),
+                capacity: Some(40),
+                hyper_fit: Some(hyper_fit),
+                ..Default::default()
+            },
+        )),
     }
 }
