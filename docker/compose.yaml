@@ -8,7 +8,7 @@ services:
       dockerfile: docker/Dockerfile
     ports:
       - "50051:50051"   # gRPC
-      - "9464:9464"     # Prometheus metrics (MANTRA_METRICS_ADDR)
+      - "9464:9464"     # Prometheus metrics (MANTRA_METRICS_ADDR): no auth, keep it internal
     volumes:
       - mantra-data:/data
       # Tokens by SHA-256 digest (mantra token new --tenant T); mounted read-only.

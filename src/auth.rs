@@ -197,7 +197,7 @@ impl TokenTable {
 
 fn parse_digest(hex: &str) -> Option<[u8; 32]> {
     let hex = hex.trim();
-    if hex.len() != 64 || !hex.is_ascii() {
+    if hex.len() != 64 || !hex.bytes().all(|b| b.is_ascii_hexdigit()) {
         return None;
     }
     let mut out = [0u8; 32];
@@ -274,6 +274,11 @@ impl Authenticator {
 }
 
 fn bearer_token(headers: &http::HeaderMap) -> Result<&str, Refusal> {
+    if headers.get_all(http::header::AUTHORIZATION).iter().count() > 1 {
+        return Err(Refusal::Unauthenticated(
+            "send one authorization header, not several".to_owned(),
+        ));
+    }
     let value = headers.get(http::header::AUTHORIZATION).ok_or_else(|| {
         Refusal::Unauthenticated(
             "missing authorization metadata; send 'authorization: Bearer <token>' \

@@ -1,7 +1,7 @@
 //! The server-wide limit on RPCs in flight: past it a call is refused at once with
 //! RESOURCE_EXHAUSTED instead of waiting in a queue that could grow without bound (compute
-//! work queues for the bounded compute pool). Health checks are never refused, so an
-//! overloaded server still says it is alive.
+//! work queues for the bounded compute pool). Health checks (`Health/Check`) are never
+//! refused, so an overloaded server still says it is alive; health `Watch` streams count.
 //!
 //! A call holds its place until its handler returns: for unary calls and uploads that is the
 //! whole call; a streaming response (Download, Transform, Watch, Learn) holds it while the
@@ -74,7 +74,7 @@ where
     fn call(&mut self, request: http::Request<B>) -> Self::Future {
         let clone = self.inner.clone();
         let mut inner = std::mem::replace(&mut self.inner, clone);
-        if request.uri().path().starts_with("/grpc.health.v1.Health/") {
+        if request.uri().path() == "/grpc.health.v1.Health/Check" {
             return Box::pin(inner.call(request));
         }
         match self.permits.clone().try_acquire_owned() {

@@ -130,26 +130,36 @@ impl ServerConfig {
     }
 }
 
-/// `scheme://user:password@host/…` with the password replaced by `***`.
+/// `scheme://user:password@host/…?password=…` with the passwords replaced by `***`. The
+/// user information ends at the last `@` before the query, so a password holding an
+/// unencoded `/` is masked too.
 pub fn redact_url(url: &str) -> String {
     let Some((scheme, rest)) = url.split_once("://") else {
         return url.to_owned();
     };
-    let (authority, tail) = match rest.find('/') {
-        Some(i) => rest.split_at(i),
-        None => (rest, ""),
+    let (path, query) = match rest.split_once('?') {
+        Some((p, q)) => (p, Some(q)),
+        None => (rest, None),
     };
-    match authority.rsplit_once('@') {
-        Some((userinfo, host)) => {
-            let user = userinfo.split_once(':').map_or(userinfo, |(u, _)| u);
-            let masked = if userinfo.contains(':') {
-                format!("{user}:***")
-            } else {
-                user.to_owned()
-            };
-            format!("{scheme}://{masked}@{host}{tail}")
-        }
-        None => url.to_owned(),
+    let path = match path.rsplit_once('@') {
+        Some((userinfo, host)) => match userinfo.split_once(':') {
+            Some((user, _)) => format!("{user}:***@{host}"),
+            None => format!("{userinfo}@{host}"),
+        },
+        None => path.to_owned(),
+    };
+    let query = query.map(|q| {
+        q.split('&')
+            .map(|pair| match pair.split_once('=') {
+                Some((k, _)) if k.eq_ignore_ascii_case("password") => format!("{k}=***"),
+                _ => pair.to_owned(),
+            })
+            .collect::<Vec<_>>()
+            .join("&")
+    });
+    match query {
+        Some(q) => format!("{scheme}://{path}?{q}"),
+        None => format!("{scheme}://{path}"),
     }
 }
 
@@ -277,17 +287,18 @@ impl Application {
         );
         let _ = hub.metrics.set(metrics.clone());
         let (jobs_down, jobs_down_rx) = tokio::sync::watch::channel(false);
-        let job_tasks = crate::service::jobs::runner::spawn(hub.clone(), jobs_down_rx);
-        let jobs = JobServiceServer::new(JobService::new(hub))
-            .max_decoding_message_size(max_message)
-            .max_encoding_message_size(max_message);
-
         let mut builder = Server::builder();
         if let Some(tls) = tls {
             builder = builder
                 .tls_config(tls)
                 .map_err(|e| Error::invalid("tls_cert", format!("TLS setup failed: {e}")))?;
         }
+        // Workers start only once nothing can fail before serving.
+        let job_tasks = crate::service::jobs::runner::spawn(hub.clone(), jobs_down_rx);
+        let jobs = JobServiceServer::new(JobService::new(hub))
+            .max_decoding_message_size(max_message)
+            .max_encoding_message_size(max_message);
+
         // Outermost first: every call is counted and logged, refusals included.
         let public = tuned(builder, &config)
             .layer(RpcLayer::new(metrics.clone()))
@@ -386,8 +397,14 @@ fn check_limits(config: &ServerConfig) -> Result<(), Error> {
     if config.max_dataset_bytes == 0 {
         return Err(Error::invalid("max_dataset_bytes", "must be > 0"));
     }
-    if config.max_concurrent_requests == 0 {
-        return Err(Error::invalid("max_concurrent_requests", "must be > 0"));
+    if config.max_concurrent_requests == 0 || config.max_concurrent_requests > 1_000_000 {
+        return Err(Error::invalid(
+            "max_concurrent_requests",
+            format!(
+                "must be in 1..=1000000, got {}",
+                config.max_concurrent_requests
+            ),
+        ));
     }
     if config.max_streams_per_connection == 0 {
         return Err(Error::invalid("max_streams_per_connection", "must be > 0"));
@@ -479,6 +496,32 @@ pub fn shutdown_signal() -> impl Future<Output = ()> + Send + 'static {
                 tracing::warn!(error = %e, "cannot listen for Ctrl-C");
                 std::future::pending::<()>().await;
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::redact_url;
+
+    #[test]
+    fn passwords_in_database_urls_are_redacted() {
+        for (url, shown) in [
+            ("sqlite://mantra.db", "sqlite://mantra.db"),
+            ("sqlite:///data/mantra.db", "sqlite:///data/mantra.db"),
+            (
+                "postgres://u:secret@h:5432/db",
+                "postgres://u:***@h:5432/db",
+            ),
+            ("postgres://u:pa/ss@h/db", "postgres://u:***@h/db"),
+            ("postgres://u@h/db", "postgres://u@h/db"),
+            (
+                "postgres://h/db?user=u&password=secret&sslmode=require",
+                "postgres://h/db?user=u&password=***&sslmode=require",
+            ),
+            ("not a url", "not a url"),
+        ] {
+            assert_eq!(redact_url(url), shown, "{url}");
         }
     }
 }

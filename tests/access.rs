@@ -594,6 +594,11 @@ async fn missing_and_bad_tokens_are_unauthenticated_and_read_only_tokens_cannot_
             "digest",
             Credentials::bearer(&mantra::auth::token_digest_hex(&tokens.a)).unwrap(),
         ),
+        // The in-process listener's tenant header means nothing on the public one.
+        (
+            "tenant header",
+            Credentials::in_process(&Tenant::parse("team-a", "t").unwrap()),
+        ),
     ] {
         let channel = with_credentials(app.channel().await, credentials);
         let mut d = DatasetServiceClient::new(channel.clone());

@@ -8,7 +8,7 @@ mod common;
 use common::{spawn_app_with_jobs, upload};
 use mantra::align::synthetic::{LatentLinear, LatentLinearSpec};
 use mantra::proto;
-use mantra::server::{Application, DEFAULT_MAX_DATASET_BYTES, ServerConfig};
+use mantra::server::{Application, ServerConfig};
 use mantra::service::JobConfig;
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader};
@@ -233,9 +233,8 @@ async fn a_metrics_address_that_cannot_be_bound_is_an_error_naming_metrics_addr(
     let error = Application::build(ServerConfig {
         addr: "127.0.0.1:0".into(),
         db_url: format!("sqlite://{}", dir.path().join("m.db").display()),
-        max_dataset_bytes: DEFAULT_MAX_DATASET_BYTES,
-        jobs: JobConfig::default(),
         metrics_addr: Some("not an address".into()),
+        ..ServerConfig::default()
     })
     .await
     .err()

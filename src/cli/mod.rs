@@ -205,7 +205,7 @@ pub enum SimAction {
 }
 
 /// Options shared by every client command.
-#[derive(Debug, Clone, Args)]
+#[derive(Clone, Args)]
 pub struct ClientOpts {
     /// Server URL.
     #[arg(
@@ -418,6 +418,18 @@ pub enum AlignAction {
         #[arg(short = 'o', long = "output")]
         output: PathBuf,
     },
+}
+
+impl std::fmt::Debug for ClientOpts {
+    /// Never prints the token.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ClientOpts")
+            .field("server", &self.server)
+            .field("token", &self.token.as_ref().map(|_| "<redacted>"))
+            .field("ca", &self.ca)
+            .field("json", &self.json)
+            .finish()
+    }
 }
 
 /// Runs a parsed command line.

@@ -239,6 +239,12 @@ pub async fn serve(args: ServeArgs) -> Result<(), CliError> {
             "no --auth-tokens file: the server is open, and every caller is tenant 'default' \
              with write access"
         );
+    } else if config.tls.is_none() && !is_loopback(&config.addr) {
+        tracing::warn!(
+            addr = %config.addr,
+            "bearer tokens without TLS on a non-loopback address travel in clear; give \
+             --tls-cert and --tls-key, or terminate TLS in front of the server"
+        );
     }
     // Installed before anything else, so a signal during start-up stops the server cleanly.
     let signal = shutdown_signal();
@@ -249,6 +255,16 @@ pub async fn serve(args: ServeArgs) -> Result<(), CliError> {
     }
     app.run_until(signal).await?;
     Ok(())
+}
+
+/// Whether `HOST:PORT` is a loopback address (`127.0.0.1`, `[::1]`, `localhost`).
+fn is_loopback(addr: &str) -> bool {
+    let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h);
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host.eq_ignore_ascii_case("localhost")
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback())
 }
 
 #[derive(Debug, Args)]
@@ -369,6 +385,15 @@ mod tests {
         }
         let e = parse_from(args(&["mantra", "serve", "--config", "/no/such.toml"])).unwrap_err();
         assert!(e.to_string().contains("cannot read /no/such.toml"), "{e}");
+    }
+
+    #[test]
+    fn loopback_addresses_are_recognised() {
+        assert!(is_loopback("127.0.0.1:50051"));
+        assert!(is_loopback("[::1]:50051"));
+        assert!(is_loopback("localhost:1"));
+        assert!(!is_loopback("0.0.0.0:50051"));
+        assert!(!is_loopback("10.1.2.3:50051"));
     }
 
     #[test]

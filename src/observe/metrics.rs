@@ -17,7 +17,7 @@
 
 use crate::error::Error;
 use crate::service::status::code_name;
-use crate::store::Store;
+use crate::store::{JobState, Store};
 use axum::extract::State;
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -158,7 +158,8 @@ impl Metrics {
 
     /// The exposition text with the gauges read from `store` now, and its content type.
     pub async fn render(&self, store: &Store) -> Result<(String, String), Error> {
-        self.jobs_queued.set(store.count_queued_jobs().await?);
+        self.jobs_queued
+            .set(store.count_jobs_in_state(JobState::Queued).await? as i64);
         self.dataset_bytes.set(store.dataset_bytes_stored().await?);
         let encoder = TextEncoder::new();
         let text = encoder

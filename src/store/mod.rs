@@ -45,7 +45,12 @@ impl Store {
     /// Opens (creating if missing) the database at `url`, e.g. `sqlite://mantra.db`.
     pub async fn open(url: &str) -> Result<Store, Error> {
         let options = SqliteConnectOptions::from_str(url)
-            .map_err(|e| Error::invalid("db", format!("bad database URL '{url}': {e}")))?
+            .map_err(|e| {
+                Error::invalid(
+                    "db",
+                    format!("bad database URL '{}': {e}", crate::server::redact_url(url)),
+                )
+            })?
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
             .synchronous(SqliteSynchronous::Normal)
@@ -57,7 +62,12 @@ impl Store {
             .acquire_timeout(BUSY_TIMEOUT)
             .connect_with(options)
             .await
-            .map_err(|e| Error::Internal(format!("cannot open database '{url}': {e}")))?;
+            .map_err(|e| {
+                Error::Internal(format!(
+                    "cannot open database '{}': {e}",
+                    crate::server::redact_url(url)
+                ))
+            })?;
         sqlx::migrate!("./migrations")
             .run(&pool)
             .await

@@ -5,14 +5,6 @@ use super::{Store, db_error};
 use crate::error::Result;
 
 impl Store {
-    /// Jobs waiting for a worker.
-    pub async fn count_queued_jobs(&self) -> Result<i64> {
-        sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
-            .fetch_one(&self.pool)
-            .await
-            .map_err(db_error("count queued jobs"))
-    }
-
     /// Bytes of the published data sets (rows × columns × 8; uploads in progress are not
     /// published and do not count).
     pub async fn dataset_bytes_stored(&self) -> Result<i64> {
@@ -28,7 +20,8 @@ mod tests {
     use super::*;
     use crate::dataset::{ColumnSpec, DatasetHeader};
     use crate::ids::JobId;
-    use crate::store::NewJob;
+    use crate::store::{JobState, NewJob};
+    use crate::tenant::Tenant;
 
     #[tokio::test]
     async fn only_published_bytes_and_waiting_jobs_are_counted() {
@@ -36,15 +29,21 @@ mod tests {
         let url = format!("sqlite://{}", dir.path().join("stats.db").display());
         let store = Store::open(&url).await.unwrap();
         assert_eq!(store.dataset_bytes_stored().await.unwrap(), 0);
-        assert_eq!(store.count_queued_jobs().await.unwrap(), 0);
+        assert_eq!(
+            store.count_jobs_in_state(JobState::Queued).await.unwrap(),
+            0
+        );
 
         let upload = store
-            .begin_upload(DatasetHeader {
-                name: "d".into(),
-                robot: "wam".into(),
-                sample_rate_hz: 0.0,
-                columns: ["q1", "q2", "x"].map(ColumnSpec::from_name).to_vec(),
-            })
+            .begin_upload(
+                &Tenant::open(),
+                DatasetHeader {
+                    name: "d".into(),
+                    robot: "wam".into(),
+                    sample_rate_hz: 0.0,
+                    columns: ["q1", "q2", "x"].map(ColumnSpec::from_name).to_vec(),
+                },
+            )
             .await
             .unwrap();
         store
@@ -63,11 +62,17 @@ mod tests {
                 max_attempts: 1,
             })
             .collect();
-        store.insert_jobs(&jobs, "now").await.unwrap();
-        assert_eq!(store.count_queued_jobs().await.unwrap(), 3);
+        store
+            .insert_jobs(&Tenant::open(), &jobs, "now")
+            .await
+            .unwrap();
+        assert_eq!(
+            store.count_jobs_in_state(JobState::Queued).await.unwrap(),
+            3
+        );
         store.claim_job("w", 0, 1000, "now").await.unwrap().unwrap();
         assert_eq!(
-            store.count_queued_jobs().await.unwrap(),
+            store.count_jobs_in_state(JobState::Queued).await.unwrap(),
             2,
             "one is running"
         );

@@ -220,8 +220,8 @@ impl proto::job_service_server::JobService for JobService {
         let queued = self.hub.store.count_jobs_in_state(JobState::Queued).await?;
         if queued + specs.len() as u64 > self.hub.config.max_queued {
             return Err(Error::ResourceExhausted(format!(
-                "the queue holds {queued} jobs and takes at most {}; submit again when it \
-                 has drained (or raise --max-queued-jobs)",
+                "the job queue is full (at most {} queued jobs, --max-queued-jobs); submit \
+                 again when it has drained",
                 self.hub.config.max_queued
             ))
             .into());
