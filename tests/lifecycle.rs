@@ -170,6 +170,26 @@ fn long_train(dataset: &str) -> proto::JobSpec {
     }
 }
 
+/// Polls job `id` until it runs (for up to a minute) and returns it.
+async fn until_running(
+    jobs: &mut JobServiceClient<tonic::transport::Channel>,
+    id: &str,
+) -> proto::Job {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let job = jobs
+            .get(proto::GetJobRequest { id: id.into() })
+            .await
+            .unwrap()
+            .into_inner();
+        if job.state == proto::JobState::Running as i32 {
+            return job;
+        }
+        assert!(Instant::now() < deadline, "job {id} did not start: {job:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_during_a_job_puts_it_back_on_the_queue_uncounted() {
     let dir = tempfile::tempdir().unwrap();
@@ -200,19 +220,7 @@ async fn sigterm_during_a_job_puts_it_back_on_the_queue_uncounted() {
         .jobs[0]
         .id
         .clone();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        let job = jobs
-            .get(proto::GetJobRequest { id: job_id.clone() })
-            .await
-            .unwrap()
-            .into_inner();
-        if job.state == proto::JobState::Running as i32 {
-            break;
-        }
-        assert!(Instant::now() < deadline, "the job never started: {job:?}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    until_running(&mut jobs, &job_id).await;
     sigterm(&child);
     let status = wait_exit(&mut child, Duration::from_secs(20));
     assert!(status.success(), "{status:?}");
@@ -231,20 +239,8 @@ async fn sigterm_during_a_job_puts_it_back_on_the_queue_uncounted() {
     // The next server runs it again, as its first counted attempt.
     let (mut second, url) = serve_binary(&db, &dir.path().join("serve2.log"), &[]);
     let mut jobs = JobServiceClient::new(connect_url(&url).await);
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        let job = jobs
-            .get(proto::GetJobRequest { id: job_id.clone() })
-            .await
-            .unwrap()
-            .into_inner();
-        if job.state == proto::JobState::Running as i32 {
-            assert_eq!(job.attempts, 1);
-            break;
-        }
-        assert!(Instant::now() < deadline, "not restarted: {job:?}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let job = until_running(&mut jobs, &job_id).await;
+    assert_eq!(job.attempts, 1);
     jobs.cancel(proto::CancelJobRequest { id: job_id })
         .await
         .unwrap();
