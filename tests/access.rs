@@ -496,6 +496,52 @@ async fn two_tenants_cannot_see_each_others_data_through_any_rpc() {
             .is_empty()
     );
 
+    // Page tokens are sealed: one of team A's works for A and for nobody else.
+    let page = a
+        .datasets
+        .list(proto::ListDatasetsRequest {
+            page_size: 1,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let token = page.next_page_token.clone();
+    assert!(!token.is_empty() && !token.contains("after"), "{token}");
+    let next = a
+        .datasets
+        .list(proto::ListDatasetsRequest {
+            page_size: 1,
+            page_token: token.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_ne!(next.datasets[0].id, page.datasets[0].id);
+    let e = b
+        .datasets
+        .list(proto::ListDatasetsRequest {
+            page_size: 1,
+            page_token: token.clone(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert!(e.message().starts_with("page_token"), "{e:?}");
+    let e = a
+        .models
+        .list(proto::ListModelsRequest {
+            page_size: 1,
+            page_token: token,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(
+        e.code(),
+        Code::InvalidArgument,
+        "a data-set token is no model token"
+    );
+
     // Team A still has everything B tried to delete, and sees only its own.
     a.datasets
         .get(proto::GetDatasetRequest { id: a_src.clone() })

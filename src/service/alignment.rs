@@ -11,8 +11,8 @@ use super::alignment_codec::{
 use super::compute;
 use super::constraints;
 use super::convert::{
-    column_to_proto, dataset_info, matrix_from_proto, method_from_proto, page_size, page_token,
-    parse_page_token, select_columns, sign_policy_from_proto,
+    column_to_proto, dataset_info, matrix_from_proto, method_from_proto, page_size, select_columns,
+    sign_policy_from_proto,
 };
 use super::sources::{StoredPair, StoredRows};
 use crate::align::{
@@ -783,14 +783,18 @@ impl proto::alignment_service_server::AlignmentService for AlignmentService {
         let caller = caller_of(&request)?;
         let req = request.into_inner();
         let size = page_size(req.page_size)?;
-        let after = parse_page_token(&req.page_token)?;
+        let after = self
+            .store
+            .parse_page_token(&caller.tenant, "alignments", &req.page_token)?;
         let (records, last) = self
             .store
             .list_alignments(&caller.tenant, after, size)
             .await?;
         Ok(Response::new(proto::ListAlignmentsResponse {
             alignments: records.iter().map(summary).collect(),
-            next_page_token: last.map(page_token).unwrap_or_default(),
+            next_page_token: last
+                .map(|seq| self.store.page_token(&caller.tenant, "alignments", seq))
+                .unwrap_or_default(),
         }))
     }
 

@@ -11,7 +11,6 @@ use crate::store::DatasetRecord;
 
 const DEFAULT_PAGE_SIZE: u32 = 100;
 const MAX_PAGE_SIZE: u32 = 1000;
-const PAGE_TOKEN_PREFIX: &str = "after:";
 
 pub fn role_to_proto(role: Role) -> proto::ColumnRole {
     use proto::ColumnRole as P;
@@ -256,22 +255,6 @@ pub fn page_size(requested: u32) -> Result<u32, Error> {
             format!("{n} is above the maximum of {MAX_PAGE_SIZE}"),
         )),
     }
-}
-
-/// The token for the page after position `seq`.
-pub fn page_token(seq: i64) -> String {
-    format!("{PAGE_TOKEN_PREFIX}{seq}")
-}
-
-pub fn parse_page_token(token: &str) -> Result<i64, Error> {
-    if token.is_empty() {
-        return Ok(0);
-    }
-    token
-        .strip_prefix(PAGE_TOKEN_PREFIX)
-        .and_then(|n| n.parse::<i64>().ok())
-        .filter(|&n| n > 0)
-        .ok_or_else(|| Error::invalid("page_token", "not a token returned by List"))
 }
 
 // The wire enums: one conversion each way. `UNSPECIFIED` and unknown numbers are `None`; the

@@ -1,7 +1,7 @@
 //! `mantra.v1.DatasetService`: thin handlers over the store and the upload writer.
 
 use super::compute;
-use super::convert::{columns_from_proto, dataset_info, page_size, page_token, parse_page_token};
+use super::convert::{columns_from_proto, dataset_info, page_size};
 use crate::align::{Grid, resample_limited};
 use crate::auth::caller_of;
 use crate::codec::{decode_f64s, encode_f64s};
@@ -143,14 +143,18 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         let caller = caller_of(&request)?;
         let request = request.into_inner();
         let page_size = page_size(request.page_size)?;
-        let after = parse_page_token(&request.page_token)?;
+        let after = self
+            .store
+            .parse_page_token(&caller.tenant, "datasets", &request.page_token)?;
         let (records, last) = self
             .store
             .list_datasets(&caller.tenant, after, page_size)
             .await?;
         Ok(Response::new(proto::ListDatasetsResponse {
             datasets: records.iter().map(dataset_info).collect(),
-            next_page_token: last.map(page_token).unwrap_or_default(),
+            next_page_token: last
+                .map(|seq| self.store.page_token(&caller.tenant, "datasets", seq))
+                .unwrap_or_default(),
         }))
     }
 

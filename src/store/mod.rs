@@ -10,6 +10,7 @@
 //! instead of failing with "database is locked" when it tries to upgrade a read snapshot.
 
 mod alignments;
+mod cursor;
 mod datasets;
 mod jobs;
 mod models;
@@ -25,6 +26,7 @@ pub use jobs::{
 pub use models::ModelRecord;
 
 use crate::error::Error;
+use crate::tenant::Tenant;
 use sqlx::SqlitePool;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use std::str::FromStr;
@@ -39,6 +41,8 @@ const MAX_CONNECTIONS: u32 = 8;
 #[derive(Clone, Debug)]
 pub struct Store {
     pool: SqlitePool,
+    /// Seals List page tokens (`cursor`).
+    page_key: std::sync::Arc<cursor::PageKey>,
 }
 
 impl Store {
@@ -72,13 +76,46 @@ impl Store {
             .run(&pool)
             .await
             .map_err(|e| Error::Internal(format!("database migration failed: {e}")))?;
-        Ok(Store { pool })
+        let page_key = std::sync::Arc::new(page_key(&pool).await?);
+        Ok(Store { pool, page_key })
+    }
+
+    /// The token for the page of `tenant`'s `list` after position `seq`.
+    pub fn page_token(&self, tenant: &Tenant, list: &str, seq: i64) -> String {
+        self.page_key.seal(tenant.as_str(), list, seq)
+    }
+
+    /// The position a page token of `tenant`'s `list` stands for (0 for none).
+    pub fn parse_page_token(&self, tenant: &Tenant, list: &str, token: &str) -> Result<i64, Error> {
+        self.page_key.open(tenant.as_str(), list, token)
     }
 
     /// Closes every connection (checkpointing the WAL).
     pub async fn close(&self) {
         self.pool.close().await;
     }
+}
+
+/// The database's page-token key, made by the first server to open it.
+async fn page_key(pool: &SqlitePool) -> Result<cursor::PageKey, Error> {
+    let candidate: [u8; 32] = rand::random();
+    sqlx::query(
+        "INSERT INTO settings (name, value) VALUES ('page_token_key', $1) \
+         ON CONFLICT (name) DO NOTHING",
+    )
+    .bind(&candidate[..])
+    .execute(pool)
+    .await
+    .map_err(db_error("store the page-token key"))?;
+    let stored: Vec<u8> =
+        sqlx::query_scalar("SELECT value FROM settings WHERE name = 'page_token_key'")
+            .fetch_one(pool)
+            .await
+            .map_err(db_error("read the page-token key"))?;
+    let bytes: [u8; 32] = stored
+        .try_into()
+        .map_err(|_| Error::Internal("the stored page-token key is not 32 bytes".into()))?;
+    Ok(cursor::PageKey::new(bytes))
 }
 
 /// Infrastructure failures are internal: client input never causes them.
@@ -117,6 +154,26 @@ fn format_rfc3339(unix_secs: i64, millis: u32) -> String {
 
 #[cfg(test)]
 mod tests {
+    use super::Store;
+    use crate::tenant::Tenant;
+
+    /// The key is made once and kept in the database: a token outlives a restart (and works
+    /// on every server of the database); another database's token does not work.
+    #[tokio::test]
+    async fn page_tokens_survive_a_reopen_and_belong_to_their_database() {
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("sqlite://{}", dir.path().join("a.db").display());
+        let t = Tenant::open();
+        let store = Store::open(&url).await.unwrap();
+        let token = store.page_token(&t, "datasets", 17);
+        store.close().await;
+        let again = Store::open(&url).await.unwrap();
+        assert_eq!(again.parse_page_token(&t, "datasets", &token).unwrap(), 17);
+        let other_url = format!("sqlite://{}", dir.path().join("b.db").display());
+        let other = Store::open(&other_url).await.unwrap();
+        assert!(other.parse_page_token(&t, "datasets", &token).is_err());
+    }
+
     #[test]
     fn timestamps_are_formatted_as_rfc3339_utc() {
         assert_eq!(super::format_rfc3339(0, 0), "1970-01-01T00:00:00.000Z");

@@ -14,7 +14,7 @@ pub mod runner;
 pub mod spec;
 pub mod watch;
 
-use super::convert::{page_size, page_token, parse_page_token};
+use super::convert::page_size;
 use super::status::code_name;
 use super::{AlignmentService, ModelService};
 use crate::auth::caller_of;
@@ -286,7 +286,10 @@ impl proto::job_service_server::JobService for JobService {
         let req = request.into_inner();
         let state = state_from_proto(req.state)?;
         let size = page_size(req.page_size)?;
-        let after = parse_page_token(&req.page_token)?;
+        let after = self
+            .hub
+            .store
+            .parse_page_token(&caller.tenant, "jobs", &req.page_token)?;
         let (records, last) = self
             .hub
             .store
@@ -294,7 +297,9 @@ impl proto::job_service_server::JobService for JobService {
             .await?;
         Ok(Response::new(proto::ListJobsResponse {
             jobs: records.iter().map(|r| job_to_proto(r, false)).collect(),
-            next_page_token: last.map(page_token).unwrap_or_default(),
+            next_page_token: last
+                .map(|seq| self.hub.store.page_token(&caller.tenant, "jobs", seq))
+                .unwrap_or_default(),
         }))
     }
 

@@ -17,7 +17,7 @@ mod predict;
 mod train;
 
 use super::compute;
-use super::convert::{page_size, page_token, parse_page_token};
+use super::convert::page_size;
 use super::model_codec::{
     self, fitted_to_proto, hyper_from_proto, hyper_to_proto, model_from_proto,
 };
@@ -387,7 +387,9 @@ impl proto::model_service_server::ModelService for ModelService {
         let caller = caller_of(&request)?;
         let req = request.into_inner();
         let size = page_size(req.page_size)?;
-        let after = parse_page_token(&req.page_token)?;
+        let after = self
+            .store
+            .parse_page_token(&caller.tenant, "models", &req.page_token)?;
         let (infos, last) = self
             .store
             .list_model_infos(&caller.tenant, after, size)
@@ -398,7 +400,9 @@ impl proto::model_service_server::ModelService for ModelService {
             .collect::<Result<_, _>>()?;
         Ok(Response::new(proto::ListModelsResponse {
             models,
-            next_page_token: last.map(page_token).unwrap_or_default(),
+            next_page_token: last
+                .map(|seq| self.store.page_token(&caller.tenant, "models", seq))
+                .unwrap_or_default(),
         }))
     }
 
