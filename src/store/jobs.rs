@@ -244,14 +244,31 @@ fn record(row: &SqliteRow) -> Result<JobRecord> {
 }
 
 impl Store {
-    /// Stores `jobs` of `tenant`, all queued, in one transaction (all or none).
+    /// Stores `jobs` of `tenant`, all queued, in one transaction (all or none), unless the
+    /// queue would then hold more than `max_queued` jobs (RESOURCE_EXHAUSTED). The count is
+    /// taken inside the write transaction, so concurrent submits cannot pass the limit.
     pub async fn insert_jobs(
         &self,
         tenant: &Tenant,
         jobs: &[NewJob],
         created_at: &str,
+        max_queued: u64,
     ) -> Result<()> {
-        let mut tx = self.pool.begin().await.map_err(db_error("begin"))?;
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(db_error("begin"))?;
+        let queued: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
+            .fetch_one(&mut *tx)
+            .await
+            .map_err(db_error("count queued jobs"))?;
+        if queued as u64 + jobs.len() as u64 > max_queued {
+            return Err(Error::ResourceExhausted(format!(
+                "the job queue is full (at most {max_queued} queued jobs, --max-queued-jobs); \
+                 submit again when it has drained"
+            )));
+        }
         for job in jobs {
             sqlx::query(
                 "INSERT INTO jobs (id, kind, spec, state, max_attempts, message, created_at, tenant) \
@@ -738,7 +755,7 @@ mod tests {
     async fn jobs_are_claimed_oldest_first_and_once() {
         let (_dir, store) = store().await;
         let jobs: Vec<NewJob> = (0..3).map(|_| new_job("sweep", 3)).collect();
-        store.insert_jobs(&T, &jobs, "t").await.unwrap();
+        store.insert_jobs(&T, &jobs, "t", u64::MAX).await.unwrap();
         let mut claimed = Vec::new();
         while let Some(j) = store.claim_job("w", 1000, 500, "t").await.unwrap() {
             claimed.push(j.id);
@@ -756,7 +773,7 @@ mod tests {
     async fn concurrent_claimers_never_share_a_job() {
         let (_dir, store) = store().await;
         let jobs: Vec<NewJob> = (0..60).map(|_| new_job("fit_alignment", 3)).collect();
-        store.insert_jobs(&T, &jobs, "t").await.unwrap();
+        store.insert_jobs(&T, &jobs, "t", u64::MAX).await.unwrap();
         let mut tasks = Vec::new();
         for w in 0..6 {
             let store = store.clone();
@@ -784,7 +801,7 @@ mod tests {
         let (_dir, store) = store().await;
         let job = new_job("train_model", 3);
         store
-            .insert_jobs(&T, std::slice::from_ref(&job), "t")
+            .insert_jobs(&T, std::slice::from_ref(&job), "t", u64::MAX)
             .await
             .unwrap();
         let claimed = store.claim_job("a", 0, 100, "t").await.unwrap().unwrap();
@@ -846,7 +863,7 @@ mod tests {
         let (_dir, store) = store().await;
         let job = new_job("sweep", 2);
         store
-            .insert_jobs(&T, std::slice::from_ref(&job), "t")
+            .insert_jobs(&T, std::slice::from_ref(&job), "t", u64::MAX)
             .await
             .unwrap();
         let first = store.claim_job("a", 0, 100, "t").await.unwrap().unwrap();
@@ -891,7 +908,7 @@ mod tests {
         let (_dir, store) = store().await;
         let (a, b) = (new_job("sweep", 3), new_job("sweep", 3));
         store
-            .insert_jobs(&T, &[a.clone(), b.clone()], "t")
+            .insert_jobs(&T, &[a.clone(), b.clone()], "t", u64::MAX)
             .await
             .unwrap();
         let running = store.claim_job("w", 0, 1000, "t").await.unwrap().unwrap();
@@ -932,7 +949,7 @@ mod tests {
         let (_dir, store) = store().await;
         let job = new_job("experiment", 1);
         store
-            .insert_jobs(&T, std::slice::from_ref(&job), "t")
+            .insert_jobs(&T, std::slice::from_ref(&job), "t", u64::MAX)
             .await
             .unwrap();
         let claimed = store.claim_job("w", 0, 1000, "t").await.unwrap().unwrap();
@@ -947,7 +964,7 @@ mod tests {
     async fn lists_page_by_state() {
         let (_dir, store) = store().await;
         let jobs: Vec<NewJob> = (0..5).map(|_| new_job("sweep", 3)).collect();
-        store.insert_jobs(&T, &jobs, "t").await.unwrap();
+        store.insert_jobs(&T, &jobs, "t", u64::MAX).await.unwrap();
         store.claim_job("w", 0, 1000, "t").await.unwrap().unwrap();
         let (page, next) = store
             .list_jobs(&T, Some(JobState::Queued), 0, 3)

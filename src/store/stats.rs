@@ -63,7 +63,7 @@ mod tests {
             })
             .collect();
         store
-            .insert_jobs(&Tenant::open(), &jobs, "now")
+            .insert_jobs(&Tenant::open(), &jobs, "now", u64::MAX)
             .await
             .unwrap();
         assert_eq!(

@@ -217,15 +217,6 @@ impl proto::job_service_server::JobService for JobService {
             )
             .into());
         }
-        let queued = self.hub.store.count_jobs_in_state(JobState::Queued).await?;
-        if queued + specs.len() as u64 > self.hub.config.max_queued {
-            return Err(Error::ResourceExhausted(format!(
-                "the job queue is full (at most {} queued jobs, --max-queued-jobs); submit \
-                 again when it has drained",
-                self.hub.config.max_queued
-            ))
-            .into());
-        }
         let mut new_jobs = Vec::with_capacity(specs.len());
         for (index, spec) in specs.iter().enumerate() {
             let kind = spec::validate(&self.hub, &caller, spec)
@@ -241,7 +232,12 @@ impl proto::job_service_server::JobService for JobService {
         let created_at = now_rfc3339();
         self.hub
             .store
-            .insert_jobs(&caller.tenant, &new_jobs, &created_at)
+            .insert_jobs(
+                &caller.tenant,
+                &new_jobs,
+                &created_at,
+                self.hub.config.max_queued,
+            )
             .await?;
         self.hub.wake.notify_waiters();
         let ids: Vec<String> = new_jobs.iter().map(|j| j.id.to_string()).collect();
