@@ -170,7 +170,8 @@ pub struct Application {
     store: Store,
     config: ServerConfig,
     auth: Authenticator,
-    tls: Option<ServerTlsConfig>,
+    /// The public listener's builder, with TLS already set up when configured.
+    public: Server,
     metrics_listener: Option<MetricsListener>,
 }
 
@@ -188,9 +189,9 @@ impl Application {
             }
             None => Authenticator::Open,
         };
-        let tls = match &config.tls {
-            Some(files) => Some(load_tls(files)?),
-            None => None,
+        let public = match &config.tls {
+            Some(files) => load_tls(files)?,
+            None => Server::builder(),
         };
         let store = Store::open(&config.db_url).await?;
         let removed = store.remove_pending_uploads().await?;
@@ -223,7 +224,7 @@ impl Application {
             store,
             config,
             auth,
-            tls,
+            public,
             metrics_listener,
         })
     }
@@ -247,7 +248,7 @@ impl Application {
             store,
             config,
             auth,
-            tls,
+            public,
             metrics_listener,
         } = self;
         let metrics = Metrics::new()?;
@@ -287,12 +288,6 @@ impl Application {
         );
         let _ = hub.metrics.set(metrics.clone());
         let (jobs_down, jobs_down_rx) = tokio::sync::watch::channel(false);
-        let mut builder = Server::builder();
-        if let Some(tls) = tls {
-            builder = builder
-                .tls_config(tls)
-                .map_err(|e| Error::invalid("tls_cert", format!("TLS setup failed: {e}")))?;
-        }
         // Workers start only once nothing can fail before serving.
         let job_tasks = crate::service::jobs::runner::spawn(hub.clone(), jobs_down_rx);
         let jobs = JobServiceServer::new(JobService::new(hub))
@@ -300,7 +295,7 @@ impl Application {
             .max_encoding_message_size(max_message);
 
         // Outermost first: every call is counted and logged, refusals included.
-        let public = tuned(builder, &config)
+        let public = tuned(public, &config)
             .layer(RpcLayer::new(metrics.clone()))
             .layer(AuthLayer::new(auth))
             .layer(InFlightLayer::new(config.max_concurrent_requests))
@@ -418,7 +413,9 @@ fn check_limits(config: &ServerConfig) -> Result<(), Error> {
     Ok(())
 }
 
-fn load_tls(files: &TlsFiles) -> Result<ServerTlsConfig, Error> {
+/// A server builder serving TLS with `files`. Building the acceptor parses the certificate
+/// and checks the key, so a bad pair fails at start, not at the first handshake.
+fn load_tls(files: &TlsFiles) -> Result<Server, Error> {
     let read = |path: &PathBuf, field: &str| {
         std::fs::read(path)
             .map_err(|e| Error::invalid(field, format!("cannot read {}: {e}", path.display())))
@@ -438,15 +435,12 @@ fn load_tls(files: &TlsFiles) -> Result<ServerTlsConfig, Error> {
         ));
     }
     let config = ServerTlsConfig::new().identity(Identity::from_pem(cert, key));
-    // Building the acceptor checks that the key matches and parses; fail at start, not at
-    // the first handshake.
-    Server::builder().tls_config(config.clone()).map_err(|e| {
+    Server::builder().tls_config(config).map_err(|e| {
         Error::invalid(
             "tls_cert",
             format!("the certificate and key do not load: {e}"),
         )
-    })?;
-    Ok(config)
+    })
 }
 
 fn reflection_builder() -> tonic_reflection::server::Builder<'static> {

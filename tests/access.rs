@@ -196,9 +196,18 @@ async fn two_tenants_cannot_see_each_others_data_through_any_rpc() {
 
     // Team A: two data sets, an alignment, a model, a finished job, a data set with time.
     let (s, t) = pair(1);
-    let a_src = upload_with(&mut a.datasets, "source", &SOURCE_COLS, &s).await;
-    let a_tgt = upload_with(&mut a.datasets, "target", &TARGET_COLS, &t).await;
-    let a_timed = upload_with(&mut a.datasets, "timed", &["t", "q1"], &timed(200)).await;
+    let a_src = common::upload(&mut a.datasets, "source", &SOURCE_COLS, &s, 1 << 16)
+        .await
+        .unwrap()
+        .id;
+    let a_tgt = common::upload(&mut a.datasets, "target", &TARGET_COLS, &t, 1 << 16)
+        .await
+        .unwrap()
+        .id;
+    let a_timed = common::upload(&mut a.datasets, "timed", &["t", "q1"], &timed(200), 1 << 16)
+        .await
+        .unwrap()
+        .id;
     let a_align = a
         .alignments
         .fit(fit_req(&a_src, &a_tgt))
@@ -230,9 +239,24 @@ async fn two_tenants_cannot_see_each_others_data_through_any_rpc() {
     );
     // Team B has data of its own, so cross references have a valid side.
     let (s2, t2) = pair(2);
-    let b_src = upload_with(&mut b.datasets, "b-source", &SOURCE_COLS, &s2).await;
-    let b_tgt = upload_with(&mut b.datasets, "b-target", &TARGET_COLS, &t2).await;
-    let b_timed = upload_with(&mut b.datasets, "b-timed", &["t", "q1"], &timed(200)).await;
+    let b_src = common::upload(&mut b.datasets, "b-source", &SOURCE_COLS, &s2, 1 << 16)
+        .await
+        .unwrap()
+        .id;
+    let b_tgt = common::upload(&mut b.datasets, "b-target", &TARGET_COLS, &t2, 1 << 16)
+        .await
+        .unwrap()
+        .id;
+    let b_timed = common::upload(
+        &mut b.datasets,
+        "b-timed",
+        &["t", "q1"],
+        &timed(200),
+        1 << 16,
+    )
+    .await
+    .unwrap()
+    .id;
     let b_align = b
         .alignments
         .fit(fit_req(&b_src, &b_tgt))
@@ -248,7 +272,11 @@ async fn two_tenants_cannot_see_each_others_data_through_any_rpc() {
         &a_src,
         "Dataset.Get",
     );
-    hidden(common_download(d, &a_src).await, &a_src, "Dataset.Download");
+    hidden(
+        common::download(d, &a_src).await,
+        &a_src,
+        "Dataset.Download",
+    );
     hidden(
         d.delete(proto::DeleteDatasetRequest { id: a_src.clone() })
             .await,
@@ -581,42 +609,19 @@ async fn two_tenants_cannot_see_each_others_data_through_any_rpc() {
     app.stop().await;
 }
 
-async fn upload_with(
-    client: &mut DatasetServiceClient<ClientChannel>,
-    name: &str,
-    columns: &[&str],
-    values: &[f64],
-) -> String {
-    let bytes = mantra::codec::encode_f64s(values);
-    let mut messages = vec![common::header(name, columns)];
-    messages.extend(bytes.chunks(1 << 16).map(|c| common::data(c.to_vec())));
-    client
-        .upload(tokio_stream::iter(messages))
-        .await
-        .unwrap()
-        .into_inner()
-        .id
-}
-
-async fn common_download(
-    client: &mut DatasetServiceClient<ClientChannel>,
-    id: &str,
-) -> Result<(), Status> {
-    let mut stream = client
-        .download(proto::DownloadDatasetRequest { id: id.into() })
-        .await?
-        .into_inner();
-    while stream.message().await?.is_some() {}
-    Ok(())
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn missing_and_bad_tokens_are_unauthenticated_and_read_only_tokens_cannot_write() {
     let (app, tokens) = tenant_server().await;
     let mut a = client(&app, Some(&tokens.a)).await;
     let (s, t) = pair(3);
-    let a_src = upload_with(&mut a.datasets, "source", &SOURCE_COLS, &s).await;
-    let a_tgt = upload_with(&mut a.datasets, "target", &TARGET_COLS, &t).await;
+    let a_src = common::upload(&mut a.datasets, "source", &SOURCE_COLS, &s, 1 << 16)
+        .await
+        .unwrap()
+        .id;
+    let a_tgt = common::upload(&mut a.datasets, "target", &TARGET_COLS, &t, 1 << 16)
+        .await
+        .unwrap()
+        .id;
     let a_align = a
         .alignments
         .fit(fit_req(&a_src, &a_tgt))
@@ -714,7 +719,7 @@ async fn missing_and_bad_tokens_are_unauthenticated_and_read_only_tokens_cannot_
         .get(proto::GetDatasetRequest { id: a_src.clone() })
         .await
         .unwrap();
-    common_download(&mut ro.datasets, &a_src).await.unwrap();
+    common::download(&mut ro.datasets, &a_src).await.unwrap();
     ro.alignments
         .export(proto::ExportAlignmentRequest {
             id: a_align.clone(),

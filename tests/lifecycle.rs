@@ -6,9 +6,9 @@
 mod common;
 
 use common::{connect_url, serve_binary, sigterm, wait_exit};
+use mantra::proto;
 use mantra::proto::dataset_service_client::DatasetServiceClient;
 use mantra::proto::job_service_client::JobServiceClient;
-use mantra::proto::{self, job_spec::Kind};
 use mantra::store::Store;
 use mantra::tenant::Tenant;
 use std::time::{Duration, Instant};
@@ -18,6 +18,8 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
 const COLS: [&str; 3] = ["a", "b", "c"];
+/// The columns `common::train_job` trains on (s1–s3 → s4).
+const TRAIN_COLS: [&str; 4] = ["s1", "s2", "s3", "s4"];
 
 /// An upload whose messages the test feeds one by one.
 struct OpenUpload {
@@ -147,29 +149,6 @@ fn read(path: &std::path::Path) -> String {
     std::fs::read_to_string(path).unwrap_or_default()
 }
 
-fn long_train(dataset: &str) -> proto::JobSpec {
-    proto::JobSpec {
-        kind: Some(Kind::TrainModel(proto::TrainModelRequest {
-            dataset_ids: vec![dataset.into()],
-            inputs: Some(proto::ColumnSelection {
-                entries: vec!["a".into(), "b".into()],
-                ..Default::default()
-            }),
-            outputs: Some(proto::ColumnSelection {
-                entries: vec!["c".into()],
-                ..Default::default()
-            }),
-            capacity: Some(40),
-            hyper_fit: Some(proto::HyperFitOptions {
-                max_rows: 1500,
-                restarts: 50,
-                seed: 3,
-            }),
-            ..Default::default()
-        })),
-    }
-}
-
 /// Polls job `id` until it runs (for up to a minute) and returns it.
 async fn until_running(
     jobs: &mut JobServiceClient<tonic::transport::Channel>,
@@ -201,18 +180,25 @@ async fn sigterm_during_a_job_puts_it_back_on_the_queue_uncounted() {
     );
     let channel = connect_url(&url).await;
     let mut rng = common::SplitMix(4);
-    let values: Vec<f64> = (0..3000 * 3)
+    let values: Vec<f64> = (0..3000 * TRAIN_COLS.len())
         .map(|_| (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64)
         .collect();
     let mut datasets = DatasetServiceClient::new(channel.clone());
-    let id = common::upload(&mut datasets, "d", &COLS, &values, 1 << 16)
+    let id = common::upload(&mut datasets, "d", &TRAIN_COLS, &values, 1 << 16)
         .await
         .unwrap()
         .id;
     let mut jobs = JobServiceClient::new(channel);
     let job_id = jobs
         .submit(proto::SubmitJobsRequest {
-            jobs: vec![long_train(&id)],
+            jobs: vec![common::train_job(
+                &id,
+                proto::HyperFitOptions {
+                    max_rows: 1500,
+                    restarts: 50,
+                    seed: 3,
+                },
+            )],
         })
         .await
         .unwrap()

@@ -204,9 +204,37 @@ pub fn data(bytes: Vec<u8>) -> proto::UploadRequest {
     }
 }
 
+/// What a generated client runs over: a plain `Channel`, or one with credentials
+/// (`mantra::transport::ClientChannel`).
+pub trait GrpcTransport:
+    tonic::client::GrpcService<
+        tonic::body::Body,
+        Error: Into<tonic::codegen::StdError>,
+        ResponseBody: tonic::codegen::Body<
+            Data = tonic::codegen::Bytes,
+            Error: Into<tonic::codegen::StdError> + Send,
+        > + Send
+                          + 'static,
+    >
+{
+}
+
+impl<T> GrpcTransport for T where
+    T: tonic::client::GrpcService<
+            tonic::body::Body,
+            Error: Into<tonic::codegen::StdError>,
+            ResponseBody: tonic::codegen::Body<
+                Data = tonic::codegen::Bytes,
+                Error: Into<tonic::codegen::StdError> + Send,
+            > + Send
+                              + 'static,
+        >
+{
+}
+
 /// Uploads `values` (row-major) under `columns`, in messages of `chunk_bytes`.
-pub async fn upload(
-    client: &mut DatasetServiceClient<Channel>,
+pub async fn upload<T: GrpcTransport>(
+    client: &mut DatasetServiceClient<T>,
     name: &str,
     columns: &[&str],
     values: &[f64],
@@ -222,8 +250,8 @@ pub async fn upload(
 }
 
 /// Downloads a data set's bytes.
-pub async fn download(
-    client: &mut DatasetServiceClient<Channel>,
+pub async fn download<T: GrpcTransport>(
+    client: &mut DatasetServiceClient<T>,
     id: &str,
 ) -> Result<(proto::DatasetInfo, Vec<u8>), tonic::Status> {
     let mut stream = client
