@@ -3,6 +3,11 @@
 //! a Python with grpcio and numpy, and `MANTRA_BENCH_STUBS` the generated stubs) through the
 //! Python client against the same server.
 //!
+//! Floors from the same run: raw loopback TCP (best of 3) for downloads, and a durable
+//! write of the same bytes to a file in the server's database directory (`write` then
+//! `fdatasync`, like `dd … conv=fdatasync`) for uploads, which are acknowledged only once
+//! durable.
+//!
 //! `cargo bench --bench dataset_throughput` (see README, "Benchmarks").
 
 use mantra::codec::encode_f64s;
@@ -15,6 +20,7 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 const MEGABYTES: usize = 256;
 const COLS: usize = 32;
 const MESSAGE_BYTES: usize = 4 << 20;
+const DOWNLOADS: usize = 3;
 
 fn mb_per_s(bytes: usize, secs: f64) -> f64 {
     bytes as f64 / 1e6 / secs
@@ -46,6 +52,21 @@ async fn raw_loopback(bytes: usize) -> f64 {
     mb_per_s(bytes, start.elapsed().as_secs_f64())
 }
 
+/// MB/s of writing `bytes` to a new file at `path` and `fdatasync`ing it, in 4 MiB writes.
+fn durable_write(path: &std::path::Path, bytes: &[u8]) -> f64 {
+    use std::io::Write;
+    let start = Instant::now();
+    let mut file = std::fs::File::create(path).unwrap();
+    for block in bytes.chunks(MESSAGE_BYTES) {
+        file.write_all(block).unwrap();
+    }
+    file.sync_data().unwrap();
+    let rate = mb_per_s(bytes.len(), start.elapsed().as_secs_f64());
+    drop(file);
+    std::fs::remove_file(path).unwrap();
+    rate
+}
+
 #[tokio::main]
 async fn main() {
     let dir = tempfile::tempdir().unwrap();
@@ -66,7 +87,11 @@ async fn main() {
     let bytes = encode_f64s(&values);
     drop(values);
 
-    let raw = raw_loopback(bytes.len()).await;
+    let mut raw = 0.0f64;
+    for _ in 0..3 {
+        raw = raw.max(raw_loopback(bytes.len()).await);
+    }
+    let disk = durable_write(&dir.path().join("durable.bin"), &bytes);
 
     let channel = mantra::transport::client_endpoint(&format!("http://{addr}"))
         .unwrap()
@@ -102,19 +127,24 @@ async fn main() {
         .into_inner();
     let upload = mb_per_s(bytes.len(), start.elapsed().as_secs_f64());
 
-    let start = Instant::now();
-    let mut stream = client
-        .download(proto::DownloadDatasetRequest {
-            id: info.id.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    // Best of DOWNLOADS: the first read may still find the file's pages outside the page cache.
+    let mut download = 0.0f64;
     let mut received = 0;
-    while let Some(m) = stream.message().await.unwrap() {
-        received += m.data.len();
+    for _ in 0..DOWNLOADS {
+        let start = Instant::now();
+        let mut stream = client
+            .download(proto::DownloadDatasetRequest {
+                id: info.id.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        received = 0;
+        while let Some(m) = stream.message().await.unwrap() {
+            received += m.data.len();
+        }
+        download = download.max(mb_per_s(received, start.elapsed().as_secs_f64()));
     }
-    let download = mb_per_s(received, start.elapsed().as_secs_f64());
     assert_eq!(received, bytes.len());
 
     println!(
@@ -122,9 +152,11 @@ async fn main() {
         bytes.len() / 1_000_000
     );
     println!("  raw loopback TCP      {raw:8.1} MB/s  (1.00)");
+    println!("  durable file write    {disk:8.1} MB/s  (write + fdatasync)");
     println!(
-        "  rust client upload    {upload:8.1} MB/s  ({:.2} of raw)",
-        upload / raw
+        "  rust client upload    {upload:8.1} MB/s  ({:.2} of raw, {:.2} of the durable write)",
+        upload / raw,
+        upload / disk
     );
     println!(
         "  rust client download  {download:8.1} MB/s  ({:.2} of raw)",
@@ -150,9 +182,11 @@ async fn main() {
         for line in text.lines() {
             if let Some((what, value)) = line.split_once('=') {
                 let v: f64 = value.trim().parse().unwrap_or(f64::NAN);
+                let rust = if what == "upload" { upload } else { download };
                 println!(
-                    "  python client {what:<8}{v:8.1} MB/s  ({:.2} of raw)",
-                    v / raw
+                    "  python client {what:<8}{v:8.1} MB/s  ({:.2} of raw, {:.2} of rust)",
+                    v / raw,
+                    v / rust
                 );
             }
         }

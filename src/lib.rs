@@ -71,3 +71,11 @@ pub mod proto {
     pub const FILE_DESCRIPTOR_SET: &[u8] =
         include_bytes!(concat!(env!("OUT_DIR"), "/mantra_descriptor.bin"));
 }
+
+/// The process's allocator, for every binary that links mantra (the server, its tests and
+/// benchmarks). Data sets move through the server in 4 MiB buffers (a stored chunk, a gRPC
+/// message); glibc's malloc hands each one out as a fresh `mmap`, so every message paid
+/// 1024 page faults, the kernel zeroing those pages, and an `munmap`. mimalloc keeps and
+/// reuses such blocks: downloads ran about 15 % faster with it in `benches/dataset_throughput`.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;

@@ -389,6 +389,7 @@ fn tuned<L>(builder: Server<L>, config: &ServerConfig) -> Server<L> {
         .http2_keepalive_timeout(Some(Duration::from_secs(20)))
         .initial_stream_window_size(STREAM_WINDOW_BYTES)
         .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
+        .max_frame_size(crate::transport::MAX_FRAME_BYTES)
         .max_concurrent_streams(config.max_streams_per_connection);
     match config.request_timeout {
         Some(timeout) => builder.timeout(timeout),

@@ -24,13 +24,18 @@ pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
 pub const STREAM_WINDOW_BYTES: u32 = 8 << 20;
 /// HTTP/2 flow-control window of one connection (shared by its streams).
 pub const CONNECTION_WINDOW_BYTES: u32 = 32 << 20;
+/// The largest HTTP/2 frame either side accepts (SETTINGS_MAX_FRAME_SIZE). The default,
+/// 16 KiB, cuts a 4 MiB data message into 256 frames, each its own write and wake-up; the
+/// protocol allows up to 16 MiB − 1.
+pub const MAX_FRAME_BYTES: u32 = 1 << 20;
 
 /// A client endpoint for `url` with the windows above and TCP_NODELAY.
 pub fn client_endpoint(url: &str) -> Result<Endpoint, tonic::transport::Error> {
     Ok(Endpoint::from_shared(url.to_owned())?
         .tcp_nodelay(true)
         .initial_stream_window_size(STREAM_WINDOW_BYTES)
-        .initial_connection_window_size(CONNECTION_WINDOW_BYTES))
+        .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
+        .max_frame_size(MAX_FRAME_BYTES))
 }
 
 /// A client channel that adds the caller's credentials to every request: what every Rust

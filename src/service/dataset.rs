@@ -180,7 +180,7 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
                     .await
                     .map(|data| proto::DownloadDatasetResponse {
                         info: info.take(),
-                        data,
+                        data: data.into(),
                     })
                     .map_err(Status::from);
                 let failed = message.is_err();

@@ -272,14 +272,21 @@ impl Store {
     }
 
     /// The bytes of one chunk; `Aborted` if the data set was deleted meanwhile.
+    ///
+    /// The blob is moved out of the row rather than decoded: sqlx's `Any` row holds it as an
+    /// `Arc<Vec<u8>>`, and decoding a `Vec<u8>` would copy all 4 MiB once more.
     pub async fn chunk_bytes(&self, id: &DatasetId, chunk: i64) -> Result<Vec<u8>> {
-        sqlx::query_scalar("SELECT data FROM dataset_chunks WHERE dataset_id = $1 AND chunk = $2")
-            .bind(id.as_str())
-            .bind(chunk)
-            .fetch_optional(&self.pool)
-            .await
-            .map_err(db_error("read chunk"))?
-            .ok_or_else(|| Error::Aborted(format!("data set {id} was deleted during the read")))
+        let row =
+            sqlx::query("SELECT data FROM dataset_chunks WHERE dataset_id = $1 AND chunk = $2")
+                .bind(id.as_str())
+                .bind(chunk)
+                .fetch_optional(&self.pool)
+                .await
+                .map_err(db_error("read chunk"))?
+                .ok_or_else(|| {
+                    Error::Aborted(format!("data set {id} was deleted during the read"))
+                })?;
+        take_blob(row).map_err(db_error("read chunk"))
     }
 
     /// Deletes a published data set of `tenant` and its chunks.
@@ -303,5 +310,22 @@ impl Store {
             .fetch_one(&self.pool)
             .await
             .map_err(db_error("count chunks"))
+    }
+}
+
+/// The first column of `row`, a blob, moved out of the row. The `Any` driver keeps a blob as
+/// an `Arc<Vec<u8>>` in the row's public (if hidden) `values`; the row owns the only
+/// reference, so unwrapping it moves the bytes. A shared `Arc` (not expected) is cloned.
+fn take_blob(mut row: AnyRow) -> std::result::Result<Vec<u8>, sqlx::Error> {
+    use sqlx_core::any::AnyValueKind;
+    if row.values.is_empty() {
+        return Err(sqlx::Error::ColumnIndexOutOfBounds { index: 0, len: 0 });
+    }
+    match row.values.swap_remove(0).kind {
+        AnyValueKind::Blob(blob) => Ok(std::sync::Arc::unwrap_or_clone(blob)),
+        other => Err(sqlx::Error::ColumnDecode {
+            index: "0".into(),
+            source: format!("expected a blob, got {other:?}").into(),
+        }),
     }
 }
