@@ -91,6 +91,30 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let (ca, cb) = mantra::linalg::pool::join(|| xtx_rows(a, d), || xtx_rows(b, d));
         ca[(0, 0)] + cb[(0, 0)]
     };
+    // The read floor: one pass that only sums both data sets, half of the rows on each core.
+    let sum_halves = |data: &[f64]| {
+        let (a, b) = data.split_at(data.len() / 2);
+        let (x, y) = mantra::linalg::pool::join(
+            || {
+                a.chunks_exact(8).fold([0.0; 8], |mut acc, c| {
+                    for (s, v) in acc.iter_mut().zip(c) {
+                        *s += v;
+                    }
+                    acc
+                })
+            },
+            || {
+                b.chunks_exact(8).fold([0.0; 8], |mut acc, c| {
+                    for (s, v) in acc.iter_mut().zip(c) {
+                        *s += v;
+                    }
+                    acc
+                })
+            },
+        );
+        x.iter().chain(&y).sum::<f64>()
+    };
+    let (t_read, _) = best_of(3, || sum_halves(&s) + sum_halves(&t));
     let (t_blas_source, _) = best_of(3, || xtx(&s, ds));
     let joint: Vec<f64> = s
         .chunks_exact(ds)
@@ -101,15 +125,24 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     drop(joint);
 
     let tr = model.transformer();
-    let (t_transfer, checksum) = best_of(3, || {
-        let mut acc = 0.0;
+    // Timed with a sink that only counts rows; the checksum (compared with numpy's) is taken
+    // in one more, untimed, run.
+    let (t_transfer, rows_out) = best_of(3, || {
+        let mut rows = 0usize;
         tr.transfer_source(&src, &mut |c| {
-            acc += c.iter().sum::<f64>();
+            rows += c.len() / dt;
             Ok(())
         })
         .unwrap();
-        acc
+        rows
     });
+    assert_eq!(rows_out, n);
+    let mut checksum = 0.0;
+    tr.transfer_source(&src, &mut |c| {
+        checksum += c.iter().sum::<f64>();
+        Ok(())
+    })
+    .unwrap();
     let nf = n as f64;
     let (dsf, dtf, jf, dj) = (ds as f64, dt as f64, j as f64, (ds + dt) as f64);
     let gb = |bytes: f64, secs: f64| bytes / secs / 1e9;
@@ -128,6 +161,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
          \"rough_fit_skewness_gflops\": {:.2}, \"rough_fit_skewness_gbs\": {:.2}, \
          \"transfer_gflops\": {:.2}, \"transfer_gbs\": {:.2}, \
          \"memcpy_s\": {t_copy:.4}, \"memcpy_gbs\": {:.2}, \
+         \"read_pass_s\": {t_read:.4}, \"read_pass_gbs\": {:.2}, \
          \"blas_pass_source_s\": {t_blas_source:.4}, \"blas_pass_source_gflops\": {:.2}, \
          \"blas_pass_source_gbs\": {:.2}, \
          \"blas_pass_joint_s\": {t_blas_joint:.4}, \"blas_pass_joint_gflops\": {:.2}, \
@@ -141,6 +175,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         gflops(flops_transfer, t_transfer),
         gb(bytes_source + nf * dtf * 8.0, t_transfer),
         gb(bytes_joint, t_copy),
+        gb(bytes_joint, t_read),
         gflops(flops_blas_source, t_blas_source),
         gb(bytes_source, t_blas_source),
         gflops(flops_blas_joint, t_blas_joint),

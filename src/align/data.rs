@@ -50,7 +50,7 @@ impl<'a> SliceSource<'a> {
         Self {
             data,
             cols,
-            chunk_rows: 4096,
+            chunk_rows: 16384,
         }
     }
 }

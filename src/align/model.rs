@@ -238,7 +238,14 @@ impl Transformer<'_> {
                 got: source.cols(),
             });
         }
-        source.for_each_chunk(&mut |c| sink(&self.transfer_chunk(c)?))
+        let mut out = Vec::new();
+        source.for_each_chunk(&mut |c| {
+            check_chunk_shape(c, self.forward.cols_in(), Side::Source)?;
+            self.forward
+                .apply_to(c, &mut out)
+                .map_err(|e| AlignError::from_chunk(Side::Source, e))?;
+            sink(&out)
+        })
     }
 
     /// Streams a whole target through [`Self::inverse_chunk`].
@@ -254,7 +261,14 @@ impl Transformer<'_> {
                 got: target.cols(),
             });
         }
-        target.for_each_chunk(&mut |c| sink(&self.inverse_chunk(c)?))
+        let mut out = Vec::new();
+        target.for_each_chunk(&mut |c| {
+            check_chunk_shape(c, self.inverse.cols_in(), Side::Target)?;
+            self.inverse
+                .apply_to(c, &mut out)
+                .map_err(|e| AlignError::from_chunk(Side::Target, e))?;
+            sink(&out)
+        })
     }
 }
 

@@ -9,6 +9,8 @@
 //! * [`pool`]: a fixed set of threads for matrix work ([`ComputePool`], [`pool::global`]):
 //!   faer keeps a per-thread packing buffer of 2 · L3 (960 MiB of address space on the build
 //!   machine), so the number of threads that multiply matrices must be bounded.
+//! * [`kernels`]: the two register-tiled kernels under the one-pass fits, the lower triangle
+//!   of `YᵀY` and the row product `Y W` (AVX2 with FMA when present, plain loops otherwise).
 //! * [`rowmap`]: the affine row map `(x − c) W + b` of the transfer and the latent projections
 //!   ([`CentredMap`]), one GEMM per cache-sized block, on both cores for large chunks.
 //! * [`spline`]: the one not-a-knot cubic spline (value, first and second derivative), used
@@ -17,6 +19,7 @@
 //!   protobuf or numpy bytes), with conversions to and from `faer::Mat`.
 
 pub mod eigen;
+pub mod kernels;
 pub mod matrix;
 pub mod moments;
 pub mod pool;

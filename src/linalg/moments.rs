@@ -36,6 +36,7 @@
 
 use faer::Mat;
 
+use super::kernels::{gram_lower_add, gram_stride};
 use super::rowmap::CentredMap;
 
 /// Error for malformed chunks.
@@ -359,7 +360,6 @@ impl Part {
     /// 3. the rank-k update of the lower triangle, `M += Yᵀ Y − n_B c cᵀ` (exactly the co-moment
     ///    of `Y − c`, without a third pass), then the Chan update with mean `m_B + c`.
     fn accumulate(rows: Rows<'_>, shift: &[f64]) -> Result<Part, ChunkError> {
-        use faer::linalg::matmul::triangular::{BlockStructure, matmul};
         let (lc, rc) = (rows.left_cols, rows.right_cols);
         let d = lc + rc;
         let mut part = Part {
@@ -367,76 +367,19 @@ impl Part {
             mean: vec![0.0; d],
             lower: Mat::zeros(d, d),
         };
-        let mut buf = vec![0.0; BLOCK_ROWS.min(rows.n) * d];
+        // Centred rows at the padded stride of the Gram kernel (padding stays 0), and the sum
+        // of every block's `YᵀY`, added to the co-moment once at the end.
+        let stride = gram_stride(d);
+        let mut buf = vec![0.0; BLOCK_ROWS.min(rows.n) * stride];
+        let mut gram = vec![0.0; stride * stride];
         let (mut mean_b, mut corr) = (vec![0.0; d], vec![0.0; d]);
         for start in (0..rows.n).step_by(BLOCK_ROWS) {
             let nb = BLOCK_ROWS.min(rows.n - start);
             let block = rows.range(start, nb);
-            let (left, right) = (block.left, block.right);
-            mean_b.fill(0.0);
-            for i in 0..nb {
-                for ((acc, x), k) in mean_b[..lc]
-                    .iter_mut()
-                    .zip(&left[i * lc..(i + 1) * lc])
-                    .zip(&shift[..lc])
-                {
-                    *acc += x - k;
-                }
-                for ((acc, x), k) in mean_b[lc..]
-                    .iter_mut()
-                    .zip(&right[i * rc..(i + 1) * rc])
-                    .zip(&shift[lc..])
-                {
-                    *acc += x - k;
-                }
-            }
-            // A non-finite value (or the shift of one) makes its column sum non-finite; so can
-            // an overflow of finite values, which is not an error here (`overflowed_column`).
-            if mean_b.iter().any(|v| !v.is_finite())
-                && left.iter().chain(right).any(|x| !x.is_finite())
-            {
-                return Err(ChunkError::NonFinite);
-            }
-            let inv = 1.0 / nb as f64;
-            mean_b.iter_mut().for_each(|v| *v *= inv);
-            corr.fill(0.0);
-            let y = &mut buf[..nb * d];
-            for (i, yr) in y.chunks_exact_mut(d).enumerate() {
-                let (yl, yrt) = yr.split_at_mut(lc);
-                for (((out, x), k), m) in yl
-                    .iter_mut()
-                    .zip(&left[i * lc..(i + 1) * lc])
-                    .zip(&shift[..lc])
-                    .zip(&mean_b[..lc])
-                {
-                    *out = (x - k) - m;
-                }
-                for (((out, x), k), m) in yrt
-                    .iter_mut()
-                    .zip(&right[i * rc..(i + 1) * rc])
-                    .zip(&shift[lc..])
-                    .zip(&mean_b[lc..])
-                {
-                    *out = (x - k) - m;
-                }
-                for (c, v) in corr.iter_mut().zip(yr.iter()) {
-                    *c += v;
-                }
-            }
-            corr.iter_mut().for_each(|v| *v *= inv);
-            // The row-major block is `Yᵀ` in column-major order (D × n_B, column stride D).
-            let yt = faer::MatRef::from_column_major_slice(y, d, nb);
-            matmul(
-                part.lower.as_mut(),
-                BlockStructure::TriangularLower,
-                faer::Accum::Add,
-                yt,
-                BlockStructure::Rectangular,
-                yt.transpose(),
-                BlockStructure::Rectangular,
-                1.0,
-                faer::Par::Seq,
-            );
+            let y = &mut buf[..nb * stride];
+            centre_block(block, shift, &mut mean_b, &mut corr, y, stride)?;
+            let next = rows.range(start + nb, BLOCK_ROWS.min(rows.n - start - nb));
+            gram_lower_add(y, nb, stride, d, &mut gram, &[next.left, next.right]);
             let (na, nbu) = (part.n, nb as u64);
             let w = if na == 0 { 0.0 } else { chan_weight(na, nbu) };
             let share = nb as f64 / (na + nbu) as f64;
@@ -452,8 +395,109 @@ impl Part {
             }
             part.n += nbu;
         }
+        for j in 0..d {
+            for i in j..d {
+                part.lower[(i, j)] += gram[i * stride + j];
+            }
+        }
         Ok(part)
     }
+}
+
+/// Steps 1 and 2 of [`Part::accumulate`] for one block: the block mean `m_B` of `x − K` into
+/// `mean_b`, the centred rows `Y = (x − K) − m_B` into `y` (row stride `stride`, columns past
+/// `D` untouched), and the column means of `Y` into `corr`. Compiled twice: with AVX2 where
+/// the processor has it (checked at run time), else for the baseline.
+fn centre_block(
+    block: Rows<'_>,
+    shift: &[f64],
+    mean_b: &mut [f64],
+    corr: &mut [f64],
+    y: &mut [f64],
+    stride: usize,
+) -> Result<(), ChunkError> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present (checked above); the function has no other requirement.
+        return unsafe { centre_block_avx2(block, shift, mean_b, corr, y, stride) };
+    }
+    centre_block_body(block, shift, mean_b, corr, y, stride)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn centre_block_avx2(
+    block: Rows<'_>,
+    shift: &[f64],
+    mean_b: &mut [f64],
+    corr: &mut [f64],
+    y: &mut [f64],
+    stride: usize,
+) -> Result<(), ChunkError> {
+    centre_block_body(block, shift, mean_b, corr, y, stride)
+}
+
+#[inline(always)]
+fn centre_block_body(
+    block: Rows<'_>,
+    shift: &[f64],
+    mean_b: &mut [f64],
+    corr: &mut [f64],
+    y: &mut [f64],
+    stride: usize,
+) -> Result<(), ChunkError> {
+    let (lc, rc, nb) = (block.left_cols, block.right_cols, block.n);
+    let d = lc + rc;
+    let (left, right) = (block.left, block.right);
+    mean_b.fill(0.0);
+    for i in 0..nb {
+        for ((acc, x), k) in mean_b[..lc]
+            .iter_mut()
+            .zip(&left[i * lc..(i + 1) * lc])
+            .zip(&shift[..lc])
+        {
+            *acc += x - k;
+        }
+        for ((acc, x), k) in mean_b[lc..]
+            .iter_mut()
+            .zip(&right[i * rc..(i + 1) * rc])
+            .zip(&shift[lc..])
+        {
+            *acc += x - k;
+        }
+    }
+    // A non-finite value (or the shift of one) makes its column sum non-finite; so can
+    // an overflow of finite values, which is not an error here (`overflowed_column`).
+    if mean_b.iter().any(|v| !v.is_finite()) && left.iter().chain(right).any(|x| !x.is_finite()) {
+        return Err(ChunkError::NonFinite);
+    }
+    let inv = 1.0 / nb as f64;
+    mean_b.iter_mut().for_each(|v| *v *= inv);
+    corr.fill(0.0);
+    for (i, yr) in y.chunks_exact_mut(stride).enumerate() {
+        let (yl, yrt) = yr[..d].split_at_mut(lc);
+        for (((out, x), k), m) in yl
+            .iter_mut()
+            .zip(&left[i * lc..(i + 1) * lc])
+            .zip(&shift[..lc])
+            .zip(&mean_b[..lc])
+        {
+            *out = (x - k) - m;
+        }
+        for (((out, x), k), m) in yrt
+            .iter_mut()
+            .zip(&right[i * rc..(i + 1) * rc])
+            .zip(&shift[lc..])
+            .zip(&mean_b[lc..])
+        {
+            *out = (x - k) - m;
+        }
+        for (c, v) in corr.iter_mut().zip(&yr[..d]) {
+            *c += v;
+        }
+    }
+    corr.iter_mut().for_each(|v| *v *= inv);
+    Ok(())
 }
 
 /// Streaming skewness of latent projections `s = Vᵀ z`, `z = (d − μ) / σ`.
@@ -518,16 +562,36 @@ impl ProjectedSkewness {
     }
 
     fn power_sums(&self, rows: &[f64]) -> Result<PowerSums, ChunkError> {
-        let j = self.project.cols_out();
-        let m = rows.len() / self.project.cols_in();
-        let mut s = vec![0.0; m * j];
-        self.project.apply_into(rows, &mut s)?;
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is present (checked above); the function has no other requirement.
+            return unsafe { self.power_sums_avx2(rows) };
+        }
+        self.power_sums_body(rows)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn power_sums_avx2(&self, rows: &[f64]) -> Result<PowerSums, ChunkError> {
+        self.power_sums_body(rows)
+    }
+
+    #[inline(always)]
+    fn power_sums_body(&self, rows: &[f64]) -> Result<PowerSums, ChunkError> {
+        let (d, j) = (self.project.cols_in(), self.project.cols_out());
+        // Projected a cache-sized block at a time, so `s` never leaves the L1/L2 cache.
+        const ROWS: usize = 256;
+        let mut s = vec![0.0; ROWS.min(rows.len() / d.max(1)) * j];
         let (mut p1, mut p2, mut p3) = (vec![0.0; j], vec![0.0; j], vec![0.0; j]);
-        for row in s.chunks_exact(j) {
-            for (((v, a1), a2), a3) in row.iter().zip(&mut p1).zip(&mut p2).zip(&mut p3) {
-                *a1 += v;
-                *a2 += v * v;
-                *a3 += v * v * v;
+        for block in rows.chunks(ROWS * d) {
+            let s = &mut s[..block.len() / d * j];
+            self.project.apply_into(block, s)?;
+            for row in s.chunks_exact(j) {
+                for (((v, a1), a2), a3) in row.iter().zip(&mut p1).zip(&mut p2).zip(&mut p3) {
+                    *a1 += v;
+                    *a2 += v * v;
+                    *a3 += v * v * v;
+                }
             }
         }
         Ok((p1, p2, p3))

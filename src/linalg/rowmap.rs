@@ -11,11 +11,14 @@
 //! # How it runs
 //!
 //! Blocks of [`BLOCK_ROWS`] rows: `x − c` is written into a cache-resident buffer, the output
-//! rows are set to `b`, and one GEMM adds `(x − c) W` into them in place. A large chunk is split
+//! the affine row-product kernel ([`super::kernels::rows_times_set`]) writes `b + (x − c) W`
+//! into the output rows, each once. A large chunk is split
 //! in two halves at a fixed row and mapped at the same time on the caller and a
 //! [`crate::linalg::pool`] thread. Nothing is allocated per row.
 
-use faer::{Accum, Mat, MatMut, MatRef, Par};
+use faer::Mat;
+
+use super::kernels::{rows_times_set, rows_times_w_stride};
 
 use super::moments::ChunkError;
 
@@ -30,7 +33,11 @@ const PARALLEL_MIN_WORK: usize = 1 << 20;
 pub struct CentredMap {
     centre: Vec<f64>,
     w: Mat<f64>,
-    offset: Vec<f64>,
+    /// `W` row-major at the padded stride of [`rows_times_set`] (padding 0).
+    w_rows: Vec<f64>,
+    w_stride: usize,
+    /// The offset `b`, padded with zeros to `w_stride`.
+    bias: Vec<f64>,
 }
 
 impl CentredMap {
@@ -38,7 +45,22 @@ impl CentredMap {
     pub fn new(centre: Vec<f64>, w: Mat<f64>, offset: Vec<f64>) -> Self {
         assert_eq!(centre.len(), w.nrows(), "centre length");
         assert_eq!(offset.len(), w.ncols(), "offset length");
-        Self { centre, w, offset }
+        let w_stride = rows_times_w_stride(w.ncols());
+        let mut w_rows = vec![0.0; w.nrows() * w_stride];
+        for i in 0..w.nrows() {
+            for j in 0..w.ncols() {
+                w_rows[i * w_stride + j] = w[(i, j)];
+            }
+        }
+        let mut bias = offset;
+        bias.resize(w_stride, 0.0);
+        Self {
+            centre,
+            w,
+            w_rows,
+            w_stride,
+            bias,
+        }
     }
 
     /// Input columns `D_in`.
@@ -60,24 +82,50 @@ impl CentredMap {
     /// row-major vector, on two threads when large. `NonFinite` if any value of `x` is not
     /// finite.
     pub fn apply(&self, x: &[f64]) -> Result<Vec<f64>, ChunkError> {
+        let mut out = Vec::new();
+        self.apply_to(x, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`Self::apply`] into `out`, resized to `m × D_out`. Streaming callers pass the same
+    /// vector for every chunk, so its memory is faulted in and zeroed once, not per chunk.
+    pub fn apply_to(&self, x: &[f64], out: &mut Vec<f64>) -> Result<(), ChunkError> {
         let (din, dout) = (self.cols_in(), self.cols_out());
         let m = x.len() / din.max(1);
-        let mut out = vec![0.0; m * dout];
+        out.resize(m * dout, 0.0);
+        out.truncate(m * dout);
         if self.worth_splitting(m) {
             let half = m / 2;
             let (xa, xb) = x.split_at(half * din);
             let (oa, ob) = out.split_at_mut(half * dout);
             let (ra, rb) =
                 super::pool::join(|| self.apply_into(xa, oa), || self.apply_into(xb, ob));
-            ra.and(rb)?;
+            ra.and(rb)
         } else {
-            self.apply_into(x, &mut out)?;
+            self.apply_into(x, out)
         }
-        Ok(out)
     }
 
-    /// Maps the rows of `x` into `out` (`m × D_out`) on the calling thread.
+    /// Maps the rows of `x` into `out` (`m × D_out`) on the calling thread. The centring loops
+    /// are compiled twice: with AVX2 where the processor has it (checked at run time), else
+    /// for the baseline.
     pub fn apply_into(&self, x: &[f64], out: &mut [f64]) -> Result<(), ChunkError> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is present (checked above); the function has no other requirement.
+            return unsafe { self.apply_into_avx2(x, out) };
+        }
+        self.apply_into_body(x, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn apply_into_avx2(&self, x: &[f64], out: &mut [f64]) -> Result<(), ChunkError> {
+        self.apply_into_body(x, out)
+    }
+
+    #[inline(always)]
+    fn apply_into_body(&self, x: &[f64], out: &mut [f64]) -> Result<(), ChunkError> {
         let (din, dout) = (self.cols_in(), self.cols_out());
         let m = x.len() / din.max(1);
         assert_eq!(out.len(), m * dout, "output length");
@@ -102,16 +150,18 @@ impl CentredMap {
                 sums.fill(0.0);
             }
             let ob = &mut out[start * dout..(start + nb) * dout];
-            for row in ob.chunks_exact_mut(dout) {
-                row.copy_from_slice(&self.offset);
-            }
-            faer::linalg::matmul::matmul(
-                MatMut::from_row_major_slice_mut(ob, nb, dout),
-                Accum::Add,
-                MatRef::from_row_major_slice(y, nb, din),
-                self.w.as_ref(),
-                1.0,
-                Par::Seq,
+            rows_times_set(
+                y,
+                nb,
+                din,
+                din,
+                &self.w_rows,
+                self.w_stride,
+                &self.bias,
+                dout,
+                ob,
+                dout,
+                &[&x[((start + nb) * din).min(x.len())..((start + 2 * nb) * din).min(x.len())]],
             );
         }
         Ok(())
