@@ -63,6 +63,16 @@ pub(super) fn time_column(record: &DatasetRecord, field: &str) -> Result<usize, 
         })
 }
 
+/// Bytes per download message: whole rows of about [`DOWNLOAD_MESSAGE_BYTES`]. A stored chunk
+/// (4 MiB) goes out as several messages, slices of one buffer.
+fn download_piece_bytes(cols: usize) -> usize {
+    let row = (cols * 8).max(8);
+    (DOWNLOAD_MESSAGE_BYTES / row).max(1) * row
+}
+
+/// The target size of one download message.
+const DOWNLOAD_MESSAGE_BYTES: usize = 1 << 20;
+
 type DownloadStream =
     Pin<Box<dyn Stream<Item = Result<proto::DownloadDatasetResponse, Status>> + Send>>;
 
@@ -171,21 +181,27 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         let record = self.store.dataset(&caller.tenant, &id).await?;
         let chunks = self.store.dataset_chunks(&id).await?;
         let store = self.store.clone();
-        let (tx, rx) = mpsc::channel(2);
+        let piece = download_piece_bytes(record.cols());
+        let (tx, rx) = mpsc::channel(8);
         tokio::spawn(async move {
             let mut info = Some(dataset_info(&record));
             for chunk in chunks {
-                let message = store
-                    .chunk_bytes(&id, chunk.chunk)
-                    .await
-                    .map(|data| proto::DownloadDatasetResponse {
+                let data = match store.chunk_bytes(&id, chunk.chunk).await {
+                    Ok(data) => bytes::Bytes::from(data),
+                    Err(e) => {
+                        let _ = tx.send(Err(Status::from(e))).await;
+                        return; // the data set was deleted meanwhile
+                    }
+                };
+                // Slices of the one buffer, no copies.
+                for start in (0..data.len()).step_by(piece) {
+                    let message = proto::DownloadDatasetResponse {
                         info: info.take(),
-                        data: data.into(),
-                    })
-                    .map_err(Status::from);
-                let failed = message.is_err();
-                if tx.send(message).await.is_err() || failed {
-                    return; // the client went away, or the data set was deleted
+                        data: data.slice(start..(start + piece).min(data.len())),
+                    };
+                    if tx.send(Ok(message)).await.is_err() {
+                        return; // the client went away
+                    }
                 }
             }
         });
