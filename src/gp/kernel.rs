@@ -360,6 +360,55 @@ pub(crate) fn expansion_mean_jacobian(
     }
 }
 
+/// The Jacobian part of [`expansion_mean_jacobian`] alone, for inlining into a caller's
+/// vectorized code: jac_jd = −(1/ℓ_d²) Σ_i w_ij k_i (z_d − c_id), each term computed as there
+/// (so bit for bit the same), with z − c_i formed once per center.
+#[inline(always)]
+pub(crate) fn expansion_jacobian(
+    inv_l2: &[f64],
+    centers: &[f64],
+    weights: &[f64],
+    n_out: usize,
+    z: &[f64],
+    k: &[f64],
+    jac: &mut [f64],
+) {
+    let d = z.len();
+    jac.iter_mut().for_each(|v| *v = 0.0);
+    if d == 4 {
+        let (zz, il) = (
+            [z[0], z[1], z[2], z[3]],
+            [inv_l2[0], inv_l2[1], inv_l2[2], inv_l2[3]],
+        );
+        for ((ki, w), c) in k
+            .iter()
+            .zip(weights.chunks_exact(n_out))
+            .zip(centers.chunks_exact(4))
+        {
+            let t = [zz[0] - c[0], zz[1] - c[1], zz[2] - c[2], zz[3] - c[3]];
+            for (row, wj) in jac.chunks_exact_mut(4).zip(w) {
+                let f = ki * wj;
+                for dd in 0..4 {
+                    row[dd] -= f * t[dd] * il[dd];
+                }
+            }
+        }
+        return;
+    }
+    for ((ki, w), c) in k
+        .iter()
+        .zip(weights.chunks_exact(n_out))
+        .zip(centers.chunks_exact(d))
+    {
+        for (row, wj) in jac.chunks_exact_mut(d).zip(w) {
+            let f = ki * wj;
+            for dd in 0..d {
+                row[dd] -= f * (z[dd] - c[dd]) * inv_l2[dd];
+            }
+        }
+    }
+}
+
 /// Validates a prediction input and returns its row count.
 pub(crate) fn check_query(x: &[f64], n_in: usize) -> Result<usize, GpError> {
     let rows = crate::gp::error::check_rows("query inputs", x, n_in)?;

@@ -20,10 +20,12 @@
 // Index loops below mirror the subscripts of the equations in the docs.
 #![allow(clippy::needless_range_loop)]
 
+mod dense;
 pub mod error;
 pub mod exact;
 pub mod hyper;
 pub mod kernel;
+mod lanes;
 pub mod metrics;
 pub mod scale;
 pub mod sogp;

@@ -56,9 +56,13 @@
 
 use faer::{Mat, Side};
 
+use crate::gp::dense::{
+    Lower, Square, backward_solve, backward_solve_x4, forward_solve, forward_solve_from,
+    mat_vec, quad_form_from,
+};
 use crate::gp::error::{GpError, check_finite};
 use crate::gp::kernel::{
-    Dataset, PredictOptions, Prediction, SeArdParams, check_query, dot, expansion_mean_jacobian,
+    Dataset, PredictOptions, Prediction, SeArdParams, check_query, dot, expansion_jacobian,
     kernel_vector, se,
 };
 use crate::gp::scale::Standardizer;
@@ -207,121 +211,6 @@ pub struct Invariants {
     pub min_q_plus_c: f64,
 }
 
-/// A symmetric matrix with spare stride so that adding a BV does not reallocate every time.
-/// Only the lower triangle (j ≤ i) is authoritative and updated, which halves the memory
-/// traffic of every O(B²) step and makes the matrix symmetric by construction; the upper
-/// triangle is a stale scratch area, mirrored only when a full matrix is needed.
-#[derive(Debug, Clone, Default)]
-struct Square {
-    data: Vec<f64>,
-    stride: usize,
-    n: usize,
-}
-
-impl Square {
-    #[inline]
-    fn row_mut(&mut self, i: usize) -> &mut [f64] {
-        let (s, n) = (self.stride, self.n);
-        &mut self.data[i * s..i * s + n]
-    }
-    /// Entry (i, j) of the symmetric matrix (read from the lower triangle).
-    #[inline]
-    fn at(&self, i: usize, j: usize) -> f64 {
-        let (a, b) = if i >= j { (i, j) } else { (j, i) };
-        self.data[a * self.stride + b]
-    }
-    /// Row `i` of the lower triangle, entries 0..=i.
-    #[inline]
-    fn lower(&self, i: usize) -> &[f64] {
-        &self.data[i * self.stride..i * self.stride + i + 1]
-    }
-    /// Appends a zero row and column.
-    fn grow(&mut self, capacity: usize) {
-        let n = self.n + 1;
-        if n > self.stride {
-            let new_stride = (self.stride * 2)
-                .max(16)
-                .min(capacity.saturating_add(1))
-                .max(n);
-            let mut data = vec![0.0; new_stride * new_stride];
-            for i in 0..self.n {
-                data[i * new_stride..i * new_stride + self.n]
-                    .copy_from_slice(&self.data[i * self.stride..i * self.stride + self.n]);
-            }
-            self.data = data;
-            self.stride = new_stride;
-        }
-        self.n = n;
-        let last = n - 1;
-        for j in 0..n {
-            self.data[last * self.stride + j] = 0.0;
-            self.data[j * self.stride + last] = 0.0;
-        }
-    }
-    /// Adds `scale · u vᵀ` to the lower triangle of the leading `u.len()` block (callers pass
-    /// u = v, or the two halves u vᵀ + v uᵀ of a symmetric rank-2 term).
-    #[inline(always)]
-    fn rank1(&mut self, scale: f64, u: &[f64], v: &[f64]) {
-        let s = self.stride;
-        for (i, ui) in u.iter().enumerate() {
-            let f = scale * ui;
-            let row = &mut self.data[i * s..i * s + i + 1];
-            for (x, vj) in row.iter_mut().zip(v) {
-                *x += f * vj;
-            }
-        }
-    }
-    /// out = A v, reading only the lower triangle.
-    #[inline(always)]
-    fn mat_vec(&self, v: &[f64], out: &mut [f64]) {
-        let n = self.n;
-        out[..n].iter_mut().for_each(|o| *o = 0.0);
-        for i in 0..n {
-            let row = self.lower(i);
-            let vi = v[i];
-            let (off, diag) = row.split_at(i);
-            let mut acc = dot(off, &v[..i]) + diag[0] * vi;
-            for (o, a) in out[..i].iter_mut().zip(off) {
-                *o += a * vi;
-            }
-            acc += out[i];
-            out[i] = acc;
-        }
-    }
-    /// max |A_ij − A_ji| of the matrix as read through [`Square::at`]: 0 by construction.
-    fn logical_asymmetry(&self) -> f64 {
-        let mut m: f64 = 0.0;
-        for i in 0..self.n {
-            for j in 0..i {
-                m = m.max((self.at(i, j) - self.at(j, i)).abs());
-            }
-        }
-        m
-    }
-    /// max |A_ij − A_ji| of the stored entries (meaningful on a mirrored or loaded matrix).
-    fn raw_asymmetry(&self) -> f64 {
-        let s = self.stride;
-        let mut m: f64 = 0.0;
-        for i in 0..self.n {
-            for j in 0..i {
-                m = m.max((self.data[i * s + j] - self.data[j * s + i]).abs());
-            }
-        }
-        m
-    }
-    fn to_dense(&self) -> Vec<f64> {
-        let n = self.n;
-        (0..n * n).map(|t| self.at(t / n, t % n)).collect()
-    }
-    fn from_dense(data: &[f64], n: usize) -> Self {
-        Self {
-            data: data.to_vec(),
-            stride: n,
-            n,
-        }
-    }
-}
-
 /// Runs `f` in a function compiled for AVX2 when the CPU has it, so that the O(B²) loops
 /// inlined into `f` use 4-wide vectors. Only the vector width changes: Rust does not contract
 /// a·b + c into FMAs and every reduction order is fixed in the code, so the results are bit
@@ -342,41 +231,23 @@ fn with_simd<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
-/// x ← L⁻¹ x (forward substitution) for the lower-triangular `l` of size `l.n`.
-#[inline(always)]
-fn forward_solve(l: &Square, x: &mut [f64]) {
-    for i in 0..l.n {
-        let row = l.lower(i);
-        let s = dot(&row[..i], &x[..i]);
-        x[i] = (x[i] - s) / row[i];
-    }
-}
-
-/// x ← L⁻ᵀ x (back substitution, row-oriented axpy form) for the lower-triangular `l`.
-#[inline(always)]
-fn backward_solve(l: &Square, x: &mut [f64]) {
-    for i in (0..l.n).rev() {
-        let row = l.lower(i);
-        let xi = x[i] / row[i];
-        x[i] = xi;
-        for (xj, lij) in x[..i].iter_mut().zip(&row[..i]) {
-            *xj -= lij * xi;
-        }
-    }
-}
-
 /// k, w = L⁻¹k and v = Σ̃w of the last one-row prediction, at its standardized input `z`,
 /// for an update at the same input (a control loop predicts at the state it will learn at
 /// next). Valid while the model is unchanged: every mutation clears it. A clone starts empty.
+/// The buffers stay allocated between steps; `valid` says whether they hold a projection.
 #[derive(Default)]
-struct StepCache(std::sync::Mutex<Option<Projection>>);
+struct StepCache(std::sync::Mutex<Projection>);
 
 #[derive(Default)]
 struct Projection {
+    valid: bool,
     z: Vec<f64>,
     k: Vec<f64>,
     w: Vec<f64>,
     v: Vec<f64>,
+    /// Scratch of a one-row prediction (standardized mean and Jacobian).
+    mean: Vec<f64>,
+    jac: Vec<f64>,
 }
 
 impl Clone for StepCache {
@@ -396,36 +267,7 @@ impl StepCache {
     #[inline]
     fn clear(&mut self) {
         if let Ok(c) = self.0.get_mut() {
-            *c = None;
-        }
-    }
-}
-
-/// X ← L⁻ᵀ X for 4 right-hand sides, each a contiguous column of `x` (`x.len()` = 4 n), in the
-/// row-oriented axpy form of [`backward_solve`]: each column sees exactly the operations
-/// `backward_solve` does, and one read of each row of L serves all four (contiguous axpys,
-/// so the inner loop vectorizes along the row).
-#[inline(always)]
-fn backward_solve_4(l: &Square, x: &mut [f64]) {
-    let n = l.n;
-    let (c0, rest) = x.split_at_mut(n);
-    let (c1, rest) = rest.split_at_mut(n);
-    let (c2, c3) = rest.split_at_mut(n);
-    for i in (0..n).rev() {
-        let row = l.lower(i);
-        let d = row[i];
-        let (x0, x1, x2, x3) = (c0[i] / d, c1[i] / d, c2[i] / d, c3[i] / d);
-        c0[i] = x0;
-        c1[i] = x1;
-        c2[i] = x2;
-        c3[i] = x3;
-        let (h0, h1, h2, h3) = (&mut c0[..i], &mut c1[..i], &mut c2[..i], &mut c3[..i]);
-        for j in 0..i {
-            let lij = row[j];
-            h0[j] -= lij * x0;
-            h1[j] -= lij * x1;
-            h2[j] -= lij * x2;
-            h3[j] -= lij * x3;
+            c.valid = false;
         }
     }
 }
@@ -451,8 +293,8 @@ pub struct Sogp {
     n_in: usize,
     n_out: usize,
     basis: Vec<f64>,
-    /// Lower Cholesky factor of K_BB (lower triangle).
-    l: Square,
+    /// Lower Cholesky factor of K_BB (stored by columns).
+    l: Lower,
     /// Whitened mean β (B × n_out).
     beta: Vec<f64>,
     /// Whitened posterior covariance Σ̃ (lower triangle).
@@ -477,6 +319,10 @@ pub struct Sogp {
     /// Right-hand sides [v, β] (column by column, padded to a multiple of 4 columns) of the
     /// combined back substitution.
     rhs: Vec<f64>,
+    /// Givens rotations of a deletion.
+    rot: Vec<(f64, f64)>,
+    /// The deleted BV's row of α.
+    a_star: Vec<f64>,
     cache: StepCache,
 }
 
@@ -551,7 +397,7 @@ impl Sogp {
             n_in,
             n_out,
             basis: Vec::new(),
-            l: Square::default(),
+            l: Lower::default(),
             beta: Vec::new(),
             sigma: Square::default(),
             alpha: Vec::new(),
@@ -569,18 +415,20 @@ impl Sogp {
             t1: Vec::new(),
             t2: Vec::new(),
             rhs: Vec::new(),
+            rot: Vec::new(),
+            a_star: vec![0.0; n_out],
             cache: StepCache::default(),
         })
     }
 
     /// Number of basis vectors.
     pub fn len(&self) -> usize {
-        self.l.n
+        self.l.n()
     }
 
     /// True when no basis vector has been added yet.
     pub fn is_empty(&self) -> bool {
-        self.l.n == 0
+        self.l.n() == 0
     }
 
     /// Settings in force.
@@ -626,7 +474,7 @@ impl Sogp {
     pub fn min_relative_pivot(&self) -> f64 {
         (0..self.len())
             .map(|i| {
-                let d = self.l.lower(i)[i];
+                let d = self.l.diag(i);
                 d * d / self.kernel.signal_var
             })
             .fold(f64::INFINITY, f64::min)
@@ -654,6 +502,20 @@ impl Sogp {
                 v.resize(b, 0.0);
             }
         }
+        if self.rot.len() < b {
+            self.rot.resize(b, (1.0, 0.0));
+        }
+    }
+
+    /// k = k(B, z), w = L⁻¹k and v = Σ̃w for the standardized `z` (the one code path of both
+    /// a prediction and an update, so that a cached projection equals a fresh one bit for
+    /// bit).
+    #[inline(always)]
+    fn fill_projection(&self, z: &[f64], k: &mut [f64], w: &mut [f64], v: &mut [f64]) {
+        kernel_vector(self.kernel.signal_var, &self.inv_l2, &self.basis, z, k);
+        w.copy_from_slice(k);
+        forward_solve(&self.l, w);
+        mat_vec(&self.sigma, w, v);
     }
 
     /// For the standardized `self.z`: k = k(B, z), w = L⁻¹k, v = Σ̃w; returns (σ_z², γ) with
@@ -664,28 +526,24 @@ impl Sogp {
     fn project(&mut self) -> (f64, f64) {
         self.resize_scratch();
         let b = self.len();
-        let cached = match self.cache.0.get_mut() {
-            Ok(c) => c.take(),
-            Err(_) => None,
-        };
-        match cached {
-            Some(p) if p.z == self.z && p.w.len() == b => {
+        let hit = match self.cache.0.get_mut() {
+            Ok(p) if p.valid && p.z == self.z && p.w.len() == b => {
+                p.valid = false;
                 self.k[..b].copy_from_slice(&p.k);
                 self.w[..b].copy_from_slice(&p.w);
                 self.v[..b].copy_from_slice(&p.v);
+                true
             }
-            _ => {
-                kernel_vector(
-                    self.kernel.signal_var,
-                    &self.inv_l2,
-                    &self.basis,
-                    &self.z,
-                    &mut self.k[..b],
-                );
-                self.w[..b].copy_from_slice(&self.k[..b]);
-                forward_solve(&self.l, &mut self.w[..b]);
-                self.sigma.mat_vec(&self.w[..b], &mut self.v[..b]);
-            }
+            _ => false,
+        };
+        if !hit {
+            let (mut k, mut w, mut v) = (
+                std::mem::take(&mut self.k),
+                std::mem::take(&mut self.w),
+                std::mem::take(&mut self.v),
+            );
+            self.fill_projection(&self.z, &mut k[..b], &mut w[..b], &mut v[..b]);
+            (self.k, self.w, self.v) = (k, w, v);
         }
         let ww = dot(&self.w[..b], &self.w[..b]);
         let wsw = dot(&self.w[..b], &self.v[..b]).max(0.0);
@@ -698,6 +556,14 @@ impl Sogp {
     /// v ← [v; √γ] are the whitened kernel vector and Σ̃w of z in the grown basis. Needs
     /// `project` first. diag(Q) grows by ê²/γ (ê = Q k = L⁻ᵀw), the new entry is 1/γ.
     fn append_bv(&mut self, gamma: f64) {
+        with_simd(
+            #[inline(always)]
+            || self.append_bv_inner(gamma),
+        )
+    }
+
+    #[inline(always)]
+    fn append_bv_inner(&mut self, gamma: f64) {
         self.cache.clear();
         let b = self.len();
         self.e[..b].copy_from_slice(&self.w[..b]);
@@ -712,9 +578,10 @@ impl Sogp {
         let sg = gamma.sqrt();
         self.l.grow(self.settings.capacity);
         self.sigma.grow(self.settings.capacity);
-        let row = self.l.row_mut(b);
-        row[..b].copy_from_slice(&self.w[..b]);
-        row[b] = sg;
+        for c in 0..b {
+            self.l.set(b, c, self.w[c]);
+        }
+        self.l.set(b, b, sg);
         self.sigma.row_mut(b)[b] = 1.0;
         self.w[b] = sg;
         self.v[b] = sg;
@@ -807,9 +674,9 @@ impl Sogp {
     /// coordinates (`self.v`, `self.qv` set).
     ///
     /// s and α come from one back substitution with the 1 + n_out right-hand sides [v, β]
-    /// (one pass over L, 4 wide for 3 outputs), so α = L⁻ᵀβ is exact after every update
-    /// rather than accumulated; diag(Q + C) += r s² is re-anchored one entry every second update
-    /// ([`Sogp::reanchor_p_diag`]).
+    /// (one pass over L with the right-hand sides in the four lanes, for 3 outputs), so
+    /// α = L⁻ᵀβ is exact after every update rather than accumulated; diag(Q + C) += r s² is
+    /// re-anchored one entry every second update ([`Sogp::reanchor_p_diag`]).
     #[inline(always)]
     fn kalman_step(&mut self, n: usize, r: f64) {
         self.cache.clear();
@@ -820,33 +687,44 @@ impl Sogp {
                 self.beta[i * m + j] += vi * self.qv[j];
             }
         }
-        self.sigma.rank1(r, &self.v[..n], &self.v[..n]);
+        self.sigma.rank1(r, &self.v[..n]);
         // Σ̃ is a covariance: keep its diagonal ≥ 0 against rounding.
         for i in 0..n {
-            let d = &mut self.sigma.row_mut(i)[i];
+            let d = &mut self.sigma.lower_mut(i)[i];
             if *d < 0.0 {
                 *d = 0.0;
             }
         }
-        // Columns [v, β_1, …, β_m], solved four at a time (a missing fourth is a zero column).
-        let cols = (m + 1).div_ceil(4) * 4;
+        // Right-hand sides t = 0..=m: [v, β_1, …, β_m], in groups of four interleaved by row
+        // (group g holds t = 4g..4g + 4 at rhs[g·4n + 4i + t − 4g]; missing ones are zero).
+        let groups = (m + 1).div_ceil(4);
         self.rhs.clear();
-        self.rhs.resize(cols * n, 0.0);
-        self.rhs[..n].copy_from_slice(&self.v[..n]);
-        for j in 0..m {
-            let col = &mut self.rhs[(j + 1) * n..(j + 2) * n];
-            for (c, i) in col.iter_mut().zip(0..n) {
-                *c = self.beta[i * m + j];
+        self.rhs.resize(groups * 4 * n, 0.0);
+        for (i, (row, b)) in self.rhs[..4 * n]
+            .chunks_exact_mut(4)
+            .zip(self.beta.chunks_exact(m))
+            .enumerate()
+        {
+            row[0] = self.v[i];
+            for (x, bj) in row[1..].iter_mut().zip(b) {
+                *x = *bj;
+            }
+        }
+        for t in 4..=m {
+            let (g, k) = (t / 4, t % 4);
+            for (i, b) in self.beta.chunks_exact(m).enumerate() {
+                self.rhs[g * 4 * n + 4 * i + k] = b[t - 1];
             }
         }
         for block in self.rhs.chunks_exact_mut(4 * n) {
-            backward_solve_4(&self.l, block);
+            backward_solve_x4(&self.l, block);
         }
         for i in 0..n {
-            let si = self.rhs[i];
+            let si = self.rhs[4 * i];
             self.s[i] = si;
             for j in 0..m {
-                self.alpha[i * m + j] = self.rhs[(j + 1) * n + i];
+                let t = j + 1;
+                self.alpha[i * m + j] = self.rhs[(t / 4) * 4 * n + 4 * i + t % 4];
             }
             self.p_diag[i] += r * si * si;
         }
@@ -863,17 +741,18 @@ impl Sogp {
             return;
         }
         let i = ((self.samples_seen / 2) % n as u64) as usize;
+        self.reanchor_at(i);
+    }
+
+    /// diag(Q + C)_i ← x_iᵀΣ̃x_i, x_i = L⁻¹e_i, if that is positive and finite. O((B − i)²).
+    #[inline(always)]
+    fn reanchor_at(&mut self, i: usize) {
+        let n = self.len();
         let x = &mut self.t1[..n];
-        x[i] = 1.0 / self.l.lower(i)[i];
-        for r in i + 1..n {
-            let row = self.l.lower(r);
-            x[r] = -dot(&row[i..r], &x[i..r]) / row[r];
-        }
-        let mut p = 0.0;
-        for r in i..n {
-            let row = self.sigma.lower(r);
-            p += x[r] * (row[r] * x[r] + 2.0 * dot(&row[i..r], &x[i..r]));
-        }
+        x[i..].iter_mut().for_each(|v| *v = 0.0);
+        x[i] = 1.0;
+        forward_solve_from(&self.l, x, i);
+        let p = quad_form_from(&self.sigma, x, i);
         if p.is_finite() && p > 0.0 {
             self.p_diag[i] = p;
         }
@@ -929,95 +808,64 @@ impl Sogp {
     /// equations with Q_{·i}/Q_ii = −K_rr⁻¹k_r = −L_r⁻ᵀl_r and (Q + C)_{·i} from the last
     /// column of the rotated Σ̃. O(B²).
     fn delete_index(&mut self, idx: usize) {
+        with_simd(
+            #[inline(always)]
+            || self.delete_index_inner(idx),
+        )
+    }
+
+    #[inline(always)]
+    fn delete_index_inner(&mut self, idx: usize) {
         self.cache.clear();
         let n = self.len();
         let (d, m) = (self.n_in, self.n_out);
         self.resize_scratch();
-        let s = self.l.stride;
-        // t1 = row idx of L (the deleted BV's row, moved to the end), zero-padded.
-        self.t1[..n].iter_mut().for_each(|x| *x = 0.0);
-        self.t1[..=idx].copy_from_slice(self.l.lower(idx));
-        for j in idx + 1..n {
-            self.l.data.copy_within(j * s..j * s + j + 1, (j - 1) * s);
-        }
-        let ss = self.sigma.stride;
+        // L loses BV idx (t1 = its row as rotated, the factor's last row before the drop);
+        // the whitened coordinates follow the same rotations.
+        self.l.delete_row(idx, &mut self.t1, &mut self.rot);
         for p in idx..n - 1 {
-            // Position p holds the old row p + 1: zero its entry (p, p + 1).
-            let (a, b) = (self.l.data[p * s + p], self.l.data[p * s + p + 1]);
-            let rr = a.hypot(b);
-            if rr == 0.0 || b == 0.0 {
+            let (c, sn) = self.rot[p];
+            if c == 1.0 && sn == 0.0 {
                 continue;
             }
-            let (c, sn) = (a / rr, b / rr);
-            self.l.data[p * s + p] = rr;
-            self.l.data[p * s + p + 1] = 0.0;
-            for row in p + 1..n - 1 {
-                let (x, y) = (self.l.data[row * s + p], self.l.data[row * s + p + 1]);
-                self.l.data[row * s + p] = c * x + sn * y;
-                self.l.data[row * s + p + 1] = c * y - sn * x;
-            }
-            let (x, y) = (self.t1[p], self.t1[p + 1]);
-            self.t1[p] = c * x + sn * y;
-            self.t1[p + 1] = c * y - sn * x;
             // u ← Gᵀu on coordinates (p, p + 1).
             for j in 0..m {
                 let (x, y) = (self.beta[p * m + j], self.beta[(p + 1) * m + j]);
                 self.beta[p * m + j] = c * x + sn * y;
                 self.beta[(p + 1) * m + j] = c * y - sn * x;
             }
-            let sd = &mut self.sigma.data;
-            {
-                let (lo, hi) = sd.split_at_mut((p + 1) * ss);
-                let rp = &mut lo[p * ss..p * ss + p];
-                let rq = &mut hi[..p];
-                for (x, y) in rp.iter_mut().zip(rq.iter_mut()) {
-                    let (a0, b0) = (*x, *y);
-                    *x = c * a0 + sn * b0;
-                    *y = c * b0 - sn * a0;
-                }
-            }
-            for row in p + 2..n {
-                let (x, y) = (sd[row * ss + p], sd[row * ss + p + 1]);
-                sd[row * ss + p] = c * x + sn * y;
-                sd[row * ss + p + 1] = c * y - sn * x;
-            }
-            let (aa, bb, dd) = (
-                sd[p * ss + p],
-                sd[(p + 1) * ss + p],
-                sd[(p + 1) * ss + p + 1],
-            );
-            let (c2, s2, cs) = (c * c, sn * sn, c * sn);
-            sd[p * ss + p] = c2 * aa + 2.0 * cs * bb + s2 * dd;
-            sd[(p + 1) * ss + p + 1] = s2 * aa - 2.0 * cs * bb + c2 * dd;
-            sd[(p + 1) * ss + p] = cs * (dd - aa) + (c2 - s2) * bb;
         }
+        self.sigma.rotate_sequence(idx, &self.rot[..n - 1]);
         let last = n - 1;
         let lii = self.t1[last];
-        // L now holds L_r in rows 0..last; the factor's last row is t1 = [l_r, l_ii].
-        self.l.n = last;
-        // u = Q_{ri}/Q_ii = −L_r⁻ᵀ l_r (t2).
-        for x in 0..last {
-            self.t2[x] = -self.t1[x];
+        // L now holds L_r (order last); the factor's last row was t1 = [l_r, l_ii].
+        // Two back substitutions in the lanes of one (rhs[4x], rhs[4x + 1]):
+        // u = Q_{ri}/Q_ii = −L_r⁻ᵀ l_r, and (Q + C)_{·i} = L'⁻ᵀ Σ̃'_{·,last}/l_ii
+        // (x = (Σ̃'_{·,last}/l_ii − l_r p*) before the solve, p* = Σ̃'_{last,last}/l_ii²).
+        let pstar = self.sigma.at(last, last) / lii / lii;
+        self.rhs.clear();
+        self.rhs.resize(4 * last, 0.0);
+        for (x, row) in self.rhs.chunks_exact_mut(4).enumerate() {
+            row[0] = -self.t1[x];
+            row[1] = self.sigma.at(x, last) / lii - self.t1[x] * pstar;
         }
-        backward_solve(&self.l, &mut self.t2[..last]);
-        // (Q + C)_{·i}: x = L'⁻ᵀ Σ̃'_{·,last}/l_ii (e), p* = x_last.
-        for x in 0..=last {
-            self.e[x] = self.sigma.at(x, last) / lii;
+        backward_solve_x4(&self.l, &mut self.rhs);
+        for (x, row) in self.rhs.chunks_exact(4).enumerate() {
+            self.t2[x] = row[0];
+            self.e[x] = row[1];
         }
-        let pstar = self.e[last] / lii;
-        for x in 0..last {
-            self.e[x] -= self.t1[x] * pstar;
-        }
-        backward_solve(&self.l, &mut self.e[..last]);
         // Remove BV idx from the BV-indexed arrays, then apply the Csató–Opper equations.
-        let a_star: Vec<f64> = self.alpha[idx * m..(idx + 1) * m].to_vec();
-        self.alpha.drain(idx * m..(idx + 1) * m);
+        self.a_star
+            .copy_from_slice(&self.alpha[idx * m..(idx + 1) * m]);
+        self.alpha.copy_within((idx + 1) * m.., idx * m);
+        self.alpha.truncate(last * m);
         self.p_diag.remove(idx);
-        self.basis.drain(idx * d..(idx + 1) * d);
+        self.basis.copy_within((idx + 1) * d.., idx * d);
+        self.basis.truncate(last * d);
         for x in 0..last {
             let u = self.t2[x];
             for j in 0..m {
-                self.alpha[x * m + j] -= u * a_star[j];
+                self.alpha[x * m + j] -= u * self.a_star[j];
             }
             self.p_diag[x] += u * (pstar * u - 2.0 * self.e[x]);
         }
@@ -1046,7 +894,10 @@ impl Sogp {
         let mut z = std::mem::take(&mut self.z);
         self.x_scaler.apply_into(x, &mut z);
         self.z = z;
-        let (_, gamma) = self.project();
+        let (_, gamma) = with_simd(
+            #[inline(always)]
+            || self.project(),
+        );
         if gamma <= self.novelty_threshold() {
             return Err(GpError::InvalidParameter {
                 name: "x",
@@ -1117,9 +968,8 @@ impl Sogp {
             let beta = faer::MatRef::from_row_major_slice(&self.beta, b, m);
             let tb = &t * beta;
             for i in 0..b {
-                let row = self.l.row_mut(i);
-                for (j, v) in row.iter_mut().enumerate() {
-                    *v = if j <= i { l_new[(i, j)] } else { 0.0 };
+                for j in 0..=i {
+                    self.l.set(i, j, l_new[(i, j)]);
                 }
                 let row = self.sigma.row_mut(i);
                 for (j, v) in row.iter_mut().enumerate() {
@@ -1160,7 +1010,7 @@ impl Sogp {
 
     fn l_dense(&self) -> Mat<f64> {
         let b = self.len();
-        Mat::from_fn(b, b, |i, j| if j <= i { self.l.lower(i)[j] } else { 0.0 })
+        Mat::from_fn(b, b, |i, j| if j <= i { self.l.at(i, j) } else { 0.0 })
     }
 
     fn sigma_dense(&self) -> Mat<f64> {
@@ -1198,7 +1048,6 @@ impl Sogp {
                 })
                 .collect()
         };
-        let l = self.l_dense();
         SogpState {
             kernel: self.kernel.clone(),
             settings: self.settings,
@@ -1212,7 +1061,7 @@ impl Sogp {
             q: sym(&q),
             updates_since_refresh: self.since_refresh,
             samples_seen: self.samples_seen,
-            chol: (0..b * b).map(|t| l[(t / b, t % b)]).collect(),
+            chol: self.l.to_row_major(),
             beta: self.beta.clone(),
             sigma: self.sigma.to_dense(),
             p_diag: self.p_diag.clone(),
@@ -1305,7 +1154,7 @@ impl Sogp {
             if state.p_diag.iter().any(|p| *p <= 0.0) {
                 return Err(invalid("p_diag must be positive".into()));
             }
-            model.l = Square::from_dense(&state.chol, b);
+            model.l = Lower::from_row_major(&state.chol, b);
             model.sigma = sigma;
             model.beta = state.beta;
             model.p_diag = state.p_diag;
@@ -1321,16 +1170,8 @@ impl Sogp {
             for i in 0..b {
                 sig[(i, i)] += 1.0;
             }
-            model.l = Square::from_dense(
-                &(0..b * b)
-                    .map(|t| {
-                        if t % b <= t / b {
-                            l[(t / b, t % b)]
-                        } else {
-                            0.0
-                        }
-                    })
-                    .collect::<Vec<_>>(),
+            model.l = Lower::from_row_major(
+                &(0..b * b).map(|t| l[(t / b, t % b)]).collect::<Vec<_>>(),
                 b,
             );
             model.sigma = Square::from_dense(
@@ -1357,17 +1198,13 @@ impl Sogp {
         v: &mut [f64],
         mean: &mut [f64],
     ) -> f64 {
-        let (b, m) = (self.len(), self.n_out);
-        kernel_vector(self.kernel.signal_var, &self.inv_l2, &self.basis, z, k);
-        w.copy_from_slice(k);
-        forward_solve(&self.l, w);
+        let m = self.n_out;
         // v = Σ̃w as the update computes it (so an update at z can reuse it), wᵀΣ̃w = wᵀv.
-        self.sigma.mat_vec(w, v);
+        self.fill_projection(z, k, w, v);
         mean.iter_mut().for_each(|v| *v = 0.0);
-        for i in 0..b {
-            let wi = w[i];
-            for j in 0..m {
-                mean[j] += wi * self.beta[i * m + j];
+        for (wi, row) in w.iter().zip(self.beta.chunks_exact(m)) {
+            for (mj, bj) in mean.iter_mut().zip(row) {
+                *mj += wi * bj;
             }
         }
         let gamma = (self.kernel.signal_var - dot(w, w)).max(0.0);
@@ -1426,9 +1263,6 @@ impl Sogp {
             variance: vec![0.0; rows * m],
             jacobian: opts.jacobian.then(|| vec![0.0; rows * m * d]),
         };
-        let mut mean = vec![0.0; m];
-        let mut jac = vec![0.0; m * d];
-        let mut scratch = vec![0.0; m];
         // One row: compute in the cache's buffers and leave them there for the next update.
         let mut guard = if rows == 1 {
             self.cache.0.try_lock().ok()
@@ -1437,29 +1271,31 @@ impl Sogp {
         };
         let mut local = Projection::default();
         let p = match guard.as_deref_mut() {
-            Some(slot) => slot.get_or_insert_with(Projection::default),
+            Some(slot) => slot,
             None => &mut local,
         };
+        p.valid = false;
         p.z.resize(d, 0.0);
         for v in [&mut p.k, &mut p.w, &mut p.v] {
             v.resize(b, 0.0);
         }
-        let Projection { z, k, w, v } = p;
+        p.mean.resize(m, 0.0);
+        p.jac.resize(m * d, 0.0);
+        let Projection {
+            valid,
+            z,
+            k,
+            w,
+            v,
+            mean,
+            jac,
+        } = p;
         for r in 0..rows {
             self.x_scaler.apply_into(&x[r * d..(r + 1) * d], z);
-            let mut var = self.predict_std(z, k, w, v, &mut mean);
+            let mut var = self.predict_std(z, k, w, v, mean);
             if opts.jacobian {
                 // ∂m/∂z = (∂k/∂z)ᵀα with the maintained α = L⁻ᵀβ.
-                expansion_mean_jacobian(
-                    &self.inv_l2,
-                    &self.basis,
-                    &self.alpha,
-                    m,
-                    z,
-                    k,
-                    &mut scratch,
-                    Some(&mut jac[..]),
-                );
+                expansion_jacobian(&self.inv_l2, &self.basis, &self.alpha, m, z, k, jac);
             }
             if opts.include_noise {
                 var += self.noise;
@@ -1467,13 +1303,14 @@ impl Sogp {
             emit_raw(
                 &mut out,
                 r,
-                &mean,
+                mean,
                 var,
                 opts.jacobian.then_some(&jac[..]),
                 &self.x_scaler,
                 &self.y_scaler,
             );
         }
+        *valid = rows == 1;
         Ok(out)
     }
 }
