@@ -115,6 +115,17 @@ async fn predict(
 }
 
 /// Largest |a − b| / max(1, |b|).
+/// The portable encoded model, decoded.
+async fn export(models: &mut ModelServiceClient<Channel>, id: &str) -> proto::FittedModel {
+    let bytes = models
+        .export(proto::ExportModelRequest { id: id.into() })
+        .await
+        .unwrap()
+        .into_inner()
+        .data;
+    proto::FittedModel::decode(&bytes[..]).unwrap()
+}
+
 fn max_rel(a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len());
     a.iter()
@@ -186,15 +197,7 @@ async fn an_exact_model_trained_through_the_service_predicts_what_the_core_predi
     );
 
     // The export is the portable model; it rebuilds to the same predictions.
-    let bytes = models
-        .export(proto::ExportModelRequest {
-            id: info.id.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .data;
-    let fitted = proto::FittedModel::decode(&bytes[..]).unwrap();
+    let fitted = export(&mut models, &info.id).await;
     assert_eq!(fitted.format_version, 1);
     assert_eq!(fitted.info.as_ref(), Some(&info));
     let (_, rebuilt) = mantra::service::gp_model_from_proto(&fitted).unwrap();
@@ -424,6 +427,66 @@ async fn a_learn_stream_teaches_a_sparse_model_online_and_persists_it() {
     let resp = predict(&mut models, &info.id, &xq, false).await;
     assert_eq!(resp.version, 160);
     assert_same(&resp, &reference, 1e-12);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learn_stream_runs_the_sparse_refresh_after_its_answer_and_stays_the_twin() {
+    let app = spawn_app().await;
+    // Outputs with no structure (another draw of joint values): every sample surprises the
+    // model, so it keeps replacing basis vectors, and each such deletion rotates the factor.
+    let (x, _) = samples(1200, 21);
+    let (y, _) = samples(1200, 22);
+    let (x0, y0) = (&x[..100 * 3], &y[..100 * 3]);
+    let (x1, y1) = (&x[100 * 3..], &y[100 * 3..]);
+    let id = upload_fk(&app, x0, y0).await;
+    let mut models = app.models().await;
+    let mut req = train_request(vec![id], proto::ModelKind::Sogp);
+    req.capacity = Some(12);
+    req.tolerance = Some(1e-12);
+    let info = models.train(req).await.unwrap().into_inner();
+
+    // The twin does what the stream does: learn, answer the query, then the due refresh.
+    let params = SogpParams {
+        kernel: kernel(),
+        settings: SogpSettings {
+            novelty_tol: 1e-12,
+            ..SogpSettings::with_capacity(12)
+        },
+    };
+    let mut twin = params.fit(&Dataset::new(x0, 3, y0, 3).unwrap()).unwrap();
+    twin.set_refresh_deferred(true);
+    let query = [0.1, 0.4, -0.3];
+    let responses = learn_loop(&mut models, &info.id, x1, y1, &query, 100_000)
+        .await
+        .unwrap();
+    assert_eq!(responses.len(), 1100);
+    let mut refreshes = 0;
+    for (r, (q, p)) in responses
+        .iter()
+        .zip(x1.chunks_exact(3).zip(y1.chunks_exact(3)))
+    {
+        twin.update(q, p).unwrap();
+        let reference = twin.predict(&query, PredictOptions::default()).unwrap();
+        assert!(max_rel(&values(&r.mean), &reference.mean) <= 1e-12);
+        assert!(max_rel(&values(&r.variance), &reference.variance) <= 1e-12);
+        if twin.refresh_if_due().unwrap() {
+            refreshes += 1;
+        }
+    }
+    assert!(refreshes >= 1, "the stream exercised {refreshes} refreshes");
+
+    // The model the stream persisted counts its deletions since the last refresh as the
+    // twin does: the stream refreshed on time (an untended one waits twice as long).
+    let fitted = export(&mut models, &info.id).await;
+    let (_, rebuilt) = mantra::service::gp_model_from_proto(&fitted).unwrap();
+    let mantra::gp::GpModel::Sparse(persisted) = rebuilt else {
+        panic!("a sogp model exported as exact");
+    };
+    assert_eq!(
+        persisted.deletions_since_refresh(),
+        twin.deletions_since_refresh()
+    );
+    assert!(persisted.deletions_since_refresh() < 256);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -57,8 +57,8 @@
 use faer::{Mat, Side};
 
 use crate::gp::dense::{
-    Lower, Square, backward_solve, backward_solve_x4, forward_solve, forward_solve_from,
-    mat_vec, quad_form_from,
+    Lower, Square, backward_solve, backward_solve_x4, forward_solve, forward_solve_from, mat_vec,
+    quad_form_from,
 };
 use crate::gp::error::{GpError, check_finite};
 use crate::gp::kernel::{
@@ -304,6 +304,9 @@ pub struct Sogp {
     /// diag(Q + C), maintained (recomputed at each refresh).
     p_diag: Vec<f64>,
     since_refresh: usize,
+    /// Whether a due refresh waits for [`Sogp::refresh_if_due`] (runtime only, not in the
+    /// state): see [`Sogp::set_refresh_deferred`].
+    refresh_deferred: bool,
     samples_seen: u64,
     last_refresh_jitter: f64,
     // Scratch buffers (not part of the state).
@@ -403,6 +406,7 @@ impl Sogp {
             alpha: Vec::new(),
             p_diag: Vec::new(),
             since_refresh: 0,
+            refresh_deferred: false,
             samples_seen: 0,
             last_refresh_jitter: 0.0,
             z: vec![0.0; n_in],
@@ -455,6 +459,29 @@ impl Sogp {
     /// Samples learned so far.
     pub fn samples_seen(&self) -> u64 {
         self.samples_seen
+    }
+
+    /// Defers the O(B³) [`Sogp::refresh`] out of [`Regressor::update`]: with `on`, an update
+    /// that makes a refresh due leaves it for the caller to run with [`Sogp::refresh_if_due`]
+    /// when it is idle (a control loop between ticks, the Learn stream after its answer has
+    /// gone out), so the refresh never lands on the step that made it due. An update still
+    /// refreshes by itself once `2 × refresh_every` deletions have passed without one.
+    pub fn set_refresh_deferred(&mut self, on: bool) {
+        self.refresh_deferred = on;
+    }
+
+    /// Whether `refresh_every` deletions have passed since the last refresh.
+    pub fn refresh_due(&self) -> bool {
+        self.settings.refresh_every > 0 && self.since_refresh >= self.settings.refresh_every
+    }
+
+    /// Runs [`Sogp::refresh`] if it is due; returns whether it ran.
+    pub fn refresh_if_due(&mut self) -> Result<bool, GpError> {
+        if !self.refresh_due() {
+            return Ok(false);
+        }
+        self.refresh()?;
+        Ok(true)
     }
 
     /// Jitter used by the last refresh (always 0: a K_BB that needs jitter keeps its
@@ -664,7 +691,12 @@ impl Sogp {
         }
         self.reanchor_p_diag();
         self.samples_seen += 1;
-        if self.settings.refresh_every > 0 && self.since_refresh >= self.settings.refresh_every {
+        // A deferred refresh still runs here once twice its interval has passed, so the
+        // rotations' drift stays bounded when the caller never finds the time.
+        let due_at = if self.refresh_deferred { 2 } else { 1 };
+        if self.settings.refresh_every > 0
+            && self.since_refresh >= self.settings.refresh_every.saturating_mul(due_at)
+        {
             self.refresh()?;
         }
         Ok(kind)

@@ -1562,3 +1562,50 @@ fn an_update_after_a_prediction_at_the_same_input_equals_the_update_alone() {
     assert_eq!(a.to_state(), b.to_state());
     assert_eq!(a.len(), 20);
 }
+
+#[test]
+fn a_deferred_refresh_run_after_each_update_gives_the_same_model_as_the_inline_one() {
+    let d = 4;
+    let (x, y) = synthetic(31, 400, d, 0.05);
+    let params = SogpParams {
+        kernel: kernel(d),
+        settings: SogpSettings {
+            refresh_every: 9,
+            ..SogpSettings::with_capacity(25)
+        },
+    };
+    let inline = params
+        .empty(
+            Standardizer::fit(&x, d).unwrap(),
+            Standardizer::fit(&y, 3).unwrap(),
+        )
+        .unwrap();
+    let mut inline_model = inline.clone();
+    let mut deferred = inline.clone();
+    deferred.set_refresh_deferred(true);
+    let mut never_run = inline;
+    never_run.set_refresh_deferred(true);
+    let (mut ran, mut waited) = (0, 0);
+    let mut most_pending = 0;
+    for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact(3)) {
+        inline_model.update(xr, yr).unwrap();
+        deferred.update(xr, yr).unwrap();
+        if deferred.refresh_due() {
+            waited += 1;
+        }
+        if deferred.refresh_if_due().unwrap() {
+            ran += 1;
+        }
+        assert!(!deferred.refresh_due());
+        assert_eq!(deferred.to_state(), inline_model.to_state());
+        // Left alone, a deferred refresh still runs by itself at twice the interval.
+        never_run.update(xr, yr).unwrap();
+        most_pending = most_pending.max(never_run.deletions_since_refresh());
+    }
+    assert!(ran > 3, "only {ran} deferred refreshes were exercised");
+    assert_eq!(ran, waited);
+    assert!(
+        (9..18).contains(&most_pending),
+        "an untended deferred refresh waited for {most_pending} deletions"
+    );
+}

@@ -328,6 +328,32 @@ impl LearnSession {
         })
     }
 
+    /// Runs a sparse model's due O(B³) refresh (after every 256 deletions by default, a few
+    /// ms at 200 basis vectors) on the compute pool. The stream calls it after the answer
+    /// to a step has gone out, so the refresh never delays the step that made it due; a
+    /// control loop's next message waits at most for the part of it that outlasts the gap
+    /// between ticks. The model defers its refreshes to here ([`Sogp::set_refresh_deferred`]).
+    ///
+    /// [`Sogp::set_refresh_deferred`]: crate::gp::Sogp::set_refresh_deferred
+    pub(super) async fn refresh_if_due(&mut self) -> Result<(), Error> {
+        if !matches!(&self.model, Some(GpModel::Sparse(m)) if m.refresh_due()) {
+            return Ok(());
+        }
+        let Some(mut model) = self.model.take() else {
+            return Ok(());
+        };
+        let (model, refreshed) = compute::run("learn refresh", move || {
+            let refreshed = match &mut model {
+                GpModel::Sparse(m) => m.refresh_if_due().map(|_| ()),
+                GpModel::Exact(_) => Ok(()),
+            };
+            (model, refreshed)
+        })
+        .await?;
+        self.model = Some(model);
+        refreshed.map_err(Error::from)
+    }
+
     /// Writes the current version back, if it is newer than the stored one: a
     /// compare-and-set against the version this stream last stored, so a stale write is
     /// refused (ABORTED), never silently dropped.
@@ -428,6 +454,9 @@ pub(super) fn serve(
                         .is_err()
                     {
                         break None;
+                    }
+                    if let Err(e) = session.refresh_if_due().await {
+                        break Some(e);
                     }
                 }
                 Err(e) => break Some(e),

@@ -333,7 +333,10 @@ impl proto::model_service_server::ModelService for ModelService {
         self.store.model_version(&caller.tenant, &id).await?;
         let lease = LearnLease::acquire(&self.store, &id).await?;
         let record = self.store.model(&caller.tenant, &id).await?;
-        let (info, model) = compute::try_run("model decode", move || decode(&record)).await?;
+        let (info, mut model) = compute::try_run("model decode", move || decode(&record)).await?;
+        if let GpModel::Sparse(m) = &mut model {
+            m.set_refresh_deferred(true);
+        }
         let persist_every = match first.persist_every {
             0 => DEFAULT_PERSIST_EVERY,
             n => n,
