@@ -6,7 +6,9 @@
 //! Floors from the same run: raw loopback TCP (best of 3) for downloads, and a durable
 //! write of the same bytes to a file in the server's database directory (`write` then
 //! `fdatasync`, like `dd … conv=fdatasync`) for uploads, which are acknowledged only once
-//! durable.
+//! durable (the publish commit syncs SQLite's write-ahead log: `Store::publish_upload`).
+//! The Python client's download is measured twice: messages received and counted, as the
+//! Rust client does, and received into one preallocated array.
 //!
 //! `cargo bench --bench dataset_throughput` (see README, "Benchmarks").
 
@@ -167,24 +169,38 @@ async fn main() {
         std::env::var("MANTRA_BENCH_PYTHON"),
         std::env::var("MANTRA_BENCH_STUBS"),
     ) {
-        let out = std::process::Command::new(python)
-            .arg("benches/throughput.py")
-            .args([
-                "--server",
-                &addr.to_string(),
-                "--megabytes",
-                &MEGABYTES.to_string(),
-            ])
-            .env("PYTHONPATH", stubs)
-            .output()
-            .expect("runs the Python client");
+        // Waited for off the runtime: a blocked worker would leave the server one thread.
+        let out = tokio::task::spawn_blocking(move || {
+            std::process::Command::new(python)
+                .arg("benches/throughput.py")
+                .args([
+                    "--server",
+                    &addr.to_string(),
+                    "--megabytes",
+                    &MEGABYTES.to_string(),
+                ])
+                .env("PYTHONPATH", stubs)
+                .output()
+                .expect("runs the Python client")
+        })
+        .await
+        .unwrap();
         let text = String::from_utf8_lossy(&out.stdout);
         for line in text.lines() {
             if let Some((what, value)) = line.split_once('=') {
                 let v: f64 = value.trim().parse().unwrap_or(f64::NAN);
-                let rust = if what == "upload" { upload } else { download };
+                let (rust, label) = if what == "upload" {
+                    (upload, "upload  ")
+                } else {
+                    (download, "download")
+                };
+                let note = if what == "download_kept" {
+                    ", into one array"
+                } else {
+                    ""
+                };
                 println!(
-                    "  python client {what:<8}{v:8.1} MB/s  ({:.2} of raw, {:.2} of rust)",
+                    "  python client {label}{v:8.1} MB/s  ({:.2} of raw, {:.2} of rust{note})",
                     v / raw,
                     v / rust
                 );

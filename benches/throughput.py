@@ -1,4 +1,6 @@
-"""Python-client half of benches/dataset_throughput.rs: prints upload=MB/s and download=MB/s."""
+"""Python-client half of benches/dataset_throughput.rs: prints upload=, download= (messages
+received and counted, as the Rust client does) and download_kept= (received into one array),
+in MB/s."""
 import argparse
 import time
 
@@ -34,11 +36,41 @@ start = time.perf_counter()
 info = stub.Upload(requests())
 upload = len(data) / 1e6 / (time.perf_counter() - start)
 
-start = time.perf_counter()
-parts = [m.data for m in stub.Download(pb.DownloadDatasetRequest(id=info.id))]
-got = np.frombuffer(b"".join(parts), dtype="<f8").reshape(info.rows, info.cols)
-download = len(data) / 1e6 / (time.perf_counter() - start)
-assert got.tobytes() == data
+
+def download_streamed():
+    """Receives every message and counts its bytes, as the Rust client of the bench does."""
+    received = 0
+    for m in stub.Download(pb.DownloadDatasetRequest(id=info.id)):
+        received += len(m.data)
+    assert received == len(data)
+
+
+def download_kept():
+    """Receives the data set into one preallocated buffer and views it as an array."""
+    buffer = bytearray(info.byte_size)
+    view = memoryview(buffer)
+    at = 0
+    for m in stub.Download(pb.DownloadDatasetRequest(id=info.id)):
+        view[at : at + len(m.data)] = m.data
+        at += len(m.data)
+    assert at == len(data)
+    return np.frombuffer(buffer, dtype="<f8").reshape(info.rows, info.cols)
+
+
+def best_rate(job, repeats=3):
+    """MB/s of the fastest of `repeats` runs (the first may find pages outside the cache)."""
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        job()
+        best = min(best, time.perf_counter() - start)
+    return len(data) / 1e6 / best
+
+
+download = best_rate(download_streamed)
+kept = best_rate(download_kept)
+assert download_kept().tobytes() == data
 stub.Delete(pb.DeleteDatasetRequest(id=info.id))
 print(f"upload={upload:.1f}")
 print(f"download={download:.1f}")
+print(f"download_kept={kept:.1f}")

@@ -310,3 +310,32 @@ async fn start_up_recovery_takes_everything_on_sqlite_and_only_the_expired_on_po
         }
     }
 }
+
+#[tokio::test]
+async fn a_sqlite_publish_syncs_its_commit_and_leaves_every_connection_at_normal() {
+    let t = Tenant::open();
+    let backend = super::testing::sqlite().await;
+    let store = &backend.store;
+    for rows in [6, 5] {
+        let up = store.begin_upload(&t, header()).await.unwrap();
+        store
+            .append_chunk(&up.id, 0, 0, 5, &rows_bytes(0, 5))
+            .await
+            .unwrap();
+        // A refused publish (wrong row count) and an accepted one alike.
+        assert_eq!(store.publish_upload(&up, rows, "x").await.is_ok(), rows == 5);
+    }
+    // Hold every open connection at once, so each is asked.
+    let mut held = Vec::new();
+    for _ in 0..store.pool.size() {
+        held.push(store.pool.acquire().await.unwrap());
+    }
+    assert!(!held.is_empty());
+    for conn in &mut held {
+        let level: i64 = sqlx::query_scalar("PRAGMA synchronous")
+            .fetch_one(&mut **conn)
+            .await
+            .unwrap();
+        assert_eq!(level, 1, "a pooled connection was left at synchronous = {level}");
+    }
+}

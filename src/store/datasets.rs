@@ -3,11 +3,12 @@
 //! the chunks and flips the state (`BEGIN IMMEDIATE` on SQLite); until then no query can see it, and a failed, cancelled
 //! or crashed upload is deleted (at once, or at the next start).
 
-use super::{Store, db_error, now_rfc3339};
+use super::{Backend, Store, db_error, now_rfc3339};
 use crate::dataset::{ColumnSpec, DatasetHeader};
 use crate::error::{Error, Result};
 use crate::ids::DatasetId;
 use crate::tenant::Tenant;
+use sqlx::Connection;
 use sqlx::Row;
 use sqlx::any::AnyRow;
 
@@ -137,44 +138,54 @@ impl Store {
     }
 
     /// Publishes a pending upload after checking that its chunks hold exactly `rows` rows.
+    ///
+    /// The publish is durable before it returns, and with it every chunk of the upload: on
+    /// PostgreSQL every commit is; on SQLite (`synchronous = NORMAL`, so an ordinary commit
+    /// survives a crash of the process but not of the machine) this one commit runs with
+    /// `synchronous = FULL`, which syncs the write-ahead log, and the chunks were appended to
+    /// that same log (or already checkpointed into the synced database file) before it. One
+    /// sync per upload, not one per chunk.
     pub async fn publish_upload(
         &self,
         upload: &PendingUpload,
         rows: u64,
         sha256: &str,
     ) -> Result<DatasetRecord> {
-        let mut tx = self.begin_write().await?;
-        let stored: i64 = sqlx::query_scalar(
-            "SELECT CAST(COALESCE(SUM(row_count), 0) AS BIGINT) FROM dataset_chunks WHERE dataset_id = $1",
-        )
-        .bind(upload.id.as_str())
-        .fetch_one(&mut *tx)
-        .await
-        .map_err(db_error("count chunks"))?;
-        if stored as u64 != rows {
-            return Err(Error::Internal(format!(
-                "upload {}: {stored} rows stored but {rows} received",
-                upload.id
-            )));
+        match self.backend {
+            Backend::Postgres => {
+                let mut tx = self.begin_write().await?;
+                mark_published(&mut tx, upload, rows, sha256).await?;
+                tx.commit().await.map_err(db_error("commit publish"))?;
+            }
+            Backend::Sqlite => {
+                let mut conn = self
+                    .pool
+                    .acquire()
+                    .await
+                    .map_err(db_error("begin a write transaction"))?;
+                sqlx::query("PRAGMA synchronous = FULL")
+                    .execute(&mut *conn)
+                    .await
+                    .map_err(db_error("publish"))?;
+                let published = async {
+                    let mut tx = (*conn)
+                        .begin_with("BEGIN IMMEDIATE")
+                        .await
+                        .map_err(db_error("begin a write transaction"))?;
+                    mark_published(&mut tx, upload, rows, sha256).await?;
+                    tx.commit().await.map_err(db_error("commit publish"))
+                }
+                .await;
+                let restored = sqlx::query("PRAGMA synchronous = NORMAL")
+                    .execute(&mut *conn)
+                    .await;
+                if restored.is_err() {
+                    // Never hand a connection that syncs every commit back to the pool.
+                    drop(conn.detach());
+                }
+                published?;
+            }
         }
-        let byte_size = rows * upload.header.columns.len() as u64 * 8;
-        let updated = sqlx::query(
-            "UPDATE datasets SET state = 'ready', rows = $1, byte_size = $2, sha256 = $3 WHERE id = $4 AND state = 'pending'",
-        )
-        .bind(rows as i64)
-        .bind(byte_size as i64)
-        .bind(sha256)
-        .bind(upload.id.as_str())
-        .execute(&mut *tx)
-        .await
-        .map_err(db_error("publish"))?;
-        if updated.rows_affected() != 1 {
-            return Err(Error::Internal(format!(
-                "upload {} vanished before it was published",
-                upload.id
-            )));
-        }
-        tx.commit().await.map_err(db_error("commit publish"))?;
         Ok(DatasetRecord {
             id: upload.id.clone(),
             name: upload.header.name.clone(),
@@ -328,4 +339,45 @@ fn take_blob(mut row: AnyRow) -> std::result::Result<Vec<u8>, sqlx::Error> {
             source: format!("expected a blob, got {other:?}").into(),
         }),
     }
+}
+
+/// Marks a pending upload ready inside `tx`, after checking that its chunks hold exactly
+/// `rows` rows.
+async fn mark_published(
+    tx: &mut sqlx::Transaction<'_, sqlx::Any>,
+    upload: &PendingUpload,
+    rows: u64,
+    sha256: &str,
+) -> Result<()> {
+    let stored: i64 = sqlx::query_scalar(
+            "SELECT CAST(COALESCE(SUM(row_count), 0) AS BIGINT) FROM dataset_chunks WHERE dataset_id = $1",
+        )
+        .bind(upload.id.as_str())
+        .fetch_one(&mut **tx)
+        .await
+        .map_err(db_error("count chunks"))?;
+    if stored as u64 != rows {
+        return Err(Error::Internal(format!(
+            "upload {}: {stored} rows stored but {rows} received",
+            upload.id
+        )));
+    }
+    let byte_size = rows * upload.header.columns.len() as u64 * 8;
+    let updated = sqlx::query(
+            "UPDATE datasets SET state = 'ready', rows = $1, byte_size = $2, sha256 = $3 WHERE id = $4 AND state = 'pending'",
+        )
+        .bind(rows as i64)
+        .bind(byte_size as i64)
+        .bind(sha256)
+        .bind(upload.id.as_str())
+        .execute(&mut **tx)
+        .await
+        .map_err(db_error("publish"))?;
+    if updated.rows_affected() != 1 {
+        return Err(Error::Internal(format!(
+            "upload {} vanished before it was published",
+            upload.id
+        )));
+    }
+    Ok(())
 }
