@@ -4,6 +4,7 @@ and MANTRA_BENCH_STUBS are set; prints `p50=…`, `p99=…`, `p999=…`, `max=�
 """
 import argparse
 import queue
+import sys
 import time
 
 import grpc
@@ -25,6 +26,9 @@ def main():
     parser.add_argument("--model", required=True)
     parser.add_argument("--steps", type=int, default=5000)
     args = parser.parse_args()
+    # The request iterator runs on grpc's thread: each step hands the GIL to it and back, and
+    # at the default 5 ms switch interval a step can wait for a thread that holds it.
+    sys.setswitchinterval(1e-4)
     stub = mpb_grpc.ModelServiceStub(grpc.insecure_channel(args.server))
     info = stub.Get(mpb.GetModelRequest(id=args.model))
     rng = np.random.default_rng(0)
