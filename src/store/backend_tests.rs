@@ -323,7 +323,10 @@ async fn a_sqlite_publish_syncs_its_commit_and_leaves_every_connection_at_normal
             .await
             .unwrap();
         // A refused publish (wrong row count) and an accepted one alike.
-        assert_eq!(store.publish_upload(&up, rows, "x").await.is_ok(), rows == 5);
+        assert_eq!(
+            store.publish_upload(&up, rows, "x").await.is_ok(),
+            rows == 5
+        );
     }
     // Hold every open connection at once, so each is asked.
     let mut held = Vec::new();
@@ -336,6 +339,9 @@ async fn a_sqlite_publish_syncs_its_commit_and_leaves_every_connection_at_normal
             .fetch_one(&mut **conn)
             .await
             .unwrap();
-        assert_eq!(level, 1, "a pooled connection was left at synchronous = {level}");
+        assert_eq!(
+            level, 1,
+            "a pooled connection was left at synchronous = {level}"
+        );
     }
 }
