@@ -461,7 +461,7 @@ impl Sogp {
         self.samples_seen
     }
 
-    /// Defers the O(B³) [`Sogp::refresh`] out of [`Regressor::update`]: with `on`, an update
+    /// Defers the O(B³) [`Sogp::refresh`] out of [`Sogp::update`]: with `on`, an update
     /// that makes a refresh due leaves it for the caller to run with [`Sogp::refresh_if_due`]
     /// when it is idle (a control loop between ticks, the Learn stream after its answer has
     /// gone out), so the refresh never lands on the step that made it due. An update still

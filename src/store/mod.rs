@@ -275,7 +275,8 @@ async fn wait_for_postgres(options: &PgConnectOptions, url: &str) -> Result<(), 
 
 /// Set on every SQLite connection. WAL lets readers run beside the writer; `synchronous =
 /// NORMAL` under WAL keeps every commit durable against a crash of the process (not of the
-/// machine's power) at a fraction of FULL's cost.
+/// machine's power) at a fraction of FULL's cost. Publishing an upload is the one commit
+/// that syncs ([`Store::publish_upload`]), so an acknowledged data set survives either.
 const SQLITE_PRAGMAS: &[&str] = &[
     "PRAGMA page_size = 65536",
     "PRAGMA journal_mode = WAL",
