@@ -328,7 +328,54 @@ async fn a_sqlite_publish_syncs_its_commit_and_leaves_every_connection_at_normal
             rows == 5
         );
     }
-    // Hold every open connection at once, so each is asked.
+    assert_every_connection_syncs_normally(store).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sqlite_publish_cancelled_while_it_waits_for_the_write_lock_leaves_the_pool_usable() {
+    use std::time::Duration;
+    let t = Tenant::open();
+    let backend = super::testing::sqlite().await;
+    let store = &backend.store;
+    let up = store.begin_upload(&t, header()).await.unwrap();
+    store
+        .append_chunk(&up.id, 0, 0, 5, &rows_bytes(0, 5))
+        .await
+        .unwrap();
+    // Another connection holds the write lock, so the publish waits in BEGIN IMMEDIATE (after
+    // it set synchronous = FULL) until it is cancelled.
+    let mut blocker = store.pool.acquire().await.unwrap();
+    sqlx::query("BEGIN IMMEDIATE")
+        .execute(&mut *blocker)
+        .await
+        .unwrap();
+    let cancelled = tokio::time::timeout(
+        Duration::from_millis(300),
+        store.publish_upload(&up, 5, "x"),
+    )
+    .await;
+    assert!(
+        cancelled.is_err(),
+        "the publish finished under a held write lock"
+    );
+    sqlx::query("ROLLBACK")
+        .execute(&mut *blocker)
+        .await
+        .unwrap();
+    drop(blocker);
+    // Every connection is back at NORMAL, the cancelled publish's too.
+    assert_every_connection_syncs_normally(store).await;
+    // Writes go on (no connection came back inside a transaction), and the upload, which
+    // the cancelled publish left pending, publishes now.
+    let published =
+        tokio::time::timeout(Duration::from_secs(20), store.publish_upload(&up, 5, "abc"))
+            .await
+            .expect("a write after the cancelled publish waited for 20 s");
+    assert_eq!(published.unwrap().sha256, "abc");
+}
+
+/// Holds every open connection of the pool at once and asks each for its `synchronous` level.
+async fn assert_every_connection_syncs_normally(store: &Store) {
     let mut held = Vec::new();
     for _ in 0..store.pool.size() {
         held.push(store.pool.acquire().await.unwrap());

@@ -158,32 +158,24 @@ impl Store {
                 tx.commit().await.map_err(db_error("commit publish"))?;
             }
             Backend::Sqlite => {
-                let mut conn = self
-                    .pool
-                    .acquire()
-                    .await
-                    .map_err(db_error("begin a write transaction"))?;
+                let mut conn = FullSyncConnection(Some(
+                    self.pool
+                        .acquire()
+                        .await
+                        .map_err(db_error("begin a write transaction"))?,
+                ));
+                let c = conn.get();
                 sqlx::query("PRAGMA synchronous = FULL")
-                    .execute(&mut *conn)
+                    .execute(&mut **c)
                     .await
                     .map_err(db_error("publish"))?;
-                let published = async {
-                    let mut tx = (*conn)
-                        .begin_with("BEGIN IMMEDIATE")
-                        .await
-                        .map_err(db_error("begin a write transaction"))?;
-                    mark_published(&mut tx, upload, rows, sha256).await?;
-                    tx.commit().await.map_err(db_error("commit publish"))
-                }
-                .await;
-                let restored = sqlx::query("PRAGMA synchronous = NORMAL")
-                    .execute(&mut *conn)
-                    .await;
-                if restored.is_err() {
-                    // Never hand a connection that syncs every commit back to the pool.
-                    drop(conn.detach());
-                }
-                published?;
+                let mut tx = (**c)
+                    .begin_with("BEGIN IMMEDIATE")
+                    .await
+                    .map_err(db_error("begin a write transaction"))?;
+                mark_published(&mut tx, upload, rows, sha256).await?;
+                tx.commit().await.map_err(db_error("commit publish"))?;
+                conn.restore().await;
             }
         }
         Ok(DatasetRecord {
@@ -338,6 +330,54 @@ fn take_blob(mut row: AnyRow) -> std::result::Result<Vec<u8>, sqlx::Error> {
             index: "0".into(),
             source: format!("expected a blob, got {other:?}").into(),
         }),
+    }
+}
+
+/// A pooled SQLite connection set to `synchronous = FULL` for one commit. Every way out
+/// sets NORMAL again before the pool gets it back: [`FullSyncConnection::restore`] on
+/// success; on an error, or when the request is cancelled mid-publish, the drop hands the
+/// connection to a task that does it (after the rolled-back transaction). Closing it instead
+/// would lose a `sqlite::memory:` database, whose one connection is the database.
+struct FullSyncConnection(Option<sqlx::pool::PoolConnection<sqlx::Any>>);
+
+impl FullSyncConnection {
+    fn get(&mut self) -> &mut sqlx::pool::PoolConnection<sqlx::Any> {
+        self.0.as_mut().expect("held until restored or dropped")
+    }
+
+    async fn restore(mut self) {
+        if let Some(conn) = self.0.take() {
+            set_normal_sync(conn).await;
+        }
+    }
+}
+
+impl Drop for FullSyncConnection {
+    fn drop(&mut self) {
+        let Some(conn) = self.0.take() else {
+            return;
+        };
+        match tokio::runtime::Handle::try_current() {
+            Ok(runtime) => {
+                runtime.spawn(set_normal_sync(conn));
+            }
+            // No runtime to finish on: the connection goes back syncing every commit, which
+            // costs speed only.
+            Err(_) => {
+                tracing::warn!("a SQLite connection went back to the pool at synchronous = FULL")
+            }
+        }
+    }
+}
+
+/// `PRAGMA synchronous = NORMAL` on `conn`, which then goes back to the pool. A failure
+/// leaves it at FULL: slower commits, never weaker ones.
+async fn set_normal_sync(mut conn: sqlx::pool::PoolConnection<sqlx::Any>) {
+    if let Err(e) = sqlx::query("PRAGMA synchronous = NORMAL")
+        .execute(&mut *conn)
+        .await
+    {
+        tracing::warn!(error = %e, "could not set a SQLite connection back to synchronous = NORMAL");
     }
 }
 

@@ -308,6 +308,9 @@ impl LearnSession {
         self.since_persist += applied as u64;
         let prediction = result?;
         if self.since_persist >= self.persist_every {
+            // A refresh due now runs before the write-back (which is O(B³) itself), so the
+            // stored version is the model this stream goes on with.
+            self.refresh_if_due().await?;
             self.persist().await?;
         }
         let (mean, variance, jacobian) = match &prediction {
@@ -362,7 +365,10 @@ impl LearnSession {
             return Ok(());
         }
         let Some(model) = self.model.take() else {
-            return Ok(());
+            return Err(Error::Internal(format!(
+                "the Learn stream lost its model; samples after version {} were not stored",
+                self.persisted_version
+            )));
         };
         self.info.updated_at = now_rfc3339();
         // Forming C and Q for the portable form is O(B³): off the runtime.
