@@ -333,9 +333,11 @@ impl LearnSession {
 
     /// Runs a sparse model's due O(B³) refresh (after every 256 deletions by default, a few
     /// ms at 200 basis vectors) on the compute pool. The stream calls it after the answer
-    /// to a step has gone out, so the refresh never delays the step that made it due; a
+    /// to a step has gone out, so the refresh does not delay the step that made it due; a
     /// control loop's next message waits at most for the part of it that outlasts the gap
-    /// between ticks. The model defers its refreshes to here ([`Sogp::set_refresh_deferred`]).
+    /// between ticks. A step that writes the model back calls it first, so the stored
+    /// version is the model the stream goes on with. The model defers its refreshes to here
+    /// ([`Sogp::set_refresh_deferred`]).
     ///
     /// [`Sogp::set_refresh_deferred`]: crate::gp::Sogp::set_refresh_deferred
     pub(super) async fn refresh_if_due(&mut self) -> Result<(), Error> {
