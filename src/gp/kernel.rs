@@ -335,7 +335,6 @@ pub(crate) fn expansion_mean_jacobian(
     mean: &mut [f64],
     jac: Option<&mut [f64]>,
 ) {
-    let d = z.len();
     mean.iter_mut().for_each(|m| *m = 0.0);
     for (ki, w) in k.iter().zip(weights.chunks_exact(n_out)) {
         for (m, wj) in mean.iter_mut().zip(w) {
@@ -343,26 +342,13 @@ pub(crate) fn expansion_mean_jacobian(
         }
     }
     if let Some(jac) = jac {
-        jac.iter_mut().for_each(|v| *v = 0.0);
-        for ((ki, w), c) in k
-            .iter()
-            .zip(weights.chunks_exact(n_out))
-            .zip(centers.chunks_exact(d))
-        {
-            for (j, wj) in w.iter().enumerate() {
-                let f = ki * wj;
-                let row = &mut jac[j * d..(j + 1) * d];
-                for dd in 0..d {
-                    row[dd] -= f * (z[dd] - c[dd]) * inv_l2[dd];
-                }
-            }
-        }
+        expansion_jacobian(inv_l2, centers, weights, n_out, z, k, jac);
     }
 }
 
 /// The Jacobian part of [`expansion_mean_jacobian`] alone, for inlining into a caller's
-/// vectorized code: jac_jd = −(1/ℓ_d²) Σ_i w_ij k_i (z_d − c_id), each term computed as there
-/// (so bit for bit the same), with z − c_i formed once per center.
+/// vectorized code: jac_jd = −(1/ℓ_d²) Σ_i w_ij k_i (z_d − c_id), with z − c_i formed once
+/// per center.
 #[inline(always)]
 pub(crate) fn expansion_jacobian(
     inv_l2: &[f64],
