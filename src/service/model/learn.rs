@@ -341,22 +341,21 @@ impl LearnSession {
     ///
     /// [`Sogp::set_refresh_deferred`]: crate::gp::Sogp::set_refresh_deferred
     pub(super) async fn refresh_if_due(&mut self) -> Result<(), Error> {
-        if !matches!(&self.model, Some(GpModel::Sparse(m)) if m.refresh_due()) {
-            return Ok(());
+        match self.model.take() {
+            Some(GpModel::Sparse(mut sparse)) if sparse.refresh_due() => {
+                let (sparse, refreshed) = compute::run("learn refresh", move || {
+                    let refreshed = sparse.refresh();
+                    (sparse, refreshed)
+                })
+                .await?;
+                self.model = Some(GpModel::Sparse(sparse));
+                refreshed.map_err(Error::from)
+            }
+            other => {
+                self.model = other;
+                Ok(())
+            }
         }
-        let Some(mut model) = self.model.take() else {
-            return Ok(());
-        };
-        let (model, refreshed) = compute::run("learn refresh", move || {
-            let refreshed = match &mut model {
-                GpModel::Sparse(m) => m.refresh_if_due().map(|_| ()),
-                GpModel::Exact(_) => Ok(()),
-            };
-            (model, refreshed)
-        })
-        .await?;
-        self.model = Some(model);
-        refreshed.map_err(Error::from)
     }
 
     /// Writes the current version back, if it is newer than the stored one: a
