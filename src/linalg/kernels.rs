@@ -1,5 +1,5 @@
 //! The two small dense kernels under the one-pass alignment fits: the lower triangle of a Gram
-//! matrix `YᵀY` ([`gram_lower_add`]) and an affine row-block product `b + Y W`
+//! matrix `YᵀY` ([`gram_lower_add`]) and a centred affine row-block product `b + (X − c) W`
 //! ([`rows_times_set`]), for
 //! cache-resident blocks of a few hundred rows with tens of columns.
 //!
@@ -90,18 +90,24 @@ pub fn gram_lower_add_portable(y: &[f64], n: usize, stride: usize, d: usize, acc
     }
 }
 
-/// `out[k, j] = bias[j] + Σ_i y[k, i] · w[i, j]` for `k < n`, `j < d_out`: `y` is `n × d_in`
-/// (row stride `y_stride ≥ d_in`), `w` is `d_in × d_out` (row stride
+/// `out[k, j] = bias[j] + Σ_i (y[k, i] − centre[i]) · w[i, j]` for `k < n`, `j < d_out`: `y` is
+/// `n × d_in` (row stride `y_stride ≥ d_in`), `centre` has at least `d_in` entries, `w` is
+/// `d_in × d_out` (row stride
 /// `w_stride ≥ round_up(d_out, 8)`, padding finite), `bias` has at least `round_up(d_out, 8)`
 /// entries (padding finite), `out` is `n × d_out` with row stride `out_stride ≥ d_out` (only
 /// its first `d_out` columns are written, each once: the output is never read). `ahead` is
 /// prefetched while the kernel runs, as in [`gram_lower_add`].
+///
+/// The centre is subtracted in registers as each value is broadcast, so a large common offset of
+/// the rows never enters the product and no centred copy of the block is written: `y − c` is
+/// rounded exactly as a separate centring pass would round it, so the result is the same.
 #[allow(clippy::too_many_arguments)]
 pub fn rows_times_set(
     y: &[f64],
     n: usize,
     y_stride: usize,
     d_in: usize,
+    centre: &[f64],
     w: &[f64],
     w_stride: usize,
     bias: &[f64],
@@ -119,6 +125,7 @@ pub fn rows_times_set(
         "W stride below round_up(d_out, 8)"
     );
     assert!(w.len() >= d_in * w_stride, "W shorter than d_in rows");
+    assert!(centre.len() >= d_in, "centre shorter than d_in");
     assert!(
         bias.len() >= rows_times_w_stride(d_out),
         "bias shorter than round_up(d_out, 8)"
@@ -138,18 +145,19 @@ pub fn rows_times_set(
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: AVX2 and FMA are present (checked above). Reads of `y` are at
         // `k * y_stride + i` with `k < n`, `i < d_in`; reads of `w` at `i * w_stride + c` with
-        // `c < round_up(d_out, 8) ≤ w_stride` and of `bias` at `c`; writes of `out` at
+        // `c < round_up(d_out, 8) ≤ w_stride`, of `centre` at `i` and of `bias` at `c`; writes
+        // of `out` at
         // `k * out_stride + j` with `j < d_out` (a partial last tile goes through a local
         // array). The asserts above put all of them inside the slices.
         unsafe {
             avx2::rows_times_set(
-                y, n, y_stride, d_in, w, w_stride, bias, d_out, out, out_stride, ahead,
+                y, n, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride, ahead,
             )
         };
         return;
     }
     rows_times_set_portable(
-        y, n, y_stride, d_in, w, w_stride, bias, d_out, out, out_stride,
+        y, n, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
     );
 }
 
@@ -160,6 +168,7 @@ pub fn rows_times_set_portable(
     n: usize,
     y_stride: usize,
     d_in: usize,
+    centre: &[f64],
     w: &[f64],
     w_stride: usize,
     bias: &[f64],
@@ -171,9 +180,10 @@ pub fn rows_times_set_portable(
         let yr = &y[k * y_stride..k * y_stride + d_in];
         let orow = &mut out[k * out_stride..k * out_stride + d_out];
         orow.copy_from_slice(&bias[..d_out]);
-        for (i, yi) in yr.iter().enumerate() {
+        for (i, (yi, ci)) in yr.iter().zip(centre).enumerate() {
+            let yc = yi - ci;
             for (o, wv) in orow.iter_mut().zip(&w[i * w_stride..i * w_stride + d_out]) {
-                *o += yi * wv;
+                *o += yc * wv;
             }
         }
     }
@@ -271,6 +281,7 @@ mod avx2 {
         n: usize,
         y_stride: usize,
         d_in: usize,
+        centre: &[f64],
         w: &[f64],
         w_stride: usize,
         bias: &[f64],
@@ -286,7 +297,7 @@ mod avx2 {
             // SAFETY: as for `tile`; k0 + 6 ≤ n.
             unsafe {
                 tile::<TILE_ROWS>(
-                    k0, y, y_stride, d_in, w, w_stride, bias, d_out, out, out_stride,
+                    k0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
                 )
             };
             k0 += TILE_ROWS;
@@ -295,7 +306,7 @@ mod avx2 {
             // SAFETY: as for `tile`; k0 + 1 ≤ n.
             unsafe {
                 tile::<1>(
-                    k0, y, y_stride, d_in, w, w_stride, bias, d_out, out, out_stride,
+                    k0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
                 )
             };
             k0 += 1;
@@ -310,6 +321,7 @@ mod avx2 {
         y: &[f64],
         y_stride: usize,
         d_in: usize,
+        centre: &[f64],
         w: &[f64],
         w_stride: usize,
         bias: &[f64],
@@ -317,10 +329,10 @@ mod avx2 {
         out: &mut [f64],
         out_stride: usize,
     ) {
-        let (yp, wp, op) = (y.as_ptr(), w.as_ptr(), out.as_mut_ptr());
+        let (yp, cp, wp, op) = (y.as_ptr(), centre.as_ptr(), w.as_ptr(), out.as_mut_ptr());
         let mut j0 = 0;
         while j0 < d_out {
-            // SAFETY: rows k0..k0+R < n, i < d_in, j0 + 8 ≤ w_stride; output writes below
+            // SAFETY: rows k0..k0+R < n, i < d_in ≤ centre.len(), j0 + 8 ≤ w_stride; output writes below
             // stay at columns < d_out of rows < n.
             unsafe {
                 let b0 = _mm256_loadu_pd(bias.as_ptr().add(j0));
@@ -330,8 +342,10 @@ mod avx2 {
                     let wr = wp.add(i * w_stride + j0);
                     let v0 = _mm256_loadu_pd(wr);
                     let v1 = _mm256_loadu_pd(wr.add(4));
+                    let ci = _mm256_broadcast_sd(&*cp.add(i));
                     for (r, cr) in c.iter_mut().enumerate() {
-                        let sy = _mm256_broadcast_sd(&*yp.add((k0 + r) * y_stride + i));
+                        let yv = _mm256_broadcast_sd(&*yp.add((k0 + r) * y_stride + i));
+                        let sy = _mm256_sub_pd(yv, ci);
                         cr[0] = _mm256_fmadd_pd(sy, v0, cr[0]);
                         cr[1] = _mm256_fmadd_pd(sy, v1, cr[1]);
                     }
@@ -435,10 +449,42 @@ mod tests {
             }
             let mut bias = random(ws, 3);
             bias[dout..].fill(0.0);
+            // A large common offset with unit spread: the centre must come off before the product.
+            let centre: Vec<f64> = random(din, 5).iter().map(|v| 1e8 + v).collect();
+            let y: Vec<f64> = y
+                .iter()
+                .enumerate()
+                .map(|(k, v)| v + centre[(k % ys).min(din - 1)])
+                .collect();
             let mut out = vec![-2.0; n * os];
-            rows_times_set(&y, n, ys, din, &w, ws, &bias, dout, &mut out, os, &[&y]);
+            rows_times_set(
+                &y,
+                n,
+                ys,
+                din,
+                &centre,
+                &w,
+                ws,
+                &bias,
+                dout,
+                &mut out,
+                os,
+                &[&y],
+            );
             let mut portable = vec![-2.0; n * os];
-            rows_times_set_portable(&y, n, ys, din, &w, ws, &bias, dout, &mut portable, os);
+            rows_times_set_portable(
+                &y,
+                n,
+                ys,
+                din,
+                &centre,
+                &w,
+                ws,
+                &bias,
+                dout,
+                &mut portable,
+                os,
+            );
             for k in 0..n {
                 for j in 0..os {
                     let got = out[k * os + j];
@@ -449,7 +495,7 @@ mod tests {
                     }
                     let want = bias[j]
                         + (0..din)
-                            .map(|i| y[k * ys + i] * wv[i * dout + j])
+                            .map(|i| (y[k * ys + i] - centre[i]) * wv[i * dout + j])
                             .sum::<f64>();
                     assert!(
                         (got - want).abs() <= 1e-12 * (1.0 + want.abs()),

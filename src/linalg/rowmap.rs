@@ -10,9 +10,9 @@
 //!
 //! # How it runs
 //!
-//! Blocks of [`BLOCK_ROWS`] rows: `x − c` is written into a cache-resident buffer, the output
-//! the affine row-product kernel ([`super::kernels::rows_times_set`]) writes `b + (x − c) W`
-//! into the output rows, each once. A large chunk is split
+//! Blocks of [`BLOCK_ROWS`] rows: the affine row-product kernel
+//! ([`super::kernels::rows_times_set`]) subtracts `c` in registers and writes `b + (x − c) W`
+//! into the output rows, each once; no centred copy is written. A large chunk is split
 //! in two halves at a fixed row and mapped at the same time on the caller and a
 //! [`crate::linalg::pool`] thread. Nothing is allocated per row.
 
@@ -22,11 +22,21 @@ use super::kernels::{rows_times_set, rows_times_w_stride};
 
 use super::moments::ChunkError;
 
-/// Rows per block (`x − c` of 256 × 32 values is 64 KiB).
+/// Rows per block (256 rows of 32 values are 64 KiB, cache-resident with their output).
 const BLOCK_ROWS: usize = 256;
 
 /// Below `rows · D_in · D_out` multiply-adds of this size a chunk is mapped on one thread.
 const PARALLEL_MIN_WORK: usize = 1 << 20;
+
+/// Whether any value is NaN or ±∞: its exponent bits are all ones. Integer masks, so the
+/// reduction vectorizes (a floating-point fold would run one dependent add per value).
+#[inline(always)]
+fn any_non_finite(values: &[f64]) -> bool {
+    const EXPONENT: u64 = 0x7ff0_0000_0000_0000;
+    values.iter().fold(0u64, |acc, v| {
+        acc | u64::from(v.to_bits() & EXPONENT == EXPONENT)
+    }) != 0
+}
 
 /// `out = (x − c) W + b` (module docs).
 #[derive(Debug, Clone)]
@@ -129,32 +139,16 @@ impl CentredMap {
         let (din, dout) = (self.cols_in(), self.cols_out());
         let m = x.len() / din.max(1);
         assert_eq!(out.len(), m * dout, "output length");
-        let mut buf = vec![0.0; BLOCK_ROWS.min(m) * din];
-        let mut sums = vec![0.0; din];
         for start in (0..m).step_by(BLOCK_ROWS) {
             let nb = BLOCK_ROWS.min(m - start);
             let xb = &x[start * din..(start + nb) * din];
-            let y = &mut buf[..nb * din];
-            for (yr, xr) in y.chunks_exact_mut(din).zip(xb.chunks_exact(din)) {
-                for (((o, v), c), s) in yr.iter_mut().zip(xr).zip(&self.centre).zip(&mut sums) {
-                    *o = v - c;
-                    *s += *o;
-                }
-            }
-            // A non-finite value makes its column sum non-finite; so can an overflow of finite
-            // values, which is not an error: then the block itself is checked.
-            if sums.iter().any(|s| !s.is_finite()) {
-                if xb.iter().any(|v| !v.is_finite()) {
-                    return Err(ChunkError::NonFinite);
-                }
-                sums.fill(0.0);
-            }
             let ob = &mut out[start * dout..(start + nb) * dout];
             rows_times_set(
-                y,
+                xb,
                 nb,
                 din,
                 din,
+                &self.centre,
                 &self.w_rows,
                 self.w_stride,
                 &self.bias,
@@ -163,6 +157,13 @@ impl CentredMap {
                 dout,
                 &[&x[((start + nb) * din).min(x.len())..((start + 2 * nb) * din).min(x.len())]],
             );
+            // A non-finite input value makes every output of its row non-finite (NaN times
+            // anything is NaN, ±∞ times a weight is ±∞ or NaN); so can an overflow of finite
+            // values, which is not an error: then the block itself is checked. Both reads are
+            // of cache-resident blocks.
+            if (dout == 0 || any_non_finite(ob)) && xb.iter().any(|v| !v.is_finite()) {
+                return Err(ChunkError::NonFinite);
+            }
         }
         Ok(())
     }

@@ -355,3 +355,58 @@ fn join_runs_both_halves_and_resumes_a_panic_of_either() {
     let r = std::panic::catch_unwind(|| pool::join(|| 1, || -> u32 { panic!("right half") }));
     assert!(r.is_err());
 }
+
+/// The centred row map refuses a chunk with a NaN or ±∞ in any block (also where that column's
+/// weights are all zero, and on both halves of a split chunk), accepts finite values whose
+/// product overflows, and keeps a 1e8 offset out of the product.
+#[test]
+fn the_centred_map_rejects_non_finite_rows_and_keeps_a_large_offset_out_of_the_product() {
+    let (m, din, dout) = (3000, 5, 3);
+    let mut w = Mat::<f64>::from_fn(din, dout, |i, j| 0.25 * (i as f64 + 1.0) - 0.1 * j as f64);
+    for j in 0..dout {
+        w[(2, j)] = 0.0; // column 2 of the input reaches no output
+    }
+    let centre = vec![1e8, -1e8, 5.0, 0.0, 3e7];
+    let map = CentredMap::new(centre.clone(), w.clone(), vec![1.0, -2.0, 0.5]);
+    let mut rng = ChaCha8Rng::seed_from_u64(41);
+    let x: Vec<f64> = (0..m * din)
+        .map(|k| {
+            let z: f64 = StandardNormal.sample(&mut rng);
+            centre[k % din] + z
+        })
+        .collect();
+    let out = map.apply(&x).unwrap();
+    for r in [0, 1, 1499, 1500, 2999] {
+        for j in 0..dout {
+            let want: f64 = [1.0, -2.0, 0.5][j]
+                + (0..din)
+                    .map(|i| (x[r * din + i] - centre[i]) * w[(i, j)])
+                    .sum::<f64>();
+            let got = out[r * dout + j];
+            assert!(
+                (got - want).abs() <= 1e-12 * (1.0 + want.abs()),
+                "({r},{j}) {got} vs {want}"
+            );
+        }
+    }
+    for (row, col, bad) in [
+        (2900, 2, f64::NAN),
+        (10, 2, f64::INFINITY),
+        (1700, 0, f64::NEG_INFINITY),
+        (2999, 4, f64::NAN),
+    ] {
+        let mut y = x.clone();
+        y[row * din + col] = bad;
+        assert_eq!(
+            map.apply(&y),
+            Err(ChunkError::NonFinite),
+            "{bad} at ({row},{col})"
+        );
+    }
+    // Finite but huge: the product overflows to ±∞, which is the caller's to judge, not an error.
+    let mut y = x.clone();
+    y[7 * din + 1] = 1e308;
+    y[7 * din + 4] = -1e308;
+    let out = map.apply(&y).unwrap();
+    assert!(out[7 * dout..8 * dout].iter().any(|v| !v.is_finite()));
+}
