@@ -19,9 +19,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(out.join("mantra_descriptor.bin"), fds.encode_to_vec())?;
     tonic_prost_build::configure()
-        // Downloads hand the received bytes on without a copy (`Bytes` slices the decode
-        // buffer; `Vec<u8>` would copy every 4 MiB message once more).
+        // Downloads and uploads hand the received bytes on without a copy (`Bytes` slices the
+        // decode buffer; `Vec<u8>` would copy every 4 MiB message once more).
         .bytes(".mantra.v1.DownloadDatasetResponse.data")
+        .bytes(".mantra.v1.UploadRequest.data")
         .build_server(true)
         .build_client(true)
         .compile_fds(fds)?;

@@ -119,7 +119,7 @@ async fn main() {
     };
     let mut messages = vec![header];
     messages.extend(bytes.chunks(MESSAGE_BYTES).map(|c| proto::UploadRequest {
-        kind: Some(Kind::Data(c.to_vec())),
+        kind: Some(Kind::Data(bytes::Bytes::copy_from_slice(c))),
     }));
     let start = Instant::now();
     let info = client

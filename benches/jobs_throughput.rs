@@ -36,7 +36,9 @@ async fn upload(
         })),
     };
     let data = proto::UploadRequest {
-        kind: Some(proto::upload_request::Kind::Data(encode_f64s(values))),
+        kind: Some(proto::upload_request::Kind::Data(
+            encode_f64s(values).into(),
+        )),
     };
     client
         .upload(tokio_stream::iter([header, data]))

@@ -124,7 +124,9 @@ async fn main() {
         })),
     };
     let data = proto::UploadRequest {
-        kind: Some(proto::upload_request::Kind::Data(encode_f64s(&values))),
+        kind: Some(proto::upload_request::Kind::Data(
+            encode_f64s(&values).into(),
+        )),
     };
     let ds = datasets
         .upload(tokio_stream::iter([header, data]))

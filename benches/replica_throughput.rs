@@ -251,7 +251,9 @@ async fn upload(channel: Channel, name: &str, prefix: &str, cols: usize, values:
         })),
     };
     let data = proto::UploadRequest {
-        kind: Some(proto::upload_request::Kind::Data(encode_f64s(values))),
+        kind: Some(proto::upload_request::Kind::Data(
+            encode_f64s(values).into(),
+        )),
     };
     proto::dataset_service_client::DatasetServiceClient::new(channel)
         .upload(tokio_stream::iter([header, data]))

@@ -6,6 +6,7 @@
 //! validated and stored in one pass with bounded memory.
 
 use crate::error::{Error, Result};
+use bytes::Bytes;
 
 /// Bytes of one f64.
 pub const F64_BYTES: usize = 8;
@@ -64,8 +65,11 @@ pub struct RowBlock {
     /// Index of the block's first row in the whole matrix.
     pub row_start: u64,
     pub rows: u64,
-    pub bytes: Vec<u8>,
+    pub bytes: Bytes,
 }
+
+/// A first staged piece at least this large reserves the whole block up front.
+const STAGE_RESERVE_MIN: usize = 64 << 10;
 
 /// Re-cuts a byte stream into blocks of whole rows of at most `block_bytes` (but at least
 /// one row).
@@ -97,24 +101,29 @@ impl RowAssembler {
         self.total_bytes
     }
 
-    /// Appends bytes and returns every full block now available.
-    pub fn push(&mut self, mut data: &[u8]) -> Vec<RowBlock> {
+    /// Appends bytes and returns every full block now available. A block that lies whole in
+    /// `data` (nothing staged before it) is a slice of `data`, not a copy.
+    pub fn push(&mut self, mut data: Bytes) -> Vec<RowBlock> {
         self.total_bytes += data.len() as u64;
         let mut blocks = Vec::new();
         while !data.is_empty() {
             let room = self.block_bytes - self.pending.len();
             let take = room.min(data.len());
+            let piece = data.split_to(take);
             if self.pending.is_empty() && take == self.block_bytes {
-                // Fast path: a whole block straight from the input, no staging copy.
-                blocks.push(self.block(data[..take].to_vec()));
+                blocks.push(self.block(piece));
             } else {
-                self.pending.extend_from_slice(&data[..take]);
+                if self.pending.is_empty() && take >= STAGE_RESERVE_MIN {
+                    // A large first piece: the block will likely fill, so reserve it whole
+                    // rather than grow (each doubling copies what is staged).
+                    self.pending.reserve_exact(self.block_bytes);
+                }
+                self.pending.extend_from_slice(&piece);
                 if self.pending.len() == self.block_bytes {
                     let full = std::mem::take(&mut self.pending);
-                    blocks.push(self.block(full));
+                    blocks.push(self.block(full.into()));
                 }
             }
-            data = &data[take..];
         }
         blocks
     }
@@ -135,12 +144,12 @@ impl RowAssembler {
             None
         } else {
             let rest = std::mem::take(&mut self.pending);
-            Some(self.block(rest))
+            Some(self.block(rest.into()))
         };
         Ok((last, self.rows_emitted))
     }
 
-    fn block(&mut self, bytes: Vec<u8>) -> RowBlock {
+    fn block(&mut self, bytes: Bytes) -> RowBlock {
         let rows = (bytes.len() / self.row_bytes) as u64;
         let block = RowBlock {
             row_start: self.rows_emitted,
@@ -173,7 +182,7 @@ mod tests {
         let mut asm = RowAssembler::new(cols, 5 * cols * F64_BYTES);
         let mut blocks = Vec::new();
         for piece in bytes.chunks(17) {
-            blocks.extend(asm.push(piece));
+            blocks.extend(asm.push(Bytes::copy_from_slice(piece)));
         }
         let (last, rows) = asm.finish().unwrap();
         blocks.extend(last);
@@ -189,10 +198,48 @@ mod tests {
         assert_eq!(joined, bytes);
     }
 
+    /// Whole blocks of a message are slices of it (no copy); what straddles messages is staged.
+    #[test]
+    fn blocks_lying_whole_in_a_message_share_its_memory() {
+        let cols = 4;
+        let block = 3 * cols * F64_BYTES;
+        let values: Vec<f64> = (0..4 * 3 * cols).map(|v| v as f64).collect();
+        let bytes = Bytes::from(encode_f64s(&values));
+        let mut asm = RowAssembler::new(cols, block);
+        // 2.5 blocks, then the other 1.5.
+        let first = bytes.slice(..block * 5 / 2);
+        let out = asm.push(first.clone());
+        assert_eq!(out.len(), 2);
+        assert_eq!(out[0].bytes.as_ptr(), first.as_ptr());
+        assert_eq!(out[1].bytes.as_ptr(), first[block..].as_ptr());
+        let second = bytes.slice(block * 5 / 2..);
+        let mut out2 = asm.push(second.clone());
+        assert_eq!(out2.len(), 2);
+        // The straddling block was staged (its own memory); the last lies whole in `second`.
+        assert_ne!(out2[0].bytes.as_ptr(), second.as_ptr());
+        assert_eq!(out2[1].bytes.as_ptr(), second[block / 2..].as_ptr());
+        let (last, rows) = asm.finish().unwrap();
+        assert!(last.is_none());
+        assert_eq!(rows, 12);
+        let joined: Vec<u8> = out
+            .iter()
+            .chain(out2.iter_mut().map(|b| &*b))
+            .flat_map(|b| b.bytes.iter().copied())
+            .collect();
+        assert_eq!(joined, bytes);
+        assert_eq!(
+            out.iter()
+                .chain(&out2)
+                .map(|b| b.row_start)
+                .collect::<Vec<_>>(),
+            [0, 3, 6, 9]
+        );
+    }
+
     #[test]
     fn assembler_rejects_a_partial_row_naming_the_row_width() {
         let mut asm = RowAssembler::new(2, 1024);
-        asm.push(&[0u8; 24]);
+        asm.push(Bytes::from_static(&[0u8; 24]));
         let err = asm.finish().unwrap_err();
         assert_eq!(
             err.to_string(),

@@ -11,6 +11,7 @@ use crate::dataset::DatasetHeader;
 use crate::error::{Error, Result};
 use crate::store::{DatasetRecord, PendingUpload, Store};
 use crate::tenant::Tenant;
+use bytes::Bytes;
 use sha2::{Digest, Sha256};
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
@@ -72,8 +73,9 @@ impl UploadWriter {
         })
     }
 
-    /// Adds the next bytes of the row-major matrix.
-    pub async fn write(&mut self, bytes: &[u8]) -> Result<()> {
+    /// Adds the next bytes of the row-major matrix. A message that holds a whole block is
+    /// stored as a slice of it, without a copy.
+    pub async fn write(&mut self, bytes: Bytes) -> Result<()> {
         let total = self.assembler.total_bytes() + bytes.len() as u64;
         if total > self.max_bytes {
             return Err(Error::ResourceExhausted(format!(

@@ -310,7 +310,7 @@ fn send_rows(
         match source.read_rows(rows_per_block, &mut values) {
             Ok(0) => break,
             Ok(_) => {
-                if send(Some(Kind::Data(encode_f64s(&values)))).is_err() {
+                if send(Some(Kind::Data(encode_f64s(&values).into()))).is_err() {
                     return Ok(());
                 }
                 progress.update(source.position());

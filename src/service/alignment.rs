@@ -309,7 +309,7 @@ impl AlignmentService {
             let mut sink = |out: &[f64]| -> Result<(), AlignError> {
                 let data = encode_f64s(out);
                 if let Some(w) = writer.as_mut()
-                    && let Err(e) = handle.block_on(w.write(&data))
+                    && let Err(e) = handle.block_on(w.write(bytes::Bytes::copy_from_slice(&data)))
                 {
                     let _ = tx.blocking_send(Err(Status::from(e)));
                     gone = true;

@@ -116,7 +116,7 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         .await?;
         while let Some(message) = stream.message().await? {
             match message.kind {
-                Some(Kind::Data(bytes)) => writer.write(&bytes).await?,
+                Some(Kind::Data(bytes)) => writer.write(bytes).await?,
                 Some(Kind::Header(_)) => {
                     return Err(
                         Error::invalid("header", "repeated; send exactly one header").into(),
@@ -289,8 +289,8 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
             self.max_dataset_bytes,
         )
         .await?;
-        for block in &blocks {
-            writer.write(block).await?;
+        for block in blocks {
+            writer.write(block.into()).await?;
         }
         let stored = writer.finish().await?;
         tracing::info!(%id, new = %stored.id, rows = stored.rows, clipped = out.clipped, "data set resampled");

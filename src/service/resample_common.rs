@@ -223,7 +223,7 @@ pub(super) async fn store_values(
     let mut writer = UploadWriter::begin(store.clone(), tenant, header, max_dataset_bytes).await?;
     let rows_per_block = (STORE_CHUNK_BYTES / (8 * cols.max(1))).max(1);
     for block in values.chunks(rows_per_block * cols.max(1)) {
-        writer.write(&encode_f64s(block)).await?;
+        writer.write(encode_f64s(block).into()).await?;
     }
     writer.finish().await
 }

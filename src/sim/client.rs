@@ -164,7 +164,7 @@ impl Client {
         }];
         for chunk in table.data.chunks(rows_per_chunk * table.cols().max(1)) {
             messages.push(proto::UploadRequest {
-                kind: Some(Kind::Data(encode_f64s(chunk))),
+                kind: Some(Kind::Data(encode_f64s(chunk).into())),
             });
         }
         let info = self

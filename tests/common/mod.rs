@@ -223,7 +223,7 @@ pub fn header(name: &str, columns: &[&str]) -> proto::UploadRequest {
 
 pub fn data(bytes: Vec<u8>) -> proto::UploadRequest {
     proto::UploadRequest {
-        kind: Some(Kind::Data(bytes)),
+        kind: Some(Kind::Data(bytes.into())),
     }
 }
 
