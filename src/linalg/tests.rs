@@ -405,8 +405,8 @@ fn the_centred_map_rejects_non_finite_rows_and_keeps_a_large_offset_out_of_the_p
     }
     // Finite but huge: the product overflows to ±∞, which is the caller's to judge, not an error.
     let mut y = x.clone();
-    y[7 * din + 1] = 1e308;
-    y[7 * din + 4] = -1e308;
+    y[7 * din + 1] = 1.5e308;
+    y[7 * din + 4] = 1.5e308;
     let out = map.apply(&y).unwrap();
     assert!(out[7 * dout..8 * dout].iter().any(|v| !v.is_finite()));
 }
