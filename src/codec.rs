@@ -213,7 +213,7 @@ mod tests {
         assert_eq!(out[0].bytes.as_ptr(), first.as_ptr());
         assert_eq!(out[1].bytes.as_ptr(), first[block..].as_ptr());
         let second = bytes.slice(block * 5 / 2..);
-        let mut out2 = asm.push(second.clone());
+        let out2 = asm.push(second.clone());
         assert_eq!(out2.len(), 2);
         // The straddling block was staged (its own memory); the last lies whole in `second`.
         assert_ne!(out2[0].bytes.as_ptr(), second.as_ptr());
@@ -223,7 +223,7 @@ mod tests {
         assert_eq!(rows, 12);
         let joined: Vec<u8> = out
             .iter()
-            .chain(out2.iter_mut().map(|b| &*b))
+            .chain(&out2)
             .flat_map(|b| b.bytes.iter().copied())
             .collect();
         assert_eq!(joined, bytes);
