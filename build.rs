@@ -20,9 +20,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     std::fs::write(out.join("mantra_descriptor.bin"), fds.encode_to_vec())?;
     tonic_prost_build::configure()
         // Downloads and uploads hand the received bytes on without a copy (`Bytes` slices the
-        // decode buffer; `Vec<u8>` would copy every 4 MiB message once more).
+        // decode buffer; `Vec<u8>` would copy every 4 MiB message once more), and a transform
+        // that also stores its output encodes each block once for the reply and the store.
         .bytes(".mantra.v1.DownloadDatasetResponse.data")
         .bytes(".mantra.v1.UploadRequest.data")
+        .bytes(".mantra.v1.TransformResponse.data")
         .build_server(true)
         .build_client(true)
         .compile_fds(fds)?;

@@ -454,7 +454,10 @@ mod tests {
             let y: Vec<f64> = y
                 .iter()
                 .enumerate()
-                .map(|(k, v)| v + centre[(k % ys).min(din - 1)])
+                .map(|(k, v)| match centre.get(k % ys) {
+                    Some(c) => v + c,
+                    None => *v, // row padding, never read
+                })
                 .collect();
             let mut out = vec![-2.0; n * os];
             rows_times_set(

@@ -307,9 +307,10 @@ impl AlignmentService {
             let mut first = Some(columns_proto);
             let mut gone = false;
             let mut sink = |out: &[f64]| -> Result<(), AlignError> {
-                let data = encode_f64s(out);
+                // One encoding for both the reply and the stored copy (`Bytes` clones share it).
+                let data = bytes::Bytes::from(encode_f64s(out));
                 if let Some(w) = writer.as_mut()
-                    && let Err(e) = handle.block_on(w.write(bytes::Bytes::copy_from_slice(&data)))
+                    && let Err(e) = handle.block_on(w.write(data.clone()))
                 {
                     let _ = tx.blocking_send(Err(Status::from(e)));
                     gone = true;
@@ -405,7 +406,7 @@ impl AlignmentService {
                 let _ = tx.blocking_send(Ok(proto::TransformResponse {
                     columns: first.take().unwrap_or_default(),
                     rows: 0,
-                    data: Vec::new(),
+                    data: bytes::Bytes::new(),
                     stored,
                 }));
             }
