@@ -392,3 +392,131 @@ async fn assert_every_connection_syncs_normally(store: &Store) {
         );
     }
 }
+
+/// Chunk reads from a SQLite file go through SQLite's blob I/O, and give the same bytes as
+/// the query through sqlx: multi-page chunks, a one-row chunk, and sixteen reads at once
+/// (more than the readers kept idle). An in-memory database reads through sqlx.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sqlite_blob_reads_match_the_query_and_run_in_parallel() {
+    let t = Tenant::open();
+    let backend = super::testing::sqlite().await;
+    let store = backend.store.clone();
+    assert!(store.reads_chunks_as_blobs());
+    let memory = Store::open("sqlite::memory:").await.unwrap();
+    assert!(!memory.reads_chunks_as_blobs());
+
+    let up = store.begin_upload(&t, header()).await.unwrap();
+    // 60 000 rows of 24 bytes: 1.44 MB, over 21 of the 64 KiB pages; then one row.
+    let sizes = [60_000u64, 1, 45_000, 60_000];
+    let mut start = 0;
+    for (chunk, rows) in sizes.iter().enumerate() {
+        store
+            .append_chunk(
+                &up.id,
+                chunk as i64,
+                start,
+                *rows,
+                &rows_bytes(start, *rows),
+            )
+            .await
+            .unwrap();
+        start += rows;
+    }
+    store.publish_upload(&up, start, "").await.unwrap();
+    let mut start = 0;
+    for (chunk, rows) in sizes.iter().enumerate() {
+        let blob = store.chunk_bytes(&up.id, chunk as i64).await.unwrap();
+        let query = store
+            .chunk_bytes_by_query(&up.id, chunk as i64)
+            .await
+            .unwrap();
+        assert_eq!(blob, rows_bytes(start, *rows), "chunk {chunk}");
+        assert_eq!(blob, query, "chunk {chunk}");
+        start += rows;
+    }
+    let reads = (0..16).map(|i| {
+        let store = store.clone();
+        let id = up.id.clone();
+        tokio::spawn(async move { store.chunk_bytes(&id, i % 4).await.unwrap() })
+    });
+    let mut start_of = vec![0u64];
+    for rows in sizes {
+        start_of.push(start_of.last().unwrap() + rows);
+    }
+    for (i, read) in reads.enumerate() {
+        let chunk = i % 4;
+        assert_eq!(
+            read.await.unwrap(),
+            rows_bytes(start_of[chunk], sizes[chunk])
+        );
+    }
+}
+
+/// A chunk asked for after its data set was deleted is `Aborted`, also once another data
+/// set's chunk has been stored where it was (SQLite may give the new row the deleted row's
+/// rowid): the read looks the chunk up by data set and number, not by a remembered row.
+/// A read is not held up by an upload writing at the same time.
+#[tokio::test]
+async fn a_blob_read_of_a_deleted_chunk_is_aborted_and_never_reads_its_successor() {
+    let t = Tenant::open();
+    let backend = super::testing::sqlite().await;
+    let store = &backend.store;
+    let first = store.begin_upload(&t, header()).await.unwrap();
+    store
+        .append_chunk(&first.id, 0, 0, 2, &rows_bytes(0, 2))
+        .await
+        .unwrap();
+    store.publish_upload(&first, 2, "").await.unwrap();
+    let rowid = |id: crate::ids::DatasetId| {
+        let pool = store.pool.clone();
+        async move {
+            sqlx::query_scalar::<_, i64>("SELECT rowid FROM dataset_chunks WHERE dataset_id = $1")
+                .bind(id.as_str().to_owned())
+                .fetch_one(&pool)
+                .await
+                .unwrap()
+        }
+    };
+    let first_row = rowid(first.id.clone()).await;
+    store.delete_dataset(&t, &first.id).await.unwrap();
+    let second = store.begin_upload(&t, header()).await.unwrap();
+    store
+        .append_chunk(&second.id, 0, 0, 2, &rows_bytes(100, 2))
+        .await
+        .unwrap();
+    store.publish_upload(&second, 2, "").await.unwrap();
+    assert_eq!(
+        rowid(second.id.clone()).await,
+        first_row,
+        "the rowid was reused"
+    );
+    let err = store.chunk_bytes(&first.id, 0).await.unwrap_err();
+    assert!(
+        matches!(&err, Error::Aborted(m) if m.contains("deleted")),
+        "{err:?}"
+    );
+    assert!(store.chunk_bytes(&second.id, 1).await.is_err());
+    assert_eq!(
+        store.chunk_bytes(&second.id, 0).await.unwrap(),
+        rows_bytes(100, 2)
+    );
+
+    // An open write transaction (an upload's chunk not yet committed) does not block it.
+    let pending = store.begin_upload(&t, header()).await.unwrap();
+    let mut tx = store.begin_write().await.unwrap();
+    sqlx::query(
+        "INSERT INTO dataset_chunks (dataset_id, chunk, row_start, row_count, data) VALUES ($1, 0, 0, 1, $2)",
+    )
+    .bind(pending.id.as_str())
+    .bind(rows_bytes(0, 1))
+    .execute(&mut *tx)
+    .await
+    .unwrap();
+    assert_eq!(
+        store.chunk_bytes(&second.id, 0).await.unwrap(),
+        rows_bytes(100, 2)
+    );
+    // Nor does it see the uncommitted chunk.
+    assert!(store.chunk_bytes(&pending.id, 0).await.is_err());
+    tx.rollback().await.unwrap();
+}

@@ -276,9 +276,32 @@ impl Store {
 
     /// The bytes of one chunk; `Aborted` if the data set was deleted meanwhile.
     ///
+    /// From a SQLite file the chunk is read with SQLite's blob I/O on a blocking thread
+    /// (`blob.rs`: two fewer copies of every byte than a query through sqlx).
+    pub async fn chunk_bytes(&self, id: &DatasetId, chunk: i64) -> Result<Vec<u8>> {
+        if let Some(blobs) = &self.blobs {
+            let blobs = blobs.clone();
+            let key = id.as_str().to_owned();
+            let read = tokio::task::spawn_blocking(move || blobs.read(&key, chunk))
+                .await
+                .map_err(|e| Error::Internal(format!("read chunk: the reader stopped: {e}")))?;
+            return match read {
+                Ok(bytes) => Ok(bytes),
+                Err(super::blob::BlobError::Missing) => Err(deleted_during_read(id)),
+                Err(super::blob::BlobError::Sqlite(e)) => {
+                    Err(Error::Internal(format!("read chunk: {e}")))
+                }
+            };
+        }
+        self.chunk_bytes_by_query(id, chunk).await
+    }
+
+    /// [`Store::chunk_bytes`] through sqlx: PostgreSQL, an in-memory SQLite, and the
+    /// reference the blob reads are tested against.
+    ///
     /// The blob is moved out of the row rather than decoded: sqlx's `Any` row holds it as an
     /// `Arc<Vec<u8>>`, and decoding a `Vec<u8>` would copy all 4 MiB once more.
-    pub async fn chunk_bytes(&self, id: &DatasetId, chunk: i64) -> Result<Vec<u8>> {
+    pub(super) async fn chunk_bytes_by_query(&self, id: &DatasetId, chunk: i64) -> Result<Vec<u8>> {
         let row =
             sqlx::query("SELECT data FROM dataset_chunks WHERE dataset_id = $1 AND chunk = $2")
                 .bind(id.as_str())
@@ -286,9 +309,7 @@ impl Store {
                 .fetch_optional(&self.pool)
                 .await
                 .map_err(db_error("read chunk"))?
-                .ok_or_else(|| {
-                    Error::Aborted(format!("data set {id} was deleted during the read"))
-                })?;
+                .ok_or_else(|| deleted_during_read(id))?;
         take_blob(row).map_err(db_error("read chunk"))
     }
 
@@ -314,6 +335,10 @@ impl Store {
             .await
             .map_err(db_error("count chunks"))
     }
+}
+
+fn deleted_during_read(id: &DatasetId) -> Error {
+    Error::Aborted(format!("data set {id} was deleted during the read"))
 }
 
 /// The first column of `row`, a blob, moved out of the row. The `Any` driver keeps a blob as

@@ -21,6 +21,7 @@
 mod alignments;
 #[cfg(test)]
 mod backend_tests;
+mod blob;
 mod clock;
 mod cursor;
 mod datasets;
@@ -103,6 +104,8 @@ pub struct Store {
     replica: std::sync::Arc<str>,
     /// The database's clock, which every lease is measured in.
     clock: std::sync::Arc<clock::DbClock>,
+    /// Chunk reads by SQLite's blob I/O (a SQLite file); `None` reads them through sqlx.
+    blobs: Option<std::sync::Arc<blob::BlobReaders>>,
 }
 
 impl Store {
@@ -187,12 +190,14 @@ impl Store {
         let page_key = std::sync::Arc::new(page_key(&pool).await?);
         let replica = format!("srv_{:016x}", rand::random::<u64>()).into();
         let clock = std::sync::Arc::new(clock::DbClock::read(&pool, backend).await?);
+        let blobs = blob_readers(backend, url);
         Ok(Store {
             pool,
             backend,
             page_key,
             replica,
             clock,
+            blobs,
         })
     }
 
@@ -239,7 +244,35 @@ impl Store {
 
     /// Closes every connection (on SQLite, checkpointing the WAL).
     pub async fn close(&self) {
+        if let Some(blobs) = &self.blobs {
+            blobs.close_idle();
+        }
         self.pool.close().await;
+    }
+
+    /// Whether chunks are read with SQLite's blob I/O rather than through sqlx.
+    pub fn reads_chunks_as_blobs(&self) -> bool {
+        self.blobs.is_some()
+    }
+}
+
+/// Blob readers for a SQLite file at `url`; `None` (chunks then go through sqlx) for
+/// PostgreSQL, an in-memory database, or a file they cannot open, which is logged.
+fn blob_readers(backend: Backend, url: &str) -> Option<std::sync::Arc<blob::BlobReaders>> {
+    if backend != Backend::Sqlite || url.contains(":memory:") || url.contains("mode=memory") {
+        return None;
+    }
+    let options = SqliteConnectOptions::from_str(url).ok()?;
+    match blob::BlobReaders::open(options.get_filename()) {
+        Ok(readers) => Some(std::sync::Arc::new(readers)),
+        Err(e) => {
+            tracing::warn!(
+                db = %crate::server::redact_url(url),
+                error = ?e,
+                "chunk reads go through sqlx: the file cannot be opened for blob reads"
+            );
+            None
+        }
     }
 }
 
