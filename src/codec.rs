@@ -11,8 +11,19 @@ use bytes::Bytes;
 /// Bytes of one f64.
 pub const F64_BYTES: usize = 8;
 
-/// Encodes values as little-endian f64 bytes.
+/// Encodes values as little-endian f64 bytes: one memory copy on a little-endian target
+/// (the transform stream encodes every output value; on 3.67 MB, one transform message,
+/// the per-value loop took 0.74 ms and the copy 0.145 ms, 2026-12-24), value by value
+/// elsewhere.
 pub fn encode_f64s(values: &[f64]) -> Vec<u8> {
+    if cfg!(target_endian = "little") {
+        // SAFETY: an f64 is 8 initialized bytes with no padding, any `u8` alignment is met,
+        // and the slice covers exactly the values' memory for as long as `values` lives.
+        let bytes = unsafe {
+            std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), std::mem::size_of_val(values))
+        };
+        return bytes.to_vec();
+    }
     let mut out = Vec::with_capacity(values.len() * F64_BYTES);
     for v in values {
         out.extend_from_slice(&v.to_le_bytes());
@@ -172,6 +183,23 @@ mod tests {
         for (a, b) in values.iter().zip(&decoded) {
             assert_eq!(a.to_bits(), b.to_bits());
         }
+    }
+
+    /// The copy path gives exactly each value's little-endian bytes in order, a NaN's
+    /// payload and the sign of zero included.
+    #[test]
+    fn encoding_is_each_values_little_endian_bytes_in_order() {
+        let values = [
+            1.0,
+            -0.0,
+            f64::from_bits(0x7ff8_0000_dead_beef),
+            f64::NEG_INFINITY,
+            2.5e-310,
+        ];
+        let expected: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        assert_eq!(encode_f64s(&values), expected);
+        assert_eq!(&encode_f64s(&[1.0])[..], &[0, 0, 0, 0, 0, 0, 0xf0, 0x3f]);
+        assert!(encode_f64s(&[]).is_empty());
     }
 
     #[test]

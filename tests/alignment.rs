@@ -115,6 +115,44 @@ fn mean_cov(data: &[f64], cols: usize) -> (Vec<f64>, Vec<f64>) {
     (mean, cov)
 }
 
+/// A transform whose output is larger than one stream message (60 000 rows × 5 columns, 2.4
+/// MB) arrives as messages of whole rows of at most about 1 MiB, each `rows` matching its
+/// bytes, the columns on the first only, and together the core's transfer in order.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_large_transform_streams_whole_rows_in_messages_of_about_a_mebibyte() {
+    let app = spawn_app().await;
+    let p = upload_pair(&app, spec(60_000, 6, 5, 3, 0.0, 11)).await;
+    let mut client = app.alignments().await;
+    let fitted = client
+        .fit(fit_request(&p, proto::AlignmentMethod::Direct, 3))
+        .await
+        .unwrap()
+        .into_inner();
+    let core = fit_direct(&PairedSlices::new(&p.s, 6, &p.t, 5), &DirectParams::new(3)).unwrap();
+    let expected = core.transformer().transfer_chunk(&p.s).unwrap();
+    let mut stream = client
+        .transform(proto::TransformRequest {
+            alignment_id: fitted.id.clone(),
+            input: Some(proto::transform_request::Input::DatasetId(
+                p.source_id.clone(),
+            )),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let (mut values, mut messages) = (Vec::new(), 0);
+    while let Some(m) = stream.message().await.unwrap() {
+        assert_eq!(m.data.len() as u64, m.rows * 5 * 8, "message {messages}");
+        assert!(m.data.len() <= (1 << 20), "{} bytes", m.data.len());
+        assert_eq!(m.columns.is_empty(), messages > 0, "message {messages}");
+        values.extend(decode_f64s(&m.data).unwrap());
+        messages += 1;
+    }
+    assert!(messages >= 3, "{messages} messages");
+    assert!(max_abs_diff(&values, &expected) < 1e-9);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_direct_fit_transfers_noise_free_data_to_the_truth_and_matches_the_core() {
     let app = spawn_app().await;

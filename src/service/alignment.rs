@@ -315,18 +315,23 @@ impl AlignmentService {
                     let _ = tx.blocking_send(Err(Status::from(e)));
                     gone = true;
                 }
-                let message = proto::TransformResponse {
-                    columns: first.take().unwrap_or_default(),
-                    rows: (out.len() / out_cols) as u64,
-                    data,
-                    stored: None,
-                };
-                if gone || tx.blocking_send(Ok(message)).is_err() {
-                    gone = true;
-                    return Err(AlignError::InvalidParameter {
-                        name: "stream",
-                        reason: "ended".into(),
-                    });
+                // Messages of about 1 MiB, slices of the one encoding.
+                let piece = super::stream_piece_bytes(out_cols);
+                for start in (0..data.len()).step_by(piece) {
+                    let part = data.slice(start..(start + piece).min(data.len()));
+                    let message = proto::TransformResponse {
+                        columns: first.take().unwrap_or_default(),
+                        rows: (part.len() / (8 * out_cols.max(1))) as u64,
+                        data: part,
+                        stored: None,
+                    };
+                    if gone || tx.blocking_send(Ok(message)).is_err() {
+                        gone = true;
+                        return Err(AlignError::InvalidParameter {
+                            name: "stream",
+                            reason: "ended".into(),
+                        });
+                    }
                 }
                 Ok(())
             };

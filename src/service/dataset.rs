@@ -63,16 +63,6 @@ pub(super) fn time_column(record: &DatasetRecord, field: &str) -> Result<usize, 
         })
 }
 
-/// Bytes per download message: whole rows of about [`DOWNLOAD_MESSAGE_BYTES`]. A stored chunk
-/// (4 MiB) goes out as several messages, slices of one buffer.
-fn download_piece_bytes(cols: usize) -> usize {
-    let row = (cols * 8).max(8);
-    (DOWNLOAD_MESSAGE_BYTES / row).max(1) * row
-}
-
-/// The target size of one download message.
-const DOWNLOAD_MESSAGE_BYTES: usize = 1 << 20;
-
 type DownloadStream =
     Pin<Box<dyn Stream<Item = Result<proto::DownloadDatasetResponse, Status>> + Send>>;
 
@@ -181,7 +171,7 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         let record = self.store.dataset(&caller.tenant, &id).await?;
         let chunks = self.store.dataset_chunks(&id).await?;
         let store = self.store.clone();
-        let piece = download_piece_bytes(record.cols());
+        let piece = super::stream_piece_bytes(record.cols());
         let (tx, rx) = mpsc::channel(8);
         tokio::spawn(async move {
             let mut info = Some(dataset_info(&record));

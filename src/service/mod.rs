@@ -22,3 +22,16 @@ pub use dataset::DatasetService;
 pub use jobs::{DEFAULT_MAX_QUEUED_JOBS, JobConfig, JobHub, JobService};
 pub use model::ModelService;
 pub use model_codec::{fitted_to_proto as model_to_proto, model_from_proto as gp_model_from_proto};
+
+/// Bytes per message of a stream of matrix rows (Download, Transform): whole rows of about
+/// [`STREAM_MESSAGE_BYTES`]. A stored chunk (4 MiB) goes out as several messages, slices of
+/// one buffer.
+pub(crate) fn stream_piece_bytes(cols: usize) -> usize {
+    let row = (cols * 8).max(8);
+    (STREAM_MESSAGE_BYTES / row).max(1) * row
+}
+
+/// The target size of one streamed message. Measured on 2026-12-24 with the dataset bench
+/// (downloads of 256 MB): 1 MiB and 512 KiB alike, 256 KiB and 3 MiB slower from Rust and
+/// Python; and under the 4 MiB a gRPC client accepts by default.
+const STREAM_MESSAGE_BYTES: usize = 1 << 20;
