@@ -395,7 +395,7 @@ async fn assert_every_connection_syncs_normally(store: &Store) {
 
 /// Chunk reads from a SQLite file go through SQLite's blob I/O, and give the same bytes as
 /// the query through sqlx: multi-page chunks, a one-row chunk, and sixteen reads at once
-/// (more than the readers kept idle). An in-memory database reads through sqlx.
+/// (more than may run at once). An in-memory database reads through sqlx.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sqlite_blob_reads_match_the_query_and_run_in_parallel() {
     let t = Tenant::open();

@@ -13,15 +13,14 @@
 //! chunk) between the two cannot be mistaken for the one asked for.
 //!
 //! The connections are SQLite's own, opened read-only on the store's file beside sqlx's
-//! pool and kept in a small idle list; each is used by one thread at a time.
+//! pool, at most as many as reads may run at once, and kept for reuse; each is used by one
+//! thread at a time.
 
 use libsqlite3_sys as ffi;
 use std::ffi::{CStr, CString, c_int};
 use std::ptr::{NonNull, null_mut};
 use std::sync::Mutex;
 
-/// Idle readers kept for reuse; more may be open while reads run in parallel.
-const IDLE_READERS: usize = 4;
 /// How long a read waits on a lock (only WAL recovery takes one readers wait for).
 const BUSY_TIMEOUT_MS: c_int = 60_000;
 
@@ -41,6 +40,10 @@ pub(crate) enum BlobError {
 pub(crate) struct BlobReaders {
     path: CString,
     idle: Mutex<Vec<Reader>>,
+    /// Bounds the reads running at once (taken by the async caller, `Store::chunk_bytes`),
+    /// and so the readers open.
+    pub(crate) permits: tokio::sync::Semaphore,
+    parallel: usize,
 }
 
 impl std::fmt::Debug for BlobReaders {
@@ -54,7 +57,7 @@ impl std::fmt::Debug for BlobReaders {
 impl BlobReaders {
     /// Readers on the database file at `path`; opens one now, so a file SQLite cannot open
     /// this way (or that lacks the `dataset_chunks` table) is reported here, not per read.
-    pub(crate) fn open(path: &std::path::Path) -> Result<BlobReaders, BlobError> {
+    pub(crate) fn open(path: &std::path::Path, parallel: usize) -> Result<BlobReaders, BlobError> {
         use std::os::unix::ffi::OsStrExt;
         let path = CString::new(path.as_os_str().as_bytes())
             .map_err(|_| BlobError::Sqlite("the database path holds a NUL byte".into()))?;
@@ -62,6 +65,8 @@ impl BlobReaders {
         Ok(BlobReaders {
             path,
             idle: Mutex::new(vec![first]),
+            permits: tokio::sync::Semaphore::new(parallel.max(1)),
+            parallel: parallel.max(1),
         })
     }
 
@@ -77,15 +82,15 @@ impl BlobReaders {
         // A reader that hit an SQLite error is closed rather than reused.
         if !matches!(out, Err(BlobError::Sqlite(_)))
             && let Ok(mut idle) = self.idle.lock()
-            && idle.len() < IDLE_READERS
+            && idle.len() < self.parallel
         {
             idle.push(reader);
         }
         out
     }
 
-    /// Closes the idle readers (a reader in use closes when its read ends and the list is
-    /// full, or with the last handle).
+    /// Closes the idle readers (a reader in use goes back to the list when its read ends,
+    /// and closes with the last handle).
     pub(crate) fn close_idle(&self) {
         if let Ok(mut idle) = self.idle.lock() {
             idle.clear();

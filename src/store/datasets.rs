@@ -280,6 +280,13 @@ impl Store {
     /// (`blob.rs`: two fewer copies of every byte than a query through sqlx).
     pub async fn chunk_bytes(&self, id: &DatasetId, chunk: i64) -> Result<Vec<u8>> {
         if let Some(blobs) = &self.blobs {
+            // As many reads at once as the pool has connections: each holds a thread of the
+            // blocking pool, a connection and a chunk's buffer.
+            let _permit = blobs
+                .permits
+                .acquire()
+                .await
+                .map_err(|_| Error::Internal("read chunk: the store is closed".into()))?;
             let blobs = blobs.clone();
             let key = id.as_str().to_owned();
             let read = tokio::task::spawn_blocking(move || blobs.read(&key, chunk))

@@ -263,7 +263,7 @@ fn blob_readers(backend: Backend, url: &str) -> Option<std::sync::Arc<blob::Blob
         return None;
     }
     let options = SqliteConnectOptions::from_str(url).ok()?;
-    match blob::BlobReaders::open(options.get_filename()) {
+    match blob::BlobReaders::open(options.get_filename(), MAX_CONNECTIONS as usize) {
         Ok(readers) => Some(std::sync::Arc::new(readers)),
         Err(e) => {
             tracing::warn!(
