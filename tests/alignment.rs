@@ -115,6 +115,17 @@ fn mean_cov(data: &[f64], cols: usize) -> (Vec<f64>, Vec<f64>) {
     (mean, cov)
 }
 
+/// The in-process core's direct fit of `p` at latent dimension `j`, and its transfer of the
+/// whole source: what the service's transform must return.
+fn core_direct_transfer(p: &Pair, ds: usize, dt: usize, j: usize) -> Vec<f64> {
+    let core = fit_direct(
+        &PairedSlices::new(&p.s, ds, &p.t, dt),
+        &DirectParams::new(j),
+    )
+    .unwrap();
+    core.transformer().transfer_chunk(&p.s).unwrap()
+}
+
 /// A transform whose output is larger than one stream message (60 000 rows × 5 columns, 2.4
 /// MB) arrives as messages of whole rows of at most about 1 MiB, each `rows` matching its
 /// bytes, the columns on the first only, and together the core's transfer in order.
@@ -128,8 +139,7 @@ async fn a_large_transform_streams_whole_rows_in_messages_of_about_a_mebibyte() 
         .await
         .unwrap()
         .into_inner();
-    let core = fit_direct(&PairedSlices::new(&p.s, 6, &p.t, 5), &DirectParams::new(3)).unwrap();
-    let expected = core.transformer().transfer_chunk(&p.s).unwrap();
+    let expected = core_direct_transfer(&p, 6, 5, 3);
     let mut stream = client
         .transform(proto::TransformRequest {
             alignment_id: fitted.id.clone(),
@@ -167,8 +177,7 @@ async fn a_direct_fit_transfers_noise_free_data_to_the_truth_and_matches_the_cor
     assert_eq!(fitted.latent_dim, 3);
     assert!(fitted.train_mse.unwrap() < 1e-12, "{:?}", fitted.train_mse);
 
-    let core = fit_direct(&PairedSlices::new(&p.s, 6, &p.t, 5), &DirectParams::new(3)).unwrap();
-    let expected = core.transformer().transfer_chunk(&p.s).unwrap();
+    let expected = core_direct_transfer(&p, 6, 5, 3);
 
     let (columns, rows, stored) = transform(
         &mut client,

@@ -20,7 +20,7 @@ use crate::align::{
     SliceSource, SolverSettings, SweepParams,
 };
 use crate::auth::caller_of;
-use crate::codec::encode_f64s;
+use crate::codec::{F64_BYTES, encode_f64s};
 use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn, Role};
 use crate::error::Error;
 use crate::ids::{AlignmentId, DatasetId};
@@ -300,6 +300,8 @@ impl AlignmentService {
         let handle = tokio::runtime::Handle::current();
         let columns_proto: Vec<proto::Column> = out_columns.iter().map(column_to_proto).collect();
         let out_cols = out_columns.len();
+        // Messages of about 1 MiB, slices of each chunk's one encoding.
+        let piece = super::stream_piece_bytes(out_cols);
         let on_panic = tx.clone();
         // The transfer multiplies matrices: on the compute pool (`service::compute`).
         let job = move || {
@@ -315,13 +317,11 @@ impl AlignmentService {
                     let _ = tx.blocking_send(Err(Status::from(e)));
                     gone = true;
                 }
-                // Messages of about 1 MiB, slices of the one encoding.
-                let piece = super::stream_piece_bytes(out_cols);
                 for start in (0..data.len()).step_by(piece) {
                     let part = data.slice(start..(start + piece).min(data.len()));
                     let message = proto::TransformResponse {
                         columns: first.take().unwrap_or_default(),
-                        rows: (part.len() / (8 * out_cols.max(1))) as u64,
+                        rows: (part.len() / (F64_BYTES * out_cols.max(1))) as u64,
                         data: part,
                         stored: None,
                     };

@@ -427,9 +427,10 @@ async fn sqlite_blob_reads_match_the_query_and_run_in_parallel() {
     for (chunk, rows) in sizes.iter().enumerate() {
         let blob = store.chunk_bytes(&up.id, chunk as i64).await.unwrap();
         let query = store
-            .chunk_bytes_by_query(&up.id, chunk as i64)
+            .chunk_by_query(&up.id, chunk as i64)
             .await
-            .unwrap();
+            .unwrap()
+            .expect("the chunk");
         assert_eq!(blob, rows_bytes(start, *rows), "chunk {chunk}");
         assert_eq!(blob, query, "chunk {chunk}");
         start += rows;

@@ -16,10 +16,11 @@
 //! pool, at most as many as reads may run at once, and kept for reuse; each is used by one
 //! thread at a time.
 
+use crate::error::{Error, Result};
 use libsqlite3_sys as ffi;
 use std::ffi::{CStr, CString, c_int};
 use std::ptr::{NonNull, null_mut};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 /// How long a read waits on a lock (only WAL recovery takes one readers wait for).
 const BUSY_TIMEOUT_MS: c_int = 60_000;
@@ -27,22 +28,15 @@ const BUSY_TIMEOUT_MS: c_int = 60_000;
 const SELECT_ROWID: &CStr =
     c"SELECT rowid FROM dataset_chunks WHERE dataset_id = ?1 AND chunk = ?2";
 
-/// Why a chunk read failed.
-#[derive(Debug)]
-pub(crate) enum BlobError {
-    /// No such chunk (its data set was deleted, or never had it).
-    Missing,
-    /// SQLite refused: the step that failed and SQLite's message.
-    Sqlite(String),
-}
+/// What SQLite refused: the step that failed and SQLite's message.
+type SqliteError = String;
 
 /// Opens read-only blob readers on one SQLite file.
 pub(crate) struct BlobReaders {
     path: CString,
     idle: Mutex<Vec<Reader>>,
-    /// Bounds the reads running at once (taken by the async caller, `Store::chunk_bytes`),
-    /// and so the readers open.
-    pub(crate) permits: tokio::sync::Semaphore,
+    /// Bounds the reads running at once, and so the readers open.
+    permits: tokio::sync::Semaphore,
     parallel: usize,
 }
 
@@ -57,10 +51,13 @@ impl std::fmt::Debug for BlobReaders {
 impl BlobReaders {
     /// Readers on the database file at `path`; opens one now, so a file SQLite cannot open
     /// this way (or that lacks the `dataset_chunks` table) is reported here, not per read.
-    pub(crate) fn open(path: &std::path::Path, parallel: usize) -> Result<BlobReaders, BlobError> {
+    pub(crate) fn open(
+        path: &std::path::Path,
+        parallel: usize,
+    ) -> std::result::Result<BlobReaders, SqliteError> {
         use std::os::unix::ffi::OsStrExt;
         let path = CString::new(path.as_os_str().as_bytes())
-            .map_err(|_| BlobError::Sqlite("the database path holds a NUL byte".into()))?;
+            .map_err(|_| "the database path holds a NUL byte".to_string())?;
         let first = Reader::open(&path)?;
         Ok(BlobReaders {
             path,
@@ -70,9 +67,32 @@ impl BlobReaders {
         })
     }
 
-    /// The bytes of chunk `chunk` of data set `dataset_id`. Blocks: call it off the async
-    /// runtime (`spawn_blocking`).
-    pub(crate) fn read(&self, dataset_id: &str, chunk: i64) -> Result<Vec<u8>, BlobError> {
+    /// The bytes of chunk `chunk` of data set `dataset_id`, `None` if there is no such
+    /// chunk (its data set was deleted, or never had it). Waits for a free read, then reads
+    /// on the blocking pool.
+    pub(crate) async fn read(
+        self: &Arc<Self>,
+        dataset_id: &str,
+        chunk: i64,
+    ) -> Result<Option<Vec<u8>>> {
+        let _permit = self
+            .permits
+            .acquire()
+            .await
+            .map_err(|_| Error::Internal("read chunk: the readers are closed".into()))?;
+        let readers = self.clone();
+        let key = dataset_id.to_owned();
+        tokio::task::spawn_blocking(move || readers.read_blocking(&key, chunk))
+            .await
+            .map_err(|e| Error::Internal(format!("read chunk: the reader stopped: {e}")))?
+            .map_err(|e| Error::Internal(format!("read chunk: {e}")))
+    }
+
+    fn read_blocking(
+        &self,
+        dataset_id: &str,
+        chunk: i64,
+    ) -> std::result::Result<Option<Vec<u8>>, SqliteError> {
         let reader = self.idle.lock().map(|mut idle| idle.pop()).unwrap_or(None);
         let mut reader = match reader {
             Some(r) => r,
@@ -80,7 +100,7 @@ impl BlobReaders {
         };
         let out = reader.read(dataset_id, chunk);
         // A reader that hit an SQLite error is closed rather than reused.
-        if !matches!(out, Err(BlobError::Sqlite(_)))
+        if out.is_ok()
             && let Ok(mut idle) = self.idle.lock()
             && idle.len() < self.parallel
         {
@@ -111,7 +131,7 @@ struct Reader {
 unsafe impl Send for Reader {}
 
 impl Reader {
-    fn open(path: &CStr) -> Result<Reader, BlobError> {
+    fn open(path: &CStr) -> std::result::Result<Reader, SqliteError> {
         let mut db = null_mut();
         let flags =
             ffi::SQLITE_OPEN_READONLY | ffi::SQLITE_OPEN_NOMUTEX | ffi::SQLITE_OPEN_EXRESCODE;
@@ -119,9 +139,9 @@ impl Reader {
         // may still hand back a handle, which is closed below.
         let rc = unsafe { ffi::sqlite3_open_v2(path.as_ptr(), &mut db, flags, std::ptr::null()) };
         let Some(db) = NonNull::new(db) else {
-            return Err(BlobError::Sqlite(format!(
+            return Err(format!(
                 "open the database for blob reads: SQLite code {rc}"
-            )));
+            ));
         };
         if rc != ffi::SQLITE_OK {
             let message = error_message(db, "open the database for blob reads");
@@ -155,7 +175,11 @@ impl Reader {
     }
 
     /// Reads one chunk inside its own read transaction.
-    fn read(&mut self, dataset_id: &str, chunk: i64) -> Result<Vec<u8>, BlobError> {
+    fn read(
+        &mut self,
+        dataset_id: &str,
+        chunk: i64,
+    ) -> std::result::Result<Option<Vec<u8>>, SqliteError> {
         self.exec(c"BEGIN", "begin the read")?;
         let out = self.read_in_transaction(dataset_id, chunk);
         // A read transaction has nothing to keep: COMMIT ends it either way. If even that
@@ -167,8 +191,14 @@ impl Reader {
         }
     }
 
-    fn read_in_transaction(&mut self, dataset_id: &str, chunk: i64) -> Result<Vec<u8>, BlobError> {
-        let rowid = self.rowid(dataset_id, chunk)?;
+    fn read_in_transaction(
+        &mut self,
+        dataset_id: &str,
+        chunk: i64,
+    ) -> std::result::Result<Option<Vec<u8>>, SqliteError> {
+        let Some(rowid) = self.rowid(dataset_id, chunk)? else {
+            return Ok(None);
+        };
         let mut blob = null_mut();
         // SAFETY: `db` is open; the names are NUL-terminated; flags 0 opens it read-only.
         let rc = unsafe {
@@ -198,7 +228,7 @@ impl Reader {
             rc
         };
         let read = if rc == ffi::SQLITE_OK {
-            Ok(bytes)
+            Ok(Some(bytes))
         } else {
             Err(error_message(self.db, "read the chunk's blob"))
         };
@@ -208,11 +238,15 @@ impl Reader {
         read
     }
 
-    /// The rowid of the chunk, looked up with the prepared statement.
-    fn rowid(&mut self, dataset_id: &str, chunk: i64) -> Result<i64, BlobError> {
+    /// The rowid of the chunk (`None`: no such chunk), looked up with the prepared statement.
+    fn rowid(
+        &mut self,
+        dataset_id: &str,
+        chunk: i64,
+    ) -> std::result::Result<Option<i64>, SqliteError> {
         let stmt = self.select.as_ptr();
-        let id_len = c_int::try_from(dataset_id.len())
-            .map_err(|_| BlobError::Sqlite("data set id too long".into()))?;
+        let id_len =
+            c_int::try_from(dataset_id.len()).map_err(|_| "data set id too long".to_string())?;
         // SAFETY: `stmt` is a prepared statement of this connection; SQLITE_TRANSIENT makes
         // SQLite copy the text before the call returns.
         let found = unsafe {
@@ -230,8 +264,8 @@ impl Reader {
                 Err(error_message(self.db, "bind the chunk lookup"))
             } else {
                 match ffi::sqlite3_step(stmt) {
-                    ffi::SQLITE_ROW => Ok(ffi::sqlite3_column_int64(stmt, 0)),
-                    ffi::SQLITE_DONE => Err(BlobError::Missing),
+                    ffi::SQLITE_ROW => Ok(Some(ffi::sqlite3_column_int64(stmt, 0))),
+                    ffi::SQLITE_DONE => Ok(None),
                     _ => Err(error_message(self.db, "look up the chunk")),
                 }
             }
@@ -241,7 +275,7 @@ impl Reader {
         found
     }
 
-    fn exec(&mut self, sql: &CStr, what: &str) -> Result<(), BlobError> {
+    fn exec(&mut self, sql: &CStr, what: &str) -> std::result::Result<(), SqliteError> {
         // SAFETY: `db` is open and `sql` NUL-terminated; no callback, no error out-pointer.
         let rc = unsafe {
             ffi::sqlite3_exec(self.db.as_ptr(), sql.as_ptr(), None, null_mut(), null_mut())
@@ -265,7 +299,7 @@ impl Drop for Reader {
 }
 
 /// SQLite's message for the last error on `db`, prefixed with what was being done.
-fn error_message(db: NonNull<ffi::sqlite3>, what: &str) -> BlobError {
+fn error_message(db: NonNull<ffi::sqlite3>, what: &str) -> SqliteError {
     // SAFETY: `db` is an open connection; the message is NUL-terminated and copied at once.
     let (code, message) = unsafe {
         let code = ffi::sqlite3_extended_errcode(db.as_ptr());
@@ -277,5 +311,5 @@ fn error_message(db: NonNull<ffi::sqlite3>, what: &str) -> BlobError {
         };
         (code, text)
     };
-    BlobError::Sqlite(format!("{what}: {message} (SQLite code {code})"))
+    format!("{what}: {message} (SQLite code {code})")
 }

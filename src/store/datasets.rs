@@ -276,48 +276,36 @@ impl Store {
 
     /// The bytes of one chunk; `Aborted` if the data set was deleted meanwhile.
     ///
-    /// From a SQLite file the chunk is read with SQLite's blob I/O on a blocking thread
+    /// From a SQLite file the chunk is read with SQLite's blob I/O on the blocking pool
     /// (`blob.rs`: two fewer copies of every byte than a query through sqlx).
     pub async fn chunk_bytes(&self, id: &DatasetId, chunk: i64) -> Result<Vec<u8>> {
-        if let Some(blobs) = &self.blobs {
-            // As many reads at once as the pool has connections: each holds a thread of the
-            // blocking pool, a connection and a chunk's buffer.
-            let _permit = blobs
-                .permits
-                .acquire()
-                .await
-                .map_err(|_| Error::Internal("read chunk: the store is closed".into()))?;
-            let blobs = blobs.clone();
-            let key = id.as_str().to_owned();
-            let read = tokio::task::spawn_blocking(move || blobs.read(&key, chunk))
-                .await
-                .map_err(|e| Error::Internal(format!("read chunk: the reader stopped: {e}")))?;
-            return match read {
-                Ok(bytes) => Ok(bytes),
-                Err(super::blob::BlobError::Missing) => Err(deleted_during_read(id)),
-                Err(super::blob::BlobError::Sqlite(e)) => {
-                    Err(Error::Internal(format!("read chunk: {e}")))
-                }
-            };
-        }
-        self.chunk_bytes_by_query(id, chunk).await
+        let bytes = match &self.blobs {
+            Some(blobs) => blobs.read(id.as_str(), chunk).await?,
+            None => self.chunk_by_query(id, chunk).await?,
+        };
+        bytes.ok_or_else(|| Error::Aborted(format!("data set {id} was deleted during the read")))
     }
 
-    /// [`Store::chunk_bytes`] through sqlx: PostgreSQL, an in-memory SQLite, and the
-    /// reference the blob reads are tested against.
+    /// [`Store::chunk_bytes`] through sqlx (`None`: no such chunk): PostgreSQL, an
+    /// in-memory SQLite, and the reference the blob reads are tested against.
     ///
     /// The blob is moved out of the row rather than decoded: sqlx's `Any` row holds it as an
     /// `Arc<Vec<u8>>`, and decoding a `Vec<u8>` would copy all 4 MiB once more.
-    pub(super) async fn chunk_bytes_by_query(&self, id: &DatasetId, chunk: i64) -> Result<Vec<u8>> {
+    pub(super) async fn chunk_by_query(
+        &self,
+        id: &DatasetId,
+        chunk: i64,
+    ) -> Result<Option<Vec<u8>>> {
         let row =
             sqlx::query("SELECT data FROM dataset_chunks WHERE dataset_id = $1 AND chunk = $2")
                 .bind(id.as_str())
                 .bind(chunk)
                 .fetch_optional(&self.pool)
                 .await
-                .map_err(db_error("read chunk"))?
-                .ok_or_else(|| deleted_during_read(id))?;
-        take_blob(row).map_err(db_error("read chunk"))
+                .map_err(db_error("read chunk"))?;
+        row.map(take_blob)
+            .transpose()
+            .map_err(db_error("read chunk"))
     }
 
     /// Deletes a published data set of `tenant` and its chunks.
@@ -342,10 +330,6 @@ impl Store {
             .await
             .map_err(db_error("count chunks"))
     }
-}
-
-fn deleted_during_read(id: &DatasetId) -> Error {
-    Error::Aborted(format!("data set {id} was deleted during the read"))
 }
 
 /// The first column of `row`, a blob, moved out of the row. The `Any` driver keeps a blob as

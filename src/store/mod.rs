@@ -251,7 +251,8 @@ impl Store {
     }
 
     /// Whether chunks are read with SQLite's blob I/O rather than through sqlx.
-    pub fn reads_chunks_as_blobs(&self) -> bool {
+    #[cfg(test)]
+    pub(crate) fn reads_chunks_as_blobs(&self) -> bool {
         self.blobs.is_some()
     }
 }
