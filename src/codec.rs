@@ -12,9 +12,8 @@ use bytes::Bytes;
 pub const F64_BYTES: usize = 8;
 
 /// Encodes values as little-endian f64 bytes: one memory copy on a little-endian target
-/// (the transform stream encodes every output value; on 3.67 MB, one transform message,
-/// the per-value loop took 0.74 ms and the copy 0.145 ms, 2026-12-24), value by value
-/// elsewhere.
+/// (on 3.67 MB the per-value loop took 0.74 ms and the copy 0.145 ms, 2026-12-24), value by
+/// value elsewhere. A stream that can give its vectors away uses [`F64Buffers`] instead.
 pub fn encode_f64s(values: &[f64]) -> Vec<u8> {
     if cfg!(target_endian = "little") {
         // SAFETY: an f64 is 8 initialized bytes with no padding, any `u8` alignment is met,
@@ -29,6 +28,80 @@ pub fn encode_f64s(values: &[f64]) -> Vec<u8> {
         out.extend_from_slice(&v.to_le_bytes());
     }
     out
+}
+
+/// Output vectors of a stream, handed out as message bytes without a copy and recycled.
+///
+/// [`F64Buffers::bytes`] turns a vector of values into `Bytes` of their little-endian
+/// encoding: on a little-endian target the vector's own memory (no copy), elsewhere an
+/// [`encode_f64s`] copy. When the last slice of those `Bytes` is dropped (the message was
+/// encoded onto the wire and any stored copy written), the vector returns to the pool, and
+/// [`F64Buffers::take`] hands it out again with its length and capacity, so a stream of
+/// equal chunks writes into memory that is already faulted in instead of zeroing fresh pages.
+/// At most [`F64Buffers::KEEP`] vectors wait in the pool; the pool may be dropped while
+/// `Bytes` of it are still alive (their vectors are then freed).
+#[derive(Debug, Default)]
+pub struct F64Buffers {
+    free: std::sync::Arc<std::sync::Mutex<Vec<Vec<f64>>>>,
+}
+
+/// A vector lent out as `Bytes` by [`F64Buffers::bytes`].
+struct LentValues {
+    values: Vec<f64>,
+    home: std::sync::Weak<std::sync::Mutex<Vec<Vec<f64>>>>,
+}
+
+impl AsRef<[u8]> for LentValues {
+    fn as_ref(&self) -> &[u8] {
+        // SAFETY: an f64 is 8 initialized bytes with no padding, any `u8` alignment is met,
+        // and the slice covers exactly the values' memory, which is neither moved nor
+        // changed while `self` lives (the vector is only given back in `drop`).
+        unsafe {
+            std::slice::from_raw_parts(
+                self.values.as_ptr().cast::<u8>(),
+                std::mem::size_of_val(self.values.as_slice()),
+            )
+        }
+    }
+}
+
+impl Drop for LentValues {
+    fn drop(&mut self) {
+        if let Some(home) = self.home.upgrade() {
+            let mut free = home.lock().unwrap_or_else(|p| p.into_inner());
+            if free.len() < F64Buffers::KEEP {
+                free.push(std::mem::take(&mut self.values));
+            }
+        }
+    }
+}
+
+impl F64Buffers {
+    /// Vectors kept for reuse (a stream has a chunk being computed, one or two waiting in
+    /// its channel and one being written out).
+    pub const KEEP: usize = 4;
+
+    /// A returned vector (with whatever length and values it had), or a new empty one.
+    pub fn take(&self) -> Vec<f64> {
+        self.free
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .pop()
+            .unwrap_or_default()
+    }
+
+    /// The little-endian encoding of `values` as `Bytes`, sharing the vector's memory on a
+    /// little-endian target; the vector comes back to the pool when the `Bytes` are dropped.
+    pub fn bytes(&self, values: Vec<f64>) -> Bytes {
+        if cfg!(target_endian = "little") {
+            Bytes::from_owner(LentValues {
+                values,
+                home: std::sync::Arc::downgrade(&self.free),
+            })
+        } else {
+            Bytes::from(encode_f64s(&values))
+        }
+    }
 }
 
 /// Decodes little-endian f64 bytes; the length must be a multiple of 8.
@@ -200,6 +273,57 @@ mod tests {
         assert_eq!(encode_f64s(&values), expected);
         assert_eq!(&encode_f64s(&[1.0])[..], &[0, 0, 0, 0, 0, 0, 0xf0, 0x3f]);
         assert!(encode_f64s(&[]).is_empty());
+    }
+
+    /// Lent bytes are exactly the encoding, slices of them keep the vector lent, and it
+    /// comes back (same memory, same values) only when the last slice is dropped.
+    #[test]
+    fn lent_buffers_are_the_encoding_and_come_back_after_the_last_slice() {
+        let pool = F64Buffers::default();
+        assert!(
+            pool.take().is_empty(),
+            "an empty pool hands out a new vector"
+        );
+        let values = vec![
+            1.0,
+            -0.0,
+            f64::from_bits(0x7ff8_0000_dead_beef),
+            2.5e-310,
+            -7.25,
+        ];
+        let expected = encode_f64s(&values);
+        let ptr = values.as_ptr();
+        let bytes = pool.bytes(values);
+        assert_eq!(&bytes[..], &expected[..]);
+        let tail = bytes.slice(16..);
+        assert_eq!(&tail[..], &expected[16..]);
+        drop(bytes);
+        assert!(pool.take().is_empty(), "a slice still holds the vector");
+        drop(tail);
+        let back = pool.take();
+        assert_eq!(encode_f64s(&back), expected);
+        if cfg!(target_endian = "little") {
+            assert_eq!(back.as_ptr(), ptr, "the same memory, not a copy");
+        }
+        assert!(pool.take().is_empty());
+    }
+
+    /// The pool keeps at most `KEEP` vectors, and bytes outliving their pool stay valid.
+    #[test]
+    fn the_pool_keeps_a_few_vectors_and_may_go_before_its_bytes() {
+        let pool = F64Buffers::default();
+        let lent: Vec<Bytes> = (0..F64Buffers::KEEP + 3)
+            .map(|i| pool.bytes(vec![i as f64; 3]))
+            .collect();
+        drop(lent);
+        let kept = std::iter::from_fn(|| Some(pool.take()))
+            .take_while(|v| !v.is_empty())
+            .count();
+        assert_eq!(kept, F64Buffers::KEEP);
+        let late = pool.bytes(vec![3.5; 2]);
+        drop(pool);
+        assert_eq!(&late[..], &encode_f64s(&[3.5, 3.5])[..]);
+        drop(late);
     }
 
     #[test]

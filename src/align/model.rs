@@ -231,20 +231,9 @@ impl Transformer<'_> {
         source: &dyn RowSource,
         sink: &mut dyn FnMut(&[f64]) -> Result<()>,
     ) -> Result<()> {
-        if source.cols() != self.model.source.dim() {
-            return Err(AlignError::ColumnMismatch {
-                side: Side::Source,
-                expected: self.model.source.dim(),
-                got: source.cols(),
-            });
-        }
-        let mut out = Vec::new();
-        source.for_each_chunk(&mut |c| {
-            check_chunk_shape(c, self.forward.cols_in(), Side::Source)?;
-            self.forward
-                .apply_to(c, &mut out)
-                .map_err(|e| AlignError::from_chunk(Side::Source, e))?;
-            sink(&out)
+        self.transfer_source_owned(source, &mut |out| {
+            sink(&out)?;
+            Ok(out)
         })
     }
 
@@ -254,22 +243,71 @@ impl Transformer<'_> {
         target: &dyn RowSource,
         sink: &mut dyn FnMut(&[f64]) -> Result<()>,
     ) -> Result<()> {
-        if target.cols() != self.model.target.dim() {
-            return Err(AlignError::ColumnMismatch {
-                side: Side::Target,
-                expected: self.model.target.dim(),
-                got: target.cols(),
-            });
-        }
-        let mut out = Vec::new();
-        target.for_each_chunk(&mut |c| {
-            check_chunk_shape(c, self.inverse.cols_in(), Side::Target)?;
-            self.inverse
-                .apply_to(c, &mut out)
-                .map_err(|e| AlignError::from_chunk(Side::Target, e))?;
-            sink(&out)
+        self.inverse_target_owned(target, &mut |out| {
+            sink(&out)?;
+            Ok(out)
         })
     }
+
+    /// [`Self::transfer_source`] handing each output chunk to `sink` by value, so that a
+    /// caller can keep it without a copy (the service sends it as the message bytes). `sink`
+    /// returns the vector the next chunk is written into; one of the same length is reused
+    /// as it is (no zeroing, no fresh pages), so callers recycle the vectors they are done with.
+    pub fn transfer_source_owned(
+        &self,
+        source: &dyn RowSource,
+        sink: &mut dyn FnMut(Vec<f64>) -> Result<Vec<f64>>,
+    ) -> Result<()> {
+        stream_map(
+            &self.forward,
+            Side::Source,
+            self.model.source.dim(),
+            source,
+            sink,
+        )
+    }
+
+    /// [`Self::inverse_target`] handing each output chunk to `sink` by value, as
+    /// [`Self::transfer_source_owned`].
+    pub fn inverse_target_owned(
+        &self,
+        target: &dyn RowSource,
+        sink: &mut dyn FnMut(Vec<f64>) -> Result<Vec<f64>>,
+    ) -> Result<()> {
+        stream_map(
+            &self.inverse,
+            Side::Target,
+            self.model.target.dim(),
+            target,
+            sink,
+        )
+    }
+}
+
+/// Maps every chunk of `input` (whose side is `side`, `dim` columns) with `map` into a vector
+/// handed to `sink`, which gives back the vector for the next chunk.
+fn stream_map(
+    map: &CentredMap,
+    side: Side,
+    dim: usize,
+    input: &dyn RowSource,
+    sink: &mut dyn FnMut(Vec<f64>) -> Result<Vec<f64>>,
+) -> Result<()> {
+    if input.cols() != dim {
+        return Err(AlignError::ColumnMismatch {
+            side,
+            expected: dim,
+            got: input.cols(),
+        });
+    }
+    let mut out = Vec::new();
+    input.for_each_chunk(&mut |c| {
+        check_chunk_shape(c, map.cols_in(), side)?;
+        map.apply_to(c, &mut out)
+            .map_err(|e| AlignError::from_chunk(side, e))?;
+        out = sink(std::mem::take(&mut out))?;
+        Ok(())
+    })
 }
 
 /// Mean squared residual in target standardized units, from joint moments of paired rows.

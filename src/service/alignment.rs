@@ -20,7 +20,7 @@ use crate::align::{
     SliceSource, SolverSettings, SweepParams,
 };
 use crate::auth::caller_of;
-use crate::codec::{F64_BYTES, encode_f64s};
+use crate::codec::{F64_BYTES, F64Buffers};
 use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn, Role};
 use crate::error::Error;
 use crate::ids::{AlignmentId, DatasetId};
@@ -308,9 +308,12 @@ impl AlignmentService {
             let transformer = model.transformer();
             let mut first = Some(columns_proto);
             let mut gone = false;
-            let mut sink = |out: &[f64]| -> Result<(), AlignError> {
+            // The output vectors become the messages' bytes without a copy and come back
+            // to be written into again once sent (and stored).
+            let buffers = F64Buffers::default();
+            let mut sink = |out: Vec<f64>| -> Result<Vec<f64>, AlignError> {
                 // One encoding for both the reply and the stored copy (`Bytes` clones share it).
-                let data = bytes::Bytes::from(encode_f64s(out));
+                let data = buffers.bytes(out);
                 if let Some(w) = writer.as_mut()
                     && let Err(e) = handle.block_on(w.write(data.clone()))
                 {
@@ -333,7 +336,7 @@ impl AlignmentService {
                         });
                     }
                 }
-                Ok(())
+                Ok(buffers.take())
             };
             let result = match &input {
                 Input::Stored(rows) if carry_time => {
@@ -341,7 +344,7 @@ impl AlignmentService {
                     // first, untouched, then the mapped columns.
                     let in_cols = rows.cols();
                     let mut mapped_in = Vec::new();
-                    let mut joined = Vec::new();
+                    let mut joined = buffers.take();
                     let r = rows.for_each_chunk(&mut |chunk| {
                         mapped_in.clear();
                         for row in chunk.chunks_exact(in_cols) {
@@ -360,15 +363,16 @@ impl AlignmentService {
                             joined.push(row[in_cols - 1]);
                             joined.extend_from_slice(out);
                         }
-                        sink(&joined)
+                        joined = sink(std::mem::take(&mut joined))?;
+                        Ok(())
                     });
                     StoredRows::core_result(r, &[rows])
                 }
                 Input::Stored(rows) => {
                     let r = if inverse {
-                        transformer.inverse_target(rows, &mut sink)
+                        transformer.inverse_target_owned(rows, &mut sink)
                     } else {
-                        transformer.transfer_source(rows, &mut sink)
+                        transformer.transfer_source_owned(rows, &mut sink)
                     };
                     StoredRows::core_result(r, &[rows])
                 }
@@ -383,9 +387,9 @@ impl AlignmentService {
                         chunk_rows: INLINE_CHUNK_ROWS,
                     };
                     let r = if inverse {
-                        transformer.inverse_target(&src, &mut sink)
+                        transformer.inverse_target_owned(&src, &mut sink)
                     } else {
-                        transformer.transfer_source(&src, &mut sink)
+                        transformer.transfer_source_owned(&src, &mut sink)
                     };
                     r.map_err(Error::from)
                 }
