@@ -1,7 +1,9 @@
 """Alignment through the service (not a test): fit and transform timings on 200k×32 → 200k×28
 paired data already uploaded, beside the numpy in-memory pipelines on the same arrays in the same
 run (`numpy_peer` of scripts/align_bench.py), and the server's peak RSS (VmHWM) while it fits
-data sets of 1M and 10M rows, to show whether memory grows with N.
+data sets of 1M and 10M rows, to show whether memory grows with N. For the transform it also
+prints the CPU both processes spend per call and its floor with this client: the same number
+of bytes downloaded as a stored data set.
 
   mantra serve --addr 127.0.0.1:50600 --db sqlite:///tmp/bench.db &
   python benches/align_service.py --server 127.0.0.1:50600 --pid $!   (stubs on PYTHONPATH)
@@ -53,6 +55,13 @@ def hwm_mb(pid):
     return float("nan")
 
 
+def cpu_s(pid):
+    """User + system CPU seconds of process `pid` so far."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--server", required=True)
@@ -82,6 +91,31 @@ def main():
         best = min(best, time.perf_counter() - t0)
     print(f"service transform 200k rows streamed back: {best:.3f} s (best of 3, {n} rows)")
     service["transfer_s"] = best
+    # Where the transform's time goes: the CPU of both processes per call (they share the
+    # machine's cores), and the floor this client sets, the same bytes downloaded.
+    req = apb.TransformRequest(alignment_id=fit.id, dataset_id=sid)
+    calls = 10
+    s0, c0, t0 = cpu_s(args.pid), time.process_time(), time.perf_counter()
+    for _ in range(calls):
+        for _m in al.Transform(req):
+            pass
+    wall = (time.perf_counter() - t0) / calls
+    print(
+        f"transform CPU per call over {calls} calls: server {(cpu_s(args.pid) - s0) / calls * 1e3:.1f} ms, "
+        f"this client {(time.process_time() - c0) / calls * 1e3:.1f} ms, wall {wall * 1e3:.1f} ms"
+    )
+    out_id = upload(ds, "transform-sized", np.zeros((n, 28)))
+    floor = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _m in ds.Download(pb.DownloadDatasetRequest(id=out_id)):
+            pass
+        floor = min(floor, time.perf_counter() - t0)
+    ds.Delete(pb.DeleteDatasetRequest(id=out_id))
+    print(
+        f"floor: this client downloading the same {n * 28 * 8 / 1e6:.1f} MB: {floor:.3f} s (best of 3); "
+        f"transform / floor = {best / floor:.2f}, numpy transfer / floor = {peer['transfer_s'] / floor:.2f}"
+    )
     for key in ("direct_fit_s", "rough_fit_s", "transfer_s"):
         print(
             f"numpy in-memory {key[:-2]} (same arrays, same run): {peer[key]:.3f} s; "

@@ -5,7 +5,9 @@
 //! with the default measurement noise and kept at 50 Hz: 8 recordings of 12 s for training
 //! (4800 rows), 2 other seeds held out (1200 rows); inputs q1..q4, outputs x, y, z.
 //!
-//! Reports, in one run:
+//! Reports, in one run (with a fixed piece of work, a 200 × 200 mat-vec, timed at the start
+//! and after each control-loop pass: its p50 says how fast the shared machine runs, its
+//! p99 / p50 how much of a latency tail the machine makes on its own):
 //! * hyperparameter fit time (L-BFGS, 2 starts, 600 rows), then the service's default fit (3
 //!   restarts, 2000 rows) timed, with the held-out nMSE of models frozen with its result
 //!   (`GP_BENCH_SKIP_HYPER` skips it);
@@ -214,22 +216,14 @@ fn hyper_fit_line(
     Ok(())
 }
 
-fn main() -> Result<(), GpError> {
-    let excursion: f64 = std::env::var("GP_BENCH_EXCURSION")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(1.5);
-    let t = Instant::now();
-    let (x, y) = wam4(&[1, 2, 3, 4, 5, 6, 7, 8], 12.0, excursion);
-    let (xt, yt) = wam4(&[9, 10], 12.0, excursion);
-    let (n_train, n_test) = (x.len() / 4, xt.len() / 4);
-    // Calibration: the machine is shared, so print its load and the time of a plain
-    // 200 × 200 matrix-vector product (about a fifth of the work of one update at 200 BVs).
-    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+/// Sorted times (µs) of 1200 runs of a fixed piece of work, a plain 200 × 200 matrix-vector
+/// product (about a fifth of the work of one update at 200 BVs): its p50 says how fast this
+/// shared machine runs now, and its p99 / p50 how much of a latency tail the machine alone makes.
+fn matvec_calibration() -> Vec<f64> {
     let a: Vec<f64> = (0..40_000).map(|i| (i as f64).sin()).collect();
     let v: Vec<f64> = (0..200).map(|i| (i as f64).cos()).collect();
     let mut mv = Vec::new();
-    for _ in 0..2000 {
+    for _ in 0..1200 {
         let t = Instant::now();
         let s: f64 = a
             .chunks_exact(200)
@@ -239,13 +233,30 @@ fn main() -> Result<(), GpError> {
         mv.push(t.elapsed().as_secs_f64() * 1e6);
     }
     mv.sort_by(f64::total_cmp);
+    mv
+}
+
+fn main() -> Result<(), GpError> {
+    let excursion: f64 = std::env::var("GP_BENCH_EXCURSION")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1.5);
+    let t = Instant::now();
+    let (x, y) = wam4(&[1, 2, 3, 4, 5, 6, 7, 8], 12.0, excursion);
+    let (xt, yt) = wam4(&[9, 10], 12.0, excursion);
+    let (n_train, n_test) = (x.len() / 4, xt.len() / 4);
+    // Calibration: the machine is shared, so print its load and the time of a fixed piece of
+    // work (again after each control-loop pass).
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let mv = matvec_calibration();
     println!(
-        "machine: loadavg {} | 200x200 mat-vec p50 {:.1} µs",
+        "machine: loadavg {} | 200x200 mat-vec p50 {:.1} µs, p99 {:.1} µs",
         load.split_whitespace()
             .take(3)
             .collect::<Vec<_>>()
             .join(" "),
-        pct(&mv, 0.5)
+        pct(&mv, 0.5),
+        pct(&mv, 0.99)
     );
     println!(
         "data: 4-joint WAM joint sines (excursion ≤ {excursion} rad), 4 inputs, 3 outputs, \
@@ -351,7 +362,21 @@ fn main() -> Result<(), GpError> {
             }
         }
         println!("         update + predict(mean,var)  {}", up.report());
+        let step_ratio = {
+            let mut v = upj.all.clone();
+            v.sort_by(f64::total_cmp);
+            pct(&v, 0.99) / pct(&v, 0.5)
+        };
         println!("         update + predict(+Jacobian) {}", upj.report());
+        let mv = matvec_calibration();
+        println!(
+            "         fixed work right after this pass: 200x200 mat-vec p50 {:.1} µs, p99 {:.1} µs \
+             (p99/p50 {:.2}; the step's p99/p50 {:.2})",
+            pct(&mv, 0.5),
+            pct(&mv, 0.99),
+            pct(&mv, 0.99) / pct(&mv, 0.5),
+            step_ratio
+        );
         let mut g = gj.clone();
         let t = Instant::now();
         g.refresh()?;
