@@ -46,15 +46,15 @@ def download_streamed():
 
 
 def download_kept():
-    """Receives the data set into one preallocated buffer and views it as an array."""
-    buffer = bytearray(info.byte_size)
-    view = memoryview(buffer)
+    """Receives the data set into one array allocated by numpy (the README's recipe)."""
+    out = np.empty((info.rows, info.cols), dtype="<f8")
+    flat = out.reshape(-1).view(np.uint8)
     at = 0
     for m in stub.Download(pb.DownloadDatasetRequest(id=info.id)):
-        view[at : at + len(m.data)] = m.data
+        flat[at : at + len(m.data)] = np.frombuffer(m.data, dtype=np.uint8)
         at += len(m.data)
     assert at == len(data)
-    return np.frombuffer(buffer, dtype="<f8").reshape(info.rows, info.cols)
+    return out
 
 
 def best_rate(job, repeats=3):

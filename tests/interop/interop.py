@@ -19,12 +19,16 @@ MAX_MESSAGE = 64 << 20
 
 
 def download(stub, dataset_id):
-    info, parts = None, []
+    """The README's recipe: each message copied once into an array numpy allocated."""
+    info, array, at = None, None, 0
     for message in stub.Download(pb.DownloadDatasetRequest(id=dataset_id)):
         if message.HasField("info"):
             info = message.info
-        parts.append(message.data)
-    array = np.frombuffer(b"".join(parts), dtype="<f8").reshape(info.rows, info.cols)
+            array = np.empty((info.rows, info.cols), dtype="<f8")
+            flat = array.reshape(-1).view(np.uint8)
+        flat[at : at + len(message.data)] = np.frombuffer(message.data, dtype=np.uint8)
+        at += len(message.data)
+    assert at == array.nbytes, f"received {at} of {array.nbytes} bytes"
     return info, array
 
 
