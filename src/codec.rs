@@ -16,18 +16,22 @@ pub const F64_BYTES: usize = 8;
 /// value elsewhere. A stream that can give its vectors away uses [`F64Buffers`] instead.
 pub fn encode_f64s(values: &[f64]) -> Vec<u8> {
     if cfg!(target_endian = "little") {
-        // SAFETY: an f64 is 8 initialized bytes with no padding, any `u8` alignment is met,
-        // and the slice covers exactly the values' memory for as long as `values` lives.
-        let bytes = unsafe {
-            std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), std::mem::size_of_val(values))
-        };
-        return bytes.to_vec();
+        return native_bytes(values).to_vec();
     }
     let mut out = Vec::with_capacity(values.len() * F64_BYTES);
     for v in values {
         out.extend_from_slice(&v.to_le_bytes());
     }
     out
+}
+
+/// The memory of `values` as bytes (their little-endian encoding on a little-endian target).
+fn native_bytes(values: &[f64]) -> &[u8] {
+    // SAFETY: an f64 is 8 initialized bytes with no padding, any `u8` alignment is met, and
+    // the slice covers exactly the values' memory, borrowed for as long as `values` is.
+    unsafe {
+        std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), std::mem::size_of_val(values))
+    }
 }
 
 /// Output vectors of a stream, handed out as message bytes without a copy and recycled.
@@ -52,16 +56,9 @@ struct LentValues {
 }
 
 impl AsRef<[u8]> for LentValues {
+    /// The vector is neither moved nor changed while it is lent (it goes back in `drop`).
     fn as_ref(&self) -> &[u8] {
-        // SAFETY: an f64 is 8 initialized bytes with no padding, any `u8` alignment is met,
-        // and the slice covers exactly the values' memory, which is neither moved nor
-        // changed while `self` lives (the vector is only given back in `drop`).
-        unsafe {
-            std::slice::from_raw_parts(
-                self.values.as_ptr().cast::<u8>(),
-                std::mem::size_of_val(self.values.as_slice()),
-            )
-        }
+        native_bytes(&self.values)
     }
 }
 
