@@ -214,7 +214,9 @@ impl AlignmentService {
                 };
                 let rate = rec.sample_rate_hz;
                 (
-                    Input::Stored(StoredRows::open(&self.store, &rec, select, side).await?),
+                    Input::Stored(Box::new(
+                        StoredRows::open(&self.store, &rec, select, side).await?,
+                    )),
                     rate,
                 )
             }
@@ -369,6 +371,7 @@ impl AlignmentService {
                     StoredRows::core_result(r, &[rows])
                 }
                 Input::Stored(rows) => {
+                    let rows: &StoredRows = rows;
                     let r = if inverse {
                         transformer.inverse_target_owned(rows, &mut sink)
                     } else {
@@ -627,7 +630,7 @@ pub(crate) struct PreparedSweep {
 /// The input of a transform.
 enum Input {
     /// The selected input columns, then (if `carry_time`) the data set's time column.
-    Stored(StoredRows),
+    Stored(Box<StoredRows>),
     Inline(Vec<f64>),
 }
 

@@ -134,6 +134,9 @@ impl Store {
         .execute(&self.pool)
         .await
         .map_err(db_error("store chunk"))?;
+        if let Some(syncer) = &self.write_behind {
+            syncer.wrote(bytes.len());
+        }
         Ok(())
     }
 

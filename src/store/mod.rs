@@ -34,6 +34,7 @@ mod stats;
 pub mod test_pg;
 #[cfg(test)]
 pub(crate) mod testing;
+mod write_behind;
 
 pub use alignments::AlignmentRecord;
 pub use datasets::{ChunkRef, DatasetRecord, PendingUpload};
@@ -106,6 +107,8 @@ pub struct Store {
     clock: std::sync::Arc<clock::DbClock>,
     /// Chunk reads by SQLite's blob I/O (a SQLite file); `None` reads them through sqlx.
     blobs: Option<std::sync::Arc<blob::BlobReaders>>,
+    /// Early write-back of appended chunks (a SQLite file; `write_behind`).
+    write_behind: Option<std::sync::Arc<write_behind::WriteBehind>>,
 }
 
 impl Store {
@@ -191,6 +194,12 @@ impl Store {
         let replica = format!("srv_{:016x}", rand::random::<u64>()).into();
         let clock = std::sync::Arc::new(clock::DbClock::read(&pool, backend).await?);
         let blobs = blob_readers(backend, url);
+        let write_behind = sqlite_file(backend, url).and_then(|path| {
+            write_behind::WriteBehind::start(&path)
+                .map_err(|e| tracing::warn!(error = %e, "no early write-back of uploads"))
+                .ok()
+                .map(std::sync::Arc::new)
+        });
         Ok(Store {
             pool,
             backend,
@@ -198,6 +207,7 @@ impl Store {
             replica,
             clock,
             blobs,
+            write_behind,
         })
     }
 
@@ -260,11 +270,8 @@ impl Store {
 /// Blob readers for a SQLite file at `url`; `None` (chunks then go through sqlx) for
 /// PostgreSQL, an in-memory database, or a file they cannot open, which is logged.
 fn blob_readers(backend: Backend, url: &str) -> Option<std::sync::Arc<blob::BlobReaders>> {
-    if backend != Backend::Sqlite || url.contains(":memory:") || url.contains("mode=memory") {
-        return None;
-    }
-    let options = SqliteConnectOptions::from_str(url).ok()?;
-    match blob::BlobReaders::open(options.get_filename(), MAX_CONNECTIONS as usize) {
+    let path = sqlite_file(backend, url)?;
+    match blob::BlobReaders::open(&path, MAX_CONNECTIONS as usize) {
         Ok(readers) => Some(std::sync::Arc::new(readers)),
         Err(e) => {
             tracing::warn!(
@@ -275,6 +282,15 @@ fn blob_readers(backend: Backend, url: &str) -> Option<std::sync::Arc<blob::Blob
             None
         }
     }
+}
+
+/// The database file of a SQLite `url`; `None` for PostgreSQL and in-memory databases.
+fn sqlite_file(backend: Backend, url: &str) -> Option<std::path::PathBuf> {
+    if backend != Backend::Sqlite || url.contains(":memory:") || url.contains("mode=memory") {
+        return None;
+    }
+    let options = SqliteConnectOptions::from_str(url).ok()?;
+    Some(options.get_filename().to_path_buf())
 }
 
 /// How long a replica starting beside its database waits for it to accept connections.
