@@ -147,7 +147,9 @@ impl Store {
     /// survives a crash of the process but not of the machine) this one commit runs with
     /// `synchronous = FULL`, which syncs the write-ahead log, and the chunks were appended to
     /// that same log (or already checkpointed into the synced database file) before it. One
-    /// sync per upload, not one per chunk.
+    /// sync per upload on the request's path, not one per chunk (a SQLite file's log is also
+    /// synced in the background as chunks arrive, `write_behind`, so that one finds little
+    /// left to write).
     pub async fn publish_upload(
         &self,
         upload: &PendingUpload,
