@@ -2,7 +2,8 @@
 //!
 //! Under WAL with `synchronous = NORMAL` a chunk insert puts its pages into the kernel's page
 //! cache and returns. Linux starts writing dirty pages to the disk only once they pass
-//! `dirty_background_ratio` of memory (gigabytes here) or are 30 s old, so without help an
+//! `dirty_background_ratio` of memory (10 %, 2.4 GB on the 24 GiB VM) or are older than
+//! `dirty_expire_centisecs` (30 s by default, 600 s on that VM), so without help an
 //! upload's disk writes all wait for the syncs of its checkpoints and of its publish, and run
 //! after its CPU work instead of beside it. Here, after every [`WRITE_BEHIND_BYTES`] appended,
 //! a thread of the store syncs the log and the database file, so the disk takes the upload's
