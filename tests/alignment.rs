@@ -69,6 +69,17 @@ fn fit_request(p: &Pair, method: proto::AlignmentMethod, j: u32) -> proto::FitAl
     }
 }
 
+/// A transform of the stored data set `dataset_id` with alignment `alignment_id`.
+fn transform_request(alignment_id: &str, dataset_id: &str) -> proto::TransformRequest {
+    proto::TransformRequest {
+        alignment_id: alignment_id.into(),
+        input: Some(proto::transform_request::Input::DatasetId(
+            dataset_id.into(),
+        )),
+        ..Default::default()
+    }
+}
+
 /// Runs a transform and gathers `(columns, row-major values, stored data set)`.
 async fn transform(
     client: &mut AlignmentServiceClient<Channel>,
@@ -141,13 +152,7 @@ async fn a_large_transform_streams_whole_rows_in_messages_of_about_a_mebibyte() 
         .into_inner();
     let expected = core_direct_transfer(&p, 6, 5, 3);
     let mut stream = client
-        .transform(proto::TransformRequest {
-            alignment_id: fitted.id.clone(),
-            input: Some(proto::transform_request::Input::DatasetId(
-                p.source_id.clone(),
-            )),
-            ..Default::default()
-        })
+        .transform(transform_request(&fitted.id, &p.source_id))
         .await
         .unwrap()
         .into_inner();
@@ -182,12 +187,8 @@ async fn a_direct_fit_transfers_noise_free_data_to_the_truth_and_matches_the_cor
     let (columns, rows, stored) = transform(
         &mut client,
         proto::TransformRequest {
-            alignment_id: fitted.id.clone(),
-            input: Some(proto::transform_request::Input::DatasetId(
-                p.source_id.clone(),
-            )),
             store_as: "master-as-wam".into(),
-            ..Default::default()
+            ..transform_request(&fitted.id, &p.source_id)
         },
     )
     .await
@@ -266,18 +267,9 @@ async fn a_rough_fit_matches_the_target_mean_and_covariance() {
         .into_inner();
     assert_eq!(fitted.signs.len(), 3);
     assert_eq!(fitted.sign_policy, proto::SignPolicy::Skewness as i32);
-    let (_, rows, _) = transform(
-        &mut client,
-        proto::TransformRequest {
-            alignment_id: fitted.id,
-            input: Some(proto::transform_request::Input::DatasetId(
-                p.source_id.clone(),
-            )),
-            ..Default::default()
-        },
-    )
-    .await
-    .unwrap();
+    let (_, rows, _) = transform(&mut client, transform_request(&fitted.id, &p.source_id))
+        .await
+        .unwrap();
     // Noise-free rank-3 data: the target's rank-3 covariance is its covariance.
     let (m_hat, c_hat) = mean_cov(&rows, 5);
     let (m_t, c_t) = mean_cov(&p.t, 5);
@@ -611,16 +603,6 @@ async fn a_transform_of_a_data_set_lacking_the_source_columns_is_invalid_argumen
         .unwrap()
         .into_inner();
     // The target data set has q1..q3 only; the alignment's source needs q4.
-    let result = transform(
-        &mut client,
-        proto::TransformRequest {
-            alignment_id: fitted.id,
-            input: Some(proto::transform_request::Input::DatasetId(
-                p.target_id.clone(),
-            )),
-            ..Default::default()
-        },
-    )
-    .await;
+    let result = transform(&mut client, transform_request(&fitted.id, &p.target_id)).await;
     assert_status(result, Code::InvalidArgument, "'q4'");
 }
