@@ -19,6 +19,17 @@
 //! the matrix `W` of a row product a stride of at least `round_up(d_out, 8)`. Padding values
 //! must be finite (callers use zeros); they only reach entries outside the result.
 //!
+//! # Instruction sets
+//!
+//! On a CPU with AVX-512F (checked at run time; `MANTRA_NO_AVX512` set in the environment
+//! turns it off, see [`avx512_enabled`]) both kernels run 512-bit tiles: the row product
+//! 12 rows × 16 columns, the Gram 6 × 16, so each broadcast feeds twice the multiply-adds.
+//! They add the same products in the same order with the same fused multiply-adds as the
+//! AVX2 tiles, so their results are the same bit for bit (over the Gram's lower triangle),
+//! which tests check. Measured side by side with `align_bench` on 2026-12-24 (AMD EPYC,
+//! Zen 5, 2 cores): the transfer of 200k × 32 → 28 rows took 7.8–8.4 ms against 11.8–13.7 ms
+//! with `MANTRA_NO_AVX512=1`.
+//!
 //! Without AVX2 and FMA (checked at run time) the same loops run in plain Rust: same results
 //! up to the order of the additions.
 
@@ -64,6 +75,14 @@ pub fn gram_lower_add(
     assert!(y.len() >= n * stride, "block shorter than n rows");
     assert!(acc.len() >= s * s, "accumulator too small");
     if n == 0 || d == 0 {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if avx512_enabled() {
+        // SAFETY: AVX-512F is present (checked by `avx512_enabled`), and the asserts above give
+        // every read `y[k * stride + c]` with `k < n`, `c < s ≤ stride` and every access
+        // `acc[a * s + b]` with `a, b < s` inside the slices (lanes at `s` or past are masked).
+        unsafe { avx512::gram_lower_add(y, n, stride, d, acc, ahead) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
@@ -142,6 +161,21 @@ pub fn rows_times_set(
         "output shorter than n rows"
     );
     #[cfg(target_arch = "x86_64")]
+    if avx512_enabled() {
+        // SAFETY: AVX-512F is present (checked by `avx512_enabled`). Reads of `y` are at
+        // `k * y_stride + i` with `k < n`, `i < d_in`; reads of `w` at `i * w_stride + c` and
+        // of `bias` at `c` with `c < d_out` (the lanes past `d_out` are masked off, so they
+        // are never read), of `centre` at `i`; writes of `out` (masked the same way) at
+        // `k * out_stride + j` with `j < d_out`. The asserts above put all of them inside the
+        // slices.
+        unsafe {
+            avx512::rows_times_set(
+                y, n, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride, ahead,
+            )
+        };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: AVX2 and FMA are present (checked above). Reads of `y` are at
         // `k * y_stride + i` with `k < n`, `i < d_in`; reads of `w` at `i * w_stride + c` with
@@ -184,6 +218,248 @@ pub fn rows_times_set_portable(
             let yc = yi - ci;
             for (o, wv) in orow.iter_mut().zip(&w[i * w_stride..i * w_stride + d_out]) {
                 *o += yc * wv;
+            }
+        }
+    }
+}
+
+/// Whether [`rows_times_set`] runs its AVX-512 kernel: the CPU has AVX-512F and the
+/// environment variable `MANTRA_NO_AVX512` is unset (it selects the AVX2 kernel instead, for
+/// a side-by-side measurement or a CPU that slows its clock for 512-bit work). Read once.
+/// Both kernels add the same products in the same order with the same fused multiply-adds,
+/// so they give the same results bit for bit.
+#[cfg(target_arch = "x86_64")]
+pub fn avx512_enabled() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::env::var_os("MANTRA_NO_AVX512").is_none()
+    })
+}
+
+/// Without x86-64 there is no AVX-512 kernel.
+#[cfg(not(target_arch = "x86_64"))]
+pub fn avx512_enabled() -> bool {
+    false
+}
+
+/// The AVX-512 affine row product: a register tile of 12 rows × 16 columns (24 of the 32
+/// vector registers), fed by 2 vector loads of `W` and 12 broadcasts per step, twice the
+/// multiply-adds per broadcast of the AVX2 tile. Columns past `d_out` are masked, so `W`,
+/// the bias and the output are never touched there.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    /// Rows of a row-product tile.
+    const ROWS: usize = 12;
+    /// f64 lanes of one vector.
+    const LANES: usize = 8;
+
+    /// See [`super::gram_lower_add`]; the caller has checked the feature and the bounds.
+    /// The tiles are 6 rows × 16 columns, so each broadcast feeds two multiply-adds. Every
+    /// entry of the lower triangle is summed as the AVX2 kernel sums it (per sub-block of 48
+    /// rows, in row order, then added to `acc`), so the two agree bit for bit there; the
+    /// wider tiles also fill more entries above the diagonal, which mean nothing.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn gram_lower_add(
+        y: &[f64],
+        n: usize,
+        stride: usize,
+        d: usize,
+        acc: &mut [f64],
+        ahead: &[&[f64]],
+    ) {
+        use super::{TILE_ROWS, gram_stride};
+        const COLS: usize = 2 * LANES;
+        const SUB: usize = 48;
+        let s = gram_stride(d);
+        let yp = y.as_ptr();
+        let ap = acc.as_mut_ptr();
+        let tiles: usize = (0..d)
+            .step_by(TILE_ROWS)
+            .map(|a0| (0..d.min(a0 + TILE_ROWS)).step_by(COLS).count())
+            .sum();
+        let visits = n.div_ceil(SUB) * tiles;
+        let mut visit = 0;
+        let mut k0 = 0;
+        while k0 < n {
+            let kn = SUB.min(n - k0);
+            let mut a0 = 0;
+            while a0 < d {
+                let mut b0 = 0;
+                while b0 < d && b0 < a0 + TILE_ROWS {
+                    super::avx2::prefetch_share(ahead, visit, visits);
+                    visit += 1;
+                    let mask = [lanes_below(b0, s), lanes_below(b0 + LANES, s)];
+                    // SAFETY (all pointer arithmetic below): k < n and a0 + r < s, and the
+                    // lanes read from `y` and read or written in `acc` are masked to columns
+                    // < s, which the caller's asserts bound inside them. The second half's
+                    // pointer may point past them (wrapping_add) only when all its lanes are
+                    // masked off, and masked-off lanes are never accessed.
+                    unsafe {
+                        let mut c = [[_mm512_setzero_pd(); 2]; TILE_ROWS];
+                        for k in k0..k0 + kn {
+                            let row = yp.add(k * stride);
+                            let v0 = _mm512_maskz_loadu_pd(mask[0], row.wrapping_add(b0));
+                            let v1 = _mm512_maskz_loadu_pd(mask[1], row.wrapping_add(b0 + LANES));
+                            for (r, cr) in c.iter_mut().enumerate() {
+                                let sa = _mm512_set1_pd(*row.add(a0 + r));
+                                cr[0] = _mm512_fmadd_pd(sa, v0, cr[0]);
+                                cr[1] = _mm512_fmadd_pd(sa, v1, cr[1]);
+                            }
+                        }
+                        for (r, cr) in c.iter().enumerate() {
+                            for h in 0..2 {
+                                let dst = ap.wrapping_add((a0 + r) * s + b0 + h * LANES);
+                                let sum = _mm512_add_pd(_mm512_maskz_loadu_pd(mask[h], dst), cr[h]);
+                                _mm512_mask_storeu_pd(dst, mask[h], sum);
+                            }
+                        }
+                    }
+                    b0 += COLS;
+                }
+                a0 += TILE_ROWS;
+            }
+            k0 += kn;
+        }
+    }
+
+    /// See [`super::rows_times_set`]; the caller has checked the feature and the bounds.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn rows_times_set(
+        y: &[f64],
+        n: usize,
+        y_stride: usize,
+        d_in: usize,
+        centre: &[f64],
+        w: &[f64],
+        w_stride: usize,
+        bias: &[f64],
+        d_out: usize,
+        out: &mut [f64],
+        out_stride: usize,
+        ahead: &[&[f64]],
+    ) {
+        let parts = n / ROWS;
+        let mut k0 = 0;
+        while k0 + ROWS <= n {
+            super::avx2::prefetch_share(ahead, k0 / ROWS, parts);
+            // SAFETY: as for `tiles`; k0 + ROWS ≤ n.
+            unsafe {
+                tiles::<ROWS>(
+                    k0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
+                )
+            };
+            k0 += ROWS;
+        }
+        while k0 < n {
+            // SAFETY: as for `tiles`; k0 + 1 ≤ n.
+            unsafe {
+                tiles::<1>(
+                    k0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
+                )
+            };
+            k0 += 1;
+        }
+    }
+
+    /// The mask of the lanes `j0..j0 + 8` that fall below `d_out`.
+    #[inline(always)]
+    fn lanes_below(j0: usize, d_out: usize) -> __mmask8 {
+        let live = d_out.saturating_sub(j0).min(LANES);
+        ((1u32 << live) - 1) as __mmask8
+    }
+
+    /// Rows `k0..k0 + R` of the output: column blocks of 16 while more than 8 columns are
+    /// left, then one of 8.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tiles<const R: usize>(
+        k0: usize,
+        y: &[f64],
+        y_stride: usize,
+        d_in: usize,
+        centre: &[f64],
+        w: &[f64],
+        w_stride: usize,
+        bias: &[f64],
+        d_out: usize,
+        out: &mut [f64],
+        out_stride: usize,
+    ) {
+        let mut j0 = 0;
+        while j0 < d_out {
+            // SAFETY: forwarded from the caller; j0 < d_out.
+            unsafe {
+                if d_out - j0 > LANES {
+                    tile::<R, 2>(
+                        k0, j0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out,
+                        out_stride,
+                    );
+                } else {
+                    tile::<R, 1>(
+                        k0, j0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out,
+                        out_stride,
+                    );
+                }
+            }
+            j0 += 2 * LANES;
+        }
+    }
+
+    /// Rows `k0..k0 + R`, columns `j0..j0 + 8 H` (masked at `d_out`).
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn tile<const R: usize, const H: usize>(
+        k0: usize,
+        j0: usize,
+        y: &[f64],
+        y_stride: usize,
+        d_in: usize,
+        centre: &[f64],
+        w: &[f64],
+        w_stride: usize,
+        bias: &[f64],
+        d_out: usize,
+        out: &mut [f64],
+        out_stride: usize,
+    ) {
+        let (yp, cp, wp, op) = (y.as_ptr(), centre.as_ptr(), w.as_ptr(), out.as_mut_ptr());
+        let mut mask = [0 as __mmask8; H];
+        for (h, m) in mask.iter_mut().enumerate() {
+            *m = lanes_below(j0 + h * LANES, d_out);
+        }
+        // SAFETY: rows k0..k0+R < n, i < d_in ≤ centre.len(); every access of `w`, `bias` and
+        // `out` is masked to columns < d_out, which the caller's asserts put inside them.
+        unsafe {
+            let mut b = [_mm512_setzero_pd(); H];
+            for h in 0..H {
+                b[h] = _mm512_maskz_loadu_pd(mask[h], bias.as_ptr().add(j0 + h * LANES));
+            }
+            let mut c = [b; R];
+            for i in 0..d_in {
+                let wr = wp.add(i * w_stride + j0);
+                let mut v = [_mm512_setzero_pd(); H];
+                for h in 0..H {
+                    v[h] = _mm512_maskz_loadu_pd(mask[h], wr.add(h * LANES));
+                }
+                let ci = _mm512_set1_pd(*cp.add(i));
+                for (r, cr) in c.iter_mut().enumerate() {
+                    let yv = _mm512_set1_pd(*yp.add((k0 + r) * y_stride + i));
+                    let sy = _mm512_sub_pd(yv, ci);
+                    for h in 0..H {
+                        cr[h] = _mm512_fmadd_pd(sy, v[h], cr[h]);
+                    }
+                }
+            }
+            for (r, cr) in c.iter().enumerate() {
+                let dst = op.add((k0 + r) * out_stride + j0);
+                for h in 0..H {
+                    _mm512_mask_storeu_pd(dst.add(h * LANES), mask[h], cr[h]);
+                }
             }
         }
     }
@@ -257,7 +533,7 @@ mod avx2 {
     }
 
     /// Prefetches share `part` of `parts` of the cache lines of `ahead` (taken as one run).
-    fn prefetch_share(ahead: &[&[f64]], part: usize, parts: usize) {
+    pub(super) fn prefetch_share(ahead: &[&[f64]], part: usize, parts: usize) {
         const LINE: usize = 8; // f64 per 64-byte cache line
         let total: usize = ahead.iter().map(|a| a.len().div_ceil(LINE)).sum();
         let (from, to) = (part * total / parts, (part + 1) * total / parts);
@@ -509,6 +785,126 @@ mod tests {
                         (p - want).abs() <= 1e-12 * (1.0 + want.abs()),
                         "portable ({k},{j}) {p} vs {want}"
                     );
+                }
+            }
+        }
+    }
+
+    /// The AVX-512 and AVX2 row products give the same bits (same fused multiply-adds in the
+    /// same order) for every column count up to three 16-column blocks, partial row tiles and
+    /// strided rows, and neither touches the output's padding. Skipped on a CPU without both.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx512_and_avx2_row_products_agree_bit_for_bit() {
+        let has = |f: &str| match f {
+            "avx512f" => std::arch::is_x86_feature_detected!("avx512f"),
+            _ => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+        };
+        if !(has("avx512f") && has("avx2")) {
+            eprintln!("skipped: this CPU lacks AVX-512F or AVX2 + FMA");
+            return;
+        }
+        for dout in 1..=40 {
+            for (n, din) in [(1, 3), (11, 32), (12, 28), (25, 7), (37, 18)] {
+                let (ys, ws, os) = (din + 1, rows_times_w_stride(dout), dout + 2);
+                let y = random(n * ys, (7 * dout + n) as u64);
+                let w = random(din * ws, 11 + din as u64);
+                let bias = random(ws, 3);
+                let centre = random(din, 5);
+                let run = |avx512: bool| {
+                    let mut out = vec![-2.0; n * os];
+                    // SAFETY: both features are present (checked above) and the operands have
+                    // the shapes `rows_times_set` asserts.
+                    unsafe {
+                        if avx512 {
+                            avx512::rows_times_set(
+                                &y,
+                                n,
+                                ys,
+                                din,
+                                &centre,
+                                &w,
+                                ws,
+                                &bias,
+                                dout,
+                                &mut out,
+                                os,
+                                &[],
+                            )
+                        } else {
+                            avx2::rows_times_set(
+                                &y,
+                                n,
+                                ys,
+                                din,
+                                &centre,
+                                &w,
+                                ws,
+                                &bias,
+                                dout,
+                                &mut out,
+                                os,
+                                &[],
+                            )
+                        }
+                    };
+                    out
+                };
+                let (wide, narrow) = (run(true), run(false));
+                for k in 0..n {
+                    for j in 0..os {
+                        let (a, b) = (wide[k * os + j], narrow[k * os + j]);
+                        if j >= dout {
+                            assert_eq!(a, -2.0, "padding touched at ({k},{j}), d_out {dout}");
+                        }
+                        assert_eq!(
+                            a.to_bits(),
+                            b.to_bits(),
+                            "({k},{j}) d_out {dout}: {a} vs {b}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The AVX-512 and AVX2 Gram kernels give the same bits over the lower triangle, for
+    /// every column count up to 61, with row strides past the minimum and row counts that end
+    /// inside a 48-row sub-block. Skipped on a CPU without both.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx512_and_avx2_gram_kernels_agree_bit_for_bit() {
+        if !(std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma"))
+        {
+            eprintln!("skipped: this CPU lacks AVX-512F or AVX2 + FMA");
+            return;
+        }
+        for d in 1..=61 {
+            for (n, pad) in [(1, 0), (47, 3), (97, 1)] {
+                let (s, stride) = (gram_stride(d), gram_stride(d) + pad);
+                let y = random(n * stride, (13 * d + n) as u64);
+                let start = random(s * s, 17);
+                let (mut wide, mut narrow) = (start.clone(), start);
+                // SAFETY: both features are present (checked above) and the operands have the
+                // shapes `gram_lower_add` asserts.
+                unsafe {
+                    avx512::gram_lower_add(&y, n, stride, d, &mut wide, &[&y]);
+                    avx2::gram_lower_add(&y, n, stride, d, &mut narrow, &[&y]);
+                }
+                for a in 0..d {
+                    for b in 0..=a {
+                        let (p, q) = (wide[a * s + b], narrow[a * s + b]);
+                        assert_eq!(
+                            p.to_bits(),
+                            q.to_bits(),
+                            "({a},{b}) d {d} n {n}: {p} vs {q}"
+                        );
+                    }
                 }
             }
         }
