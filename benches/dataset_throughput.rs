@@ -8,7 +8,9 @@
 //! `fdatasync`, like `dd … conv=fdatasync`) for uploads, which are acknowledged only once
 //! durable (the publish commit syncs SQLite's write-ahead log: `Store::publish_upload`).
 //! The Python client's download is measured twice: messages received and counted, as the
-//! Rust client does, and received into one preallocated array.
+//! Rust client does, and received into one preallocated array; beside them, interleaved,
+//! grpcio's own receive with the messages left as raw bytes (not parsed), the floor any
+//! Python client on grpcio sets.
 //!
 //! `cargo bench --bench dataset_throughput` (see README, "Benchmarks").
 
@@ -194,10 +196,10 @@ async fn main() {
                 } else {
                     (download, "download")
                 };
-                let note = if what == "download_kept" {
-                    ", into one array"
-                } else {
-                    ""
+                let note = match what {
+                    "download_kept" => ", into one array",
+                    "download_raw" => ", grpcio's raw messages, not parsed: the floor",
+                    _ => "",
                 };
                 println!(
                     "  python client {label}{v:8.1} MB/s  ({:.2} of raw, {:.2} of rust{note})",

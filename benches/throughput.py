@@ -1,6 +1,7 @@
 """Python-client half of benches/dataset_throughput.rs: prints upload=, download= (messages
-received and counted, as the Rust client does) and download_kept= (received into one array),
-in MB/s."""
+received and counted, as the Rust client does), download_kept= (received into one array) and
+download_raw= (grpcio's messages as raw bytes, not parsed: the floor any client on grpcio
+sets), in MB/s. The three downloads run interleaved, best of 3 each."""
 import argparse
 import time
 
@@ -57,20 +58,37 @@ def download_kept():
     return out
 
 
-def best_rate(job, repeats=3):
-    """MB/s of the fastest of `repeats` runs (the first may find pages outside the cache)."""
-    best = float("inf")
+raw_download = grpc.insecure_channel(args.server, options=opts).unary_stream(
+    "/mantra.v1.DatasetService/Download",
+    request_serializer=pb.DownloadDatasetRequest.SerializeToString,
+    response_deserializer=None,
+)
+
+
+def download_raw():
+    """Receives every message as grpcio hands it over (serialized bytes, not parsed)."""
+    received = 0
+    for m in raw_download(pb.DownloadDatasetRequest(id=info.id)):
+        received += len(m)
+    assert received > len(data)
+
+
+def best_rates(jobs, repeats=3):
+    """MB/s of the fastest of `repeats` runs of each job, the jobs interleaved so that all
+    see the same machine (the first round may find pages outside the cache)."""
+    best = [float("inf")] * len(jobs)
     for _ in range(repeats):
-        start = time.perf_counter()
-        job()
-        best = min(best, time.perf_counter() - start)
-    return len(data) / 1e6 / best
+        for k, job in enumerate(jobs):
+            start = time.perf_counter()
+            job()
+            best[k] = min(best[k], time.perf_counter() - start)
+    return [len(data) / 1e6 / b for b in best]
 
 
-download = best_rate(download_streamed)
-kept = best_rate(download_kept)
+download, kept, raw = best_rates([download_streamed, download_kept, download_raw])
 assert download_kept().tobytes() == data
 stub.Delete(pb.DeleteDatasetRequest(id=info.id))
 print(f"upload={upload:.1f}")
 print(f"download={download:.1f}")
 print(f"download_kept={kept:.1f}")
+print(f"download_raw={raw:.1f}")

@@ -336,10 +336,14 @@ fn main() -> Result<(), GpError> {
         // Steps whose update ran the O(B³) refresh (after every `refresh_every` deletions)
         // are kept apart.
         let mut refreshed = Vec::new();
+        // The same steps by the deletion-score re-anchoring their update ran (every second
+        // update, one index i in turn, O((B − i)²)): none, i < B/4 (the dearest), i ≥ B/4.
+        let mut by_anchor: [Vec<f64>; 3] = Default::default();
         for r in 0..n_test - 1 {
             let (xr, yr) = (&xt[r * 4..(r + 1) * 4], &yt[r * 3..(r + 1) * 3]);
             let xn = &xt[(r + 1) * 4..(r + 2) * 4];
             let before = gj.deletions_since_refresh();
+            let seen = gj.samples_seen();
             let c0 = preemptions();
             let t = Instant::now();
             gj.update(xr, yr)?;
@@ -349,6 +353,13 @@ fn main() -> Result<(), GpError> {
                 refreshed.push(us);
             } else {
                 upj.push(us, preemptions() != c0);
+                let anchored = (seen / 2) % gj.len().max(1) as u64;
+                let class = match seen % 2 {
+                    1 => 0,
+                    _ if anchored < gj.len() as u64 / 4 => 1,
+                    _ => 2,
+                };
+                by_anchor[class].push(us);
             }
         }
         println!(
@@ -368,6 +379,16 @@ fn main() -> Result<(), GpError> {
             pct(&v, 0.99) / pct(&v, 0.5)
         };
         println!("         update + predict(+Jacobian) {}", upj.report());
+        for (name, v) in ["no re-anchoring", "re-anchor i < B/4", "re-anchor i >= B/4"]
+            .iter()
+            .zip(by_anchor)
+        {
+            println!(
+                "           {name:<19} ({:>4} steps) {}",
+                v.len(),
+                summary(v)
+            );
+        }
         let mv = matvec_calibration();
         println!(
             "         fixed work right after this pass: 200x200 mat-vec p50 {:.1} µs, p99 {:.1} µs \
