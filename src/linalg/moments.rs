@@ -417,10 +417,31 @@ fn centre_block(
     stride: usize,
 ) -> Result<(), ChunkError> {
     #[cfg(target_arch = "x86_64")]
+    if crate::linalg::kernels::avx512_enabled() {
+        // SAFETY: AVX-512F is present (checked by `avx512_enabled`); the function has no other
+        // requirement.
+        return unsafe { centre_block_avx512(block, shift, mean_b, corr, y, stride) };
+    }
+    #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: AVX2 is present (checked above); the function has no other requirement.
         return unsafe { centre_block_avx2(block, shift, mean_b, corr, y, stride) };
     }
+    centre_block_body(block, shift, mean_b, corr, y, stride)
+}
+
+/// [`centre_block_body`] with 8-lane vectors. The loops are lane-wise over columns (every
+/// column's sums run over the rows in order), so the result is the same bit for bit.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn centre_block_avx512(
+    block: Rows<'_>,
+    shift: &[f64],
+    mean_b: &mut [f64],
+    corr: &mut [f64],
+    y: &mut [f64],
+    stride: usize,
+) -> Result<(), ChunkError> {
     centre_block_body(block, shift, mean_b, corr, y, stride)
 }
 
@@ -563,10 +584,24 @@ impl ProjectedSkewness {
 
     fn power_sums(&self, rows: &[f64]) -> Result<PowerSums, ChunkError> {
         #[cfg(target_arch = "x86_64")]
+        if crate::linalg::kernels::avx512_enabled() {
+            // SAFETY: AVX-512F is present (checked by `avx512_enabled`); the function has no
+            // other requirement.
+            return unsafe { self.power_sums_avx512(rows) };
+        }
+        #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: AVX2 is present (checked above); the function has no other requirement.
             return unsafe { self.power_sums_avx2(rows) };
         }
+        self.power_sums_body(rows)
+    }
+
+    /// The power sums with 8-lane vectors: lane-wise over the latent columns, so the same
+    /// bits.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn power_sums_avx512(&self, rows: &[f64]) -> Result<PowerSums, ChunkError> {
         self.power_sums_body(rows)
     }
 
@@ -608,5 +643,80 @@ impl ProjectedSkewness {
                 if m2 > 0.0 { m3 / m2.powf(1.5) } else { 0.0 }
             })
             .collect()
+    }
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random(n: usize, seed: u64, offset: f64) -> Vec<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|_| offset + rng.random_range(-1.0..1.0))
+            .collect()
+    }
+
+    /// The centring of a block and the skewness power sums give the same bits compiled for
+    /// AVX-512 as for AVX2, at column counts around the vector widths and with a large
+    /// common offset. Skipped on a CPU without both.
+    #[test]
+    fn the_avx512_builds_of_the_centring_and_the_power_sums_agree_with_avx2_bit_for_bit() {
+        if !(std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx2"))
+        {
+            eprintln!("skipped: this CPU lacks AVX-512F or AVX2");
+            return;
+        }
+        for (lc, rc, n) in [(1, 0, 3), (7, 9, 50), (32, 28, 512), (17, 0, 301)] {
+            let d = lc + rc;
+            let left = random(n * lc, 1 + lc as u64, 1e8);
+            let right = random(n * rc, 2 + rc as u64, -3.0);
+            let rows = Rows {
+                left: &left,
+                left_cols: lc,
+                right: &right,
+                right_cols: rc,
+                n,
+            };
+            let shift = rows.row(0);
+            let stride = gram_stride(d);
+            let run = |wide: bool| {
+                let (mut mean_b, mut corr) = (vec![0.0; d], vec![0.0; d]);
+                let mut y = vec![0.0; n * stride];
+                // SAFETY: both features are present (checked above).
+                unsafe {
+                    if wide {
+                        centre_block_avx512(rows, &shift, &mut mean_b, &mut corr, &mut y, stride)
+                    } else {
+                        centre_block_avx2(rows, &shift, &mut mean_b, &mut corr, &mut y, stride)
+                    }
+                }
+                .unwrap();
+                [mean_b, corr, y].map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>())
+            };
+            assert_eq!(run(true), run(false), "centring, {lc} + {rc} columns");
+        }
+        for (d, j) in [(5, 3), (32, 18), (28, 9)] {
+            let n = 700;
+            let data = random(n * d, 9 + d as u64, 50.0);
+            let mean = vec![50.0; d];
+            let scale = random(d, 4, 2.0);
+            let basis = Mat::from_fn(d, j, |r, c| ((r * 7 + c * 3) as f64).sin());
+            let acc = ProjectedSkewness::new(&mean, &scale, basis);
+            let bits = |p: PowerSums| {
+                [p.0, p.1, p.2].map(|v| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>())
+            };
+            // SAFETY: both features are present (checked above).
+            let (wide, narrow) = unsafe {
+                (
+                    acc.power_sums_avx512(&data).unwrap(),
+                    acc.power_sums_avx2(&data).unwrap(),
+                )
+            };
+            assert_eq!(bits(wide), bits(narrow), "power sums, {d} → {j}");
+        }
     }
 }
