@@ -27,8 +27,8 @@
 //! They add the same products in the same order with the same fused multiply-adds as the
 //! AVX2 tiles, so their results are the same bit for bit (over the Gram's lower triangle),
 //! which tests check. Measured side by side with `align_bench` on 2026-12-24 (AMD EPYC,
-//! Zen 5, 2 cores): the transfer of 200k × 32 → 28 rows took 7.8–8.4 ms against 11.8–13.7 ms
-//! with `MANTRA_NO_AVX512=1`.
+//! Zen 5, 2 cores), seven alternating pairs of runs: the transfer of 200k × 32 → 28 rows took
+//! 6.0–8.9 ms (median 7.9) against 7.0–14.7 ms (median 12.6) with `MANTRA_NO_AVX512=1`.
 //!
 //! Without AVX2 and FMA (checked at run time) the same loops run in plain Rust: same results
 //! up to the order of the additions.
