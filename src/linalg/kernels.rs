@@ -223,11 +223,11 @@ pub fn rows_times_set_portable(
     }
 }
 
-/// Whether [`rows_times_set`] runs its AVX-512 kernel: the CPU has AVX-512F and the
-/// environment variable `MANTRA_NO_AVX512` is unset (it selects the AVX2 kernel instead, for
-/// a side-by-side measurement or a CPU that slows its clock for 512-bit work). Read once.
-/// Both kernels add the same products in the same order with the same fused multiply-adds,
-/// so they give the same results bit for bit.
+/// Whether the alignment passes run their AVX-512 builds ([`rows_times_set`],
+/// [`gram_lower_add`], and the moments pass's block centring and skewness power sums): the
+/// CPU has AVX-512F and the environment variable `MANTRA_NO_AVX512` is unset (set, it selects
+/// the AVX2 builds instead, for a side-by-side measurement or a CPU that slows its clock for
+/// 512-bit work). Read once. Each AVX-512 build gives the AVX2 build's results bit for bit.
 #[cfg(target_arch = "x86_64")]
 pub fn avx512_enabled() -> bool {
     static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
