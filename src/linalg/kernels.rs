@@ -243,12 +243,77 @@ pub fn avx512_enabled() -> bool {
     false
 }
 
+/// Rows of a Gram sub-block. Both Gram kernels sum each entry over one sub-block at a time
+/// (in row order, from zero) and then add it to the accumulator, which is what makes their
+/// results agree bit for bit; a sub-block also stays in L1 across the tiles that read it.
+const GRAM_SUB_ROWS: usize = 48;
+
+/// The loop skeletons and the prefetch schedule shared by the AVX2 and AVX-512 kernels.
+#[cfg(target_arch = "x86_64")]
+mod schedule {
+    use super::{GRAM_SUB_ROWS, TILE_ROWS};
+    use std::arch::x86_64::{_MM_HINT_T1, _mm_prefetch};
+
+    /// Tiles of `cols` columns a Gram kernel visits over `n` rows of `d` columns: per
+    /// sub-block, for rows a0..a0 + 6, every column block starting below min(d, a0 + 6). The
+    /// prefetches of `ahead` are spread evenly over all visits, a few lines each, so the memory
+    /// system is never handed more than it can keep in flight.
+    pub(super) fn gram_tile_visits(n: usize, d: usize, cols: usize) -> usize {
+        let per_block: usize = (0..d)
+            .step_by(TILE_ROWS)
+            .map(|a0| (0..d.min(a0 + TILE_ROWS)).step_by(cols).count())
+            .sum();
+        n.div_ceil(GRAM_SUB_ROWS) * per_block
+    }
+
+    /// Prefetches share `part` of `parts` of the cache lines of `ahead` (taken as one run).
+    pub(super) fn prefetch_share(ahead: &[&[f64]], part: usize, parts: usize) {
+        const LINE: usize = 8; // f64 per 64-byte cache line
+        let total: usize = ahead.iter().map(|a| a.len().div_ceil(LINE)).sum();
+        let (from, to) = (part * total / parts, (part + 1) * total / parts);
+        let mut base = 0;
+        for a in ahead {
+            let lines = a.len().div_ceil(LINE);
+            for line in from.max(base)..to.min(base + lines) {
+                let p = a[(line - base) * LINE..].as_ptr();
+                // SAFETY: a prefetch is a hint that never faults, and `p` points into `a`.
+                unsafe { _mm_prefetch::<_MM_HINT_T1>(p.cast()) };
+            }
+            base += lines;
+        }
+    }
+
+    /// The row loop of a row product: `tile(k0, true)` for each tile of `rows` rows starting
+    /// at k0 (after prefetching that tile's share of `ahead`), then `tile(k0, false)` for each
+    /// single row left over.
+    #[inline(always)]
+    pub(super) fn row_tiles(
+        n: usize,
+        rows: usize,
+        ahead: &[&[f64]],
+        mut tile: impl FnMut(usize, bool),
+    ) {
+        let parts = n / rows;
+        let mut k0 = 0;
+        while k0 + rows <= n {
+            prefetch_share(ahead, k0 / rows, parts);
+            tile(k0, true);
+            k0 += rows;
+        }
+        while k0 < n {
+            tile(k0, false);
+            k0 += 1;
+        }
+    }
+}
+
 /// The AVX-512 affine row product: a register tile of 12 rows × 16 columns (24 of the 32
 /// vector registers), fed by 2 vector loads of `W` and 12 broadcasts per step, twice the
 /// multiply-adds per broadcast of the AVX2 tile. Columns past `d_out` are masked, so `W`,
 /// the bias and the output are never touched there.
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
+    use super::schedule::{gram_tile_visits, prefetch_share, row_tiles};
     use std::arch::x86_64::*;
 
     /// Rows of a row-product tile.
@@ -270,26 +335,21 @@ mod avx512 {
         acc: &mut [f64],
         ahead: &[&[f64]],
     ) {
-        use super::{TILE_ROWS, gram_stride};
+        use super::{GRAM_SUB_ROWS, TILE_ROWS, gram_stride};
         const COLS: usize = 2 * LANES;
-        const SUB: usize = 48;
         let s = gram_stride(d);
         let yp = y.as_ptr();
         let ap = acc.as_mut_ptr();
-        let tiles: usize = (0..d)
-            .step_by(TILE_ROWS)
-            .map(|a0| (0..d.min(a0 + TILE_ROWS)).step_by(COLS).count())
-            .sum();
-        let visits = n.div_ceil(SUB) * tiles;
+        let visits = gram_tile_visits(n, d, COLS);
         let mut visit = 0;
         let mut k0 = 0;
         while k0 < n {
-            let kn = SUB.min(n - k0);
+            let kn = GRAM_SUB_ROWS.min(n - k0);
             let mut a0 = 0;
             while a0 < d {
                 let mut b0 = 0;
                 while b0 < d && b0 < a0 + TILE_ROWS {
-                    super::avx2::prefetch_share(ahead, visit, visits);
+                    prefetch_share(ahead, visit, visits);
                     visit += 1;
                     let mask = [lanes_below(b0, s), lanes_below(b0 + LANES, s)];
                     // SAFETY (all pointer arithmetic below): k < n and a0 + r < s, and the
@@ -342,27 +402,21 @@ mod avx512 {
         out_stride: usize,
         ahead: &[&[f64]],
     ) {
-        let parts = n / ROWS;
-        let mut k0 = 0;
-        while k0 + ROWS <= n {
-            super::avx2::prefetch_share(ahead, k0 / ROWS, parts);
-            // SAFETY: as for `tiles`; k0 + ROWS ≤ n.
+        row_tiles(n, ROWS, ahead, |k0, full| {
+            // SAFETY: as for `tiles`; `row_tiles` gives k0 + ROWS ≤ n for a full tile and
+            // k0 + 1 ≤ n for a single row.
             unsafe {
-                tiles::<ROWS>(
-                    k0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
-                )
-            };
-            k0 += ROWS;
-        }
-        while k0 < n {
-            // SAFETY: as for `tiles`; k0 + 1 ≤ n.
-            unsafe {
-                tiles::<1>(
-                    k0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
-                )
-            };
-            k0 += 1;
-        }
+                if full {
+                    tiles::<ROWS>(
+                        k0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
+                    )
+                } else {
+                    tiles::<1>(
+                        k0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
+                    )
+                }
+            }
+        });
     }
 
     /// The mask of the lanes `j0..j0 + 8` that fall below `d_out`.
@@ -467,7 +521,8 @@ mod avx512 {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{TILE_COLS, TILE_ROWS, gram_stride};
+    use super::schedule::{gram_tile_visits, prefetch_share, row_tiles};
+    use super::{GRAM_SUB_ROWS, TILE_COLS, TILE_ROWS, gram_stride};
     use std::arch::x86_64::*;
 
     /// See [`super::gram_lower_add`]; the caller has checked the features and the bounds.
@@ -483,20 +538,12 @@ mod avx2 {
         let s = gram_stride(d);
         let yp = y.as_ptr();
         let ap = acc.as_mut_ptr();
-        // Sub-blocks of rows that stay in L1 across the tiles that read them.
-        const SUB: usize = 48;
-        // Tiles touching the lower triangle: for rows a0..a0+6, every b0 ≤ a0 + 5. The
-        // prefetches of `ahead` are spread evenly over all tile visits, a few lines each, so
-        // the memory system is never handed more than it can keep in flight.
-        let tiles: usize = (0..d)
-            .step_by(TILE_ROWS)
-            .map(|a0| (0..d.min(a0 + TILE_ROWS)).step_by(TILE_COLS).count())
-            .sum();
-        let visits = n.div_ceil(SUB) * tiles;
+        // Tiles touching the lower triangle: for rows a0..a0+6, every b0 ≤ a0 + 5.
+        let visits = gram_tile_visits(n, d, TILE_COLS);
         let mut visit = 0;
         let mut k0 = 0;
         while k0 < n {
-            let kn = SUB.min(n - k0);
+            let kn = GRAM_SUB_ROWS.min(n - k0);
             let mut a0 = 0;
             while a0 < d {
                 let mut b0 = 0;
@@ -532,23 +579,6 @@ mod avx2 {
         }
     }
 
-    /// Prefetches share `part` of `parts` of the cache lines of `ahead` (taken as one run).
-    pub(super) fn prefetch_share(ahead: &[&[f64]], part: usize, parts: usize) {
-        const LINE: usize = 8; // f64 per 64-byte cache line
-        let total: usize = ahead.iter().map(|a| a.len().div_ceil(LINE)).sum();
-        let (from, to) = (part * total / parts, (part + 1) * total / parts);
-        let mut base = 0;
-        for a in ahead {
-            let lines = a.len().div_ceil(LINE);
-            for line in from.max(base)..to.min(base + lines) {
-                let p = a[(line - base) * LINE..].as_ptr();
-                // SAFETY: a prefetch is a hint that never faults, and `p` points into `a`.
-                unsafe { _mm_prefetch::<_MM_HINT_T1>(p.cast()) };
-            }
-            base += lines;
-        }
-    }
-
     /// See [`super::rows_times_set`]; the caller has checked the features and the bounds.
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx2,fma")]
@@ -566,27 +596,21 @@ mod avx2 {
         out_stride: usize,
         ahead: &[&[f64]],
     ) {
-        let parts = n / TILE_ROWS;
-        let mut k0 = 0;
-        while k0 + TILE_ROWS <= n {
-            prefetch_share(ahead, k0 / TILE_ROWS, parts);
-            // SAFETY: as for `tile`; k0 + 6 ≤ n.
+        row_tiles(n, TILE_ROWS, ahead, |k0, full| {
+            // SAFETY: as for `tile`; `row_tiles` gives k0 + 6 ≤ n for a full tile and
+            // k0 + 1 ≤ n for a single row.
             unsafe {
-                tile::<TILE_ROWS>(
-                    k0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
-                )
-            };
-            k0 += TILE_ROWS;
-        }
-        while k0 < n {
-            // SAFETY: as for `tile`; k0 + 1 ≤ n.
-            unsafe {
-                tile::<1>(
-                    k0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
-                )
-            };
-            k0 += 1;
-        }
+                if full {
+                    tile::<TILE_ROWS>(
+                        k0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
+                    )
+                } else {
+                    tile::<1>(
+                        k0, y, y_stride, d_in, centre, w, w_stride, bias, d_out, out, out_stride,
+                    )
+                }
+            }
+        });
     }
 
     /// Rows `k0..k0 + R` of the output, every column block.
@@ -796,14 +820,10 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_avx512_and_avx2_row_products_agree_bit_for_bit() {
-        let has = |f: &str| match f {
-            "avx512f" => std::arch::is_x86_feature_detected!("avx512f"),
-            _ => {
-                std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-            }
-        };
-        if !(has("avx512f") && has("avx2")) {
+        if !(std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma"))
+        {
             eprintln!("skipped: this CPU lacks AVX-512F or AVX2 + FMA");
             return;
         }
