@@ -7,10 +7,10 @@
 //! write of the same bytes to a file in the server's database directory (`write` then
 //! `fdatasync`, like `dd … conv=fdatasync`) for uploads, which are acknowledged only once
 //! durable (the publish commit syncs SQLite's write-ahead log: `Store::publish_upload`).
-//! The Python client's download is measured twice: messages received and counted, as the
-//! Rust client does, and received into one preallocated array; beside them, interleaved,
-//! grpcio's own receive with the messages left as raw bytes (not parsed), the floor any
-//! Python client on grpcio sets.
+//! The Python client's download is measured three times, interleaved: messages received and
+//! counted, as the Rust client does; received into one preallocated array; and grpcio's own
+//! receive with the messages left as raw bytes (not parsed), the floor any Python client on
+//! grpcio sets.
 //!
 //! `cargo bench --bench dataset_throughput` (see README, "Benchmarks").
 

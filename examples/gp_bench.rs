@@ -312,7 +312,6 @@ fn main() -> Result<(), GpError> {
             let (xr, yr) = (&xt[r * 4..(r + 1) * 4], &yt[r * 3..(r + 1) * 3]);
             let xn = &xt[(r + 1) * 4..(r + 2) * 4];
             let before = gj.deletions_since_refresh();
-            let seen = gj.samples_seen();
             let c0 = preemptions();
             let t = Instant::now();
             gj.update(xr, yr)?;
@@ -322,11 +321,10 @@ fn main() -> Result<(), GpError> {
                 refreshed.push(us);
             } else {
                 upj.push(us, preemptions() != c0);
-                let anchored = (seen / 2) % gj.len().max(1) as u64;
-                let class = match seen % 2 {
-                    1 => 0,
-                    _ if anchored < gj.len() as u64 / 4 => 1,
-                    _ => 2,
+                let class = match gj.last_reanchored() {
+                    None => 0,
+                    Some(i) if i < gj.len() / 4 => 1,
+                    Some(_) => 2,
                 };
                 by_anchor[class].push(us);
             }

@@ -309,6 +309,8 @@ pub struct Sogp {
     refresh_deferred: bool,
     samples_seen: u64,
     last_refresh_jitter: f64,
+    /// The deletion score the latest update re-anchored (runtime only, not in the state).
+    last_reanchored: Option<usize>,
     // Scratch buffers (not part of the state).
     z: Vec<f64>,
     k: Vec<f64>,
@@ -409,6 +411,7 @@ impl Sogp {
             refresh_deferred: false,
             samples_seen: 0,
             last_refresh_jitter: 0.0,
+            last_reanchored: None,
             z: vec![0.0; n_in],
             k: Vec::new(),
             w: Vec::new(),
@@ -488,6 +491,12 @@ impl Sogp {
     /// incrementally maintained factor instead).
     pub fn last_refresh_jitter(&self) -> f64 {
         self.last_refresh_jitter
+    }
+
+    /// The index whose deletion score the latest update re-anchored (O((B − i)²) work; every
+    /// second update does one), or `None` if it re-anchored none. For latency breakdowns.
+    pub fn last_reanchored(&self) -> Option<usize> {
+        self.last_reanchored
     }
 
     /// Standardized basis vectors (B × n_in).
@@ -770,10 +779,12 @@ impl Sogp {
     fn reanchor_p_diag(&mut self) {
         let n = self.len();
         if n == 0 || self.samples_seen % 2 == 1 {
+            self.last_reanchored = None;
             return;
         }
         let i = ((self.samples_seen / 2) % n as u64) as usize;
         self.reanchor_at(i);
+        self.last_reanchored = Some(i);
     }
 
     /// diag(Q + C)_i ← x_iᵀΣ̃x_i, x_i = L⁻¹e_i, if that is positive and finite. O((B − i)²).

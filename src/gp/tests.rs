@@ -1609,3 +1609,29 @@ fn a_deferred_refresh_run_after_each_update_gives_the_same_model_as_the_inline_o
         "an untended deferred refresh waited for {most_pending} deletions"
     );
 }
+
+/// Every second update re-anchors one deletion score, the indices in turn, and
+/// `last_reanchored` reports which (or none).
+#[test]
+fn the_deletion_scores_are_re_anchored_every_second_update_in_turn() {
+    let (mut gp, _) = fitted_sparse_3d(71, 120, 20);
+    let (x, y) = synthetic(72, 40, 3, 0.05);
+    let mut anchored = Vec::new();
+    for (xr, yr) in x.chunks_exact(3).zip(y.chunks_exact(3)) {
+        let seen = gp.samples_seen();
+        gp.update(xr, yr).unwrap();
+        match gp.last_reanchored() {
+            None => assert_eq!(seen % 2, 1, "update {seen} re-anchored none"),
+            Some(i) => {
+                assert_eq!(seen % 2, 0, "update {seen} re-anchored {i}");
+                assert!(i < gp.len());
+                anchored.push(i);
+            }
+        }
+    }
+    assert_eq!(anchored.len(), 20);
+    let n = gp.len();
+    for w in anchored.windows(2) {
+        assert_eq!(w[1], (w[0] + 1) % n, "indices in turn: {anchored:?}");
+    }
+}
