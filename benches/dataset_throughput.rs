@@ -12,7 +12,7 @@
 //! receive with the messages left as raw bytes (not parsed), the floor any Python client on
 //! grpcio sets.
 //!
-//! `cargo bench --bench dataset_throughput` (see README, "Benchmarks").
+//! `cargo bench --bench dataset_throughput` (see docs/benchmarks.md).
 
 use mantra::codec::encode_f64s;
 use mantra::proto::dataset_service_client::DatasetServiceClient;

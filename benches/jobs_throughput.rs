@@ -4,7 +4,7 @@
 //! `Submit`, watched until the last one ends. The server runs in-process on 127.0.0.1:0 over a
 //! temporary SQLite file with the default worker count (the number of cores).
 //!
-//! `cargo bench --bench jobs_throughput` (see README, "Benchmarks"); `JOBS_BENCH_N` sets N and
+//! `cargo bench --bench jobs_throughput` (see docs/benchmarks.md); `JOBS_BENCH_N` sets N and
 //! `JOBS_BENCH_WORKERS` the worker count.
 //! Prints one JSON object.
 

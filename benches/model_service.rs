@@ -3,7 +3,7 @@
 //! sample plus one query, wait for the answer, repeat), on 4-joint WAM forward kinematics
 //! recorded by the simulator. The server runs in-process on 127.0.0.1:0.
 //!
-//! `cargo bench --bench model_service` (see README, "Benchmarks"). Environment:
+//! `cargo bench --bench model_service` (see docs/benchmarks.md). Environment:
 //! `MODEL_BENCH_CAPACITY` (default 200), `MODEL_BENCH_STEPS` (lockstep round trips, default
 //! 5000), and `MANTRA_BENCH_PYTHON` with `MANTRA_BENCH_STUBS` to run the same loop from
 //! Python grpcio (`benches/learn_loop.py`).

@@ -16,10 +16,10 @@
 //!    finishing until the queue is empty; p50, p99 and max of the claim (and the finish), on
 //!    SQLite and on PostgreSQL, a fresh database per measurement.
 //!
-//! `MANTRA_TEST_PG=$(bash .ci/postgres) cargo bench --bench replica_throughput` (see README,
-//! "Benchmarks"); without `MANTRA_TEST_PG` only the SQLite parts run. `REPLICA_BENCH_N` sets
-//! N, `REPLICA_BENCH_WORKERS` W and `REPLICA_BENCH_CLAIMS` M. A table goes to stderr, one JSON
-//! object to stdout.
+//! `MANTRA_TEST_PG=$(bash .ci/postgres) cargo bench --bench replica_throughput` (see
+//! docs/benchmarks.md); without `MANTRA_TEST_PG` only the SQLite parts run.
+//! `REPLICA_BENCH_N` sets N, `REPLICA_BENCH_WORKERS` W and `REPLICA_BENCH_CLAIMS` M. A table
+//! goes to stderr, one JSON object to stdout.
 
 use mantra::align::synthetic::{LatentLinear, LatentLinearSpec};
 use mantra::codec::encode_f64s;

@@ -47,7 +47,7 @@ def download_streamed():
 
 
 def download_kept():
-    """Receives the data set into one array allocated by numpy (the README's recipe)."""
+    """Receives the data set into one array allocated by numpy (docs/user-guide.md)."""
     out = np.empty((info.rows, info.cols), dtype="<f8")
     flat = out.reshape(-1).view(np.uint8)
     at = 0

@@ -156,8 +156,8 @@ pub struct JobCommand {
 pub enum JobAction {
     /// Submit a job file: .toml with [[jobs]] tables or .json with {"jobs": [...]}; each job
     /// has a kind (fit_alignment, sweep, transform, train_model, experiment) and the fields of
-    /// the matching command's flags, with underscores (see the README). Every job is checked
-    /// before any is stored. Prints {"jobs": [{id, kind, state}]}.
+    /// the matching command's flags, with underscores (see docs/user-guide.md, Batch jobs).
+    /// Every job is checked before any is stored. Prints {"jobs": [{id, kind, state}]}.
     Submit {
         file: PathBuf,
         /// Then follow the jobs to their end, as `job watch` does.

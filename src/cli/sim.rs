@@ -21,7 +21,7 @@ use std::path::PathBuf;
 pub enum Arm {
     /// Barrett WAM, 7 DoF, recorded at 500 Hz.
     Wam,
-    /// The Master-arm stand-in (see README), 8 DoF, recorded at 480 Hz.
+    /// The Master-arm stand-in (see docs/user-guide.md), 8 DoF, recorded at 480 Hz.
     Master,
 }
 

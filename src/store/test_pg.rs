@@ -1,5 +1,5 @@
 //! For tests: a new, empty PostgreSQL database per test on the server that
-//! `MANTRA_TEST_PG` names (`.ci/run` sets it; see the README's Testing section).
+//! `MANTRA_TEST_PG` names (`.ci/run` sets it; see docs/development.md, PostgreSQL tests).
 
 use sqlx::{Connection, Executor, PgConnection};
 
@@ -21,7 +21,8 @@ pub async fn fresh_database(test: &str) -> Option<String> {
             let _ = writeln!(
                 std::io::stderr(),
                 "PostgreSQL tests did not run (first: {test}): {TEST_PG_VAR} is not set; set it \
-                 to a postgres:// URL whose role may create databases (README: PostgreSQL tests)"
+                 to a postgres:// URL whose role may create databases \
+                 (docs/development.md: PostgreSQL tests)"
             );
         });
         return None;

@@ -19,7 +19,7 @@ MAX_MESSAGE = 64 << 20
 
 
 def download(stub, dataset_id):
-    """The README's recipe: each message copied once into an array numpy allocated."""
+    """The recipe in docs/user-guide.md: each message copied once into an array numpy allocated."""
     info, array, at = None, None, 0
     for message in stub.Download(pb.DownloadDatasetRequest(id=dataset_id)):
         if message.HasField("info"):
