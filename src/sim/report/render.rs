@@ -1,0 +1,371 @@
+//! Rendering: the summary table `mantra demo` prints and the text of `report.md`. The verdicts
+//! come from [`super::claims`]; nothing here decides one.
+
+use super::claims::{discussion, sweep_shape};
+use super::format::{fixed_width, max_of, md_table, num};
+use crate::sim::plots::{self, Rendered};
+use crate::sim::summary::{FitMethod, Summary};
+use std::fmt::Write as _;
+
+/// The compact fixed-width table of the key numbers (printed by `mantra demo`).
+pub fn summary_table(summary: &Summary) -> String {
+    let mut rows: Vec<Vec<String>> = vec![vec![
+        "experiment".into(),
+        "quantity".into(),
+        "ours".into(),
+        "paper".into(),
+    ]];
+    let mut row = |e: &str, q: String, ours: String, paper: &str| {
+        rows.push(vec![e.into(), q, ours, paper.into()]);
+    };
+    if let Some(id) = &summary.inverse_dynamics {
+        for f in &id.fits {
+            let label = format!(
+                "{} J={}{}",
+                f.method.as_str(),
+                f.latent_dim,
+                if f.auto { " auto" } else { "" }
+            );
+            let paper_mse = match f.method {
+                FitMethod::Direct => "~1e-3 (raw)",
+                FitMethod::Rough => "inaccurate",
+            };
+            row(
+                "III-A",
+                format!("{label}: MSE (std.)"),
+                num(f.mse_standardized),
+                paper_mse,
+            );
+            if let Some((_, v)) = max_of(&f.rmse_q_rad) {
+                row("III-A", format!("{label}: worst RMSE q (rad)"), num(v), "");
+            }
+            if let Some((_, v)) = max_of(&f.rmse_tau_nm) {
+                row(
+                    "III-A",
+                    format!("{label}: worst RMSE tau (N·m)"),
+                    num(v),
+                    "",
+                );
+            }
+            if f.method == FitMethod::Rough {
+                row(
+                    "III-A",
+                    format!("{label}: mean err (std) / std ratio"),
+                    format!(
+                        "{} / {}–{}",
+                        num(f.mean_abs_error_standardized),
+                        num(f.std_ratio_min),
+                        num(f.std_ratio_max)
+                    ),
+                    "~0 / ~1",
+                );
+            }
+        }
+        if let Some(s) = sweep_shape(&id.sweep) {
+            row(
+                "III-A",
+                "sweep: suggested J (best MSE)".into(),
+                format!(
+                    "{} ({} at J={})",
+                    id.sweep.suggested_latent_dim,
+                    num(s.best),
+                    s.best_j
+                ),
+                "18 used",
+            );
+            row(
+                "III-A",
+                "sweep: curve flat from J".into(),
+                s.flat_from
+                    .map(|j| j.to_string())
+                    .unwrap_or_else(|| "does not flatten".into()),
+                "21",
+            );
+        }
+    }
+    if let Some(ft) = &summary.figure_transfer {
+        row(
+            "III-B",
+            "RMSE vs similarity eight (m)".into(),
+            num(ft.desired_similarity.rmse_m),
+            "",
+        );
+        row(
+            "III-B",
+            "RMSE vs literal eight (m)".into(),
+            num(ft.desired_literal.rmse_m),
+            "Fig. 6a",
+        );
+    }
+    if let Some(ts) = &summary.tracking_speedup {
+        for c in &ts.conditions {
+            row(
+                "III-C",
+                format!("{}: RMSE (m)", c.name),
+                num(c.rmse_m),
+                match c.name.as_str() {
+                    "no_transfer_stopped" | "no_transfer_continued" => "fails",
+                    "transfer_stopped" => "not perfect",
+                    "transfer_continued" => "accurate",
+                    _ => "",
+                },
+            );
+        }
+    }
+    let claims = discussion(summary);
+    for c in &claims {
+        row(
+            "claims",
+            format!("{}. {}", c.number, c.short),
+            c.verdict.to_string(),
+            "",
+        );
+    }
+    fixed_width(&rows)
+}
+
+fn embed(out: &mut String, rendered: &[Rendered], file: &str) {
+    if let Some(r) = rendered.iter().find(|r| r.file_name == file) {
+        let _ = writeln!(out, "![{}]({})\n", r.caption, r.file_name);
+    }
+}
+
+/// The text of `report.md`.
+pub(super) fn report_markdown(summary: &Summary, rendered: &[Rendered]) -> String {
+    let mut o = String::new();
+    o.push_str(
+        "# mantra: alignment-based transfer learning between robot models\n\n\
+         A reproduction of the experiments of Bócsi, Csató and Peters, *Alignment-based \
+         Transfer Learning for Robot Models* (2013), Section III, run by `mantra demo` \
+         through the mantra service on simulated arms: a Barrett WAM (7 DoF, 500 Hz) and a \
+         Master-arm stand-in (8 DoF, 480 Hz; its geometry is documented in the README because \
+         the Sarcos Master's is not public). Every verdict below follows from the numbers by \
+         the threshold written beside it.\n\n",
+    );
+    o.push_str("## Key numbers\n\n```text\n");
+    o.push_str(&summary_table(summary));
+    o.push_str("```\n\n## Setup\n\n");
+    if let Some(id) = &summary.inverse_dynamics {
+        let _ = writeln!(
+            o,
+            "- **III-A, inverse dynamics with direct correspondence.** Both arms track their \
+             own trefoil knot at the same speed; the recordings are resampled with cubic \
+             splines to common times, giving {} paired rows of q, q̇, q̈ and τ ({} Master \
+             columns, {} WAM columns). Both are reduced by PCA to J dimensions, a linear map \
+             between the latent spaces is fitted by direct correspondence (least squares on \
+             the pairs) and, for contrast, by rough alignment (matching the latent Gaussians, \
+             no pairs); the Master's rows are transferred into the WAM's space and compared \
+             with the WAM's own rows. A held-out sweep over J shows where the error stops \
+             falling.",
+            id.rows, id.source_dims, id.target_dims
+        );
+    }
+    if let Some(ft) = &summary.figure_transfer {
+        let _ = writeln!(
+            o,
+            "- **III-B, direct figure transfer.** With {} Master joints and {} WAM joints \
+             enabled, kinematic data (joints and end-effector position) of both arms' trefoils \
+             are aligned by direct correspondence at J = {}. The Master draws a figure eight \
+             with its analytic controller; its joint trajectory is transferred and played on \
+             the WAM. The WAM's path is compared with two desired eights: the paper's (the \
+             eight the WAM's analytic controller draws from its trefoil's start posture, \
+             *literal*) and the Master's eight mapped by the scale and offset between the two \
+             trefoils (*similarity*).",
+            ft.source_joints, ft.target_joints, ft.latent_dim
+        );
+    }
+    if let Some(ts) = &summary.tracking_speedup {
+        let _ = writeln!(
+            o,
+            "- **III-C, speeding up tracking-control learning.** The WAM's forward kinematics \
+             is learned online by a sparse GP during {} s of quasi-random motion. Rough \
+             alignment between the Master's trefoil data and those {} s yields transferred \
+             samples that train the GP further; the GP-based task-space controller then \
+             tracks a figure eight, with learning stopped or continued, with and without \
+             transfer, and beside the analytic controller. A learning curve repeats this for \
+             several burn-in lengths.",
+            num(ts.burn_in_s),
+            num(ts.burn_in_s)
+        );
+    }
+    o.push_str("\n## Results\n\n");
+
+    if let Some(id) = &summary.inverse_dynamics {
+        o.push_str("### III-A: inverse dynamics\n\n");
+        let rows: Vec<Vec<String>> = id
+            .fits
+            .iter()
+            .map(|f| {
+                vec![
+                    f.method.as_str().into(),
+                    f.latent_dim.to_string(),
+                    if f.auto { "yes" } else { "no" }.into(),
+                    format!("`{}`", f.alignment_id),
+                    num(f.mse_standardized),
+                    num(f.mean_abs_error_standardized),
+                    format!("{}–{}", num(f.std_ratio_min), num(f.std_ratio_max)),
+                ]
+            })
+            .collect();
+        o.push_str(&md_table(
+            &[
+                "method",
+                "J",
+                "auto",
+                "alignment",
+                "MSE (standardized)",
+                "mean error (std)",
+                "std ratio",
+            ],
+            &rows,
+        ));
+        o.push('\n');
+        let joints = id
+            .fits
+            .iter()
+            .map(|f| f.rmse_q_rad.len().max(f.rmse_tau_nm.len()))
+            .max()
+            .unwrap_or(0);
+        if joints > 0 {
+            let mut header = vec!["joint".to_string()];
+            for f in &id.fits {
+                let l = format!("{} J={}", f.method.as_str(), f.latent_dim);
+                header.push(format!("{l} q (rad)"));
+                header.push(format!("{l} τ (N·m)"));
+            }
+            let rows: Vec<Vec<String>> = (0..joints)
+                .map(|j| {
+                    let mut r = vec![(j + 1).to_string()];
+                    for f in &id.fits {
+                        let get = |v: &[f64]| v.get(j).map(|&x| num(x)).unwrap_or_default();
+                        r.push(get(&f.rmse_q_rad));
+                        r.push(get(&f.rmse_tau_nm));
+                    }
+                    r
+                })
+                .collect();
+            o.push_str("RMSE per WAM joint of the transferred rows:\n\n");
+            let header: Vec<&str> = header.iter().map(String::as_str).collect();
+            o.push_str(&md_table(&header, &rows));
+            o.push('\n');
+        }
+        for f in [
+            plots::FIG3_DIRECT,
+            plots::FIG3_ROUGH,
+            plots::FIG4_DIRECT,
+            plots::FIG4_ROUGH,
+        ] {
+            embed(&mut o, rendered, f);
+        }
+        let _ = writeln!(
+            o,
+            "Sweep over J (held-out MSE, standardized units); suggested J = {} by the rule: \
+             {}.\n",
+            id.sweep.suggested_latent_dim, id.sweep.rule
+        );
+        let rows: Vec<Vec<String>> = id
+            .sweep
+            .points
+            .iter()
+            .map(|p| vec![p.latent_dim.to_string(), num(p.mse_standardized)])
+            .collect();
+        o.push_str(&md_table(&["J", "held-out MSE"], &rows));
+        o.push('\n');
+        embed(&mut o, rendered, plots::FIG5_SWEEP);
+    }
+    if let Some(ft) = &summary.figure_transfer {
+        o.push_str("### III-B: direct figure transfer\n\n");
+        let rows = vec![
+            vec![
+                "similarity-mapped Master eight".into(),
+                num(ft.desired_similarity.rmse_m),
+                num(ft.desired_similarity.max_error_m),
+            ],
+            vec![
+                "literal (paper's definition)".into(),
+                num(ft.desired_literal.rmse_m),
+                num(ft.desired_literal.max_error_m),
+            ],
+        ];
+        o.push_str(&md_table(
+            &["desired eight", "RMSE (m)", "max error (m)"],
+            &rows,
+        ));
+        let _ = writeln!(
+            o,
+            "\n{} transferred samples were clamped at the WAM's joint limits.\n",
+            ft.clamped
+        );
+    }
+    if let Some(ts) = &summary.tracking_speedup {
+        o.push_str("### III-C: speeding up tracking-control learning\n\n");
+        let rows: Vec<Vec<String>> = ts
+            .conditions
+            .iter()
+            .map(|c| {
+                vec![
+                    c.name.clone(),
+                    num(c.rmse_m),
+                    num(c.max_error_m),
+                    c.learn_p99_us.map(num).unwrap_or_else(|| "—".into()),
+                ]
+            })
+            .collect();
+        o.push_str(&md_table(
+            &["condition", "RMSE (m)", "max error (m)", "Learn p99 (µs)"],
+            &rows,
+        ));
+        o.push('\n');
+        if !ts.learning_curve.is_empty() {
+            let mut pts = ts.learning_curve.clone();
+            pts.sort_by(|a, b| {
+                a.burn_in_s
+                    .total_cmp(&b.burn_in_s)
+                    .then(a.transfer.cmp(&b.transfer))
+            });
+            let rows: Vec<Vec<String>> = pts
+                .iter()
+                .map(|p| {
+                    vec![
+                        num(p.burn_in_s),
+                        if p.transfer { "yes" } else { "no" }.into(),
+                        num(p.rmse_m),
+                    ]
+                })
+                .collect();
+            o.push_str("Learning curve:\n\n");
+            o.push_str(&md_table(&["burn-in (s)", "transfer", "RMSE (m)"], &rows));
+            o.push('\n');
+            embed(&mut o, rendered, plots::LEARNING_CURVE);
+        }
+    }
+    if rendered.iter().any(|r| r.file_name == plots::FIG6_EIGHTS) {
+        o.push_str("### Figure eights (III-B and III-C)\n\n");
+        embed(&mut o, rendered, plots::FIG6_EIGHTS);
+    }
+
+    o.push_str("## Discussion\n\nEach claim of the paper, our numbers, and a verdict by the stated threshold.\n\n");
+    for c in discussion(summary) {
+        let _ = writeln!(o, "### {}. {}\n", c.number, c.title);
+        let _ = writeln!(o, "- **Paper:** {}.", c.paper);
+        let _ = writeln!(o, "- **Ours:** {}.", c.ours);
+        let _ = writeln!(o, "- **Verdict: {}** ({}).", c.verdict, c.rule);
+        if let Some(r) = &c.reason {
+            let _ = writeln!(o, "- **Why:** {r}.");
+        }
+        o.push('\n');
+    }
+
+    if !summary.timings_s.is_empty() {
+        o.push_str("## Stage timings\n\n");
+        let rows: Vec<Vec<String>> = summary
+            .timings_s
+            .iter()
+            .map(|(k, v)| vec![format!("`{k}`"), num(*v)])
+            .collect();
+        o.push_str(&md_table(&["stage", "seconds"], &rows));
+        let total: f64 = summary.timings_s.values().sum();
+        let _ = writeln!(o, "\nTotal: {} s.", num(total));
+    }
+    o
+}

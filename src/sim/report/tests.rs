@@ -1,0 +1,645 @@
+//! Tests of the report: verdicts flip when the numbers change, files and plots are written.
+
+use super::format::num;
+use super::*;
+use crate::sim::plots;
+use crate::sim::summary::{
+    CONDITION_NAMES, Condition, CurvePoint, FigureTraces, FigureTransfer, FitMethod, IdFit,
+    IdTraces, InverseDynamics, PathError, Summary, Sweep, SweepPoint, Traces, TrackingSpeedup,
+    TrackingTraces,
+};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeMap;
+
+const PNG_SIGNATURE: [u8; 8] = [0x89, b'P', b'N', b'G', b'\r', b'\n', 0x1a, b'\n'];
+
+/// A sweep that falls geometrically from 1 at J = 0 to 1e-4 at `knee` and is flat
+/// from there on.
+fn sweep(knee: usize, j_max: usize) -> Sweep {
+    let floor = 1e-4f64;
+    let step = floor.powf(-1.0 / knee as f64);
+    Sweep {
+        points: (0..=j_max)
+            .map(|j| SweepPoint {
+                latent_dim: j,
+                mse_standardized: floor * step.powi(knee.saturating_sub(j) as i32),
+            })
+            .collect(),
+        suggested_latent_dim: knee,
+        rule: "smallest J within 1% of the possible improvement".into(),
+    }
+}
+
+fn fit(method: FitMethod, j: usize, mse: f64) -> IdFit {
+    IdFit {
+        method,
+        latent_dim: j,
+        auto: false,
+        alignment_id: format!("al_{}{j}", method.as_str()),
+        mse_standardized: mse,
+        rmse_q_rad: (0..7).map(|k| 0.001 * (k + 1) as f64).collect(),
+        rmse_tau_nm: (0..7).map(|k| 0.05 * (7 - k) as f64).collect(),
+        mean_abs_error_standardized: if method == FitMethod::Rough {
+            0.02
+        } else {
+            0.001
+        },
+        std_ratio_min: 0.93,
+        std_ratio_max: 1.05,
+        mse_raw: 1e-3,
+        worst_columns: Vec::new(),
+    }
+}
+
+fn condition(name: &str, rmse: f64) -> Condition {
+    Condition {
+        name: name.into(),
+        rmse_m: rmse,
+        max_error_m: 2.5 * rmse,
+        learn_p99_us: (name != "analytic").then_some(850.0),
+        model_rmse_m: None,
+    }
+}
+
+/// The paper's picture in numbers (made up for the tests).
+fn summary() -> Summary {
+    let mut timings_s = BTreeMap::new();
+    timings_s.insert("record_master".into(), 4.2);
+    timings_s.insert("fit_direct".into(), 0.31);
+    Summary {
+        inverse_dynamics: Some(InverseDynamics {
+            source_dims: 32,
+            target_dims: 28,
+            rows: 30_000,
+            fits: vec![
+                fit(FitMethod::Direct, 18, 0.004),
+                IdFit {
+                    auto: true,
+                    ..fit(FitMethod::Direct, 21, 0.002)
+                },
+                fit(FitMethod::Rough, 18, 1.7),
+            ],
+            sweep: sweep(21, 28),
+        }),
+        figure_transfer: Some(FigureTransfer {
+            source_joints: 5,
+            target_joints: 4,
+            latent_dim: 7,
+            clamped: 0,
+            desired_similarity: PathError {
+                rmse_m: 0.006,
+                max_error_m: 0.014,
+            },
+            desired_literal: PathError {
+                rmse_m: 0.021,
+                max_error_m: 0.05,
+            },
+            noise_free_similarity: None,
+            saturated_steps: 0,
+            followed_steps: 0,
+        }),
+        tracking_speedup: Some(TrackingSpeedup {
+            burn_in_s: 3.0,
+            conditions: vec![
+                condition("no_transfer_stopped", 0.2),
+                condition("no_transfer_continued", 0.12),
+                condition("transfer_stopped", 0.03),
+                condition("transfer_continued", 0.006),
+                condition("analytic", 0.002),
+            ],
+            learning_curve: [1.0, 3.0, 10.0, 30.0, 60.0]
+                .iter()
+                .flat_map(|&b| {
+                    [
+                        CurvePoint {
+                            burn_in_s: b,
+                            transfer: false,
+                            rmse_m: 0.25 / b,
+                        },
+                        CurvePoint {
+                            burn_in_s: b,
+                            transfer: true,
+                            rmse_m: 0.02 / b,
+                        },
+                    ]
+                })
+                .collect(),
+        }),
+        timings_s,
+    }
+}
+
+fn eight(
+    n: usize,
+    centre: [f64; 3],
+    scale: f64,
+    rng: &mut ChaCha8Rng,
+    noise: f64,
+) -> Vec<[f64; 3]> {
+    (0..n)
+        .map(|k| {
+            let u = std::f64::consts::TAU * k as f64 / n as f64;
+            let mut p = [
+                centre[0] + scale * 0.08 * u.sin(),
+                centre[1] + 0.01 * scale * u.cos(),
+                centre[2] + scale * 0.04 * (2.0 * u).sin(),
+            ];
+            for v in &mut p {
+                *v += noise * (rng.random::<f64>() - 0.5);
+            }
+            p
+        })
+        .collect()
+}
+
+/// Seeded synthetic traces for every plot.
+fn input() -> ReportInput {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let n = 5000;
+    let t: Vec<f64> = (0..n).map(|i| i as f64 / 500.0).collect();
+    let wave = |j: usize, amp: f64, phase: f64| -> Vec<f64> {
+        t.iter()
+            .map(|&s| amp * (std::f64::consts::TAU * s / 8.0 * (1 + j % 3) as f64 + phase).sin())
+            .collect()
+    };
+    let mut traces = |amp: f64| {
+        let target: Vec<Vec<f64>> = (0..7).map(|j| wave(j, amp, j as f64)).collect();
+        let direct = target
+            .iter()
+            .map(|c| {
+                c.iter()
+                    .map(|v| v + 0.02 * amp * (rng.random::<f64>() - 0.5))
+                    .collect()
+            })
+            .collect();
+        Traces {
+            source: (0..8).map(|j| wave(j, 1.3 * amp, j as f64 + 0.4)).collect(),
+            target,
+            direct,
+            rough: (0..7).map(|j| wave(j, amp, -(j as f64))).collect(),
+        }
+    };
+    let q = traces(0.5);
+    let tau = traces(4.0);
+    let desired = eight(1500, [0.5, 0.1, 0.9], 1.0, &mut rng, 0.0);
+    let figure = FigureTraces {
+        desired_literal: eight(1500, [0.52, 0.1, 0.88], 0.8, &mut rng, 0.0),
+        achieved: eight(1500, [0.5, 0.1, 0.9], 1.05, &mut rng, 0.004),
+        desired_similarity: desired.clone(),
+    };
+    let tracking = TrackingTraces {
+        conditions: CONDITION_NAMES
+            .iter()
+            .enumerate()
+            .map(|(i, name)| {
+                let spread = [0.5, 0.2, 0.03, 0.005, 0.002][i];
+                (
+                    name.to_string(),
+                    eight(1500, [0.5, 0.1, 0.9], 1.0, &mut rng, spread),
+                )
+            })
+            .collect(),
+        desired,
+    };
+    ReportInput {
+        summary: summary(),
+        inverse_dynamics: Some(IdTraces {
+            t,
+            target_joints: 7,
+            q,
+            tau,
+        }),
+        figure_transfer: Some(figure),
+        tracking: Some(tracking),
+    }
+}
+
+fn verdict(summary: &Summary, number: u8) -> Verdict {
+    discussion(summary)
+        .into_iter()
+        .find(|c| c.number == number)
+        .unwrap_or_else(|| panic!("claim {number} missing"))
+        .verdict
+}
+
+fn claim(summary: &Summary, number: u8) -> Claim {
+    discussion(summary)
+        .into_iter()
+        .find(|c| c.number == number)
+        .unwrap()
+}
+
+fn id(s: &mut Summary) -> &mut InverseDynamics {
+    s.inverse_dynamics.as_mut().unwrap()
+}
+
+fn rough(s: &mut Summary) -> &mut IdFit {
+    &mut id(s).fits[2]
+}
+
+fn ts(s: &mut Summary) -> &mut TrackingSpeedup {
+    s.tracking_speedup.as_mut().unwrap()
+}
+
+#[test]
+fn a_full_report_writes_every_file_and_the_summary_parses_back_equal() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("nested/demo");
+    let input = input();
+    let paths = write_outputs(&out, &input).unwrap();
+    let names: Vec<String> = paths
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    for expected in [
+        SUMMARY_JSON,
+        REPORT_MD,
+        plots::FIG3_DIRECT,
+        plots::FIG3_ROUGH,
+        plots::FIG4_DIRECT,
+        plots::FIG4_ROUGH,
+        plots::FIG5_SWEEP,
+        plots::FIG6_EIGHTS,
+        plots::LEARNING_CURVE,
+    ] {
+        assert!(
+            names.iter().any(|n| n == expected),
+            "{expected} not written"
+        );
+    }
+    for p in &paths {
+        let bytes = std::fs::read(p).unwrap();
+        if p.extension().is_some_and(|e| e == "png") {
+            assert_eq!(bytes[..8], PNG_SIGNATURE, "{}", p.display());
+            // A blank 1000×640 white PNG compresses to a few kB; drawn plots are larger,
+            // and none should approach raw RGB size.
+            assert!(
+                bytes.len() > 20_000,
+                "{} is only {} bytes",
+                p.display(),
+                bytes.len()
+            );
+            assert!(
+                bytes.len() < 8_000_000,
+                "{} is {} bytes",
+                p.display(),
+                bytes.len()
+            );
+        }
+    }
+    let json = std::fs::read_to_string(out.join(SUMMARY_JSON)).unwrap();
+    let back: Summary = serde_json::from_str(&json).unwrap();
+    assert_eq!(back, input.summary);
+    // The keys the brief fixes, and null for the analytic condition's Learn latency.
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(v["inverse_dynamics"]["fits"][0]["method"], "direct");
+    assert_eq!(v["inverse_dynamics"]["sweep"]["points"][3]["latent_dim"], 3);
+    let analytic = v["tracking_speedup"]["conditions"][4].as_object().unwrap();
+    assert!(
+        analytic["learn_p99_us"].is_null(),
+        "explicit null, not omitted"
+    );
+    assert_eq!(v["figure_transfer"]["desired_literal"]["rmse_m"], 0.021);
+    assert_eq!(v["timings_s"]["fit_direct"], 0.31);
+}
+
+#[test]
+fn the_report_embeds_every_plot_it_wrote_and_states_each_verdict() {
+    let dir = tempfile::tempdir().unwrap();
+    let paths = write_outputs(dir.path(), &input()).unwrap();
+    let md = std::fs::read_to_string(dir.path().join(REPORT_MD)).unwrap();
+    let pngs: Vec<_> = paths
+        .iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "png"))
+        .collect();
+    assert_eq!(pngs.len(), 7);
+    for p in pngs {
+        let name = p.file_name().unwrap().to_string_lossy();
+        assert!(md.contains(&format!("]({name})")), "{name} not embedded");
+    }
+    for c in discussion(&summary()) {
+        assert!(md.contains(&format!("### {}. {}", c.number, c.title)));
+        assert!(md.contains(&format!("**Verdict: {}**", c.verdict)));
+    }
+    assert!(md.contains("`record_master`"));
+}
+
+#[test]
+fn the_papers_picture_in_numbers_agrees_claim_by_claim() {
+    let s = summary();
+    let verdicts: Vec<(u8, Verdict)> = discussion(&s)
+        .iter()
+        .map(|c| (c.number, c.verdict))
+        .collect();
+    // Claim 5: without transfer the synthetic curve first tracks at 30 s (0.25/30 m).
+    assert_eq!(
+        verdicts,
+        (1..=6).map(|n| (n, Verdict::Agrees)).collect::<Vec<_>>(),
+        "{:#?}",
+        discussion(&s)
+    );
+    assert!(discussion(&s).iter().all(|c| c.reason.is_none()));
+}
+
+#[test]
+fn a_poor_direct_mse_flips_claim_one_and_the_sweep_says_why() {
+    let mut s = summary();
+    id(&mut s).fits[0].mse_standardized = 0.03;
+    assert_eq!(verdict(&s, 1), Verdict::Partly);
+    id(&mut s).fits[0].mse_standardized = 0.4;
+    let c = claim(&s, 1);
+    assert_eq!(c.verdict, Verdict::DoesNotAgree);
+    // The held-out sweep is fine at this J (3.7e-4): J is not the cause.
+    assert!(c.reason.unwrap().contains("not a matter of J"));
+    // At J = 5 the sweep is still at 0.11 and reaches 1e-4 at J = 21: J is too small.
+    id(&mut s).fits[0].latent_dim = 5;
+    let c = claim(&s, 1);
+    assert_eq!(c.verdict, Verdict::DoesNotAgree);
+    assert!(c.reason.unwrap().contains("J = 5 is too small"));
+    // If no J reaches the threshold, the reason says so.
+    for p in &mut id(&mut s).sweep.points {
+        p.mse_standardized += 0.2;
+    }
+    assert!(claim(&s, 1).reason.unwrap().contains("no choice of J"));
+}
+
+#[test]
+fn the_sweep_verdict_follows_where_and_whether_the_curve_flattens() {
+    let mut s = summary();
+    id(&mut s).sweep = sweep(12, 28);
+    let c = claim(&s, 2);
+    assert_eq!(c.verdict, Verdict::Partly);
+    assert!(
+        c.reason
+            .unwrap()
+            .contains("flattens at J = 12, below the paper's 21")
+    );
+
+    // A curve that keeps halving to the end never flattens.
+    let mut halving = sweep(28, 28);
+    for p in &mut halving.points {
+        p.mse_standardized = 0.5f64.powi(p.latent_dim as i32);
+    }
+    id(&mut s).sweep = halving;
+    assert_eq!(verdict(&s, 2), Verdict::DoesNotAgree);
+
+    // Suggesting J = 10 on a curve that flattens at 21: the verdict is about the curve,
+    // the reason points out the early suggestion and its remaining fall.
+    let mut sw = sweep(21, 28);
+    sw.suggested_latent_dim = 10;
+    id(&mut s).sweep = sw;
+    let c = claim(&s, 2);
+    assert_eq!(c.verdict, Verdict::Agrees);
+    assert!(
+        c.reason
+            .unwrap()
+            .contains("suggested J = 10 is before the flat stretch")
+    );
+    assert!(c.ours.contains("the service suggests J = 10"), "{}", c.ours);
+
+    // A rise at the end is reported as noise fitting.
+    let mut sw = sweep(12, 28);
+    sw.points[28].mse_standardized = 0.2;
+    id(&mut s).sweep = sw;
+    assert!(claim(&s, 2).reason.unwrap().contains("rises again"));
+}
+
+#[test]
+fn sweep_shape_measures_the_gain_left_above_the_suggested_j() {
+    // mse: 1, 0.5, 0.25, 0.2, 0.2 → span 0.8; at J* = 2 the rest gains 0.05 = 6.25%.
+    let sw = Sweep {
+        points: [1.0, 0.5, 0.25, 0.2, 0.2]
+            .iter()
+            .enumerate()
+            .map(|(j, &m)| SweepPoint {
+                latent_dim: j,
+                mse_standardized: m,
+            })
+            .collect(),
+        suggested_latent_dim: 2,
+        rule: "test".into(),
+    };
+    let s = sweep_shape(&sw).unwrap();
+    assert!((s.gain_above - 0.0625).abs() < 1e-12);
+    assert!((s.ratio_above - 1.25).abs() < 1e-12);
+    assert_eq!((s.points_above, s.best_j, s.j_max), (2, 3, 4));
+    assert_eq!(s.rise_at_end, 0.0);
+    // Flat from J = 2 needs gain ≤ 5%: 6.25% fails; J = 3 has only one point above.
+    assert_eq!(s.flat_from, None);
+}
+
+#[test]
+fn rough_verdict_follows_the_mean_and_the_variance() {
+    let mut s = summary();
+    rough(&mut s).std_ratio_min = 0.4;
+    let c = claim(&s, 3);
+    assert_eq!(c.verdict, Verdict::Partly);
+    // J = 18 < 28 target columns explains a too-narrow spread.
+    assert!(c.reason.unwrap().contains("J = 18 < 28"));
+    rough(&mut s).mean_abs_error_standardized = 0.5;
+    assert_eq!(verdict(&s, 3), Verdict::DoesNotAgree);
+    let mut s = summary();
+    rough(&mut s).mse_standardized = 0.01;
+    assert_eq!(verdict(&s, 3), Verdict::Partly);
+}
+
+#[test]
+fn tracking_verdict_follows_the_conditions() {
+    let set = |s: &mut Summary, name: &str, v: f64| {
+        ts(s)
+            .conditions
+            .iter_mut()
+            .find(|c| c.name == name)
+            .unwrap()
+            .rmse_m = v;
+    };
+    // Learning without transfer tracks too: the Master data are not needed.
+    let mut s = summary();
+    set(&mut s, "no_transfer_continued", 0.005);
+    let c = claim(&s, 4);
+    assert_eq!(c.verdict, Verdict::Partly);
+    assert!(c.reason.unwrap().contains("burn-in data suffice"));
+    // Transfer does not track but helps.
+    let mut s = summary();
+    set(&mut s, "transfer_continued", 0.05);
+    assert_eq!(verdict(&s, 4), Verdict::Partly);
+    // Transfer makes nothing better.
+    set(&mut s, "transfer_stopped", 0.2);
+    set(&mut s, "transfer_continued", 0.12);
+    assert_eq!(verdict(&s, 4), Verdict::DoesNotAgree);
+    // The analytic RMSE raises the limit: max(3 × 0.02, 0.01) = 0.06 m.
+    let mut s = summary();
+    set(&mut s, "analytic", 0.02);
+    set(&mut s, "transfer_continued", 0.05);
+    assert_eq!(verdict(&s, 4), Verdict::Agrees);
+    // A missing condition cannot be judged.
+    ts(&mut s)
+        .conditions
+        .retain(|c| c.name != "transfer_stopped");
+    assert_eq!(verdict(&s, 4), Verdict::NotDetermined);
+}
+
+#[test]
+fn learning_time_verdict_reads_the_curve_without_transfer() {
+    let mut s = summary();
+    let curve = |s: &mut Summary, pts: &[(f64, f64)]| {
+        ts(s).learning_curve = pts
+            .iter()
+            .map(|&(b, r)| CurvePoint {
+                burn_in_s: b,
+                transfer: false,
+                rmse_m: r,
+            })
+            .collect();
+    };
+    curve(&mut s, &[(3.0, 0.1), (10.0, 0.008)]);
+    let c = claim(&s, 5);
+    assert_eq!(c.verdict, Verdict::DoesNotAgree);
+    assert!(c.reason.unwrap().contains("faster than the paper's 20 s"));
+    curve(&mut s, &[(3.0, 0.1), (10.0, 0.05)]);
+    assert_eq!(verdict(&s, 5), Verdict::NotDetermined);
+    curve(&mut s, &[(3.0, 0.1), (300.0, 0.05)]);
+    assert_eq!(verdict(&s, 5), Verdict::DoesNotAgree);
+    curve(&mut s, &[(3.0, 0.1), (120.0, 0.004)]);
+    assert_eq!(verdict(&s, 5), Verdict::Agrees);
+}
+
+#[test]
+fn figure_verdict_takes_the_closer_desired_eight_and_mentions_clamping() {
+    let mut s = summary();
+    let ft = s.figure_transfer.as_mut().unwrap();
+    ft.desired_similarity.rmse_m = 0.025;
+    ft.clamped = 40;
+    let c = claim(&s, 6);
+    assert_eq!(c.verdict, Verdict::Partly);
+    let r = c.reason.unwrap();
+    assert!(r.contains("closer to the literal eight"), "{r}");
+    assert!(r.contains("40 transferred samples"), "{r}");
+    s.figure_transfer.as_mut().unwrap().desired_literal.rmse_m = 0.2;
+    assert_eq!(verdict(&s, 6), Verdict::Partly);
+    s.figure_transfer
+        .as_mut()
+        .unwrap()
+        .desired_similarity
+        .rmse_m = 0.08;
+    assert_eq!(verdict(&s, 6), Verdict::DoesNotAgree);
+}
+
+#[test]
+fn check_finite_names_the_path_of_the_first_nan() {
+    let mut s = summary();
+    assert_eq!(s.check_finite(), Ok(()));
+    id(&mut s).fits[2].rmse_q_rad[3] = f64::NAN;
+    assert_eq!(
+        s.check_finite(),
+        Err("inverse_dynamics.fits[2].rmse_q_rad[3] is NaN".into())
+    );
+    let mut s = summary();
+    ts(&mut s).conditions[1].learn_p99_us = Some(f64::INFINITY);
+    assert_eq!(
+        s.check_finite(),
+        Err("tracking_speedup.conditions[1].learn_p99_us is inf".into())
+    );
+    let mut s = summary();
+    s.timings_s.insert("fit_rough".into(), f64::NAN);
+    assert_eq!(s.check_finite(), Err("timings_s.fit_rough is NaN".into()));
+}
+
+#[test]
+fn a_non_finite_summary_is_refused_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut input = input();
+    input
+        .summary
+        .figure_transfer
+        .as_mut()
+        .unwrap()
+        .desired_literal
+        .max_error_m = f64::NAN;
+    let e = write_outputs(dir.path(), &input).unwrap_err();
+    let msg = e.to_string();
+    assert!(msg.contains("summary.json"), "{msg}");
+    assert!(
+        msg.contains("figure_transfer.desired_literal.max_error_m"),
+        "{msg}"
+    );
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}
+
+#[test]
+fn an_io_error_names_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    // A directory where summary.json should go.
+    std::fs::create_dir(dir.path().join(SUMMARY_JSON)).unwrap();
+    let e = write_outputs(dir.path(), &ReportInput::default()).unwrap_err();
+    assert!(matches!(e, ReportError::Io { .. }));
+    assert!(e.to_string().contains("summary.json"), "{e}");
+}
+
+#[test]
+fn an_experiment_run_alone_writes_only_its_own_key_and_plots() {
+    let dir = tempfile::tempdir().unwrap();
+    let full = input();
+    let input = ReportInput {
+        summary: Summary {
+            tracking_speedup: full.summary.tracking_speedup.clone(),
+            ..Summary::default()
+        },
+        tracking: full.tracking.clone(),
+        ..ReportInput::default()
+    };
+    let paths = write_outputs(dir.path(), &input).unwrap();
+    let mut names: Vec<String> = paths
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        [
+            plots::FIG6_EIGHTS,
+            plots::LEARNING_CURVE,
+            REPORT_MD,
+            SUMMARY_JSON
+        ]
+    );
+    let mut on_disk: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    on_disk.sort();
+    assert_eq!(on_disk, names);
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join(SUMMARY_JSON)).unwrap())
+            .unwrap();
+    let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+    assert_eq!(keys, ["timings_s", "tracking_speedup"]);
+    let md = std::fs::read_to_string(dir.path().join(REPORT_MD)).unwrap();
+    assert!(!md.contains("III-A"));
+    assert!(md.contains("### 4. "));
+    assert!(!md.contains("### 1. "));
+}
+
+#[test]
+fn the_summary_table_has_fixed_width_columns() {
+    let table = summary_table(&summary());
+    let lines: Vec<&str> = table.lines().collect();
+    assert!(lines.len() > 10);
+    // Every line that has a value in the "ours" column starts it at the same character.
+    let header = lines[0];
+    let col = header.find("ours").unwrap();
+    let col = header[..col].chars().count();
+    for l in &lines[1..] {
+        let chars: Vec<char> = l.chars().collect();
+        assert!(chars.len() > col, "{l}");
+        assert_ne!(chars[col], ' ', "{l}");
+        assert_eq!(chars[col - 1], ' ', "{l}");
+    }
+    assert!(table.contains("direct J=18: MSE (std.)"));
+    assert!(table.contains("4e-3"));
+    assert_eq!(
+        [0.004, 0.35, 3.0, 1.5506e-4, 12345.0, -0.0123].map(num),
+        ["4e-3", "0.35", "3", "1.55e-4", "1.23e4", "-0.0123"]
+    );
+}
