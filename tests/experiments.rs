@@ -73,9 +73,62 @@ async fn every_experiment_runs_through_the_service_and_writes_a_finite_summary_a
     for c in &ts.conditions {
         assert_eq!(c.learn_p99_us.is_some(), c.name != "analytic", "{}", c.name);
     }
-    assert_eq!(ts.learning_curve.len(), 2 * cfg.curve_burn_ins_s.len());
     // The analytic controller tracks its eight (it does to about 0.01 mm).
     assert!(ts.condition("analytic").unwrap().rmse_m < 1e-3);
+    // The transfer map: every burn-in × eight × transfer × learning cell, and the conditions
+    // are its cells at the paper's burn-in and eight (the same runs).
+    assert_eq!(
+        ts.grid.len(),
+        cfg.grid_burn_ins_s.len() * cfg.placements.len() * 3 * 2
+    );
+    for c in &ts.conditions {
+        if c.name == "analytic" {
+            continue;
+        }
+        let (transfer, learning) = c.name.rsplit_once('_').unwrap();
+        let transfer = match transfer {
+            "no_transfer" => "none",
+            "transfer" => "plain",
+            "guarded_transfer" => "guarded",
+            other => panic!("{other}"),
+        };
+        let cell = ts
+            .grid
+            .iter()
+            .find(|g| {
+                g.burn_in_s == cfg.burn_in_s
+                    && g.placement == "paper"
+                    && g.transfer == transfer
+                    && g.learning == learning
+            })
+            .unwrap();
+        assert_eq!(cell.rmse_m, c.rmse_m, "{}", c.name);
+    }
+    // Plain and guarded transfer per burn-in, each with the rows' kinematic error.
+    assert_eq!(ts.transfers.len(), 2 * cfg.grid_burn_ins_s.len());
+    assert!(
+        ts.transfers
+            .iter()
+            .all(|t| t.rows > 0 && t.rows_fk_rmse_m > 0.0)
+    );
+    // The online curve: one point a second per transfer after the first loop's window.
+    let kinds = ["none", "plain", "guarded"];
+    assert_eq!(
+        ts.online_settle
+            .iter()
+            .map(|s| s.transfer.as_str())
+            .collect::<Vec<_>>(),
+        kinds
+    );
+    for k in kinds {
+        let n = ts.online_curve.iter().filter(|p| p.transfer == k).count();
+        let window = ts.setup.eight_period_s;
+        let expected = (cfg.online_s - window).floor() as usize + 1;
+        assert!(
+            n.abs_diff(expected) <= 1,
+            "{k}: {n} points, about {expected} expected"
+        );
+    }
 
     let out = app.dir().join("report");
     let written = report::write_outputs(&out, &input).unwrap();
@@ -84,7 +137,8 @@ async fn every_experiment_runs_through_the_service_and_writes_a_finite_summary_a
         "report.md",
         "fig5_sweep.png",
         "fig6_figure_eights.png",
-        "learning_curve.png",
+        "transfer_map.png",
+        "online_curve.png",
     ] {
         assert!(out.join(name).exists(), "{name} missing");
     }

@@ -36,8 +36,12 @@ pub enum ExperimentName {
     InverseDynamics,
     /// III-B: a Master figure eight transferred to the WAM and followed.
     FigureTransfer,
-    /// III-C: learned-model tracking after 3 s of burn-in, with and without transfer.
+    /// III-C: learned-model tracking after 3 s of burn-in, with and without transfer, and the
+    /// demo's transfer map.
     TrackingSpeedup,
+    /// III-C with the full transfer map: burn-ins of 1, 3, 10 and 30 s, four eights, four
+    /// minutes of online learning.
+    TransferMap,
 }
 
 /// Run one of the paper's experiments against `--server` and write its report.
@@ -140,11 +144,13 @@ pub async fn demo(args: DemoArgs) -> Result<(), CliError> {
 
 /// `mantra sim experiment NAME`.
 pub async fn experiment(opts: &ClientOpts, args: ExperimentArgs) -> Result<(), CliError> {
-    let which = match args.name {
-        ExperimentName::InverseDynamics => Experiment::InverseDynamics,
-        ExperimentName::FigureTransfer => Experiment::FigureTransfer,
-        ExperimentName::TrackingSpeedup => Experiment::TrackingSpeedup,
-    };
+    let name = args
+        .name
+        .to_possible_value()
+        .map(|v| v.get_name().to_string())
+        .unwrap_or_default();
+    let (which, cfg) = experiments::by_name(&name, args.quick)
+        .ok_or_else(|| CliError::local(format!("unknown experiment '{name}'")))?;
     let client = Client::new(connect(opts).await?);
-    run_and_write(&client, &[which], &config(args.quick), &args.out, opts.json).await
+    run_and_write(&client, &[which], &cfg, &args.out, opts.json).await
 }

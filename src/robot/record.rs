@@ -116,6 +116,9 @@ pub struct Recording {
     pub rmse: f64,
     /// Largest end-effector distance to the reference (m).
     pub max_error: f64,
+    /// The true end-effector distance to the reference (m) at each row, in row order: what
+    /// `rmse` and `max_error` summarize, for errors over a window of the run.
+    pub tracking_errors: Vec<f64>,
     /// Largest joint-limit excursion (rad) of the true state (0 = always within limits).
     pub max_limit_violation: f64,
     /// Control ticks at which a torque was clipped at its limit.
@@ -227,6 +230,7 @@ pub fn record_with_model(
     let mut qd = vec![0.0; n];
     let mut sq_err = 0.0;
     let mut max_error: f64 = 0.0;
+    let mut tracking_errors = Vec::with_capacity(rows);
     let mut max_limit_violation: f64 = 0.0;
     let mut saturated_steps = 0;
     let mut sq_joint_err = 0.0;
@@ -291,6 +295,7 @@ pub fn record_with_model(
             .sum::<f64>();
         sq_err += e * e;
         max_error = max_error.max(e);
+        tracking_errors.push(e);
         max_limit_violation = max_limit_violation.max(chain.limit_violation(&q));
 
         let start = data.len();
@@ -331,6 +336,7 @@ pub fn record_with_model(
         rows,
         rmse,
         max_error,
+        tracking_errors,
         max_limit_violation,
         saturated_steps,
         joint_rmse,
@@ -386,6 +392,25 @@ mod tests {
         let rec = trefoil_case(&chain, &wam_start_posture(), WAM_CONTROL_HZ, true);
         assert_tracks_within_limits(&chain, &rec);
         assert_eq!(rec.rows, 4500);
+    }
+
+    #[test]
+    fn the_per_row_tracking_errors_are_what_rmse_and_max_error_summarize() {
+        let chain = wam();
+        let q0 = wam_start_posture();
+        let tr = wam_trefoil(&chain, &q0).unwrap();
+        let rec = record(
+            &chain,
+            &Task::Trefoil(tr),
+            &RecordConfig::new(2.0, WAM_CONTROL_HZ, q0),
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(rec.tracking_errors.len(), rec.rows);
+        let ms = rec.tracking_errors.iter().map(|e| e * e).sum::<f64>() / rec.rows as f64;
+        assert!((ms.sqrt() - rec.rmse).abs() <= 1e-15 * rec.rmse.max(1e-300) * 10.0);
+        let max = rec.tracking_errors.iter().copied().fold(0.0, f64::max);
+        assert_eq!(max, rec.max_error);
     }
 
     #[test]

@@ -160,12 +160,15 @@ pub struct FigureTransfer {
     pub followed_steps: u64,
 }
 
-/// The condition names of III-C, in the order the report lists them.
-pub const CONDITION_NAMES: [&str; 5] = [
+/// The condition names of III-C, in the order the report lists them: the paper's four, the
+/// two of guarded transfer, and the analytic controller.
+pub const CONDITION_NAMES: [&str; 7] = [
     "no_transfer_stopped",
     "no_transfer_continued",
     "transfer_stopped",
     "transfer_continued",
+    "guarded_transfer_stopped",
+    "guarded_transfer_continued",
     "analytic",
 ];
 
@@ -174,10 +177,29 @@ pub const CONDITION_NAMES: [&str; 5] = [
 pub struct TrackingSpeedup {
     /// Seconds of quasi-random motion before the model is used (3 in the paper).
     pub burn_in_s: f64,
-    /// One entry per condition ([`CONDITION_NAMES`]).
+    /// Where the eight is and what the burn-in alone knows of it.
+    pub setup: TrackingSetup,
+    /// The tracking limit the verdicts use, m: `max(TRACK_FACTOR × analytic RMSE,
+    /// TRACK_FLOOR_M)` on the paper's eight.
+    pub tracking_limit_m: f64,
+    /// One entry per condition ([`CONDITION_NAMES`]), on the paper's eight after the paper's
+    /// burn-in: the grid's cells at that burn-in and placement, plus the analytic controller.
     pub conditions: Vec<Condition>,
-    /// Tracking error against burn-in length, with and without transfer.
-    pub learning_curve: Vec<CurvePoint>,
+    /// The transfer map: every burn-in × placement × transfer × learning cell.
+    pub grid: Vec<GridCell>,
+    /// The analytic controller on each placement's eight (the reference of its cells).
+    #[serde(default)]
+    pub analytic: Vec<PlacementAnalytic>,
+    /// Each transfer that was made: its alignment, its sign choice and the training's
+    /// weighting of the transferred rows.
+    #[serde(default)]
+    pub transfers: Vec<TransferReport>,
+    /// Online learning while tracking the paper's eight after the paper's burn-in: the
+    /// tracking error over a sliding window against seconds of online learning.
+    pub online_curve: Vec<OnlinePoint>,
+    /// Per transfer kind: when its online curve first stays under the tracking limit.
+    #[serde(default)]
+    pub online_settle: Vec<OnlineSettle>,
 }
 
 impl TrackingSpeedup {
@@ -187,7 +209,103 @@ impl TrackingSpeedup {
     }
 }
 
-/// One III-C condition.
+/// III-C's setup as run: the eight the paper describes and the burn-in before it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrackingSetup {
+    /// Centre of the paper's eight, m (base frame): the trefoil's start point.
+    pub eight_center_m: [f64; 3],
+    /// Amplitude A of the paper's eight (half its width along its first axis), m.
+    pub eight_size_m: f64,
+    /// The eight's plane, by its two axes (e.g. "x-y").
+    pub eight_plane: String,
+    /// Period of one loop, s, and the seconds tracked per run (ramp-in plus loops).
+    pub eight_period_s: f64,
+    pub eight_tracked_s: f64,
+    /// Where the burn-in starts, in words, and that posture (rad).
+    pub burn_in_start: String,
+    pub burn_in_start_posture_rad: Vec<f64>,
+    /// The burn-in-only model's own end-effector error on the paper eight's postures, m:
+    /// how much the burn-in alone knows about the eight.
+    pub burn_in_model_rmse_on_eight_m: f64,
+    /// Per burn-in length: how far the end effector went from the start point, m.
+    #[serde(default)]
+    pub burn_in_reach_m: Vec<(f64, f64)>,
+    /// The eights of the transfer map, by name.
+    #[serde(default)]
+    pub placements: Vec<PlacementInfo>,
+}
+
+/// One eight of the transfer map.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlacementInfo {
+    pub name: String,
+    /// Amplitude A, m, and as a multiple of the paper's eight.
+    pub amplitude_m: f64,
+    pub of_paper: f64,
+    pub centre_m: [f64; 3],
+}
+
+/// The analytic controller on one placement's eight.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlacementAnalytic {
+    pub placement: String,
+    pub rmse_m: f64,
+    pub max_error_m: f64,
+}
+
+/// One cell of the transfer map.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GridCell {
+    pub burn_in_s: f64,
+    pub placement: String,
+    /// "none", "plain" or "guarded".
+    pub transfer: String,
+    /// "stopped" or "continued".
+    pub learning: String,
+    pub rmse_m: f64,
+    pub max_error_m: f64,
+    /// With learning stopped: the served model's own end-effector error on this eight's
+    /// postures (the analytic run's), m.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_rmse_m: Option<f64>,
+}
+
+/// One transfer of III-C: the rough alignment that made it and how training weighed it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TransferReport {
+    pub burn_in_s: f64,
+    /// "plain" or "guarded".
+    pub transfer: String,
+    pub alignment_id: String,
+    /// The sign policy of the rough alignment and the signs it chose.
+    pub sign_policy: String,
+    pub signs: Vec<f64>,
+    /// Sign search only: its criterion, the chosen pattern's score, the runner-up's score and
+    /// the relative margin between them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sign_search: Option<SignSearchReport>,
+    /// The transferred rows' end-effector error against the WAM's true kinematics at their
+    /// joint positions, m (RMS): a diagnostic only the simulator can compute.
+    pub rows_fk_rmse_m: f64,
+    pub rows: u64,
+    /// The trained model's noise variance for the arm's own rows and for the transferred
+    /// rows (standardized units), and how many transferred rows training kept.
+    pub own_noise_variance: f64,
+    pub transferred_noise_variance: f64,
+    pub transferred_rows_kept: u64,
+    pub transferred_rows_filtered: u64,
+}
+
+/// What the sign search of a rough alignment reported.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SignSearchReport {
+    pub criterion: String,
+    pub score: f64,
+    pub runner_up_score: f64,
+    pub margin_relative: f64,
+}
+
+/// One condition of III-C (on the paper's eight, after the paper's burn-in).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Condition {
     /// One of [`CONDITION_NAMES`].
@@ -206,15 +324,27 @@ pub struct Condition {
     pub model_rmse_m: Option<f64>,
 }
 
-/// One point of the learning curve.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct CurvePoint {
-    /// Seconds of quasi-random burn-in.
-    pub burn_in_s: f64,
-    /// Whether transferred samples were added after the burn-in.
-    pub transfer: bool,
-    /// Tracking error of the figure eight afterwards, m.
+/// One point of the online curve.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OnlinePoint {
+    /// Seconds of online learning at the end of the window, counting the burn-in.
+    pub t_s: f64,
+    /// "none", "plain" or "guarded".
+    pub transfer: String,
+    /// RMS tracking error over the window that ends at `t_s`, m.
     pub rmse_m: f64,
+}
+
+/// When an online curve first stays under the tracking limit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OnlineSettle {
+    pub transfer: String,
+    /// The first `t_s` from which every later window is at or under the limit; `None` if the
+    /// last window is above it.
+    pub settled_s: Option<f64>,
+    /// The last window's RMSE, m, and where the curve ends, s.
+    pub final_rmse_m: f64,
+    pub ends_s: f64,
 }
 
 impl Summary {
@@ -279,9 +409,30 @@ impl Summary {
                     num(&|| p("learn_p99_us"), v)?;
                 }
             }
-            for (i, c) in ts.learning_curve.iter().enumerate() {
-                let p = |field: &str| format!("tracking_speedup.learning_curve[{i}].{field}");
-                num(&|| p("burn_in_s"), c.burn_in_s)?;
+            num(
+                &|| "tracking_speedup.tracking_limit_m".into(),
+                ts.tracking_limit_m,
+            )?;
+            num(
+                &|| "tracking_speedup.setup.burn_in_model_rmse_on_eight_m".into(),
+                ts.setup.burn_in_model_rmse_on_eight_m,
+            )?;
+            for (i, c) in ts.grid.iter().enumerate() {
+                let p = |field: &str| format!("tracking_speedup.grid[{i}].{field}");
+                num(&|| p("rmse_m"), c.rmse_m)?;
+                num(&|| p("max_error_m"), c.max_error_m)?;
+            }
+            for (i, c) in ts.transfers.iter().enumerate() {
+                let p = |field: &str| format!("tracking_speedup.transfers[{i}].{field}");
+                num(&|| p("rows_fk_rmse_m"), c.rows_fk_rmse_m)?;
+                num(
+                    &|| p("transferred_noise_variance"),
+                    c.transferred_noise_variance,
+                )?;
+            }
+            for (i, c) in ts.online_curve.iter().enumerate() {
+                let p = |field: &str| format!("tracking_speedup.online_curve[{i}].{field}");
+                num(&|| p("t_s"), c.t_s)?;
                 num(&|| p("rmse_m"), c.rmse_m)?;
             }
         }
@@ -330,6 +481,7 @@ pub struct FigureTraces {
 }
 
 /// III-C plot data: the desired eight and each condition's achieved path (base frame, m).
+/// The transfer map and the online curve are drawn from the summary itself.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct TrackingTraces {
     pub desired: Vec<[f64; 3]>,

@@ -25,7 +25,7 @@ pub const KIND_NAMES: [&str; 5] = [
 ];
 
 /// The experiments a job can run, by the names `mantra sim experiment` takes.
-pub const EXPERIMENT_NAMES: [&str; 3] = ["inverse-dynamics", "figure-transfer", "tracking-speedup"];
+pub use crate::sim::experiments::EXPERIMENT_NAMES;
 
 /// The kind's name, or INVALID_ARGUMENT `kind` when the spec has none.
 pub fn kind_name(spec: &proto::JobSpec) -> Result<&'static str, Error> {
@@ -51,19 +51,17 @@ pub struct JobOutput {
     pub result_json: Option<String>,
 }
 
-fn experiment_of(job: &proto::ExperimentJob) -> Result<Experiment, Error> {
-    match job.experiment.as_str() {
-        "inverse-dynamics" => Ok(Experiment::InverseDynamics),
-        "figure-transfer" => Ok(Experiment::FigureTransfer),
-        "tracking-speedup" => Ok(Experiment::TrackingSpeedup),
-        other => Err(Error::invalid(
+fn experiment_of(job: &proto::ExperimentJob) -> Result<(Experiment, ExperimentConfig), Error> {
+    experiments::by_name(&job.experiment, job.quick).ok_or_else(|| {
+        Error::invalid(
             "experiment",
             format!(
-                "unknown experiment '{other}'; choose {}",
+                "unknown experiment '{}'; choose {}",
+                job.experiment,
                 EXPERIMENT_NAMES.join(", ")
             ),
-        )),
-    }
+        )
+    })
 }
 
 fn check_transform(req: &proto::TransformRequest) -> Result<(), Error> {
@@ -231,12 +229,7 @@ async fn experiment(
     job: &proto::ExperimentJob,
     work: Work,
 ) -> Result<JobOutput, Status> {
-    let which = experiment_of(job)?;
-    let cfg = if job.quick {
-        ExperimentConfig::quick()
-    } else {
-        ExperimentConfig::full()
-    };
+    let (which, cfg) = experiment_of(job)?;
     // As the job's tenant, whatever the public listener's address, TLS and tokens.
     let client = Client::new(hub.connector.connect(&caller.tenant).await?);
     let input = experiments::run_with(&client, &cfg, &[which], work)

@@ -15,7 +15,8 @@ mod render;
 mod tests;
 
 pub use claims::{
-    Claim, SweepShape, Verdict, discussion, paper, sweep_shape, thresholds, track_limit,
+    Claim, SweepShape, Verdict, discussion, guard_bound, paper, sweep_shape, thresholds,
+    track_limit,
 };
 pub use render::summary_table;
 

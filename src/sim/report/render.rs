@@ -1,10 +1,10 @@
 //! Rendering: the summary table `mantra demo` prints and the text of `report.md`. The verdicts
 //! come from [`super::claims`]; nothing here decides one.
 
-use super::claims::{discussion, sweep_shape};
-use super::format::{fixed_width, max_of, md_table, num};
+use super::claims::{discussion, guard_bound, sweep_shape, thresholds};
+use super::format::{fixed_width, max_of, md_table, num, pct};
 use crate::sim::plots::{self, Rendered};
-use crate::sim::summary::{FitMethod, Summary};
+use crate::sim::summary::{FitMethod, GridCell, Summary, TrackingSpeedup};
 use std::fmt::Write as _;
 
 /// The compact fixed-width table of the key numbers (printed by `mantra demo`).
@@ -111,6 +111,44 @@ pub fn summary_table(summary: &Summary) -> String {
                 },
             );
         }
+        let settle = |t: &str| {
+            ts.online_settle
+                .iter()
+                .find(|s| s.transfer == t)
+                .map(|s| match s.settled_s {
+                    Some(v) => format!("{} s", num(v)),
+                    None => format!("not by {} s", num(s.ends_s)),
+                })
+                .unwrap_or_else(|| "—".into())
+        };
+        row(
+            "III-C",
+            "online: within limit from (none/plain/guarded)".into(),
+            format!(
+                "{} / {} / {}",
+                settle("none"),
+                settle("plain"),
+                settle("guarded")
+            ),
+            "20–240 s / 3 s",
+        );
+        let guarded = guarded_cells(ts);
+        if !guarded.is_empty() {
+            let within = guarded
+                .iter()
+                .filter(|(_, g, n)| *g <= guard_bound(*n))
+                .count();
+            let better = guarded
+                .iter()
+                .filter(|(_, g, n)| *n >= thresholds::HELP_FACTOR * *g)
+                .count();
+            row(
+                "III-C",
+                "map: guarded within bound / 2x better".into(),
+                format!("{within} / {better} of {}", guarded.len()),
+                "",
+            );
+        }
     }
     let claims = discussion(summary);
     for c in &claims {
@@ -175,17 +213,32 @@ pub(super) fn report_markdown(summary: &Summary, rendered: &[Rendered]) -> Strin
         );
     }
     if let Some(ts) = &summary.tracking_speedup {
+        let st = &ts.setup;
         let _ = writeln!(
             o,
-            "- **III-C, speeding up tracking-control learning.** The WAM's forward kinematics \
-             is learned online by a sparse GP during {} s of quasi-random motion. Rough \
-             alignment between the Master's trefoil data and those {} s yields transferred \
-             samples that train the GP further; the GP-based task-space controller then \
-             tracks a figure eight, with learning stopped or continued, with and without \
-             transfer, and beside the analytic controller. A learning curve repeats this for \
-             several burn-in lengths.",
+            "- **III-C, speeding up tracking-control learning.** The WAM (4 joints) makes {} s \
+             of quasi-random motion from {}; a sparse GP learns its forward kinematics from \
+             those rows. Rough alignment between the Master's trefoil data and those {} s \
+             yields transferred samples that train the GP further; the GP-based task-space \
+             controller then tracks the paper's figure eight: centred at the trefoil's start \
+             point ({} m), in the {} plane, amplitude {} m (the largest inside the trefoil's \
+             bounding box), period {} s, {} s tracked, with learning stopped or continued. \
+             *Plain* transfer is the paper's (skewness signs, the transferred rows weighted like \
+             the arm's own); *guarded* transfer chooses the signs from the data (consistency \
+             with a model of the burn-in) and gives the transferred rows a noise of their own, \
+             fitted by the marginal likelihood. The burn-in-only model's own error on the \
+             eight's postures is {} m. A transfer map repeats every condition over burn-in \
+             lengths and eights of other sizes, and an online curve follows learning while \
+             tracking.",
             num(ts.burn_in_s),
-            num(ts.burn_in_s)
+            st.burn_in_start,
+            num(ts.burn_in_s),
+            st.eight_center_m.map(num).join(", "),
+            st.eight_plane,
+            num(st.eight_size_m),
+            num(st.eight_period_s),
+            num(st.eight_tracked_s),
+            num(st.burn_in_model_rmse_on_eight_m)
         );
     }
     o.push_str("\n## Results\n\n");
@@ -298,46 +351,7 @@ pub(super) fn report_markdown(summary: &Summary, rendered: &[Rendered]) -> Strin
         );
     }
     if let Some(ts) = &summary.tracking_speedup {
-        o.push_str("### III-C: speeding up tracking-control learning\n\n");
-        let rows: Vec<Vec<String>> = ts
-            .conditions
-            .iter()
-            .map(|c| {
-                vec![
-                    c.name.clone(),
-                    num(c.rmse_m),
-                    num(c.max_error_m),
-                    c.learn_p99_us.map(num).unwrap_or_else(|| "—".into()),
-                ]
-            })
-            .collect();
-        o.push_str(&md_table(
-            &["condition", "RMSE (m)", "max error (m)", "Learn p99 (µs)"],
-            &rows,
-        ));
-        o.push('\n');
-        if !ts.learning_curve.is_empty() {
-            let mut pts = ts.learning_curve.clone();
-            pts.sort_by(|a, b| {
-                a.burn_in_s
-                    .total_cmp(&b.burn_in_s)
-                    .then(a.transfer.cmp(&b.transfer))
-            });
-            let rows: Vec<Vec<String>> = pts
-                .iter()
-                .map(|p| {
-                    vec![
-                        num(p.burn_in_s),
-                        if p.transfer { "yes" } else { "no" }.into(),
-                        num(p.rmse_m),
-                    ]
-                })
-                .collect();
-            o.push_str("Learning curve:\n\n");
-            o.push_str(&md_table(&["burn-in (s)", "transfer", "RMSE (m)"], &rows));
-            o.push('\n');
-            embed(&mut o, rendered, plots::LEARNING_CURVE);
-        }
+        tracking_section(&mut o, ts, rendered);
     }
     if rendered.iter().any(|r| r.file_name == plots::FIG6_EIGHTS) {
         o.push_str("### Figure eights (III-B and III-C)\n\n");
@@ -368,4 +382,203 @@ pub(super) fn report_markdown(summary: &Summary, rendered: &[Rendered]) -> Strin
         let _ = writeln!(o, "\nTotal: {} s.", num(total));
     }
     o
+}
+
+/// The guarded cells of the transfer map with their no-transfer counterparts:
+/// `(cell, guarded RMSE, none RMSE)`.
+fn guarded_cells(ts: &TrackingSpeedup) -> Vec<(&GridCell, f64, f64)> {
+    ts.grid
+        .iter()
+        .filter(|c| c.transfer == "guarded")
+        .filter_map(|g| {
+            ts.grid
+                .iter()
+                .find(|n| {
+                    n.transfer == "none"
+                        && n.burn_in_s == g.burn_in_s
+                        && n.placement == g.placement
+                        && n.learning == g.learning
+                })
+                .map(|n| (g, g.rmse_m, n.rmse_m))
+        })
+        .collect()
+}
+
+/// III-C's section of `report.md`: the conditions, the transfers, the transfer map and the
+/// online curve.
+fn tracking_section(o: &mut String, ts: &TrackingSpeedup, rendered: &[Rendered]) {
+    o.push_str("### III-C: speeding up tracking-control learning\n\n");
+    let rows: Vec<Vec<String>> = ts
+        .conditions
+        .iter()
+        .map(|c| {
+            vec![
+                c.name.clone(),
+                num(c.rmse_m),
+                num(c.max_error_m),
+                c.model_rmse_m.map(num).unwrap_or_else(|| "—".into()),
+                c.learn_p99_us.map(num).unwrap_or_else(|| "—".into()),
+            ]
+        })
+        .collect();
+    o.push_str(&md_table(
+        &[
+            "condition",
+            "RMSE (m)",
+            "max error (m)",
+            "model's own error on the eight (m)",
+            "Learn p99 (µs)",
+        ],
+        &rows,
+    ));
+    let _ = writeln!(
+        o,
+        "\nTracking limit of the verdicts: {} m. Burn-in reach (largest end-effector distance \
+         from the start point): {}.\n",
+        num(ts.tracking_limit_m),
+        ts.setup
+            .burn_in_reach_m
+            .iter()
+            .map(|(b, r)| format!("{} m after {} s", num(*r), num(*b)))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    if !ts.transfers.is_empty() {
+        o.push_str("The transfers (rough alignment, J = 7, Master-5 trefoil → WAM-4 burn-in):\n\n");
+        let rows: Vec<Vec<String>> = ts
+            .transfers
+            .iter()
+            .map(|t| {
+                vec![
+                    num(t.burn_in_s),
+                    t.transfer.clone(),
+                    t.sign_policy.clone(),
+                    t.sign_search
+                        .as_ref()
+                        .map(|s| {
+                            format!(
+                                "{}: {} (runner-up {}, margin {})",
+                                s.criterion,
+                                num(s.score),
+                                num(s.runner_up_score),
+                                pct(s.margin_relative)
+                            )
+                        })
+                        .unwrap_or_else(|| "—".into()),
+                    num(t.rows_fk_rmse_m),
+                    format!(
+                        "{} / {}",
+                        num(t.own_noise_variance),
+                        num(t.transferred_noise_variance)
+                    ),
+                    format!(
+                        "{} / {}",
+                        t.transferred_rows_kept, t.transferred_rows_filtered
+                    ),
+                ]
+            })
+            .collect();
+        o.push_str(&md_table(
+            &[
+                "burn-in (s)",
+                "transfer",
+                "signs",
+                "sign search",
+                "rows' error vs true kinematics (m)",
+                "noise own / transferred (std.)",
+                "rows kept / filtered",
+            ],
+            &rows,
+        ));
+        o.push('\n');
+    }
+    if !ts.grid.is_empty() {
+        o.push_str(
+            "The transfer map (tracking RMSE, m; guarded cells marked * exceed the bound \
+             max(1.25 × none, none + 1 mm)):\n\n",
+        );
+        let mut keys: Vec<(f64, String)> = Vec::new();
+        for c in &ts.grid {
+            let k = (c.burn_in_s, c.placement.clone());
+            if !keys.contains(&k) {
+                keys.push(k);
+            }
+        }
+        let get = |b: f64, p: &str, t: &str, l: &str| {
+            ts.grid
+                .iter()
+                .find(|c| {
+                    c.burn_in_s == b && c.placement == p && c.transfer == t && c.learning == l
+                })
+                .map(|c| c.rmse_m)
+        };
+        let rows: Vec<Vec<String>> = keys
+            .iter()
+            .map(|(b, p)| {
+                let mut r = vec![num(*b), p.clone()];
+                for l in ["stopped", "continued"] {
+                    let none = get(*b, p, "none", l);
+                    for t in ["none", "plain", "guarded"] {
+                        let v = get(*b, p, t, l);
+                        let mark = match (t, v, none) {
+                            ("guarded", Some(g), Some(n)) if g > guard_bound(n) => "*",
+                            _ => "",
+                        };
+                        r.push(v.map(|v| format!("{}{mark}", num(v))).unwrap_or_default());
+                    }
+                }
+                r
+            })
+            .collect();
+        o.push_str(&md_table(
+            &[
+                "burn-in (s)",
+                "eight",
+                "none, stopped",
+                "plain, stopped",
+                "guarded, stopped",
+                "none, continued",
+                "plain, continued",
+                "guarded, continued",
+            ],
+            &rows,
+        ));
+        o.push('\n');
+        let places: Vec<String> = ts
+            .setup
+            .placements
+            .iter()
+            .map(|p| format!("{} (A = {} m)", p.name, num(p.amplitude_m)))
+            .collect();
+        let _ = writeln!(o, "Eights: {}.\n", places.join(", "));
+        embed(o, rendered, plots::TRANSFER_MAP);
+    }
+    if !ts.online_settle.is_empty() {
+        o.push_str("The online curve (learning continued while tracking the paper's eight):\n\n");
+        let rows: Vec<Vec<String>> = ts
+            .online_settle
+            .iter()
+            .map(|s| {
+                vec![
+                    s.transfer.clone(),
+                    s.settled_s
+                        .map(num)
+                        .unwrap_or_else(|| "not within the limit at the end".into()),
+                    num(s.final_rmse_m),
+                    num(s.ends_s),
+                ]
+            })
+            .collect();
+        o.push_str(&md_table(
+            &[
+                "transfer",
+                "within the limit from (s of learning)",
+                "last loop's RMSE (m)",
+                "curve ends (s)",
+            ],
+            &rows,
+        ));
+        o.push('\n');
+        embed(o, rendered, plots::ONLINE_CURVE);
+    }
 }

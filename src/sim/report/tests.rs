@@ -4,9 +4,9 @@ use super::format::num;
 use super::*;
 use crate::sim::plots;
 use crate::sim::summary::{
-    CONDITION_NAMES, Condition, CurvePoint, FigureTraces, FigureTransfer, FitMethod, IdFit,
-    IdTraces, InverseDynamics, PathError, Summary, Sweep, SweepPoint, Traces, TrackingSpeedup,
-    TrackingTraces,
+    CONDITION_NAMES, Condition, FigureTraces, FigureTransfer, FitMethod, GridCell, IdFit, IdTraces,
+    InverseDynamics, OnlinePoint, OnlineSettle, PathError, Summary, Sweep, SweepPoint, Traces,
+    TrackingSetup, TrackingSpeedup, TrackingTraces,
 };
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -99,34 +99,94 @@ fn summary() -> Summary {
             saturated_steps: 0,
             followed_steps: 0,
         }),
-        tracking_speedup: Some(TrackingSpeedup {
-            burn_in_s: 3.0,
-            conditions: vec![
-                condition("no_transfer_stopped", 0.2),
-                condition("no_transfer_continued", 0.12),
-                condition("transfer_stopped", 0.03),
-                condition("transfer_continued", 0.006),
-                condition("analytic", 0.002),
-            ],
-            learning_curve: [1.0, 3.0, 10.0, 30.0, 60.0]
-                .iter()
-                .flat_map(|&b| {
-                    [
-                        CurvePoint {
-                            burn_in_s: b,
-                            transfer: false,
-                            rmse_m: 0.25 / b,
-                        },
-                        CurvePoint {
-                            burn_in_s: b,
-                            transfer: true,
-                            rmse_m: 0.02 / b,
-                        },
-                    ]
-                })
-                .collect(),
-        }),
+        tracking_speedup: Some(tracking()),
         timings_s,
+    }
+}
+
+/// III-C in the paper's picture (made up): the burn-in alone fails, plain and guarded
+/// transfer track, guarded is never materially worse, and transfer speeds learning up.
+fn tracking() -> TrackingSpeedup {
+    let mut grid = Vec::new();
+    for b in [1.0, 3.0, 10.0] {
+        for place in ["small", "paper", "large"] {
+            for (learning, scale) in [("stopped", 1.0), ("continued", 0.1)] {
+                for (transfer, rmse) in [("none", 0.2), ("plain", 0.03), ("guarded", 0.02)] {
+                    grid.push(GridCell {
+                        burn_in_s: b,
+                        placement: place.into(),
+                        transfer: transfer.into(),
+                        learning: learning.into(),
+                        rmse_m: rmse * scale,
+                        max_error_m: 2.0 * rmse * scale,
+                        model_rmse_m: None,
+                    });
+                }
+            }
+        }
+    }
+    let cell = |t: &str, l: &str| {
+        grid.iter()
+            .find(|c| {
+                c.burn_in_s == 3.0 && c.placement == "paper" && c.transfer == t && c.learning == l
+            })
+            .unwrap()
+            .rmse_m
+    };
+    let conditions = vec![
+        condition("no_transfer_stopped", cell("none", "stopped")),
+        condition("no_transfer_continued", cell("none", "continued")),
+        condition("transfer_stopped", cell("plain", "stopped")),
+        condition("transfer_continued", 0.006),
+        condition("guarded_transfer_stopped", cell("guarded", "stopped")),
+        condition("guarded_transfer_continued", cell("guarded", "continued")),
+        condition("analytic", 0.002),
+    ];
+    let settle = |transfer: &str, at: Option<f64>| OnlineSettle {
+        transfer: transfer.into(),
+        settled_s: at,
+        final_rmse_m: 0.003,
+        ends_s: 243.0,
+    };
+    TrackingSpeedup {
+        burn_in_s: 3.0,
+        setup: TrackingSetup {
+            eight_center_m: [0.39, 0.0, 0.4],
+            eight_size_m: 0.12,
+            eight_plane: "x-y".into(),
+            eight_period_s: 8.0,
+            eight_tracked_s: 17.0,
+            burn_in_start: "the trefoil's initial posture".into(),
+            burn_in_start_posture_rad: vec![0.0, 0.1, 0.0, 1.9],
+            burn_in_model_rmse_on_eight_m: 0.05,
+            burn_in_reach_m: vec![(3.0, 0.19)],
+            placements: Vec::new(),
+        },
+        tracking_limit_m: 0.01,
+        conditions,
+        grid,
+        analytic: Vec::new(),
+        transfers: Vec::new(),
+        online_curve: (0..120)
+            .flat_map(|k| {
+                let t = 11.0 + k as f64;
+                [
+                    ("none", 0.25 / (t / 30.0)),
+                    ("plain", 0.02 / (t / 5.0)),
+                    ("guarded", 0.01 / (t / 5.0)),
+                ]
+                .map(|(n, r)| OnlinePoint {
+                    t_s: t,
+                    transfer: n.into(),
+                    rmse_m: r,
+                })
+            })
+            .collect(),
+        online_settle: vec![
+            settle("none", Some(60.0)),
+            settle("plain", Some(11.0)),
+            settle("guarded", Some(11.0)),
+        ],
     }
 }
 
@@ -193,7 +253,7 @@ fn input() -> ReportInput {
             .iter()
             .enumerate()
             .map(|(i, name)| {
-                let spread = [0.5, 0.2, 0.03, 0.005, 0.002][i];
+                let spread = [0.5, 0.2, 0.03, 0.005, 0.02, 0.002, 0.002][i];
                 (
                     name.to_string(),
                     eight(1500, [0.5, 0.1, 0.9], 1.0, &mut rng, spread),
@@ -261,7 +321,8 @@ fn a_full_report_writes_every_file_and_the_summary_parses_back_equal() {
         plots::FIG4_ROUGH,
         plots::FIG5_SWEEP,
         plots::FIG6_EIGHTS,
-        plots::LEARNING_CURVE,
+        plots::TRANSFER_MAP,
+        plots::ONLINE_CURVE,
     ] {
         assert!(
             names.iter().any(|n| n == expected),
@@ -295,7 +356,8 @@ fn a_full_report_writes_every_file_and_the_summary_parses_back_equal() {
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert_eq!(v["inverse_dynamics"]["fits"][0]["method"], "direct");
     assert_eq!(v["inverse_dynamics"]["sweep"]["points"][3]["latent_dim"], 3);
-    let analytic = v["tracking_speedup"]["conditions"][4].as_object().unwrap();
+    let analytic = v["tracking_speedup"]["conditions"][6].as_object().unwrap();
+    assert_eq!(analytic["name"], "analytic");
     assert!(
         analytic["learn_p99_us"].is_null(),
         "explicit null, not omitted"
@@ -313,7 +375,7 @@ fn the_report_embeds_every_plot_it_wrote_and_states_each_verdict() {
         .iter()
         .filter(|p| p.extension().is_some_and(|e| e == "png"))
         .collect();
-    assert_eq!(pngs.len(), 7);
+    assert_eq!(pngs.len(), 8);
     for p in pngs {
         let name = p.file_name().unwrap().to_string_lossy();
         assert!(md.contains(&format!("]({name})")), "{name} not embedded");
@@ -332,10 +394,12 @@ fn the_papers_picture_in_numbers_agrees_claim_by_claim() {
         .iter()
         .map(|c| (c.number, c.verdict))
         .collect();
-    // Claim 5: without transfer the synthetic curve first tracks at 30 s (0.25/30 m).
+    // Claim 5: without transfer the synthetic curve settles at 60 s.
     assert_eq!(
         verdicts,
-        (1..=6).map(|n| (n, Verdict::Agrees)).collect::<Vec<_>>(),
+        [1, 2, 3, 4, 5, 6, 7, 8]
+            .map(|n| (n, Verdict::Agrees))
+            .to_vec(),
         "{:#?}",
         discussion(&s)
     );
@@ -343,21 +407,30 @@ fn the_papers_picture_in_numbers_agrees_claim_by_claim() {
 }
 
 #[test]
-fn a_poor_direct_mse_flips_claim_one_and_the_sweep_says_why() {
+fn claim_one_is_judged_in_the_papers_raw_measure_and_the_sweep_says_why_it_fails() {
     let mut s = summary();
-    id(&mut s).fits[0].mse_standardized = 0.03;
-    assert_eq!(verdict(&s, 1), Verdict::Partly);
+    // A standardized MSE far above 1 % does not decide: the paper's measure is raw.
     id(&mut s).fits[0].mse_standardized = 0.4;
+    assert_eq!(verdict(&s, 1), Verdict::Agrees);
+    let c = claim(&s, 1);
+    assert!(
+        c.ours.contains("raw MSE 1e-3") && c.ours.contains("standardized MSE 0.4"),
+        "{}",
+        c.ours
+    );
+    id(&mut s).fits[0].mse_raw = 5e-3;
+    assert_eq!(verdict(&s, 1), Verdict::Partly);
+    id(&mut s).fits[0].mse_raw = 0.05;
     let c = claim(&s, 1);
     assert_eq!(c.verdict, Verdict::DoesNotAgree);
-    // The held-out sweep is fine at this J (3.7e-4): J is not the cause.
-    assert!(c.reason.unwrap().contains("not a matter of J"));
+    // The held-out sweep is fine at this J: the reason does not blame J.
+    assert!(c.reason.unwrap().contains("not determined"));
     // At J = 5 the sweep is still at 0.11 and reaches 1e-4 at J = 21: J is too small.
     id(&mut s).fits[0].latent_dim = 5;
     let c = claim(&s, 1);
     assert_eq!(c.verdict, Verdict::DoesNotAgree);
     assert!(c.reason.unwrap().contains("J = 5 is too small"));
-    // If no J reaches the threshold, the reason says so.
+    // If no J explains 99 %, the reason says so.
     for p in &mut id(&mut s).sweep.points {
         p.mse_standardized += 0.2;
     }
@@ -468,10 +541,11 @@ fn tracking_verdict_follows_the_conditions() {
     set(&mut s, "transfer_stopped", 0.2);
     set(&mut s, "transfer_continued", 0.12);
     assert_eq!(verdict(&s, 4), Verdict::DoesNotAgree);
-    // The analytic RMSE raises the limit: max(3 × 0.02, 0.01) = 0.06 m.
+    // The tracking limit the experiment stored is the one the verdict uses.
     let mut s = summary();
-    set(&mut s, "analytic", 0.02);
+    ts(&mut s).tracking_limit_m = 0.06;
     set(&mut s, "transfer_continued", 0.05);
+    set(&mut s, "no_transfer_continued", 0.07);
     assert_eq!(verdict(&s, 4), Verdict::Agrees);
     // A missing condition cannot be judged.
     ts(&mut s)
@@ -481,28 +555,107 @@ fn tracking_verdict_follows_the_conditions() {
 }
 
 #[test]
-fn learning_time_verdict_reads_the_curve_without_transfer() {
+fn learning_time_verdict_reads_when_the_online_curve_without_transfer_settles() {
     let mut s = summary();
-    let curve = |s: &mut Summary, pts: &[(f64, f64)]| {
-        ts(s).learning_curve = pts
-            .iter()
-            .map(|&(b, r)| CurvePoint {
-                burn_in_s: b,
-                transfer: false,
-                rmse_m: r,
-            })
-            .collect();
+    let none = |s: &mut Summary, settled: Option<f64>, ends: f64| {
+        let n = ts(s)
+            .online_settle
+            .iter_mut()
+            .find(|x| x.transfer == "none")
+            .unwrap();
+        n.settled_s = settled;
+        n.ends_s = ends;
     };
-    curve(&mut s, &[(3.0, 0.1), (10.0, 0.008)]);
+    none(&mut s, Some(11.0), 123.0);
     let c = claim(&s, 5);
     assert_eq!(c.verdict, Verdict::DoesNotAgree);
     assert!(c.reason.unwrap().contains("faster than the paper's 20 s"));
-    curve(&mut s, &[(3.0, 0.1), (10.0, 0.05)]);
+    none(&mut s, None, 123.0);
     assert_eq!(verdict(&s, 5), Verdict::NotDetermined);
-    curve(&mut s, &[(3.0, 0.1), (300.0, 0.05)]);
+    none(&mut s, None, 243.0);
     assert_eq!(verdict(&s, 5), Verdict::DoesNotAgree);
-    curve(&mut s, &[(3.0, 0.1), (120.0, 0.004)]);
+    none(&mut s, Some(300.0), 400.0);
+    assert_eq!(verdict(&s, 5), Verdict::DoesNotAgree);
+    none(&mut s, Some(120.0), 243.0);
     assert_eq!(verdict(&s, 5), Verdict::Agrees);
+    ts(&mut s).online_settle.clear();
+    assert_eq!(verdict(&s, 5), Verdict::NotDetermined);
+}
+
+#[test]
+fn guarded_verdict_holds_only_if_every_cell_is_within_the_bound() {
+    let mut s = summary();
+    assert_eq!(verdict(&s, 7), Verdict::Agrees);
+    // max(1.25 × none, none + 1 mm): with none at 2 mm the bound is 3 mm.
+    fn cell<'a>(s: &'a mut Summary, t: &str) -> &'a mut GridCell {
+        ts(s)
+            .grid
+            .iter_mut()
+            .find(|c| {
+                c.burn_in_s == 10.0
+                    && c.placement == "large"
+                    && c.learning == "continued"
+                    && c.transfer == t
+            })
+            .unwrap()
+    }
+    cell(&mut s, "none").rmse_m = 0.002;
+    cell(&mut s, "guarded").rmse_m = 0.0029;
+    assert_eq!(verdict(&s, 7), Verdict::Agrees);
+    cell(&mut s, "guarded").rmse_m = 0.0031;
+    let c = claim(&s, 7);
+    assert_eq!(c.verdict, Verdict::DoesNotAgree);
+    assert!(
+        c.reason
+            .unwrap()
+            .contains("burn-in 10 s, large eight, learning continued")
+    );
+    // Far above a millimetre the factor decides: 1.25 × 0.2 m.
+    let mut s = summary();
+    cell(&mut s, "none").rmse_m = 0.2;
+    cell(&mut s, "guarded").rmse_m = 0.249;
+    assert_eq!(verdict(&s, 7), Verdict::Agrees);
+    cell(&mut s, "guarded").rmse_m = 0.251;
+    assert_eq!(verdict(&s, 7), Verdict::DoesNotAgree);
+    // The III-C conditions count too.
+    let mut s = summary();
+    ts(&mut s)
+        .conditions
+        .iter_mut()
+        .find(|c| c.name == "guarded_transfer_stopped")
+        .unwrap()
+        .rmse_m = 0.9;
+    assert_eq!(verdict(&s, 7), Verdict::DoesNotAgree);
+    assert_eq!(guard_bound(0.002), 0.003);
+    assert_eq!(guard_bound(0.2), 0.25);
+}
+
+#[test]
+fn speed_up_verdict_compares_when_the_online_curves_settle() {
+    let mut s = summary();
+    assert_eq!(verdict(&s, 8), Verdict::Agrees);
+    let set = |s: &mut Summary, t: &str, at: Option<f64>| {
+        ts(s)
+            .online_settle
+            .iter_mut()
+            .find(|x| x.transfer == t)
+            .unwrap()
+            .settled_s = at;
+    };
+    // Plain settles at 40 s against none's 60 s: not twice as fast.
+    set(&mut s, "plain", Some(40.0));
+    assert_eq!(verdict(&s, 8), Verdict::Partly);
+    set(&mut s, "guarded", None);
+    assert_eq!(verdict(&s, 8), Verdict::DoesNotAgree);
+    // Without transfer the curve settles within the first loop: nothing to speed up.
+    set(&mut s, "none", Some(11.0));
+    let c = claim(&s, 8);
+    assert_eq!(c.verdict, Verdict::DoesNotAgree);
+    assert!(c.reason.unwrap().contains("first loop"));
+    // Transfer settles where none never does.
+    set(&mut s, "none", None);
+    set(&mut s, "plain", Some(100.0));
+    assert_eq!(verdict(&s, 8), Verdict::Agrees);
 }
 
 #[test]
@@ -599,9 +752,10 @@ fn an_experiment_run_alone_writes_only_its_own_key_and_plots() {
         names,
         [
             plots::FIG6_EIGHTS,
-            plots::LEARNING_CURVE,
+            plots::ONLINE_CURVE,
             REPORT_MD,
-            SUMMARY_JSON
+            SUMMARY_JSON,
+            plots::TRANSFER_MAP,
         ]
     );
     let mut on_disk: Vec<String> = std::fs::read_dir(dir.path())

@@ -108,10 +108,12 @@ pub(super) fn claim_direct_accurate(id: &InverseDynamics) -> Claim {
         paper::DIRECT_MSE
     );
     let rule = format!(
-        "agrees if the MSE in standardized units (the share of target variance left \
-         unexplained) is ≤ {}, partly if ≤ {}, otherwise does not agree",
-        th::DIRECT_ACCURATE_MSE,
-        th::DIRECT_PARTLY_MSE
+        "in the paper's own measure: agrees if the MSE in raw units (averaged over rows and \
+         target columns) is ≤ {:.0e} (the paper's footnote value), partly if ≤ {:.0e}, otherwise \
+         does not agree; the standardized MSE (the share of target variance left unexplained) \
+         is reported beside it",
+        th::DIRECT_ACCURATE_RAW_MSE,
+        th::DIRECT_PARTLY_RAW_MSE
     );
     let Some(fit) = claim1_fit(id) else {
         return Claim {
@@ -125,12 +127,13 @@ pub(super) fn claim_direct_accurate(id: &InverseDynamics) -> Claim {
             reason: None,
         };
     };
-    let mse = fit.mse_standardized;
+    let raw = fit.mse_raw;
     let mut ours = format!(
-        "direct at J = {}{}: MSE {} (standardized)",
+        "direct at J = {}{}: raw MSE {} (the paper's measure), standardized MSE {}",
         fit.latent_dim,
         if fit.auto { " (auto)" } else { "" },
-        num(mse)
+        num(raw),
+        num(fit.mse_standardized)
     );
     if let Some((j, v)) = max_of(&fit.rmse_q_rad) {
         let _ = write!(
@@ -143,9 +146,9 @@ pub(super) fn claim_direct_accurate(id: &InverseDynamics) -> Claim {
     if let Some((j, v)) = max_of(&fit.rmse_tau_nm) {
         let _ = write!(ours, "; worst torque RMSE {} N·m (joint {})", num(v), j + 1);
     }
-    let verdict = if mse <= th::DIRECT_ACCURATE_MSE {
+    let verdict = if raw <= th::DIRECT_ACCURATE_RAW_MSE {
         Verdict::Agrees
-    } else if mse <= th::DIRECT_PARTLY_MSE {
+    } else if raw <= th::DIRECT_PARTLY_RAW_MSE {
         Verdict::Partly
     } else {
         Verdict::DoesNotAgree
@@ -158,33 +161,23 @@ pub(super) fn claim_direct_accurate(id: &InverseDynamics) -> Claim {
         .map(|p| p.mse_standardized);
     let reason = (verdict != Verdict::Agrees).then(|| match (sweep_shape(&id.sweep), at_fit_j) {
         (Some(s), _) if s.best > th::DIRECT_ACCURATE_MSE => format!(
-            "even the best held-out MSE of the sweep is {} (at J = {}), so no choice of J \
-             reaches the threshold: on these data a linear map between the latent spaces \
-             leaves more than {} of the target variance unexplained",
+            "even the best held-out MSE of the sweep is {} standardized (at J = {}), so no \
+             choice of J explains more than {} of the target variance: on these data a linear \
+             map between the latent spaces leaves that much unexplained",
             num(s.best),
             s.best_j,
-            pct(th::DIRECT_ACCURATE_MSE)
+            pct(1.0 - s.best)
         ),
-        (Some(s), Some(m)) if m > th::DIRECT_ACCURATE_MSE && s.best_j > fit.latent_dim => {
-            format!(
-                "the sweep's held-out MSE is {} at J = {} but {} at J = {}, below the \
-                 threshold: J = {} is too small for these data",
-                num(m),
-                fit.latent_dim,
-                num(s.best),
-                s.best_j,
-                fit.latent_dim
-            )
-        }
-        (Some(_), Some(m)) => format!(
-            "the held-out sweep reaches {} at this same J = {}, so the fit's larger error is \
-             not a matter of J; the cause is not determined by these numbers",
+        (Some(s), Some(m)) if m > th::DIRECT_ACCURATE_MSE && s.best_j > fit.latent_dim => format!(
+            "the sweep's held-out MSE is {} at J = {} but {} at J = {}: J = {} is too small for \
+             these data",
             num(m),
+            fit.latent_dim,
+            num(s.best),
+            s.best_j,
             fit.latent_dim
         ),
-        _ => {
-            "the cause is not determined by these numbers (the sweep does not cover this J)".into()
-        }
+        _ => "the cause is not determined by these numbers".into(),
     });
     Claim {
         number: 1,
@@ -396,8 +389,8 @@ pub(super) fn claim_rough_mean_variance(id: &InverseDynamics) -> Claim {
     }
 }
 
-/// Claim 1's diagnostic: the raw MSE (the paper's measure) and the columns that dominate the
-/// standardized one; it explains the verdict when those columns barely move.
+/// Claim 1's diagnostic: the columns that dominate the standardized MSE, and why when they
+/// are columns that barely move (their spread is measurement noise no map can predict).
 pub(super) fn diagnostic_direct(summary: &Summary) -> Option<Diagnostic> {
     let fit = claim1_fit(summary.inverse_dynamics.as_ref()?)?;
     let (worst, worst_mse) = fit.worst_columns.first()?;
@@ -407,27 +400,28 @@ pub(super) fn diagnostic_direct(summary: &Summary) -> Option<Diagnostic> {
         .filter(|(_, m)| *m >= 0.5)
         .map(|(n, _)| n.as_str())
         .collect();
-    let measured = format!(
-        "raw MSE {} (the paper's measure); largest standardized column errors {}",
-        num(fit.mse_raw),
+    let mut measured = format!(
+        "largest standardized column errors {}",
         fit.worst_columns
             .iter()
             .map(|(n, m)| format!("{n} {}", num(*m)))
             .collect::<Vec<_>>()
             .join(", ")
     );
-    let explains = (*worst_mse >= 0.5 && fit.mse_raw <= 10.0 * paper::DIRECT_MSE).then(|| {
-        format!(
-            "in raw units the error ({}) is at the paper's level (about {:.0e}); the \
-             standardized MSE is dominated by columns such as {} (worst: {worst}, {}) \
-             whose error is at least half their whole spread: those joints barely \
-             move in this task, so their spread is measurement noise that no map can \
-             predict (the paper's footnote 2 notes such joints from the other side)",
-            num(fit.mse_raw),
-            paper::DIRECT_MSE,
+    if fit.mse_standardized > th::DIRECT_ACCURATE_MSE && *worst_mse >= 0.5 {
+        let _ = write!(
+            measured,
+            ": the standardized MSE ({}) is dominated by columns such as {} (worst: {worst}, \
+             {}) whose error is at least half their whole spread; those joints barely move in \
+             this task, so their spread is measurement noise that no map can predict (the \
+             paper's footnote 2 notes such joints from the other side)",
+            num(fit.mse_standardized),
             names.join(", "),
             num(*worst_mse)
-        )
-    });
-    Some(Diagnostic { measured, explains })
+        );
+    }
+    Some(Diagnostic {
+        measured,
+        explains: None,
+    })
 }

@@ -7,6 +7,7 @@ mod inverse_dynamics;
 mod tracking;
 
 pub use inverse_dynamics::{SweepShape, sweep_shape};
+pub use tracking::guard_bound;
 
 use super::super::summary::Summary;
 use std::fmt;
@@ -28,11 +29,16 @@ pub mod paper {
 
 /// The documented thresholds behind every verdict.
 pub mod thresholds {
-    /// Claim 1: direct transfer is accurate if its MSE (standardized units, i.e. the
-    /// fraction of target variance left unexplained) is at most this: 99% explained.
+    /// Claim 1, in the paper's own measure: direct transfer is accurate if its MSE in raw
+    /// units (rad², (rad/s)², …, N²m², averaged over rows and columns) is at most the paper's
+    /// footnote value, [`super::paper::DIRECT_MSE`].
+    pub const DIRECT_ACCURATE_RAW_MSE: f64 = super::paper::DIRECT_MSE;
+    /// Claim 1: "partly" within an order of magnitude of it.
+    pub const DIRECT_PARTLY_RAW_MSE: f64 = 10.0 * super::paper::DIRECT_MSE;
+    /// Claim 1's second measure, reported beside the verdict and explained when it is high:
+    /// the standardized MSE (the fraction of target variance left unexplained) at which 99%
+    /// is explained.
     pub const DIRECT_ACCURATE_MSE: f64 = 0.01;
-    /// Claim 1: "partly" up to this MSE (95% explained).
-    pub const DIRECT_PARTLY_MSE: f64 = 0.05;
     /// Claim 2: the curve is flat above a J if going further improves the held-out MSE by
     /// at most this fraction of the whole J = 0 → best improvement …
     pub const FLAT_GAIN: f64 = 0.05;
@@ -54,10 +60,16 @@ pub mod thresholds {
     /// Claims 4 and 5: a controller "tracks" the eight if its RMSE is at most
     /// `max(TRACK_FACTOR × analytic RMSE, TRACK_FLOOR_M)`.
     pub const TRACK_FACTOR: f64 = 3.0;
-    /// Claims 4 and 5: the floor of the tracking criterion, m (1/8 of the 8 cm amplitude).
+    /// Claims 4, 5 and 8: the floor of the tracking criterion, m (1 cm, fixed before the
+    /// eight's size was chosen from the paper's words: 1/12 of its 12 cm amplitude).
     pub const TRACK_FLOOR_M: f64 = 0.01;
-    /// Claim 4: transfer "helps" if the RMSE without it is at least this factor larger.
+    /// Claims 4, 7 and 8: transfer "helps" if the RMSE (or the learning time) without it is at
+    /// least this factor larger.
     pub const HELP_FACTOR: f64 = 2.0;
+    /// Claim 7: guarded transfer is "not materially worse" than no transfer in a cell if its
+    /// RMSE is at most `max(GUARD_FACTOR × none, none + GUARD_SLACK_M)` (the bound).
+    pub const GUARD_FACTOR: f64 = 1.25;
+    pub const GUARD_SLACK_M: f64 = 0.001;
     /// Claim 6: the transferred eight agrees with a desired eight within this RMSE, m.
     pub const FIGURE_AGREES_M: f64 = 0.01;
     /// Claim 6: "partly" within this RMSE, m.
@@ -98,7 +110,7 @@ impl fmt::Display for Verdict {
 /// One claim of the paper against our numbers.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Claim {
-    /// 1–6, as in the report.
+    /// 1–8, as in the report.
     pub number: u8,
     pub title: &'static str,
     /// A few words for the summary table.
@@ -115,7 +127,7 @@ pub struct Claim {
     pub reason: Option<String>,
 }
 
-/// Claims 1–6 for the experiments the summary holds, in order.
+/// Claims 1–8 for the experiments the summary holds, in the order of the experiments.
 pub fn discussion(summary: &Summary) -> Vec<Claim> {
     let mut claims = Vec::new();
     if let Some(id) = &summary.inverse_dynamics {
@@ -129,6 +141,10 @@ pub fn discussion(summary: &Summary) -> Vec<Claim> {
     }
     if let Some(ft) = &summary.figure_transfer {
         claims.push(figure::claim_figure_transfer(ft));
+    }
+    if let Some(ts) = &summary.tracking_speedup {
+        claims.push(tracking::claim_guarded_never_worse(ts));
+        claims.push(tracking::claim_transfer_speeds_learning(ts));
     }
     for claim in &mut claims {
         if let Some(note) = diagnostic(summary, claim.number) {

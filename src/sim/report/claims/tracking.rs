@@ -1,10 +1,10 @@
-//! Claims 4 and 5 (III-C): transfer lets the learned-model controller track, and how long
-//! learning takes without transfer.
+//! The claims of III-C: transfer lets the learned-model controller track (4), how long
+//! learning takes without transfer (5), guarded transfer is never materially worse (7), and
+//! transfer speeds up online learning (8).
 
 use super::super::format::num;
-use super::track_limit;
 use super::{Claim, Diagnostic, Verdict, paper, thresholds as th};
-use crate::sim::summary::{CONDITION_NAMES, Summary, TrackingSpeedup};
+use crate::sim::summary::{CONDITION_NAMES, OnlineSettle, Summary, TrackingSpeedup};
 
 pub(super) fn claim_transfer_tracks(ts: &TrackingSpeedup) -> Claim {
     let title = "Transfer lets the learned-model controller track after the burn-in";
@@ -14,8 +14,7 @@ pub(super) fn claim_transfer_tracks(ts: &TrackingSpeedup) -> Claim {
          continues (Fig. 6c); from the burn-in data alone the arm fails to learn the model",
         paper::BURN_IN_S
     );
-    let analytic = ts.condition("analytic").map(|c| c.rmse_m);
-    let limit = track_limit(analytic);
+    let limit = ts.tracking_limit_m;
     let rule = format!(
         "a condition tracks if its RMSE ≤ max({} × analytic RMSE, {} m) = {} m; agrees if \
          transfer_continued tracks and neither no-transfer condition does; partly if transfer \
@@ -106,84 +105,80 @@ pub(super) fn claim_learning_time(ts: &TrackingSpeedup) -> Claim {
         "without transfer it takes from {lo} s to four minutes to learn the forward \
          kinematics online (citing [25]); this claim is beyond what the paper itself measures"
     );
-    let analytic = ts.condition("analytic").map(|c| c.rmse_m);
-    let limit = track_limit(analytic);
+    let limit = ts.tracking_limit_m;
     let rule = format!(
-        "the learning time is the shortest burn-in without transfer whose RMSE is ≤ {} m (the \
-         tracking criterion of claim 4); agrees if it lies in [{lo}, {hi}] s, does not agree \
-         if it lies outside or if no burn-in of {hi} s or more tracks; not determined if the \
-         curve ends before {hi} s without tracking",
+        "the learning time is when the online curve without transfer (tracking RMSE over the \
+         last loop while learning, against seconds of learning counting the burn-in) first \
+         stays at or under {} m (the tracking criterion of claim 4) to the end of the run; \
+         agrees if it lies in [{lo}, {hi}] s, does not agree if it lies outside or if the curve \
+         runs to {hi} s or more without settling; not determined if it ends earlier without \
+         settling",
         num(limit)
     );
-    let first_tracking = |transfer: bool| {
-        let mut pts: Vec<(f64, f64)> = ts
-            .learning_curve
-            .iter()
-            .filter(|p| p.transfer == transfer)
-            .map(|p| (p.burn_in_s, p.rmse_m))
-            .collect();
-        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let longest = pts.last().map(|p| p.0);
-        (pts.into_iter().find(|p| p.1 <= limit), longest)
-    };
-    let (without, longest) = first_tracking(false);
-    let (with, _) = first_tracking(true);
-    let Some(longest) = longest else {
+    let Some(none) = settle(ts, "none") else {
         return Claim {
             number: 5,
             short: "learning time w/o transfer",
             title,
             paper,
-            ours: "no learning curve without transfer".into(),
+            ours: "no online curve without transfer".into(),
             rule,
             verdict: Verdict::NotDetermined,
             reason: None,
         };
     };
-    let describe = |p: Option<(f64, f64)>| match p {
-        Some((b, r)) => format!("{} s (RMSE {} m)", num(b), num(r)),
-        None => "none".into(),
+    let describe = |s: Option<&OnlineSettle>| match s {
+        Some(OnlineSettle {
+            settled_s: Some(t), ..
+        }) => format!("from {} s", num(*t)),
+        Some(s) => format!(
+            "not by the end ({} s, last loop {} m)",
+            num(s.ends_s),
+            num(s.final_rmse_m)
+        ),
+        None => "not run".into(),
     };
     let ours = format!(
-        "shortest burn-in that tracks: without transfer {}, with transfer {}; the curve runs to \
-         {} s",
-        describe(without),
-        describe(with),
-        num(longest)
+        "online curves within the limit: without transfer {}, plain transfer {}, guarded \
+         transfer {}",
+        describe(Some(none)),
+        describe(settle(ts, "plain")),
+        describe(settle(ts, "guarded"))
     );
-    let (verdict, reason) = match without {
-        Some((b, _)) if (lo..=hi).contains(&b) => (Verdict::Agrees, None),
-        Some((b, _)) if b < lo => (
+    let (verdict, reason) = match none.settled_s {
+        Some(t) if (lo..=hi).contains(&t) => (Verdict::Agrees, None),
+        Some(t) if t < lo => (
             Verdict::DoesNotAgree,
             Some(format!(
-                "learning without transfer tracks after {} s, faster than the paper's {lo} s; \
-                 the cause is not determined by these numbers (the setup of [25] is not \
-                 reproduced here)",
-                num(b)
+                "learning without transfer tracks within {} s, faster than the paper's {lo} s; \
+                 the setup of [25] (its trajectory, controller and learner) is not reproduced \
+                 here, so the cause is not determined by these numbers",
+                num(t)
             )),
         ),
-        Some((b, _)) => (
+        Some(t) => (
             Verdict::DoesNotAgree,
             Some(format!(
                 "learning without transfer needs {} s, longer than four minutes; the cause is \
                  not determined by these numbers",
-                num(b)
+                num(t)
             )),
         ),
-        None if longest >= hi => (
+        None if none.ends_s >= hi => (
             Verdict::DoesNotAgree,
             Some(format!(
-                "no burn-in up to {} s tracks without transfer; the cause is not determined by \
-                 these numbers",
-                num(longest)
+                "the curve without transfer is not within the limit after {} s of learning; \
+                 the cause is not determined by these numbers",
+                num(none.ends_s)
             )),
         ),
         None => (
             Verdict::NotDetermined,
             Some(format!(
-                "no burn-in up to {} s tracks without transfer, which is consistent with the \
-                 paper's range but does not test it: the curve ends before {hi} s",
-                num(longest)
+                "the curve without transfer is not within the limit by its end at {} s, which \
+                 is consistent with the paper's range but does not test it: the curve ends \
+                 before {hi} s (`mantra sim experiment transfer-map` runs {hi} s)",
+                num(none.ends_s)
             )),
         ),
     };
@@ -199,28 +194,251 @@ pub(super) fn claim_learning_time(ts: &TrackingSpeedup) -> Claim {
     }
 }
 
-/// Claim 4's diagnostic: the models' own end-effector error on the eight's postures.
-pub(super) fn diagnostic_model_error(summary: &Summary) -> Option<Diagnostic> {
-    let ts = summary.tracking_speedup.as_ref()?;
-    let plain = ts.condition("no_transfer_stopped")?.model_rmse_m?;
-    let moved = ts.condition("transfer_stopped")?.model_rmse_m?;
-    let measured = format!(
-        "the models' own end-effector error on the eight's postures: {} m trained on \
-         the burn-in only, {} m with the transferred rows",
-        num(plain),
-        num(moved)
+fn settle<'a>(ts: &'a TrackingSpeedup, transfer: &str) -> Option<&'a OnlineSettle> {
+    ts.online_settle.iter().find(|s| s.transfer == transfer)
+}
+
+/// The RMSE guarded transfer may reach in a cell whose no-transfer RMSE is `none` and still
+/// count as "not materially worse": `max(GUARD_FACTOR × none, none + GUARD_SLACK_M)`.
+pub fn guard_bound(none: f64) -> f64 {
+    (th::GUARD_FACTOR * none).max(none + th::GUARD_SLACK_M)
+}
+
+/// Claim 7 (beyond the paper): guarded transfer is never materially worse than no transfer,
+/// in any cell of the transfer map or any III-C condition.
+pub(super) fn claim_guarded_never_worse(ts: &TrackingSpeedup) -> Claim {
+    let title = "Guarded transfer is never materially worse than no transfer";
+    let paper = "beyond the paper: mantra's promise that another robot's data never makes the \
+                 model worse, once the transferred rows are oriented by the data and weighed \
+                 by a noise of their own"
+        .to_string();
+    let rule = format!(
+        "in every cell of the transfer map and every III-C condition, the guarded RMSE is at \
+         most max({} × the no-transfer RMSE, the no-transfer RMSE + {} m); agrees if it holds \
+         everywhere, does not agree otherwise",
+        th::GUARD_FACTOR,
+        th::GUARD_SLACK_M
     );
-    let explains = (moved > 2.0 * plain).then(|| {
+    let mut pairs: Vec<(String, f64, f64)> = Vec::new();
+    for g in ts.grid.iter().filter(|c| c.transfer == "guarded") {
+        if let Some(n) = ts.grid.iter().find(|c| {
+            c.transfer == "none"
+                && c.burn_in_s == g.burn_in_s
+                && c.placement == g.placement
+                && c.learning == g.learning
+        }) {
+            pairs.push((
+                format!(
+                    "burn-in {} s, {} eight, learning {}",
+                    num(g.burn_in_s),
+                    g.placement,
+                    g.learning
+                ),
+                g.rmse_m,
+                n.rmse_m,
+            ));
+        }
+    }
+    for (g, n) in [
+        ("guarded_transfer_stopped", "no_transfer_stopped"),
+        ("guarded_transfer_continued", "no_transfer_continued"),
+    ] {
+        if let (Some(g), Some(n)) = (ts.condition(g), ts.condition(n)) {
+            pairs.push((g.name.clone(), g.rmse_m, n.rmse_m));
+        }
+    }
+    if pairs.is_empty() {
+        return Claim {
+            number: 7,
+            short: "guarded never worse",
+            title,
+            paper,
+            ours: "no guarded cell ran".into(),
+            rule,
+            verdict: Verdict::NotDetermined,
+            reason: None,
+        };
+    }
+    let worse: Vec<&(String, f64, f64)> = pairs
+        .iter()
+        .filter(|(_, g, n)| *g > guard_bound(*n))
+        .collect();
+    let better = pairs
+        .iter()
+        .filter(|(_, g, n)| *n >= th::HELP_FACTOR * *g)
+        .count();
+    let worst = pairs
+        .iter()
+        .max_by(|a, b| (a.1 / a.2).total_cmp(&(b.1 / b.2)))
+        .map(|(name, g, n)| format!("{name}: {} m against {} m", num(*g), num(*n)))
+        .unwrap_or_default();
+    let ours = format!(
+        "{} of {} comparisons within the bound; guarded at least {}× better than none in {}; \
+         the largest ratio guarded / none: {worst}",
+        pairs.len() - worse.len(),
+        pairs.len(),
+        th::HELP_FACTOR,
+        better
+    );
+    let verdict = if worse.is_empty() {
+        Verdict::Agrees
+    } else {
+        Verdict::DoesNotAgree
+    };
+    let reason = (!worse.is_empty()).then(|| {
         format!(
-            "the transferred rows make the model's kinematics worse ({} m against {} \
-             m without them): rough alignment matches only the mean and covariance of \
-             the two data sets (claim 3), so the transferred (q, x) pairs do not follow \
-             the WAM's kinematics, and they outnumber the burn-in's own rows; and the \
-             burn-in alone already covers the eight's postures here (both start at the \
-             same posture)",
-            num(moved),
-            num(plain)
+            "guarded transfer is worse than the bound in {}: {}",
+            worse.len(),
+            worse
+                .iter()
+                .map(|(name, g, n)| format!(
+                    "{name} ({} m, bound {} m)",
+                    num(*g),
+                    num(guard_bound(*n))
+                ))
+                .collect::<Vec<_>>()
+                .join("; ")
         )
     });
+    Claim {
+        number: 7,
+        short: "guarded never worse",
+        title,
+        paper,
+        ours,
+        rule,
+        verdict,
+        reason,
+    }
+}
+
+/// Claim 8: transfer speeds up online learning (the paper's headline, read on the online
+/// curve).
+pub(super) fn claim_transfer_speeds_learning(ts: &TrackingSpeedup) -> Claim {
+    let title = "Transfer speeds up learning the tracking controller";
+    let paper = "the paper's headline: \"significant improvement on learning forward \
+                 kinematics can be achieved when datasets from past experiments are also \
+                 considered\"; with transfer, three seconds of learning suffice"
+        .to_string();
+    let rule = format!(
+        "read on the online curves: a transfer speeds learning up if its curve settles within \
+         the tracking limit ({} m) and the curve without transfer settles at least {}× later in \
+         seconds of learning, or not at all; agrees if plain transfer (the paper's method) \
+         does, partly if only guarded transfer does, does not agree otherwise",
+        num(ts.tracking_limit_m),
+        th::HELP_FACTOR
+    );
+    let (Some(none), Some(plain), Some(guarded)) = (
+        settle(ts, "none"),
+        settle(ts, "plain"),
+        settle(ts, "guarded"),
+    ) else {
+        return Claim {
+            number: 8,
+            short: "transfer speeds learning",
+            title,
+            paper,
+            ours: "the online curves did not all run".into(),
+            rule,
+            verdict: Verdict::NotDetermined,
+            reason: None,
+        };
+    };
+    let faster = |s: &OnlineSettle| match (s.settled_s, none.settled_s) {
+        (Some(t), Some(n)) => n >= th::HELP_FACTOR * t,
+        (Some(_), None) => true,
+        (None, _) => false,
+    };
+    let at = |s: &OnlineSettle| {
+        s.settled_s
+            .map_or_else(|| "never".to_string(), |t| format!("{} s", num(t)))
+    };
+    let ours = format!(
+        "settled within the limit: none {}, plain {}, guarded {}",
+        at(none),
+        at(plain),
+        at(guarded)
+    );
+    let verdict = if faster(plain) {
+        Verdict::Agrees
+    } else if faster(guarded) {
+        Verdict::Partly
+    } else {
+        Verdict::DoesNotAgree
+    };
+    let reason = (verdict != Verdict::Agrees).then(|| match none.settled_s {
+        Some(t) if t <= ts.burn_in_s + ts.setup.eight_period_s + 1.0 => format!(
+            "learning without transfer is within the limit from the first loop ({} s): there \
+             is no learning time left for transfer to save",
+            num(t)
+        ),
+        _ => "transfer does not settle sooner; the cause is not determined by these numbers"
+            .to_string(),
+    });
+    Claim {
+        number: 8,
+        short: "transfer speeds learning",
+        title,
+        paper,
+        ours,
+        rule,
+        verdict,
+        reason,
+    }
+}
+
+/// Claim 4's diagnostic: the models' own end-effector error on the eight's postures, and the
+/// transferred rows' own kinematic error.
+pub(super) fn diagnostic_model_error(summary: &Summary) -> Option<Diagnostic> {
+    let ts = summary.tracking_speedup.as_ref()?;
+    let none = ts.condition("no_transfer_stopped")?.model_rmse_m?;
+    let plain = ts.condition("transfer_stopped")?.model_rmse_m?;
+    let guarded = ts.condition("guarded_transfer_stopped")?.model_rmse_m;
+    let rows = ts
+        .transfers
+        .iter()
+        .find(|t| t.burn_in_s == ts.burn_in_s && t.transfer == "plain");
+    let mut measured = format!(
+        "the models' own end-effector error on the eight's postures: {} m from the burn-in \
+         alone, {} m with the plain transfer",
+        num(none),
+        num(plain)
+    );
+    if let Some(g) = guarded {
+        measured.push_str(&format!(", {} m with the guarded transfer", num(g)));
+    }
+    if let Some(r) = rows {
+        measured.push_str(&format!(
+            "; the {} transferred rows are {} m RMS from the WAM's true kinematics at their joint \
+             positions",
+            r.rows,
+            num(r.rows_fk_rmse_m)
+        ));
+    }
+    let limit = ts.tracking_limit_m;
+    let mut why = Vec::new();
+    if none <= limit {
+        why.push(format!(
+            "the burn-in alone already knows the eight's postures to {} m, within the tracking \
+             limit ({} m)",
+            num(none),
+            num(limit)
+        ));
+    }
+    if plain > 2.0 * none {
+        why.push(format!(
+            "the plain transfer makes the model's kinematics worse ({} m against {} m): rough \
+             alignment matches only the mean and covariance of the two data sets (claim 3), so \
+             the transferred (q, x) pairs follow the WAM's kinematics only {}, and weighted like \
+             the arm's own rows they outnumber them",
+            num(plain),
+            num(none),
+            rows.map_or_else(
+                || "approximately".to_string(),
+                |r| format!("to {} m", num(r.rows_fk_rmse_m))
+            )
+        ));
+    }
+    let explains = (!why.is_empty()).then(|| why.join("; "));
     Some(Diagnostic { measured, explains })
 }

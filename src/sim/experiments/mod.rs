@@ -13,25 +13,36 @@
 //!   is transferred and followed by the WAM as a joint trajectory (`sim track`); the achieved
 //!   path is compared with two desired eights (the similarity-mapped one and the paper's literal
 //!   one).
-//! * **III-C, tracking-control speed-up** ([`tracking_speedup`]): 3 s of quasi-random WAM-4
-//!   motion; a rough alignment from the Master-5 trefoil data to it transfers the Master data;
-//!   sparse GPs trained with and without the transferred rows drive the task-space controller
-//!   along a figure eight, with online learning stopped or continued; plus a learning curve over
-//!   the burn-in length.
+//! * **III-C, tracking-control speed-up** ([`tracking::tracking_speedup`]): 3 s of
+//!   quasi-random WAM-4 motion from the trefoil's initial posture; a rough alignment from the
+//!   Master-5 trefoil data to it transfers the Master data; sparse GPs trained on the burn-in
+//!   alone, with the transferred rows ("plain", as the paper), or with guarded transfer (signs
+//!   chosen from the data, the transferred rows weighed by a noise of their own) drive the
+//!   task-space controller along the paper's figure eight, with online learning stopped or
+//!   continued; the transfer map over burn-in lengths and eights, and the online learning
+//!   curve. Every choice the paper leaves open is stated in [`tracking`]'s docs.
+//!
+//! **The figure eights of III-B and III-C** follow one rule from the paper's words ("placed
+//! inside the space defined by the trefoil knot", drawn from "the same initial posture as the
+//! trefoil knot"): a Gerono eight centred at the arm's trefoil's start point, in the trefoil's
+//! x–y plane, of amplitude 3s (the largest that stays inside the knot's bounding box; s is the
+//! trefoil's scale), with the trefoil's period and ramp-in ([`tracking::paper_eight`]). The
+//! Master's eight mapped by the similarity between the two trefoils is then exactly the WAM's
+//! eight, so III-B's two desired eights coincide.
 //!
 //! Every number written comes from these runs; none is fixed in code.
 
+pub mod tracking;
+
 use super::client::{Client, ExperimentError, Result, Table, entries};
-use super::served::record_with_served_model;
 use super::summary::{
-    Condition, CurvePoint, FigureTraces, FigureTransfer, FitMethod, IdFit, IdTraces,
-    InverseDynamics, PathError, ReportInput, Sweep, SweepPoint, Traces, TrackingSpeedup,
-    TrackingTraces,
+    FigureTraces, FigureTransfer, FitMethod, IdFit, IdTraces, InverseDynamics, PathError,
+    ReportInput, Sweep, SweepPoint, Traces,
 };
 use crate::proto;
 use crate::robot::{
-    self, CartesianPath, Chain, FigureEight, JointSines, JointSinesParams, JointTrajectory,
-    RecordConfig, Recording, Task, Trefoil,
+    self, CartesianPath, Chain, FigureEight, JointTrajectory, RecordConfig, Recording, Task,
+    Trefoil,
 };
 use crate::work::Work;
 use std::time::Instant;
@@ -45,8 +56,13 @@ pub struct ExperimentConfig {
     pub eight_s: f64,
     /// Burn-in of III-C (the paper: 3 s).
     pub burn_in_s: f64,
-    /// Burn-in lengths of the learning curve.
-    pub curve_burn_ins_s: Vec<f64>,
+    /// Burn-in lengths of III-C's transfer map (the paper's burn-in is always among them).
+    pub grid_burn_ins_s: Vec<f64>,
+    /// Eights of the transfer map, by name ([`tracking::PLACEMENTS`]; the paper's is always
+    /// among them).
+    pub placements: Vec<String>,
+    /// Seconds of tracking with online learning for III-C's online curve.
+    pub online_s: f64,
     /// Rows for each hyperparameter fit (the fit is O(n³)).
     pub hyper_rows: u32,
     /// Sparse-GP budget.
@@ -56,16 +72,34 @@ pub struct ExperimentConfig {
 }
 
 impl ExperimentConfig {
-    /// The paper's setup.
+    /// The paper's setup, with the transfer map `mantra demo` runs: burn-ins of 1, 3 and 10 s
+    /// on the small, the paper's and the large eight.
     pub fn full() -> Self {
         ExperimentConfig {
             trefoil_s: 60.0,
-            eight_s: 13.0,
+            eight_s: 1.0 + tracking::EIGHT_LOOPS * 8.0,
             burn_in_s: 3.0,
-            curve_burn_ins_s: vec![1.0, 2.0, 3.0, 5.0, 10.0, 20.0],
+            grid_burn_ins_s: vec![1.0, 3.0, 10.0],
+            placements: ["small", "paper", "large"].map(String::from).to_vec(),
+            online_s: 120.0,
             hyper_rows: 400,
             capacity: 200,
             seed: 1,
+        }
+    }
+
+    /// The full transfer map of `mantra sim experiment transfer-map`: [`ExperimentConfig::full`]
+    /// with burn-ins of 1, 3, 10 and 30 s, every eight of [`tracking::PLACEMENTS`], and four
+    /// minutes of online learning (the paper's upper bound of the learning time).
+    pub fn transfer_map() -> Self {
+        ExperimentConfig {
+            grid_burn_ins_s: vec![1.0, 3.0, 10.0, 30.0],
+            placements: tracking::PLACEMENTS
+                .iter()
+                .map(|p| p.name.to_string())
+                .collect(),
+            online_s: 240.0,
+            ..Self::full()
         }
     }
 
@@ -75,7 +109,9 @@ impl ExperimentConfig {
             trefoil_s: 9.0,
             eight_s: 3.0,
             burn_in_s: 1.0,
-            curve_burn_ins_s: vec![0.5, 1.0],
+            grid_burn_ins_s: vec![1.0],
+            placements: vec!["paper".into()],
+            online_s: 10.0,
             hyper_rows: 150,
             capacity: 60,
             seed: 1,
@@ -182,11 +218,9 @@ impl Arm {
         .map_err(robot_error)
     }
 
-    /// The vertical figure eight (8 cm, 6 s period, 1 s ramp) centred where the start posture
-    /// puts the end effector: the trefoil's start point, inside the space the trefoil spans.
+    /// The paper's figure eight of this arm (module docs, [`tracking::paper_eight`]).
     fn eight(&self) -> Result<FigureEight> {
-        let centre = self.chain.ee_position(&self.q0).map_err(robot_error)?;
-        FigureEight::vertical(centre, EIGHT_AMPLITUDE_M, EIGHT_PERIOD_S, 1.0).map_err(robot_error)
+        tracking::paper_eight(self, 1.0)
     }
 
     fn config(&self, duration: f64, seed: u64) -> RecordConfig {
@@ -196,8 +230,6 @@ impl Arm {
     }
 }
 
-const EIGHT_AMPLITUDE_M: f64 = 0.08;
-const EIGHT_PERIOD_S: f64 = 6.0;
 /// III-A's latent dimension (the paper's 18).
 const ID_LATENT_DIM: u32 = 18;
 /// III-B and III-C's latent dimension (the paper's 7).
@@ -706,271 +738,49 @@ pub async fn figure_transfer(
     })
 }
 
-/// What III-C produced.
-pub struct TrackingRun {
-    pub summary: TrackingSpeedup,
-    pub traces: TrackingTraces,
-}
-
-/// A burn-in of `seconds` of quasi-random WAM-4 motion, uploaded.
-async fn burn_in(client: &Client, wam: &Arm, seconds: f64, seed: u64) -> Result<String> {
-    let sines = JointSines::seeded(
-        &wam.chain,
-        &wam.q0,
-        &JointSinesParams {
-            max_freq_hz: 1.0,
-            seed,
-            ..JointSinesParams::default()
-        },
-    )
-    .map_err(robot_error)?;
-    let rec = record(wam, Task::JointSines(sines), wam.config(seconds, seed)).await?;
-    let name = format!("wam4-burn-in-{seconds}s");
-    Ok(client
-        .upload(&name, "wam", wam.hz, &Table::from(&rec))
-        .await?
-        .id)
-}
-
-/// Trains a sparse GP q → x, y, z on `datasets`, fitting its hyperparameters on at most
-/// `cfg.hyper_rows` rows.
-async fn train(
-    client: &Client,
-    cfg: &ExperimentConfig,
-    datasets: Vec<String>,
-    name: &str,
-) -> Result<String> {
-    let info = client
-        .train(proto::TrainModelRequest {
-            dataset_ids: datasets,
-            inputs: entries(&["q"]),
-            outputs: entries(&["ee"]),
-            kind: proto::ModelKind::Sogp as i32,
-            capacity: Some(cfg.capacity),
-            hyper_fit: Some(proto::HyperFitOptions {
-                max_rows: cfg.hyper_rows,
-                restarts: 2,
-                seed: cfg.seed,
-            }),
-            name: name.into(),
-            ..Default::default()
-        })
-        .await?;
-    Ok(info.id)
-}
-
-/// The Master data transferred into the burn-in's space by a rough alignment (J = 7),
-/// stored; returns the stored data set's id.
-async fn transfer_master(
-    client: &Client,
-    master_raw: &str,
-    burn_in: &str,
-    tag: &str,
-) -> Result<String> {
-    let kin = ["q", "ee"];
-    let fitted = client
-        .fit(proto::FitAlignmentRequest {
-            source_dataset_id: master_raw.into(),
-            target_dataset_id: burn_in.into(),
-            source_columns: entries(&kin),
-            target_columns: entries(&kin),
-            method: proto::AlignmentMethod::Rough as i32,
-            latent_dim: KIN_LATENT_DIM,
-            ..Default::default()
-        })
-        .await?;
-    let (_, stored) = client
-        .transform(&fitted.id, master_raw, &format!("master5-as-wam4-{tag}"))
-        .await?;
-    stored.ok_or_else(|| ExperimentError::Invalid("the transform stored no data set".into()))
-}
-
-/// Tracks the WAM-4 eight with the served model; RMSE, max error, Learn p99 and the path.
-async fn track_with_model(
-    client: &Client,
-    wam: &Arm,
-    model: &str,
-    learn: bool,
-    cfg: &ExperimentConfig,
-) -> Result<(Recording, f64)> {
-    let task = Task::FigureEight(wam.eight()?);
-    let config = wam.config(cfg.eight_s, cfg.seed + 8);
-    let (rec, stats) = record_with_served_model(
-        client.channel(),
-        model,
-        &wam.chain,
-        &task,
-        &config,
-        learn,
-        |_| {},
-    )
-    .await
-    .map_err(|e| ExperimentError::Invalid(format!("learned-model control failed: {e}")))?;
-    Ok((rec, stats.p99_us))
-}
-
-/// The RMSE (m, over x, y, z) of `model`'s mean on the joint positions and end-effector
-/// positions of `truth`.
-async fn model_rmse(client: &Client, model: &str, truth: &Table) -> Result<f64> {
-    let n = truth.columns.iter().filter(|c| c.starts_with('q')).count();
-    let q = truth.select(&joint_names("q", n))?;
-    let xyz = ["x", "y", "z"].map(String::from);
-    let x = truth.select(&xyz)?;
-    let response = client
-        .models()
-        .predict(proto::PredictRequest {
-            model_id: model.into(),
-            inputs: Some(proto::Matrix {
-                rows: q.rows() as u32,
-                cols: q.cols() as u32,
-                data: crate::codec::encode_f64s(&q.data),
-            }),
-            ..Default::default()
-        })
-        .await?
-        .into_inner();
-    let mean = crate::codec::decode_f64s(&response.mean.unwrap_or_default().data)?;
-    if mean.len() != x.data.len() {
-        return Err(ExperimentError::Invalid(format!(
-            "{} predicted values for {} rows of x, y, z",
-            mean.len(),
-            x.rows()
-        )));
-    }
-    let sq: f64 = mean.iter().zip(&x.data).map(|(a, b)| (a - b).powi(2)).sum();
-    Ok((sq / mean.len().max(1) as f64).sqrt())
-}
-
-/// III-C. See the module docs. The Master-5 trefoil is the one of III-B.
-pub async fn tracking_speedup(
-    client: &Client,
-    cfg: &ExperimentConfig,
-    pair: &KinematicPair,
-    timings: &mut Timings,
-) -> Result<TrackingRun> {
-    let wam = &pair.wam;
-    let burn = timings
-        .stage(
-            "III-C burn-in",
-            burn_in(client, wam, cfg.burn_in_s, cfg.seed + 10),
-        )
-        .await?;
-    let transferred = timings
-        .stage(
-            "III-C rough alignment and transfer",
-            transfer_master(client, &pair.master_raw_id, &burn, "main"),
-        )
-        .await?;
-    let (plain, with_transfer) = timings
-        .stage("III-C train GPs", async {
-            let a = train(client, cfg, vec![burn.clone()], "burn-in only").await?;
-            let b = train(
-                client,
-                cfg,
-                vec![burn.clone(), transferred.clone()],
-                "burn-in + transferred",
-            )
-            .await?;
-            Ok((a, b))
-        })
-        .await?;
-    let eight = wam.eight()?;
-    let analytic = timings
-        .stage(
-            "III-C analytic",
-            record(
-                wam,
-                Task::FigureEight(eight.clone()),
-                wam.config(cfg.eight_s, cfg.seed + 8),
-            ),
-        )
-        .await?;
-    let truth = Table::from(&analytic);
-    let mut conditions = Vec::new();
-    let mut paths = Vec::new();
-    // Stopped first: it does not change the model, which the continued run then learns on.
-    for (name, model, learn) in [
-        ("no_transfer_stopped", &plain, false),
-        ("no_transfer_continued", &plain, true),
-        ("transfer_stopped", &with_transfer, false),
-        ("transfer_continued", &with_transfer, true),
-    ] {
-        let (rec, p99) = timings
-            .stage(
-                &format!("III-C {name}"),
-                track_with_model(client, wam, model, learn, cfg),
-            )
-            .await?;
-        let fit = if learn {
-            None
-        } else {
-            Some(model_rmse(client, model, &truth).await?)
-        };
-        conditions.push(Condition {
-            name: name.into(),
-            rmse_m: rec.rmse,
-            max_error_m: rec.max_error,
-            learn_p99_us: Some(p99),
-            model_rmse_m: fit,
-        });
-        paths.push((name.to_string(), path_of(&Table::from(&rec))?));
-    }
-    conditions.push(Condition {
-        name: "analytic".into(),
-        rmse_m: analytic.rmse,
-        max_error_m: analytic.max_error,
-        learn_p99_us: None,
-        model_rmse_m: None,
-    });
-    paths.push(("analytic".into(), path_of(&Table::from(&analytic))?));
-    let desired = path_samples(&eight, analytic.rows, wam.hz);
-
-    let mut learning_curve = Vec::new();
-    for (i, &seconds) in cfg.curve_burn_ins_s.iter().enumerate() {
-        let stage = format!("III-C learning curve, burn-in {seconds} s");
-        let points = timings
-            .stage(&stage, async {
-                let seed = cfg.seed + 100 + i as u64;
-                let burn = burn_in(client, wam, seconds, seed).await?;
-                let tag = format!("curve-{seconds}s");
-                let moved = transfer_master(client, &pair.master_raw_id, &burn, &tag).await?;
-                let mut out = Vec::new();
-                for (transfer, sets) in [
-                    (false, vec![burn.clone()]),
-                    (true, vec![burn.clone(), moved.clone()]),
-                ] {
-                    let model = train(client, cfg, sets, &tag).await?;
-                    let (rec, _) = track_with_model(client, wam, &model, true, cfg).await?;
-                    out.push(CurvePoint {
-                        burn_in_s: seconds,
-                        transfer,
-                        rmse_m: rec.rmse,
-                    });
-                }
-                Ok(out)
-            })
-            .await?;
-        learning_curve.extend(points);
-    }
-    Ok(TrackingRun {
-        summary: TrackingSpeedup {
-            burn_in_s: cfg.burn_in_s,
-            conditions,
-            learning_curve,
-        },
-        traces: TrackingTraces {
-            desired,
-            conditions: paths,
-        },
-    })
-}
-
 /// The experiments by name, as `mantra sim experiment NAME` takes them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Experiment {
     InverseDynamics,
     FigureTransfer,
     TrackingSpeedup,
+}
+
+/// The experiments `mantra sim experiment NAME` and experiment jobs run, by name: the paper's
+/// three, and `transfer-map`, III-C with the full transfer map
+/// ([`ExperimentConfig::transfer_map`]).
+pub const EXPERIMENT_NAMES: [&str; 4] = [
+    "inverse-dynamics",
+    "figure-transfer",
+    "tracking-speedup",
+    "transfer-map",
+];
+
+/// The experiment named `name` ([`EXPERIMENT_NAMES`]) and its configuration, full or quick.
+pub fn by_name(name: &str, quick: bool) -> Option<(Experiment, ExperimentConfig)> {
+    let base = if quick {
+        ExperimentConfig::quick()
+    } else {
+        ExperimentConfig::full()
+    };
+    Some(match name {
+        "inverse-dynamics" => (Experiment::InverseDynamics, base),
+        "figure-transfer" => (Experiment::FigureTransfer, base),
+        "tracking-speedup" => (Experiment::TrackingSpeedup, base),
+        "transfer-map" if quick => (
+            Experiment::TrackingSpeedup,
+            ExperimentConfig {
+                grid_burn_ins_s: vec![0.5, 1.0],
+                placements: ["small", "paper"].map(String::from).to_vec(),
+                ..base
+            },
+        ),
+        "transfer-map" => (
+            Experiment::TrackingSpeedup,
+            ExperimentConfig::transfer_map(),
+        ),
+        _ => return None,
+    })
 }
 
 /// The number of [`Timings::stage`]s a run of `which` has (the progress a job reports is
@@ -991,8 +801,7 @@ pub fn planned_stages(cfg: &ExperimentConfig, which: &[Experiment]) -> usize {
         n += 5;
     }
     if c {
-        // Burn-in, transfer, GPs, the analytic run, four conditions, the learning curve.
-        n += 8 + cfg.curve_burn_ins_s.len();
+        n += tracking::planned_stages(cfg);
     }
     n
 }
@@ -1037,7 +846,7 @@ pub async fn run_with(
             input.figure_transfer = Some(r.traces);
         }
         if which.contains(&Experiment::TrackingSpeedup) {
-            let r = tracking_speedup(client, cfg, &pair, &mut timings).await?;
+            let r = tracking::tracking_speedup(client, cfg, &pair, &mut timings).await?;
             input.summary.tracking_speedup = Some(r.summary);
             input.tracking = Some(r.traces);
         }

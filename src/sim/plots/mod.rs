@@ -13,11 +13,11 @@
 //! | [`FIG4_DIRECT`], [`FIG4_ROUGH`] | joint torques, likewise (Fig. 4) |
 //! | [`FIG5_SWEEP`] | held-out MSE against `J`, log scale, suggested `J` marked (Fig. 5) |
 //! | [`FIG6_EIGHTS`] | figure eights, desired and achieved, in the plane of the desired eight (Fig. 6) |
-//! | [`LEARNING_CURVE`] | tracking RMSE against burn-in length, with and without transfer |
+//! | [`TRANSFER_MAP`] | III-C's transfer map: tracking RMSE of every burn-in × eight × transfer cell, learning stopped and continued ([`tracking`]) |
+//! | [`ONLINE_CURVE`] | III-C's online learning: windowed tracking RMSE against seconds of learning, per transfer ([`tracking`]) |
 
 use super::summary::{
-    CONDITION_NAMES, FigureTraces, IdTraces, ReportInput, Sweep, Traces, TrackingSpeedup,
-    TrackingTraces,
+    CONDITION_NAMES, FigureTraces, IdTraces, ReportInput, Sweep, Traces, TrackingTraces,
 };
 use crate::linalg::{Moments, sorted_symmetric_eigen};
 use plotters::coord::Shift;
@@ -34,7 +34,10 @@ pub const FIG4_DIRECT: &str = "fig4_torques_direct.png";
 pub const FIG4_ROUGH: &str = "fig4_torques_rough.png";
 pub const FIG5_SWEEP: &str = "fig5_sweep.png";
 pub const FIG6_EIGHTS: &str = "fig6_figure_eights.png";
-pub const LEARNING_CURVE: &str = "learning_curve.png";
+pub const TRANSFER_MAP: &str = "transfer_map.png";
+pub const ONLINE_CURVE: &str = "online_curve.png";
+
+mod tracking;
 
 /// Most points drawn per line; longer lines are resampled at evenly spaced indices.
 pub const MAX_LINE_POINTS: usize = 2000;
@@ -179,13 +182,23 @@ pub fn render_all(dir: &Path, input: &ReportInput) -> Result<Vec<Rendered>, Plot
             .to_string();
         draw(FIG6_EIGHTS, caption, &|p| eights_plot(p, &panels))?;
     }
-    if let Some(ts) = &input.summary.tracking_speedup
-        && !ts.learning_curve.is_empty()
-    {
-        let caption =
-            "Learning curve: tracking RMSE against burn-in length, with and without transfer"
+    if let Some(ts) = &input.summary.tracking_speedup {
+        if !ts.grid.is_empty() {
+            let caption = "Transfer map: figure-eight tracking RMSE for every burn-in, eight and \
+                           transfer, with learning stopped and continued"
                 .to_string();
-        draw(LEARNING_CURVE, caption, &|p| learning_curve_plot(p, ts))?;
+            draw(TRANSFER_MAP, caption, &|p| {
+                tracking::transfer_map_plot(p, ts)
+            })?;
+        }
+        if !ts.online_curve.is_empty() {
+            let caption = "Online learning: tracking RMSE over a sliding window of one loop \
+                           against seconds of learning, per transfer"
+                .to_string();
+            draw(ONLINE_CURVE, caption, &|p| {
+                tracking::online_curve_plot(p, ts)
+            })?;
+        }
     }
     Ok(out)
 }
@@ -792,123 +805,6 @@ fn eights_plot(path: &Path, panels: &[EightPanel<'_>]) -> DrawResult {
     root.present().map_err(err)
 }
 
-/// Tracking RMSE against burn-in length: one line with transfer, one without, the analytic
-/// controller's RMSE and the report's tracking limit ([`super::report::track_limit`]) as
-/// horizontal references.
-fn learning_curve_plot(path: &Path, ts: &TrackingSpeedup) -> DrawResult {
-    let line = |transfer: bool| {
-        let mut pts: Vec<(f64, f64)> = ts
-            .learning_curve
-            .iter()
-            .filter(|p| p.transfer == transfer && p.rmse_m.is_finite() && p.rmse_m > 0.0)
-            .map(|p| (p.burn_in_s, p.rmse_m))
-            .collect();
-        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
-        pts
-    };
-    let (with, without) = (line(true), line(false));
-    let analytic = ts
-        .condition("analytic")
-        .map(|c| c.rmse_m)
-        .filter(|v| v.is_finite() && *v > 0.0);
-    let limit = super::report::track_limit(analytic);
-    let ys = with
-        .iter()
-        .chain(&without)
-        .map(|p| p.1)
-        .chain(analytic)
-        .chain(std::iter::once(limit));
-    let (lo, hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), y| {
-        (lo.min(y), hi.max(y))
-    });
-    let (lo, hi) = if lo.is_finite() {
-        (lo / 2.0, hi * 2.0)
-    } else {
-        (1e-4, 1.0)
-    };
-    let x_hi = with
-        .iter()
-        .chain(&without)
-        .map(|p| p.0)
-        .fold(ts.burn_in_s, f64::max)
-        .max(1e-3);
-
-    let root = BitMapBackend::new(path, (1000, 640)).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            "Learning the WAM's forward kinematics: tracking error against burn-in",
-            (FAMILY, 22),
-        )
-        .margin(16)
-        .x_label_area_size(50)
-        .y_label_area_size(80)
-        .build_cartesian_2d(0.0..x_hi * 1.05, (lo..hi).log_scale())
-        .map_err(err)?;
-    chart
-        .configure_mesh()
-        .light_line_style(GRID_LIGHT)
-        .bold_line_style(GRID_BOLD)
-        .x_label_formatter(&|v| tick_label(*v, x_hi))
-        .y_label_formatter(&|v| log_tick_label(*v))
-        .label_style((FAMILY, 14))
-        .axis_desc_style((FAMILY, 16))
-        .x_desc("burn-in of quasi-random motion (s)")
-        .y_desc("figure-eight tracking RMSE (m)")
-        .draw()
-        .map_err(err)?;
-    for (pts, color, label) in [
-        (&with, TRANSFERRED, "with transfer (Master data)"),
-        (&without, SOURCE, "without transfer"),
-    ] {
-        chart
-            .draw_series(segments(pts.clone(), color.stroke_width(2)))
-            .map_err(err)?
-            .label(label)
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(2))
-            });
-        chart
-            .draw_series(pts.iter().map(|&p| Circle::new(p, 4, color.filled())))
-            .map_err(err)?;
-    }
-    if let Some(a) = analytic {
-        chart
-            .draw_series(DashedLineSeries::new(
-                vec![(0.0, a), (x_hi * 1.05, a)],
-                8,
-                5,
-                GREY.stroke_width(2),
-            ))
-            .map_err(err)?
-            .label("analytic controller")
-            .legend(|(x, y)| {
-                DashedPathElement::new(vec![(x, y), (x + 24, y)], 6, 3, GREY.stroke_width(2))
-            });
-    }
-    chart
-        .draw_series(DashedLineSeries::new(
-            vec![(0.0, limit), (x_hi * 1.05, limit)],
-            3,
-            4,
-            ACCENT.stroke_width(2),
-        ))
-        .map_err(err)?
-        .label(format!("tracking limit of the report ({limit:.3} m)"))
-        .legend(|(x, y)| {
-            DashedPathElement::new(vec![(x, y), (x + 24, y)], 3, 3, ACCENT.stroke_width(2))
-        });
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.9))
-        .border_style(GRID_BOLD)
-        .label_font((FAMILY, 14))
-        .draw()
-        .map_err(err)?;
-    root.present().map_err(err)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -961,7 +857,8 @@ mod tests {
     #[test]
     fn degenerate_data_still_draws_every_plot_without_panicking() {
         use crate::sim::summary::{
-            Condition, CurvePoint, InverseDynamics, Summary, SweepPoint, TrackingSpeedup,
+            Condition, GridCell, InverseDynamics, OnlinePoint, OnlineSettle, Summary, SweepPoint,
+            TrackingSetup, TrackingSpeedup,
         };
         let dir = tempfile::tempdir().unwrap();
         let nan = f64::NAN;
@@ -998,10 +895,48 @@ mod tests {
                         learn_p99_us: None,
                         model_rmse_m: None,
                     }],
-                    learning_curve: vec![CurvePoint {
+                    setup: TrackingSetup {
+                        eight_center_m: [nan, 0.0, 0.0],
+                        eight_size_m: 0.0,
+                        eight_plane: String::new(),
+                        eight_period_s: 0.0,
+                        eight_tracked_s: 0.0,
+                        burn_in_start: String::new(),
+                        burn_in_start_posture_rad: Vec::new(),
+                        burn_in_model_rmse_on_eight_m: nan,
+                        burn_in_reach_m: Vec::new(),
+                        placements: Vec::new(),
+                    },
+                    tracking_limit_m: 0.0,
+                    // One cell, a non-finite one and a zero: drawn without panicking.
+                    grid: vec![GridCell {
                         burn_in_s: 3.0,
-                        transfer: true,
-                        rmse_m: 0.01,
+                        placement: "paper".into(),
+                        transfer: "guarded".into(),
+                        learning: "stopped".into(),
+                        rmse_m: nan,
+                        max_error_m: 0.0,
+                        model_rmse_m: None,
+                    }],
+                    analytic: Vec::new(),
+                    transfers: Vec::new(),
+                    online_curve: vec![
+                        OnlinePoint {
+                            t_s: 3.0,
+                            transfer: "none".into(),
+                            rmse_m: 0.0,
+                        },
+                        OnlinePoint {
+                            t_s: nan,
+                            transfer: "plain".into(),
+                            rmse_m: 0.01,
+                        },
+                    ],
+                    online_settle: vec![OnlineSettle {
+                        transfer: "none".into(),
+                        settled_s: Some(3.0),
+                        final_rmse_m: nan,
+                        ends_s: 3.0,
                     }],
                 }),
                 ..Summary::default()
@@ -1040,7 +975,8 @@ mod tests {
                 FIG4_DIRECT,
                 FIG5_SWEEP,
                 FIG6_EIGHTS,
-                LEARNING_CURVE
+                TRANSFER_MAP,
+                ONLINE_CURVE
             ]
         );
     }
