@@ -7,17 +7,19 @@
 //! | `fit_alignment` | **source**, **target**, **method**, latent_dim, source_columns, target_columns, sign_policy, pairs, ridge, bounds, bounds_from_target, bounds_from_robot, l1 | `mantra align fit` |
 //! | `sweep` | **source**, **target**, method, max_dim, source_columns, target_columns, ridge, holdout_fraction | `mantra align sweep` |
 //! | `transform` | **alignment**, **dataset**, **store_as**, inverse | `mantra align transform` |
-//! | `train_model` | **datasets** (or dataset), inputs, outputs, model_kind, capacity, tolerance, hyper, max_rows, hyper_rows, seed, name | `mantra model train` |
+//! | `train_model` | **datasets** (or dataset), inputs, outputs, model_kind, capacity, tolerance, hyper, max_rows, hyper_rows, seed, name, dataset_noise, filter_sigma | `mantra model train` |
 //! | `experiment` | **experiment**, quick | `mantra sim experiment` |
 //!
 //! Lists (columns, data sets, pairs, bounds) are arrays or comma-separated strings.
 //! `latent_dim` is a positive integer or `"auto"`; `hyper` is `"auto"`, a path to a JSON file
 //! (relative to the job file) or an inline table with `length_scales`, `signal_variance` and
-//! `noise_variance`. Unknown fields are errors, so a misspelt field never passes silently.
+//! `noise_variance`; `dataset_noise` lists the noise of each data set after the first, as
+//! `"fit"`, `"shared"` or a number (an array, or one comma-separated string). Unknown fields
+//! are errors, so a misspelt field never passes silently.
 //! Every error names the job by its index, as `jobs[2].latent_dim: …`.
 
 use super::alignments::{parse_bound_spec, parse_pair};
-use super::models::read_hyper;
+use super::models::{parse_dataset_noise, read_hyper};
 use crate::align::{Method, SignPolicy};
 use crate::gp::ModelKind;
 use crate::proto::{self, job_spec::Kind};
@@ -44,6 +46,37 @@ impl List {
                 .map(|p| p.trim().to_string())
                 .filter(|p| !p.is_empty())
                 .collect(),
+        }
+    }
+}
+
+/// A noise setting: a number (a given variance) or "fit" / "shared".
+#[derive(Debug, Deserialize)]
+#[serde(untagged)]
+enum NoiseItem {
+    Number(f64),
+    Text(String),
+}
+
+/// `dataset_noise`: an array of settings, or one comma-separated string.
+#[derive(Debug, Deserialize)]
+#[serde(untagged)]
+enum NoiseList {
+    Many(Vec<NoiseItem>),
+    Joined(String),
+}
+
+impl NoiseList {
+    fn into_vec(self) -> Vec<String> {
+        match self {
+            NoiseList::Many(v) => v
+                .into_iter()
+                .map(|i| match i {
+                    NoiseItem::Number(x) => x.to_string(),
+                    NoiseItem::Text(t) => t,
+                })
+                .collect(),
+            NoiseList::Joined(s) => List::Joined(s).into_vec(),
         }
     }
 }
@@ -122,6 +155,8 @@ struct TrainJob {
     hyper_rows: Option<u32>,
     seed: Option<u64>,
     name: Option<String>,
+    dataset_noise: Option<NoiseList>,
+    filter_sigma: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -259,6 +294,11 @@ fn train_spec(job: TrainJob, base: &Path) -> Result<proto::TrainModelRequest, St
         }),
         name: job.name.unwrap_or_default(),
         max_rows: job.max_rows,
+        dataset_noise: parse_dataset_noise(
+            &job.dataset_noise.map(NoiseList::into_vec).unwrap_or_default(),
+        )
+        .map_err(|e| format!("dataset_noise: {e}"))?,
+        filter_sigma: job.filter_sigma,
     })
 }
 
@@ -421,6 +461,8 @@ datasets = ["ds_a", "ds_b"]
 model_kind = "exact"
 hyper_rows = 300
 hyper = { length_scales = [1.0, 2.0], signal_variance = 1.0, noise_variance = 0.01 }
+dataset_noise = [0.5]
+filter_sigma = 3.0
 
 [[jobs]]
 kind = "experiment"
@@ -455,6 +497,14 @@ quick = true
             m.hyperparameters.as_ref().unwrap().length_scales,
             [1.0, 2.0]
         );
+        // The second data set's noise given; the first's entry left to the kernel.
+        assert_eq!(m.dataset_noise.len(), 2);
+        assert_eq!(m.dataset_noise[0].mode, proto::NoiseMode::Unspecified as i32);
+        assert_eq!(
+            (m.dataset_noise[1].mode, m.dataset_noise[1].value),
+            (proto::NoiseMode::Given as i32, Some(0.5))
+        );
+        assert_eq!(m.filter_sigma, Some(3.0));
         let Some(Kind::Experiment(e)) = &specs[4].kind else {
             panic!()
         };

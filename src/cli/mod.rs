@@ -69,8 +69,9 @@ pub struct ModelCommand {
 pub enum ModelAction {
     /// Train a Gaussian-process model (joint angles → end-effector position by default) on
     /// one or more data sets. Prints id, kind, basis_vectors, hyperparameters
-    /// {length_scales, signal_variance, noise_variance} (in the model's standardized units)
-    /// and train_nmse (MSE / variance on the training rows, averaged over outputs).
+    /// {length_scales, signal_variance, noise_variance} (in the model's standardized units),
+    /// train_nmse (MSE / variance on the training rows, averaged over outputs) and, per data
+    /// set, the noise variance its rows had and the rows kept (see docs/notes/dataset-noise.md).
     Train {
         /// Data set ids, comma-separated; the columns are resolved on the first and found by
         /// name in the others.
@@ -107,6 +108,16 @@ pub enum ModelAction {
         /// Seed of the hyperparameter fit's subsample and restarts.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// The noise of each data set after the first (the first's is the kernel's), one per
+        /// data set or a comma-separated list: fit (fitted with the hyperparameters), shared
+        /// (the first data set's) or a variance in the model's standardized output units
+        /// (given). Default: fit with fitted hyperparameters, shared with --hyper FILE.
+        #[arg(long, value_delimiter = ',')]
+        dataset_noise: Vec<String>,
+        /// Drop each row of the data sets after the first whose residual against a GP of the
+        /// first's rows exceeds K predictive standard deviations in any output.
+        #[arg(long, value_name = "K")]
+        filter_sigma: Option<f64>,
         /// A label for the model.
         #[arg(long, default_value = "")]
         name: String,

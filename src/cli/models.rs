@@ -62,6 +62,17 @@ fn info_json(m: &proto::ModelInfo) -> Value {
         "samples_seen": m.samples_seen,
         "version": m.version,
         "datasets": m.training.iter().map(|t| t.dataset_id.clone()).collect::<Vec<_>>(),
+        "training": m.training.iter().map(|t| json!({
+            "dataset_id": t.dataset_id,
+            "rows": t.rows,
+            "rows_kept": t.rows_kept,
+            "rows_filtered": t.rows_filtered,
+            "noise_variance": t.noise_variance,
+            "noise_mode": noise_mode_name(t.noise_mode),
+            "hyper_fit_rows": t.hyper_fit_rows,
+            "train_nmse": t.train_nmse,
+        })).collect::<Vec<_>>(),
+        "filter_sigma": m.filter_sigma,
         "created_at": m.created_at,
         "updated_at": m.updated_at,
     })
@@ -109,10 +120,84 @@ fn print_info(opts: &ClientOpts, m: &proto::ModelInfo) {
     if let Some(n) = m.train_nmse {
         println!("train nMSE:    {n:.4e}");
     }
+    // Per data set: how its rows were weighed (models trained before per-data-set noise
+    // report the mode unspecified and print only their rows).
+    let new_layout = m.training.iter().any(|t| t.noise_mode != 0);
+    if let Some(k) = m.filter_sigma {
+        println!("filter:        residual > {k} predictive standard deviations dropped");
+    }
+    for (i, t) in m.training.iter().enumerate() {
+        let role = if i == 0 { "own" } else { "other" };
+        if !new_layout {
+            println!("data set:      {} ({role}) {} rows", t.dataset_id, t.rows);
+            continue;
+        }
+        let noise = match t.noise_variance {
+            Some(v) => format!("noise {v:.4e} ({})", noise_mode_name(t.noise_mode)),
+            None => format!("no noise ({}, no row kept)", noise_mode_name(t.noise_mode)),
+        };
+        let kept = if t.rows_kept == 0 && t.rows > 0 {
+            format!("all {} rows filtered, none kept", t.rows)
+        } else if t.rows_filtered > 0 {
+            format!("{} of {} rows kept, {} filtered", t.rows_kept, t.rows, t.rows_filtered)
+        } else {
+            format!("{} rows kept", t.rows_kept)
+        };
+        let nmse = t
+            .train_nmse
+            .map(|n| format!(", train nMSE {n:.3e}"))
+            .unwrap_or_default();
+        println!("data set:      {} ({role}) {kept}, {noise}{nmse}", t.dataset_id);
+    }
     println!(
         "version:       {} ({} samples seen)",
         m.version, m.samples_seen
     );
+}
+
+/// The `dataset_noise` of a request from the settings of the data sets after the first
+/// (`fit`/`fitted`, `shared`, or a variance): an unspecified entry for the first data set
+/// (its noise is the kernel's), then one per item. No items: no entries (the defaults).
+pub(super) fn parse_dataset_noise(items: &[String]) -> Result<Vec<proto::DatasetNoise>, String> {
+    if items.is_empty() {
+        return Ok(Vec::new());
+    }
+    let mut out = vec![proto::DatasetNoise::default()];
+    for raw in items {
+        let item = raw.trim();
+        let entry = match item {
+            "fit" | "fitted" => proto::DatasetNoise {
+                mode: proto::NoiseMode::Fitted as i32,
+                value: None,
+            },
+            "shared" => proto::DatasetNoise {
+                mode: proto::NoiseMode::Shared as i32,
+                value: None,
+            },
+            _ => match item.parse::<f64>() {
+                Ok(v) => proto::DatasetNoise {
+                    mode: proto::NoiseMode::Given as i32,
+                    value: Some(v),
+                },
+                Err(_) => {
+                    return Err(format!(
+                        "'{item}' is not fit, shared or a noise variance (a number)"
+                    ));
+                }
+            },
+        };
+        out.push(entry);
+    }
+    Ok(out)
+}
+
+fn noise_mode_name(raw: i32) -> &'static str {
+    match proto::NoiseMode::try_from(raw) {
+        Ok(proto::NoiseMode::Fitted) => "fitted",
+        Ok(proto::NoiseMode::Given) => "given",
+        Ok(proto::NoiseMode::Shared) => "shared",
+        _ => "unspecified",
+    }
 }
 
 /// `--hyper auto` (fit) or a JSON file with length_scales, signal_variance, noise_variance
@@ -161,11 +246,15 @@ pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError>
             hyper_rows,
             seed,
             name,
+            dataset_noise,
+            filter_sigma,
         } => {
             let kind = proto::ModelKind::from(kind);
             if hyper_rows == Some(0) {
                 return Err(CliError::local("--hyper-rows must be at least 1"));
             }
+            let dataset_noise = parse_dataset_noise(&dataset_noise)
+                .map_err(|e| CliError::local(format!("--dataset-noise: {e}")))?;
             let request = proto::TrainModelRequest {
                 dataset_ids: dataset,
                 inputs: selection(inputs),
@@ -181,6 +270,8 @@ pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError>
                 }),
                 name,
                 max_rows,
+                dataset_noise,
+                filter_sigma,
             };
             if std::io::stderr().is_terminal() {
                 eprintln!(

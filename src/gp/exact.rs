@@ -1,7 +1,8 @@
 //! Exact GP regression by Cholesky factorization, and its log marginal likelihood.
 //!
 //! With standardized inputs Z (n × D), standardized outputs Y (n × m) and
-//! K_y = K(Z, Z) + (σ_n² + δ) I, where δ ≥ 0 is the adaptive jitter:
+//! K_y = K(Z, Z) + diag(σ²_{g(i)}) + δ I, where δ ≥ 0 is the adaptive jitter and σ²_{g(i)} the
+//! noise of row i's group ([`NoiseGroups`]; one group, σ²_{g(i)} = σ_n², without them):
 //!
 //! * L Lᵀ = K_y, A = K_y⁻¹ Y (n × m; one Cholesky shared by all outputs);
 //! * mean m_j(z*) = k*ᵀ A_j, latent variance σ²(z*) = σ_f² − ‖L⁻¹ k*‖² (clamped at 0),
@@ -11,7 +12,10 @@
 //!   log p(Y) = Σ_j [−½ Y_jᵀ A_j] − m Σ_i ln L_ii − (n m / 2) ln 2π,
 //!   with gradient w.r.t. each log hyperparameter θ_p
 //!   ∂ log p / ∂θ_p = ½ tr((A Aᵀ − m K_y⁻¹) ∂K_y/∂θ_p), where
-//!   ∂K/∂ln ℓ_d = K_f ∘ (Δ_d² / ℓ_d²), ∂K/∂ln σ_f² = K_f, ∂K/∂ln σ_n² = σ_n² I.
+//!   ∂K/∂ln ℓ_d = K_f ∘ (Δ_d² / ℓ_d²), ∂K/∂ln σ_f² = K_f, ∂K/∂ln σ²_g = σ²_g diag(1[g(i) = g]),
+//!   so ∂ log p/∂ln σ²_g = ½ σ²_g Σ_{i∈g} (Σ_j A_ij² − m (K_y⁻¹)_ii);
+//! * the observation variance of a prediction adds σ²_0 = σ_n², the noise of group 0 (the
+//!   model's own rows): the other groups' noise only weighs their rows in training.
 //!
 //! The jitter policy: try δ = 0; on failure δ = `initial`·mean(diag K_y), multiplied by
 //! `factor` until `max`·mean(diag K_y); the δ used is reported by [`ExactGp::jitter`].
@@ -25,6 +29,7 @@ use crate::gp::kernel::{
     Dataset, PredictOptions, Prediction, SeArdParams, check_query, expansion_mean_jacobian,
     kernel_vector, se,
 };
+use crate::gp::noise::NoiseGroups;
 use crate::gp::scale::Standardizer;
 use crate::gp::{Regressor, emit_raw};
 
@@ -95,6 +100,17 @@ impl ExactGpParams {
     pub fn fit(&self, data: &Dataset<'_>) -> Result<ExactGp, GpError> {
         ExactGp::fit(self, data)
     }
+
+    /// [`ExactGpParams::fit`] with a noise variance per row group:
+    /// K_y = K_f + diag(σ²_{g(i)}) (+ jitter). `noise` labels every row of `data` and its
+    /// group 0's noise must be the kernel's `noise_var`.
+    pub fn fit_grouped(
+        &self,
+        data: &Dataset<'_>,
+        noise: &NoiseGroups,
+    ) -> Result<ExactGp, GpError> {
+        ExactGp::fit_grouped(self, data, noise)
+    }
 }
 
 /// A fitted exact GP.
@@ -112,6 +128,7 @@ pub struct ExactGp {
     alpha: Vec<f64>,
     jitter: f64,
     lml: f64,
+    noise: NoiseGroups,
 }
 
 /// Plain-data snapshot of an [`ExactGp`]: enough to rebuild it bit for bit (the Cholesky factor is
@@ -129,6 +146,12 @@ pub struct ExactState {
     pub outputs_std: Vec<f64>,
     /// Jitter δ added to the diagonal at fit time.
     pub jitter: f64,
+    /// The group g(i) of every training row, or empty: every row in group 0 (one noise, the
+    /// kernel's; what a state written before row groups holds).
+    pub row_groups: Vec<u32>,
+    /// σ²_g of every group (standardized units; entry 0 is the kernel's noise_var), or empty
+    /// with `row_groups` empty.
+    pub group_noise_vars: Vec<f64>,
 }
 
 /// K_f(Z, Z) for standardized rows.
@@ -146,20 +169,21 @@ fn gram(kernel: &SeArdParams, inv_l2: &[f64], z: &[f64], n: usize, d: usize) -> 
     k
 }
 
-/// Cholesky of K_f + (σ_n² + δ) I following the jitter schedule; `fixed` forces one δ.
+/// Cholesky of K_f + diag(σ²_{g(i)}) + δ I following the jitter schedule (δ relative to the
+/// mean diagonal); `fixed` forces one δ.
 fn factor(
     kf: &Mat<f64>,
-    noise: f64,
+    noise: &NoiseGroups,
     policy: &JitterPolicy,
     fixed: Option<f64>,
 ) -> Result<(faer::linalg::solvers::Llt<f64>, f64), GpError> {
     let n = kf.nrows();
     // Mean of the diagonal as a sum of d_i / n, which cannot overflow where the sum would.
-    let mean_diag = (0..n).map(|i| kf[(i, i)] / n.max(1) as f64).sum::<f64>() + noise;
+    let mean_diag = (0..n).map(|i| kf[(i, i)] / n.max(1) as f64).sum::<f64>() + noise.mean_noise();
     let try_with = |delta: f64| {
         let mut k = kf.clone();
         for i in 0..n {
-            k[(i, i)] += noise + delta;
+            k[(i, i)] += noise.row_noise(i) + delta;
         }
         k.llt(Side::Lower).ok()
     };
@@ -202,7 +226,28 @@ pub fn log_marginal_likelihood(
     policy: &JitterPolicy,
     want_grad: bool,
 ) -> Result<(f64, Vec<f64>, f64), GpError> {
-    let f = LmlFactor::new(kernel, z, ys, d, m, policy)?;
+    let n = z.len() / d.max(1);
+    let noise = NoiseGroups::single(n, kernel.noise_var);
+    let f = LmlFactor::new(kernel, &noise, z, ys, d, m, policy)?;
+    let g = if want_grad { f.gradient(z) } else { Vec::new() };
+    Ok((f.lml, g, f.jitter))
+}
+
+/// [`log_marginal_likelihood`] with a noise variance per row group (`noise`, group 0's the
+/// kernel's). The gradient is w.r.t. (ln ℓ_1, …, ln ℓ_D, ln σ_f², ln σ²_0, …, ln σ²_{G−1}):
+/// one entry per group's noise, ∂ log p/∂ln σ²_g = ½ σ²_g Σ_{i∈g} (Σ_j A_ij² − m (K_y⁻¹)_ii).
+#[allow(clippy::too_many_arguments)]
+pub fn log_marginal_likelihood_grouped(
+    kernel: &SeArdParams,
+    noise: &NoiseGroups,
+    z: &[f64],
+    ys: &[f64],
+    d: usize,
+    m: usize,
+    policy: &JitterPolicy,
+    want_grad: bool,
+) -> Result<(f64, Vec<f64>, f64), GpError> {
+    let f = LmlFactor::new(kernel, noise, z, ys, d, m, policy)?;
     let g = if want_grad { f.gradient(z) } else { Vec::new() };
     Ok((f.lml, g, f.jitter))
 }
@@ -213,19 +258,21 @@ pub fn log_marginal_likelihood(
 pub(crate) struct LmlFactor {
     pub(crate) lml: f64,
     pub(crate) jitter: f64,
-    kernel: SeArdParams,
     inv_l2: Vec<f64>,
     kf: Mat<f64>,
     llt: faer::linalg::solvers::Llt<f64>,
     a: Mat<f64>,
     d: usize,
     m: usize,
+    noise: NoiseGroups,
 }
 
 impl LmlFactor {
-    /// Validates the inputs, builds K_f and factors K_y (jitter schedule `policy`).
+    /// Validates the inputs, builds K_f and factors K_y = K_f + diag(σ²_{g(i)}) (jitter
+    /// schedule `policy`).
     pub(crate) fn new(
         kernel: &SeArdParams,
+        noise: &NoiseGroups,
         z: &[f64],
         ys: &[f64],
         d: usize,
@@ -245,9 +292,10 @@ impl LmlFactor {
         if n == 0 {
             return Err(GpError::EmptyData);
         }
+        noise.validate(n, kernel.noise_var)?;
         let inv_l2 = kernel.inv_sq_lengths();
         let kf = gram(kernel, &inv_l2, z, n, d);
-        let (llt, jitter) = factor(&kf, kernel.noise_var, policy, None)?;
+        let (llt, jitter) = factor(&kf, noise, policy, None)?;
         let y = Mat::<f64>::from_fn(n, m, |i, j| ys[i * m + j]);
         let a = llt.solve(&y);
         let l = llt.L();
@@ -263,16 +311,19 @@ impl LmlFactor {
         Ok(Self {
             lml,
             jitter,
-            kernel: kernel.clone(),
             inv_l2,
             kf,
             llt,
             a,
             d,
             m,
+            noise: noise.clone(),
         })
     }
 
+    /// ∂ log p / ∂θ for θ = (ln ℓ_1, …, ln ℓ_D, ln σ_f², ln σ²_0, …, ln σ²_{G−1}) (one noise
+    /// entry per group; D + 2 entries with one group, the kernel's θ).
+    ///
     /// ∂ log p / ∂θ = ½ tr(W ∂K_y/∂θ) with W = A Aᵀ − m K_y⁻¹ (symmetric), summed over the
     /// lower triangle column by column (contiguous in faer's column-major storage, so the
     /// inner loops run over rows without index checks). `z` as given to [`LmlFactor::new`].
@@ -289,7 +340,7 @@ impl LmlFactor {
             .map(|dd| (0..n).map(|i| z[i * d + dd]).collect())
             .collect();
         let mf = m as f64;
-        let mut grad = vec![0.0; d + 2];
+        let mut grad = vec![0.0; d + 1 + self.noise.groups()];
         let mut w = vec![0.0; n];
         for k in 0..n {
             let kinv_k = &kinv
@@ -314,9 +365,10 @@ impl LmlFactor {
                     *wi += ai * akj;
                 }
             }
-            // Diagonal entry (i = k): ∂K_ii/∂ln σ_f² = K_ii, ∂K_ii/∂ln σ_n² = σ_n².
+            // Diagonal entry (i = k): ∂K_ii/∂ln σ_f² = K_ii, ∂K_ii/∂ln σ²_{g(i)} = σ²_{g(i)}.
             grad[d] += 0.5 * w[0] * kf_k[0];
-            grad[d + 1] += 0.5 * w[0] * self.kernel.noise_var;
+            let g = self.noise.row_groups[k] as usize;
+            grad[d + 1 + g] += 0.5 * w[0] * self.noise.noise_vars[g];
             // Off-diagonal entries appear twice in the trace; w_i ← w_i K_ik.
             let mut sf = 0.0;
             for (wi, kik) in w[1..].iter_mut().zip(&kf_k[1..]) {
@@ -341,6 +393,19 @@ impl LmlFactor {
 impl ExactGp {
     /// See [`ExactGpParams::fit`].
     pub fn fit(params: &ExactGpParams, data: &Dataset<'_>) -> Result<Self, GpError> {
+        Self::fit_grouped(
+            params,
+            data,
+            &NoiseGroups::single(data.rows, params.kernel.noise_var),
+        )
+    }
+
+    /// See [`ExactGpParams::fit_grouped`].
+    pub fn fit_grouped(
+        params: &ExactGpParams,
+        data: &Dataset<'_>,
+        noise: &NoiseGroups,
+    ) -> Result<Self, GpError> {
         if data.rows == 0 {
             return Err(GpError::EmptyData);
         }
@@ -353,12 +418,14 @@ impl ExactGp {
         }
         params.jitter.validate()?;
         params.kernel.validate(data.n_in)?;
+        noise.validate(data.rows, params.kernel.noise_var)?;
         let x_scaler = Standardizer::fit_named("inputs", data.x, data.n_in)?;
         let y_scaler = Standardizer::fit_named("outputs", data.y, data.n_out)?;
         let z = x_scaler.apply(data.x);
         let ys = y_scaler.apply(data.y);
         Self::build(
             params.kernel.clone(),
+            noise.clone(),
             &params.jitter,
             None,
             x_scaler,
@@ -373,6 +440,7 @@ impl ExactGp {
     #[allow(clippy::too_many_arguments)]
     fn build(
         kernel: SeArdParams,
+        noise: NoiseGroups,
         policy: &JitterPolicy,
         fixed_jitter: Option<f64>,
         x_scaler: Standardizer,
@@ -385,7 +453,7 @@ impl ExactGp {
         let n = z.len() / n_in;
         let inv_l2 = kernel.inv_sq_lengths();
         let kf = gram(&kernel, &inv_l2, &z, n, n_in);
-        let (llt, jitter) = factor(&kf, kernel.noise_var, policy, fixed_jitter)?;
+        let (llt, jitter) = factor(&kf, &noise, policy, fixed_jitter)?;
         let y = Mat::<f64>::from_fn(n, n_out, |i, j| ys[i * n_out + j]);
         let a = llt.solve(&y);
         let chol = llt.L().to_owned();
@@ -411,6 +479,7 @@ impl ExactGp {
             alpha,
             jitter,
             lml,
+            noise,
         })
     }
 
@@ -439,6 +508,12 @@ impl ExactGp {
         self.z.len() / self.n_in
     }
 
+    /// The training rows' groups and the noise variance of each group (group 0's is the
+    /// kernel's `noise_var`).
+    pub fn noise_groups(&self) -> &NoiseGroups {
+        &self.noise
+    }
+
     /// Plain-data snapshot.
     pub fn to_state(&self) -> ExactState {
         ExactState {
@@ -450,6 +525,17 @@ impl ExactGp {
             inputs_std: self.z.clone(),
             outputs_std: self.ys.clone(),
             jitter: self.jitter,
+            // One group is the layout before row groups (and what it means).
+            row_groups: if self.noise.groups() > 1 {
+                self.noise.row_groups.clone()
+            } else {
+                Vec::new()
+            },
+            group_noise_vars: if self.noise.groups() > 1 {
+                self.noise.noise_vars.clone()
+            } else {
+                Vec::new()
+            },
         }
     }
 
@@ -470,8 +556,24 @@ impl ExactGp {
         if !(state.jitter.is_finite() && state.jitter >= 0.0) {
             return Err(invalid(format!("jitter {} must be ≥ 0", state.jitter)));
         }
+        let noise = match (state.row_groups.is_empty(), state.group_noise_vars.is_empty()) {
+            (true, true) => NoiseGroups::single(n, state.kernel.noise_var),
+            (false, false) => NoiseGroups {
+                row_groups: state.row_groups,
+                noise_vars: state.group_noise_vars,
+            },
+            _ => {
+                return Err(invalid(
+                    "row_groups and group_noise_vars must be given together".into(),
+                ));
+            }
+        };
+        noise
+            .validate(n, state.kernel.noise_var)
+            .map_err(|e| invalid(e.to_string()))?;
         Self::build(
             state.kernel,
+            noise,
             &JitterPolicy::default(),
             Some(state.jitter),
             state.x_scaler,

@@ -1,19 +1,32 @@
 //! Hyperparameter fitting: maximize the exact GP's log marginal likelihood (summed over outputs,
 //! one shared kernel) over θ = (ln ℓ, ln σ_f², ln σ_n²) with L-BFGS and seeded restarts.
 //!
+//! **Row groups** ([`fit_hyperparameters_grouped`]): the rows may come in groups (the data sets
+//! of a training set, group 0 the model's own), each with its own noise variance σ²_g,
+//! K_y = K_f + diag(σ²_{g(i)}). Group 0's σ²_0 is the kernel's σ_n² and is fitted; every other
+//! group's noise is [`NoiseMode::Fitted`] (its own ln σ²_g appended to θ, in group order,
+//! inside the same box as σ_n²), [`NoiseMode::Given`] (fixed) or [`NoiseMode::Shared`]
+//! (σ²_g = σ²_0: its rows' contribution to the gradient goes to ln σ_n²). One group is the fit
+//! without groups, bit for bit.
+//!
 //! * Data: inputs and outputs are standardized with μ, σ of **all** rows (the same
 //!   standardization a model fitted on the same data uses); if there are more than `max_rows`
-//!   rows (default 2000), a seeded uniform subsample without replacement is used (indices
-//!   sorted, so the result depends only on the seed and the data).
+//!   rows (default 2000), a seeded subsample without replacement is used, **stratified by
+//!   group** so that a large group cannot swamp a small one: each group gets an equal share of
+//!   `max_rows`, or all its rows if it has fewer, and the rest is redistributed equally among
+//!   the others ([`stratified_shares`]); within each group the rows are a uniform sample
+//!   (groups drawn in order from one generator, indices sorted, so the result depends only on
+//!   the seed and the data). With one group this is a uniform subsample.
 //! * Objective: f(θ) = −log p(Y | θ) / (n m), minimized inside the box `bounds` (trial points
 //!   are projected into the box; components at an active bound are frozen for that step).
 //! * L-BFGS: two-loop recursion with memory 8, initial scaling sᵀy/yᵀy, backtracking
 //!   (Armijo, c₁ = 1e-4) line search; pairs with sᵀy ≤ 1e-12‖s‖‖y‖ are skipped. Stops when the
 //!   projected gradient's ∞-norm is below `grad_tol`, the relative decrease is below 1e-12
 //!   (2.2e-9, scipy's default, for the screened fit below), or after `max_iter` iterations.
-//! * Restarts: the first start is ℓ = 1, σ_f² = 1, σ_n² = 0.01 (standardized units); the others
-//!   are drawn log-uniformly from ℓ ∈ [0.1, 10], σ_f² ∈ [0.1, 10], σ_n² ∈ [1e-4, 0.3]
-//!   (clipped to the box) by a ChaCha8 generator seeded with `seed`.
+//! * Restarts: the first start is ℓ = 1, σ_f² = 1, σ_n² = 0.01 (standardized units), and 0.01
+//!   for every fitted group noise; the others are drawn log-uniformly from ℓ ∈ [0.1, 10],
+//!   σ_f² ∈ [0.1, 10], σ_n² and each fitted group noise ∈ [1e-4, 0.3] (clipped to the box) by a
+//!   ChaCha8 generator seeded with `seed`.
 //!
 //! * Screening (issue 12): when the subset has more than 2 × `screen_rows` rows, the restarts
 //!   run on a seeded `screen_rows`-row subsample of it (in parallel, one thread per core),
@@ -21,6 +34,8 @@
 //!   few rows can rank the optima wrongly) is refined, on nested subsamples of doubling size up to the
 //!   whole subset (e.g. 500 → 1000 → 2000 rows), each stage starting from the previous
 //!   optimum with its L-BFGS curvature pairs (f is per row and output, so they carry over).
+//!   The nested subsamples are stratified by group with the same rule (the shares grow with
+//!   the size, so each stage's rows contain the previous stage's).
 //!   The full-size factorization, O(n³) per evaluation, is then paid for a few refinement
 //!   steps instead of every step of every restart. `screen_rows = 0` runs every restart on
 //!   the whole subset (the algorithm before screening).
@@ -35,6 +50,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::gp::error::GpError;
 use crate::gp::exact::{JitterPolicy, LmlFactor, MAX_EXACT_ROWS};
 use crate::gp::kernel::{Dataset, SeArdParams};
+use crate::gp::noise::{NoiseGroups, NoiseMode, group_counts, stratified_shares};
 use crate::gp::scale::Standardizer;
 use crate::work::Work;
 
@@ -100,6 +116,8 @@ impl Default for HyperFitSettings {
 pub struct RestartOutcome {
     pub start: SeArdParams,
     pub params: SeArdParams,
+    /// σ²_g of every group at the optimum (entry 0 is `params.noise_var`).
+    pub group_noise_vars: Vec<f64>,
     /// On the `rows` rows it was fitted on.
     pub log_marginal_likelihood: f64,
     /// Rows of the objective: the whole subset, or the screening subsample.
@@ -111,8 +129,13 @@ pub struct RestartOutcome {
 /// Result of [`fit_hyperparameters`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct HyperFit {
-    /// Best hyperparameters (standardized space), ready to freeze.
+    /// Best hyperparameters (standardized space), ready to freeze; `noise_var` is group 0's.
     pub params: SeArdParams,
+    /// σ²_g of every group (fitted, given or shared; entry 0 is `params.noise_var`), ready for
+    /// [`NoiseGroups`] with the training rows' groups.
+    pub group_noise_vars: Vec<f64>,
+    /// Rows of each group in the subsample the fit used (stratified, see the module docs).
+    pub rows_per_group: Vec<usize>,
     /// Their log marginal likelihood on the rows used (summed over outputs).
     pub log_marginal_likelihood: f64,
     pub rows_used: usize,
@@ -144,6 +167,27 @@ pub fn fit_hyperparameters_with(
     data: &Dataset<'_>,
     work: &Work,
 ) -> Result<HyperFit, GpError> {
+    fit_hyperparameters_grouped(
+        settings,
+        data,
+        &vec![0; data.rows],
+        &[NoiseMode::Fitted],
+        work,
+    )
+}
+
+/// [`fit_hyperparameters_with`] for rows in groups with a noise variance each (see the module
+/// docs): `row_groups[i]` is row i's group, `modes[g]` how group g's noise is set. Group 0's
+/// noise is the kernel's and is fitted (`modes[0]` must be [`NoiseMode::Fitted`]). Every fitted
+/// noise (group 0's with the groups sharing it, each other fitted group's) needs at least one
+/// row in the subsample.
+pub fn fit_hyperparameters_grouped(
+    settings: &HyperFitSettings,
+    data: &Dataset<'_>,
+    row_groups: &[u32],
+    modes: &[NoiseMode],
+    work: &Work,
+) -> Result<HyperFit, GpError> {
     if settings.restarts == 0 || settings.restarts > MAX_RESTARTS {
         return Err(GpError::InvalidParameter {
             name: "restarts",
@@ -160,6 +204,14 @@ pub fn fit_hyperparameters_with(
     if data.rows == 0 {
         return Err(GpError::EmptyData);
     }
+    let layout = Layout::new(data.n_in, modes)?;
+    let n_groups = modes.len();
+    // Checks the labels (the noise values are placeholders here).
+    NoiseGroups {
+        row_groups: row_groups.to_vec(),
+        noise_vars: vec![1.0; n_groups],
+    }
+    .validate(data.rows, 1.0)?;
     let bounds = settings.bounds;
     use crate::gp::kernel::{LENGTH_SCALE_RANGE, NOISE_VAR_MAX, SIGNAL_VAR_RANGE};
     for (name, (lo, hi), (min, max)) in [
@@ -190,15 +242,10 @@ pub fn fit_hyperparameters_with(
     let x_scaler = Standardizer::fit_named("inputs", data.x, d)?;
     let y_scaler = Standardizer::fit_named("outputs", data.y, m)?;
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
-    let rows: Vec<usize> = if data.rows > settings.max_rows {
-        let mut idx = rand::seq::index::sample(&mut rng, data.rows, settings.max_rows).into_vec();
-        idx.sort_unstable();
-        idx
-    } else {
-        (0..data.rows).collect()
-    };
+    let rows = subsample_rows(row_groups, n_groups, settings.max_rows, &mut rng);
     let mut z = Vec::with_capacity(rows.len() * d);
     let mut ys = Vec::with_capacity(rows.len() * m);
+    let mut groups = Vec::with_capacity(rows.len());
     let mut buf_x = vec![0.0; d];
     let mut buf_y = vec![0.0; m];
     for &r in &rows {
@@ -206,26 +253,35 @@ pub fn fit_hyperparameters_with(
         y_scaler.apply_into(&data.y[r * m..(r + 1) * m], &mut buf_y);
         z.extend_from_slice(&buf_x);
         ys.extend_from_slice(&buf_y);
+        groups.push(row_groups[r]);
     }
+    let rows_per_group = group_counts(&groups, n_groups);
+    layout.check_identifiable(&group_counts(row_groups, n_groups), &rows_per_group)?;
     let n = rows.len();
     let b = settings.bounds;
     let mut lo = vec![b.length_scale.0.ln(); d];
     let mut hi = vec![b.length_scale.1.ln(); d];
     lo.push(b.signal_var.0.ln());
     hi.push(b.signal_var.1.ln());
-    lo.push(b.noise_var.0.ln());
-    hi.push(b.noise_var.1.ln());
+    for _ in 0..1 + layout.fitted_extra() {
+        lo.push(b.noise_var.0.ln());
+        hi.push(b.noise_var.1.ln());
+    }
     // The starts, drawn in order from the generator that drew the subset.
     let starts: Vec<Vec<f64>> = (0..settings.restarts)
         .map(|r| {
             let mut theta0 = if r == 0 {
-                SeArdParams::default_for(d).to_log()
+                let mut t = SeArdParams::default_for(d).to_log();
+                t.extend(std::iter::repeat_n(0.01f64.ln(), layout.fitted_extra()));
+                t
             } else {
                 let mut t: Vec<f64> = (0..d)
                     .map(|_| rng.random_range(0.1f64.ln()..10f64.ln()))
                     .collect();
                 t.push(rng.random_range(0.1f64.ln()..10f64.ln()));
-                t.push(rng.random_range(1e-4f64.ln()..0.3f64.ln()));
+                for _ in 0..1 + layout.fitted_extra() {
+                    t.push(rng.random_range(1e-4f64.ln()..0.3f64.ln()));
+                }
                 t
             };
             for ((t, l), h) in theta0.iter_mut().zip(&lo).zip(&hi) {
@@ -241,13 +297,18 @@ pub fn fit_hyperparameters_with(
         m,
         lo: &lo,
         hi: &hi,
+        layout: &layout,
     };
     let screen = settings.screen_rows;
     let (outcomes, refinement) = if screen == 0 || n <= 2 * screen {
-        let full = Rows { z: &z, ys: &ys };
+        let full = Rows {
+            z: &z,
+            ys: &ys,
+            groups: &groups,
+        };
         (screen_sequential(&problem, &full, &starts)?, Vec::new())
     } else {
-        screened(&problem, &z, &ys, &starts)?
+        screened(&problem, &z, &ys, &groups, &starts)?
     };
     if work.is_cancelled() {
         return Err(GpError::Cancelled);
@@ -266,6 +327,8 @@ pub fn fit_hyperparameters_with(
     };
     Ok(HyperFit {
         params: best.params.clone(),
+        group_noise_vars: best.group_noise_vars.clone(),
+        rows_per_group,
         log_marginal_likelihood: best.log_marginal_likelihood,
         rows_used: best.rows,
         x_scaler,
@@ -283,6 +346,182 @@ const FTOL: f64 = 1e7 * f64::EPSILON;
 /// The same tolerance of the unscreened fit (`screen_rows = 0`), as it always was.
 const FTOL_UNSCREENED: f64 = 1e-12;
 
+/// The row indices of a subsample of at most `budget` rows, stratified by group
+/// ([`stratified_shares`]): group by group in order, a uniform sample of its share drawn from
+/// `rng` (a group that keeps all its rows draws nothing), all indices sorted. With one group,
+/// `rand::seq::index::sample(rng, n, budget)`, the subsample before row groups.
+pub(crate) fn subsample_rows(
+    row_groups: &[u32],
+    groups: usize,
+    budget: usize,
+    rng: &mut ChaCha8Rng,
+) -> Vec<usize> {
+    if row_groups.len() <= budget {
+        return (0..row_groups.len()).collect();
+    }
+    let counts = group_counts(row_groups, groups);
+    let shares = stratified_shares(&counts, budget);
+    let mut members: Vec<Vec<usize>> = counts.iter().map(|&c| Vec::with_capacity(c)).collect();
+    for (i, &g) in row_groups.iter().enumerate() {
+        members[g as usize].push(i);
+    }
+    let mut idx = Vec::with_capacity(budget);
+    for (rows, &share) in members.iter().zip(&shares) {
+        if share == rows.len() {
+            idx.extend_from_slice(rows);
+        } else if share > 0 {
+            let pick = rand::seq::index::sample(rng, rows.len(), share);
+            idx.extend(pick.into_iter().map(|k| rows[k]));
+        }
+    }
+    idx.sort_unstable();
+    idx
+}
+
+/// Where each group's noise lives in the optimizer's θ = (ln ℓ_1..D, ln σ_f², ln σ²_0,
+/// ln σ²_g for each fitted group g ≥ 1 in order).
+struct Layout {
+    d: usize,
+    modes: Vec<NoiseMode>,
+    /// θ index of each group's fitted ln σ²_g (group 0: d + 1), `None` for given or shared.
+    slot: Vec<Option<usize>>,
+}
+
+impl Layout {
+    fn new(d: usize, modes: &[NoiseMode]) -> Result<Self, GpError> {
+        let bad = |reason: String| GpError::InvalidParameter {
+            name: "noise_modes",
+            reason,
+        };
+        match modes.first() {
+            Some(NoiseMode::Fitted) => {}
+            Some(other) => {
+                return Err(bad(format!(
+                    "group 0's noise is the kernel's noise_var and is fitted with it, got                      {other:?}"
+                )));
+            }
+            None => return Err(bad("give the mode of at least group 0".into())),
+        }
+        let mut slot = vec![Some(d + 1)];
+        let mut next = d + 2;
+        for (g, mode) in modes.iter().enumerate().skip(1) {
+            match mode {
+                NoiseMode::Fitted => {
+                    slot.push(Some(next));
+                    next += 1;
+                }
+                NoiseMode::Given(v) => {
+                    if !(v.is_finite() && *v > 0.0 && *v <= crate::gp::kernel::NOISE_VAR_MAX) {
+                        return Err(bad(format!(
+                            "group {g}: a given noise must be in (0, {:e}], got {v:e}",
+                            crate::gp::kernel::NOISE_VAR_MAX
+                        )));
+                    }
+                    slot.push(None);
+                }
+                NoiseMode::Shared => slot.push(None),
+            }
+        }
+        Ok(Self {
+            d,
+            modes: modes.to_vec(),
+            slot,
+        })
+    }
+
+    /// Fitted noises of groups ≥ 1.
+    fn fitted_extra(&self) -> usize {
+        self.slot.iter().skip(1).flatten().count()
+    }
+
+    /// Each fitted noise needs a row: group 0's (with the groups sharing it) and every other
+    /// fitted group's, in the data (`all`) and in the subsample (`sub`).
+    fn check_identifiable(&self, all: &[usize], sub: &[usize]) -> Result<(), GpError> {
+        let carried = |counts: &[usize], g: usize| -> usize {
+            if g == 0 {
+                (0..counts.len())
+                    .filter(|&h| h == 0 || self.modes[h] == NoiseMode::Shared)
+                    .map(|h| counts[h])
+                    .sum()
+            } else {
+                counts[g]
+            }
+        };
+        for g in 0..self.modes.len() {
+            if self.slot[g].is_none() {
+                continue;
+            }
+            if carried(all, g) == 0 {
+                return Err(GpError::InvalidParameter {
+                    name: "noise_modes",
+                    reason: format!(
+                        "group {g}'s noise is fitted but no row carries it (group {g} has no                          rows{})",
+                        if g == 0 {
+                            " and no group shares its noise"
+                        } else {
+                            ""
+                        }
+                    ),
+                });
+            }
+            if carried(sub, g) == 0 {
+                return Err(GpError::InvalidParameter {
+                    name: "max_rows",
+                    reason: format!(
+                        "{} rows leave group {g}, whose noise is fitted, without a row in the                          subsample; allow at least one row per group",
+                        sub.iter().sum::<usize>()
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The kernel (σ_n² = σ²_0) and every group's σ²_g at θ.
+    fn split(&self, theta: &[f64]) -> (SeArdParams, Vec<f64>) {
+        let p = SeArdParams::from_log(&theta[..self.d + 2]);
+        let vars = self
+            .modes
+            .iter()
+            .zip(&self.slot)
+            .map(|(mode, slot)| match (slot, mode) {
+                (Some(k), _) if *k == self.d + 1 => p.noise_var,
+                (Some(k), _) => theta[*k].exp(),
+                (None, NoiseMode::Given(v)) => *v,
+                (None, _) => p.noise_var,
+            })
+            .collect();
+        (p, vars)
+    }
+
+    /// θ of a kernel and its groups' noises (inverse of [`Layout::split`]).
+    fn theta(&self, p: &SeArdParams, vars: &[f64]) -> Vec<f64> {
+        let mut t = p.to_log();
+        for (g, slot) in self.slot.iter().enumerate().skip(1) {
+            if slot.is_some() {
+                t.push(vars[g].ln());
+            }
+        }
+        t
+    }
+
+    /// ∂/∂θ from the gradient w.r.t. (ln ℓ, ln σ_f², ln σ²_0..G−1) (the chain rule: a shared
+    /// group's ln σ²_g is ln σ²_0; a given one is not a parameter).
+    fn reduce(&self, full: &[f64]) -> Vec<f64> {
+        let d = self.d;
+        let mut g = full[..d + 2].to_vec();
+        g.resize(d + 2 + self.fitted_extra(), 0.0);
+        for (h, (mode, slot)) in self.modes.iter().zip(&self.slot).enumerate().skip(1) {
+            match (slot, mode) {
+                (Some(k), _) => g[*k] += full[d + 1 + h],
+                (None, NoiseMode::Shared) => g[d + 1] += full[d + 1 + h],
+                (None, _) => {}
+            }
+        }
+        g
+    }
+}
+
 /// What every stage of a fit shares.
 struct Problem<'a> {
     settings: &'a HyperFitSettings,
@@ -291,12 +530,14 @@ struct Problem<'a> {
     m: usize,
     lo: &'a [f64],
     hi: &'a [f64],
+    layout: &'a Layout,
 }
 
-/// Standardized rows of one stage's objective.
+/// Standardized rows of one stage's objective, with their groups.
 struct Rows<'a> {
     z: &'a [f64],
     ys: &'a [f64],
+    groups: &'a [u32],
 }
 
 impl Rows<'_> {
@@ -324,10 +565,15 @@ impl<R: Fn(usize)> Objective for LmlObjective<'_, R> {
         }
         self.evaluations += 1;
         (self.report)(self.evaluations);
-        let p = SeArdParams::from_log(theta);
+        let (p, vars) = self.problem.layout.split(theta);
+        let noise = NoiseGroups {
+            row_groups: self.rows.groups.to_vec(),
+            noise_vars: vars,
+        };
         let (d, m) = (self.problem.d, self.problem.m);
         let f = LmlFactor::new(
             &p,
+            &noise,
             self.rows.z,
             self.rows.ys,
             d,
@@ -348,7 +594,10 @@ impl<R: Fn(usize)> Objective for LmlObjective<'_, R> {
             return None;
         }
         let scale = self.scale();
-        let g = self.last.as_ref()?.gradient(self.rows.z);
+        let g = self
+            .problem
+            .layout
+            .reduce(&self.last.as_ref()?.gradient(self.rows.z));
         g.iter()
             .all(|v| v.is_finite())
             .then(|| g.iter().map(|v| -v * scale).collect())
@@ -377,7 +626,7 @@ fn run(
         evaluations: 0,
         last: None,
     };
-    let start = SeArdParams::from_log(&theta0);
+    let (start, _) = problem.layout.split(&theta0);
     let res = lbfgs(
         &mut obj,
         theta0,
@@ -388,10 +637,12 @@ fn run(
         hist,
     )?;
     let n = rows.n(problem.d);
+    let (params, group_noise_vars) = problem.layout.split(&res.x);
     Some((
         RestartOutcome {
             start,
-            params: SeArdParams::from_log(&res.x),
+            params,
+            group_noise_vars,
             log_marginal_likelihood: -res.f * (n * problem.m) as f64,
             rows: n,
             iterations: res.iterations,
@@ -451,29 +702,57 @@ fn screened(
     problem: &Problem<'_>,
     z: &[f64],
     ys: &[f64],
+    groups: &[u32],
     starts: &[Vec<f64>],
 ) -> Result<(Vec<RestartOutcome>, Vec<RestartOutcome>), GpError> {
     let (d, m) = (problem.d, problem.m);
     let n = z.len() / d;
     let settings = problem.settings;
-    // Nested subsamples: prefixes of one seeded permutation, each prefix's rows in order.
+    // Nested subsamples, stratified by group: each group's rows in one seeded permutation
+    // (groups in order from one generator), a subsample of `size` rows takes the prefix of
+    // each group's permutation of its share (the shares grow with the size, so the
+    // subsamples are nested), the rows then in order. One group: prefixes of one permutation.
+    let n_groups = problem.layout.modes.len();
+    let counts = group_counts(groups, n_groups);
+    let mut members: Vec<Vec<usize>> = counts.iter().map(|&c| Vec::with_capacity(c)).collect();
+    for (i, &g) in groups.iter().enumerate() {
+        members[g as usize].push(i);
+    }
     let mut perm_rng = ChaCha8Rng::seed_from_u64(settings.seed ^ 0x5c3e_e41e_d0c5_a11d);
-    let perm = rand::seq::index::sample(&mut perm_rng, n, n).into_vec();
+    let perms: Vec<Vec<usize>> = members
+        .iter()
+        .map(|rows| {
+            if rows.is_empty() {
+                return Vec::new();
+            }
+            rand::seq::index::sample(&mut perm_rng, rows.len(), rows.len())
+                .into_iter()
+                .map(|k| rows[k])
+                .collect()
+        })
+        .collect();
     let mut sizes = vec![settings.screen_rows];
     while sizes.last().is_some_and(|&s| 2 * s < n) {
         sizes.push(2 * sizes.last().copied().unwrap_or(n));
     }
     sizes.push(n);
-    let subset = |size: usize| -> (Vec<f64>, Vec<f64>) {
-        let mut idx = perm[..size].to_vec();
+    let subset = |size: usize| -> (Vec<f64>, Vec<f64>, Vec<u32>) {
+        let shares = stratified_shares(&counts, size);
+        let mut idx: Vec<usize> = perms
+            .iter()
+            .zip(&shares)
+            .flat_map(|(p, &s)| p[..s].iter().copied())
+            .collect();
         idx.sort_unstable();
         let mut zs = Vec::with_capacity(size * d);
         let mut yss = Vec::with_capacity(size * m);
+        let mut gs = Vec::with_capacity(size);
         for &r in &idx {
             zs.extend_from_slice(&z[r * d..(r + 1) * d]);
             yss.extend_from_slice(&ys[r * m..(r + 1) * m]);
+            gs.push(groups[r]);
         }
-        (zs, yss)
+        (zs, yss, gs)
     };
     let cost = |s: usize| (s as f64).powi(3);
     let refine_cost: f64 = sizes[1..].iter().map(|&s| cost(s)).sum();
@@ -482,8 +761,12 @@ fn screened(
     let max_iter = settings.max_iter.max(1) as f64;
 
     let screen_rows = sizes[0];
-    let (z0, y0) = subset(screen_rows);
-    let rows0 = Rows { z: &z0, ys: &y0 };
+    let (z0, y0, g0) = subset(screen_rows);
+    let rows0 = Rows {
+        z: &z0,
+        ys: &y0,
+        groups: &g0,
+    };
     let threads = std::thread::available_parallelism()
         .map_or(1, |t| t.get())
         .clamp(1, restarts);
@@ -535,8 +818,12 @@ fn screened(
     // The subsample can rank the optima wrongly (on few rows a white-noise fit can win), so
     // they are ranked by their value on the first refinement stage's rows: one
     // factorization each, no gradient.
-    let (z1, y1) = subset(sizes[1]);
-    let rows1 = Rows { z: &z1, ys: &y1 };
+    let (z1, y1, g1) = subset(sizes[1]);
+    let rows1 = Rows {
+        z: &z1,
+        ys: &y1,
+        groups: &g1,
+    };
     let mut ranker = LmlObjective {
         problem,
         rows: &rows1,
@@ -547,7 +834,12 @@ fn screened(
     let Some((_, (best, hist))) = screened
         .into_iter()
         .flatten()
-        .filter_map(|s| Some((ranker.value(&s.0.params.to_log())?, s)))
+        .filter_map(|s| {
+            let theta = problem
+                .layout
+                .theta(&s.0.params, &s.0.group_noise_vars);
+            Some((ranker.value(&theta)?, s))
+        })
         .min_by(|a, b| a.0.total_cmp(&b.0))
     else {
         if problem.work.is_cancelled() {
@@ -555,7 +847,7 @@ fn screened(
         }
         return Ok((outcomes, Vec::new()));
     };
-    let mut theta = best.params.to_log();
+    let mut theta = problem.layout.theta(&best.params, &best.group_noise_vars);
     let mut hist = hist;
     let mut refinement = Vec::new();
     let mut before = 0.0;
@@ -563,8 +855,12 @@ fn screened(
         if problem.work.is_cancelled() {
             return Err(GpError::Cancelled);
         }
-        let (zs, yss) = subset(size);
-        let rows = Rows { z: &zs, ys: &yss };
+        let (zs, yss, gs) = subset(size);
+        let rows = Rows {
+            z: &zs,
+            ys: &yss,
+            groups: &gs,
+        };
         let (from, span) = (
             screen_share + (1.0 - screen_share) * before / refine_cost,
             (1.0 - screen_share) * cost(size) / refine_cost,
@@ -584,7 +880,9 @@ fn screened(
         if problem.work.is_cancelled() {
             return Err(GpError::Cancelled);
         }
-        theta = outcome.params.to_log();
+        theta = problem
+            .layout
+            .theta(&outcome.params, &outcome.group_noise_vars);
         hist = h;
         refinement.push(outcome);
         before += cost(size);

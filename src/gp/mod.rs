@@ -4,7 +4,11 @@
 //!   the prediction types.
 //! * [`exact`]: the exact GP ([`ExactGpParams`] → [`ExactGp`]), Cholesky with adaptive jitter,
 //!   log marginal likelihood with gradient.
-//! * [`hyper`]: hyperparameter fitting by L-BFGS with seeded restarts on ≤ 2000 rows.
+//! * [`hyper`]: hyperparameter fitting by L-BFGS with seeded restarts on ≤ 2000 rows (a
+//!   subsample stratified by row group), each group's noise fitted, given or shared.
+//! * [`noise`]: per-row noise by group ([`NoiseGroups`], [`NoiseMode`]): each training data set
+//!   may carry its own noise variance, so a wrong transfer weighs little.
+//! * [`filter`]: the residual filter of transferred rows against a model of the own rows.
 //! * [`sogp`]: the sparse online GP of Csató & Opper (2002) ([`SogpParams`] → [`Sogp`]).
 //! * [`scale`]: the per-column [`Standardizer`] both models use.
 //!
@@ -23,10 +27,12 @@
 mod dense;
 pub mod error;
 pub mod exact;
+pub mod filter;
 pub mod hyper;
 pub mod kernel;
 mod lanes;
 pub mod metrics;
+pub mod noise;
 pub mod scale;
 pub mod sogp;
 
@@ -35,15 +41,17 @@ mod tests;
 
 pub use error::GpError;
 pub use exact::{ExactGp, ExactGpParams, ExactState, JitterPolicy, MAX_EXACT_ROWS};
+pub use filter::{ResidualFilter, residual_filter};
 pub use hyper::{
     HyperBounds, HyperFit, HyperFitSettings, MAX_RESTARTS, RestartOutcome, fit_hyperparameters,
-    fit_hyperparameters_with,
+    fit_hyperparameters_grouped, fit_hyperparameters_with,
 };
 pub use kernel::{
     Dataset, LENGTH_SCALE_RANGE, NOISE_VAR_MAX, PredictOptions, Prediction, SIGNAL_VAR_RANGE,
     SeArdParams,
 };
 pub use metrics::nmse;
+pub use noise::{NoiseGroups, NoiseMode, stratified_shares};
 pub use scale::{MAX_SCALE, Standardizer};
 pub use sogp::{Invariants, Sogp, SogpParams, SogpSettings, SogpState, UpdateKind};
 

@@ -32,6 +32,11 @@
 //! **Update** with a sample (z, y) (standardized), k = k(B, z), k** = σ_f², w = L⁻¹k:
 //! novelty γ = k** − ‖w‖² (clamped at ≥ 0), σ_z² = γ + wᵀΣ̃w,
 //! q_j = (y_j − wᵀβ_j)/(σ_n² + σ_z²), r = −1/(σ_n² + σ_z²).
+//! σ_n² is the sample's own noise variance: the kernel's for the model's own samples
+//! ([`Sogp::update`], and online learning), a training group's for transferred ones
+//! ([`Sogp::update_with_noise`], [`SogpParams::fit_grouped_with`]): a noisier sample moves the
+//! posterior less (DESIGN §3, transferred rows are evidence, not truth). The noise is absorbed
+//! into the posterior; nothing of it is stored.
 //! * γ > tol·σ_f² (**full update**, z becomes a BV): L ← [L 0; wᵀ √γ], β ← [β; 0],
 //!   Σ̃ ← [Σ̃ 0; 0 1] (the new coordinate has its prior), w ← [w; √γ];
 //! * otherwise (**projection update**) the basis is unchanged;
@@ -62,9 +67,10 @@ use crate::gp::dense::{
 };
 use crate::gp::error::{GpError, check_finite};
 use crate::gp::kernel::{
-    Dataset, PredictOptions, Prediction, SeArdParams, check_query, dot, expansion_jacobian,
-    kernel_vector, se,
+    Dataset, NOISE_VAR_MAX, PredictOptions, Prediction, SeArdParams, check_query, dot,
+    expansion_jacobian, kernel_vector, se,
 };
+use crate::gp::noise::NoiseGroups;
 use crate::gp::scale::Standardizer;
 use crate::gp::{OnlineRegressor, Regressor, emit_raw};
 use crate::work::Work;
@@ -159,6 +165,28 @@ impl SogpParams {
     /// [`SogpParams::fit`] that reports the rows streamed to `work` and stops with
     /// [`GpError::Cancelled`] within [`FIT_CHECK_ROWS`] rows of `work` being cancelled.
     pub fn fit_with(&self, data: &Dataset<'_>, work: &Work) -> Result<Sogp, GpError> {
+        self.fit_streaming(data, None, work)
+    }
+
+    /// [`SogpParams::fit_with`] with a noise variance per row group: row i is learned by
+    /// [`Sogp::update_with_noise`] with its group's σ²_{g(i)} (group 0's must be the kernel's
+    /// `noise_var`, which the model keeps for prediction and online learning).
+    pub fn fit_grouped_with(
+        &self,
+        data: &Dataset<'_>,
+        noise: &NoiseGroups,
+        work: &Work,
+    ) -> Result<Sogp, GpError> {
+        noise.validate(data.rows, self.kernel.noise_var)?;
+        self.fit_streaming(data, Some(noise), work)
+    }
+
+    fn fit_streaming(
+        &self,
+        data: &Dataset<'_>,
+        noise: Option<&NoiseGroups>,
+        work: &Work,
+    ) -> Result<Sogp, GpError> {
         if data.rows == 0 {
             return Err(GpError::EmptyData);
         }
@@ -175,7 +203,15 @@ impl SogpParams {
             if work.is_cancelled() {
                 return Err(GpError::Cancelled);
             }
-            model.update_batch(x, y)?;
+            match noise {
+                None => model.update_batch(x, y)?,
+                Some(noise) => {
+                    let first = block * FIT_CHECK_ROWS;
+                    for (i, (xr, yr)) in x.chunks_exact(d).zip(y.chunks_exact(m)).enumerate() {
+                        model.update_with_noise(xr, yr, noise.row_noise(first + i))?;
+                    }
+                }
+            }
             let done = (block * FIT_CHECK_ROWS + x.len() / d).min(data.rows);
             work.report(
                 done as f64 / data.rows as f64,
@@ -632,14 +668,41 @@ impl Sogp {
     /// Over the budget, the BV with the lowest score is deleted; if that is the new one, the
     /// result is the projection update and `Projected` is returned.
     pub fn update(&mut self, x: &[f64], y: &[f64]) -> Result<UpdateKind, GpError> {
+        let noise = self.noise;
         with_simd(
             #[inline(always)]
-            || self.update_inner(x, y),
+            || self.update_inner(x, y, noise),
+        )
+    }
+
+    /// [`Sogp::update`] for a sample with its own noise variance σ² (standardized units, in
+    /// (0, 1e4]): q = (y − m)/(σ² + σ_z²), r = −1/(σ² + σ_z²), with σ² floored at
+    /// `min_noise_var` like the kernel's. `update_with_noise(x, y, kernel.noise_var)` is
+    /// `update(x, y)` bit for bit. The model's own noise ([`Regressor::noise_var`]) is
+    /// unchanged: later [`Sogp::update`]s use it.
+    pub fn update_with_noise(
+        &mut self,
+        x: &[f64],
+        y: &[f64],
+        noise_var: f64,
+    ) -> Result<UpdateKind, GpError> {
+        if !(noise_var.is_finite() && noise_var > 0.0 && noise_var <= NOISE_VAR_MAX) {
+            return Err(GpError::InvalidParameter {
+                name: "noise_var",
+                reason: format!(
+                    "must be in (0, {NOISE_VAR_MAX:e}] (standardized units), got {noise_var:e}"
+                ),
+            });
+        }
+        let noise = noise_var.max(self.settings.min_noise_var);
+        with_simd(
+            #[inline(always)]
+            || self.update_inner(x, y, noise),
         )
     }
 
     #[inline(always)]
-    fn update_inner(&mut self, x: &[f64], y: &[f64]) -> Result<UpdateKind, GpError> {
+    fn update_inner(&mut self, x: &[f64], y: &[f64], noise: f64) -> Result<UpdateKind, GpError> {
         if x.len() != self.n_in {
             return Err(GpError::DimensionMismatch {
                 what: "input",
@@ -663,7 +726,7 @@ impl Sogp {
         let b = self.len();
         let m = self.n_out;
         // σ_n² > 0, so the denominator is bounded away from 0.
-        let denom = self.noise + var_z;
+        let denom = noise + var_z;
         let r = -1.0 / denom;
         for j in 0..m {
             let yj = (y[j] - self.y_scaler.mean[j]) / self.y_scaler.scale[j];

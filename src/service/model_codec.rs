@@ -123,6 +123,8 @@ pub fn fitted_to_proto(info: &proto::ModelInfo, model: &GpModel) -> proto::Fitte
                 inputs: Some(matrix_to_proto(rows, n_in, &s.inputs_std)),
                 outputs: Some(matrix_to_proto(rows, n_out, &s.outputs_std)),
                 jitter: s.jitter,
+                row_groups: s.row_groups,
+                group_noise_variances: s.group_noise_vars,
             });
             (s.x_scaler, s.y_scaler, state)
         }
@@ -181,6 +183,8 @@ pub fn model_from_proto(f: &proto::FittedModel) -> Result<(proto::ModelInfo, GpM
             inputs_std: unflat(s.inputs.as_ref(), "inputs", n_in)?,
             outputs_std: unflat(s.outputs.as_ref(), "outputs", n_out)?,
             jitter: s.jitter,
+            row_groups: s.row_groups.clone(),
+            group_noise_vars: s.group_noise_variances.clone(),
         }),
         proto::fitted_model::State::Sparse(s) => {
             let b = s.basis.as_ref().map_or(0, |m| m.rows as usize);

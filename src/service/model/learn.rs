@@ -178,7 +178,8 @@ pub(super) fn learn_rows(
     }
 }
 
-/// Appends rows to an exact GP (standardized with its own statistics) and refactors; the
+/// Appends rows to an exact GP (standardized with its own statistics, in group 0: the arm's
+/// own noise, whatever the training data sets' groups) and refactors; the
 /// jitter grows tenfold up to five times if the extended kernel matrix is not positive
 /// definite with the trained one (near-duplicate samples).
 pub(super) fn learn_exact(
@@ -201,6 +202,10 @@ pub(super) fn learn_exact(
     let (xs, ys) = m.scalers();
     state.inputs_std.extend(xs.apply(x));
     state.outputs_std.extend(ys.apply(y));
+    // Samples learned online are the arm's own: group 0, the kernel's noise.
+    if !state.row_groups.is_empty() {
+        state.row_groups.extend(std::iter::repeat_n(0, rows));
+    }
     let floor = 1e-10 * state.kernel.signal_var;
     let mut last = None;
     for _ in 0..6 {

@@ -147,6 +147,7 @@ impl ModelService {
         if total == 0 {
             return Err(Error::invalid("dataset_ids", "the data sets hold no rows"));
         }
+        plan.check_first_rows(&sets.records.iter().map(|r| r.rows).collect::<Vec<_>>())?;
         if plan.kind == ModelKind::Exact && total > u64::from(plan.max_rows) {
             return Err(Error::invalid(
                 "max_rows",
@@ -209,16 +210,24 @@ impl ModelService {
             tolerance: plan.tolerance,
             max_rows: plan.max_rows,
             basis_vectors: basis_vectors(&trained.model),
-            samples_seen: total,
+            samples_seen: trained.sources.iter().map(|s| s.kept).sum(),
             training: sets
                 .records
                 .iter()
-                .map(|r| proto::TrainingSource {
+                .zip(&trained.sources)
+                .map(|(r, s)| proto::TrainingSource {
                     dataset_id: r.id.to_string(),
                     dataset_sha256: r.sha256.clone(),
-                    rows: r.rows,
+                    rows: s.rows,
+                    noise_variance: s.noise_var,
+                    noise_mode: s.mode as i32,
+                    rows_kept: s.kept,
+                    rows_filtered: s.filtered,
+                    hyper_fit_rows: s.hyper_fit_rows,
+                    train_nmse: s.train_nmse,
                 })
                 .collect(),
+            filter_sigma: plan.filter_sigma,
             train_nmse: Some(trained.train_nmse),
             version: 0,
             created_at: now.clone(),

@@ -7,7 +7,7 @@ use super::{
 };
 use crate::dataset::Role;
 use crate::error::Error;
-use crate::gp::{HyperFitSettings, ModelKind};
+use crate::gp::{HyperFitSettings, ModelKind, NOISE_VAR_MAX, NoiseMode};
 use crate::ids::DatasetId;
 use crate::proto;
 use crate::service::convert::{
@@ -24,6 +24,12 @@ pub(super) struct TrainPlan {
     pub(super) max_rows: u32,
     pub(super) hyper: Option<proto::Hyperparameters>,
     pub(super) hyper_fit: HyperFitSettings,
+    /// The noise of each data set (in `dataset_ids` order), defaults applied. Entry 0 is
+    /// always `Fitted` in the core's sense: the kernel's noise, fitted with the
+    /// hyperparameters or given in them.
+    pub(super) noise: Vec<NoiseMode>,
+    /// The residual filter's cut k, if any.
+    pub(super) filter_sigma: Option<f64>,
 }
 
 impl TrainPlan {
@@ -128,11 +134,31 @@ impl TrainPlan {
                 ),
             ));
         }
+        let noise = noise_plan(req)?;
+        let filter_sigma = match req.filter_sigma {
+            None => None,
+            Some(k) if !(k.is_finite() && k > 0.0) => {
+                return Err(Error::invalid(
+                    "filter_sigma",
+                    format!("must be finite and > 0 (predictive standard deviations), got {k}"),
+                ));
+            }
+            Some(_) if req.dataset_ids.len() < 2 => {
+                return Err(Error::invalid(
+                    "filter_sigma",
+                    "needs two or more data sets: it filters the others' rows against a model \
+                     of the first's",
+                ));
+            }
+            Some(k) => Some(k),
+        };
         Ok(TrainPlan {
             kind,
             capacity,
             tolerance,
             max_rows,
+            noise,
+            filter_sigma,
             hyper: req.hyperparameters.clone(),
             hyper_fit: HyperFitSettings {
                 restarts: restarts as usize,
@@ -141,6 +167,37 @@ impl TrainPlan {
                 ..HyperFitSettings::default()
             },
         })
+    }
+
+    /// INVALID_ARGUMENT when the first data set (`rows[0]`) has no rows but something needs
+    /// them: the residual filter judges the others by it, and a fitted kernel noise (its)
+    /// needs rows that carry it (its own or a data set's that shares it).
+    pub(super) fn check_first_rows(&self, rows: &[u64]) -> Result<(), Error> {
+        if rows.first().is_none_or(|&r| r > 0) {
+            return Ok(());
+        }
+        if self.filter_sigma.is_some() {
+            return Err(Error::invalid(
+                "filter_sigma",
+                "the first data set holds no rows to judge the others' rows by",
+            ));
+        }
+        let carried: u64 = rows
+            .iter()
+            .zip(&self.noise)
+            .skip(1)
+            .filter(|(_, m)| **m == NoiseMode::Shared)
+            .map(|(r, _)| r)
+            .sum();
+        if self.hyper.is_none() && carried == 0 && rows.iter().sum::<u64>() > 0 {
+            return Err(Error::invalid(
+                "dataset_ids[0]",
+                "the first data set holds no rows, so its noise variance (the kernel's, used \
+                 for prediction and online learning) cannot be fitted; train on the arm's own \
+                 rows first, or give another data set noise mode shared",
+            ));
+        }
+        Ok(())
     }
 
     /// INVALID_ARGUMENT naming `capacity` when a sparse model of this budget with `n_in`
@@ -166,6 +223,102 @@ impl TrainPlan {
         }
         Ok(())
     }
+}
+
+/// The noise mode of every data set from `dataset_noise` and the defaults (see the proto):
+/// the first data set's is the kernel's; the others' default to fitted with fitted
+/// hyperparameters and to shared with given ones. Errors name `dataset_noise[i].mode` or
+/// `dataset_noise[i].value`.
+fn noise_plan(req: &proto::TrainModelRequest) -> Result<Vec<NoiseMode>, Error> {
+    let sets = req.dataset_ids.len().max(1);
+    let fitted = req.hyperparameters.is_none();
+    if req.dataset_noise.len() > sets {
+        return Err(Error::invalid(
+            format!("dataset_noise[{sets}]"),
+            format!(
+                "no data set at index {sets}: dataset_ids lists {sets}, and entry i is the \
+                 noise of dataset_ids[i]"
+            ),
+        ));
+    }
+    let mut modes = vec![NoiseMode::Fitted];
+    for _ in 1..sets {
+        modes.push(if fitted {
+            NoiseMode::Fitted
+        } else {
+            NoiseMode::Shared
+        });
+    }
+    for (i, entry) in req.dataset_noise.iter().enumerate() {
+        let mode_field = format!("dataset_noise[{i}].mode");
+        let value_field = format!("dataset_noise[{i}].value");
+        let mode = proto::NoiseMode::try_from(entry.mode).map_err(|_| {
+            Error::invalid(
+                &mode_field,
+                format!(
+                    "unknown noise mode {}; choose fitted, given or shared",
+                    entry.mode
+                ),
+            )
+        })?;
+        if entry.value.is_some() && mode != proto::NoiseMode::Given {
+            return Err(Error::invalid(
+                value_field,
+                "applies to mode given only (a fitted or shared noise takes no value)",
+            ));
+        }
+        if i == 0 {
+            match mode {
+                proto::NoiseMode::Unspecified | proto::NoiseMode::Shared => {}
+                proto::NoiseMode::Fitted if fitted => {}
+                proto::NoiseMode::Fitted => {
+                    return Err(Error::invalid(
+                        mode_field,
+                        "the first data set's noise is the kernel's noise_variance, which the \
+                         request gives in hyperparameters; leave this entry unspecified",
+                    ));
+                }
+                proto::NoiseMode::Given => {
+                    return Err(Error::invalid(
+                        mode_field,
+                        "the first data set's noise is the kernel's noise_variance: give it in \
+                         hyperparameters.noise_variance (with the other hyperparameters), or \
+                         leave it fitted",
+                    ));
+                }
+            }
+            continue;
+        }
+        modes[i] = match mode {
+            proto::NoiseMode::Unspecified => modes[i],
+            proto::NoiseMode::Shared => NoiseMode::Shared,
+            proto::NoiseMode::Fitted if fitted => NoiseMode::Fitted,
+            proto::NoiseMode::Fitted => {
+                return Err(Error::invalid(
+                    mode_field,
+                    "fitted needs a hyperparameter fit, and the request gives the \
+                     hyperparameters; give a value (mode given) or share the first data \
+                     set's noise (mode shared)",
+                ));
+            }
+            proto::NoiseMode::Given => {
+                let v = entry
+                    .value
+                    .ok_or_else(|| Error::invalid(&value_field, "mode given needs a value"))?;
+                if !(v.is_finite() && v > 0.0 && v <= NOISE_VAR_MAX) {
+                    return Err(Error::invalid(
+                        value_field,
+                        format!(
+                            "must be in (0, {NOISE_VAR_MAX:e}] (a variance in the model's \
+                             standardized output units), got {v}"
+                        ),
+                    ));
+                }
+                NoiseMode::Given(v)
+            }
+        };
+    }
+    Ok(modes)
 }
 
 /// Room left in a message for the model's metadata (names, hyperparameters, sources).
