@@ -295,7 +295,9 @@ fn train_spec(job: TrainJob, base: &Path) -> Result<proto::TrainModelRequest, St
         name: job.name.unwrap_or_default(),
         max_rows: job.max_rows,
         dataset_noise: parse_dataset_noise(
-            &job.dataset_noise.map(NoiseList::into_vec).unwrap_or_default(),
+            &job.dataset_noise
+                .map(NoiseList::into_vec)
+                .unwrap_or_default(),
         )
         .map_err(|e| format!("dataset_noise: {e}"))?,
         filter_sigma: job.filter_sigma,
@@ -499,7 +501,10 @@ quick = true
         );
         // The second data set's noise given; the first's entry left to the kernel.
         assert_eq!(m.dataset_noise.len(), 2);
-        assert_eq!(m.dataset_noise[0].mode, proto::NoiseMode::Unspecified as i32);
+        assert_eq!(
+            m.dataset_noise[0].mode,
+            proto::NoiseMode::Unspecified as i32
+        );
         assert_eq!(
             (m.dataset_noise[1].mode, m.dataset_noise[1].value),
             (proto::NoiseMode::Given as i32, Some(0.5))

@@ -139,7 +139,10 @@ fn print_info(opts: &ClientOpts, m: &proto::ModelInfo) {
         let kept = if t.rows_kept == 0 && t.rows > 0 {
             format!("all {} rows filtered, none kept", t.rows)
         } else if t.rows_filtered > 0 {
-            format!("{} of {} rows kept, {} filtered", t.rows_kept, t.rows, t.rows_filtered)
+            format!(
+                "{} of {} rows kept, {} filtered",
+                t.rows_kept, t.rows, t.rows_filtered
+            )
         } else {
             format!("{} rows kept", t.rows_kept)
         };
@@ -147,7 +150,10 @@ fn print_info(opts: &ClientOpts, m: &proto::ModelInfo) {
             .train_nmse
             .map(|n| format!(", train nMSE {n:.3e}"))
             .unwrap_or_default();
-        println!("data set:      {} ({role}) {kept}, {noise}{nmse}", t.dataset_id);
+        println!(
+            "data set:      {} ({role}) {kept}, {noise}{nmse}",
+            t.dataset_id
+        );
     }
     println!(
         "version:       {} ({} samples seen)",

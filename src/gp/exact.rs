@@ -104,11 +104,7 @@ impl ExactGpParams {
     /// [`ExactGpParams::fit`] with a noise variance per row group:
     /// K_y = K_f + diag(σ²_{g(i)}) (+ jitter). `noise` labels every row of `data` and its
     /// group 0's noise must be the kernel's `noise_var`.
-    pub fn fit_grouped(
-        &self,
-        data: &Dataset<'_>,
-        noise: &NoiseGroups,
-    ) -> Result<ExactGp, GpError> {
+    pub fn fit_grouped(&self, data: &Dataset<'_>, noise: &NoiseGroups) -> Result<ExactGp, GpError> {
         ExactGp::fit_grouped(self, data, noise)
     }
 }
@@ -319,6 +315,11 @@ impl LmlFactor {
             m,
             noise: noise.clone(),
         })
+    }
+
+    /// σ²_g of every group of this factor.
+    pub(crate) fn noise_vars(&self) -> &[f64] {
+        &self.noise.noise_vars
     }
 
     /// ∂ log p / ∂θ for θ = (ln ℓ_1, …, ln ℓ_D, ln σ_f², ln σ²_0, …, ln σ²_{G−1}) (one noise
@@ -556,7 +557,10 @@ impl ExactGp {
         if !(state.jitter.is_finite() && state.jitter >= 0.0) {
             return Err(invalid(format!("jitter {} must be ≥ 0", state.jitter)));
         }
-        let noise = match (state.row_groups.is_empty(), state.group_noise_vars.is_empty()) {
+        let noise = match (
+            state.row_groups.is_empty(),
+            state.group_noise_vars.is_empty(),
+        ) {
             (true, true) => NoiseGroups::single(n, state.kernel.noise_var),
             (false, false) => NoiseGroups {
                 row_groups: state.row_groups,

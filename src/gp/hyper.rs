@@ -4,10 +4,19 @@
 //! **Row groups** ([`fit_hyperparameters_grouped`]): the rows may come in groups (the data sets
 //! of a training set, group 0 the model's own), each with its own noise variance σ²_g,
 //! K_y = K_f + diag(σ²_{g(i)}). Group 0's σ²_0 is the kernel's σ_n² and is fitted; every other
-//! group's noise is [`NoiseMode::Fitted`] (its own ln σ²_g appended to θ, in group order,
-//! inside the same box as σ_n²), [`NoiseMode::Given`] (fixed) or [`NoiseMode::Shared`]
-//! (σ²_g = σ²_0: its rows' contribution to the gradient goes to ln σ_n²). One group is the fit
-//! without groups, bit for bit.
+//! group's noise is [`NoiseMode::Fitted`], [`NoiseMode::Given`] (fixed) or
+//! [`NoiseMode::Shared`] (σ²_g = σ²_0: its rows' contribution to the gradient goes to
+//! ln σ_n²). One group is the fit without groups, bit for bit.
+//!
+//! A fitted group's noise is **never below the own rows'**: σ²_g = min(σ²_0 e^{δ_g}, σ²_max)
+//! with δ_g ≥ 0 appended to θ (in group order, δ_g ∈ [0, ln(σ²_max/σ²_min)] for the noise box
+//! [σ²_min, σ²_max]), so σ²_g ∈ [σ²_0, σ²_max]. Transferred rows are evidence, not truth: they
+//! may be as good as the arm's own measurements, never better. Without this order the
+//! likelihood cannot tell which data set is the truth: given 80 own rows of f and 320 rows
+//! of a wrong map, it fits the 320 and calls the own rows noise (σ²_0 = 2.4, σ²_1 = 0.02 in a
+//! test, see `tests_noise`). The gradient follows by the chain rule from
+//! ∂ log p/∂ln σ²_g: ∂/∂δ_g = ∂/∂ln σ²_g, and ln σ²_0 collects it too (zero where the cap
+//! binds).
 //!
 //! * Data: inputs and outputs are standardized with μ, σ of **all** rows (the same
 //!   standardization a model fitted on the same data uses); if there are more than `max_rows`
@@ -23,10 +32,14 @@
 //!   (Armijo, c₁ = 1e-4) line search; pairs with sᵀy ≤ 1e-12‖s‖‖y‖ are skipped. Stops when the
 //!   projected gradient's ∞-norm is below `grad_tol`, the relative decrease is below 1e-12
 //!   (2.2e-9, scipy's default, for the screened fit below), or after `max_iter` iterations.
-//! * Restarts: the first start is ℓ = 1, σ_f² = 1, σ_n² = 0.01 (standardized units), and 0.01
+//! * Restarts: the first start is ℓ = 1, σ_f² = 1, σ_n² = 0.01 (standardized units), and
+//!   δ_g = ln 100 (σ²_g = 1, the output's variance: transferred rows start as weak evidence)
 //!   for every fitted group noise; the others are drawn log-uniformly from ℓ ∈ [0.1, 10],
-//!   σ_f² ∈ [0.1, 10], σ_n² and each fitted group noise ∈ [1e-4, 0.3] (clipped to the box) by a
-//!   ChaCha8 generator seeded with `seed`.
+//!   σ_f² ∈ [0.1, 10], σ_n² ∈ [1e-4, 0.3], and δ_g uniformly from [0, ln 1000] (clipped to the
+//!   box), by a ChaCha8 generator seeded with `seed`. The skeptical first start matters: from
+//!   σ²_g = σ²_0 a wrong transfer that outnumbers the own rows ends in the local optimum of one
+//!   large shared noise (δ_g = 0, both data sets half explained), which the weighting test
+//!   shows.
 //!
 //! * Screening (issue 12): when the subset has more than 2 × `screen_rows` rows, the restarts
 //!   run on a seeded `screen_rows`-row subsample of it (in parallel, one thread per core),
@@ -204,7 +217,7 @@ pub fn fit_hyperparameters_grouped(
     if data.rows == 0 {
         return Err(GpError::EmptyData);
     }
-    let layout = Layout::new(data.n_in, modes)?;
+    let layout = Layout::new(data.n_in, modes, settings.bounds.noise_var.1)?;
     let n_groups = modes.len();
     // Checks the labels (the noise values are placeholders here).
     NoiseGroups {
@@ -263,24 +276,27 @@ pub fn fit_hyperparameters_grouped(
     let mut hi = vec![b.length_scale.1.ln(); d];
     lo.push(b.signal_var.0.ln());
     hi.push(b.signal_var.1.ln());
-    for _ in 0..1 + layout.fitted_extra() {
-        lo.push(b.noise_var.0.ln());
-        hi.push(b.noise_var.1.ln());
+    lo.push(b.noise_var.0.ln());
+    hi.push(b.noise_var.1.ln());
+    for _ in 0..layout.fitted_extra() {
+        lo.push(0.0);
+        hi.push((b.noise_var.1 / b.noise_var.0).ln());
     }
     // The starts, drawn in order from the generator that drew the subset.
     let starts: Vec<Vec<f64>> = (0..settings.restarts)
         .map(|r| {
             let mut theta0 = if r == 0 {
                 let mut t = SeArdParams::default_for(d).to_log();
-                t.extend(std::iter::repeat_n(0.01f64.ln(), layout.fitted_extra()));
+                t.extend(std::iter::repeat_n(100f64.ln(), layout.fitted_extra()));
                 t
             } else {
                 let mut t: Vec<f64> = (0..d)
                     .map(|_| rng.random_range(0.1f64.ln()..10f64.ln()))
                     .collect();
                 t.push(rng.random_range(0.1f64.ln()..10f64.ln()));
-                for _ in 0..1 + layout.fitted_extra() {
-                    t.push(rng.random_range(1e-4f64.ln()..0.3f64.ln()));
+                t.push(rng.random_range(1e-4f64.ln()..0.3f64.ln()));
+                for _ in 0..layout.fitted_extra() {
+                    t.push(rng.random_range(0.0..1000f64.ln()));
                 }
                 t
             };
@@ -379,16 +395,19 @@ pub(crate) fn subsample_rows(
 }
 
 /// Where each group's noise lives in the optimizer's θ = (ln ℓ_1..D, ln σ_f², ln σ²_0,
-/// ln σ²_g for each fitted group g ≥ 1 in order).
+/// δ_g for each fitted group g ≥ 1 in order), σ²_g = min(σ²_0 e^{δ_g}, cap) (module docs).
 struct Layout {
     d: usize,
     modes: Vec<NoiseMode>,
-    /// θ index of each group's fitted ln σ²_g (group 0: d + 1), `None` for given or shared.
+    /// θ index of each group's fitted parameter (group 0: d + 1, its ln σ²_0; others: δ_g),
+    /// `None` for given or shared.
     slot: Vec<Option<usize>>,
+    /// σ²_max, the top of the noise box: a fitted group's noise is capped there.
+    cap: f64,
 }
 
 impl Layout {
-    fn new(d: usize, modes: &[NoiseMode]) -> Result<Self, GpError> {
+    fn new(d: usize, modes: &[NoiseMode], cap: f64) -> Result<Self, GpError> {
         let bad = |reason: String| GpError::InvalidParameter {
             name: "noise_modes",
             reason,
@@ -426,6 +445,7 @@ impl Layout {
             d,
             modes: modes.to_vec(),
             slot,
+            cap,
         })
     }
 
@@ -486,7 +506,7 @@ impl Layout {
             .zip(&self.slot)
             .map(|(mode, slot)| match (slot, mode) {
                 (Some(k), _) if *k == self.d + 1 => p.noise_var,
-                (Some(k), _) => theta[*k].exp(),
+                (Some(k), _) => self.capped(p.noise_var, theta[*k]),
                 (None, NoiseMode::Given(v)) => *v,
                 (None, _) => p.noise_var,
             })
@@ -494,26 +514,38 @@ impl Layout {
         (p, vars)
     }
 
+    /// min(σ²_0 e^δ, cap), and never below σ²_0 (a cap under σ²_0 cannot happen inside the
+    /// box, but the order is the point).
+    fn capped(&self, s0: f64, delta: f64) -> f64 {
+        (s0 * delta.exp()).min(self.cap).max(s0)
+    }
+
     /// θ of a kernel and its groups' noises (inverse of [`Layout::split`]).
     fn theta(&self, p: &SeArdParams, vars: &[f64]) -> Vec<f64> {
         let mut t = p.to_log();
         for (g, slot) in self.slot.iter().enumerate().skip(1) {
             if slot.is_some() {
-                t.push(vars[g].ln());
+                t.push((vars[g].ln() - p.noise_var.ln()).max(0.0));
             }
         }
         t
     }
 
-    /// ∂/∂θ from the gradient w.r.t. (ln ℓ, ln σ_f², ln σ²_0..G−1) (the chain rule: a shared
-    /// group's ln σ²_g is ln σ²_0; a given one is not a parameter).
-    fn reduce(&self, full: &[f64]) -> Vec<f64> {
+    /// ∂/∂θ at `vars` (the groups' noises at θ) from the gradient w.r.t. (ln ℓ, ln σ_f²,
+    /// ln σ²_0..G−1), by the chain rule: a shared group's ln σ²_g is ln σ²_0; a fitted one's is
+    /// ln σ²_0 + δ_g while below the cap (constant at it); a given one is not a parameter.
+    fn reduce(&self, full: &[f64], vars: &[f64]) -> Vec<f64> {
         let d = self.d;
         let mut g = full[..d + 2].to_vec();
         g.resize(d + 2 + self.fitted_extra(), 0.0);
         for (h, (mode, slot)) in self.modes.iter().zip(&self.slot).enumerate().skip(1) {
             match (slot, mode) {
-                (Some(k), _) => g[*k] += full[d + 1 + h],
+                (Some(k), _) => {
+                    if vars[h] < self.cap {
+                        g[*k] += full[d + 1 + h];
+                        g[d + 1] += full[d + 1 + h];
+                    }
+                }
                 (None, NoiseMode::Shared) => g[d + 1] += full[d + 1 + h],
                 (None, _) => {}
             }
@@ -594,10 +626,11 @@ impl<R: Fn(usize)> Objective for LmlObjective<'_, R> {
             return None;
         }
         let scale = self.scale();
+        let last = self.last.as_ref()?;
         let g = self
             .problem
             .layout
-            .reduce(&self.last.as_ref()?.gradient(self.rows.z));
+            .reduce(&last.gradient(self.rows.z), last.noise_vars());
         g.iter()
             .all(|v| v.is_finite())
             .then(|| g.iter().map(|v| -v * scale).collect())
@@ -835,9 +868,7 @@ fn screened(
         .into_iter()
         .flatten()
         .filter_map(|s| {
-            let theta = problem
-                .layout
-                .theta(&s.0.params, &s.0.group_noise_vars);
+            let theta = problem.layout.theta(&s.0.params, &s.0.group_noise_vars);
             Some((ranker.value(&theta)?, s))
         })
         .min_by(|a, b| a.0.total_cmp(&b.0))

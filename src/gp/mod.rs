@@ -38,6 +38,8 @@ pub mod sogp;
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_noise;
 
 pub use error::GpError;
 pub use exact::{ExactGp, ExactGpParams, ExactState, JitterPolicy, MAX_EXACT_ROWS};

@@ -239,11 +239,20 @@ mod tests {
         // The arm's own 1 500 rows and 28 800 transferred ones, 2 000 at most: 1 000 each.
         assert_eq!(stratified_shares(&[1500, 28_800], 2000), vec![1000, 1000]);
         // A small group takes all its rows and the rest is shared by the others.
-        assert_eq!(stratified_shares(&[100, 5000, 3000], 2000), vec![100, 950, 950]);
+        assert_eq!(
+            stratified_shares(&[100, 5000, 3000], 2000),
+            vec![100, 950, 950]
+        );
         // Redistribution cascades: 80 is above the first share (75) but below the second (96).
-        assert_eq!(stratified_shares(&[10, 80, 500, 900], 300), vec![10, 80, 105, 105]);
+        assert_eq!(
+            stratified_shares(&[10, 80, 500, 900], 300),
+            vec![10, 80, 105, 105]
+        );
         // The remainder goes one row each to the first large groups.
-        assert_eq!(stratified_shares(&[1000, 1000, 1000], 100), vec![34, 33, 33]);
+        assert_eq!(
+            stratified_shares(&[1000, 1000, 1000], 100),
+            vec![34, 33, 33]
+        );
         // Everything fits: every row; empty groups take none.
         assert_eq!(stratified_shares(&[10, 0, 30], 100), vec![10, 0, 30]);
         assert_eq!(stratified_shares(&[0, 50, 0], 20), vec![0, 20, 0]);

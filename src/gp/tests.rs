@@ -7,12 +7,12 @@ use rand_distr::StandardNormal;
 use crate::gp::exact::log_marginal_likelihood;
 use crate::gp::*;
 
-fn rng(seed: u64) -> ChaCha8Rng {
+pub(super) fn rng(seed: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed)
 }
 
 /// A smooth 3-output test function of `d` inputs.
-fn smooth(x: &[f64]) -> [f64; 3] {
+pub(super) fn smooth(x: &[f64]) -> [f64; 3] {
     let s: f64 = x
         .iter()
         .enumerate()
@@ -50,7 +50,7 @@ fn kernel(d: usize) -> SeArdParams {
 }
 
 /// |a − b| ≤ rtol · max(|b|, floor) elementwise.
-fn assert_close(a: &[f64], b: &[f64], rtol: f64, floor: f64, what: &str) {
+pub(super) fn assert_close(a: &[f64], b: &[f64], rtol: f64, floor: f64, what: &str) {
     assert_eq!(a.len(), b.len(), "{what}: lengths");
     for (i, (x, y)) in a.iter().zip(b).enumerate() {
         let tol = rtol * y.abs().max(floor);
@@ -63,7 +63,7 @@ fn assert_close(a: &[f64], b: &[f64], rtol: f64, floor: f64, what: &str) {
 
 /// Mean (floor 1e-3), variance (floor `var_floor`) and Jacobian (floor 1e-3) of `a` within
 /// `rtol` of `b`.
-fn assert_predictions_close(a: &Prediction, b: &Prediction, rtol: f64, var_floor: f64) {
+pub(super) fn assert_predictions_close(a: &Prediction, b: &Prediction, rtol: f64, var_floor: f64) {
     assert_close(&a.mean, &b.mean, rtol, 1e-3, "mean");
     assert_close(&a.variance, &b.variance, rtol, var_floor, "variance");
     assert_close(
@@ -75,15 +75,15 @@ fn assert_predictions_close(a: &Prediction, b: &Prediction, rtol: f64, var_floor
     );
 }
 
-const LATENT: PredictOptions = PredictOptions {
+pub(super) const LATENT: PredictOptions = PredictOptions {
     jacobian: false,
     include_noise: false,
 };
-const NOISY: PredictOptions = PredictOptions {
+pub(super) const NOISY: PredictOptions = PredictOptions {
     jacobian: false,
     include_noise: true,
 };
-const WITH_JAC: PredictOptions = PredictOptions {
+pub(super) const WITH_JAC: PredictOptions = PredictOptions {
     jacobian: true,
     include_noise: false,
 };

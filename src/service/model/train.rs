@@ -111,7 +111,13 @@ pub(super) fn train_blocking(
         .iter()
         .zip(&kept)
         .enumerate()
-        .map(|(i, (m, &k))| if i > 0 && k == 0 { NoiseMode::Shared } else { *m })
+        .map(|(i, (m, &k))| {
+            if i > 0 && k == 0 {
+                NoiseMode::Shared
+            } else {
+                *m
+            }
+        })
         .collect();
     let data = Dataset::new(&x, n_in, &y, n_out).map_err(named)?;
     let fitted = given.is_none();
