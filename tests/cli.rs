@@ -918,6 +918,88 @@ async fn model_commands_train_predict_show_list_export_and_delete() {
     let list = json_of(&mantra(args(&app.url, &["model", "list", "--json"])).await);
     assert_eq!(list["models"].as_array().unwrap().len(), 2);
 
+    // Two data sets, the second with a given noise: printed per data set.
+    let second = json_of(
+        &mantra(args(
+            &app.url,
+            &[
+                "dataset",
+                "upload",
+                train_csv.to_str().unwrap(),
+                "--name",
+                "fk-again",
+                "--json",
+            ],
+        ))
+        .await,
+    )["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let two = |extra: &[&str]| {
+        let mut a: Vec<String> = [
+            "model",
+            "train",
+            "--dataset",
+            &dataset,
+            "--dataset",
+            &second,
+            "--kind",
+            "exact",
+            "--hyper",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        a.push(hyper.to_str().unwrap().to_string());
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let given = json_of(
+        &mantra(args(
+            &app.url,
+            &two(&["--dataset-noise", "0.5", "--json"])
+                .iter()
+                .map(String::as_str)
+                .collect::<Vec<_>>(),
+        ))
+        .await,
+    );
+    assert_eq!(given["training"][0]["noise_mode"], "given");
+    assert_eq!(given["training"][0]["noise_variance"], 1e-4);
+    assert_eq!(given["training"][1]["noise_mode"], "given");
+    assert_eq!(given["training"][1]["noise_variance"], 0.5);
+    assert_eq!(given["training"][1]["rows_kept"], 120);
+    let human = mantra(args(
+        &app.url,
+        &two(&["--dataset-noise", "shared"])
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    ))
+    .await;
+    let text = String::from_utf8_lossy(&human.stdout);
+    assert!(
+        text.contains(&format!(
+            "data set:      {second} (other) 120 rows kept, noise 1.0000e-4 (shared)"
+        )),
+        "{text}"
+    );
+    let bad = mantra(args(
+        &app.url,
+        &two(&["--dataset-noise", "banana"])
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    ))
+    .await;
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("--dataset-noise: 'banana' is not fit"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+
     let exported = dir.join("model.pb");
     let export = json_of(
         &mantra(args(

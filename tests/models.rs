@@ -7,8 +7,8 @@ mod common;
 use common::{TestApp, spawn_app, upload};
 use mantra::codec::{decode_f64s, encode_f64s};
 use mantra::gp::{
-    Dataset, ExactGpParams, PredictOptions, Prediction, Regressor, SeArdParams, SogpParams,
-    SogpSettings,
+    Dataset, ExactGpParams, NoiseGroups, NoiseMode, PredictOptions, Prediction, Regressor,
+    SeArdParams, SogpParams, SogpSettings,
 };
 use mantra::proto::{self, model_service_client::ModelServiceClient};
 use prost::Message;
@@ -907,4 +907,446 @@ async fn bad_requests_get_statuses_that_name_the_field_and_store_nothing() {
         .await
         .unwrap_err();
     assert_eq!(err.code(), Code::NotFound);
+}
+
+/// Adds N(0, sd²) noise (seeded Box–Muller) to every value.
+fn noisy(mut v: Vec<f64>, seed: u64, sd: f64) -> Vec<f64> {
+    let mut rng = common::SplitMix(seed);
+    let mut uniform = || ((rng.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
+    for x in &mut v {
+        let (a, b) = (uniform(), uniform());
+        *x += sd * (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos();
+    }
+    v
+}
+
+/// A wrong transfer: the arm's kinematics with its first two joints swapped.
+fn swapped_fk(x: &[f64]) -> Vec<f64> {
+    x.chunks_exact(3)
+        .flat_map(|q| fk(&[q[1], q[0], q[2]]))
+        .collect()
+}
+
+fn fitted_request(datasets: Vec<String>, kind: proto::ModelKind) -> proto::TrainModelRequest {
+    proto::TrainModelRequest {
+        dataset_ids: datasets,
+        kind: kind as i32,
+        hyper_fit: Some(proto::HyperFitOptions {
+            max_rows: 200,
+            restarts: 2,
+            seed: 3,
+        }),
+        ..Default::default()
+    }
+}
+
+fn fit_settings() -> mantra::gp::HyperFitSettings {
+    mantra::gp::HyperFitSettings {
+        restarts: 2,
+        max_rows: 200,
+        seed: 3,
+        ..Default::default()
+    }
+}
+
+fn kernel_of(h: &proto::Hyperparameters) -> SeArdParams {
+    SeArdParams {
+        signal_var: h.signal_variance,
+        length_scales: h.length_scales.clone(),
+        noise_var: h.noise_variance,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_data_sets_with_defaults_get_a_fitted_noise_each_and_the_wrong_one_weighs_little() {
+    let app = spawn_app().await;
+    let (x0, y0) = samples(150, 31);
+    let y0 = noisy(y0, 32, 0.002);
+    let (x1, _) = samples(600, 33);
+    let y1 = noisy(swapped_fk(&x1), 34, 0.002);
+    let own = upload_fk(&app, &x0, &y0).await;
+    let other = upload_fk(&app, &x1, &y1).await;
+    let mut models = app.models().await;
+    let info = models
+        .train(fitted_request(
+            vec![own.clone(), other.clone()],
+            proto::ModelKind::Exact,
+        ))
+        .await
+        .unwrap()
+        .into_inner();
+    let t = &info.training;
+    assert_eq!(t.len(), 2);
+    let h = info.hyperparameters.as_ref().unwrap();
+    for (s, rows) in t.iter().zip([150, 600]) {
+        assert_eq!(s.noise_mode, proto::NoiseMode::Fitted as i32);
+        assert_eq!((s.rows, s.rows_kept, s.rows_filtered), (rows, rows, 0));
+        // The fit's stratified subsample: 100 rows of each.
+        assert_eq!(s.hyper_fit_rows, 100);
+    }
+    let (v0, v1) = (t[0].noise_variance.unwrap(), t[1].noise_variance.unwrap());
+    assert_eq!(v0, h.noise_variance, "the own noise is the kernel's");
+    assert!(v1 > 100.0 * v0, "noise {v0:e} vs {v1:e}");
+    // The model fits its own rows and not the wrong ones.
+    let (n0, n1) = (t[0].train_nmse.unwrap(), t[1].train_nmse.unwrap());
+    assert!(
+        n0 < 1e-3 && n1 > 0.1,
+        "train nMSE own {n0:e}, transferred {n1:e}"
+    );
+    assert_eq!(info.samples_seen, 750);
+    assert!(info.hyper_fit.is_some() && info.filter_sigma.is_none());
+
+    // The in-process core, called as documented, gives the same model.
+    let x: Vec<f64> = x0.iter().chain(&x1).copied().collect();
+    let y: Vec<f64> = y0.iter().chain(&y1).copied().collect();
+    let data = Dataset::new(&x, 3, &y, 3).unwrap();
+    let groups = NoiseGroups::from_counts(&[150, 600], Vec::new()).row_groups;
+    let fit = mantra::gp::fit_hyperparameters_grouped(
+        &fit_settings(),
+        &data,
+        &groups,
+        &[NoiseMode::Fitted, NoiseMode::Fitted],
+        &mantra::work::Work::none(),
+    )
+    .unwrap();
+    assert_eq!(fit.params, kernel_of(h));
+    assert_eq!(fit.group_noise_vars, vec![v0, v1]);
+    let core = ExactGpParams::new(fit.params.clone())
+        .fit_grouped(
+            &data,
+            &NoiseGroups {
+                row_groups: groups,
+                noise_vars: fit.group_noise_vars.clone(),
+            },
+        )
+        .unwrap();
+    let (xq, _) = samples(40, 35);
+    let reference = core.predict(&xq, PredictOptions::default()).unwrap();
+    assert_same(
+        &predict(&mut models, &info.id, &xq, false).await,
+        &reference,
+        1e-12,
+    );
+    // Against the arm's kinematics: the weighted model is accurate; one shared noise is not.
+    let truth: Vec<f64> = xq.chunks_exact(3).flat_map(fk).collect();
+    let weighted = mantra::gp::nmse(&reference.mean, &truth, 3);
+    let mut shared_req = fitted_request(vec![own.clone(), other.clone()], proto::ModelKind::Exact);
+    shared_req.dataset_noise = vec![
+        proto::DatasetNoise::default(),
+        proto::DatasetNoise {
+            mode: proto::NoiseMode::Shared as i32,
+            value: None,
+        },
+    ];
+    let shared = models.train(shared_req).await.unwrap().into_inner();
+    assert_eq!(
+        shared.training[1].noise_mode,
+        proto::NoiseMode::Shared as i32
+    );
+    assert_eq!(
+        shared.training[1].noise_variance,
+        shared.training[0].noise_variance
+    );
+    let p = predict(&mut models, &shared.id, &xq, false).await;
+    let one_noise = mantra::gp::nmse(&values(&p.mean), &truth, 3);
+    assert!(
+        weighted < 1e-3 && weighted * 20.0 < one_noise,
+        "held-out nMSE: per-data-set noise {weighted:e}, one shared noise {one_noise:e}"
+    );
+
+    // Get and Export round-trip: the exported exact state holds the rows' groups and the
+    // groups' noises, and rebuilds the model bit for bit.
+    let got = models
+        .get(proto::GetModelRequest {
+            id: info.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(got, info);
+    let fitted = export(&mut models, &info.id).await;
+    assert_eq!(fitted.info.as_ref(), Some(&info));
+    let Some(proto::fitted_model::State::Exact(state)) = &fitted.state else {
+        panic!("an exact model exported as sparse");
+    };
+    assert_eq!(state.row_groups.len(), 750);
+    assert_eq!(state.row_groups.iter().filter(|g| **g == 1).count(), 600);
+    assert_eq!(state.group_noise_variances, vec![v0, v1]);
+    let (_, rebuilt) = mantra::service::gp_model_from_proto(&fitted).unwrap();
+    assert_eq!(
+        rebuilt.predict(&xq, PredictOptions::default()).unwrap(),
+        reference
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn learn_after_training_on_two_data_sets_uses_the_own_noise() {
+    let app = spawn_app().await;
+    let (x0, y0) = samples(120, 41);
+    let y0 = noisy(y0, 42, 0.002);
+    let (x1, _) = samples(300, 43);
+    let y1 = noisy(swapped_fk(&x1), 44, 0.002);
+    let own = upload_fk(&app, &x0, &y0).await;
+    let other = upload_fk(&app, &x1, &y1).await;
+    let mut models = app.models().await;
+    let mut req = fitted_request(vec![own, other], proto::ModelKind::Sogp);
+    req.capacity = Some(80);
+    let info = models.train(req).await.unwrap().into_inner();
+    let (v0, v1) = (
+        info.training[0].noise_variance.unwrap(),
+        info.training[1].noise_variance.unwrap(),
+    );
+    assert!(v1 > 100.0 * v0, "noise {v0:e} vs {v1:e}");
+
+    // The in-process twin: the same kernel, the rows streamed with their data set's noise.
+    let kernel = kernel_of(info.hyperparameters.as_ref().unwrap());
+    assert_eq!(kernel.noise_var, v0);
+    let x: Vec<f64> = x0.iter().chain(&x1).copied().collect();
+    let y: Vec<f64> = y0.iter().chain(&y1).copied().collect();
+    let params = SogpParams {
+        kernel,
+        settings: SogpSettings::with_capacity(80),
+    };
+    let mut twin = params
+        .fit_grouped_with(
+            &Dataset::new(&x, 3, &y, 3).unwrap(),
+            &NoiseGroups::from_counts(&[120, 300], vec![v0, v1]),
+            &mantra::work::Work::none(),
+        )
+        .unwrap();
+    let (xq, _) = samples(20, 45);
+    assert_same(
+        &predict(&mut models, &info.id, &xq, false).await,
+        &twin.predict(&xq, PredictOptions::default()).unwrap(),
+        1e-12,
+    );
+    // One sample learned online changes the model exactly as an update with the own noise.
+    let (q, p) = ([0.2, -0.4, 0.9], [0.31, 0.12, 0.45]);
+    learn_loop(&mut models, &info.id, &q, &p, &q, 1)
+        .await
+        .unwrap();
+    let mut with_other = twin.clone();
+    twin.update_with_noise(&q, &p, v0).unwrap();
+    with_other.update_with_noise(&q, &p, v1).unwrap();
+    let (_, learned) =
+        mantra::service::gp_model_from_proto(&export(&mut models, &info.id).await).unwrap();
+    let mantra::gp::GpModel::Sparse(learned) = learned else {
+        panic!("a sogp model exported as exact");
+    };
+    assert_eq!(learned.to_state(), twin.to_state());
+    assert_ne!(learned.to_state(), with_other.to_state());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_residual_filter_drops_wrong_rows_keeps_right_ones_and_reports_per_data_set() {
+    let app = spawn_app().await;
+    let (x0, y0) = samples(150, 51);
+    let (x1, y1) = samples(200, 52);
+    let (x2, y2) = samples(100, 53);
+    // The third data set is the arm's kinematics moved by 0.5 m: every row is wrong.
+    let far: Vec<f64> = y2.iter().map(|v| v + 0.5).collect();
+    let own = upload_fk(&app, &x0, &noisy(y0, 54, 0.002)).await;
+    let right = upload_fk(&app, &x1, &noisy(y1, 55, 0.002)).await;
+    let wrong = upload_fk(&app, &x2, &noisy(far, 56, 0.002)).await;
+    let mut models = app.models().await;
+    let mut req = fitted_request(vec![own, right, wrong], proto::ModelKind::Exact);
+    req.filter_sigma = Some(4.0);
+    let info = models.train(req).await.unwrap().into_inner();
+    assert_eq!(info.filter_sigma, Some(4.0));
+    let t = &info.training;
+    assert_eq!((t[0].rows_kept, t[0].rows_filtered), (150, 0));
+    // At 4 predictive standard deviations at least 98 % of the right rows stay.
+    assert!(t[1].rows_kept >= 196, "right rows kept: {}", t[1].rows_kept);
+    assert_eq!(t[1].rows_kept + t[1].rows_filtered, 200);
+    // Every wrong row is dropped: the data set keeps none and has no noise to report.
+    assert_eq!(
+        (t[2].rows, t[2].rows_kept, t[2].rows_filtered),
+        (100, 0, 100)
+    );
+    assert_eq!(t[2].noise_variance, None);
+    assert_eq!(t[2].train_nmse, None);
+    assert_eq!(t[2].hyper_fit_rows, 0);
+    assert_eq!(info.samples_seen, 150 + t[1].rows_kept);
+    assert_eq!(info.basis_vectors as u64, info.samples_seen);
+    // The model is the one trained on the kept rows only.
+    let (xq, _) = samples(30, 57);
+    let truth: Vec<f64> = xq.chunks_exact(3).flat_map(fk).collect();
+    let p = predict(&mut models, &info.id, &xq, false).await;
+    let e = mantra::gp::nmse(&values(&p.mean), &truth, 3);
+    assert!(e < 1e-3, "held-out nMSE {e:e}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn given_and_shared_noises_with_given_hyperparameters_train_what_the_core_trains() {
+    let app = spawn_app().await;
+    let (x0, y0) = samples(80, 61);
+    let (x1, _) = samples(120, 62);
+    let y1 = swapped_fk(&x1);
+    let own = upload_fk(&app, &x0, &y0).await;
+    let other = upload_fk(&app, &x1, &y1).await;
+    let mut models = app.models().await;
+    // Given hyperparameters: the default for the other data set is shared.
+    let shared = models
+        .train(train_request(
+            vec![own.clone(), other.clone()],
+            proto::ModelKind::Exact,
+        ))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        shared.training[0].noise_mode,
+        proto::NoiseMode::Given as i32
+    );
+    assert_eq!(
+        shared.training[1].noise_mode,
+        proto::NoiseMode::Shared as i32
+    );
+    assert_eq!(shared.training[1].noise_variance, Some(kernel().noise_var));
+    let fitted = export(&mut models, &shared.id).await;
+    let Some(proto::fitted_model::State::Exact(state)) = &fitted.state else {
+        panic!("exact expected");
+    };
+    assert!(
+        state.row_groups.is_empty() && state.group_noise_variances.is_empty(),
+        "one noise for every row is stored as before per-data-set noise"
+    );
+    // A given noise for the second data set.
+    let mut req = train_request(vec![own, other], proto::ModelKind::Exact);
+    req.dataset_noise = vec![
+        proto::DatasetNoise::default(),
+        proto::DatasetNoise {
+            mode: proto::NoiseMode::Given as i32,
+            value: Some(0.5),
+        },
+    ];
+    let given = models.train(req).await.unwrap().into_inner();
+    assert_eq!(given.training[1].noise_mode, proto::NoiseMode::Given as i32);
+    assert_eq!(given.training[1].noise_variance, Some(0.5));
+    assert!(given.hyper_fit.is_none());
+    let x: Vec<f64> = x0.iter().chain(&x1).copied().collect();
+    let y: Vec<f64> = y0.iter().chain(&y1).copied().collect();
+    let core = ExactGpParams::new(kernel())
+        .fit_grouped(
+            &Dataset::new(&x, 3, &y, 3).unwrap(),
+            &NoiseGroups::from_counts(&[80, 120], vec![kernel().noise_var, 0.5]),
+        )
+        .unwrap();
+    let (xq, _) = samples(25, 63);
+    assert_same(
+        &predict(&mut models, &given.id, &xq, false).await,
+        &core.predict(&xq, PredictOptions::default()).unwrap(),
+        1e-12,
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_noise_settings_and_filters_are_invalid_argument_naming_the_field() {
+    let app = spawn_app().await;
+    let (x, y) = samples(40, 71);
+    let a = upload_fk(&app, &x, &y).await;
+    let b = upload_fk(&app, &x, &y).await;
+    let mut models = app.models().await;
+    let noise = |mode: proto::NoiseMode, value: Option<f64>| proto::DatasetNoise {
+        mode: mode as i32,
+        value,
+    };
+    let unspecified = proto::DatasetNoise::default();
+    let fitted = |noise: Vec<proto::DatasetNoise>| proto::TrainModelRequest {
+        dataset_noise: noise,
+        ..fitted_request(vec![a.clone(), b.clone()], proto::ModelKind::Sogp)
+    };
+    let given = |noise: Vec<proto::DatasetNoise>| proto::TrainModelRequest {
+        dataset_noise: noise,
+        ..train_request(vec![a.clone(), b.clone()], proto::ModelKind::Sogp)
+    };
+    use proto::NoiseMode::{Fitted, Given};
+    let cases: Vec<(proto::TrainModelRequest, &str)> = vec![
+        (
+            fitted(vec![
+                unspecified.clone(),
+                unspecified.clone(),
+                unspecified.clone(),
+            ]),
+            "dataset_noise[2]: no data set at index 2",
+        ),
+        (
+            fitted(vec![unspecified.clone(), noise(Given, Some(-1.0))]),
+            "dataset_noise[1].value: must be in (0, 1e4]",
+        ),
+        (
+            fitted(vec![unspecified.clone(), noise(Given, Some(2e4))]),
+            "dataset_noise[1].value: must be in (0, 1e4]",
+        ),
+        (
+            fitted(vec![unspecified.clone(), noise(Given, Some(f64::NAN))]),
+            "dataset_noise[1].value: ",
+        ),
+        (
+            fitted(vec![unspecified.clone(), noise(Given, None)]),
+            "dataset_noise[1].value: mode given needs a value",
+        ),
+        (
+            fitted(vec![unspecified.clone(), noise(Fitted, Some(0.1))]),
+            "dataset_noise[1].value: applies to mode given only",
+        ),
+        (
+            fitted(vec![noise(Given, Some(0.1))]),
+            "dataset_noise[0].mode: the first data set's noise is the kernel's",
+        ),
+        (given(vec![noise(Fitted, None)]), "dataset_noise[0].mode: "),
+        (
+            given(vec![unspecified.clone(), noise(Fitted, None)]),
+            "dataset_noise[1].mode: fitted needs a hyperparameter fit",
+        ),
+        (
+            fitted(vec![
+                unspecified.clone(),
+                proto::DatasetNoise {
+                    mode: 9,
+                    value: None,
+                },
+            ]),
+            "dataset_noise[1].mode: unknown noise mode 9",
+        ),
+        (
+            proto::TrainModelRequest {
+                filter_sigma: Some(0.0),
+                ..fitted(vec![])
+            },
+            "filter_sigma: must be finite and > 0",
+        ),
+        (
+            proto::TrainModelRequest {
+                filter_sigma: Some(f64::INFINITY),
+                ..fitted(vec![])
+            },
+            "filter_sigma: must be finite and > 0",
+        ),
+        (
+            proto::TrainModelRequest {
+                filter_sigma: Some(3.0),
+                ..fitted_request(vec![a.clone()], proto::ModelKind::Sogp)
+            },
+            "filter_sigma: needs two or more data sets",
+        ),
+    ];
+    for (req, expected) in cases {
+        let err = models.train(req).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{}", err.message());
+        assert!(
+            err.message().starts_with(expected),
+            "{} should start with {expected}",
+            err.message()
+        );
+    }
+    // The defaults train.
+    models.train(fitted(vec![])).await.unwrap();
+    // Only the good model was stored.
+    let list = models
+        .list(proto::ListModelsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(list.models.len(), 1);
 }

@@ -147,7 +147,6 @@ impl ModelService {
         if total == 0 {
             return Err(Error::invalid("dataset_ids", "the data sets hold no rows"));
         }
-        plan.check_first_rows(&sets.records.iter().map(|r| r.rows).collect::<Vec<_>>())?;
         if plan.kind == ModelKind::Exact && total > u64::from(plan.max_rows) {
             return Err(Error::invalid(
                 "max_rows",

@@ -169,37 +169,6 @@ impl TrainPlan {
         })
     }
 
-    /// INVALID_ARGUMENT when the first data set (`rows[0]`) has no rows but something needs
-    /// them: the residual filter judges the others by it, and a fitted kernel noise (its)
-    /// needs rows that carry it (its own or a data set's that shares it).
-    pub(super) fn check_first_rows(&self, rows: &[u64]) -> Result<(), Error> {
-        if rows.first().is_none_or(|&r| r > 0) {
-            return Ok(());
-        }
-        if self.filter_sigma.is_some() {
-            return Err(Error::invalid(
-                "filter_sigma",
-                "the first data set holds no rows to judge the others' rows by",
-            ));
-        }
-        let carried: u64 = rows
-            .iter()
-            .zip(&self.noise)
-            .skip(1)
-            .filter(|(_, m)| **m == NoiseMode::Shared)
-            .map(|(r, _)| r)
-            .sum();
-        if self.hyper.is_none() && carried == 0 && rows.iter().sum::<u64>() > 0 {
-            return Err(Error::invalid(
-                "dataset_ids[0]",
-                "the first data set holds no rows, so its noise variance (the kernel's, used \
-                 for prediction and online learning) cannot be fitted; train on the arm's own \
-                 rows first, or give another data set noise mode shared",
-            ));
-        }
-        Ok(())
-    }
-
     /// INVALID_ARGUMENT naming `capacity` when a sparse model of this budget with `n_in`
     /// inputs and `n_out` outputs could not be exported as one message.
     pub(super) fn check_encoded_size(&self, n_in: usize, n_out: usize) -> Result<(), Error> {
