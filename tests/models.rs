@@ -1263,31 +1263,27 @@ async fn bad_noise_settings_and_filters_are_invalid_argument_naming_the_field() 
     use proto::NoiseMode::{Fitted, Given};
     let cases: Vec<(proto::TrainModelRequest, &str)> = vec![
         (
-            fitted(vec![
-                unspecified.clone(),
-                unspecified.clone(),
-                unspecified.clone(),
-            ]),
+            fitted(vec![unspecified, unspecified, unspecified]),
             "dataset_noise[2]: no data set at index 2",
         ),
         (
-            fitted(vec![unspecified.clone(), noise(Given, Some(-1.0))]),
+            fitted(vec![unspecified, noise(Given, Some(-1.0))]),
             "dataset_noise[1].value: must be in (0, 1e4]",
         ),
         (
-            fitted(vec![unspecified.clone(), noise(Given, Some(2e4))]),
+            fitted(vec![unspecified, noise(Given, Some(2e4))]),
             "dataset_noise[1].value: must be in (0, 1e4]",
         ),
         (
-            fitted(vec![unspecified.clone(), noise(Given, Some(f64::NAN))]),
+            fitted(vec![unspecified, noise(Given, Some(f64::NAN))]),
             "dataset_noise[1].value: ",
         ),
         (
-            fitted(vec![unspecified.clone(), noise(Given, None)]),
+            fitted(vec![unspecified, noise(Given, None)]),
             "dataset_noise[1].value: mode given needs a value",
         ),
         (
-            fitted(vec![unspecified.clone(), noise(Fitted, Some(0.1))]),
+            fitted(vec![unspecified, noise(Fitted, Some(0.1))]),
             "dataset_noise[1].value: applies to mode given only",
         ),
         (
@@ -1296,12 +1292,12 @@ async fn bad_noise_settings_and_filters_are_invalid_argument_naming_the_field() 
         ),
         (given(vec![noise(Fitted, None)]), "dataset_noise[0].mode: "),
         (
-            given(vec![unspecified.clone(), noise(Fitted, None)]),
+            given(vec![unspecified, noise(Fitted, None)]),
             "dataset_noise[1].mode: fitted needs a hyperparameter fit",
         ),
         (
             fitted(vec![
-                unspecified.clone(),
+                unspecified,
                 proto::DatasetNoise {
                     mode: 9,
                     value: None,
