@@ -13,8 +13,8 @@
 //! [σ²_min, σ²_max]), so σ²_g ∈ [σ²_0, σ²_max]. Transferred rows are evidence, not truth: they
 //! may be as good as the arm's own measurements, never better. Without this order the
 //! likelihood cannot tell which data set is the truth: given 80 own rows of f and 320 rows
-//! of a wrong map, it fits the 320 and calls the own rows noise (σ²_0 = 2.4, σ²_1 = 0.02 in a
-//! test, see `tests_noise`). The gradient follows by the chain rule from
+//! of a wrong map (2-D, observed while developing the weighting test of `tests_noise`), it
+//! fitted the 320 and called the own rows noise (σ²_0 = 2.4, σ²_1 = 0.02). The gradient follows by the chain rule from
 //! ∂ log p/∂ln σ²_g: ∂/∂δ_g = ∂/∂ln σ²_g, and ln σ²_0 collects it too (zero where the cap
 //! binds).
 //!
@@ -37,9 +37,10 @@
 //!   for every fitted group noise; the others are drawn log-uniformly from ℓ ∈ [0.1, 10],
 //!   σ_f² ∈ [0.1, 10], σ_n² ∈ [1e-4, 0.3], and δ_g uniformly from [0, ln 1000] (clipped to the
 //!   box), by a ChaCha8 generator seeded with `seed`. The skeptical first start matters: from
-//!   σ²_g = σ²_0 a wrong transfer that outnumbers the own rows ends in the local optimum of one
-//!   large shared noise (δ_g = 0, both data sets half explained), which the weighting test
-//!   shows.
+//!   σ²_g = σ²_0 a wrong transfer that outnumbers the own rows ended in the local optimum of
+//!   one large common noise (δ_g = 0, both data sets half explained) during development.
+//!   Which optimum the likelihood prefers depends on the balance of the fit's rows (the
+//!   stratified subsample above): see docs/notes/dataset-noise.md.
 //!
 //! * Screening (issue 12): when the subset has more than 2 × `screen_rows` rows, the restarts
 //!   run on a seeded `screen_rows`-row subsample of it (in parallel, one thread per core),
