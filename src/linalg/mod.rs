@@ -14,7 +14,9 @@
 //! * [`rowmap`]: the affine row map `(x − c) W + b` of the transfer and the latent projections
 //!   ([`CentredMap`]), one GEMM per cache-sized block, on both cores for large chunks.
 //! * [`spline`]: the one not-a-knot cubic spline (value, first and second derivative), used
-//!   by resampling and by joint trajectories.
+//!   by resampling and by joint trajectories; its [`spline::Knots`] evaluate every cubic spline.
+//! * [`smoothing`]: the cubic smoothing spline (Reinsch) for noisy samples, λ by GCV, by a
+//!   stated noise level or given, O(n) with banded solves; f, f', f'' at any time.
 //! * [`Matrix`]: a plain-data, row-major matrix used in fitted-model structs (easy to convert to
 //!   protobuf or numpy bytes), with conversions to and from `faer::Mat`.
 
@@ -24,6 +26,7 @@ pub mod matrix;
 pub mod moments;
 pub mod pool;
 pub mod rowmap;
+pub mod smoothing;
 pub mod solve;
 pub mod spline;
 
@@ -32,8 +35,9 @@ pub use matrix::Matrix;
 pub use moments::{ChunkError, Moments, ProjectedSkewness};
 pub use pool::ComputePool;
 pub use rowmap::CentredMap;
+pub use smoothing::{Smoother, Smoothing, SmoothingError, SmoothingFit, SmoothingSpline};
 pub use solve::{SolveError, condition_number, spd_solve};
-pub use spline::{CubicSpline, NotAKnot, SplineError};
+pub use spline::{CubicSpline, Knots, NotAKnot, SplineError};
 
 #[cfg(test)]
 mod tests;

@@ -60,11 +60,78 @@ impl fmt::Display for SplineError {
 
 impl std::error::Error for SplineError {}
 
+/// Knots `x_0 < … < x_{n−1}` with their steps `h_i = x_{i+1} − x_i`: the segment lookup and
+/// the piecewise-cubic evaluation from values and second derivatives at the knots (the module
+/// formulas), shared by every cubic spline of the crate (this not-a-knot interpolant and the
+/// smoothing spline of [`crate::linalg::smoothing`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Knots {
+    x: Vec<f64>,
+    h: Vec<f64>,
+}
+
+impl Knots {
+    /// Checks that `x` has at least `min` (≥ 2) entries, all finite and strictly increasing.
+    pub fn new(x: &[f64], min: usize) -> Result<Knots, SplineError> {
+        let n = x.len();
+        if n < min.max(2) {
+            return Err(SplineError::TooFewKnots { got: n });
+        }
+        if let Some(index) = (0..n).find(|&i| !x[i].is_finite() || (i > 0 && x[i] <= x[i - 1])) {
+            return Err(SplineError::NotIncreasing { index });
+        }
+        Ok(Knots {
+            x: x.to_vec(),
+            h: x.windows(2).map(|w| w[1] - w[0]).collect(),
+        })
+    }
+
+    /// The knots.
+    pub fn x(&self) -> &[f64] {
+        &self.x
+    }
+
+    /// The steps `h_i = x_{i+1} − x_i` (one fewer than the knots).
+    pub fn steps(&self) -> &[f64] {
+        &self.h
+    }
+
+    /// The segment `i` (`0 ≤ i ≤ n − 2`) whose interval `[x_i, x_{i+1}]` holds `x`; the end
+    /// segments for points outside.
+    pub fn segment(&self, x: f64) -> usize {
+        let n = self.x.len();
+        // first knot index > x, minus one, kept in 0..=n-2
+        self.x.partition_point(|&k| k <= x).clamp(1, n - 1) - 1
+    }
+
+    /// Value on segment `i` at `x`, for values `y` and second derivatives `mm` at the knots.
+    pub fn eval(&self, y: &[f64], mm: &[f64], i: usize, x: f64) -> f64 {
+        let h = self.h[i];
+        let (a, b) = (self.x[i + 1] - x, x - self.x[i]);
+        mm[i] * a * a * a / (6.0 * h)
+            + mm[i + 1] * b * b * b / (6.0 * h)
+            + (y[i] / h - mm[i] * h / 6.0) * a
+            + (y[i + 1] / h - mm[i + 1] * h / 6.0) * b
+    }
+
+    /// Value, first and second derivative on segment `i` at `x`.
+    pub fn eval_derivatives(&self, y: &[f64], mm: &[f64], i: usize, x: f64) -> (f64, f64, f64) {
+        let h = self.h[i];
+        let (a, b) = (self.x[i + 1] - x, x - self.x[i]);
+        let slope = (y[i + 1] - y[i]) / h;
+        (
+            self.eval(y, mm, i, x),
+            (-mm[i] * a * a + mm[i + 1] * b * b) / (2.0 * h) + slope
+                - (mm[i + 1] - mm[i]) * h / 6.0,
+            (mm[i] * a + mm[i + 1] * b) / h,
+        )
+    }
+}
+
 /// The factorized not-a-knot system for fixed knots; values are passed per column.
 #[derive(Clone, Debug, PartialEq)]
 pub struct NotAKnot {
-    x: Vec<f64>,
-    h: Vec<f64>,
+    knots: Knots,
     /// Tridiagonal system on M_1..M_{n-2}: sub-diagonal, and the Thomas factors.
     sub: Vec<f64>,
     cprime: Vec<f64>,
@@ -74,14 +141,9 @@ pub struct NotAKnot {
 impl NotAKnot {
     /// Factorizes the system for knots `x` (finite, strictly increasing, at least 4).
     pub fn new(x: &[f64]) -> Result<NotAKnot, SplineError> {
+        let knots = Knots::new(x, 4)?;
         let n = x.len();
-        if n < 4 {
-            return Err(SplineError::TooFewKnots { got: n });
-        }
-        if let Some(index) = (0..n).find(|&i| !x[i].is_finite() || (i > 0 && x[i] <= x[i - 1])) {
-            return Err(SplineError::NotIncreasing { index });
-        }
-        let h: Vec<f64> = x.windows(2).map(|w| w[1] - w[0]).collect();
+        let h = knots.steps();
         let m = n - 2;
         let mut sub = vec![0.0; m];
         let mut diag = vec![0.0; m];
@@ -108,8 +170,7 @@ impl NotAKnot {
             cprime[k] = if k + 1 < m { sup[k] / d } else { 0.0 };
         }
         Ok(NotAKnot {
-            x: x.to_vec(),
-            h,
+            knots,
             sub,
             cprime,
             denom,
@@ -118,16 +179,16 @@ impl NotAKnot {
 
     /// The knots.
     pub fn knots(&self) -> &[f64] {
-        &self.x
+        self.knots.x()
     }
 
     /// Writes the second derivatives `M_i` of the spline through `y` (one value per knot)
     /// into `mm` (same length).
     pub fn second_derivatives(&self, y: &[f64], mm: &mut [f64]) {
-        let n = self.x.len();
+        let n = self.knots.x.len();
         debug_assert!(y.len() == n && mm.len() == n);
         let m = n - 2;
-        let h = &self.h;
+        let h = &self.knots.h;
         let mut dprime = vec![0.0; m];
         for k in 0..m {
             let i = k + 1;
@@ -153,35 +214,19 @@ impl NotAKnot {
         mm[n - 1] = ((a + b) * mm[n - 2] - b * mm[n - 3]) / a;
     }
 
-    /// The segment `i` (`0 ≤ i ≤ n − 2`) whose interval `[x_i, x_{i+1}]` holds `x`; the end
-    /// segments for points outside.
+    /// The segment holding `x` (see [`Knots::segment`]).
     pub fn segment(&self, x: f64) -> usize {
-        let n = self.x.len();
-        // first knot index > x, minus one, kept in 0..=n-2
-        self.x.partition_point(|&k| k <= x).clamp(1, n - 1) - 1
+        self.knots.segment(x)
     }
 
     /// Value on segment `i` at `x`, for values `y` and second derivatives `mm`.
     pub fn eval(&self, y: &[f64], mm: &[f64], i: usize, x: f64) -> f64 {
-        let h = self.h[i];
-        let (a, b) = (self.x[i + 1] - x, x - self.x[i]);
-        mm[i] * a * a * a / (6.0 * h)
-            + mm[i + 1] * b * b * b / (6.0 * h)
-            + (y[i] / h - mm[i] * h / 6.0) * a
-            + (y[i + 1] / h - mm[i + 1] * h / 6.0) * b
+        self.knots.eval(y, mm, i, x)
     }
 
     /// Value, first and second derivative on segment `i` at `x`.
     pub fn eval_derivatives(&self, y: &[f64], mm: &[f64], i: usize, x: f64) -> (f64, f64, f64) {
-        let h = self.h[i];
-        let (a, b) = (self.x[i + 1] - x, x - self.x[i]);
-        let slope = (y[i + 1] - y[i]) / h;
-        (
-            self.eval(y, mm, i, x),
-            (-mm[i] * a * a + mm[i + 1] * b * b) / (2.0 * h) + slope
-                - (mm[i + 1] - mm[i]) * h / 6.0,
-            (mm[i] * a + mm[i + 1] * b) / h,
-        )
+        self.knots.eval_derivatives(y, mm, i, x)
     }
 }
 
@@ -203,7 +248,7 @@ impl CubicSpline {
     /// The spline through `y` on an already factorized system (`y.len()` must equal the
     /// number of knots; otherwise `TooFewKnots` reports the length given).
     pub fn on(system: NotAKnot, y: &[f64]) -> Result<CubicSpline, SplineError> {
-        if y.len() != system.x.len() {
+        if y.len() != system.knots.x.len() {
             return Err(SplineError::TooFewKnots { got: y.len() });
         }
         let mut mm = vec![0.0; y.len()];
