@@ -256,3 +256,128 @@ async fn a_trajectory_without_a_joint_column_is_refused_naming_it() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("at least 4 rows"), "{stderr}");
 }
+
+/// Records a WAM-4 figure eight (7 s) to `path` with measurement noise on or off.
+async fn record_eight(url: &str, path: &std::path::Path, noise: &str) {
+    let out = mantra(cli_args(
+        url,
+        &[
+            "sim",
+            "record",
+            "--arm",
+            "wam",
+            "--joints",
+            "4",
+            "--task",
+            "figure8",
+            "--duration",
+            "7",
+            "--noise",
+            noise,
+            "-o",
+            path.to_str().unwrap(),
+            "--json",
+        ],
+    ))
+    .await;
+    json_of(&out);
+}
+
+/// Follows `trajectory` with `--smoothing smoothing`, noise off, into `out`.
+async fn track_eight(
+    url: &str,
+    trajectory: &std::path::Path,
+    smoothing: &str,
+    out: &std::path::Path,
+) -> serde_json::Value {
+    json_of(
+        &mantra(cli_args(
+            url,
+            &[
+                "sim",
+                "track",
+                "--arm",
+                "wam",
+                "--joints",
+                "4",
+                "--trajectory",
+                trajectory.to_str().unwrap(),
+                "--smoothing",
+                smoothing,
+                "--noise",
+                "off",
+                "-o",
+                out.to_str().unwrap(),
+                "--json",
+            ],
+        ))
+        .await,
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_noisy_recording_is_smoothed_by_default_and_followed_without_saturating() {
+    let app = spawn_app().await;
+    let dir = app.dir();
+    let (noisy, clean) = (dir.join("noisy.csv"), dir.join("clean.csv"));
+    record_eight(&app.url, &noisy, "on").await;
+    record_eight(&app.url, &clean, "off").await;
+    // the reference: the noise-free recording through the interpolating spline
+    let reference = dir.join("reference.csv");
+    let r = track_eight(&app.url, &clean, "none", &reference).await;
+    assert_eq!(r["smoothing"]["method"], "none");
+    assert_eq!(r["smoothing"]["joints"], serde_json::Value::Null);
+
+    let smoothed = dir.join("smoothed.csv");
+    let s = track_eight(&app.url, &noisy, "gcv", &smoothed).await;
+    let joints = s["smoothing"]["joints"].as_array().unwrap();
+    assert_eq!(joints.len(), 4);
+    for j in joints {
+        let std = j["residual_std"].as_f64().unwrap();
+        assert!((std / 1e-4 - 1.0).abs() < 0.2, "{j}");
+        assert!(j["lambda"].as_f64().unwrap() > 0.0 && j["dof"].as_f64().unwrap() > 2.0);
+    }
+    let share = s["saturated_share"].as_f64().unwrap();
+    assert_eq!(s["followed_steps"], s["rows"]);
+    let deviation = max_hand_deviation(&reference, &smoothed);
+
+    let raw = track_eight(&app.url, &noisy, "none", &dir.join("raw.csv")).await;
+    let raw_share = raw["saturated_share"].as_f64().unwrap();
+    println!(
+        "noisy WAM-4 eight: smoothed {:.2} % of ticks saturated, max hand deviation from the \
+         noise-free following {:.3} mm; interpolated {:.1} % saturated",
+        100.0 * share,
+        deviation * 1e3,
+        100.0 * raw_share
+    );
+    assert!(share < 0.01, "{s}");
+    assert!(deviation < 0.01, "{deviation} m");
+    assert!(raw_share > 0.5, "{raw}");
+
+    // the default is gcv
+    let default = json_of(
+        &mantra(cli_args(
+            &app.url,
+            &[
+                "sim",
+                "track",
+                "--arm",
+                "wam",
+                "--joints",
+                "4",
+                "--trajectory",
+                noisy.to_str().unwrap(),
+                "--noise",
+                "off",
+                "--duration",
+                "0.5",
+                "-o",
+                dir.join("short.csv").to_str().unwrap(),
+                "--json",
+            ],
+        ))
+        .await,
+    );
+    assert_eq!(default["smoothing"]["method"], "gcv");
+    assert_eq!(default["smoothing"]["joints"], s["smoothing"]["joints"]);
+}

@@ -8,6 +8,7 @@ use super::client::{CliError, connect};
 use super::datasets::upload_source;
 use super::files::{CsvWriter, MemorySource, open_matrix};
 use super::progress::Progress;
+use super::values::SmoothingArg;
 use crate::robot::{
     self, Chain, FigureEight, JointSines, JointSinesParams, JointTrajectory, RecordConfig,
     Recording, Task,
@@ -110,6 +111,12 @@ pub struct TrackArgs {
     /// A stored data set (ds_…) with columns t and q1..qK, downloaded from --server.
     #[arg(long)]
     pub dataset: Option<String>,
+    /// How q̇ and q̈ follow from the rows' q: gcv (a cubic smoothing spline per joint, λ by
+    /// generalized cross-validation), noise=SIGMA (λ at which the RMS residual is SIGMA rad),
+    /// lambda=L (L in rad²·s³), or none (the interpolating spline through every row: exact
+    /// for noise-free rows, but measurement noise becomes huge accelerations).
+    #[arg(long, default_value = "gcv", value_parser = SmoothingArg::parse)]
+    pub smoothing: SmoothingArg,
     /// Seconds to record (default: the trajectory's time span plus half a control period, so
     /// the rows of a trajectory recorded at the arm's rate are recorded again one for one).
     /// Time is shifted: the recording's t = 0 is the trajectory's first row.
@@ -297,7 +304,8 @@ impl Sink {
 }
 
 /// Writes or uploads `recording`, then prints `summary` (with `rows`, `cols`, `rate_hz`,
-/// `tracking_rmse_m`, `joint_rmse_rad`, `max_limit_violation_rad`, `saturated_steps` and
+/// `tracking_rmse_m`, `joint_rmse_rad`, `max_limit_violation_rad`, `saturated_steps`,
+/// `followed_steps` (control ticks, one per row), `saturated_share` (their ratio) and
 /// `dataset_id` added) as JSON, or `line` and where the rows went.
 async fn emit(
     opts: &ClientOpts,
@@ -322,6 +330,8 @@ async fn emit(
     summary["joint_rmse_rad"] = json!(recording.joint_rmse);
     summary["max_limit_violation_rad"] = json!(limit_violation);
     summary["saturated_steps"] = json!(saturated);
+    summary["followed_steps"] = json!(rows);
+    summary["saturated_share"] = json!(saturated as f64 / rows.max(1) as f64);
     let dataset_id = match &sink {
         Sink::Csv(path) => {
             let mut writer = CsvWriter::create(path, &recording.columns)?;
@@ -447,6 +457,34 @@ fn pick_trajectory(
         .collect())
 }
 
+/// The smoothing used, per joint: `{"method", "joints": [{joint, lambda, gcv, dof,
+/// residual_std, rms_residual, at_search_bound}] | null}`.
+fn smoothing_json(arg: &SmoothingArg, trajectory: &JointTrajectory) -> Value {
+    let method = match arg.0 {
+        None => "none",
+        Some(crate::linalg::Smoothing::Gcv) => "gcv",
+        Some(crate::linalg::Smoothing::NoiseStd(_)) => "noise",
+        Some(crate::linalg::Smoothing::Lambda(_)) => "lambda",
+    };
+    let joints = trajectory.smoothing().map(|fits| {
+        fits.iter()
+            .enumerate()
+            .map(|(j, f)| {
+                json!({
+                    "joint": format!("q{}", j + 1),
+                    "lambda": f.lambda,
+                    "gcv": f.gcv,
+                    "dof": f.dof,
+                    "residual_std": f.residual_std,
+                    "rms_residual": f.rms_residual,
+                    "at_search_bound": f.at_search_bound,
+                })
+            })
+            .collect::<Vec<_>>()
+    });
+    json!({ "method": method, "argument": arg.to_string(), "joints": joints })
+}
+
 /// `mantra sim track`.
 pub async fn track(opts: &ClientOpts, args: TrackArgs) -> Result<(), CliError> {
     let (chain, _, hz) = arm_setup(args.arm, args.joints)?;
@@ -457,8 +495,12 @@ pub async fn track(opts: &ClientOpts, args: TrackArgs) -> Result<(), CliError> {
         (None, None) => return Err(CliError::local("give --trajectory FILE or --dataset ID")),
     };
     let rows = pick_trajectory(&names, &values, k, &what, args.arm)?;
-    let trajectory = JointTrajectory::from_rows(&chain, &rows, 1 + k)
-        .map_err(|e| CliError::local(format!("{what}: {e}")))?;
+    let trajectory = match args.smoothing.0 {
+        None => JointTrajectory::from_rows(&chain, &rows, 1 + k),
+        Some(smoothing) => JointTrajectory::smoothed(&chain, &rows, 1 + k, smoothing),
+    }
+    .map_err(|e| CliError::local(format!("{what}: {e}")))?;
+    let smoothing = smoothing_json(&args.smoothing, &trajectory);
     let duration = args.duration.unwrap_or(trajectory.duration() + 0.5 / hz);
     if !(duration > 0.0 && duration.is_finite()) {
         return Err(CliError::local(
@@ -502,10 +544,16 @@ pub async fn track(opts: &ClientOpts, args: TrackArgs) -> Result<(), CliError> {
         "clamped": clamped.samples,
         "clamped_rows": clamped.rows,
         "clamped_per_joint": clamped.per_joint,
+        "smoothing": smoothing,
     });
     let line = format!(
-        "{arm} tracking {what} (clamped {} targets), joint RMSE {:.3e} rad",
-        clamped.samples, recording.joint_rmse
+        "{arm} tracking {what} (smoothing {}, clamped {} targets), joint RMSE {:.3e} rad, \
+         torque saturated in {} of {} ticks",
+        args.smoothing,
+        clamped.samples,
+        recording.joint_rmse,
+        recording.saturated_steps,
+        recording.rows
     );
     let sink = Sink::of(&args.output, &args.name);
     emit(opts, recording, args.arm, hz, sink, summary, line).await

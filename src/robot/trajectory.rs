@@ -1,6 +1,17 @@
-//! A joint trajectory through given rows `(t, q_1..q_n)`: the crate's not-a-knot cubic spline
-//! ([`crate::linalg::spline`]) per joint, giving q, q̇ and q̈ at any time, so the joint-space
-//! controller can follow recorded or transferred joint motion.
+//! A joint trajectory through given rows `(t, q_1..q_n)`: a cubic spline per joint, giving q,
+//! q̇ and q̈ at any time, so the joint-space controller can follow recorded or transferred joint
+//! motion.
+//!
+//! # Interpolating or smoothing
+//!
+//! [`JointTrajectory::from_rows`] passes the crate's not-a-knot spline
+//! ([`crate::linalg::spline`]) through every row: exact for clean rows, but measurement noise
+//! of σ in q at row spacing h becomes accelerations of order σ/h² (1e-4 rad at 500 Hz:
+//! ~25 rad/s², against the ~1 rad/s² of the motion), which the inverse-dynamics feed-forward
+//! turns into torques beyond the limits. [`JointTrajectory::smoothed`] fits a cubic
+//! smoothing spline ([`crate::linalg::smoothing`]) per joint instead, its λ chosen per joint
+//! by GCV, by a stated noise level, or given; [`JointTrajectory::smoothing`] reports what each
+//! joint got. q̇ and q̈ are then the smooth curve's own derivatives.
 //!
 //! # Rules
 //!
@@ -8,7 +19,7 @@
 //! * **Time is shifted** so the first row is at t = 0 (a recording that follows the trajectory
 //!   starts at 0); [`JointTrajectory::time_offset`] is the first row's original time.
 //! * **Limits.** A target outside its joint's limits is clamped to the limit before the spline
-//!   is fitted; [`JointTrajectory::clamped`] counts the clamped rows and samples (row, joint)
+//!   (interpolating or smoothing) is fitted; [`JointTrajectory::clamped`] counts the clamped rows and samples (row, joint)
 //!   and per joint. On a segment whose two rows were both clamped to the same limit the joint
 //!   rests at that limit (q̇ = q̈ = 0) instead of following the spline, which rings there.
 //!   Elsewhere a spline through clamped rows can still overshoot a limit between rows, so
@@ -21,6 +32,7 @@
 //!   starts moving starts with a velocity step; recorded motion that starts at rest (every
 //!   task here ramps in) does not.
 
+use crate::linalg::smoothing::{Smoother, Smoothing, SmoothingFit, SmoothingSpline};
 use crate::linalg::spline::{CubicSpline, NotAKnot, SplineError};
 use crate::robot::chain::Chain;
 use crate::robot::tasks::{JointPath, JointRef};
@@ -37,10 +49,33 @@ pub struct ClampCount {
     pub per_joint: Vec<usize>,
 }
 
+/// One joint's curve: through the rows, or smoothing them.
+#[derive(Clone, Debug, PartialEq)]
+enum Curve {
+    Interpolating(CubicSpline),
+    Smoothing(SmoothingSpline),
+}
+
+impl Curve {
+    fn segment(&self, t: f64) -> usize {
+        match self {
+            Curve::Interpolating(s) => s.segment(t),
+            Curve::Smoothing(s) => s.segment(t),
+        }
+    }
+
+    fn derivatives(&self, t: f64) -> (f64, f64, f64) {
+        match self {
+            Curve::Interpolating(s) => s.derivatives(t),
+            Curve::Smoothing(s) => s.derivatives(t),
+        }
+    }
+}
+
 /// A cubic-spline joint trajectory (see the module docs for the rules).
 #[derive(Clone, Debug, PartialEq)]
 pub struct JointTrajectory {
-    splines: Vec<CubicSpline>,
+    splines: Vec<Curve>,
     /// Per joint and row: −1 clamped to the lower limit, +1 to the upper, 0 not clamped.
     side: Vec<Vec<i8>>,
     lower: Vec<f64>,
@@ -56,7 +91,29 @@ impl JointTrajectory {
     /// A trajectory for `chain` through row-major `rows` of `width` columns: time in column 0
     /// and `q_1..q_n` (n = `chain.dof()`) in columns `1..=n`; further columns are ignored, so
     /// a [`crate::robot::Recording`]'s data can be passed as is with `width = rec.cols()`.
+    /// The not-a-knot spline passes through every (clamped) row.
     pub fn from_rows(chain: &Chain, rows: &[f64], width: usize) -> Result<JointTrajectory> {
+        Self::build(chain, rows, width, None)
+    }
+
+    /// [`Self::from_rows`] with a cubic smoothing spline per joint instead of the
+    /// interpolating one, λ chosen per joint by `smoothing` (for noisy rows: see the module
+    /// docs).
+    pub fn smoothed(
+        chain: &Chain,
+        rows: &[f64],
+        width: usize,
+        smoothing: Smoothing,
+    ) -> Result<JointTrajectory> {
+        Self::build(chain, rows, width, Some(smoothing))
+    }
+
+    fn build(
+        chain: &Chain,
+        rows: &[f64],
+        width: usize,
+        smoothing: Option<Smoothing>,
+    ) -> Result<JointTrajectory> {
         let n = chain.dof();
         if width < 1 + n {
             return Err(RobotError::InvalidParameter {
@@ -131,14 +188,36 @@ impl JointTrajectory {
             }
             clamped.rows += usize::from(any);
         }
-        let splines = columns
-            .iter()
-            .map(|y| CubicSpline::on(system.clone(), y))
-            .collect::<std::result::Result<Vec<_>, _>>()
-            .map_err(|e| RobotError::InvalidParameter {
-                what: "trajectory",
-                reason: e.to_string(),
-            })?;
+        let splines = match smoothing {
+            None => columns
+                .iter()
+                .map(|y| CubicSpline::on(system.clone(), y).map(Curve::Interpolating))
+                .collect::<std::result::Result<Vec<_>, _>>()
+                .map_err(|e| RobotError::InvalidParameter {
+                    what: "trajectory",
+                    reason: e.to_string(),
+                })?,
+            Some(smoothing) => {
+                let smoother =
+                    Smoother::new(&shifted, None).map_err(|e| RobotError::InvalidParameter {
+                        what: "trajectory t",
+                        reason: e.to_string(),
+                    })?;
+                columns
+                    .iter()
+                    .enumerate()
+                    .map(|(j, y)| {
+                        smoother
+                            .fit(y, smoothing)
+                            .map(Curve::Smoothing)
+                            .map_err(|e| RobotError::InvalidParameter {
+                                what: "trajectory smoothing",
+                                reason: format!("q{}: {e}", j + 1),
+                            })
+                    })
+                    .collect::<Result<Vec<_>>>()?
+            }
+        };
         Ok(JointTrajectory {
             start: columns.iter().map(|c| c[0]).collect(),
             end: columns.iter().map(|c| c[count - 1]).collect(),
@@ -170,6 +249,18 @@ impl JointTrajectory {
     /// Targets clamped to the joint limits.
     pub fn clamped(&self) -> &ClampCount {
         &self.clamped
+    }
+
+    /// Per joint, the smoothing spline's λ and fit statistics ([`Self::smoothed`]); `None`
+    /// for an interpolating trajectory ([`Self::from_rows`]).
+    pub fn smoothing(&self) -> Option<Vec<&SmoothingFit>> {
+        self.splines
+            .iter()
+            .map(|c| match c {
+                Curve::Smoothing(s) => Some(s.fit_info()),
+                Curve::Interpolating(_) => None,
+            })
+            .collect()
     }
 }
 
@@ -302,6 +393,138 @@ mod tests {
         let r = traj.sample(1.9);
         assert_eq!((r.q[0], r.qd[0], r.qdd[0]), (2.6, 0.0, 0.0));
         assert!(r.qd[1] != 0.0);
+    }
+
+    /// Rows `(t, q1, q2)` at 500 Hz of a smooth two-joint motion with Gaussian noise σ on q,
+    /// and the exact (q, q̇, q̈) of joint 1 at trajectory time τ.
+    fn noisy_rows(sigma: f64, seed: u64) -> (Vec<f64>, impl Fn(f64) -> (f64, f64, f64)) {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let noise = Normal::new(0.0, sigma).unwrap();
+        let q1 = |t: f64| {
+            let (s, c) = (2.1 * t).sin_cos();
+            (0.3 + 0.4 * s, 0.84 * c, -1.764 * s)
+        };
+        let rows = (0..2000)
+            .flat_map(|k| {
+                let t = 1.0 + k as f64 / 500.0;
+                [
+                    t,
+                    q1(t).0 + noise.sample(&mut rng),
+                    -0.2 + 0.1 * (3.3 * t).cos(),
+                ]
+            })
+            .collect();
+        (rows, move |tau: f64| q1(tau + 1.0))
+    }
+
+    #[test]
+    fn a_smoothed_trajectory_recovers_velocity_and_acceleration_from_noisy_rows() {
+        let chain = wam().subset(2, &wam_start_posture()).unwrap();
+        let (rows, exact) = noisy_rows(1e-4, 1);
+        let raw = JointTrajectory::from_rows(&chain, &rows, 3).unwrap();
+        let smooth = JointTrajectory::smoothed(&chain, &rows, 3, Smoothing::Gcv).unwrap();
+        assert!(raw.smoothing().is_none());
+        let fits = smooth.smoothing().unwrap();
+        assert_eq!(fits.len(), 2);
+        assert!(
+            (fits[0].residual_std / 1e-4 - 1.0).abs() < 0.15,
+            "{:?}",
+            fits[0]
+        );
+        assert_eq!(smooth.time_offset(), 1.0);
+        // RMS errors of q̇1 and q̈1 over the inner 3 s, relative to the signal's RMS
+        let rel = |traj: &JointTrajectory, which: usize| {
+            let (mut e, mut s) = (0.0, 0.0);
+            for k in 0..1500 {
+                let tau = 0.5 + k as f64 / 500.0 + 0.0007;
+                let r = traj.sample(tau);
+                let (_, dq, ddq) = exact(tau);
+                let (got, want) = if which == 1 {
+                    (r.qd[0], dq)
+                } else {
+                    (r.qdd[0], ddq)
+                };
+                e += (got - want).powi(2);
+                s += want * want;
+            }
+            (e / s).sqrt()
+        };
+        let (dq, ddq, raw_ddq) = (rel(&smooth, 1), rel(&smooth, 2), rel(&raw, 2));
+        println!("smoothed: dq {dq:.4}, ddq {ddq:.4}; interpolated ddq {raw_ddq:.2}");
+        // measured (seed 1): dq 0.0021, ddq 0.089; interpolated ddq 51
+        assert!(dq < 0.005 && ddq < 0.15, "dq {dq} ddq {ddq}");
+        assert!(raw_ddq > 1.0, "{raw_ddq}");
+        // a given λ is used as is; a bad one names the joint
+        let fixed = JointTrajectory::smoothed(&chain, &rows, 3, Smoothing::Lambda(1e-5)).unwrap();
+        assert_eq!(fixed.smoothing().unwrap()[1].lambda, 1e-5);
+        let err = JointTrajectory::smoothed(&chain, &rows, 3, Smoothing::NoiseStd(-1.0))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("trajectory smoothing") && err.contains("q1"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn a_noisy_wam_4_figure_eight_is_followed_without_saturating_once_smoothed() {
+        use crate::robot::record::record;
+        use crate::robot::tasks::{FigureEight, Task};
+        use crate::robot::{RecordConfig, WAM_CONTROL_HZ};
+        let q_full = wam_start_posture();
+        let chain = wam().subset(4, &q_full).unwrap();
+        let q0 = q_full[..4].to_vec();
+        let eight = FigureEight::vertical(chain.ee_position(&q0).unwrap(), 0.08, 6.0, 1.0).unwrap();
+        let task = Task::FigureEight(eight);
+        let config = RecordConfig::new(7.0, WAM_CONTROL_HZ, q0.clone());
+        let clean = record(&chain, &task, &config.clone().without_noise(), |_| {}).unwrap();
+        // default measurement noise: σ_q = 1e-4 rad
+        let noisy = record(&chain, &task, &config, |_| {}).unwrap();
+        let follow = |traj: JointTrajectory| {
+            let cfg = RecordConfig::new(
+                traj.duration() + 0.5 / WAM_CONTROL_HZ,
+                WAM_CONTROL_HZ,
+                vec![],
+            )
+            .without_noise();
+            record(&chain, &Task::JointTrajectory(traj), &cfg, |_| {}).unwrap()
+        };
+        let cols = clean.cols();
+        let reference = follow(JointTrajectory::from_rows(&chain, &clean.data, cols).unwrap());
+        let raw = follow(JointTrajectory::from_rows(&chain, &noisy.data, cols).unwrap());
+        let smooth =
+            follow(JointTrajectory::smoothed(&chain, &noisy.data, cols, Smoothing::Gcv).unwrap());
+        assert_eq!((raw.rows, smooth.rows), (reference.rows, reference.rows));
+        let x = reference.column_index("x").unwrap();
+        let hand = |a: &crate::robot::Recording| {
+            let (mut sum, mut worst) = (0.0f64, 0.0f64);
+            for r in 0..a.rows {
+                let (p, q) = (a.row(r).unwrap(), reference.row(r).unwrap());
+                let d2: f64 = (0..3).map(|i| (p[x + i] - q[x + i]).powi(2)).sum();
+                sum += d2;
+                worst = worst.max(d2.sqrt());
+            }
+            ((sum / a.rows as f64).sqrt(), worst)
+        };
+        let share = |a: &crate::robot::Recording| a.saturated_steps as f64 / a.rows as f64;
+        let ((raw_rms, raw_max), (rms, max)) = (hand(&raw), hand(&smooth));
+        println!(
+            "noisy WAM-4 eight: interpolated {:.1} % saturated, hand RMS {:.2} mm (max {:.2}); \
+             smoothed {:.2} % saturated, hand RMS {:.3} mm (max {:.3}); noise-free reference {:.2} %",
+            100.0 * share(&raw),
+            raw_rms * 1e3,
+            raw_max * 1e3,
+            100.0 * share(&smooth),
+            rms * 1e3,
+            max * 1e3,
+            100.0 * share(&reference),
+        );
+        assert!(share(&smooth) < 0.01, "{}", share(&smooth));
+        assert!(max < 0.01, "max hand deviation {max} m");
+        // without smoothing the noise saturates the torques most of the time
+        assert!(share(&raw) > 0.5, "{}", share(&raw));
     }
 
     #[test]
