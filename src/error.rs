@@ -124,3 +124,34 @@ impl From<crate::gp::GpError> for Error {
         }
     }
 }
+
+/// The one conversion of smoothing-spline errors into domain errors: all bad input
+/// (INVALID_ARGUMENT), under `time` for the times (too close, unsorted), `rows` for too few,
+/// `data` for values, `weights`, and the parameter's own name (`lambda`, `noise`).
+impl From<crate::linalg::SmoothingError> for Error {
+    fn from(e: crate::linalg::SmoothingError) -> Self {
+        use crate::linalg::SmoothingError as S;
+        let message = e.to_string();
+        match e {
+            S::TooFewPoints { .. } => Error::invalid("rows", message),
+            S::NotIncreasing { .. } | S::StepTooSmall { .. } => Error::invalid("time", message),
+            S::NonFiniteValue { .. } | S::NonFiniteFit | S::Length { .. } => {
+                Error::invalid("data", message)
+            }
+            S::BadWeight { .. } => Error::invalid("weights", message),
+            S::BadParameter { name, .. } => Error::invalid(name, message),
+        }
+    }
+}
+
+/// Not-a-knot spline errors are bad times: `rows` for too few, `time` otherwise.
+impl From<crate::linalg::SplineError> for Error {
+    fn from(e: crate::linalg::SplineError) -> Self {
+        use crate::linalg::SplineError as S;
+        let message = e.to_string();
+        match e {
+            S::TooFewKnots { .. } => Error::invalid("rows", message),
+            S::NotIncreasing { .. } => Error::invalid("time", message),
+        }
+    }
+}

@@ -1,4 +1,4 @@
-//! `mantra dataset …`: upload, list, show, download, delete, resample, resample-common.
+//! `mantra dataset …`: upload, list, show, download, delete, resample, resample-common, derive.
 
 use super::client::{CliError, collect_pages, dataset_client, report_deleted};
 use super::files::{CsvWriter, RowSource, open_matrix};
@@ -64,6 +64,42 @@ pub async fn run(opts: &ClientOpts, action: DatasetAction) -> Result<(), CliErro
             rate_of,
             names,
         } => resample_common(opts, first, second, rate, rate_of, names).await,
+        DatasetAction::Derive {
+            id,
+            store_as,
+            columns,
+            smoothing,
+            keep_positions,
+            only_derived,
+        } => {
+            let mut client = dataset_client(opts).await?;
+            let columns = match columns {
+                None => Vec::new(),
+                Some(names) => expand_role_aliases(&mut client, &id, names).await?,
+            };
+            use crate::linalg::Smoothing;
+            use proto::SmoothingMethod as M;
+            let (method, noise_std, smoothing_lambda) = match smoothing.0 {
+                None => (M::None, 0.0, 0.0),
+                Some(Smoothing::Gcv) => (M::Gcv, 0.0, 0.0),
+                Some(Smoothing::NoiseStd(s)) => (M::Noise, s, 0.0),
+                Some(Smoothing::Lambda(l)) => (M::Lambda, 0.0, l),
+            };
+            let reply = client
+                .derive(proto::DeriveRequest {
+                    id,
+                    columns,
+                    method: method as i32,
+                    noise_std,
+                    smoothing_lambda,
+                    keep_recorded_positions: keep_positions,
+                    drop_other_columns: only_derived,
+                    name: store_as,
+                })
+                .await?
+                .into_inner();
+            print_derived(opts, &reply, &smoothing)
+        }
         DatasetAction::Delete { id } => {
             let mut client = dataset_client(opts).await?;
             client
@@ -161,6 +197,100 @@ fn print_resampled(opts: &ClientOpts, reply: &proto::ResampleResponse) -> Result
             println!(
                 "clipped:     {} grid time(s) outside the data's time range",
                 reply.clipped_grid_points
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Replaces each entry of `names` that is a role alias (`q`, `dq`, `ddq`, `tau`, `ee` or a
+/// full role name) and not itself a column name by the data set's columns of that role.
+async fn expand_role_aliases(
+    client: &mut crate::proto::dataset_service_client::DatasetServiceClient<
+        crate::transport::ClientChannel,
+    >,
+    id: &str,
+    names: Vec<String>,
+) -> Result<Vec<String>, CliError> {
+    if names.iter().all(|n| Role::parse_alias(n).is_none()) {
+        return Ok(names);
+    }
+    let info = client
+        .get(proto::GetDatasetRequest { id: id.to_owned() })
+        .await?
+        .into_inner();
+    let role_of = |c: &proto::Column| crate::service::convert::role_from_proto(c.role, "role");
+    let mut out = Vec::new();
+    for name in names {
+        match Role::parse_alias(&name) {
+            Some(role) if !info.columns.iter().any(|c| c.name == name) => {
+                let matching: Vec<String> = info
+                    .columns
+                    .iter()
+                    .filter(|c| matches!(role_of(c), Ok(Some(r)) if r == role))
+                    .map(|c| c.name.clone())
+                    .collect();
+                if matching.is_empty() {
+                    return Err(CliError::local(format!(
+                        "--columns {name}: data set {id} has no column of role {}",
+                        role.as_str()
+                    )));
+                }
+                out.extend(matching);
+            }
+            _ => out.push(name),
+        }
+    }
+    Ok(out)
+}
+
+fn print_derived(
+    opts: &ClientOpts,
+    reply: &proto::DeriveResponse,
+    smoothing: &super::SmoothingArg,
+) -> Result<(), CliError> {
+    let info = reply.dataset.as_ref().ok_or_else(|| missing("data set"))?;
+    if opts.json {
+        let mut v = info_json(info);
+        v["smoothing"] = json!(smoothing.to_string());
+        v["derived"] = reply
+            .columns
+            .iter()
+            .map(|c| {
+                json!({
+                    "column": c.column,
+                    "velocity_column": c.velocity_column,
+                    "acceleration_column": c.acceleration_column,
+                    "lambda": c.smoothing_lambda,
+                    "gcv_score": c.gcv_score,
+                    "degrees_of_freedom": c.degrees_of_freedom,
+                    "residual_std": c.residual_std,
+                    "rms_residual": c.rms_residual,
+                    "at_search_bound": c.at_search_bound,
+                })
+            })
+            .collect();
+        println!("{v}");
+    } else {
+        print_info(opts, info);
+        println!("smoothing:   {smoothing}");
+        for c in &reply.columns {
+            let extra = match (c.gcv_score, c.residual_std) {
+                (Some(g), Some(r)) => format!(
+                    ", λ {:.4e}, GCV {g:.4e}, {:.1} degrees of freedom, residual std {r:.3e}{}",
+                    c.smoothing_lambda,
+                    c.degrees_of_freedom,
+                    if c.at_search_bound {
+                        " (at the end of the search range)"
+                    } else {
+                        ""
+                    }
+                ),
+                _ => String::new(),
+            };
+            println!(
+                "  {} -> {}, {}{extra}",
+                c.column, c.velocity_column, c.acceleration_column
             );
         }
     }

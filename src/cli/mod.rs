@@ -306,7 +306,39 @@ pub enum DatasetAction {
         #[arg(long, value_delimiter = ',', num_args = 1)]
         names: Option<Vec<String>>,
     },
+    /// Velocities and accelerations of position columns: a cubic smoothing spline per column
+    /// over the time column (λ by GCV unless --smoothing says otherwise), its derivatives at
+    /// every row. For joint positions q<i> the new columns are dq<i> and ddq<i> (other columns
+    /// c: dc and ddc), replacing columns of those names in place, else appended. The positions
+    /// are replaced by the smoothed values unless --keep-positions. Stores the result as a new
+    /// data set and prints it with each column's λ, GCV score, degrees of freedom and
+    /// residual std.
+    Derive {
+        id: String,
+        /// Name of the new data set (default: "<name>-derived").
+        #[arg(long = "store-as", default_value = "")]
+        store_as: String,
+        /// Columns to differentiate, comma-separated names, or a role alias (q, dq, ddq, tau,
+        /// ee) for every column of that role (default: every joint-position column).
+        #[arg(long, value_delimiter = ',', num_args = 1)]
+        columns: Option<Vec<String>>,
+        /// gcv (generalized cross-validation), noise=SIGMA (λ at which the RMS residual is
+        /// SIGMA, the columns' units), lambda=L, or none (the interpolating spline: exact for
+        /// noise-free data).
+        #[arg(long, default_value = "gcv", value_parser = SmoothingArg::parse)]
+        smoothing: SmoothingArg,
+        /// Keep the selected columns as recorded instead of replacing them by the smoothed
+        /// values.
+        #[arg(long)]
+        keep_positions: bool,
+        /// Store only the time column, the selected columns and their derivatives.
+        #[arg(long)]
+        only_derived: bool,
+    },
 }
+
+/// Smoothing of `dataset derive`, `--smoothing`.
+pub use values::SmoothingArg;
 
 /// The side whose rate a common grid takes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

@@ -47,7 +47,13 @@ pub(super) async fn read_all(store: &Store, record: &DatasetRecord) -> Result<Ve
     Ok(values)
 }
 
-pub(super) fn time_column(record: &DatasetRecord, field: &str) -> Result<usize, Error> {
+/// The index of `record`'s time column; without one, INVALID_ARGUMENT on `field` saying that
+/// the operation `purpose` (e.g. "resample") needs it.
+pub(super) fn time_column(
+    record: &DatasetRecord,
+    field: &str,
+    purpose: &str,
+) -> Result<usize, Error> {
     record
         .columns
         .iter()
@@ -56,7 +62,7 @@ pub(super) fn time_column(record: &DatasetRecord, field: &str) -> Result<usize, 
             Error::invalid(
                 field,
                 format!(
-                    "data set {} has no time column (role time, e.g. named 't'); cannot resample",
+                    "data set {} has no time column (role time, e.g. named 't'); cannot {purpose}",
                     record.id
                 ),
             )
@@ -207,7 +213,7 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         let request = request.into_inner();
         let id = DatasetId::parse(&request.id, "id")?;
         let record = self.store.dataset(&caller.tenant, &id).await?;
-        let time_col = time_column(&record, "id")?;
+        let time_col = time_column(&record, "id", "resample")?;
         let (grid, rate) = match request.grid {
             Some(G::RateHz(r)) => {
                 if !(r.is_finite() && r > 0.0) {
@@ -220,7 +226,7 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
                     .store
                     .dataset(&caller.tenant, &DatasetId::parse(&raw, "like_dataset_id")?)
                     .await?;
-                let col = time_column(&like, "like_dataset_id")?;
+                let col = time_column(&like, "like_dataset_id", "resample")?;
                 let values = read_all(&self.store, &like).await?;
                 let times = values.chunks_exact(like.cols()).map(|r| r[col]).collect();
                 (Grid::Times(times), like.sample_rate_hz)
@@ -300,6 +306,21 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
     ) -> Result<Response<proto::ResampleCommonResponse>, Status> {
         let caller = caller_of(&request)?;
         let reply = super::resample_common::resample_common(
+            &self.store,
+            &caller.tenant,
+            self.max_dataset_bytes,
+            request.into_inner(),
+        )
+        .await?;
+        Ok(Response::new(reply))
+    }
+
+    async fn derive(
+        &self,
+        request: Request<proto::DeriveRequest>,
+    ) -> Result<Response<proto::DeriveResponse>, Status> {
+        let caller = caller_of(&request)?;
+        let reply = super::derive::derive(
             &self.store,
             &caller.tenant,
             self.max_dataset_bytes,

@@ -8,6 +8,7 @@ mod compute;
 mod constraints;
 pub mod convert;
 mod dataset;
+mod derive;
 pub mod jobs;
 mod model;
 mod model_codec;

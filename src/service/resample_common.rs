@@ -79,7 +79,7 @@ impl Side {
         let record = store
             .dataset(tenant, &DatasetId::parse(raw_id, field)?)
             .await?;
-        let time_col = time_column(&record, field)?;
+        let time_col = time_column(&record, field, "resample")?;
         let values = read_all(store, &record).await?;
         Ok(Side {
             record,
