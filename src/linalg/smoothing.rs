@@ -63,9 +63,13 @@
 //! Internally time is mapped to [0, 1] (`u = (t − t_0)/T`), weights divided by their mean and
 //! values centred and divided by their largest deviation, so λ is searched on a scale-free
 //! range and nothing overflows for any finite data; λ is reported back in the data's units
-//! (`λ = λ_u T³ w̄`). Steps shorter than 10⁻¹² of the span are refused. The conditioning of
-//! B grows like `48 λ_u (n−1)³` (the penalty's smoothest modes against R's smallest
-//! eigenvalue ≥ h/3), which is why the search stops at a bandwidth of the whole span.
+//! (`λ = λ_u T³ w̄`). Steps shorter than 10⁻¹² of the span are refused. For even steps the
+//! condition number of B is at most `3 + 48 λ_u (n−1)³` (R's eigenvalues lie in [h/3, h],
+//! QᵀQ's in (0, 16/h²]); the searches stop where that bound reaches 10¹², so long series are
+//! searched up to a smaller bandwidth than the whole span (30 000 rows: 1.3 % of the span,
+//! 0.76 s of a 60 s recording, against GCV choices of ~0.01 s for joint motion with 1e-4 rad
+//! noise). A given λ above that is used as is; its fit is a near-straight line whose reported
+//! degrees of freedom may then be off by a few tenths.
 
 use super::spline::{Knots, SplineError};
 use std::fmt;
@@ -75,6 +79,10 @@ pub const MIN_POINTS: usize = 4;
 
 /// Shortest step accepted, relative to the time span.
 const MIN_RELATIVE_STEP: f64 = 1e-12;
+
+/// Largest condition bound of B searched: above it the banded trace loses its digits (at
+/// 30 000 rows and the whole span as bandwidth the bound is 4e19 and tr A came out below 2).
+const MAX_CONDITION: f64 = 1e12;
 
 /// Grid spacing of the λ search, in decades.
 const GRID_DECADES: f64 = 0.5;
@@ -477,12 +485,15 @@ impl Smoother {
         Column { y, scale, rhs }
     }
 
-    /// The search grid in log10 λ_u: bandwidths from h̄/10 to the whole span.
+    /// The search grid in log10 λ_u: bandwidths from h̄/10 to the whole span, or to where
+    /// B's condition bound `3 + 48 λ_u (n−1)³` reaches [`MAX_CONDITION`], if that is lower.
     fn grid(&self) -> Vec<f64> {
         let steps = (self.len() - 1) as f64;
         // λ_u = b⁴ / h̄ with h̄ = 1/steps: b = h̄/10 gives 1e-4 h̄³, b = 1 gives 1/h̄.
         let lo = -4.0 - 3.0 * steps.log10();
-        let hi = steps.log10();
+        let hi = steps
+            .log10()
+            .min((MAX_CONDITION / 48.0).log10() - 3.0 * steps.log10());
         let count = ((hi - lo) / GRID_DECADES).ceil() as usize;
         (0..=count)
             .map(|i| lo + (hi - lo) * i as f64 / count as f64)

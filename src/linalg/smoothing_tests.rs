@@ -469,3 +469,20 @@ fn a_long_series_of_30000_rows_is_smoothed_by_gcv_with_a_sensible_lambda() {
     assert!((fit.residual_std / 1e-4 - 1.0).abs() < 0.05, "{fit:?}");
     assert!(dq < 0.01 && ddq < 0.05, "dq {dq} ddq {ddq}");
 }
+
+#[test]
+fn a_noisy_constant_of_30000_rows_hits_the_search_bound_with_at_least_two_degrees_of_freedom() {
+    // GCV wants λ → ∞ (a straight line); the search stops where B's conditioning would spoil
+    // the trace, and says so.
+    let t: Vec<f64> = (0..30_000).map(|i| i as f64 / 500.0).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let noise = Normal::new(0.0, 1e-4).unwrap();
+    let y: Vec<f64> = t.iter().map(|_| 0.7 + noise.sample(&mut rng)).collect();
+    let s = SmoothingSpline::fit(&t, &y, None, Smoothing::Gcv).unwrap();
+    let fit = s.fit_info();
+    println!("noisy constant: {fit:?}");
+    assert!(fit.at_search_bound, "{fit:?}");
+    assert!(fit.dof >= 2.0 - 1e-6 && fit.dof < 3.0, "{fit:?}");
+    assert!((fit.residual_std / 1e-4 - 1.0).abs() < 0.02, "{fit:?}");
+    assert!(s.fitted().iter().all(|v| (v - 0.7).abs() < 1e-5));
+}
