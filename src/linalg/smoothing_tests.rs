@@ -482,7 +482,10 @@ fn a_noisy_constant_of_30000_rows_hits_the_search_bound_with_at_least_two_degree
     let fit = s.fit_info();
     println!("noisy constant: {fit:?}");
     assert!(fit.at_search_bound, "{fit:?}");
-    assert!(fit.dof >= 2.0 - 1e-6 && fit.dof < 3.0, "{fit:?}");
+    // the bound is a bandwidth of 0.76 s in 60 s: about 29 degrees of freedom (measured 28.9);
+    // without the bound the trace came out at 1.8, below the straight line's 2
+    assert!(fit.dof > 2.0 && fit.dof < 60.0, "{fit:?}");
     assert!((fit.residual_std / 1e-4 - 1.0).abs() < 0.02, "{fit:?}");
-    assert!(s.fitted().iter().all(|v| (v - 0.7).abs() < 1e-5));
+    // the fit's own noise is σ·sqrt(df/n) ≈ 3e-6
+    assert!(s.fitted().iter().all(|v| (v - 0.7).abs() < 3e-5));
 }

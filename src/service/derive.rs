@@ -401,7 +401,8 @@ pub(super) async fn derive(
         &record,
         time_col,
         &request.columns,
-        request.keep_recorded_positions,
+        // the interpolant passes through the rows: keep them bit for bit
+        request.keep_recorded_positions || smoothing.is_none(),
         request.drop_other_columns,
     )?;
     let name = if request.name.is_empty() {
