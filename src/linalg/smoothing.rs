@@ -456,7 +456,6 @@ impl Smoother {
         };
         // The last evaluation must be the chosen λ, so `gamma` holds its solution.
         let point = eval(point.log_lam);
-        drop(eval);
         self.spline(
             &column,
             point,
