@@ -5,7 +5,7 @@
 //! variant cannot change stored data. The protobuf conversions live in
 //! `service::convert`; the CLI's `clap` value parsers in `cli::values`.
 
-use crate::align::{Method, SignPolicy};
+use crate::align::{Method, SearchKind, SignCriterion, SignPolicy};
 use crate::gp::ModelKind;
 use std::fmt;
 use std::str::FromStr;
@@ -78,12 +78,34 @@ impl Named for SignPolicy {
         SignPolicy::Skewness,
         SignPolicy::Pairs,
         SignPolicy::Positive,
+        SignPolicy::Search,
+    ];
+    fn name(self) -> &'static str {
+        SignPolicy::name(self)
+    }
+}
+
+impl Named for SignCriterion {
+    const WHAT: &'static str = "sign criterion";
+    const ALL: &'static [Self] = &[
+        SignCriterion::EnergyDistance,
+        SignCriterion::ModelConsistency,
     ];
     fn name(self) -> &'static str {
         match self {
-            SignPolicy::Skewness => "skewness",
-            SignPolicy::Pairs => "pairs",
-            SignPolicy::Positive => "positive",
+            SignCriterion::EnergyDistance => "energy-distance",
+            SignCriterion::ModelConsistency => "model-consistency",
+        }
+    }
+}
+
+impl Named for SearchKind {
+    const WHAT: &'static str = "search kind";
+    const ALL: &'static [Self] = &[SearchKind::Exhaustive, SearchKind::Greedy];
+    fn name(self) -> &'static str {
+        match self {
+            SearchKind::Exhaustive => "exhaustive",
+            SearchKind::Greedy => "greedy",
         }
     }
 }
@@ -109,7 +131,7 @@ macro_rules! from_str_by_name {
         }
     )*};
 }
-from_str_by_name!(Method, SignPolicy, ModelKind);
+from_str_by_name!(Method, SignPolicy, SignCriterion, SearchKind, ModelKind);
 
 #[cfg(test)]
 mod tests {
@@ -127,6 +149,8 @@ mod tests {
     fn every_name_parses_back_to_its_variant_and_unknown_names_list_the_choices() {
         round_trips::<Method>();
         round_trips::<SignPolicy>();
+        round_trips::<SignCriterion>();
+        round_trips::<SearchKind>();
         round_trips::<ModelKind>();
         assert_eq!("rough-bounded".parse::<Method>(), Ok(Method::RoughBounded));
     }

@@ -169,6 +169,7 @@ pub fn fit_direct_from_moments(
         source_skewness: Vec::new(),
         target_skewness: Vec::new(),
         pairs: Vec::new(),
+        sign_search: None,
         condition_source: condition_number(&lam_s),
         condition_target: condition_number(&lam_t),
         train_mse: None,

@@ -18,6 +18,7 @@ use super::error::{AlignError, Result, Side};
 use super::model::{AlignmentModel, Method, SignPolicy};
 use super::pca::{PcaModel, PcaParams};
 use super::rough::{ROUGH_AUTO_VARIANCE, RoughParams, fit_rough_with_pcas, rough_auto_j};
+use super::sign_search::SignSearchParams;
 use super::sweep::{SweepParams, sweep_direct_with};
 use crate::work::Work;
 
@@ -39,6 +40,8 @@ pub struct FitSpec {
     pub ridge: f64,
     /// Sign policy of the unpaired methods.
     pub sign_policy: SignPolicy,
+    /// Settings of [`SignPolicy::Search`] (subsample, seed, target outputs).
+    pub sign_search: SignSearchParams,
     /// Known `(source row, target row)` pairs for [`SignPolicy::Pairs`] (and rough `train_mse`).
     pub pairs: Vec<(u64, u64)>,
     /// Bounds and L1 weight of the constrained methods (empty for direct and rough).
@@ -50,13 +53,15 @@ pub struct FitSpec {
 }
 
 impl FitSpec {
-    /// A spec with the defaults: no ridge, skewness signs, no pairs, no constraints.
+    /// A spec with the defaults: no ridge, `search` signs with default settings (the default of
+    /// a fit without pairs, [`SignPolicy::default_for`]), no pairs, no constraints.
     pub fn new(method: Method, latent_dim: LatentDim) -> Self {
         FitSpec {
             method,
             latent_dim,
             ridge: 0.0,
-            sign_policy: SignPolicy::Skewness,
+            sign_policy: SignPolicy::default_for(false),
+            sign_search: SignSearchParams::default(),
             pairs: Vec::new(),
             constraints: ConstraintParams::bounds(Vec::new()),
             pca: PcaParams::default(),
@@ -100,6 +105,7 @@ pub fn fit(data: FitData<'_>, spec: &FitSpec) -> Result<Fitted> {
         let mut params = RoughParams::new(j, spec.sign_policy);
         params.pairs = spec.pairs.clone();
         params.pca = spec.pca;
+        params.search = spec.sign_search.clone();
         if spec.method == Method::Rough {
             let model = fit_rough_with_pcas(ps, pt, data.source, data.target, &params)?;
             return Ok(Fitted {

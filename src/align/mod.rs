@@ -5,13 +5,16 @@
 //! * [`pca`]: standardization (constant columns flagged), sorted eigendecomposition, rank.
 //! * [`direct`]: paired rows, `A = Σ_ts (Σ_ss + λI)⁻¹` from one pass of joint moments.
 //! * [`rough`]: unpaired, `A = diag(sign_i sqrt(λ_t,i/λ_s,i))` with an explicit sign policy.
+//! * [`sign_search`]: the `search` sign policy, the best of the `2^J` sign patterns by energy
+//!   distance or by consistency with a GP of the target's rows.
 //! * [`model`]: the plain-data [`AlignmentModel`] and the chunked [`Transformer`].
 //! * [`mod@fit`]: the one entry point over every method, with `J = auto` resolved by its rule.
 //! * [`constrained`]: bounded, sparse and rough-bounded alignments as QPs solved with clarabel.
 //! * [`sweep`]: held-out MSE over `J` with contiguous blocks, and the `auto` rule.
 //! * [`mod@resample`]: not-a-knot cubic-spline resampling onto a rate or a time grid.
 //! * [`data`]: chunked sources; the core holds one chunk plus `O(D²)` state.
-//! * [`synthetic`]: seeded paired data with a latent linear relation.
+//! * [`synthetic`]: seeded paired data with a latent linear relation, and one periodic latent
+//!   curve seen by two robots (unpaired).
 
 pub mod constrained;
 pub mod data;
@@ -22,6 +25,7 @@ pub mod model;
 pub mod pca;
 pub mod resample;
 pub mod rough;
+pub mod sign_search;
 pub mod sweep;
 pub mod synthetic;
 
@@ -29,6 +33,8 @@ pub mod synthetic;
 mod constrained_tests;
 #[cfg(test)]
 mod hardening_tests;
+#[cfg(test)]
+mod sign_search_tests;
 #[cfg(test)]
 mod tests;
 
@@ -47,6 +53,10 @@ pub use resample::{
     rows_outside, time_span,
 };
 pub use rough::{ROUGH_AUTO_VARIANCE, RoughParams, fit_rough, fit_rough_with_pcas, rough_auto_j};
+pub use sign_search::{
+    DEFAULT_SEARCH_ROWS, EXHAUSTIVE_MAX_J, MAX_SEARCH_ROWS, SearchKind, SignCriterion, SignSearch,
+    SignSearchParams,
+};
 pub use sweep::{
     AutoRule, Holdout, MAX_FOLDS, SweepParams, SweepPoint, SweepResult, auto_j, sweep_direct,
     sweep_direct_with,

@@ -15,6 +15,7 @@ use faer::Mat;
 use super::data::RowSource;
 use super::error::{AlignError, Result, Side};
 use super::pca::{PcaModel, check_chunk_shape};
+use super::sign_search::SignSearch;
 use crate::linalg::{CentredMap, Matrix, Moments};
 
 /// How `A` was obtained.
@@ -66,6 +67,31 @@ pub enum SignPolicy {
     Pairs,
     /// All `+1` after the deterministic eigenvector sign convention.
     Positive,
+    /// The best of the `2^J` patterns by a criterion on the data (energy distance, or
+    /// consistency with a model of the target's rows), see [`super::sign_search`].
+    Search,
+}
+
+impl SignPolicy {
+    /// The lower-case name used in the API, the CLI and stored parameters.
+    pub fn name(self) -> &'static str {
+        match self {
+            SignPolicy::Skewness => "skewness",
+            SignPolicy::Pairs => "pairs",
+            SignPolicy::Positive => "positive",
+            SignPolicy::Search => "search",
+        }
+    }
+
+    /// The policy of an unpaired fit that names none: `pairs` when pairs are given (they
+    /// decide the signs directly), else `search`.
+    pub fn default_for(has_pairs: bool) -> Self {
+        if has_pairs {
+            SignPolicy::Pairs
+        } else {
+            SignPolicy::Search
+        }
+    }
 }
 
 /// How the target → source map `a_inverse` was obtained.
@@ -110,6 +136,8 @@ pub struct AlignmentModel {
     pub target_skewness: Vec<f64>,
     /// Pairs `(source row, target row)` used by `SignPolicy::Pairs` (else empty).
     pub pairs: Vec<(u64, u64)>,
+    /// The report of the sign search (rough with `SignPolicy::Search`; else `None`).
+    pub sign_search: Option<SignSearch>,
     /// Condition number of the (regularized) source / target latent covariance, `λ_1/λ_J`.
     pub condition_source: f64,
     pub condition_target: f64,

@@ -19,6 +19,11 @@
 //! * `Pairs`: `sign_i = sign(Σ_k s_ki t_ki)` over given `(source row, target row)` pairs (+1 if
 //!   0), rows picked in one more streaming pass per side.
 //! * `Positive`: all +1 after the largest-|loading|-positive eigenvector convention.
+//! * `Search` (the default without pairs): the best of the `2^J` patterns by energy distance
+//!   between the transferred and the target latents, or by consistency with a GP of the
+//!   target's own rows when target outputs are named; one more streaming pass per side for
+//!   the subsamples (two for a greedy search, which also starts from the skewness pattern).
+//!   See [`super::sign_search`], whose report is stored as `AlignmentModel::sign_search`.
 
 use std::collections::HashMap;
 
@@ -28,6 +33,7 @@ use super::data::RowSource;
 use super::error::{AlignError, Result, Side};
 use super::model::{AlignmentModel, InverseKind, Method, SignPolicy};
 use super::pca::{PcaModel, PcaParams};
+use super::sign_search::{SignSearchParams, search_signs};
 use crate::linalg::{Matrix, ProjectedSkewness, condition_number};
 
 /// Hyperparameters of rough alignment.
@@ -41,6 +47,8 @@ pub struct RoughParams {
     /// Relative floor on latent variances (default `1e-12`).
     pub eigen_floor_rel: f64,
     pub pca: PcaParams,
+    /// Settings of [`SignPolicy::Search`].
+    pub search: SignSearchParams,
 }
 
 impl RoughParams {
@@ -51,6 +59,7 @@ impl RoughParams {
             pairs: Vec::new(),
             eigen_floor_rel: 1e-12,
             pca: PcaParams::default(),
+            search: SignSearchParams::default(),
         }
     }
 }
@@ -72,8 +81,8 @@ pub fn rough_auto_j(ps: &PcaModel, pt: &PcaModel, share: f64) -> usize {
         .unwrap_or(max)
 }
 
-/// Fits PCA on both sides (one pass each), then the signs (one more pass each for `Skewness`
-/// and `Pairs`).
+/// Fits PCA on both sides (one pass each), then the signs (one more pass each for `Skewness`,
+/// `Pairs` and `Search`; two for a greedy `Search`).
 pub fn fit_rough(
     source: &dyn RowSource,
     target: &dyn RowSource,
@@ -144,8 +153,25 @@ pub fn fit_rough_with_pcas(
     let (mut source_skewness, mut target_skewness, mut pairs) =
         (Vec::new(), Vec::new(), Vec::new());
     let mut pair_latents = None;
+    let mut sign_search = None;
+    if params.sign_policy != SignPolicy::Search && !params.search.target_outputs.is_empty() {
+        return Err(AlignError::InvalidParameter {
+            name: "target_outputs",
+            reason: format!(
+                "target outputs choose the signs of the search sign policy, not of {}",
+                params.sign_policy.name()
+            ),
+        });
+    }
     let signs: Vec<f64> = match params.sign_policy {
         SignPolicy::Positive => vec![1.0; j],
+        SignPolicy::Search => {
+            let magnitudes: Vec<f64> = (0..j).map(|i| (lam_t[i] / lam_s[i]).sqrt()).collect();
+            let (signs, report) =
+                search_signs(&ps, &pt, source, target, &magnitudes, &params.search)?;
+            sign_search = Some(report);
+            signs
+        }
         SignPolicy::Skewness => {
             source_skewness = latent_skewness(&ps, source, j, Side::Source)?;
             target_skewness = latent_skewness(&pt, target, j, Side::Target)?;
@@ -206,6 +232,7 @@ pub fn fit_rough_with_pcas(
         source_skewness,
         target_skewness,
         pairs,
+        sign_search,
         condition_source: condition_number(&lam_s),
         condition_target: condition_number(&lam_t),
         train_mse: None,

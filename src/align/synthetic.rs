@@ -120,3 +120,135 @@ impl LatentLinear {
         (s, t)
     }
 }
+
+/// Parameters of [`PeriodicCurve`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PeriodicCurveSpec {
+    /// Latent dimension `J` (≥ 1, ≤ `cols`).
+    pub latent_dim: usize,
+    /// Data columns `D` of both sides, a power of two (the embedding is Hadamard-based).
+    pub cols: usize,
+    pub source_rows: usize,
+    pub target_rows: usize,
+    /// Standard deviation of the isotropic noise added to every latent coordinate (before
+    /// the embedding, so also to the `D − J` empty ones).
+    pub noise_sd: f64,
+    pub seed: u64,
+}
+
+/// One periodic latent curve seen by two robots: latent coordinate `k < J` of a row is
+/// `a_k sin(h_k u + φ_k)` with harmonics `h_k = k + 1`, amplitudes `a_k = 2 · 0.8^k`
+/// (distinct, so PCA identifies each axis) and phases `φ_k ~ U(0, 2π)`, where the phase
+/// `u ~ U(0, 2π)` is drawn independently for every row of either side (unpaired samples).
+/// Coordinates `J..D` are 0; isotropic noise `N(0, noise_sd²)` is added to all `D`, and the
+/// row is embedded as `d = Q x + b` with a different orthogonal `Q` and offset `b` per side.
+///
+/// `Q = S₁ P₁ H P₂ S₂` (`H` the normalized Sylvester–Hadamard matrix, `P` random
+/// permutations, `S` random sign diagonals) is a random orthogonal map whose entries all have
+/// magnitude `1/√D`, so every data column has the same variance `Σ_k a_k²/(2D) + noise_sd²`:
+/// the per-column standardization of the PCA scales all columns alike, and the standardized
+/// PCA recovers the latent axes on both sides up to sampling error. (A generic orthogonal map
+/// gives unequal column variances; standardizing them mixes the latent axes differently on the
+/// two sides, and then no sign pattern is right.)
+///
+/// Shifting `u` by `π` flips every odd harmonic (`k` even) together, so the pattern that
+/// flips exactly those latents maps the curve onto itself: two sign patterns are right.
+#[derive(Debug, Clone)]
+pub struct PeriodicCurve {
+    pub spec: PeriodicCurveSpec,
+    pub amplitudes: Vec<f64>,
+    pub harmonics: Vec<f64>,
+    pub phases: Vec<f64>,
+    /// `D × D` row-major embeddings.
+    pub q_s: Vec<f64>,
+    pub q_t: Vec<f64>,
+    pub b_s: Vec<f64>,
+    pub b_t: Vec<f64>,
+}
+
+/// A random `D × D` orthogonal matrix with entries `±1/√D` (see [`PeriodicCurve`]).
+fn random_hadamard(rng: &mut ChaCha8Rng, d: usize) -> Vec<f64> {
+    let h = |r: usize, c: usize| {
+        if (r & c).count_ones() % 2 == 0 {
+            1.0
+        } else {
+            -1.0
+        }
+    };
+    let perm = |rng: &mut ChaCha8Rng| rand::seq::index::sample(rng, d, d).into_vec();
+    let (p1, p2) = (perm(rng), perm(rng));
+    let s1: Vec<f64> = (0..d)
+        .map(|_| if rng.random_bool(0.5) { -1.0 } else { 1.0 })
+        .collect();
+    let s2: Vec<f64> = (0..d)
+        .map(|_| if rng.random_bool(0.5) { -1.0 } else { 1.0 })
+        .collect();
+    let norm = 1.0 / (d as f64).sqrt();
+    (0..d * d)
+        .map(|k| {
+            let (r, c) = (k / d, k % d);
+            s1[r] * h(p1[r], p2[c]) * s2[c] * norm
+        })
+        .collect()
+}
+
+impl PeriodicCurve {
+    pub fn new(spec: PeriodicCurveSpec) -> Self {
+        assert!(
+            spec.cols.is_power_of_two() && (1..=spec.cols).contains(&spec.latent_dim),
+            "cols must be a power of two and 1 <= latent_dim <= cols"
+        );
+        let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+        let j = spec.latent_dim;
+        let phases = (0..j)
+            .map(|_| rng.random_range(0.0..std::f64::consts::TAU))
+            .collect();
+        let q_s = random_hadamard(&mut rng, spec.cols);
+        let q_t = random_hadamard(&mut rng, spec.cols);
+        let b_s = (0..spec.cols).map(|_| 3.0 * normal(&mut rng)).collect();
+        let b_t = (0..spec.cols).map(|_| 3.0 * normal(&mut rng)).collect();
+        Self {
+            spec,
+            amplitudes: (0..j).map(|k| 2.0 * 0.8f64.powi(k as i32)).collect(),
+            harmonics: (0..j).map(|k| (k + 1) as f64).collect(),
+            phases,
+            q_s,
+            q_t,
+            b_s,
+            b_t,
+        }
+    }
+
+    /// The latent point of phase `u` (`J` values, noise-free).
+    pub fn latent(&self, u: f64) -> Vec<f64> {
+        (0..self.spec.latent_dim)
+            .map(|k| self.amplitudes[k] * (self.harmonics[k] * u + self.phases[k]).sin())
+            .collect()
+    }
+
+    fn rows(&self, n: usize, q: &[f64], b: &[f64], rng: &mut ChaCha8Rng) -> Vec<f64> {
+        let d = self.spec.cols;
+        let mut out = Vec::with_capacity(n * d);
+        let mut x = vec![0.0; d];
+        for _ in 0..n {
+            let u = rng.random_range(0.0..std::f64::consts::TAU);
+            let l = self.latent(u);
+            for (k, xk) in x.iter_mut().enumerate() {
+                *xk = l.get(k).copied().unwrap_or(0.0) + self.spec.noise_sd * normal(rng);
+            }
+            for r in 0..d {
+                let v: f64 = (0..d).map(|k| q[r * d + k] * x[k]).sum();
+                out.push(v + b[r]);
+            }
+        }
+        out
+    }
+
+    /// `(source, target)` rows, row-major, each side with its own phases.
+    pub fn generate(&self) -> (Vec<f64>, Vec<f64>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.spec.seed.wrapping_add(0x5eed));
+        let s = self.rows(self.spec.source_rows, &self.q_s, &self.b_s, &mut rng);
+        let t = self.rows(self.spec.target_rows, &self.q_t, &self.b_t, &mut rng);
+        (s, t)
+    }
+}

@@ -8,7 +8,9 @@ use crate::codec::decode_f64s;
 use crate::names::Named;
 use crate::proto::{self, alignment_service_client::AlignmentServiceClient};
 use crate::server::MAX_MESSAGE_BYTES;
-use crate::service::convert::{method_from_proto, sweep_json, sweep_note};
+use crate::service::convert::{
+    method_from_proto, sign_policy_from_proto, sign_search_json, sweep_json, sweep_note,
+};
 use crate::transport::ClientChannel;
 use serde_json::{Value, json};
 use std::path::PathBuf;
@@ -80,6 +82,24 @@ fn parse_bound(raw: &str) -> Result<proto::ColumnBound, CliError> {
     })
 }
 
+/// `SignSearchOptions` when either option is given (else the server's defaults).
+pub(super) fn search_options(
+    rows: Option<u32>,
+    seed: Option<u64>,
+) -> Option<proto::SignSearchOptions> {
+    (rows.is_some() || seed.is_some()).then(|| proto::SignSearchOptions {
+        max_rows: rows.unwrap_or(0),
+        seed: seed.unwrap_or(0),
+    })
+}
+
+fn sign_policy_name(raw: i32) -> &'static str {
+    sign_policy_from_proto(raw)
+        .ok()
+        .flatten()
+        .map_or("unspecified", SignPolicy::name)
+}
+
 /// The JSON printed by `fit` and `show`.
 fn fitted_json(f: &proto::FittedAlignment) -> Value {
     let ev = |s: &Option<proto::AlignmentSide>| s.as_ref().map(|s| s.explained_variance);
@@ -90,7 +110,9 @@ fn fitted_json(f: &proto::FittedAlignment) -> Value {
         "latent_dim": f.latent_dim,
         "train_mse": f.train_mse,
         "explained_variance": { "source": ev(&f.source), "target": ev(&f.target) },
+        "sign_policy": (!f.signs.is_empty()).then(|| sign_policy_name(f.sign_policy)),
         "signs": f.signs,
+        "sign_search": f.sign_search.as_ref().map(sign_search_json),
         "source": ds(&f.source),
         "target": ds(&f.target),
         "created_at": f.created_at,
@@ -127,6 +149,9 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
             source_columns,
             target_columns,
             sign_policy,
+            target_outputs,
+            search_rows,
+            search_seed,
             pairs,
             ridge,
             bounds,
@@ -135,7 +160,8 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
             l1,
         } => {
             let method = proto::AlignmentMethod::from(method);
-            let sign_policy = proto::SignPolicy::from(sign_policy.unwrap_or(SignPolicy::Skewness));
+            // Unnamed: the server's default (pairs with --pairs, else search).
+            let sign_policy = sign_policy.map_or(proto::SignPolicy::Unspecified, Into::into);
             let request = proto::FitAlignmentRequest {
                 source_dataset_id: source,
                 target_dataset_id: target,
@@ -153,6 +179,8 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
                 bounds_from_target_margin: bounds_from_target,
                 bounds_from_robot: bounds_from_robot.unwrap_or_default(),
                 l1,
+                target_outputs: selection(target_outputs),
+                sign_search: search_options(search_rows, search_seed),
             };
             let fitted = client(opts).await?.fit(request).await?.into_inner();
             print_fitted(opts, &fitted);
@@ -296,7 +324,30 @@ fn print_fitted(opts: &ClientOpts, f: &proto::FittedAlignment) {
             None => println!("train mse:  n/a (no pairs)"),
         }
         if !f.signs.is_empty() {
-            println!("signs:      {:?}", f.signs);
+            println!(
+                "signs:      {:?} ({})",
+                f.signs,
+                sign_policy_name(f.sign_policy)
+            );
+        }
+        if let Some(r) = &f.sign_search {
+            let outputs = if r.target_outputs.is_empty() {
+                String::new()
+            } else {
+                format!(" of {}", r.target_outputs.join(", "))
+            };
+            println!(
+                "search:     {} {}{outputs}, {} patterns on {} source and {} target rows                  (seed {})",
+                r.search, r.criterion, r.patterns_evaluated, r.source_rows, r.target_rows, r.seed
+            );
+            println!("score:      {:.6e}", r.score);
+            println!(
+                "runner-up:  {:.6e} with signs {:?}; margin {:.3e} ({:.1} % of the runner-up)",
+                r.runner_up_score,
+                r.runner_up_signs,
+                r.margin,
+                100.0 * r.relative_margin
+            );
         }
         if let Some(r) = &f.solver {
             println!(

@@ -4,7 +4,7 @@
 //!
 //! | kind | fields (required in bold) | as |
 //! |---|---|---|
-//! | `fit_alignment` | **source**, **target**, **method**, latent_dim, source_columns, target_columns, sign_policy, pairs, ridge, bounds, bounds_from_target, bounds_from_robot, l1 | `mantra align fit` |
+//! | `fit_alignment` | **source**, **target**, **method**, latent_dim, source_columns, target_columns, sign_policy, target_outputs, search_rows, search_seed, pairs, ridge, bounds, bounds_from_target, bounds_from_robot, l1 | `mantra align fit` |
 //! | `sweep` | **source**, **target**, method, max_dim, source_columns, target_columns, ridge, holdout_fraction | `mantra align sweep` |
 //! | `transform` | **alignment**, **dataset**, **store_as**, inverse | `mantra align transform` |
 //! | `train_model` | **datasets** (or dataset), inputs, outputs, model_kind, capacity, tolerance, hyper, max_rows, hyper_rows, seed, name | `mantra model train` |
@@ -16,7 +16,7 @@
 //! `noise_variance`. Unknown fields are errors, so a misspelt field never passes silently.
 //! Every error names the job by its index, as `jobs[2].latent_dim: …`.
 
-use super::alignments::{parse_bound_spec, parse_pair};
+use super::alignments::{parse_bound_spec, parse_pair, search_options};
 use super::models::read_hyper;
 use crate::align::{Method, SignPolicy};
 use crate::gp::ModelKind;
@@ -65,6 +65,9 @@ struct FitJob {
     source_columns: Option<List>,
     target_columns: Option<List>,
     sign_policy: Option<String>,
+    target_outputs: Option<List>,
+    search_rows: Option<u32>,
+    search_seed: Option<u64>,
     pairs: Option<List>,
     ridge: Option<f64>,
     bounds: Option<List>,
@@ -155,9 +158,13 @@ fn fit_spec(job: FitJob) -> Result<proto::FitAlignmentRequest, String> {
             ));
         }
     };
-    let sign_policy: SignPolicy = match &job.sign_policy {
-        Some(raw) => named("sign_policy", raw, "skewness, pairs or positive")?,
-        None => SignPolicy::Skewness,
+    // Unnamed: the server's default (pairs with pairs, else search).
+    let sign_policy = match &job.sign_policy {
+        Some(raw) => {
+            let p: SignPolicy = named("sign_policy", raw, "search, pairs, skewness or positive")?;
+            proto::SignPolicy::from(p)
+        }
+        None => proto::SignPolicy::Unspecified,
     };
     let pairs = job
         .pairs
@@ -186,12 +193,14 @@ fn fit_spec(job: FitJob) -> Result<proto::FitAlignmentRequest, String> {
         method: proto::AlignmentMethod::from(method) as i32,
         latent_dim,
         ridge: job.ridge.unwrap_or(0.0),
-        sign_policy: proto::SignPolicy::from(sign_policy) as i32,
+        sign_policy: sign_policy as i32,
         pairs,
         bounds,
         bounds_from_target_margin: job.bounds_from_target,
         bounds_from_robot: job.bounds_from_robot.unwrap_or_default(),
         l1: job.l1.unwrap_or(0.0),
+        target_outputs: selection(job.target_outputs),
+        sign_search: search_options(job.search_rows, job.search_seed),
     })
 }
 

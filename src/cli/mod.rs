@@ -352,9 +352,23 @@ pub enum AlignAction {
         /// Target columns, like --source-columns.
         #[arg(long, value_delimiter = ',')]
         target_columns: Option<Vec<String>>,
-        /// Rough only: skewness (default), pairs or positive.
+        /// Rough only: search (the default without --pairs: the best of the 2^J sign patterns
+        /// by energy distance, or by a model of the target with --target-outputs), pairs (the
+        /// default with --pairs), skewness or positive.
         #[arg(long, value_enum)]
         sign_policy: Option<SignPolicy>,
+        /// Search only: target columns that the other target columns determine (names or
+        /// roles, comma-separated, e.g. x,y,z or ee); the search then scores each sign pattern
+        /// by a GP of the target's own rows from its other columns to these.
+        #[arg(long, value_delimiter = ',')]
+        target_outputs: Option<Vec<String>>,
+        /// Search only: rows per side of the seeded subsamples (default 512, at most 4096).
+        #[arg(long)]
+        search_rows: Option<u32>,
+        /// Search only: seed of the subsamples, the random starts and the target model
+        /// (default 0).
+        #[arg(long)]
+        search_seed: Option<u64>,
         /// Known pairs SOURCE_ROW:TARGET_ROW for --sign-policy pairs, comma-separated.
         #[arg(long, value_delimiter = ',')]
         pairs: Option<Vec<String>>,

@@ -414,6 +414,38 @@ impl ExactGp {
         })
     }
 
+    /// The posterior mean alone, in raw units (rows × n_out, row-major): `m_j(z*) = k*ᵀ A_j`,
+    /// the same values as [`Regressor::predict`]'s `mean`. It costs `O(n (D + m))` per row;
+    /// `predict` also pays the variance's triangular solve, `O(n²)` per row, which callers
+    /// that only rank candidate inputs by the mean (the sign search of
+    /// [`crate::align::sign_search`]) skip.
+    pub fn predict_mean(&self, x: &[f64]) -> Result<Vec<f64>, GpError> {
+        let rows = check_query(x, self.n_in)?;
+        let (d, m) = (self.n_in, self.n_out);
+        let mut out = vec![0.0; rows * m];
+        let mut z = vec![0.0; d];
+        let mut k = vec![0.0; self.rows()];
+        let mut mean = vec![0.0; m];
+        for r in 0..rows {
+            self.x_scaler.apply_into(&x[r * d..(r + 1) * d], &mut z);
+            kernel_vector(self.kernel.signal_var, &self.inv_l2, &self.z, &z, &mut k);
+            expansion_mean_jacobian(
+                &self.inv_l2,
+                &self.z,
+                &self.alpha,
+                m,
+                &z,
+                &k,
+                &mut mean,
+                None,
+            );
+            for j in 0..m {
+                out[r * m + j] = self.y_scaler.mean[j] + self.y_scaler.scale[j] * mean[j];
+            }
+        }
+        Ok(out)
+    }
+
     /// Jitter δ that was added to the diagonal (0 if none was needed).
     pub fn jitter(&self) -> f64 {
         self.jitter

@@ -12,7 +12,7 @@ use super::compute;
 use super::constraints;
 use super::convert::{
     column_to_proto, dataset_info, matrix_from_proto, method_from_proto, page_size, select_columns,
-    sign_policy_from_proto,
+    sign_policy_from_proto, sign_search_json,
 };
 use super::sources::{StoredPair, StoredRows};
 use crate::align::{
@@ -25,7 +25,6 @@ use crate::dataset::{ColumnSpec, DatasetHeader, RawColumn, Role};
 use crate::error::Error;
 use crate::ids::{AlignmentId, DatasetId};
 use crate::ingest::UploadWriter;
-use crate::names::Named;
 use crate::proto;
 use crate::store::{AlignmentRecord, Store, now_rfc3339};
 use crate::tenant::{Caller, Tenant};
@@ -446,9 +445,11 @@ impl AlignmentService {
         };
         check_ridge(req.ridge)?;
         check_constraint_fields(&req, method)?;
-        let sign_policy = sign_policy_from_proto(req.sign_policy)
-            .map_err(|raw| Error::invalid("sign_policy", format!("unknown sign policy {raw}")))?
-            .unwrap_or(align::SignPolicy::Skewness);
+        let named_policy = sign_policy_from_proto(req.sign_policy)
+            .map_err(|raw| Error::invalid("sign_policy", format!("unknown sign policy {raw}")))?;
+        let sign_policy =
+            named_policy.unwrap_or_else(|| align::SignPolicy::default_for(!req.pairs.is_empty()));
+        let mut search = check_search_fields(&req, method, sign_policy, named_policy.is_some())?;
         let (s, t) = resolve_pair(
             &self.store,
             &caller.tenant,
@@ -458,6 +459,7 @@ impl AlignmentService {
             req.target_columns.as_ref(),
         )
         .await?;
+        search.target_outputs = target_outputs(&t, req.target_outputs.as_ref())?;
         let bound_plan = constraints::plan(&req, &t.columns())?;
         if matches!(method, Method::Bounded | Method::RoughBounded) && bound_plan.is_empty() {
             return Err(Error::invalid(
@@ -477,6 +479,7 @@ impl AlignmentService {
             req,
             method,
             sign_policy,
+            search,
             s,
             t,
             bound_plan,
@@ -495,12 +498,14 @@ impl AlignmentService {
             req,
             method,
             sign_policy,
+            search,
             s,
             t,
             bound_plan,
         } = prepared;
         let target_names = t.names();
         let (s_names, t_names) = (s.names(), target_names.clone());
+        let t_names_json = target_names.clone();
         let l1 = req.l1;
         let pair = open_sides(&self.store, &s, &t).await?;
         let requested = req.latent_dim as usize;
@@ -517,6 +522,7 @@ impl AlignmentService {
         let mut spec = FitSpec::new(method, latent_dim);
         spec.ridge = ridge;
         spec.sign_policy = sign_policy;
+        spec.sign_search = search.clone();
         spec.pairs = pairs.clone();
         spec.work = work;
         let plan_for_fit = bound_plan.clone();
@@ -573,6 +579,20 @@ impl AlignmentService {
             } else {
                 serde_json::Value::Null
             },
+            "sign_search": if method.is_rough() && sign_policy == align::SignPolicy::Search {
+                serde_json::json!({
+                    "max_rows": search.max_rows,
+                    "seed": search.seed,
+                    "target_outputs": search
+                        .target_outputs
+                        .iter()
+                        .map(|&c| t_names_json[c].clone())
+                        .collect::<Vec<_>>(),
+                    "report": fitted.sign_search.as_ref().map(sign_search_json),
+                })
+            } else {
+                serde_json::Value::Null
+            },
             "bounds": req.bounds.iter().map(|b| serde_json::json!({
                 "column": b.column, "lo": b.lo, "hi": b.hi,
             })).collect::<Vec<_>>(),
@@ -613,6 +633,8 @@ pub(crate) struct PreparedFit {
     req: proto::FitAlignmentRequest,
     method: Method,
     sign_policy: align::SignPolicy,
+    /// Settings of the search sign policy, target outputs resolved to target column indices.
+    search: align::SignSearchParams,
     s: SideMeta,
     t: SideMeta,
     bound_plan: constraints::BoundPlan,
@@ -749,6 +771,91 @@ fn check_constraint_fields(req: &proto::FitAlignmentRequest, method: Method) -> 
         ));
     }
     Ok(())
+}
+
+/// Whether a column selection names anything.
+fn selects_any(sel: Option<&proto::ColumnSelection>) -> bool {
+    sel.is_some_and(|s| !(s.roles.is_empty() && s.names.is_empty() && s.entries.is_empty()))
+}
+
+/// `target_outputs` and `sign_search` only with the search sign policy of an unpaired
+/// method; the options' ranges. Returns the settings (target outputs resolved later).
+fn check_search_fields(
+    req: &proto::FitAlignmentRequest,
+    method: Method,
+    policy: align::SignPolicy,
+    named: bool,
+) -> Result<align::SignSearchParams, Error> {
+    let searched = method.is_rough() && policy == align::SignPolicy::Search;
+    let why_not = || {
+        if !method.is_rough() {
+            format!(
+                "only the search sign policy of rough and rough-bounded fits uses it, and {}                  fits paired rows",
+                method.name()
+            )
+        } else if named {
+            format!("only the search sign policy uses it, not {}", policy.name())
+        } else {
+            "only the search sign policy uses it, and with pairs given the default sign              policy is pairs: name sign_policy search"
+                .into()
+        }
+    };
+    if selects_any(req.target_outputs.as_ref()) && !searched {
+        return Err(Error::invalid("target_outputs", why_not()));
+    }
+    let mut params = align::SignSearchParams::default();
+    if let Some(options) = &req.sign_search {
+        if !searched {
+            return Err(Error::invalid("sign_search", why_not()));
+        }
+        if options.max_rows != 0 {
+            let rows = options.max_rows as usize;
+            if !(2..=align::MAX_SEARCH_ROWS).contains(&rows) {
+                return Err(Error::invalid(
+                    "sign_search.max_rows",
+                    format!(
+                        "must be in 2..={} (0 means {}), got {rows}",
+                        align::MAX_SEARCH_ROWS,
+                        align::DEFAULT_SEARCH_ROWS
+                    ),
+                ));
+            }
+            params.max_rows = rows;
+        }
+        params.seed = options.seed;
+    }
+    Ok(params)
+}
+
+/// `target_outputs` as indices into the selected target columns: each must be one of them,
+/// and at least one selected column must stay an input of the target model.
+fn target_outputs(t: &SideMeta, sel: Option<&proto::ColumnSelection>) -> Result<Vec<usize>, Error> {
+    if !selects_any(sel) {
+        return Ok(Vec::new());
+    }
+    let picked = select_columns(&t.record, sel, "target_outputs")?;
+    let outputs = picked
+        .iter()
+        .map(|&i| {
+            t.select.iter().position(|&k| k == i).ok_or_else(|| {
+                Error::invalid(
+                    "target_outputs",
+                    format!(
+                        "'{}' is not among the selected target columns ({})",
+                        t.record.columns[i].name,
+                        t.names().join(", ")
+                    ),
+                )
+            })
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if outputs.len() >= t.select.len() {
+        return Err(Error::invalid(
+            "target_outputs",
+            "every selected target column is named as an output: leave at least one as the              input of the target model",
+        ));
+    }
+    Ok(outputs)
 }
 
 fn unequal_rows(s: &SideMeta, t: &SideMeta) -> Result<(), Error> {

@@ -7,10 +7,14 @@ use super::convert::{
     column_to_proto, matrix_from_proto, matrix_ref_to_proto, method_from_proto, role_from_proto,
     sign_policy_from_proto,
 };
-use crate::align::{AlignmentModel, ColumnBound, InverseKind, Method, PcaModel, SolverReport};
+use crate::align::{
+    AlignmentModel, ColumnBound, InverseKind, Method, PcaModel, SearchKind, SignCriterion,
+    SignSearch, SolverReport,
+};
 use crate::dataset::{ColumnSpec, infer_role};
 use crate::error::Error;
 use crate::ids::AlignmentId;
+use crate::names::Named;
 use crate::proto;
 use crate::store::{AlignmentRecord, DatasetRecord};
 
@@ -141,7 +145,75 @@ pub(super) fn fitted_to_proto(
         latent_dim_auto,
         constraints: constrained.map(constraints_to_proto),
         solver: constrained.map(|c| report_to_proto(&c.report)),
+        sign_search: model
+            .sign_search
+            .as_ref()
+            .map(|r| sign_search_to_proto(r, &target.names())),
     }
+}
+
+/// The search's report with the target outputs by name (`target_names`: the target's
+/// selected columns, in the model's order).
+pub(super) fn sign_search_to_proto(
+    r: &SignSearch,
+    target_names: &[String],
+) -> proto::SignSearchReport {
+    proto::SignSearchReport {
+        criterion: r.criterion.name().into(),
+        search: r.kind.name().into(),
+        score: r.score,
+        runner_up_signs: r.runner_up_signs.clone(),
+        runner_up_score: r.runner_up_score,
+        margin: r.margin,
+        relative_margin: r.relative_margin,
+        start_score: r.start_score,
+        patterns_evaluated: r.patterns_evaluated,
+        source_rows: r.source_rows as u64,
+        target_rows: r.target_rows as u64,
+        seed: r.seed,
+        max_rows: r.max_rows as u32,
+        target_outputs: r
+            .target_outputs
+            .iter()
+            .map(|&c| target_names.get(c).cloned().unwrap_or_default())
+            .collect(),
+        model_rows: r.model_rows as u32,
+    }
+}
+
+/// The search's report from its portable form; output names are looked up among the
+/// target side's columns.
+fn sign_search_from_proto(
+    r: &proto::SignSearchReport,
+    target: Option<&proto::AlignmentSide>,
+) -> Result<SignSearch, Error> {
+    let columns = target.map(|t| &t.columns[..]).unwrap_or_default();
+    let target_outputs =
+        r.target_outputs
+            .iter()
+            .map(|name| {
+                columns.iter().position(|c| &c.name == name).ok_or_else(|| {
+                    corrupt(format!("sign_search output '{name}' is no target column"))
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+    Ok(SignSearch {
+        criterion: r.criterion.parse::<SignCriterion>().map_err(corrupt)?,
+        kind: r.search.parse::<SearchKind>().map_err(corrupt)?,
+        score: r.score,
+        runner_up_signs: r.runner_up_signs.clone(),
+        runner_up_score: r.runner_up_score,
+        margin: r.margin,
+        relative_margin: r.relative_margin,
+        start_score: r.start_score,
+        patterns_evaluated: r.patterns_evaluated,
+        source_rows: r.source_rows as usize,
+        target_rows: r.target_rows as usize,
+        seed: r.seed,
+        max_rows: r.max_rows as usize,
+        target_outputs,
+        model_rows: r.model_rows as usize,
+    })
 }
 
 pub(super) fn corrupt(reason: impl std::fmt::Display) -> Error {
@@ -221,6 +293,11 @@ pub fn model_from_proto(f: &proto::FittedAlignment) -> Result<AlignmentModel, Er
             .iter()
             .map(|p| (p.source_row, p.target_row))
             .collect(),
+        sign_search: f
+            .sign_search
+            .as_ref()
+            .map(|r| sign_search_from_proto(r, f.target.as_ref()))
+            .transpose()?,
         condition_source: cond_s,
         condition_target: cond_t,
         explained_variance_source: ev_s,

@@ -290,6 +290,7 @@ impl From<SignPolicy> for proto::SignPolicy {
             SignPolicy::Skewness => proto::SignPolicy::Skewness,
             SignPolicy::Pairs => proto::SignPolicy::Pairs,
             SignPolicy::Positive => proto::SignPolicy::Positive,
+            SignPolicy::Search => proto::SignPolicy::Search,
         }
     }
 }
@@ -301,6 +302,7 @@ pub fn sign_policy_from_proto(raw: i32) -> Result<Option<SignPolicy>, i32> {
         proto::SignPolicy::Skewness => Ok(Some(SignPolicy::Skewness)),
         proto::SignPolicy::Pairs => Ok(Some(SignPolicy::Pairs)),
         proto::SignPolicy::Positive => Ok(Some(SignPolicy::Positive)),
+        proto::SignPolicy::Search => Ok(Some(SignPolicy::Search)),
     }
 }
 
@@ -320,6 +322,28 @@ pub fn model_kind_from_proto(raw: i32) -> Result<Option<ModelKind>, i32> {
         proto::ModelKind::Exact => Ok(Some(ModelKind::Exact)),
         proto::ModelKind::Sogp => Ok(Some(ModelKind::Sogp)),
     }
+}
+
+/// The JSON of a sign search's report, as `mantra align fit --json` and `align show --json`
+/// print it and the fit's stored parameters keep it.
+pub fn sign_search_json(r: &proto::SignSearchReport) -> serde_json::Value {
+    serde_json::json!({
+        "criterion": r.criterion,
+        "search": r.search,
+        "score": r.score,
+        "runner_up_signs": r.runner_up_signs,
+        "runner_up_score": r.runner_up_score,
+        "margin": r.margin,
+        "relative_margin": r.relative_margin,
+        "start_score": r.start_score,
+        "patterns_evaluated": r.patterns_evaluated,
+        "source_rows": r.source_rows,
+        "target_rows": r.target_rows,
+        "seed": r.seed,
+        "max_rows": r.max_rows,
+        "target_outputs": r.target_outputs,
+        "model_rows": r.model_rows,
+    })
 }
 
 /// The JSON of a sweep, as `mantra align sweep --json` prints it and a finished sweep job
