@@ -5,9 +5,15 @@
 mod common;
 
 use common::{download, spawn_app, upload};
-use mantra::align::synthetic::{LatentLinear, LatentLinearSpec};
-use mantra::align::{DirectParams, PairedSlices, fit_direct};
+use mantra::align::synthetic::{
+    LatentLinear, LatentLinearSpec, PeriodicCurve, PeriodicCurveSpec, planar_arm_rows,
+    signed_permutation_of_four,
+};
+use mantra::align::{
+    DirectParams, PairedSlices, RoughParams, SignPolicy, SliceSource, fit_direct, fit_rough,
+};
 use mantra::codec::{decode_f64s, encode_f64s};
+use mantra::proto::job_spec::Kind;
 use mantra::proto::{self, alignment_service_client::AlignmentServiceClient};
 use prost::Message;
 use tonic::Code;
@@ -266,7 +272,7 @@ async fn a_rough_fit_matches_the_target_mean_and_covariance() {
         .unwrap()
         .into_inner();
     assert_eq!(fitted.signs.len(), 3);
-    assert_eq!(fitted.sign_policy, proto::SignPolicy::Skewness as i32);
+    assert_eq!(fitted.sign_policy, proto::SignPolicy::Search as i32);
     let (_, rows, _) = transform(&mut client, transform_request(&fitted.id, &p.source_id))
         .await
         .unwrap();
@@ -605,4 +611,304 @@ async fn a_transform_of_a_data_set_lacking_the_source_columns_is_invalid_argumen
     // The target data set has q1..q3 only; the alignment's source needs q4.
     let result = transform(&mut client, transform_request(&fitted.id, &p.target_id)).await;
     assert_status(result, Code::InvalidArgument, "'q4'");
+}
+
+/// Uploads the periodic curve of the sign-search tests (1000 unpaired rows per side, 8
+/// columns `q1..q8` each): `(source id, target id, source rows, target rows)`.
+async fn upload_curve(app: &common::TestApp, j: usize, seed: u64) -> (Pair, Vec<f64>) {
+    let (s, t) = PeriodicCurve::new(PeriodicCurveSpec {
+        latent_dim: j,
+        cols: 8,
+        source_rows: 1000,
+        target_rows: 1000,
+        noise_sd: 0.03,
+        seed,
+    })
+    .generate();
+    let mut client = app.datasets().await;
+    let cols = names("q", 8);
+    let cols: Vec<&str> = cols.iter().map(String::as_str).collect();
+    let si = upload(&mut client, "master", &cols, &s, 10_000)
+        .await
+        .unwrap();
+    let ti = upload(&mut client, "wam", &cols, &t, 10_000).await.unwrap();
+    let pair = Pair {
+        source_id: si.id,
+        target_id: ti.id,
+        source_sha: si.sha256,
+        s,
+        t: t.clone(),
+    };
+    (pair, t)
+}
+
+/// A rough fit that names no sign policy searches the patterns (energy distance, exhaustive
+/// at J = 5): the same signs and scores as the in-process core (scores to 1e-9 relative: the
+/// stored chunks sum the moments in another order), the runner-up and the margin reported,
+/// Get and Export returning the same report, which decodes back into the model. With pairs
+/// and no policy the default is pairs; rough-bounded searches too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rough_fit_without_a_sign_policy_searches_and_reports_the_runner_up_and_margin() {
+    let app = spawn_app().await;
+    let (p, t) = upload_curve(&app, 5, 5).await;
+    let mut client = app.alignments().await;
+    let fitted = client
+        .fit(fit_request(&p, proto::AlignmentMethod::Rough, 5))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(fitted.sign_policy, proto::SignPolicy::Search as i32);
+    let r = fitted.sign_search.clone().expect("a search report");
+    assert_eq!(
+        (r.criterion.as_str(), r.search.as_str()),
+        ("energy-distance", "exhaustive")
+    );
+    assert_eq!(r.patterns_evaluated, 32);
+    assert_eq!(
+        (r.source_rows, r.target_rows, r.max_rows, r.seed),
+        (512, 512, 512, 0)
+    );
+    assert!(r.score <= r.runner_up_score);
+    assert!((r.margin - (r.runner_up_score - r.score)).abs() < 1e-15);
+    assert!((r.relative_margin - r.margin / r.runner_up_score).abs() < 1e-15);
+    assert_eq!(r.runner_up_signs.len(), 5);
+    assert_ne!(r.runner_up_signs, fitted.signs);
+    assert!(r.start_score.is_none() && r.target_outputs.is_empty());
+
+    let core = fit_rough(
+        &SliceSource::new(&p.s, 8),
+        &SliceSource::new(&t, 8),
+        &RoughParams::new(5, SignPolicy::Search),
+    )
+    .unwrap();
+    let cr = core.sign_search.clone().unwrap();
+    assert_eq!(fitted.signs, core.signs);
+    assert_eq!(r.runner_up_signs, cr.runner_up_signs);
+    assert!((r.score - cr.score).abs() < 1e-9 * cr.score);
+    assert!((r.runner_up_score - cr.runner_up_score).abs() < 1e-9 * cr.score);
+
+    let got = client
+        .get(proto::GetAlignmentRequest {
+            id: fitted.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(got, fitted);
+    let bytes = client
+        .export(proto::ExportAlignmentRequest {
+            id: fitted.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .data;
+    let decoded = proto::FittedAlignment::decode(&bytes[..]).unwrap();
+    assert_eq!(decoded.sign_search, fitted.sign_search);
+    let model = mantra::service::model_from_proto(&decoded).unwrap();
+    let back = model
+        .sign_search
+        .expect("the report decodes into the model");
+    assert_eq!((back.score, back.margin), (r.score, r.margin));
+    assert_eq!(back.runner_up_signs, r.runner_up_signs);
+    assert_eq!(back.patterns_evaluated, 32);
+
+    let mut with_pairs = fit_request(&p, proto::AlignmentMethod::Rough, 5);
+    with_pairs.pairs = vec![proto::RowPair {
+        source_row: 0,
+        target_row: 3,
+    }];
+    let paired = client.fit(with_pairs).await.unwrap().into_inner();
+    assert_eq!(paired.sign_policy, proto::SignPolicy::Pairs as i32);
+    assert!(paired.sign_search.is_none());
+
+    let mut bounded = fit_request(&p, proto::AlignmentMethod::RoughBounded, 5);
+    bounded.bounds_from_target_margin = Some(0.05);
+    let bounded = client.fit(bounded).await.unwrap().into_inner();
+    assert_eq!(bounded.sign_policy, proto::SignPolicy::Search as i32);
+    assert_eq!(bounded.signs, fitted.signs);
+    assert_eq!(bounded.sign_search, fitted.sign_search);
+}
+
+/// Uploads a planar arm's rows as the target (`q1, q2, x, y`) and a linear image of other
+/// rows as the source (`s1..s4`).
+async fn upload_arm(app: &common::TestApp) -> Pair {
+    let t = planar_arm_rows(3000, 11);
+    let s = signed_permutation_of_four(&planar_arm_rows(3000, 12));
+    let mut client = app.datasets().await;
+    let si = upload(
+        &mut client,
+        "master",
+        &["s1", "s2", "s3", "s4"],
+        &s,
+        1 << 16,
+    )
+    .await
+    .unwrap();
+    let ti = upload(&mut client, "wam", &["q1", "q2", "x", "y"], &t, 1 << 16)
+        .await
+        .unwrap();
+    Pair {
+        source_id: si.id,
+        target_id: ti.id,
+        source_sha: si.sha256,
+        s,
+        t,
+    }
+}
+
+fn entries(list: &[&str]) -> Option<proto::ColumnSelection> {
+    Some(proto::ColumnSelection {
+        entries: list.iter().map(|s| s.to_string()).collect(),
+        ..Default::default()
+    })
+}
+
+/// Named target outputs switch the search to model consistency (reported with the outputs by
+/// name and the model's rows); every misuse of `target_outputs` or `sign_search` is
+/// INVALID_ARGUMENT naming the field.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn target_outputs_choose_model_consistency_and_bad_ones_name_the_field() {
+    let app = spawn_app().await;
+    let p = upload_arm(&app).await;
+    let mut client = app.alignments().await;
+    let mut request = fit_request(&p, proto::AlignmentMethod::Rough, 4);
+    request.target_outputs = entries(&["x", "y"]);
+    request.sign_search = Some(proto::SignSearchOptions {
+        max_rows: 300,
+        seed: 7,
+    });
+    let fitted = client.fit(request.clone()).await.unwrap().into_inner();
+    let r = fitted.sign_search.unwrap();
+    assert_eq!(r.criterion, "model-consistency");
+    assert_eq!(r.target_outputs, ["x", "y"]);
+    assert_eq!(
+        (r.source_rows, r.target_rows, r.model_rows),
+        (300, 300, 300)
+    );
+    assert_eq!((r.seed, r.max_rows), (7, 300));
+    assert!(r.runner_up_score > 5.0 * r.score, "{r:?}");
+
+    let cases: Vec<(Box<dyn Fn(&mut proto::FitAlignmentRequest)>, &str, &str)> = vec![
+        (
+            Box::new(|r| r.target_outputs = entries(&["z"])),
+            "target_outputs.entries",
+            "'z'",
+        ),
+        (
+            Box::new(|r| r.target_outputs = entries(&["q1", "q2", "x", "y"])),
+            "target_outputs",
+            "every selected target column",
+        ),
+        (
+            Box::new(|r| {
+                r.target_columns = entries(&["q1", "q2", "x"]);
+                r.target_outputs = entries(&["y"]);
+            }),
+            "target_outputs",
+            "'y' is not among the selected target columns (q1, q2, x)",
+        ),
+        (
+            Box::new(|r| r.sign_policy = proto::SignPolicy::Skewness as i32),
+            "target_outputs",
+            "not skewness",
+        ),
+        (
+            Box::new(|r| r.method = proto::AlignmentMethod::Direct as i32),
+            "target_outputs",
+            "direct fits paired rows",
+        ),
+        (
+            Box::new(|r| {
+                r.pairs = vec![proto::RowPair {
+                    source_row: 1,
+                    target_row: 1,
+                }]
+            }),
+            "target_outputs",
+            "name sign_policy search",
+        ),
+        (
+            Box::new(|r| {
+                r.target_outputs = None;
+                r.sign_search = Some(proto::SignSearchOptions {
+                    max_rows: 5000,
+                    seed: 0,
+                });
+            }),
+            "sign_search.max_rows",
+            "2..=4096",
+        ),
+        (
+            Box::new(|r| {
+                r.target_outputs = None;
+                r.sign_policy = proto::SignPolicy::Positive as i32;
+            }),
+            "sign_search",
+            "not positive",
+        ),
+    ];
+    for (edit, field, needle) in cases {
+        let mut bad = request.clone();
+        edit(&mut bad);
+        let status = client.fit(bad).await.expect_err("must fail");
+        assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+        assert!(
+            status.message().starts_with(&format!("{field}: "))
+                && status.message().contains(needle),
+            "{:?} should name {field} and say {needle:?}",
+            status.message()
+        );
+    }
+}
+
+/// A `fit_alignment` job with the default sign policy stores the same alignment as the RPC:
+/// the same signs, map and search report.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fit_alignment_job_searches_the_signs_like_the_rpc() {
+    let app = spawn_app().await;
+    let (p, _) = upload_curve(&app, 4, 9).await;
+    let request = fit_request(&p, proto::AlignmentMethod::Rough, 4);
+    let mut alignments = app.alignments().await;
+    let sync = alignments.fit(request.clone()).await.unwrap().into_inner();
+    let mut jobs = app.jobs().await;
+    let job = jobs
+        .submit(proto::SubmitJobsRequest {
+            jobs: vec![proto::JobSpec {
+                kind: Some(Kind::FitAlignment(request)),
+            }],
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+        .remove(0);
+    let mut stream = jobs
+        .watch(proto::WatchJobsRequest {
+            ids: vec![job.id.clone()],
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    while stream.message().await.unwrap().is_some() {}
+    let done = jobs
+        .get(proto::GetJobRequest { id: job.id })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        done.state,
+        proto::JobState::Finished as i32,
+        "{}",
+        done.error
+    );
+    let by_job = alignments
+        .get(proto::GetAlignmentRequest { id: done.result_id })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(by_job.signs, sync.signs);
+    assert_eq!(by_job.a, sync.a);
+    assert_eq!(by_job.sign_search, sync.sign_search);
+    assert!(by_job.sign_search.is_some());
 }

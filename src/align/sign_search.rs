@@ -56,10 +56,13 @@
 //!   a rank-one term per flip and evaluates the GP mean.
 //! * **Greedy** above that: the starts are the skewness pattern, all `+1` (in the canonical
 //!   coordinates below, i.e. the `positive` policy) and `random_starts` (default 4) seeded
-//!   random patterns (stream 2); from the best start, repeatedly take the single flip that
-//!   improves the score most, until none does. Each step evaluates `J` patterns, so a search
-//!   costs `O(J · steps)` evaluations instead of `2^J`; it finds a local optimum (every single
-//!   flip is worse), not necessarily the global one.
+//!   random patterns (stream 2). From **each** distinct start, repeatedly take the single flip
+//!   that improves the score most, until none does; keep the best end. Each step evaluates
+//!   `J` patterns, so a search costs `O(starts · J · steps)` evaluations instead of `2^J`; it
+//!   finds a local optimum (every single flip is worse), not necessarily the global one.
+//!   Descending from the best start only (the cheaper variant) found the exhaustive optimum
+//!   of the periodic-curve test at `J = 7` in 8 of 20 seeds; from every start, in 20 of 20
+//!   (`greedy_search_finds_the_exhaustive_optimum_or_an_equally_right_pattern`).
 //!
 //! # Independence of the eigensolver's sign conventions
 //!
@@ -79,6 +82,8 @@
 //! incremental updates). A margin near 0 says the data do not decide; symmetries of the data
 //! (a periodic motion shifted by half a period flips its odd harmonics together) make several
 //! patterns equally right, and any of them is a correct answer.
+
+use std::collections::HashSet;
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -151,7 +156,7 @@ pub enum SignCriterion {
 pub enum SearchKind {
     /// Every one of the `2^J` patterns.
     Exhaustive,
-    /// Single flips from the best of a few starts, until none improves.
+    /// Single flips from each of a few starts until none improves; the best end wins.
     Greedy,
 }
 
@@ -171,9 +176,9 @@ pub struct SignSearch {
     pub margin: f64,
     /// `margin / runner_up_score` (0 if that is 0).
     pub relative_margin: f64,
-    /// Greedy: the score of the best start the flips began from.
+    /// Greedy: the score of the start whose descent ended at the chosen pattern.
     pub start_score: Option<f64>,
-    /// Patterns scored (`2^J` when exhaustive).
+    /// Distinct patterns scored (`2^J` when exhaustive).
     pub patterns_evaluated: u64,
     /// Rows of the source and target subsamples.
     pub source_rows: usize,
@@ -435,17 +440,28 @@ trait Objective {
     }
 }
 
-/// The best and the second-best distinct pattern seen, and how many were scored.
+/// The best and the second-best distinct pattern seen, and how many distinct patterns were
+/// scored.
 #[derive(Default)]
 struct Top2 {
     best: Option<(f64, Vec<f64>)>,
     second: Option<(f64, Vec<f64>)>,
+    /// Patterns scored, as bits (`τ_i = −1` ↦ bit `i`), so one reached twice counts once.
+    seen: HashSet<Vec<u64>>,
     evaluated: u64,
 }
 
 impl Top2 {
     fn push(&mut self, tau: &[f64], score: f64) {
-        self.evaluated += 1;
+        let mut bits = vec![0u64; tau.len().div_ceil(64)];
+        for (i, t) in tau.iter().enumerate() {
+            if *t < 0.0 {
+                bits[i / 64] |= 1 << (i % 64);
+            }
+        }
+        if self.seen.insert(bits) {
+            self.evaluated += 1;
+        }
         let score = if score.is_nan() { f64::INFINITY } else { score };
         let better = |slot: &Option<(f64, Vec<f64>)>| slot.as_ref().is_none_or(|b| score < b.0);
         if self.best.as_ref().is_some_and(|b| b.1 == tau) {
@@ -473,23 +489,38 @@ fn exhaustive_search(obj: &mut dyn Objective, j: usize, top: &mut Top2) {
     }
 }
 
-/// Greedy single flips from the best of `starts`; returns that start's score.
+/// Greedy single flips from each distinct start (every start is scored first); returns the
+/// score of the start whose descent ended lowest.
 fn greedy_search(obj: &mut dyn Objective, starts: &[Vec<f64>], top: &mut Top2) -> f64 {
-    let mut best_start: Option<(f64, &Vec<f64>)> = None;
-    for (k, st) in starts.iter().enumerate() {
-        if starts[..k].contains(st) {
-            continue;
-        }
-        let score = obj.reset(st);
-        top.push(st, score);
-        if best_start.is_none_or(|b| score < b.0) {
-            best_start = Some((score, st));
+    let distinct: Vec<&Vec<f64>> = starts
+        .iter()
+        .enumerate()
+        .filter(|(k, st)| !starts[..*k].contains(st))
+        .map(|(_, st)| st)
+        .collect();
+    let mut scored: Vec<(f64, &Vec<f64>)> = distinct
+        .into_iter()
+        .map(|st| {
+            let score = obj.reset(st);
+            top.push(st, score);
+            (score, st)
+        })
+        .collect();
+    scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut best: Option<(f64, f64)> = None;
+    for (start_score, start) in scored {
+        let end = descend(obj, start, top);
+        if best.is_none_or(|b| end < b.0) {
+            best = Some((end, start_score));
         }
     }
-    let Some((start_score, start)) = best_start else {
-        return f64::INFINITY;
-    };
-    let mut tau = start.clone();
+    best.map_or(f64::INFINITY, |b| b.1)
+}
+
+/// From `start`, repeatedly takes the single flip that lowers the score most, until none
+/// does; returns the final score (every flip scored is pushed to `top`).
+fn descend(obj: &mut dyn Objective, start: &[f64], top: &mut Top2) -> f64 {
+    let mut tau = start.to_vec();
     let mut current = obj.reset(&tau);
     let j = tau.len();
     // Each accepted flip lowers the score, so no pattern repeats; the bound is a guard.
@@ -512,7 +543,7 @@ fn greedy_search(obj: &mut dyn Objective, starts: &[Vec<f64>], top: &mut Top2) -
             _ => break,
         }
     }
-    start_score
+    current
 }
 
 /// The energy criterion (module docs): `x_a = τ ∘ w_a` against `y_b`, with the squared

@@ -252,3 +252,41 @@ impl PeriodicCurve {
         (s, t)
     }
 }
+
+/// Link lengths of [`planar_arm_rows`].
+pub const PLANAR_ARM_LINKS: (f64, f64) = (0.6, 0.4);
+
+/// The forward kinematics of the two-link planar arm of [`planar_arm_rows`]:
+/// `x = l₁ cos q₁ + l₂ cos(q₁ + q₂)`, `y = l₁ sin q₁ + l₂ sin(q₁ + q₂)`.
+pub fn planar_arm_kinematics(q1: f64, q2: f64) -> (f64, f64) {
+    let (l1, l2) = PLANAR_ARM_LINKS;
+    (
+        l1 * q1.cos() + l2 * (q1 + q2).cos(),
+        l1 * q1.sin() + l2 * (q1 + q2).sin(),
+    )
+}
+
+/// `n` seeded rows `(q1, q2, x, y)` of a two-link planar arm: joint angles uniform on the
+/// box `q₁ ∈ [−0.5, 1.5]`, `q₂ ∈ [0.3, 2.0]` (asymmetric, so no reflection of the data maps it
+/// onto itself) and the end-effector position by [`planar_arm_kinematics`].
+pub fn planar_arm_rows(n: usize, seed: u64) -> Vec<f64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .flat_map(|_| {
+            let q1 = rng.random_range(-0.5..1.5);
+            let q2 = rng.random_range(0.3..2.0);
+            let (x, y) = planar_arm_kinematics(q1, q2);
+            [q1, q2, x, y]
+        })
+        .collect()
+}
+
+/// Another robot's view of 4-column rows: columns permuted `(2, 0, 3, 1)`, scaled by
+/// `(2, −1, 0.5, −3)` and offset by `10 c`. A linear image that the standardized PCA sees as
+/// the same latents up to their signs.
+pub fn signed_permutation_of_four(rows: &[f64]) -> Vec<f64> {
+    let (perm, scale) = ([2usize, 0, 3, 1], [2.0, -1.0, 0.5, -3.0]);
+    rows.chunks_exact(4)
+        .flat_map(|r| (0..4).map(move |c| scale[c] * r[perm[c]] + 10.0 * c as f64))
+        .collect()
+}

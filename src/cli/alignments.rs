@@ -337,7 +337,7 @@ fn print_fitted(opts: &ClientOpts, f: &proto::FittedAlignment) {
                 format!(" of {}", r.target_outputs.join(", "))
             };
             println!(
-                "search:     {} {}{outputs}, {} patterns on {} source and {} target rows                  (seed {})",
+                "search:     {} {}{outputs}, {} patterns on {} source and {} target rows (seed {})",
                 r.search, r.criterion, r.patterns_evaluated, r.source_rows, r.target_rows, r.seed
             );
             println!("score:      {:.6e}", r.score);

@@ -154,6 +154,24 @@ fn sparse_gp_matches_scikit_learn_with_unlimited_capacity() {
     assert_close(&p.variance, &f.var_with_noise, 1e-8, 0.0, "noisy variance");
 }
 
+/// The mean-only prediction (the sign search's) is the full prediction's mean, bit for bit,
+/// and refuses bad queries the same way.
+#[test]
+fn the_exact_gps_mean_only_prediction_equals_the_full_predictions_mean() {
+    let d = 4;
+    let (x, y) = synthetic(3, 120, d, 0.05);
+    let (xt, _) = synthetic(4, 37, d, 0.0);
+    let gp = ExactGpParams::new(kernel(d))
+        .fit(&Dataset::new(&x, d, &y, 3).unwrap())
+        .unwrap();
+    let full = gp.predict(&xt, PredictOptions::default()).unwrap();
+    assert_eq!(gp.predict_mean(&xt).unwrap(), full.mean);
+    assert!(gp.predict_mean(&xt[..5]).is_err(), "a ragged query");
+    let mut nan = xt.clone();
+    nan[3] = f64::NAN;
+    assert!(gp.predict_mean(&nan).is_err(), "a NaN query");
+}
+
 #[test]
 fn sparse_gp_with_unlimited_capacity_and_zero_tolerance_equals_the_exact_gp() {
     let d = 5;

@@ -790,13 +790,14 @@ fn check_search_fields(
     let why_not = || {
         if !method.is_rough() {
             format!(
-                "only the search sign policy of rough and rough-bounded fits uses it, and {}                  fits paired rows",
+                "only the search sign policy of rough and rough-bounded fits uses it, and {} \
+                 fits paired rows",
                 method.name()
             )
         } else if named {
             format!("only the search sign policy uses it, not {}", policy.name())
         } else {
-            "only the search sign policy uses it, and with pairs given the default sign              policy is pairs: name sign_policy search"
+            "only the search sign policy uses it, and with pairs given the default sign policy is pairs: name sign_policy search"
                 .into()
         }
     };
@@ -852,7 +853,7 @@ fn target_outputs(t: &SideMeta, sel: Option<&proto::ColumnSelection>) -> Result<
     if outputs.len() >= t.select.len() {
         return Err(Error::invalid(
             "target_outputs",
-            "every selected target column is named as an output: leave at least one as the              input of the target model",
+            "every selected target column is named as an output: leave at least one as the input of the target model",
         ));
     }
     Ok(outputs)
