@@ -687,24 +687,9 @@ async fn a_rough_fit_without_a_sign_policy_searches_and_reports_the_runner_up_an
     assert!((r.score - cr.score).abs() < 1e-9 * cr.score);
     assert!((r.runner_up_score - cr.runner_up_score).abs() < 1e-9 * cr.score);
 
-    let got = client
-        .get(proto::GetAlignmentRequest {
-            id: fitted.id.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let (got, decoded) = common::get_and_export(&mut client, &fitted.id).await;
     assert_eq!(got, fitted);
-    let bytes = client
-        .export(proto::ExportAlignmentRequest {
-            id: fitted.id.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .data;
-    let decoded = proto::FittedAlignment::decode(&bytes[..]).unwrap();
-    assert_eq!(decoded.sign_search, fitted.sign_search);
+    assert_eq!(decoded, fitted);
     let model = mantra::service::model_from_proto(&decoded).unwrap();
     let back = model
         .sign_search
@@ -764,6 +749,9 @@ fn entries(list: &[&str]) -> Option<proto::ColumnSelection> {
     })
 }
 
+/// A change to a valid request.
+type Edit = Box<dyn Fn(&mut proto::FitAlignmentRequest)>;
+
 /// Named target outputs switch the search to model consistency (reported with the outputs by
 /// name and the model's rows); every misuse of `target_outputs` or `sign_search` is
 /// INVALID_ARGUMENT naming the field.
@@ -789,7 +777,7 @@ async fn target_outputs_choose_model_consistency_and_bad_ones_name_the_field() {
     assert_eq!((r.seed, r.max_rows), (7, 300));
     assert!(r.runner_up_score > 5.0 * r.score, "{r:?}");
 
-    let cases: Vec<(Box<dyn Fn(&mut proto::FitAlignmentRequest)>, &str, &str)> = vec![
+    let cases: Vec<(Edit, &str, &str)> = vec![
         (
             Box::new(|r| r.target_outputs = entries(&["z"])),
             "target_outputs.entries",

@@ -511,11 +511,53 @@ async fn align_commands_fit_sweep_transform_show_list_export_and_delete() {
         .await,
     );
     assert_eq!(rough["signs"].as_array().unwrap().len(), 2);
+    assert_eq!(rough["sign_policy"], "pairs");
+    assert!(rough["sign_search"].is_null());
+
+    // No policy and no pairs: the search, with its report in both outputs.
+    let fit_args = |json: bool| {
+        let mut a = vec![
+            "align",
+            "fit",
+            "--source",
+            &ids[0],
+            "--target",
+            &ids[1],
+            "--method",
+            "rough",
+            "--latent-dim",
+            "2",
+            "--search-rows",
+            "100",
+            "--search-seed",
+            "3",
+        ];
+        if json {
+            a.push("--json");
+        }
+        args(&app.url, &a)
+    };
+    let searched = json_of(&mantra(fit_args(true)).await);
+    assert_eq!(searched["sign_policy"], "search");
+    let report = &searched["sign_search"];
+    assert_eq!(report["criterion"], "energy-distance");
+    assert_eq!(report["search"], "exhaustive");
+    assert_eq!(report["patterns_evaluated"], 4);
+    assert_eq!(
+        (report["source_rows"].as_u64(), report["seed"].as_u64()),
+        (Some(100), Some(3))
+    );
+    assert!(report["margin"].as_f64().unwrap() >= 0.0);
+    let human = mantra(fit_args(false)).await;
+    let text = String::from_utf8(human.stdout).unwrap();
+    assert!(text.contains("(search)"), "{text}");
+    assert!(text.contains("search:     exhaustive energy-distance, 4 patterns on 100 source and 100 target rows (seed 3)"), "{text}");
+    assert!(text.contains("runner-up:  "), "{text}");
 
     let show = json_of(&mantra(args(&app.url, &["align", "show", &id, "--json"])).await);
     assert_eq!(show["id"], id.as_str());
     let list = json_of(&mantra(args(&app.url, &["align", "list", "--json"])).await);
-    assert_eq!(list["alignments"].as_array().unwrap().len(), 2);
+    assert_eq!(list["alignments"].as_array().unwrap().len(), 4);
     let file = dir.join("model.pb");
     let export = json_of(
         &mantra(args(

@@ -8,7 +8,6 @@ use common::{spawn_app, upload};
 use mantra::align::synthetic::{LatentLinear, LatentLinearSpec};
 use mantra::codec::decode_f64s;
 use mantra::proto::{self, alignment_service_client::AlignmentServiceClient};
-use prost::Message;
 use tonic::Code;
 use tonic::transport::Channel;
 
@@ -164,23 +163,9 @@ async fn a_bounded_fit_keeps_every_transferred_training_row_within_its_bounds_an
         }
     }
     // Get and Export return the same record.
-    let got = client
-        .get(proto::GetAlignmentRequest {
-            id: fitted.id.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let (got, exported) = common::get_and_export(&mut client, &fitted.id).await;
     assert_eq!(got, fitted);
-    let bytes = client
-        .export(proto::ExportAlignmentRequest {
-            id: fitted.id.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .data;
-    assert_eq!(proto::FittedAlignment::decode(&bytes[..]).unwrap(), fitted);
+    assert_eq!(exported, fitted);
     let listed = client
         .list(proto::ListAlignmentsRequest::default())
         .await

@@ -6,19 +6,8 @@ use super::synthetic::{
     PeriodicCurve, PeriodicCurveSpec, planar_arm_kinematics, planar_arm_rows,
     signed_permutation_of_four,
 };
+use super::tests::{flipped_pcas, max_abs_diff, transfer_all};
 use super::*;
-
-fn transfer_all(model: &AlignmentModel, source: &[f64]) -> Vec<f64> {
-    model.transformer().transfer_chunk(source).unwrap()
-}
-
-fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-}
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -364,7 +353,7 @@ fn greedy_search_at_j_18_improves_on_its_best_start() {
         r.score
     );
     // At least one full round of 18 flips after the (at most 6) starts.
-    assert!(r.patterns_evaluated >= 18 + 1, "{}", r.patterns_evaluated);
+    assert!(r.patterns_evaluated > 18, "{}", r.patterns_evaluated);
     assert!(r.runner_up_score >= r.score);
 }
 
@@ -382,16 +371,7 @@ fn eigenvector_sign_flips_do_not_change_the_searched_transfer() {
         let base_report = base.sign_search.clone().unwrap();
         for side in [Side::Source, Side::Target] {
             for i in 0..4 {
-                let (mut ps, mut pt) = (base.source.clone(), base.target.clone());
-                let p = if side == Side::Source {
-                    &mut ps
-                } else {
-                    &mut pt
-                };
-                let d = p.dim();
-                for r in 0..d {
-                    p.components.data[r * d + i] *= -1.0;
-                }
+                let (ps, pt) = flipped_pcas(&base, side, i);
                 let flipped = fit_rough_with_pcas(ps, pt, &src, &tgt, &params).unwrap();
                 let mut expected = base.signs.clone();
                 expected[i] = -expected[i];

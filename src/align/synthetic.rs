@@ -169,7 +169,7 @@ pub struct PeriodicCurve {
 /// A random `D × D` orthogonal matrix with entries `±1/√D` (see [`PeriodicCurve`]).
 fn random_hadamard(rng: &mut ChaCha8Rng, d: usize) -> Vec<f64> {
     let h = |r: usize, c: usize| {
-        if (r & c).count_ones() % 2 == 0 {
+        if (r & c).count_ones().is_multiple_of(2) {
             1.0
         } else {
             -1.0

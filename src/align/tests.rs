@@ -27,7 +27,7 @@ pub(super) fn spec(
     }
 }
 
-fn transfer_all(model: &AlignmentModel, source: &[f64]) -> Vec<f64> {
+pub(super) fn transfer_all(model: &AlignmentModel, source: &[f64]) -> Vec<f64> {
     let tr = model.transformer();
     let mut out = Vec::new();
     tr.transfer_source(&SliceSource::new(source, model.source.dim()), &mut |c| {
@@ -38,7 +38,7 @@ fn transfer_all(model: &AlignmentModel, source: &[f64]) -> Vec<f64> {
     out
 }
 
-fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+pub(super) fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len());
     a.iter()
         .zip(b)
@@ -200,6 +200,22 @@ fn rough_alignment_matches_the_target_mean_and_rank_j_covariance() {
     }
 }
 
+/// The PCAs of `model` with eigenvector `i` of `side` negated (another eigensolver's sign
+/// convention).
+pub(super) fn flipped_pcas(model: &AlignmentModel, side: Side, i: usize) -> (PcaModel, PcaModel) {
+    let (mut ps, mut pt) = (model.source.clone(), model.target.clone());
+    let p = if side == Side::Source {
+        &mut ps
+    } else {
+        &mut pt
+    };
+    let d = p.dim();
+    for r in 0..d {
+        p.components.data[r * d + i] *= -1.0;
+    }
+    (ps, pt)
+}
+
 #[test]
 fn flipping_the_sign_of_any_eigenvector_leaves_skewness_results_unchanged() {
     let (s, t) = unpaired(22);
@@ -209,16 +225,7 @@ fn flipping_the_sign_of_any_eigenvector_leaves_skewness_results_unchanged() {
     let reference = transfer_all(&base, &s);
     for side in [Side::Source, Side::Target] {
         for i in 0..4 {
-            let (mut ps, mut pt) = (base.source.clone(), base.target.clone());
-            let p = if side == Side::Source {
-                &mut ps
-            } else {
-                &mut pt
-            };
-            let d = p.dim();
-            for r in 0..d {
-                p.components.data[r * d + i] *= -1.0;
-            }
+            let (ps, pt) = flipped_pcas(&base, side, i);
             let flipped = fit_rough_with_pcas(ps, pt, &src, &tgt, &params).unwrap();
             assert_eq!(flipped.signs[i], -base.signs[i]);
             // Tolerance 1e-12 absolute.

@@ -419,6 +419,15 @@ bounds = ["q1=-1:1"]
 pairs = "0:0, 5:6"
 
 [[jobs]]
+kind = "fit_alignment"
+source = "ds_a"
+target = "ds_b"
+method = "rough"
+target_outputs = "x, y, z"
+search_rows = 300
+search_seed = 4
+
+[[jobs]]
 kind = "transform"
 alignment = "al_x"
 dataset = "ds_a"
@@ -438,7 +447,7 @@ quick = true
 "#,
         )
         .unwrap();
-        assert_eq!(specs.len(), 5);
+        assert_eq!(specs.len(), 6);
         let Some(Kind::Sweep(s)) = &specs[0].kind else {
             panic!("{:?}", specs[0])
         };
@@ -451,11 +460,20 @@ quick = true
         assert_eq!(f.source_columns.as_ref().unwrap().entries, ["q", "dq"]);
         assert_eq!(f.bounds[0].column, "q1");
         assert_eq!((f.pairs[1].source_row, f.pairs[1].target_row), (5, 6));
-        let Some(Kind::Transform(t)) = &specs[2].kind else {
+        // No sign policy named: the server's default (pairs here, search below).
+        assert_eq!(f.sign_policy, proto::SignPolicy::Unspecified as i32);
+        assert!(f.sign_search.is_none() && f.target_outputs.is_none());
+        let Some(Kind::FitAlignment(f)) = &specs[2].kind else {
+            panic!()
+        };
+        assert_eq!(f.target_outputs.as_ref().unwrap().entries, ["x", "y", "z"]);
+        let options = f.sign_search.unwrap();
+        assert_eq!((options.max_rows, options.seed), (300, 4));
+        let Some(Kind::Transform(t)) = &specs[3].kind else {
             panic!()
         };
         assert_eq!(t.store_as, "moved");
-        let Some(Kind::TrainModel(m)) = &specs[3].kind else {
+        let Some(Kind::TrainModel(m)) = &specs[4].kind else {
             panic!()
         };
         assert_eq!(m.kind, proto::ModelKind::Exact as i32);
@@ -464,7 +482,7 @@ quick = true
             m.hyperparameters.as_ref().unwrap().length_scales,
             [1.0, 2.0]
         );
-        let Some(Kind::Experiment(e)) = &specs[4].kind else {
+        let Some(Kind::Experiment(e)) = &specs[5].kind else {
             panic!()
         };
         assert!(e.quick);

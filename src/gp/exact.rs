@@ -414,6 +414,30 @@ impl ExactGp {
         })
     }
 
+    /// For one raw input row: its standardized form into `z`, the kernel vector `k*` into `k`,
+    /// the standardized mean `k*ᵀ A` into `mean` and, if asked, its Jacobian.
+    fn standardized_mean(
+        &self,
+        x: &[f64],
+        z: &mut [f64],
+        k: &mut [f64],
+        mean: &mut [f64],
+        jac: Option<&mut [f64]>,
+    ) {
+        self.x_scaler.apply_into(x, z);
+        kernel_vector(self.kernel.signal_var, &self.inv_l2, &self.z, z, k);
+        expansion_mean_jacobian(
+            &self.inv_l2,
+            &self.z,
+            &self.alpha,
+            self.n_out,
+            z,
+            k,
+            mean,
+            jac,
+        );
+    }
+
     /// The posterior mean alone, in raw units (rows × n_out, row-major): `m_j(z*) = k*ᵀ A_j`,
     /// the same values as [`Regressor::predict`]'s `mean`. It costs `O(n (D + m))` per row;
     /// `predict` also pays the variance's triangular solve, `O(n²)` per row, which callers
@@ -427,18 +451,7 @@ impl ExactGp {
         let mut k = vec![0.0; self.rows()];
         let mut mean = vec![0.0; m];
         for r in 0..rows {
-            self.x_scaler.apply_into(&x[r * d..(r + 1) * d], &mut z);
-            kernel_vector(self.kernel.signal_var, &self.inv_l2, &self.z, &z, &mut k);
-            expansion_mean_jacobian(
-                &self.inv_l2,
-                &self.z,
-                &self.alpha,
-                m,
-                &z,
-                &k,
-                &mut mean,
-                None,
-            );
+            self.standardized_mean(&x[r * d..(r + 1) * d], &mut z, &mut k, &mut mean, None);
             for j in 0..m {
                 out[r * m + j] = self.y_scaler.mean[j] + self.y_scaler.scale[j] * mean[j];
             }
@@ -551,21 +564,16 @@ impl Regressor for ExactGp {
         let mut mean = vec![0.0; m];
         let mut jac = vec![0.0; m * d];
         for r in 0..rows {
-            self.x_scaler.apply_into(&x[r * d..(r + 1) * d], &mut z);
-            kernel_vector(self.kernel.signal_var, &self.inv_l2, &self.z, &z, &mut k);
-            for (i, ki) in k.iter().enumerate() {
-                kstar[(i, r)] = *ki;
-            }
-            expansion_mean_jacobian(
-                &self.inv_l2,
-                &self.z,
-                &self.alpha,
-                m,
-                &z,
-                &k,
+            self.standardized_mean(
+                &x[r * d..(r + 1) * d],
+                &mut z,
+                &mut k,
                 &mut mean,
                 opts.jacobian.then_some(&mut jac[..]),
             );
+            for (i, ki) in k.iter().enumerate() {
+                kstar[(i, r)] = *ki;
+            }
             emit_raw(
                 &mut out,
                 r,

@@ -255,6 +255,26 @@ impl<T> GrpcTransport for T where
 {
 }
 
+/// An alignment as `Get` returns it and as `Export`'s bytes decode.
+pub async fn get_and_export(
+    client: &mut AlignmentServiceClient<Channel>,
+    id: &str,
+) -> (proto::FittedAlignment, proto::FittedAlignment) {
+    use prost::Message;
+    let got = client
+        .get(proto::GetAlignmentRequest { id: id.into() })
+        .await
+        .unwrap()
+        .into_inner();
+    let bytes = client
+        .export(proto::ExportAlignmentRequest { id: id.into() })
+        .await
+        .unwrap()
+        .into_inner()
+        .data;
+    (got, proto::FittedAlignment::decode(&bytes[..]).unwrap())
+}
+
 /// Uploads `values` (row-major) under `columns`, in messages of `chunk_bytes`.
 pub async fn upload<T: GrpcTransport>(
     client: &mut DatasetServiceClient<T>,

@@ -84,7 +84,24 @@ def main():
     check(err_mean < 1e-6, f"rough transfer mean matches the target's to {err_mean:.2e}")
     check(err_cov < 1e-6, f"rough transfer covariance matches the rank-J target covariance to {err_cov:.2e}")
 
-    for alignment_id in (fit.id, rough.id):
+    # No sign policy: the search (energy distance over the 2^J patterns), reported with the
+    # runner-up; the transfer still matches the target's mean and rank-J covariance.
+    searched = alignments.Fit(apb.FitAlignmentRequest(
+        source_dataset_id=s_id, target_dataset_id=t_id,
+        method=apb.ALIGNMENT_METHOD_ROUGH, latent_dim=j))
+    report = searched.sign_search
+    check(searched.sign_policy == apb.SIGN_POLICY_SEARCH, "the default sign policy is search")
+    check(report.criterion == "energy-distance" and report.search == "exhaustive"
+          and report.patterns_evaluated == 2 ** j,
+          f"exhaustive energy-distance search over {report.patterns_evaluated} patterns")
+    check(report.runner_up_score >= report.score
+          and abs(report.margin - (report.runner_up_score - report.score)) < 1e-12,
+          f"runner-up {report.runner_up_score:.4g} >= chosen {report.score:.4g}, margin {report.margin:.3g}")
+    got = transform(alignments, searched.id, s_id)
+    err_cov = rel(np.cov(got, rowvar=False, ddof=0), cov_j)
+    check(err_cov < 1e-6, f"searched rough transfer covariance matches to {err_cov:.2e}")
+
+    for alignment_id in (fit.id, rough.id, searched.id):
         alignments.Delete(apb.DeleteAlignmentRequest(id=alignment_id))
     for dataset_id in (s_id, t_id):
         datasets.Delete(pb.DeleteDatasetRequest(id=dataset_id))
