@@ -4,7 +4,7 @@
 //!
 //! | kind | fields (required in bold) | as |
 //! |---|---|---|
-//! | `fit_alignment` | **source**, **target**, **method**, latent_dim, source_columns, target_columns, sign_policy, pairs, ridge, bounds, bounds_from_target, bounds_from_robot, l1 | `mantra align fit` |
+//! | `fit_alignment` | **source**, **target**, **method**, latent_dim, source_columns, target_columns, sign_policy, target_outputs, search_rows, search_seed, pairs, ridge, bounds, bounds_from_target, bounds_from_robot, l1 | `mantra align fit` |
 //! | `sweep` | **source**, **target**, method, max_dim, source_columns, target_columns, ridge, holdout_fraction | `mantra align sweep` |
 //! | `transform` | **alignment**, **dataset**, **store_as**, inverse | `mantra align transform` |
 //! | `train_model` | **datasets** (or dataset), inputs, outputs, model_kind, capacity, tolerance, hyper, max_rows, hyper_rows, seed, name, dataset_noise, filter_sigma | `mantra model train` |
@@ -18,7 +18,7 @@
 //! are errors, so a misspelt field never passes silently.
 //! Every error names the job by its index, as `jobs[2].latent_dim: …`.
 
-use super::alignments::{parse_bound_spec, parse_pair};
+use super::alignments::{parse_bound_spec, parse_pair, search_options};
 use super::models::{parse_dataset_noise, read_hyper};
 use crate::align::{Method, SignPolicy};
 use crate::gp::ModelKind;
@@ -98,6 +98,9 @@ struct FitJob {
     source_columns: Option<List>,
     target_columns: Option<List>,
     sign_policy: Option<String>,
+    target_outputs: Option<List>,
+    search_rows: Option<u32>,
+    search_seed: Option<u64>,
     pairs: Option<List>,
     ridge: Option<f64>,
     bounds: Option<List>,
@@ -190,9 +193,13 @@ fn fit_spec(job: FitJob) -> Result<proto::FitAlignmentRequest, String> {
             ));
         }
     };
-    let sign_policy: SignPolicy = match &job.sign_policy {
-        Some(raw) => named("sign_policy", raw, "skewness, pairs or positive")?,
-        None => SignPolicy::Skewness,
+    // Unnamed: the server's default (pairs with pairs, else search).
+    let sign_policy = match &job.sign_policy {
+        Some(raw) => {
+            let p: SignPolicy = named("sign_policy", raw, "search, pairs, skewness or positive")?;
+            proto::SignPolicy::from(p)
+        }
+        None => proto::SignPolicy::Unspecified,
     };
     let pairs = job
         .pairs
@@ -221,12 +228,14 @@ fn fit_spec(job: FitJob) -> Result<proto::FitAlignmentRequest, String> {
         method: proto::AlignmentMethod::from(method) as i32,
         latent_dim,
         ridge: job.ridge.unwrap_or(0.0),
-        sign_policy: proto::SignPolicy::from(sign_policy) as i32,
+        sign_policy: sign_policy as i32,
         pairs,
         bounds,
         bounds_from_target_margin: job.bounds_from_target,
         bounds_from_robot: job.bounds_from_robot.unwrap_or_default(),
         l1: job.l1.unwrap_or(0.0),
+        target_outputs: selection(job.target_outputs),
+        sign_search: search_options(job.search_rows, job.search_seed),
     })
 }
 
@@ -452,6 +461,15 @@ bounds = ["q1=-1:1"]
 pairs = "0:0, 5:6"
 
 [[jobs]]
+kind = "fit_alignment"
+source = "ds_a"
+target = "ds_b"
+method = "rough"
+target_outputs = "x, y, z"
+search_rows = 300
+search_seed = 4
+
+[[jobs]]
 kind = "transform"
 alignment = "al_x"
 dataset = "ds_a"
@@ -473,7 +491,7 @@ quick = true
 "#,
         )
         .unwrap();
-        assert_eq!(specs.len(), 5);
+        assert_eq!(specs.len(), 6);
         let Some(Kind::Sweep(s)) = &specs[0].kind else {
             panic!("{:?}", specs[0])
         };
@@ -486,11 +504,20 @@ quick = true
         assert_eq!(f.source_columns.as_ref().unwrap().entries, ["q", "dq"]);
         assert_eq!(f.bounds[0].column, "q1");
         assert_eq!((f.pairs[1].source_row, f.pairs[1].target_row), (5, 6));
-        let Some(Kind::Transform(t)) = &specs[2].kind else {
+        // No sign policy named: the server's default (pairs here, search below).
+        assert_eq!(f.sign_policy, proto::SignPolicy::Unspecified as i32);
+        assert!(f.sign_search.is_none() && f.target_outputs.is_none());
+        let Some(Kind::FitAlignment(f)) = &specs[2].kind else {
+            panic!()
+        };
+        assert_eq!(f.target_outputs.as_ref().unwrap().entries, ["x", "y", "z"]);
+        let options = f.sign_search.unwrap();
+        assert_eq!((options.max_rows, options.seed), (300, 4));
+        let Some(Kind::Transform(t)) = &specs[3].kind else {
             panic!()
         };
         assert_eq!(t.store_as, "moved");
-        let Some(Kind::TrainModel(m)) = &specs[3].kind else {
+        let Some(Kind::TrainModel(m)) = &specs[4].kind else {
             panic!()
         };
         assert_eq!(m.kind, proto::ModelKind::Exact as i32);
@@ -510,7 +537,7 @@ quick = true
             (proto::NoiseMode::Given as i32, Some(0.5))
         );
         assert_eq!(m.filter_sigma, Some(3.0));
-        let Some(Kind::Experiment(e)) = &specs[4].kind else {
+        let Some(Kind::Experiment(e)) = &specs[5].kind else {
             panic!()
         };
         assert!(e.quick);
