@@ -617,19 +617,75 @@ impl EnergyObjective {
     fn flip_in_place(&mut self, i: usize) -> f64 {
         let (j, n_t) = (self.j, self.n_t);
         let y_col = &self.y_cols[i * n_t..(i + 1) * n_t];
-        let mut total = 0.0;
-        for (a, row) in self.d2.chunks_exact_mut(n_t).enumerate() {
-            let coef = 4.0 * self.tau[i] * self.w[a * j + i];
-            let mut sum = 0.0;
-            for (d, y) in row.iter_mut().zip(y_col) {
-                *d = (*d + coef * y).max(0.0);
-                sum += d.sqrt();
-            }
-            total += sum;
-        }
+        let (w, tau_i) = (&self.w, self.tau[i]);
+        let half = self.n_s / 2;
+        let (lo, hi) = self.d2.split_at_mut(half * n_t);
+        let rows = |d2: &mut [f64], first: usize| -> f64 {
+            d2.chunks_exact_mut(n_t)
+                .enumerate()
+                .map(|(a, row)| flip_row(row, y_col, 4.0 * tau_i * w[(first + a) * j + i]))
+                .sum()
+        };
+        let (a, b) = in_halves(self.n_s * n_t, || rows(lo, 0), || rows(hi, half));
         self.tau[i] = -self.tau[i];
-        total
+        a + b
     }
+}
+
+/// Runs the two halves of a row range on both cores when there are at least `work` ≥ 2¹⁵
+/// pairs (else one after the other); callers add the two results in this order, so the sum
+/// is the same either way.
+fn in_halves<A, B>(work: usize, a: A, b: B) -> (f64, f64)
+where
+    A: FnOnce() -> f64,
+    B: FnOnce() -> f64 + Send,
+{
+    if work >= 1 << 15 {
+        crate::linalg::pool::join(a, b)
+    } else {
+        (a(), b())
+    }
+}
+
+/// Lanes of the row sums below: eight fixed partial sums, so the compiler may vectorize the
+/// square roots (any width gives the same sums) while the result stays bit for bit the same.
+const LANES: usize = 8;
+
+/// `Σ_b sqrt(max(d_b + coef · y_b, 0))`, writing the new `d_b` back.
+#[inline]
+fn flip_row(d: &mut [f64], y: &[f64], coef: f64) -> f64 {
+    let mut acc = [0.0f64; LANES];
+    let mut dc = d.chunks_exact_mut(LANES);
+    let mut yc = y.chunks_exact(LANES);
+    for (d8, y8) in (&mut dc).zip(&mut yc) {
+        for k in 0..LANES {
+            let v = (d8[k] + coef * y8[k]).max(0.0);
+            d8[k] = v;
+            acc[k] += v.sqrt();
+        }
+    }
+    for (k, (v, yv)) in dc.into_remainder().iter_mut().zip(yc.remainder()).enumerate() {
+        *v = (*v + coef * yv).max(0.0);
+        acc[k] += v.sqrt();
+    }
+    acc.iter().sum()
+}
+
+/// [`flip_row`] without writing back.
+#[inline]
+fn flipped_row(d: &[f64], y: &[f64], coef: f64) -> f64 {
+    let mut acc = [0.0f64; LANES];
+    let (dc, yc) = (d.chunks_exact(LANES), y.chunks_exact(LANES));
+    let (dr, yr) = (dc.remainder(), yc.remainder());
+    for (d8, y8) in dc.zip(yc) {
+        for k in 0..LANES {
+            acc[k] += (d8[k] + coef * y8[k]).max(0.0).sqrt();
+        }
+    }
+    for (k, (v, yv)) in dr.iter().zip(yr).enumerate() {
+        acc[k] += (v + coef * yv).max(0.0).sqrt();
+    }
+    acc.iter().sum()
 }
 
 impl Objective for EnergyObjective {
@@ -650,17 +706,20 @@ impl Objective for EnergyObjective {
     }
 
     fn flipped(&self, i: usize) -> f64 {
-        let y_col = &self.y_cols[i * self.n_t..(i + 1) * self.n_t];
-        let mut total = 0.0;
-        for (a, row) in self.d2.chunks_exact(self.n_t).enumerate() {
-            let coef = 4.0 * self.tau[i] * self.w[a * self.j + i];
-            let mut sum = 0.0;
-            for (d, y) in row.iter().zip(y_col) {
-                sum += (d + coef * y).max(0.0).sqrt();
-            }
-            total += sum;
-        }
-        self.score_of(total)
+        let (j, n_t) = (self.j, self.n_t);
+        let y_col = &self.y_cols[i * n_t..(i + 1) * n_t];
+        let half = self.n_s / 2;
+        let (lo, hi) = self.d2.split_at(half * n_t);
+        let rows = |d2: &[f64], first: usize| -> f64 {
+            d2.chunks_exact(n_t)
+                .enumerate()
+                .map(|(a, row)| {
+                    flipped_row(row, y_col, 4.0 * self.tau[i] * self.w[(first + a) * j + i])
+                })
+                .sum()
+        };
+        let (a, b) = in_halves(self.n_s * n_t, || rows(lo, 0), || rows(hi, half));
+        self.score_of(a + b)
     }
 
     fn flip(&mut self, i: usize) -> f64 {
