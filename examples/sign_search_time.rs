@@ -47,7 +47,14 @@ fn main() {
         ("30000x8->7_J7_energy", 8, 7, 7, 7, vec![]),
         ("30000x8->7_J7_model_consistency", 8, 7, 7, 7, vec![4, 5, 6]),
         ("30000x12->12_J10_energy", 12, 12, 10, 10, vec![]),
-        ("30000x12->12_J10_model_consistency", 12, 12, 10, 10, vec![9, 10, 11]),
+        (
+            "30000x12->12_J10_model_consistency",
+            12,
+            12,
+            10,
+            10,
+            vec![9, 10, 11],
+        ),
     ] {
         let (s, t) = unpaired(30_000, ds, dt, r);
         let mut search = RoughParams::new(j, SignPolicy::Search);

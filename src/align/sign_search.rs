@@ -664,7 +664,12 @@ fn flip_row(d: &mut [f64], y: &[f64], coef: f64) -> f64 {
             acc[k] += v.sqrt();
         }
     }
-    for (k, (v, yv)) in dc.into_remainder().iter_mut().zip(yc.remainder()).enumerate() {
+    for (k, (v, yv)) in dc
+        .into_remainder()
+        .iter_mut()
+        .zip(yc.remainder())
+        .enumerate()
+    {
         *v = (*v + coef * yv).max(0.0);
         acc[k] += v.sqrt();
     }

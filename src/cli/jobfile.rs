@@ -7,7 +7,7 @@
 //! | `fit_alignment` | **source**, **target**, **method**, latent_dim, source_columns, target_columns, sign_policy, target_outputs, search_rows, search_seed, pairs, ridge, bounds, bounds_from_target, bounds_from_robot, l1 | `mantra align fit` |
 //! | `sweep` | **source**, **target**, method, max_dim, source_columns, target_columns, ridge, holdout_fraction | `mantra align sweep` |
 //! | `transform` | **alignment**, **dataset**, **store_as**, inverse | `mantra align transform` |
-//! | `train_model` | **datasets** (or dataset), inputs, outputs, model_kind, capacity, tolerance, hyper, max_rows, hyper_rows, seed, name, dataset_noise, filter_sigma | `mantra model train` |
+//! | `train_model` | **datasets** (or dataset), inputs, outputs, model_kind, capacity, tolerance, hyper, max_rows, hyper_rows, seed, name, dataset_noise, filter_sigma, transfer_guard (folds) | `mantra model train` |
 //! | `experiment` | **experiment**, quick | `mantra sim experiment` |
 //!
 //! Lists (columns, data sets, pairs, bounds) are arrays or comma-separated strings.
@@ -160,6 +160,7 @@ struct TrainJob {
     name: Option<String>,
     dataset_noise: Option<NoiseList>,
     filter_sigma: Option<f64>,
+    transfer_guard: Option<u32>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -310,6 +311,9 @@ fn train_spec(job: TrainJob, base: &Path) -> Result<proto::TrainModelRequest, St
         )
         .map_err(|e| format!("dataset_noise: {e}"))?,
         filter_sigma: job.filter_sigma,
+        transfer_guard: job
+            .transfer_guard
+            .map(|folds| proto::TransferGuard { folds }),
     })
 }
 

@@ -118,6 +118,12 @@ pub enum ModelAction {
         /// first's rows exceeds K predictive standard deviations in any output.
         #[arg(long, value_name = "K")]
         filter_sigma: Option<f64>,
+        /// Keep the data sets after the first only if they help predict the first's own rows:
+        /// FOLDS contiguous blocks of the first data set held out in turn, models trained with
+        /// and without the others; the others are dropped when the held-out error with them
+        /// is larger (2..=20 blocks; the flag alone means 5).
+        #[arg(long, value_name = "FOLDS", num_args = 0..=1, default_missing_value = "5")]
+        transfer_guard: Option<u32>,
         /// A label for the model.
         #[arg(long, default_value = "")]
         name: String,

@@ -67,12 +67,19 @@ fn info_json(m: &proto::ModelInfo) -> Value {
             "rows": t.rows,
             "rows_kept": t.rows_kept,
             "rows_filtered": t.rows_filtered,
+            "rows_guarded": t.rows_guarded,
             "noise_variance": t.noise_variance,
             "noise_mode": noise_mode_name(t.noise_mode),
             "hyper_fit_rows": t.hyper_fit_rows,
             "train_nmse": t.train_nmse,
         })).collect::<Vec<_>>(),
         "filter_sigma": m.filter_sigma,
+        "transfer_guard": m.transfer_guard.as_ref().map(|g| json!({
+            "folds": g.folds,
+            "own_only_nmse": g.own_only_nmse,
+            "with_transfer_nmse": g.with_transfer_nmse,
+            "transfer_kept": g.transfer_kept,
+        })),
         "created_at": m.created_at,
         "updated_at": m.updated_at,
     })
@@ -126,6 +133,20 @@ fn print_info(opts: &ClientOpts, m: &proto::ModelInfo) {
     if let Some(k) = m.filter_sigma {
         println!("filter:        residual > {k} predictive standard deviations dropped");
     }
+    if let Some(g) = &m.transfer_guard {
+        println!(
+            "guard:         held-out nMSE of the own rows ({} blocks): {:.4e} alone, {:.4e} with \
+             the others; {}",
+            g.folds,
+            g.own_only_nmse,
+            g.with_transfer_nmse,
+            if g.transfer_kept {
+                "others kept"
+            } else {
+                "others dropped"
+            }
+        );
+    }
     for (i, t) in m.training.iter().enumerate() {
         let role = if i == 0 { "own" } else { "other" };
         if !new_layout {
@@ -136,7 +157,9 @@ fn print_info(opts: &ClientOpts, m: &proto::ModelInfo) {
             Some(v) => format!("noise {v:.4e} ({})", noise_mode_name(t.noise_mode)),
             None => format!("no noise ({}, no row kept)", noise_mode_name(t.noise_mode)),
         };
-        let kept = if t.rows_kept == 0 && t.rows > 0 {
+        let kept = if t.rows_guarded > 0 {
+            format!("all {} rows dropped by the guard", t.rows)
+        } else if t.rows_kept == 0 && t.rows > 0 {
             format!("all {} rows filtered, none kept", t.rows)
         } else if t.rows_filtered > 0 {
             format!(
@@ -254,6 +277,7 @@ pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError>
             name,
             dataset_noise,
             filter_sigma,
+            transfer_guard,
         } => {
             let kind = proto::ModelKind::from(kind);
             if hyper_rows == Some(0) {
@@ -278,6 +302,7 @@ pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError>
                 max_rows,
                 dataset_noise,
                 filter_sigma,
+                transfer_guard: transfer_guard.map(|folds| proto::TransferGuard { folds }),
             };
             if std::io::stderr().is_terminal() {
                 eprintln!(

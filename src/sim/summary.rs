@@ -289,11 +289,25 @@ pub struct TransferReport {
     pub rows_fk_rmse_m: f64,
     pub rows: u64,
     /// The trained model's noise variance for the arm's own rows and for the transferred
-    /// rows (standardized units), and how many transferred rows training kept.
+    /// rows (standardized units; none when no transferred row was kept), and how many
+    /// transferred rows training kept.
     pub own_noise_variance: f64,
-    pub transferred_noise_variance: f64,
+    pub transferred_noise_variance: Option<f64>,
     pub transferred_rows_kept: u64,
     pub transferred_rows_filtered: u64,
+    /// Guarded transfer: what the transfer guard measured on the burn-in's held-out rows.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guard: Option<GuardReport>,
+}
+
+/// The transfer guard's held-out comparison (`TrainModelRequest.transfer_guard`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GuardReport {
+    pub folds: u32,
+    /// Held-out nMSE of the burn-in's rows without and with the transferred rows.
+    pub own_only_nmse: f64,
+    pub with_transfer_nmse: f64,
+    pub transfer_kept: bool,
 }
 
 /// What the sign search of a rough alignment reported.
@@ -425,10 +439,13 @@ impl Summary {
             for (i, c) in ts.transfers.iter().enumerate() {
                 let p = |field: &str| format!("tracking_speedup.transfers[{i}].{field}");
                 num(&|| p("rows_fk_rmse_m"), c.rows_fk_rmse_m)?;
-                num(
-                    &|| p("transferred_noise_variance"),
-                    c.transferred_noise_variance,
-                )?;
+                if let Some(v) = c.transferred_noise_variance {
+                    num(&|| p("transferred_noise_variance"), v)?;
+                }
+                if let Some(g) = &c.guard {
+                    num(&|| p("guard.own_only_nmse"), g.own_only_nmse)?;
+                    num(&|| p("guard.with_transfer_nmse"), g.with_transfer_nmse)?;
+                }
             }
             for (i, c) in ts.online_curve.iter().enumerate() {
                 let p = |field: &str| format!("tracking_speedup.online_curve[{i}].{field}");

@@ -222,11 +222,13 @@ impl ModelService {
                     noise_mode: s.mode as i32,
                     rows_kept: s.kept,
                     rows_filtered: s.filtered,
+                    rows_guarded: s.guarded,
                     hyper_fit_rows: s.hyper_fit_rows,
                     train_nmse: s.train_nmse,
                 })
                 .collect(),
             filter_sigma: plan.filter_sigma,
+            transfer_guard: trained.guard.clone(),
             train_nmse: Some(trained.train_nmse),
             version: 0,
             created_at: now.clone(),

@@ -30,7 +30,13 @@ pub(super) struct TrainPlan {
     pub(super) noise: Vec<NoiseMode>,
     /// The residual filter's cut k, if any.
     pub(super) filter_sigma: Option<f64>,
+    /// The transfer guard's held-out blocks, if any (`TrainModelRequest.transfer_guard`).
+    pub(super) guard_folds: Option<usize>,
 }
+
+/// The transfer guard's default and largest number of held-out blocks.
+pub(super) const DEFAULT_GUARD_FOLDS: u32 = 5;
+pub(super) const MAX_GUARD_FOLDS: u32 = 20;
 
 impl TrainPlan {
     pub(super) fn from_request(req: &proto::TrainModelRequest) -> Result<Self, Error> {
@@ -152,8 +158,35 @@ impl TrainPlan {
             }
             Some(k) => Some(k),
         };
+        let guard_folds = match &req.transfer_guard {
+            None => None,
+            Some(_) if req.dataset_ids.len() < 2 => {
+                return Err(Error::invalid(
+                    "transfer_guard",
+                    "needs two or more data sets: it weighs the others against the first's \
+                     own rows",
+                ));
+            }
+            Some(g) => {
+                let folds = if g.folds == 0 {
+                    DEFAULT_GUARD_FOLDS
+                } else {
+                    g.folds
+                };
+                if !(2..=MAX_GUARD_FOLDS).contains(&folds) {
+                    return Err(Error::invalid(
+                        "transfer_guard.folds",
+                        format!(
+                            "must be 2..={MAX_GUARD_FOLDS} (0 means {DEFAULT_GUARD_FOLDS}), got {folds}"
+                        ),
+                    ));
+                }
+                Some(folds as usize)
+            }
+        };
         Ok(TrainPlan {
             kind,
+            guard_folds,
             capacity,
             tolerance,
             max_rows,

@@ -32,6 +32,8 @@ pub(super) struct SourceReport {
     pub(super) kept: u64,
     /// Rows the residual filter dropped.
     pub(super) filtered: u64,
+    /// Rows the transfer guard dropped.
+    pub(super) guarded: u64,
     /// The noise variance its rows had (unset when none was kept).
     pub(super) noise_var: Option<f64>,
     pub(super) mode: proto::NoiseMode,
@@ -48,6 +50,8 @@ pub(super) struct Trained {
     pub(super) seconds: f64,
     /// One per data set, in the request's order.
     pub(super) sources: Vec<SourceReport>,
+    /// What the transfer guard measured, when it ran.
+    pub(super) guard: Option<proto::TransferGuardReport>,
 }
 
 /// Reads every selected row, filters the transferred rows if asked, fits the hyperparameters
@@ -126,6 +130,7 @@ pub(super) fn train_blocking(
     } else {
         HYPER_UNTIL
     };
+    let given_kernel = given.clone();
     let (kernel, noise_vars, hyper_fit, hyper_rows) = match given {
         Some(k) => {
             let vars = modes
@@ -163,38 +168,86 @@ pub(super) fn train_blocking(
             )
         }
     };
-    // One noise for every row is the model without groups (the layout before them).
-    let noise = if noise_vars.iter().all(|v| *v == kernel.noise_var) {
-        NoiseGroups::single(data.rows(), kernel.noise_var)
-    } else {
-        NoiseGroups {
-            row_groups: row_groups.clone(),
-            noise_vars: noise_vars.clone(),
+    let noise = noise_groups(&kept, &noise_vars, kernel.noise_var);
+    let others = kept[1..].iter().sum::<usize>();
+    let (guard, guard_until) = match plan.guard_folds {
+        Some(folds) if others > 0 => {
+            let until = fit_from + 0.8 * (FIT_UNTIL - fit_from);
+            let outcome = run_guard(
+                plan,
+                folds,
+                given_kernel,
+                (&x, &y),
+                (n_in, n_out),
+                &kept,
+                (kernel.clone(), &noise_vars),
+                &work.part(fit_from, until),
+            )
+            .map_err(|e| match e {
+                GuardError::Gp(e) => named(e),
+                GuardError::Service(e) => e,
+            })?;
+            (Some(outcome), until)
         }
+        _ => (None, fit_from),
     };
-    let model = match plan.kind {
-        ModelKind::Exact => {
-            let params = ExactGpParams {
-                max_rows: plan.max_rows as usize,
-                ..ExactGpParams::new(kernel)
-            };
-            GpModel::Exact(params.fit_grouped(&data, &noise).map_err(named)?)
-        }
-        ModelKind::Sogp => {
-            let params = SogpParams {
-                kernel,
-                settings: SogpSettings {
-                    novelty_tol: plan.tolerance,
-                    ..SogpSettings::with_capacity(plan.capacity as usize)
-                },
-            };
-            GpModel::Sparse(
-                params
-                    .fit_grouped_with(&data, &noise, &work.part(fit_from, FIT_UNTIL))
-                    .map_err(named)?,
+    let guard_report = guard.as_ref().map(|g| g.report.clone());
+    let dropped = guard_report.as_ref().is_some_and(|r| !r.transfer_kept);
+    // When the guard drops the other data sets, the model is the first data set's alone, with
+    // its own hyperparameters.
+    let (x, y, kernel, noise, noise_vars, hyper_fit, hyper_rows, kept, guarded) = match guard {
+        Some(GuardOutcome {
+            own_kernel,
+            own_fit,
+            ..
+        }) if dropped => {
+            let own = kept[0];
+            let guarded: Vec<usize> = kept
+                .iter()
+                .enumerate()
+                .map(|(i, &k)| if i == 0 { 0 } else { k })
+                .collect();
+            let mut kept_now = vec![0; kept.len()];
+            kept_now[0] = own;
+            let mut vars = noise_vars.clone();
+            vars[0] = own_kernel.noise_var;
+            let rows_used = own_fit.as_ref().map_or(0, |r| r.rows_used as usize);
+            let mut hyper_rows = vec![0; kept.len()];
+            hyper_rows[0] = rows_used;
+            (
+                x[..own * n_in].to_vec(),
+                y[..own * n_out].to_vec(),
+                own_kernel.clone(),
+                NoiseGroups::single(own, own_kernel.noise_var),
+                vars,
+                own_fit,
+                hyper_rows,
+                kept_now,
+                guarded,
             )
         }
+        _ => (
+            x,
+            y,
+            kernel,
+            noise,
+            noise_vars,
+            hyper_fit,
+            hyper_rows,
+            kept,
+            vec![0; counts.len()],
+        ),
     };
+    let data = Dataset::new(&x, n_in, &y, n_out).map_err(named)?;
+    let row_groups = NoiseGroups::from_counts(&kept, Vec::new()).row_groups;
+    let model = fit_model(
+        plan,
+        kernel,
+        &data,
+        &noise,
+        &work.part(guard_until, FIT_UNTIL),
+    )
+    .map_err(named)?;
     if work.is_cancelled() {
         return Err(Error::Cancelled);
     }
@@ -215,6 +268,7 @@ pub(super) fn train_blocking(
             rows: counts[i] as u64,
             kept: kept[i] as u64,
             filtered: filtered[i] as u64,
+            guarded: guarded[i] as u64,
             noise_var: (kept[i] > 0).then_some(noise_vars[i]),
             mode: match (i, plan.noise[i]) {
                 (0, _) if fitted => proto::NoiseMode::Fitted,
@@ -233,6 +287,197 @@ pub(super) fn train_blocking(
         train_nmse,
         seconds: started.elapsed().as_secs_f64(),
         sources,
+        guard: guard_report,
+    })
+}
+
+/// The training rows' noise: one variance per data set (`kept` rows each), or the layout
+/// without groups when every data set has the kernel's noise.
+fn noise_groups(kept: &[usize], noise_vars: &[f64], kernel_noise: f64) -> NoiseGroups {
+    if noise_vars.iter().all(|v| *v == kernel_noise) {
+        NoiseGroups::single(kept.iter().sum(), kernel_noise)
+    } else {
+        NoiseGroups::from_counts(kept, noise_vars.to_vec())
+    }
+}
+
+/// Trains the plan's kind of model on `data` with this kernel and noise.
+fn fit_model(
+    plan: &TrainPlan,
+    kernel: SeArdParams,
+    data: &Dataset<'_>,
+    noise: &NoiseGroups,
+    work: &Work,
+) -> Result<GpModel, GpError> {
+    Ok(match plan.kind {
+        ModelKind::Exact => {
+            let params = ExactGpParams {
+                max_rows: plan.max_rows as usize,
+                ..ExactGpParams::new(kernel)
+            };
+            GpModel::Exact(params.fit_grouped(data, noise)?)
+        }
+        ModelKind::Sogp => {
+            let params = SogpParams {
+                kernel,
+                settings: SogpSettings {
+                    novelty_tol: plan.tolerance,
+                    ..SogpSettings::with_capacity(plan.capacity as usize)
+                },
+            };
+            GpModel::Sparse(params.fit_grouped_with(data, noise, work)?)
+        }
+    })
+}
+
+enum GuardError {
+    Gp(GpError),
+    Service(Error),
+}
+
+impl From<GpError> for GuardError {
+    fn from(e: GpError) -> Self {
+        GuardError::Gp(e)
+    }
+}
+
+impl From<Error> for GuardError {
+    fn from(e: Error) -> Self {
+        GuardError::Service(e)
+    }
+}
+
+/// What the transfer guard decided, with the first data set's own hyperparameters (and their
+/// fit's report, when fitted) for the model without the others.
+struct GuardOutcome {
+    report: proto::TransferGuardReport,
+    own_kernel: SeArdParams,
+    own_fit: Option<proto::HyperFitReport>,
+}
+
+/// The transfer guard (`TrainModelRequest.transfer_guard`): blocked cross-validation on the
+/// first data set's rows, with and without the other data sets.
+///
+/// `x`, `y` hold the kept rows, the first data set's `kept[0]` first. The first data set's
+/// rows are cut into `folds` contiguous blocks; block b held out, model A is trained on the
+/// rest of the first data set alone (its own kernel: `given`, or fitted on all its rows) and
+/// model B on the rest plus every other data set (`with` = the request's kernel and per-data-
+/// set noises). Both predict block b; the held-out nMSE is Σ_b Σ_rows (y − m)² over the
+/// first data set's rows, divided by each output's variance over those rows and averaged
+/// over outputs. The others are kept when nMSE_B ≤ nMSE_A. The kernels are fitted once on
+/// all rows, not per fold (a fit per fold would cost folds × the fit); both candidates get
+/// the same advantage from that.
+#[allow(clippy::too_many_arguments)]
+fn run_guard(
+    plan: &TrainPlan,
+    folds: usize,
+    given: Option<SeArdParams>,
+    (x, y): (&[f64], &[f64]),
+    (n_in, n_out): (usize, usize),
+    kept: &[usize],
+    with: (SeArdParams, &[f64]),
+    work: &Work,
+) -> Result<GuardOutcome, GuardError> {
+    let own = kept[0];
+    if own < 2 * folds {
+        return Err(Error::invalid(
+            "transfer_guard.folds",
+            format!(
+                "the first data set has {own} rows; {folds} held-out blocks need at least {}",
+                2 * folds
+            ),
+        )
+        .into());
+    }
+    let (own_x, own_y) = (&x[..own * n_in], &y[..own * n_out]);
+    let (own_kernel, own_fit) = match given {
+        Some(k) => (k, None),
+        None => {
+            let t = Instant::now();
+            let own_data = Dataset::new(own_x, n_in, own_y, n_out)?;
+            let fit =
+                gp::fit_hyperparameters_with(&plan.hyper_fit, &own_data, &work.part(0.0, 0.2))?;
+            let report = proto::HyperFitReport {
+                log_marginal_likelihood: fit.log_marginal_likelihood,
+                rows_used: fit.rows_used as u64,
+                restarts: plan.hyper_fit.restarts as u32,
+                fit_seconds: t.elapsed().as_secs_f64(),
+            };
+            (fit.params, Some(report))
+        }
+    };
+    let (with_kernel, with_vars) = with;
+    // Each output's variance over the first data set's rows.
+    let var: Vec<f64> = (0..n_out)
+        .map(|j| {
+            let col = own_y.iter().skip(j).step_by(n_out);
+            let mean = col.clone().sum::<f64>() / own as f64;
+            let v = col.map(|v| (v - mean).powi(2)).sum::<f64>() / own as f64;
+            if v > 0.0 { v } else { 1.0 }
+        })
+        .collect();
+    let (mut sse_own, mut sse_with) = (vec![0.0; n_out], vec![0.0; n_out]);
+    for b in 0..folds {
+        if work.is_cancelled() {
+            return Err(Error::Cancelled.into());
+        }
+        let (lo, hi) = (b * own / folds, (b + 1) * own / folds);
+        let held_x = &own_x[lo * n_in..hi * n_in];
+        let held_y = &own_y[lo * n_out..hi * n_out];
+        // The first data set without block b, then (for B) the others.
+        let mut fx = own_x[..lo * n_in].to_vec();
+        fx.extend_from_slice(&own_x[hi * n_in..]);
+        let mut fy = own_y[..lo * n_out].to_vec();
+        fy.extend_from_slice(&own_y[hi * n_out..]);
+        let rest = own - (hi - lo);
+        let part = |k: usize| {
+            let span = 0.2 + 0.8 * (b as f64 + k as f64 / 2.0) / folds as f64;
+            work.part(span, span + 0.4 / folds as f64)
+        };
+        let a = fit_model(
+            plan,
+            own_kernel.clone(),
+            &Dataset::new(&fx, n_in, &fy, n_out)?,
+            &NoiseGroups::single(rest, own_kernel.noise_var),
+            &part(0),
+        )?;
+        fx.extend_from_slice(&x[own * n_in..]);
+        fy.extend_from_slice(&y[own * n_out..]);
+        let mut counts = kept.to_vec();
+        counts[0] = rest;
+        let with_model = fit_model(
+            plan,
+            with_kernel.clone(),
+            &Dataset::new(&fx, n_in, &fy, n_out)?,
+            &noise_groups(&counts, with_vars, with_kernel.noise_var),
+            &part(1),
+        )?;
+        for (model, sse) in [(&a, &mut sse_own), (&with_model, &mut sse_with)] {
+            let p = predict_blocks(model, held_x, PredictOptions::default())?;
+            for (m, t) in p.mean.chunks_exact(n_out).zip(held_y.chunks_exact(n_out)) {
+                for j in 0..n_out {
+                    sse[j] += (m[j] - t[j]).powi(2);
+                }
+            }
+        }
+    }
+    let nmse = |sse: &[f64]| {
+        sse.iter()
+            .zip(&var)
+            .map(|(s, v)| s / own as f64 / v)
+            .sum::<f64>()
+            / n_out as f64
+    };
+    let (own_only_nmse, with_transfer_nmse) = (nmse(&sse_own), nmse(&sse_with));
+    Ok(GuardOutcome {
+        report: proto::TransferGuardReport {
+            folds: folds as u32,
+            own_only_nmse,
+            with_transfer_nmse,
+            transfer_kept: with_transfer_nmse <= own_only_nmse,
+        },
+        own_kernel,
+        own_fit,
     })
 }
 

@@ -39,6 +39,7 @@ use super::summary::{
     FigureTraces, FigureTransfer, FitMethod, IdFit, IdTraces, InverseDynamics, PathError,
     ReportInput, Sweep, SweepPoint, Traces,
 };
+use crate::linalg::Smoothing;
 use crate::proto;
 use crate::robot::{
     self, CartesianPath, Chain, FigureEight, JointTrajectory, RecordConfig, Recording, Task,
@@ -597,8 +598,11 @@ async fn follow(wam: &Arm, moved: &Table, seed: u64) -> Result<(Recording, u64, 
     let mut names = vec!["t".to_string()];
     names.extend(joint_names("q", wam.chain.dof()));
     let rows = moved.select(&names)?;
-    let trajectory =
-        JointTrajectory::from_rows(&wam.chain, &rows.data, rows.cols()).map_err(robot_error)?;
+    // A smoothing spline per joint, λ by generalized cross-validation (as `sim track` does by
+    // default): an interpolating spline through noisy rows has accelerations the WAM's
+    // torques cannot follow.
+    let trajectory = JointTrajectory::smoothed(&wam.chain, &rows.data, rows.cols(), Smoothing::Gcv)
+        .map_err(robot_error)?;
     let clamped = trajectory.clamped().samples as u64;
     let duration = trajectory.duration();
     let mut config = wam.config(duration, seed);

@@ -75,7 +75,7 @@ use crate::sim::client::{Client, ExperimentError, Result, Table, entries};
 use crate::sim::report::track_limit;
 use crate::sim::served::record_with_served_model;
 use crate::sim::summary::{
-    Condition, GridCell, OnlinePoint, OnlineSettle, PlacementAnalytic, PlacementInfo,
+    Condition, GridCell, GuardReport, OnlinePoint, OnlineSettle, PlacementAnalytic, PlacementInfo,
     SignSearchReport, TrackingSetup, TrackingSpeedup, TrackingTraces, TransferReport,
 };
 
@@ -250,19 +250,44 @@ struct Trained {
 }
 
 impl Trained {
-    /// A fresh copy: the same request with the fitted hyperparameters given, which trains the
-    /// same model again (the sparse GP's training is deterministic).
+    /// A fresh copy: the same request with the fitted hyperparameters and data-set noises
+    /// given, which trains the same model again (the sparse GP's training is deterministic).
     async fn copy(&self, client: &Client) -> Result<String> {
         let mut request = self.request.clone();
         request.hyperparameters = self.info.hyperparameters.clone();
         request.hyper_fit = None;
+        request.dataset_noise = self
+            .info
+            .training
+            .iter()
+            .enumerate()
+            .map(|(i, t)| match (i, t.noise_variance) {
+                (0, _) => proto::DatasetNoise::default(),
+                (_, Some(v)) if t.noise_mode != proto::NoiseMode::Shared as i32 => {
+                    proto::DatasetNoise {
+                        mode: proto::NoiseMode::Given as i32,
+                        value: Some(v),
+                    }
+                }
+                _ => proto::DatasetNoise {
+                    mode: proto::NoiseMode::Shared as i32,
+                    value: None,
+                },
+            })
+            .collect();
+        // The transfer guard's decision is made: a copy keeps what the model kept.
+        request.transfer_guard = None;
+        if self.info.training.iter().any(|t| t.rows_guarded > 0) {
+            request.dataset_ids.truncate(1);
+            request.dataset_noise.clear();
+        }
         request.name = format!("{} (copy)", self.info.name);
         Ok(client.train(request).await?.id)
     }
 }
 
-/// The training request of a model q → x, y, z on `datasets` ("plain": one noise variance for
-/// every row).
+/// The training request of a model q → x, y, z on `datasets`, each with the service's default
+/// noise (one fitted per data set).
 fn train_request(
     cfg: &ExperimentConfig,
     datasets: Vec<String>,
@@ -308,10 +333,15 @@ async fn transfer(
         latent_dim: KIN_LATENT_DIM,
         ..Default::default()
     };
-    request.sign_policy = match kind {
-        Transfer::Guarded => proto::SignPolicy::Unspecified as i32,
-        _ => proto::SignPolicy::Skewness as i32,
-    };
+    match kind {
+        // Signs from the data: the pattern whose transferred rows agree best with a model of
+        // the burn-in's own end-effector positions (model consistency).
+        Transfer::Guarded => {
+            request.sign_policy = proto::SignPolicy::Search as i32;
+            request.target_outputs = entries(&["ee"]);
+        }
+        _ => request.sign_policy = proto::SignPolicy::Skewness as i32,
+    }
     let fitted = client.fit(request).await?;
     let (_, stored) = client
         .transform(
@@ -457,19 +487,31 @@ fn transfer_report(
         .as_ref()
         .map_or(f64::NAN, |h| h.noise_variance);
     let moved = model.training.get(1);
+    let sign_search = fitted.sign_search.as_ref().map(|r| SignSearchReport {
+        criterion: r.criterion.clone(),
+        score: r.score,
+        runner_up_score: r.runner_up_score,
+        margin_relative: r.relative_margin,
+    });
     TransferReport {
         burn_in_s,
         transfer: kind.name().into(),
         alignment_id: fitted.id.clone(),
         sign_policy: policy,
         signs: fitted.signs.clone(),
-        sign_search: None::<SignSearchReport>,
+        sign_search,
         rows_fk_rmse_m: fk_rmse,
         rows,
         own_noise_variance: own,
-        transferred_noise_variance: own,
-        transferred_rows_kept: moved.map_or(0, |m| m.rows),
-        transferred_rows_filtered: 0,
+        transferred_noise_variance: moved.and_then(|m| m.noise_variance),
+        transferred_rows_kept: moved.map_or(0, |m| m.rows_kept),
+        transferred_rows_filtered: moved.map_or(0, |m| m.rows_filtered),
+        guard: model.transfer_guard.as_ref().map(|g| GuardReport {
+            folds: g.folds,
+            own_only_nmse: g.own_only_nmse,
+            with_transfer_nmse: g.with_transfer_nmse,
+            transfer_kept: g.transfer_kept,
+        }),
     }
 }
 
@@ -537,17 +579,33 @@ pub async fn tracking_speedup(
                     client,
                     train_request(cfg, vec![burn.clone()], &format!("burn-in {b} s")),
                 );
-                let plain = train(
-                    client,
-                    train_request(
+                let plain = train(client, {
+                    let mut r = train_request(
                         cfg,
                         vec![burn.clone(), moved[0].1.clone()],
                         &format!("burn-in {b} s + plain transfer"),
-                    ),
-                );
+                    );
+                    // The paper's transfer: the transferred rows weigh like the arm's own.
+                    r.dataset_noise = vec![
+                        proto::DatasetNoise::default(),
+                        proto::DatasetNoise {
+                            mode: proto::NoiseMode::Shared as i32,
+                            value: None,
+                        },
+                    ];
+                    r
+                });
+                // Guarded: the transferred rows get a noise of their own, fitted (the default).
                 let guarded = train(
                     client,
-                    guarded_train_request(cfg, vec![burn.clone(), moved[1].1.clone()], b),
+                    proto::TrainModelRequest {
+                        transfer_guard: Some(proto::TransferGuard::default()),
+                        ..train_request(
+                            cfg,
+                            vec![burn.clone(), moved[1].1.clone()],
+                            &format!("burn-in {b} s + guarded transfer"),
+                        )
+                    },
                 );
                 let (none, plain, guarded) = tokio::join!(none, plain, guarded);
                 Ok([none?, plain?, guarded?])
@@ -730,19 +788,6 @@ pub async fn tracking_speedup(
             conditions: paths,
         },
     })
-}
-
-/// The training request of guarded transfer: the burn-in plus the transferred rows.
-fn guarded_train_request(
-    cfg: &ExperimentConfig,
-    datasets: Vec<String>,
-    burn_in_s: f64,
-) -> proto::TrainModelRequest {
-    train_request(
-        cfg,
-        datasets,
-        &format!("burn-in {burn_in_s} s + guarded transfer"),
-    )
 }
 
 #[cfg(test)]

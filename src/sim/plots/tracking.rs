@@ -198,6 +198,9 @@ pub(super) fn transfer_map_plot(path: &Path, ts: &TrackingSpeedup) -> DrawResult
     root.present().map_err(err)
 }
 
+/// A curve's label, colour and points.
+type NamedLine<'a> = (&'a str, RGBColor, Vec<(f64, f64)>);
+
 /// Windowed tracking RMSE against seconds of online learning, one line per transfer, with the
 /// tracking limit and each curve's settling time.
 pub(super) fn online_curve_plot(path: &Path, ts: &TrackingSpeedup) -> DrawResult {
@@ -208,8 +211,7 @@ pub(super) fn online_curve_plot(path: &Path, ts: &TrackingSpeedup) -> DrawResult
             .map(|p| (p.t_s, p.rmse_m))
             .collect()
     };
-    let lines: Vec<(&str, RGBColor, Vec<(f64, f64)>)> =
-        TRANSFERS.iter().map(|&(n, c)| (n, c, line(n))).collect();
+    let lines: Vec<NamedLine> = TRANSFERS.iter().map(|&(n, c)| (n, c, line(n))).collect();
     let limit = ts.tracking_limit_m;
     let ys = lines
         .iter()

@@ -469,12 +469,23 @@ fn tracking_section(o: &mut String, ts: &TrackingSpeedup, rendered: &[Rendered])
                     format!(
                         "{} / {}",
                         num(t.own_noise_variance),
-                        num(t.transferred_noise_variance)
+                        t.transferred_noise_variance.map_or("—".into(), num)
                     ),
                     format!(
                         "{} / {}",
                         t.transferred_rows_kept, t.transferred_rows_filtered
                     ),
+                    t.guard
+                        .as_ref()
+                        .map(|g| {
+                            format!(
+                                "{} alone, {} with; {}",
+                                num(g.own_only_nmse),
+                                num(g.with_transfer_nmse),
+                                if g.transfer_kept { "kept" } else { "dropped" }
+                            )
+                        })
+                        .unwrap_or_else(|| "—".into()),
                 ]
             })
             .collect();
@@ -487,6 +498,7 @@ fn tracking_section(o: &mut String, ts: &TrackingSpeedup, rendered: &[Rendered])
                 "rows' error vs true kinematics (m)",
                 "noise own / transferred (std.)",
                 "rows kept / filtered",
+                "guard: held-out nMSE of the burn-in",
             ],
             &rows,
         ));
