@@ -1246,6 +1246,7 @@ async fn bad_noise_settings_and_filters_are_invalid_argument_naming_the_field() 
     let (x, y) = samples(40, 71);
     let a = upload_fk(&app, &x, &y).await;
     let b = upload_fk(&app, &x, &y).await;
+    let small = upload_fk(&app, &x[..24], &y[..24]).await;
     let mut models = app.models().await;
     let noise = |mode: proto::NoiseMode, value: Option<f64>| proto::DatasetNoise {
         mode: mode as i32,
@@ -1326,6 +1327,34 @@ async fn bad_noise_settings_and_filters_are_invalid_argument_naming_the_field() 
             },
             "filter_sigma: needs two or more data sets",
         ),
+        (
+            proto::TrainModelRequest {
+                transfer_guard: Some(proto::TransferGuard::default()),
+                ..fitted_request(vec![a.clone()], proto::ModelKind::Sogp)
+            },
+            "transfer_guard: needs two or more data sets",
+        ),
+        (
+            proto::TrainModelRequest {
+                transfer_guard: Some(proto::TransferGuard { folds: 1 }),
+                ..fitted(vec![])
+            },
+            "transfer_guard.folds: must be 2..=20 (0 means 5), got 1",
+        ),
+        (
+            proto::TrainModelRequest {
+                transfer_guard: Some(proto::TransferGuard { folds: 21 }),
+                ..fitted(vec![])
+            },
+            "transfer_guard.folds: must be 2..=20",
+        ),
+        (
+            proto::TrainModelRequest {
+                transfer_guard: Some(proto::TransferGuard { folds: 0 }),
+                ..fitted_request(vec![small.clone(), b.clone()], proto::ModelKind::Sogp)
+            },
+            "transfer_guard.folds: the first data set has 8 rows; 5 held-out blocks need at least 10",
+        ),
     ];
     for (req, expected) in cases {
         let err = models.train(req).await.unwrap_err();
@@ -1345,4 +1374,94 @@ async fn bad_noise_settings_and_filters_are_invalid_argument_naming_the_field() 
         .unwrap()
         .into_inner();
     assert_eq!(list.models.len(), 1);
+}
+
+/// Held-out nMSE of `folds` contiguous blocks of (x, y), each predicted by an exact GP with
+/// `kernel` trained on the other rows: the transfer guard's measure of the model without the
+/// other data sets, computed here with the core alone.
+fn blocked_cv_nmse(x: &[f64], y: &[f64], kernel: &SeArdParams, folds: usize) -> f64 {
+    let n = y.len() / 3;
+    let var: Vec<f64> = (0..3)
+        .map(|j| {
+            let col: Vec<f64> = y.iter().skip(j).step_by(3).copied().collect();
+            let mean = col.iter().sum::<f64>() / n as f64;
+            col.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64
+        })
+        .collect();
+    let mut sse = [0.0; 3];
+    for b in 0..folds {
+        let (lo, hi) = (b * n / folds, (b + 1) * n / folds);
+        let keep = |v: &[f64]| -> Vec<f64> { [&v[..lo * 3], &v[hi * 3..]].concat() };
+        let (tx, ty) = (keep(x), keep(y));
+        let model = ExactGpParams::new(kernel.clone())
+            .fit(&Dataset::new(&tx, 3, &ty, 3).unwrap())
+            .unwrap();
+        let p = model
+            .predict(&x[lo * 3..hi * 3], PredictOptions::default())
+            .unwrap();
+        for (m, t) in p.mean.chunks_exact(3).zip(y[lo * 3..hi * 3].chunks_exact(3)) {
+            for j in 0..3 {
+                sse[j] += (m[j] - t[j]).powi(2);
+            }
+        }
+    }
+    (0..3).map(|j| sse[j] / n as f64 / var[j]).sum::<f64>() / 3.0
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_transfer_guard_keeps_a_right_transfer_and_drops_a_wrong_one_for_the_own_model() {
+    let app = spawn_app().await;
+    // Few own rows; a right transfer (the arm's kinematics, more rows) and a wrong one (its
+    // first two joints swapped).
+    let (x0, y0) = samples(60, 81);
+    let y0 = noisy(y0, 82, 0.002);
+    let (x1, y1) = samples(400, 83);
+    let right_y = noisy(y1, 84, 0.002);
+    let wrong_y = noisy(swapped_fk(&x1), 85, 0.002);
+    let own = upload_fk(&app, &x0, &y0).await;
+    let right = upload_fk(&app, &x1, &right_y).await;
+    let wrong = upload_fk(&app, &x1, &wrong_y).await;
+    let mut models = app.models().await;
+    let guarded = |other: &str| proto::TrainModelRequest {
+        transfer_guard: Some(proto::TransferGuard { folds: 4 }),
+        ..fitted_request(vec![own.clone(), other.into()], proto::ModelKind::Exact)
+    };
+
+    let kept = models.train(guarded(&right)).await.unwrap().into_inner();
+    let g = kept.transfer_guard.clone().unwrap();
+    assert_eq!(g.folds, 4);
+    assert!(g.transfer_kept, "{g:?}");
+    assert!(g.with_transfer_nmse < 0.5 * g.own_only_nmse, "{g:?}");
+    let t = &kept.training;
+    assert_eq!((t[1].rows_kept, t[1].rows_guarded), (400, 0));
+    assert_eq!(kept.samples_seen, 460);
+
+    let dropped = models.train(guarded(&wrong)).await.unwrap().into_inner();
+    let g = dropped.transfer_guard.clone().unwrap();
+    assert!(!g.transfer_kept, "{g:?}");
+    assert!(g.with_transfer_nmse > g.own_only_nmse, "{g:?}");
+    let t = &dropped.training;
+    assert_eq!(
+        (t[1].rows, t[1].rows_kept, t[1].rows_filtered, t[1].rows_guarded),
+        (400, 0, 0, 400)
+    );
+    assert_eq!((t[1].noise_variance, t[1].train_nmse), (None, None));
+    assert_eq!(dropped.samples_seen, 60);
+
+    // The own-only measure is the core's blocked cross-validation with the own rows' kernel,
+    // and the dropped model is the model of the own rows alone, bit for bit.
+    let alone = models
+        .train(fitted_request(vec![own.clone()], proto::ModelKind::Exact))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(alone.hyperparameters, dropped.hyperparameters);
+    let kernel = kernel_of(alone.hyperparameters.as_ref().unwrap());
+    let reference = blocked_cv_nmse(&x0, &y0, &kernel, 4);
+    let rel = (g.own_only_nmse - reference).abs() / reference;
+    assert!(rel < 1e-9, "{} vs {reference}", g.own_only_nmse);
+    let (xq, _) = samples(25, 86);
+    let a = predict(&mut models, &dropped.id, &xq, false).await;
+    let b = predict(&mut models, &alone.id, &xq, false).await;
+    assert_eq!(values(&a.mean), values(&b.mean));
 }
