@@ -60,6 +60,7 @@ pub mod sim;
 pub mod store;
 pub mod tenant;
 pub mod transport;
+pub mod wire;
 pub mod work;
 
 /// Generated protobuf types and gRPC stubs for `mantra.v1`.

@@ -1399,7 +1399,11 @@ fn blocked_cv_nmse(x: &[f64], y: &[f64], kernel: &SeArdParams, folds: usize) -> 
         let p = model
             .predict(&x[lo * 3..hi * 3], PredictOptions::default())
             .unwrap();
-        for (m, t) in p.mean.chunks_exact(3).zip(y[lo * 3..hi * 3].chunks_exact(3)) {
+        for (m, t) in p
+            .mean
+            .chunks_exact(3)
+            .zip(y[lo * 3..hi * 3].chunks_exact(3))
+        {
             for j in 0..3 {
                 sse[j] += (m[j] - t[j]).powi(2);
             }
@@ -1442,7 +1446,12 @@ async fn the_transfer_guard_keeps_a_right_transfer_and_drops_a_wrong_one_for_the
     assert!(g.with_transfer_nmse > g.own_only_nmse, "{g:?}");
     let t = &dropped.training;
     assert_eq!(
-        (t[1].rows, t[1].rows_kept, t[1].rows_filtered, t[1].rows_guarded),
+        (
+            t[1].rows,
+            t[1].rows_kept,
+            t[1].rows_filtered,
+            t[1].rows_guarded
+        ),
         (400, 0, 0, 400)
     );
     assert_eq!((t[1].noise_variance, t[1].train_nmse), (None, None));

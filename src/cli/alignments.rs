@@ -8,10 +8,10 @@ use crate::codec::decode_f64s;
 use crate::names::Named;
 use crate::proto::{self, alignment_service_client::AlignmentServiceClient};
 use crate::server::MAX_MESSAGE_BYTES;
-use crate::service::convert::{
+use crate::transport::ClientChannel;
+use crate::wire::{
     method_from_proto, sign_policy_from_proto, sign_search_json, sweep_json, sweep_note,
 };
-use crate::transport::ClientChannel;
 use serde_json::{Value, json};
 use std::path::PathBuf;
 

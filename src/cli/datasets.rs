@@ -8,7 +8,7 @@ use crate::codec::{decode_f64s, encode_f64s};
 use crate::dataset::{ColumnSpec, Role};
 use crate::ingest::STORE_CHUNK_BYTES;
 use crate::proto::{self, upload_request::Kind};
-use crate::service::convert::column_to_proto;
+use crate::wire::column_to_proto;
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 use tokio::sync::mpsc;
@@ -117,7 +117,7 @@ pub fn info_json(info: &proto::DatasetInfo) -> Value {
         .columns
         .iter()
         .map(|c| {
-            let role = crate::service::convert::role_from_proto(c.role, "role")
+            let role = crate::wire::role_from_proto(c.role, "role")
                 .ok()
                 .flatten()
                 .unwrap_or(Role::Other);
@@ -219,7 +219,7 @@ async fn expand_role_aliases(
         .get(proto::GetDatasetRequest { id: id.to_owned() })
         .await?
         .into_inner();
-    let role_of = |c: &proto::Column| crate::service::convert::role_from_proto(c.role, "role");
+    let role_of = |c: &proto::Column| crate::wire::role_from_proto(c.role, "role");
     let mut out = Vec::new();
     for name in names {
         match Role::parse_alias(&name) {

@@ -10,9 +10,9 @@ use crate::proto::{
     upload_request::Kind,
 };
 use crate::robot::Recording;
-use crate::service::convert::column_to_proto;
 use crate::transport::ClientChannel;
 use crate::transport::MAX_MESSAGE_BYTES;
+use crate::wire::column_to_proto;
 use std::fmt;
 use tonic::Status;
 
