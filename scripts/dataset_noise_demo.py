@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Writes the CSV files of docs/notes/dataset-noise.md's examples (plain Python, seeded).
+"""Writes the CSV files of docs/dataset-noise.md's examples (plain Python, seeded).
 
     python3 scripts/dataset_noise_demo.py OUT_DIR       # own.csv wrong.csv right.csv test.csv
     python3 scripts/dataset_noise_demo.py --rmse PRED.csv TEST.csv

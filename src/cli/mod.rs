@@ -71,7 +71,7 @@ pub enum ModelAction {
     /// one or more data sets. Prints id, kind, basis_vectors, hyperparameters
     /// {length_scales, signal_variance, noise_variance} (in the model's standardized units),
     /// train_nmse (MSE / variance on the training rows, averaged over outputs) and, per data
-    /// set, the noise variance its rows had and the rows kept (see docs/notes/dataset-noise.md).
+    /// set, the noise variance its rows had and the rows kept (see docs/dataset-noise.md).
     Train {
         /// Data set ids, comma-separated; the columns are resolved on the first and found by
         /// name in the others.

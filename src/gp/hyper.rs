@@ -40,7 +40,7 @@
 //!   σ²_g = σ²_0 a wrong transfer that outnumbers the own rows ended in the local optimum of
 //!   one large common noise (δ_g = 0, both data sets half explained) during development.
 //!   Which optimum the likelihood prefers depends on the balance of the fit's rows (the
-//!   stratified subsample above): see docs/notes/dataset-noise.md.
+//!   stratified subsample above): see docs/dataset-noise.md.
 //!
 //! * Screening (issue 12): when the subset has more than 2 × `screen_rows` rows, the restarts
 //!   run on a seeded `screen_rows`-row subsample of it (in parallel, one thread per core),

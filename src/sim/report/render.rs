@@ -176,7 +176,7 @@ pub(super) fn report_markdown(summary: &Summary, rendered: &[Rendered]) -> Strin
          A reproduction of the experiments of Bócsi, Csató and Peters, *Alignment-based \
          Transfer Learning for Robot Models* (2013), Section III, run by `mantra demo` \
          through the mantra service on simulated arms: a Barrett WAM (7 DoF, 500 Hz) and a \
-         Master-arm stand-in (8 DoF, 480 Hz; its geometry is documented in the README because \
+         Master-arm stand-in (8 DoF, 480 Hz; its geometry is documented in docs/user-guide.md, The simulator, because \
          the Sarcos Master's is not public). Every verdict below follows from the numbers by \
          the threshold written beside it.\n\n",
     );
