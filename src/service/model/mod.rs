@@ -228,7 +228,7 @@ impl ModelService {
                 })
                 .collect(),
             filter_sigma: plan.filter_sigma,
-            transfer_guard: trained.guard.clone(),
+            transfer_guard: trained.guard,
             train_nmse: Some(trained.train_nmse),
             version: 0,
             created_at: now.clone(),

@@ -191,7 +191,7 @@ pub(super) fn train_blocking(
         }
         _ => (None, fit_from),
     };
-    let guard_report = guard.as_ref().map(|g| g.report.clone());
+    let guard_report = guard.as_ref().map(|g| g.report);
     let dropped = guard_report.as_ref().is_some_and(|r| !r.transfer_kept);
     // When the guard drops the other data sets, the model is the first data set's alone, with
     // its own hyperparameters.

@@ -225,8 +225,9 @@ pub(super) fn report_markdown(summary: &Summary, rendered: &[Rendered]) -> Strin
              bounding box), period {} s, {} s tracked, with learning stopped or continued. \
              *Plain* transfer is the paper's (skewness signs, the transferred rows weighted like \
              the arm's own); *guarded* transfer chooses the signs from the data (consistency \
-             with a model of the burn-in) and gives the transferred rows a noise of their own, \
-             fitted by the marginal likelihood. The burn-in-only model's own error on the \
+             with a model of the burn-in), gives the transferred rows a noise of their own, \
+             fitted by the marginal likelihood, and keeps them only if they help predict the \
+             burn-in's own rows held out in blocks (the transfer guard). The burn-in-only model's own error on the \
              eight's postures is {} m. A transfer map repeats every condition over burn-in \
              lengths and eights of other sizes, and an online curve follows learning while \
              tracking.",
@@ -378,8 +379,10 @@ pub(super) fn report_markdown(summary: &Summary, rendered: &[Rendered]) -> Strin
             .map(|(k, v)| vec![format!("`{k}`"), num(*v)])
             .collect();
         o.push_str(&md_table(&["stage", "seconds"], &rows));
-        let total: f64 = summary.timings_s.values().sum();
-        let _ = writeln!(o, "\nTotal: {} s.", num(total));
+        // Stages nest (a run's total contains its experiments), so the sum would count twice.
+        if let Some(total) = summary.timings_s.get("total") {
+            let _ = writeln!(o, "\nTotal (wall clock): {} s.", num(*total));
+        }
     }
     o
 }

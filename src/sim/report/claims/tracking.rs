@@ -272,13 +272,21 @@ pub(super) fn claim_guarded_never_worse(ts: &TrackingSpeedup) -> Claim {
         .max_by(|a, b| (a.1 / a.2).total_cmp(&(b.1 / b.2)))
         .map(|(name, g, n)| format!("{name}: {} m against {} m", num(*g), num(*n)))
         .unwrap_or_default();
+    let guards: Vec<bool> = ts
+        .transfers
+        .iter()
+        .filter_map(|t| t.guard.as_ref().map(|g| g.transfer_kept))
+        .collect();
     let ours = format!(
         "{} of {} comparisons within the bound; guarded at least {}× better than none in {}; \
-         the largest ratio guarded / none: {worst}",
+         the largest ratio guarded / none: {worst}; the transfer guard kept the transferred \
+         rows at {} of {} burn-in lengths",
         pairs.len() - worse.len(),
         pairs.len(),
         th::HELP_FACTOR,
-        better
+        better,
+        guards.iter().filter(|k| **k).count(),
+        guards.len()
     );
     let verdict = if worse.is_empty() {
         Verdict::Agrees
