@@ -1432,7 +1432,7 @@ async fn the_transfer_guard_keeps_a_right_transfer_and_drops_a_wrong_one_for_the
     };
 
     let kept = models.train(guarded(&right)).await.unwrap().into_inner();
-    let g = kept.transfer_guard.clone().unwrap();
+    let g = kept.transfer_guard.unwrap();
     assert_eq!(g.folds, 4);
     assert!(g.transfer_kept, "{g:?}");
     assert!(g.with_transfer_nmse < 0.5 * g.own_only_nmse, "{g:?}");
@@ -1441,7 +1441,7 @@ async fn the_transfer_guard_keeps_a_right_transfer_and_drops_a_wrong_one_for_the
     assert_eq!(kept.samples_seen, 460);
 
     let dropped = models.train(guarded(&wrong)).await.unwrap().into_inner();
-    let g = dropped.transfer_guard.clone().unwrap();
+    let g = dropped.transfer_guard.unwrap();
     assert!(!g.transfer_kept, "{g:?}");
     assert!(g.with_transfer_nmse > g.own_only_nmse, "{g:?}");
     let t = &dropped.training;
