@@ -1473,4 +1473,30 @@ async fn the_transfer_guard_keeps_a_right_transfer_and_drops_a_wrong_one_for_the
     let a = predict(&mut models, &dropped.id, &xq, false).await;
     let b = predict(&mut models, &alone.id, &xq, false).await;
     assert_eq!(values(&a.mean), values(&b.mean));
+
+    // The sparse GP, with fitted and with given hyperparameters (the others then share the
+    // kernel's noise): the same decisions.
+    for given in [false, true] {
+        let sparse = |other: &str| {
+            let mut req = guarded(other);
+            req.kind = proto::ModelKind::Sogp as i32;
+            if given {
+                req.hyperparameters = Some(hyper());
+                req.hyper_fit = None;
+            }
+            req
+        };
+        let kept = models.train(sparse(&right)).await.unwrap().into_inner();
+        let dropped = models.train(sparse(&wrong)).await.unwrap().into_inner();
+        let (k, d) = (
+            kept.transfer_guard.unwrap(),
+            dropped.transfer_guard.unwrap(),
+        );
+        assert!(
+            k.transfer_kept && !d.transfer_kept,
+            "given {given}: {k:?} {d:?}"
+        );
+        assert_eq!(dropped.training[1].rows_guarded, 400);
+        assert_eq!(dropped.hyper_fit.is_some(), !given);
+    }
 }

@@ -157,8 +157,13 @@ fn print_info(opts: &ClientOpts, m: &proto::ModelInfo) {
             Some(v) => format!("noise {v:.4e} ({})", noise_mode_name(t.noise_mode)),
             None => format!("no noise ({}, no row kept)", noise_mode_name(t.noise_mode)),
         };
-        let kept = if t.rows_guarded > 0 {
-            format!("all {} rows dropped by the guard", t.rows)
+        let kept = if t.rows_guarded > 0 && t.rows_filtered > 0 {
+            format!(
+                "{} rows filtered, the other {} dropped by the guard",
+                t.rows_filtered, t.rows_guarded
+            )
+        } else if t.rows_guarded > 0 {
+            format!("all {} rows dropped by the guard", t.rows_guarded)
         } else if t.rows_kept == 0 && t.rows > 0 {
             format!("all {} rows filtered, none kept", t.rows)
         } else if t.rows_filtered > 0 {

@@ -147,6 +147,20 @@ impl ModelService {
         if total == 0 {
             return Err(Error::invalid("dataset_ids", "the data sets hold no rows"));
         }
+        if let (Some(folds), Some(first)) = (plan.guard_folds, sets.records.first()) {
+            // The residual filter never drops the first data set's rows, so its stored count
+            // is what the guard's blocks divide.
+            if first.rows < 2 * folds as u64 {
+                return Err(Error::invalid(
+                    "transfer_guard.folds",
+                    format!(
+                        "the first data set has {} rows; {folds} held-out blocks need at least {}",
+                        first.rows,
+                        2 * folds
+                    ),
+                ));
+            }
+        }
         if plan.kind == ModelKind::Exact && total > u64::from(plan.max_rows) {
             return Err(Error::invalid(
                 "max_rows",

@@ -365,8 +365,10 @@ struct GuardOutcome {
 /// set noises). Both predict block b; the held-out nMSE is Σ_b Σ_rows (y − m)² over the
 /// first data set's rows, divided by each output's variance over those rows and averaged
 /// over outputs. The others are kept when nMSE_B ≤ nMSE_A. The kernels are fitted once on
-/// all rows, not per fold (a fit per fold would cost folds × the fit); both candidates get
-/// the same advantage from that.
+/// all rows, not per fold (a fit per fold would cost folds × the fit). That favours A a
+/// little more than B: A's kernel saw each held-out block among the own rows alone, B's among
+/// a subsample shared with the other data sets. The guard leans toward dropping, the safe
+/// side for a guard against negative transfer.
 #[allow(clippy::too_many_arguments)]
 fn run_guard(
     plan: &TrainPlan,
@@ -469,12 +471,27 @@ fn run_guard(
             / n_out as f64
     };
     let (own_only_nmse, with_transfer_nmse) = (nmse(&sse_own), nmse(&sse_with));
+    // A model that predicts non-finite values loses; both doing so is a breakdown of the core
+    // (bad input is refused before training), not a decision.
+    let transfer_kept = match (own_only_nmse.is_finite(), with_transfer_nmse.is_finite()) {
+        (true, true) => with_transfer_nmse <= own_only_nmse,
+        (false, true) => true,
+        (true, false) => false,
+        (false, false) => {
+            return Err(Error::Internal(
+                "the transfer guard's held-out predictions are non-finite with and without the \
+                 other data sets"
+                    .into(),
+            )
+            .into());
+        }
+    };
     Ok(GuardOutcome {
         report: proto::TransferGuardReport {
             folds: folds as u32,
             own_only_nmse,
             with_transfer_nmse,
-            transfer_kept: with_transfer_nmse <= own_only_nmse,
+            transfer_kept,
         },
         own_kernel,
         own_fit,
