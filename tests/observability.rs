@@ -193,8 +193,9 @@ async fn metrics_count_each_rpc_by_method_and_code_and_read_the_gauges_from_the_
     assert!(value(&queued, &requests(JOB_GET, "OK")) >= 1.0);
 
     // Cancelled: the queued two at once (no attempt, so no duration), the running one by its
-    // worker, which times the attempt.
-    for id in &ids {
+    // worker, which times the attempt. The queued ones first: cancelled after the running one,
+    // one of them could start on the freed worker and be timed too.
+    for id in ids.iter().rev() {
         jobs.cancel(proto::CancelJobRequest { id: id.clone() })
             .await
             .unwrap();
