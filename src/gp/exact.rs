@@ -224,9 +224,7 @@ pub fn log_marginal_likelihood(
 ) -> Result<(f64, Vec<f64>, f64), GpError> {
     let n = z.len() / d.max(1);
     let noise = NoiseGroups::single(n, kernel.noise_var);
-    let f = LmlFactor::new(kernel, &noise, z, ys, d, m, policy)?;
-    let g = if want_grad { f.gradient(z) } else { Vec::new() };
-    Ok((f.lml, g, f.jitter))
+    log_marginal_likelihood_grouped(kernel, &noise, z, ys, d, m, policy, want_grad)
 }
 
 /// [`log_marginal_likelihood`] with a noise variance per row group (`noise`, group 0's the

@@ -106,7 +106,7 @@ pub(super) fn train_blocking(
         }
         None => READ_SHARE,
     };
-    let kept: Vec<usize> = counts.iter().zip(&filtered).map(|(c, f)| c - f).collect();
+    let mut kept: Vec<usize> = counts.iter().zip(&filtered).map(|(c, f)| c - f).collect();
     let row_groups = NoiseGroups::from_counts(&kept, Vec::new()).row_groups;
     // A data set left without rows carries no noise: shared, so the core sees no parameter
     // without data.
@@ -131,7 +131,7 @@ pub(super) fn train_blocking(
         HYPER_UNTIL
     };
     let given_kernel = given.clone();
-    let (kernel, noise_vars, hyper_fit, hyper_rows) = match given {
+    let (mut kernel, mut noise_vars, mut hyper_fit, mut hyper_rows) = match given {
         Some(k) => {
             let vars = modes
                 .iter()
@@ -168,7 +168,7 @@ pub(super) fn train_blocking(
             )
         }
     };
-    let noise = noise_groups(&kept, &noise_vars, kernel.noise_var);
+    let mut noise = noise_groups(&kept, &noise_vars, kernel.noise_var);
     let others = kept[1..].iter().sum::<usize>();
     let (guard, guard_until) = match plan.guard_folds {
         Some(folds) if others > 0 => {
@@ -181,63 +181,31 @@ pub(super) fn train_blocking(
                 (n_in, n_out),
                 &kept,
                 (kernel.clone(), &noise_vars),
+                &named,
                 &work.part(fit_from, until),
-            )
-            .map_err(|e| match e {
-                GuardError::Gp(e) => named(e),
-                GuardError::Service(e) => e,
-            })?;
+            )?;
             (Some(outcome), until)
         }
         _ => (None, fit_from),
     };
     let guard_report = guard.as_ref().map(|g| g.report);
-    let dropped = guard_report.as_ref().is_some_and(|r| !r.transfer_kept);
     // When the guard drops the other data sets, the model is the first data set's alone, with
     // its own hyperparameters.
-    let (x, y, kernel, noise, noise_vars, hyper_fit, hyper_rows, kept, guarded) = match guard {
-        Some(GuardOutcome {
-            own_kernel,
-            own_fit,
-            ..
-        }) if dropped => {
-            let own = kept[0];
-            let guarded: Vec<usize> = kept
-                .iter()
-                .enumerate()
-                .map(|(i, &k)| if i == 0 { 0 } else { k })
-                .collect();
-            let mut kept_now = vec![0; kept.len()];
-            kept_now[0] = own;
-            let mut vars = noise_vars.clone();
-            vars[0] = own_kernel.noise_var;
-            let rows_used = own_fit.as_ref().map_or(0, |r| r.rows_used as usize);
-            let mut hyper_rows = vec![0; kept.len()];
-            hyper_rows[0] = rows_used;
-            (
-                x[..own * n_in].to_vec(),
-                y[..own * n_out].to_vec(),
-                own_kernel.clone(),
-                NoiseGroups::single(own, own_kernel.noise_var),
-                vars,
-                own_fit,
-                hyper_rows,
-                kept_now,
-                guarded,
-            )
+    let mut guarded = vec![0; counts.len()];
+    if let Some(g) = guard.filter(|g| !g.report.transfer_kept) {
+        let own = kept[0];
+        x.truncate(own * n_in);
+        y.truncate(own * n_out);
+        for i in 1..kept.len() {
+            guarded[i] = std::mem::take(&mut kept[i]);
+            hyper_rows[i] = 0;
         }
-        _ => (
-            x,
-            y,
-            kernel,
-            noise,
-            noise_vars,
-            hyper_fit,
-            hyper_rows,
-            kept,
-            vec![0; counts.len()],
-        ),
-    };
+        hyper_rows[0] = g.own_fit.as_ref().map_or(0, |r| r.rows_used as usize);
+        noise_vars[0] = g.own_kernel.noise_var;
+        noise = NoiseGroups::single(own, g.own_kernel.noise_var);
+        hyper_fit = g.own_fit;
+        kernel = g.own_kernel;
+    }
     let data = Dataset::new(&x, n_in, &y, n_out).map_err(named)?;
     let row_groups = NoiseGroups::from_counts(&kept, Vec::new()).row_groups;
     let model = fit_model(
@@ -330,23 +298,6 @@ fn fit_model(
     })
 }
 
-enum GuardError {
-    Gp(GpError),
-    Service(Error),
-}
-
-impl From<GpError> for GuardError {
-    fn from(e: GpError) -> Self {
-        GuardError::Gp(e)
-    }
-}
-
-impl From<Error> for GuardError {
-    fn from(e: Error) -> Self {
-        GuardError::Service(e)
-    }
-}
-
 /// What the transfer guard decided, with the first data set's own hyperparameters (and their
 /// fit's report, when fitted) for the model without the others.
 struct GuardOutcome {
@@ -378,27 +329,21 @@ fn run_guard(
     (n_in, n_out): (usize, usize),
     kept: &[usize],
     with: (SeArdParams, &[f64]),
+    named: &dyn Fn(GpError) -> Error,
     work: &Work,
-) -> Result<GuardOutcome, GuardError> {
+) -> Result<GuardOutcome, Error> {
     let own = kept[0];
-    if own < 2 * folds {
-        return Err(Error::invalid(
-            "transfer_guard.folds",
-            format!(
-                "the first data set has {own} rows; {folds} held-out blocks need at least {}",
-                2 * folds
-            ),
-        )
-        .into());
-    }
+    // Train's preparation refused fewer rows (the filter never drops the first data set's).
+    debug_assert!(own >= 2 * folds, "{own} rows for {folds} blocks");
     let (own_x, own_y) = (&x[..own * n_in], &y[..own * n_out]);
     let (own_kernel, own_fit) = match given {
         Some(k) => (k, None),
         None => {
             let t = Instant::now();
-            let own_data = Dataset::new(own_x, n_in, own_y, n_out)?;
+            let own_data = Dataset::new(own_x, n_in, own_y, n_out).map_err(named)?;
             let fit =
-                gp::fit_hyperparameters_with(&plan.hyper_fit, &own_data, &work.part(0.0, 0.2))?;
+                gp::fit_hyperparameters_with(&plan.hyper_fit, &own_data, &work.part(0.0, 0.2))
+                    .map_err(named)?;
             let report = proto::HyperFitReport {
                 log_marginal_likelihood: fit.log_marginal_likelihood,
                 rows_used: fit.rows_used as u64,
@@ -421,7 +366,7 @@ fn run_guard(
     let (mut sse_own, mut sse_with) = (vec![0.0; n_out], vec![0.0; n_out]);
     for b in 0..folds {
         if work.is_cancelled() {
-            return Err(Error::Cancelled.into());
+            return Err(Error::Cancelled);
         }
         let (lo, hi) = (b * own / folds, (b + 1) * own / folds);
         let held_x = &own_x[lo * n_in..hi * n_in];
@@ -439,10 +384,11 @@ fn run_guard(
         let a = fit_model(
             plan,
             own_kernel.clone(),
-            &Dataset::new(&fx, n_in, &fy, n_out)?,
+            &Dataset::new(&fx, n_in, &fy, n_out).map_err(named)?,
             &NoiseGroups::single(rest, own_kernel.noise_var),
             &part(0),
-        )?;
+        )
+        .map_err(named)?;
         fx.extend_from_slice(&x[own * n_in..]);
         fy.extend_from_slice(&y[own * n_out..]);
         let mut counts = kept.to_vec();
@@ -450,10 +396,11 @@ fn run_guard(
         let with_model = fit_model(
             plan,
             with_kernel.clone(),
-            &Dataset::new(&fx, n_in, &fy, n_out)?,
+            &Dataset::new(&fx, n_in, &fy, n_out).map_err(named)?,
             &noise_groups(&counts, with_vars, with_kernel.noise_var),
             &part(1),
-        )?;
+        )
+        .map_err(named)?;
         for (model, sse) in [(&a, &mut sse_own), (&with_model, &mut sse_with)] {
             let p = predict_blocks(model, held_x, PredictOptions::default())?;
             for (m, t) in p.mean.chunks_exact(n_out).zip(held_y.chunks_exact(n_out)) {
@@ -482,8 +429,7 @@ fn run_guard(
                 "the transfer guard's held-out predictions are non-finite with and without the \
                  other data sets"
                     .into(),
-            )
-            .into());
+            ));
         }
     };
     Ok(GuardOutcome {
