@@ -66,6 +66,7 @@ impl Named for Method {
         Method::Bounded,
         Method::Sparse,
         Method::RoughBounded,
+        Method::Lpa,
     ];
     fn name(self) -> &'static str {
         Method::name(self)

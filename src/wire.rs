@@ -117,6 +117,7 @@ impl From<Method> for proto::AlignmentMethod {
             Method::Bounded => proto::AlignmentMethod::Bounded,
             Method::Sparse => proto::AlignmentMethod::Sparse,
             Method::RoughBounded => proto::AlignmentMethod::RoughBounded,
+            Method::Lpa => proto::AlignmentMethod::Lpa,
         }
     }
 }
@@ -130,6 +131,7 @@ pub fn method_from_proto(raw: i32) -> Option<Method> {
         proto::AlignmentMethod::Bounded => Some(Method::Bounded),
         proto::AlignmentMethod::Sparse => Some(Method::Sparse),
         proto::AlignmentMethod::RoughBounded => Some(Method::RoughBounded),
+        proto::AlignmentMethod::Lpa => Some(Method::Lpa),
     }
 }
 

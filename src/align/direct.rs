@@ -173,6 +173,7 @@ pub fn fit_direct_from_moments(
         condition_source: condition_number(&lam_s),
         condition_target: condition_number(&lam_t),
         train_mse: None,
+        local: None,
     };
     let m = model.forward_matrix();
     model.train_mse = Some(residual_mse_from_moments(joint, &model, &m));

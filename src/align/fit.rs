@@ -3,7 +3,8 @@
 //! constrained fit, resolving `J = auto` by the method's rule first.
 //!
 //! The `auto` rules (the policy lives here, not in the service):
-//! * paired methods (`direct`, `bounded`, `sparse`): the held-out sweep's suggestion
+//! * paired methods (`direct`, `bounded`, `sparse`, `lpa`): the held-out sweep's suggestion
+//!   of the direct fit
 //!   ([`super::sweep`], whose module docs state the rule);
 //! * unpaired methods (`rough`, `rough-bounded`): there is no held-out error without pairs, so
 //!   [`rough_auto_j`] with [`ROUGH_AUTO_VARIANCE`]: the smallest `J ≤ min(rank_s, rank_t)`
@@ -15,6 +16,7 @@ use super::constrained::{
 use super::data::{PairedSource, RowSource};
 use super::direct::{DirectParams, fit_direct};
 use super::error::{AlignError, Result, Side};
+use super::lpa::{LpaOptions, fit_lpa};
 use super::model::{AlignmentModel, Method, SignPolicy};
 use super::pca::{PcaModel, PcaParams};
 use super::rough::{ROUGH_AUTO_VARIANCE, RoughParams, fit_rough_with_pcas, rough_auto_j};
@@ -47,6 +49,8 @@ pub struct FitSpec {
     /// Bounds and L1 weight of the constrained methods (empty for direct and rough).
     pub constraints: ConstraintParams,
     pub pca: PcaParams,
+    /// Settings of [`Method::Lpa`].
+    pub lpa: LpaOptions,
     /// Progress and cancellation of the long parts: the sweep of `J = auto` (direct) and the
     /// constrained solve, which gets this handle in place of `constraints.work`.
     pub work: Work,
@@ -65,6 +69,7 @@ impl FitSpec {
             pairs: Vec::new(),
             constraints: ConstraintParams::bounds(Vec::new()),
             pca: PcaParams::default(),
+            lpa: LpaOptions::default(),
             work: Work::none(),
         }
     }
@@ -131,7 +136,7 @@ pub fn fit(data: FitData<'_>, spec: &FitSpec) -> Result<Fitted> {
                 pca: spec.pca,
                 ..SweepParams::default()
             };
-            let sweep_work = if spec.method.is_constrained() {
+            let sweep_work = if spec.method.is_constrained() || spec.method == Method::Lpa {
                 spec.work.part(0.0, 0.3)
             } else {
                 spec.work.clone()
@@ -148,6 +153,15 @@ pub fn fit(data: FitData<'_>, spec: &FitSpec) -> Result<Fitted> {
         ridge: spec.ridge,
         pca: spec.pca,
     };
+    if spec.method == Method::Lpa {
+        let params = spec.lpa.params(j, spec.ridge, spec.pca);
+        let work = spec.work.part(if auto { 0.3 } else { 0.0 }, 1.0);
+        return Ok(Fitted {
+            model: fit_lpa(data.paired, &params, &work)?,
+            auto,
+            report: None,
+        });
+    }
     if spec.method == Method::Direct {
         return Ok(Fitted {
             model: fit_direct(data.paired, &params)?,

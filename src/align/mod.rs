@@ -8,6 +8,7 @@
 //! * [`sign_search`]: the `search` sign policy, the best of the `2^J` sign patterns by energy
 //!   distance or by consistency with a GP of the target's rows.
 //! * [`model`]: the plain-data [`AlignmentModel`] and the chunked [`Transformer`].
+//! * [`lpa`]: Local Procrustes Analysis, local direct fits blended by a Gaussian mixture.
 //! * [`mod@fit`]: the one entry point over every method, with `J = auto` resolved by its rule.
 //! * [`constrained`]: bounded, sparse and rough-bounded alignments as QPs solved with clarabel.
 //! * [`sweep`]: held-out MSE over `J` with contiguous blocks, and the `auto` rule.
@@ -21,6 +22,7 @@ pub mod data;
 pub mod direct;
 pub mod error;
 pub mod fit;
+pub mod lpa;
 pub mod model;
 pub mod pca;
 pub mod resample;
@@ -34,6 +36,8 @@ mod constrained_tests;
 #[cfg(test)]
 mod hardening_tests;
 #[cfg(test)]
+mod lpa_tests;
+#[cfg(test)]
 mod sign_search_tests;
 #[cfg(test)]
 mod tests;
@@ -46,6 +50,7 @@ pub use data::{FnPairedSource, FnSource, PairedSlices, PairedSource, RowSource, 
 pub use direct::{DirectParams, fit_direct, fit_direct_from_moments, joint_moments};
 pub use error::{AlignError, Result, Side};
 pub use fit::{FitData, FitSpec, Fitted, LatentDim, fit};
+pub use lpa::{Clusters, LocalMaps, LpaOptions, LpaParams, LpaReport, Mixture, fit_lpa};
 pub use model::{AlignmentModel, InverseKind, Method, SignPolicy, Transformer};
 pub use pca::{PcaModel, PcaParams};
 pub use resample::{

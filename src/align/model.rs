@@ -14,9 +14,10 @@ use faer::Mat;
 
 use super::data::RowSource;
 use super::error::{AlignError, Result, Side};
+use super::lpa::{Blend, LocalMaps};
 use super::pca::{PcaModel, check_chunk_shape};
 use super::sign_search::SignSearch;
-use crate::linalg::{CentredMap, Matrix, Moments};
+use crate::linalg::{CentredMap, ChunkError, Matrix, Moments};
 
 /// How `A` was obtained.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -33,6 +34,9 @@ pub enum Method {
     /// Unpaired: the `A` closest to the rough solution whose transferred source rows respect
     /// the bounds.
     RoughBounded,
+    /// Paired rows: local direct fits blended by a Gaussian mixture (Local Procrustes
+    /// Analysis, see [`super::lpa`]); the model's own `A` is the global direct fit's.
+    Lpa,
 }
 
 impl Method {
@@ -44,12 +48,16 @@ impl Method {
             Method::Bounded => "bounded",
             Method::Sparse => "sparse",
             Method::RoughBounded => "rough-bounded",
+            Method::Lpa => "lpa",
         }
     }
 
     /// Whether the method solves a constrained program (bounded, sparse, rough-bounded).
     pub fn is_constrained(self) -> bool {
-        !matches!(self, Method::Direct | Method::Rough)
+        matches!(
+            self,
+            Method::Bounded | Method::Sparse | Method::RoughBounded
+        )
     }
 
     /// Whether the method fits unpaired data with a sign policy (rough and rough-bounded).
@@ -148,6 +156,8 @@ pub struct AlignmentModel {
     /// target columns of `(z_t − M z_s)²`). Direct: over all training pairs, exact from the
     /// moments. Rough with `Pairs`: over the given pairs only. Otherwise `None` (no pairing).
     pub train_mse: Option<f64>,
+    /// LPA only: the mixtures and local fits that replace the global map in transfer.
+    pub local: Option<Box<LocalMaps>>,
 }
 
 impl AlignmentModel {
@@ -194,6 +204,20 @@ impl AlignmentModel {
                 reason: "ridge must be finite and non-negative".into(),
             });
         }
+        match (&self.local, self.method) {
+            (Some(local), Method::Lpa) => local.validate(self)?,
+            (None, Method::Lpa) => {
+                return Err(AlignError::InvalidModel {
+                    reason: "an lpa alignment needs its local maps".into(),
+                });
+            }
+            (Some(_), _) => {
+                return Err(AlignError::InvalidModel {
+                    reason: "only an lpa alignment has local maps".into(),
+                });
+            }
+            (None, _) => {}
+        }
         Ok(())
     }
 
@@ -207,12 +231,29 @@ impl AlignmentModel {
         self.source.basis(self.j) * self.a_inverse.to_faer() * self.target.basis(self.j).transpose()
     }
 
-    /// A chunk transformer with the data-space maps precomputed.
+    /// A chunk transformer with the data-space maps precomputed. For LPA the maps are the
+    /// blends of the local fits (forward: the mixture in the source latents; inverse: the local
+    /// reverse regressions blended in the target latents); a stored LPA model whose mixtures
+    /// cannot be prepared was refused by [`Self::validate`], so this falls back to nothing.
     pub fn transformer(&self) -> Transformer<'_> {
+        let linear = |inverse: bool| {
+            let m = if inverse {
+                data_space_map(&self.target, &self.inverse_matrix(), &self.source)
+            } else {
+                data_space_map(&self.source, &self.forward_matrix(), &self.target)
+            };
+            RowMap::Linear(m)
+        };
+        let make = |inverse: bool| match &self.local {
+            Some(_) => Blend::new(self, inverse)
+                .map(|b| RowMap::Blend(Box::new(b)))
+                .unwrap_or_else(|_| linear(inverse)),
+            None => linear(inverse),
+        };
         Transformer {
             model: self,
-            forward: data_space_map(&self.source, &self.forward_matrix(), &self.target),
-            inverse: data_space_map(&self.target, &self.inverse_matrix(), &self.source),
+            forward: make(false),
+            inverse: make(true),
         }
     }
 }
@@ -226,17 +267,64 @@ fn data_space_map(from: &PcaModel, m: &Mat<f64>, to: &PcaModel) -> CentredMap {
     CentredMap::new(from.mean.clone(), w, to.mean.clone())
 }
 
+/// A row map: one affine map, or the blend of an LPA's local maps.
+#[derive(Debug)]
+enum RowMap {
+    Linear(CentredMap),
+    Blend(Box<Blend>),
+}
+
+impl RowMap {
+    fn cols_in(&self) -> usize {
+        match self {
+            RowMap::Linear(m) => m.cols_in(),
+            RowMap::Blend(b) => b.cols_in(),
+        }
+    }
+
+    fn apply_to(&self, x: &[f64], out: &mut Vec<f64>) -> std::result::Result<(), ChunkError> {
+        match self {
+            RowMap::Linear(m) => m.apply_to(x, out),
+            RowMap::Blend(b) => b.apply_to(x, out),
+        }
+    }
+
+    fn apply(&self, x: &[f64]) -> std::result::Result<Vec<f64>, ChunkError> {
+        let mut out = Vec::new();
+        self.apply_to(x, &mut out)?;
+        Ok(out)
+    }
+
+    fn linear(&self) -> &CentredMap {
+        match self {
+            RowMap::Linear(m) => m,
+            RowMap::Blend(_) => unreachable!("linear() is only called on linear models"),
+        }
+    }
+}
+
 /// Chunk-by-chunk transfer with a fitted model.
 #[derive(Debug)]
 pub struct Transformer<'a> {
     model: &'a AlignmentModel,
     /// Source rows → target rows, standardization folded in (`linalg::rowmap`).
-    forward: CentredMap,
+    forward: RowMap,
     /// Target rows → source rows.
-    inverse: CentredMap,
+    inverse: RowMap,
 }
 
 impl Transformer<'_> {
+    /// The affine source → target map of a linear model (panics for LPA; used to build
+    /// LPA's blend from its linear local fits).
+    pub(crate) fn forward_map(&self) -> &CentredMap {
+        self.forward.linear()
+    }
+
+    /// The affine target → source map of a linear model.
+    pub(crate) fn inverse_map(&self) -> &CentredMap {
+        self.inverse.linear()
+    }
+
     /// Source rows → transferred target rows (`m × D_s` in, `m × D_t` out, row-major).
     pub fn transfer_chunk(&self, source_chunk: &[f64]) -> Result<Vec<f64>> {
         check_chunk_shape(source_chunk, self.forward.cols_in(), Side::Source)?;
@@ -315,7 +403,7 @@ impl Transformer<'_> {
 /// Maps every chunk of `input` (whose side is `side`, `dim` columns) with `map` into a vector
 /// handed to `sink`, which gives back the vector for the next chunk.
 fn stream_map(
-    map: &CentredMap,
+    map: &RowMap,
     side: Side,
     dim: usize,
     input: &dyn RowSource,

@@ -236,6 +236,7 @@ pub fn fit_rough_with_pcas(
         condition_source: condition_number(&lam_s),
         condition_target: condition_number(&lam_t),
         train_mse: None,
+        local: None,
     };
     if let Some((zs, zt)) = pair_latents {
         let m = model.forward_matrix();

@@ -93,6 +93,42 @@ pub(super) fn search_options(
     })
 }
 
+/// The LPA options of a fit: set for `--method lpa` or when any LPA flag is given (the
+/// server refuses them for other methods, naming the field).
+pub(super) fn lpa_options(
+    method: Method,
+    a: &super::LpaArgs,
+) -> Result<Option<proto::LpaOptions>, CliError> {
+    let any = a.clusters.is_some()
+        || a.max_clusters.is_some()
+        || a.min_cluster_rows.is_some()
+        || a.lpa_seed.is_some()
+        || a.holdout_fraction.is_some()
+        || a.skip_holdout;
+    if method != Method::Lpa && !any {
+        return Ok(None);
+    }
+    let clusters = match a.clusters.as_deref() {
+        None | Some("auto") => 0,
+        Some(k) => match k.parse::<u32>() {
+            Ok(k) if k >= 1 => k,
+            _ => {
+                return Err(CliError::local(format!(
+                    "--clusters: expected a count >= 1 or auto, got '{k}'"
+                )));
+            }
+        },
+    };
+    Ok(Some(proto::LpaOptions {
+        clusters,
+        auto_max_clusters: a.max_clusters.unwrap_or(0),
+        min_cluster_rows: a.min_cluster_rows.unwrap_or(0),
+        seed: a.lpa_seed.unwrap_or(0),
+        holdout_fraction: a.holdout_fraction.unwrap_or(0.0),
+        skip_holdout: a.skip_holdout,
+    }))
+}
+
 fn sign_policy_name(raw: i32) -> &'static str {
     sign_policy_from_proto(raw)
         .ok()
@@ -136,6 +172,31 @@ fn fitted_json(f: &proto::FittedAlignment) -> Value {
             "bounds_from_robot": c.bounds_from_robot,
             "guarantee": c.guarantee,
         })),
+        "lpa": f.lpa.as_ref().map(|l| json!({
+            "clusters": l.clusters,
+            "clusters_auto": l.clusters_auto,
+            "cluster_rows": l.cluster_rows,
+            "cluster_latent_dims": l.locals.iter().map(|m| m.latent_dim).collect::<Vec<_>>(),
+            "cluster_ridges": l.locals.iter().map(|m| m.ridge).collect::<Vec<_>>(),
+            "min_cluster_rows": l.min_cluster_rows,
+            "seed": l.seed,
+            "mixture_rows": l.mixture_rows,
+            "em_iterations": l.em_iterations,
+            "em_converged": l.em_converged,
+            "train_mse": l.train_mse,
+            "holdout_fraction": l.holdout_fraction,
+            "holdout_rows": l.holdout_rows,
+            "holdout_mse": l.holdout_mse,
+            "holdout_direct_mse": l.holdout_direct_mse,
+            "holdout_note": (!l.holdout_note.is_empty()).then_some(&l.holdout_note),
+            "candidates": l.candidates.iter().map(|c| json!({
+                "clusters": c.clusters,
+                "holdout_mse": c.holdout_mse,
+                "reason": (!c.reason.is_empty()).then_some(&c.reason),
+            })).collect::<Vec<_>>(),
+            "rule": (!l.rule.is_empty()).then_some(&l.rule),
+            "rule_description": (!l.rule_description.is_empty()).then_some(&l.rule_description),
+        })),
     })
 }
 
@@ -158,7 +219,9 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
             bounds_from_target,
             bounds_from_robot,
             l1,
+            lpa,
         } => {
+            let lpa = lpa_options(method, &lpa)?;
             let method = proto::AlignmentMethod::from(method);
             // Unnamed: the server's default (pairs with --pairs, else search).
             let sign_policy = sign_policy.map_or(proto::SignPolicy::Unspecified, Into::into);
@@ -181,6 +244,7 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
                 l1,
                 target_outputs: selection(target_outputs),
                 sign_search: search_options(search_rows, search_seed),
+                lpa,
             };
             let fitted = client(opts).await?.fit(request).await?.into_inner();
             print_fitted(opts, &fitted);

@@ -4,7 +4,7 @@
 //!
 //! | kind | fields (required in bold) | as |
 //! |---|---|---|
-//! | `fit_alignment` | **source**, **target**, **method**, latent_dim, source_columns, target_columns, sign_policy, target_outputs, search_rows, search_seed, pairs, ridge, bounds, bounds_from_target, bounds_from_robot, l1 | `mantra align fit` |
+//! | `fit_alignment` | **source**, **target**, **method**, latent_dim, source_columns, target_columns, sign_policy, target_outputs, search_rows, search_seed, pairs, ridge, bounds, bounds_from_target, bounds_from_robot, l1, clusters, max_clusters, min_cluster_rows, lpa_seed, holdout_fraction, skip_holdout | `mantra align fit` |
 //! | `sweep` | **source**, **target**, method, max_dim, source_columns, target_columns, ridge, holdout_fraction | `mantra align sweep` |
 //! | `transform` | **alignment**, **dataset**, **store_as**, inverse | `mantra align transform` |
 //! | `train_model` | **datasets** (or dataset), inputs, outputs, model_kind, capacity, tolerance, hyper, max_rows, hyper_rows, seed, name, dataset_noise, filter_sigma, transfer_guard (folds) | `mantra model train` |
@@ -107,6 +107,13 @@ struct FitJob {
     bounds_from_target: Option<f64>,
     bounds_from_robot: Option<String>,
     l1: Option<f64>,
+    /// LPA: a count or "auto".
+    clusters: Option<LatentDim>,
+    max_clusters: Option<u32>,
+    min_cluster_rows: Option<u32>,
+    lpa_seed: Option<u64>,
+    holdout_fraction: Option<f64>,
+    skip_holdout: Option<bool>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -182,8 +189,27 @@ fn fit_spec(job: FitJob) -> Result<proto::FitAlignmentRequest, String> {
     let method: Method = named(
         "method",
         &job.method,
-        "direct, rough, bounded, sparse or rough-bounded",
+        "direct, rough, bounded, sparse, rough-bounded or lpa",
     )?;
+    let clusters = match &job.clusters {
+        None => None,
+        Some(LatentDim::Text(t)) if t == "auto" => Some("auto".to_string()),
+        Some(LatentDim::Number(n)) if *n >= 1 && *n <= i64::from(u32::MAX) => Some(n.to_string()),
+        Some(other) => {
+            return Err(format!(
+                "clusters: expected a positive integer or \"auto\", got {other:?}"
+            ));
+        }
+    };
+    let lpa_args = super::LpaArgs {
+        clusters,
+        max_clusters: job.max_clusters,
+        min_cluster_rows: job.min_cluster_rows,
+        lpa_seed: job.lpa_seed,
+        holdout_fraction: job.holdout_fraction,
+        skip_holdout: job.skip_holdout.unwrap_or(false),
+    };
+    let lpa = super::alignments::lpa_options(method, &lpa_args).map_err(|e| e.to_string())?;
     let latent_dim = match job.latent_dim {
         None => 0,
         Some(LatentDim::Text(t)) if t == "auto" => 0,
@@ -237,6 +263,7 @@ fn fit_spec(job: FitJob) -> Result<proto::FitAlignmentRequest, String> {
         l1: job.l1.unwrap_or(0.0),
         target_outputs: selection(job.target_outputs),
         sign_search: search_options(job.search_rows, job.search_seed),
+        lpa,
     })
 }
 

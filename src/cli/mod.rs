@@ -364,6 +364,30 @@ pub enum RateOf {
     Second,
 }
 
+/// The options of `--method lpa` (local direct fits blended by a Gaussian mixture).
+#[derive(Debug, Args, Default, Clone)]
+pub struct LpaArgs {
+    /// LPA: clusters K (1..=64), or auto (the default): the smallest K in 1..=--max-clusters
+    /// whose held-out MSE is within 5 % of the lowest (K = 1 is the direct fit).
+    #[arg(long)]
+    pub clusters: Option<String>,
+    /// LPA with --clusters auto: the largest K tried (default 8).
+    #[arg(long)]
+    pub max_clusters: Option<u32>,
+    /// LPA: the fewest rows a cluster may have (default max(20, 5 (J + 1))).
+    #[arg(long)]
+    pub min_cluster_rows: Option<u32>,
+    /// LPA: seed of the mixture's subsample and k-means++ start (default 0).
+    #[arg(long)]
+    pub lpa_seed: Option<u64>,
+    /// LPA: held-out share of the rows, the last ones (default 0.2, at most 0.5).
+    #[arg(long)]
+    pub holdout_fraction: Option<f64>,
+    /// LPA with a fixed --clusters: skip the held-out fit.
+    #[arg(long)]
+    pub skip_holdout: bool,
+}
+
 #[derive(Debug, Args)]
 pub struct AlignCommand {
     #[command(flatten)]
@@ -436,6 +460,8 @@ pub enum AlignAction {
         /// Sparse: L1 weight on the entries of A.
         #[arg(long, default_value_t = 0.0)]
         l1: f64,
+        #[command(flatten)]
+        lpa: LpaArgs,
     },
     /// Held-out MSE (last 20% of the rows, target standardized units) for J = 1..max-dim,
     /// and the suggested J.

@@ -440,11 +440,12 @@ impl AlignmentService {
         let Some(method) = method_from_proto(req.method) else {
             return Err(Error::invalid(
                 "method",
-                "choose direct, rough, bounded, sparse or rough-bounded",
+                "choose direct, rough, bounded, sparse, rough-bounded or lpa",
             ));
         };
         check_ridge(req.ridge)?;
         check_constraint_fields(&req, method)?;
+        let lpa = check_lpa_fields(req.lpa.as_ref(), method)?;
         let named_policy = sign_policy_from_proto(req.sign_policy)
             .map_err(|raw| Error::invalid("sign_policy", format!("unknown sign policy {raw}")))?;
         let sign_policy =
@@ -483,6 +484,7 @@ impl AlignmentService {
             s,
             t,
             bound_plan,
+            lpa,
         })
     }
 
@@ -502,6 +504,7 @@ impl AlignmentService {
             s,
             t,
             bound_plan,
+            lpa,
         } = prepared;
         let target_names = t.names();
         let (s_names, t_names) = (s.names(), target_names.clone());
@@ -524,6 +527,7 @@ impl AlignmentService {
         spec.sign_policy = sign_policy;
         spec.sign_search = search.clone();
         spec.pairs = pairs.clone();
+        spec.lpa = lpa.clone();
         spec.work = work;
         let plan_for_fit = bound_plan.clone();
         let (fitted, bounds, tolerance) = compute::try_run("fit", move || {
@@ -599,6 +603,23 @@ impl AlignmentService {
             "bounds_from_target_margin": req.bounds_from_target_margin,
             "bounds_from_robot": bound_plan.robot,
             "l1": req.l1,
+            "lpa": if method == Method::Lpa {
+                serde_json::json!({
+                    "clusters": match lpa.clusters {
+                        align::Clusters::Fixed(k) => serde_json::json!(k),
+                        align::Clusters::Auto { .. } => serde_json::json!("auto"),
+                    },
+                    "auto_max_clusters": match lpa.clusters {
+                        align::Clusters::Auto { max } => Some(max),
+                        align::Clusters::Fixed(_) => None,
+                    },
+                    "min_cluster_rows": lpa.min_cluster_rows,
+                    "seed": lpa.seed,
+                    "holdout_fraction": lpa.holdout,
+                })
+            } else {
+                serde_json::Value::Null
+            },
             "pairs": pairs,
             "source_columns": s.names(),
             "target_columns": t.names(),
@@ -638,6 +659,7 @@ pub(crate) struct PreparedFit {
     s: SideMeta,
     t: SideMeta,
     bound_plan: constraints::BoundPlan,
+    lpa: align::LpaOptions,
 }
 
 /// A validated Sweep request ([`AlignmentService::prepare_sweep`]).
@@ -761,7 +783,7 @@ fn check_constraint_fields(req: &proto::FitAlignmentRequest, method: Method) -> 
     let has_bounds = !req.bounds.is_empty()
         || req.bounds_from_target_margin.is_some()
         || !req.bounds_from_robot.is_empty();
-    if has_bounds && matches!(method, Method::Direct | Method::Rough) {
+    if has_bounds && matches!(method, Method::Direct | Method::Rough | Method::Lpa) {
         return Err(Error::invalid(
             "bounds",
             format!(
@@ -771,6 +793,81 @@ fn check_constraint_fields(req: &proto::FitAlignmentRequest, method: Method) -> 
         ));
     }
     Ok(())
+}
+
+/// The LPA options of a request (`lpa` is refused for other methods).
+pub(crate) fn check_lpa_fields(
+    options: Option<&proto::LpaOptions>,
+    method: Method,
+) -> Result<align::LpaOptions, Error> {
+    let mut out = align::LpaOptions::default();
+    let Some(o) = options else {
+        return Ok(out);
+    };
+    if method != Method::Lpa {
+        return Err(Error::invalid(
+            "lpa",
+            format!(
+                "only the lpa method takes lpa options, not {}",
+                method.name()
+            ),
+        ));
+    }
+    let max = align::lpa::MAX_CLUSTERS as u32;
+    if o.clusters > max {
+        return Err(Error::invalid(
+            "lpa.clusters",
+            format!("must be in 1..={max}, or 0 for auto; got {}", o.clusters),
+        ));
+    }
+    if o.auto_max_clusters > max {
+        return Err(Error::invalid(
+            "lpa.auto_max_clusters",
+            format!(
+                "must be in 1..={max}, or 0 for 8; got {}",
+                o.auto_max_clusters
+            ),
+        ));
+    }
+    if o.auto_max_clusters != 0 && o.clusters != 0 {
+        return Err(Error::invalid(
+            "lpa.auto_max_clusters",
+            "only K = auto (clusters 0) uses it",
+        ));
+    }
+    out.clusters = match o.clusters {
+        0 => align::Clusters::Auto {
+            max: match o.auto_max_clusters {
+                0 => align::lpa::AUTO_MAX_CLUSTERS,
+                m => m as usize,
+            },
+        },
+        k => align::Clusters::Fixed(k as usize),
+    };
+    if !(o.holdout_fraction.is_finite() && (0.0..=0.5).contains(&o.holdout_fraction)) {
+        return Err(Error::invalid(
+            "lpa.holdout_fraction",
+            format!(
+                "must be in (0, 0.5], or 0 for 0.2; got {}",
+                o.holdout_fraction
+            ),
+        ));
+    }
+    let fraction = if o.holdout_fraction == 0.0 {
+        align::lpa::DEFAULT_HOLDOUT
+    } else {
+        o.holdout_fraction
+    };
+    if o.skip_holdout && o.clusters == 0 {
+        return Err(Error::invalid(
+            "lpa.skip_holdout",
+            "K = auto chooses by the held-out error: give clusters to skip it",
+        ));
+    }
+    out.holdout = (!o.skip_holdout).then_some(fraction);
+    out.min_cluster_rows = (o.min_cluster_rows != 0).then_some(o.min_cluster_rows as usize);
+    out.seed = o.seed;
+    Ok(out)
 }
 
 /// Whether a column selection names anything.

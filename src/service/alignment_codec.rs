@@ -8,8 +8,8 @@ use super::convert::{
     sign_policy_from_proto,
 };
 use crate::align::{
-    AlignmentModel, ColumnBound, InverseKind, Method, PcaModel, SearchKind, SignCriterion,
-    SignSearch, SolverReport,
+    AlignmentModel, ColumnBound, InverseKind, LocalMaps, LpaReport, Method, Mixture, PcaModel,
+    SearchKind, SignCriterion, SignSearch, SolverReport, lpa,
 };
 use crate::dataset::{ColumnSpec, infer_role};
 use crate::error::Error;
@@ -149,7 +149,193 @@ pub(super) fn fitted_to_proto(
             .sign_search
             .as_ref()
             .map(|r| sign_search_to_proto(r, &target.names())),
+        lpa: model.local.as_deref().map(local_maps_to_proto),
     }
+}
+
+fn mixture_to_proto(m: &Mixture) -> proto::GaussianMixture {
+    proto::GaussianMixture {
+        weights: m.weights.clone(),
+        means: Some(matrix_ref_to_proto(&m.means)),
+        covariances: m.covariances.iter().map(matrix_ref_to_proto).collect(),
+    }
+}
+
+fn mixture_from_proto(m: Option<&proto::GaussianMixture>, name: &str) -> Result<Mixture, Error> {
+    let m = m.ok_or_else(|| corrupt(format!("{name} missing")))?;
+    let means = m
+        .means
+        .as_ref()
+        .ok_or_else(|| corrupt(format!("{name}.means missing")))?;
+    Ok(Mixture {
+        weights: m.weights.clone(),
+        means: matrix_from_proto(means, "means").map_err(corrupt)?,
+        covariances: m
+            .covariances
+            .iter()
+            .map(|c| matrix_from_proto(c, "covariances").map_err(corrupt))
+            .collect::<Result<_, _>>()?,
+    })
+}
+
+/// A local fit's side: its PCA only (the global side carries the data set and columns).
+fn local_side_to_proto(
+    p: &PcaModel,
+    explained_variance: f64,
+    condition: f64,
+) -> proto::AlignmentSide {
+    proto::AlignmentSide {
+        mean: p.mean.clone(),
+        scale: p.scale.clone(),
+        constant: p.constant.clone(),
+        eigenvalues: p.eigenvalues.clone(),
+        components: Some(matrix_ref_to_proto(&p.components)),
+        rank: p.rank as u32,
+        rows: p.n_rows,
+        explained_variance,
+        condition_number: condition,
+        ..Default::default()
+    }
+}
+
+fn local_maps_to_proto(l: &LocalMaps) -> proto::LocalMaps {
+    let r = &l.report;
+    proto::LocalMaps {
+        clusters: r.clusters as u32,
+        clusters_auto: r.clusters_auto,
+        mixture: Some(mixture_to_proto(&l.mixture)),
+        inverse_mixture: Some(mixture_to_proto(&l.inverse_mixture)),
+        locals: l
+            .locals
+            .iter()
+            .map(|m| proto::LocalAlignment {
+                latent_dim: m.j as u32,
+                source: Some(local_side_to_proto(
+                    &m.source,
+                    m.explained_variance_source,
+                    m.condition_source,
+                )),
+                target: Some(local_side_to_proto(
+                    &m.target,
+                    m.explained_variance_target,
+                    m.condition_target,
+                )),
+                a: Some(matrix_ref_to_proto(&m.a)),
+                a_inverse: Some(matrix_ref_to_proto(&m.a_inverse)),
+                ridge: m.ridge,
+                eigen_floor: m.eigen_floor,
+                train_mse: m.train_mse,
+            })
+            .collect(),
+        cluster_rows: r.cluster_rows.clone(),
+        min_cluster_rows: r.min_cluster_rows as u32,
+        seed: r.seed,
+        mixture_rows: r.mixture_rows as u32,
+        em_iterations: r.em_iterations as u32,
+        em_converged: r.em_converged,
+        mean_log_likelihood: r.mean_log_likelihood,
+        train_mse: r.train_mse,
+        holdout_fraction: r.holdout_fraction,
+        holdout_rows: r.holdout_rows,
+        holdout_mse: r.holdout_mse,
+        holdout_direct_mse: r.holdout_direct_mse,
+        holdout_note: r.holdout_note.clone(),
+        candidates: r
+            .candidates
+            .iter()
+            .map(|c| proto::LpaCandidate {
+                clusters: c.clusters as u32,
+                holdout_mse: c.holdout_mse,
+                reason: c.reason.clone(),
+            })
+            .collect(),
+        rule: if r.clusters_auto {
+            lpa::AUTO_RULE_NAME.into()
+        } else {
+            String::new()
+        },
+        rule_description: if r.clusters_auto {
+            lpa::auto_rule_description()
+        } else {
+            String::new()
+        },
+    }
+}
+
+fn local_maps_from_proto(l: &proto::LocalMaps) -> Result<LocalMaps, Error> {
+    let locals = l
+        .locals
+        .iter()
+        .map(|m| {
+            let matrix = |x: Option<&proto::Matrix>, name: &str| {
+                matrix_from_proto(x.ok_or_else(|| corrupt(format!("{name} missing")))?, name)
+                    .map_err(corrupt)
+            };
+            let side = |s: Option<&proto::AlignmentSide>| {
+                s.map(|s| (s.explained_variance, s.condition_number))
+                    .unwrap_or_default()
+            };
+            let (ev_s, cond_s) = side(m.source.as_ref());
+            let (ev_t, cond_t) = side(m.target.as_ref());
+            Ok(AlignmentModel {
+                method: Method::Direct,
+                j: m.latent_dim as usize,
+                source: pca_from_proto(m.source.as_ref())?,
+                target: pca_from_proto(m.target.as_ref())?,
+                a: matrix(m.a.as_ref(), "a")?,
+                a_inverse: matrix(m.a_inverse.as_ref(), "a_inverse")?,
+                inverse_kind: InverseKind::ReverseRegression,
+                ridge: m.ridge,
+                eigen_floor: m.eigen_floor,
+                floored: 0,
+                sign_policy: None,
+                signs: Vec::new(),
+                source_skewness: Vec::new(),
+                target_skewness: Vec::new(),
+                pairs: Vec::new(),
+                sign_search: None,
+                condition_source: cond_s,
+                condition_target: cond_t,
+                explained_variance_source: ev_s,
+                explained_variance_target: ev_t,
+                train_mse: m.train_mse,
+                local: None,
+            })
+        })
+        .collect::<Result<Vec<_>, Error>>()?;
+    Ok(LocalMaps {
+        mixture: mixture_from_proto(l.mixture.as_ref(), "lpa.mixture")?,
+        inverse_mixture: mixture_from_proto(l.inverse_mixture.as_ref(), "lpa.inverse_mixture")?,
+        locals,
+        report: LpaReport {
+            clusters: l.clusters as usize,
+            clusters_auto: l.clusters_auto,
+            min_cluster_rows: l.min_cluster_rows as usize,
+            seed: l.seed,
+            cluster_rows: l.cluster_rows.clone(),
+            cluster_latent_dims: l.locals.iter().map(|m| m.latent_dim as usize).collect(),
+            cluster_ridges: l.locals.iter().map(|m| m.ridge).collect(),
+            mixture_rows: l.mixture_rows as usize,
+            em_iterations: l.em_iterations as usize,
+            em_converged: l.em_converged,
+            mean_log_likelihood: l.mean_log_likelihood,
+            train_mse: l.train_mse,
+            holdout_fraction: l.holdout_fraction,
+            holdout_rows: l.holdout_rows,
+            holdout_mse: l.holdout_mse,
+            holdout_direct_mse: l.holdout_direct_mse,
+            holdout_note: l.holdout_note.clone(),
+            candidates: l
+                .candidates
+                .iter()
+                .map(|c| lpa::ClusterCandidate {
+                    clusters: c.clusters as usize,
+                    holdout_mse: c.holdout_mse,
+                    reason: c.reason.clone(),
+                })
+                .collect(),
+        },
+    })
 }
 
 /// The search's report with the target outputs by name (`target_names`: the target's
@@ -303,6 +489,12 @@ pub fn model_from_proto(f: &proto::FittedAlignment) -> Result<AlignmentModel, Er
         explained_variance_source: ev_s,
         explained_variance_target: ev_t,
         train_mse: f.train_mse,
+        local: f
+            .lpa
+            .as_ref()
+            .map(local_maps_from_proto)
+            .transpose()?
+            .map(Box::new),
     };
     model.validate().map_err(corrupt)?;
     Ok(model)

@@ -1,0 +1,1285 @@
+//! Local Procrustes Analysis (Makondo et al., Humanoids 2015): local linear alignments blended
+//! by a Gaussian mixture, for paired rows whose relation is not one linear map.
+//!
+//! # Fit
+//!
+//! 1. **The global direct fit** with the requested `J` (one pass of joint moments,
+//!    [`super::direct`]). Its source PCA defines the *clustering space*: the global source
+//!    latents `c = V_{s,J}ᵀ (d_s − μ_s) / σ_s`. Its target PCA defines the inverse's clustering
+//!    space the same way. The same pass keeps a seeded uniform subsample of at most
+//!    [`MAX_MIXTURE_ROWS`] source rows (Algorithm R, ChaCha8 stream 3).
+//! 2. **A Gaussian mixture** of `K` full-covariance components on the subsample's latents, by
+//!    EM. Initialisation: seeded k-means++ and Lloyd iterations until no row changes cluster
+//!    (at most 100), then the partition's weights, means and covariances. EM runs until the
+//!    mean log-likelihood per row gains less than [`EM_TOLERANCE`] (at most [`EM_MAX_ITER`]
+//!    iterations). Every covariance gets [`REG_COVAR`]` · I` (scikit-learn's `reg_covar`).
+//! 3. **The partition.** One more pass gives every row to its most responsible component and
+//!    accumulates each cluster's joint moments (and its rows' target latents). A cluster with
+//!    fewer than `min_cluster_rows` rows is an error naming the sizes.
+//! 4. **Local maps.** Each cluster gets a direct fit from its own moments: its own PCA per
+//!    side with `J_k = min(J, rank_s,k, rank_t,k)`, and least squares between the latent spaces.
+//!    A cluster smaller than [`SMALL_CLUSTER_ROWS_PER_DIM`]` · J_k` rows (and not holding every
+//!    row) is fitted with ridge `max(λ, `[`SMALL_CLUSTER_RIDGE`]`)`.
+//! 5. **Transfer** of a source row `x`: `d̂_t = Σ_k r_k(x) f_k(x)` with `r_k` the mixture's
+//!    responsibilities at `c(x)` and `f_k` the cluster's affine map. Responsibilities below
+//!    [`RESPONSIBILITY_CUTOFF`] are dropped and the rest renormalized (the change is below
+//!    that share of the output; it lets a row touch only the maps near it).
+//!
+//! **The inverse** (target → source) is *not* the inverse of the forward map: it is the local
+//! maps fitted the other way, each cluster's reverse regression `B_k = Σ_st (Σ_tt + λI)⁻¹`,
+//! blended by a second mixture made from the same partition in the target's global latent
+//! space (weight `n_k / N`, the cluster's latent mean and covariance plus [`REG_COVAR`]` · I`;
+//! no EM). With `K = 1` both directions are exactly the direct fit's.
+//!
+//! # Errors reported
+//!
+//! * `train_mse`: mean over rows and target columns of the squared transfer error in the global
+//!   target's standardized units, over every training row (one more pass).
+//! * held-out: the same fit on the first `1 − p` of the rows (contiguous, time order kept)
+//!   scored on the last `p`, in that fit's global target units; with it, the held-out error of
+//!   that fit's global direct map on the same rows, so the two can be compared.
+//!
+//! # `K = auto`
+//!
+//! Every `K` in `1..=K_max` is fitted on the training block and scored on the held-out block;
+//! the choice is the **smallest `K` whose held-out MSE is within [`AUTO_K_TOLERANCE`] (5 %) of
+//! the lowest**. `K = 1` is the direct fit, so LPA is only chosen where it beats the linear map
+//! on rows it did not see. `K` whose clusters cannot meet `min_cluster_rows` on the training
+//! block are skipped and listed.
+
+use faer::Mat;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::data::{PairChunkFn, PairedSource};
+use super::direct::{DirectParams, fit_direct_from_moments};
+use super::error::{AlignError, Result, Side};
+use super::model::{AlignmentModel, Method};
+use super::pca::{PcaModel, PcaParams, check_chunk};
+use crate::linalg::{CentredMap, Matrix, Moments};
+use crate::work::Work;
+
+/// Most rows the mixture is fitted on (a seeded uniform subsample of the source rows).
+pub const MAX_MIXTURE_ROWS: usize = 20_000;
+/// Added to the diagonal of every mixture covariance (latent units; as scikit-learn).
+pub const REG_COVAR: f64 = 1e-6;
+/// EM stops when the mean log-likelihood per row gains less than this.
+pub const EM_TOLERANCE: f64 = 1e-10;
+/// Most EM iterations.
+pub const EM_MAX_ITER: usize = 500;
+/// Most Lloyd iterations of the k-means initialisation.
+pub const KMEANS_MAX_ITER: usize = 100;
+/// A cluster with fewer than this many rows per latent dimension is "small" (step 4).
+pub const SMALL_CLUSTER_ROWS_PER_DIM: usize = 20;
+/// The least ridge of a small cluster's local fit.
+pub const SMALL_CLUSTER_RIDGE: f64 = 1e-2;
+/// Responsibilities below this are dropped in the blend.
+pub const RESPONSIBILITY_CUTOFF: f64 = 1e-12;
+/// The `auto` rule's tolerance: the smallest `K` within this share of the best held-out MSE.
+pub const AUTO_K_TOLERANCE: f64 = 0.05;
+/// The largest `K` tried by `auto`.
+pub const AUTO_MAX_CLUSTERS: usize = 8;
+/// The largest `K` accepted.
+pub const MAX_CLUSTERS: usize = 64;
+/// Default held-out share of the rows.
+pub const DEFAULT_HOLDOUT: f64 = 0.2;
+
+/// How many clusters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Clusters {
+    Fixed(usize),
+    /// The held-out choice over `1..=max` (module docs).
+    Auto {
+        max: usize,
+    },
+}
+
+/// Settings of an LPA fit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LpaParams {
+    pub clusters: Clusters,
+    /// Latent dimension `J` of the global fit, of the clustering space and (at most) of each
+    /// local fit.
+    pub j: usize,
+    /// Ridge `λ ≥ 0` of every local fit (and of the global one).
+    pub ridge: f64,
+    /// The fewest rows a cluster may have (≥ `J + 1`, the least a local fit needs).
+    pub min_cluster_rows: usize,
+    /// Seed of the subsample and of k-means++.
+    pub seed: u64,
+    /// Held-out share `p ∈ (0, 0.5]` of the rows (the last ones); `None`: no held-out error
+    /// (only allowed with a fixed `K`).
+    pub holdout: Option<f64>,
+    pub pca: PcaParams,
+}
+
+impl LpaParams {
+    /// `K` clusters at latent dimension `j`, defaults elsewhere.
+    pub fn new(clusters: Clusters, j: usize) -> Self {
+        LpaParams {
+            clusters,
+            j,
+            ridge: 0.0,
+            min_cluster_rows: default_min_cluster_rows(j),
+            seed: 0,
+            holdout: Some(DEFAULT_HOLDOUT),
+            pca: PcaParams::default(),
+        }
+    }
+}
+
+/// The LPA settings of a request, before `J` is known.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LpaOptions {
+    pub clusters: Clusters,
+    /// `None`: [`default_min_cluster_rows`] of the resolved `J`.
+    pub min_cluster_rows: Option<usize>,
+    pub seed: u64,
+    pub holdout: Option<f64>,
+}
+
+impl Default for LpaOptions {
+    fn default() -> Self {
+        LpaOptions {
+            clusters: Clusters::Auto {
+                max: AUTO_MAX_CLUSTERS,
+            },
+            min_cluster_rows: None,
+            seed: 0,
+            holdout: Some(DEFAULT_HOLDOUT),
+        }
+    }
+}
+
+impl LpaOptions {
+    /// The parameters at latent dimension `j`.
+    pub fn params(&self, j: usize, ridge: f64, pca: PcaParams) -> LpaParams {
+        LpaParams {
+            clusters: self.clusters,
+            j,
+            ridge,
+            min_cluster_rows: self
+                .min_cluster_rows
+                .unwrap_or_else(|| default_min_cluster_rows(j)),
+            seed: self.seed,
+            holdout: self.holdout,
+            pca,
+        }
+    }
+}
+
+/// The default fewest rows per cluster: `max(20, 5 (J + 1))`.
+pub fn default_min_cluster_rows(j: usize) -> usize {
+    (5 * (j + 1)).max(20)
+}
+
+/// A Gaussian mixture in a latent space of `C` dimensions.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mixture {
+    /// `K` weights summing to 1.
+    pub weights: Vec<f64>,
+    /// `K × C`, row `k` is component `k`'s mean.
+    pub means: Matrix,
+    /// `K` matrices `C × C` (regularization included).
+    pub covariances: Vec<Matrix>,
+}
+
+impl Mixture {
+    pub fn components(&self) -> usize {
+        self.weights.len()
+    }
+
+    pub fn dim(&self) -> usize {
+        self.means.cols
+    }
+
+    fn validate(&self, what: &str) -> Result<()> {
+        let (k, c) = (self.components(), self.dim());
+        let bad = |reason: String| AlignError::InvalidModel {
+            reason: format!("{what}: {reason}"),
+        };
+        if k == 0 || self.means.rows != k || self.means.data.len() != k * c {
+            return Err(bad(format!("means must be {k}×{c}")));
+        }
+        if self.covariances.len() != k
+            || self
+                .covariances
+                .iter()
+                .any(|m| m.rows != c || m.cols != c || m.data.len() != c * c || !m.is_finite())
+        {
+            return Err(bad(format!("needs {k} finite {c}×{c} covariances")));
+        }
+        if self.weights.iter().any(|w| !(w.is_finite() && *w > 0.0)) || !self.means.is_finite() {
+            return Err(bad("weights must be positive and means finite".into()));
+        }
+        PreparedMixture::new(self)
+            .map(|_| ())
+            .map_err(|_| bad("a covariance is not positive definite".into()))
+    }
+}
+
+/// A mixture with each covariance's Cholesky factor inverted, ready to score rows.
+#[derive(Debug, Clone)]
+struct PreparedMixture {
+    /// Per component: `y = (c − μ_k) L_k⁻ᵀ`, whose squared norm is the Mahalanobis distance.
+    whiten: Vec<CentredMap>,
+    /// `ln w_k − ½ ln det Σ_k` (the `2π` term is common and dropped).
+    log_norm: Vec<f64>,
+}
+
+impl PreparedMixture {
+    fn new(m: &Mixture) -> Result<Self> {
+        let c = m.dim();
+        let mut whiten = Vec::with_capacity(m.components());
+        let mut log_norm = Vec::with_capacity(m.components());
+        for (k, cov) in m.covariances.iter().enumerate() {
+            let l = cholesky_lower(&cov.to_faer()).ok_or_else(|| AlignError::Numerical {
+                reason: format!("mixture covariance {k} is not positive definite"),
+            })?;
+            let log_det: f64 = (0..c).map(|i| 2.0 * l[(i, i)].ln()).sum();
+            let l_inv = lower_inverse(&l);
+            let mean: Vec<f64> = (0..c).map(|i| m.means.get(k, i)).collect();
+            whiten.push(CentredMap::new(
+                mean,
+                l_inv.transpose().to_owned(),
+                vec![0.0; c],
+            ));
+            log_norm.push(m.weights[k].ln() - 0.5 * log_det);
+        }
+        Ok(PreparedMixture { whiten, log_norm })
+    }
+
+    fn components(&self) -> usize {
+        self.log_norm.len()
+    }
+
+    /// `ln(w_k N(c; μ_k, Σ_k)) + (C/2) ln 2π` for each row of `latent` (`m × C`), as `m × K`.
+    fn log_weighted(&self, latent: &[f64], m: usize) -> Vec<f64> {
+        let k = self.components();
+        let mut out = vec![0.0; m * k];
+        let mut y = Vec::new();
+        for (kk, (w, ln)) in self.whiten.iter().zip(&self.log_norm).enumerate() {
+            // Inputs were checked finite by the caller's projection.
+            w.apply_to(latent, &mut y).expect("finite latents");
+            let c = w.cols_out();
+            for i in 0..m {
+                let d2: f64 = y[i * c..(i + 1) * c].iter().map(|v| v * v).sum();
+                out[i * k + kk] = ln - 0.5 * d2;
+            }
+        }
+        out
+    }
+
+    /// Normalized responsibilities (`m × K`) and the sum of the rows' log-likelihoods (up to
+    /// the common constant).
+    fn responsibilities(&self, latent: &[f64], m: usize) -> (Vec<f64>, f64) {
+        let k = self.components();
+        let mut r = self.log_weighted(latent, m);
+        let mut total = 0.0;
+        for row in r.chunks_exact_mut(k) {
+            let max = row.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let mut s = 0.0;
+            for v in row.iter_mut() {
+                *v = (*v - max).exp();
+                s += *v;
+            }
+            for v in row.iter_mut() {
+                *v /= s;
+            }
+            total += max + s.ln();
+        }
+        (r, total)
+    }
+}
+
+/// Lower Cholesky factor of a symmetric matrix, `None` unless positive definite.
+fn cholesky_lower(a: &Mat<f64>) -> Option<Mat<f64>> {
+    let n = a.nrows();
+    let mut l = Mat::<f64>::zeros(n, n);
+    for j in 0..n {
+        let mut d = a[(j, j)];
+        for p in 0..j {
+            d -= l[(j, p)] * l[(j, p)];
+        }
+        if !(d > 0.0 && d.is_finite()) {
+            return None;
+        }
+        let djj = d.sqrt();
+        l[(j, j)] = djj;
+        for i in j + 1..n {
+            let mut s = 0.5 * (a[(i, j)] + a[(j, i)]);
+            for p in 0..j {
+                s -= l[(i, p)] * l[(j, p)];
+            }
+            l[(i, j)] = s / djj;
+        }
+    }
+    Some(l)
+}
+
+/// Inverse of a lower-triangular matrix with a positive diagonal (forward substitution).
+fn lower_inverse(l: &Mat<f64>) -> Mat<f64> {
+    let n = l.nrows();
+    let mut inv = Mat::<f64>::zeros(n, n);
+    for col in 0..n {
+        for i in col..n {
+            let mut s = if i == col { 1.0 } else { 0.0 };
+            for p in col..i {
+                s -= l[(i, p)] * inv[(p, col)];
+            }
+            inv[(i, col)] = s / l[(i, i)];
+        }
+    }
+    inv
+}
+
+/// What an LPA fit did (stored with the model and served).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LpaReport {
+    /// `K` used.
+    pub clusters: usize,
+    /// Whether `K` came from the `auto` rule.
+    pub clusters_auto: bool,
+    pub min_cluster_rows: usize,
+    pub seed: u64,
+    /// Rows per cluster (the partition of step 3).
+    pub cluster_rows: Vec<u64>,
+    /// `J_k` and ridge of each local fit.
+    pub cluster_latent_dims: Vec<usize>,
+    pub cluster_ridges: Vec<f64>,
+    /// Rows the mixture was fitted on, EM iterations, whether EM met its tolerance, and the
+    /// final mean log-likelihood per row (latent units, `2π` term included).
+    pub mixture_rows: usize,
+    pub em_iterations: usize,
+    pub em_converged: bool,
+    pub mean_log_likelihood: f64,
+    /// Training MSE of the blended map (module docs).
+    pub train_mse: f64,
+    /// Held-out share, rows, the LPA's held-out MSE and the global direct map's on the same
+    /// rows; `None` when not evaluated (see `holdout_note`).
+    pub holdout_fraction: Option<f64>,
+    pub holdout_rows: u64,
+    pub holdout_mse: Option<f64>,
+    pub holdout_direct_mse: Option<f64>,
+    /// Why there is no held-out error, when there is none.
+    pub holdout_note: String,
+    /// `auto` only: every `K` tried with its held-out MSE (`None`: skipped, see `reason`).
+    pub candidates: Vec<ClusterCandidate>,
+}
+
+/// One `K` of the `auto` choice.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClusterCandidate {
+    pub clusters: usize,
+    pub holdout_mse: Option<f64>,
+    /// Why the candidate was skipped (empty when scored).
+    pub reason: String,
+}
+
+/// The name and sentence of the `auto` rule, for replies.
+pub const AUTO_RULE_NAME: &str = "smallest-k-within-5pct";
+
+/// One sentence stating the `auto` rule with its numbers.
+pub fn auto_rule_description() -> String {
+    format!(
+        "smallest K in 1..=K_max whose held-out MSE (last contiguous rows) is within {} % of \
+         the lowest; K = 1 is the direct fit",
+        AUTO_K_TOLERANCE * 100.0
+    )
+}
+
+/// The local part of an LPA alignment: mixtures, local fits and the report.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LocalMaps {
+    /// Forward mixture in the global source latent space (EM).
+    pub mixture: Mixture,
+    /// Inverse mixture in the global target latent space (the partition's Gaussians).
+    pub inverse_mixture: Mixture,
+    /// One direct fit per cluster.
+    pub locals: Vec<AlignmentModel>,
+    pub report: LpaReport,
+}
+
+impl LocalMaps {
+    /// Consistency with the global model `global` (shapes, finiteness, positive definiteness).
+    pub fn validate(&self, global: &AlignmentModel) -> Result<()> {
+        let k = self.locals.len();
+        let j = global.j;
+        self.mixture.validate("lpa mixture")?;
+        self.inverse_mixture.validate("lpa inverse mixture")?;
+        if self.mixture.components() != k || self.inverse_mixture.components() != k {
+            return Err(AlignError::InvalidModel {
+                reason: format!("lpa needs {k} mixture components per side"),
+            });
+        }
+        if self.mixture.dim() != j || self.inverse_mixture.dim() != j {
+            return Err(AlignError::InvalidModel {
+                reason: format!("lpa mixtures must live in the {j}-dimensional latent spaces"),
+            });
+        }
+        for l in &self.locals {
+            l.validate()?;
+            if l.local.is_some()
+                || l.source.dim() != global.source.dim()
+                || l.target.dim() != global.target.dim()
+            {
+                return Err(AlignError::InvalidModel {
+                    reason: "lpa local fits must be linear with the global columns".into(),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Fits an LPA alignment (module docs). The returned model has `method = Lpa`, the global
+/// direct fit's PCAs and maps, `train_mse` of the blend, and `local` set.
+pub fn fit_lpa(data: &dyn PairedSource, params: &LpaParams, work: &Work) -> Result<AlignmentModel> {
+    validate_params(params)?;
+    let n = count_rows(data, data.rows_hint())?;
+    let (k, auto, candidates, holdout) = match params.clusters {
+        Clusters::Fixed(k) => {
+            let holdout = match params.holdout {
+                Some(p) => held_out(data, n, p, k, params, &work.part(0.0, 0.4)),
+                None => Ok(HeldOut::none("not requested")),
+            }?;
+            (k, false, Vec::new(), holdout)
+        }
+        Clusters::Auto { max } => {
+            let p = params.holdout.ok_or_else(|| AlignError::InvalidParameter {
+                name: "lpa.holdout_fraction",
+                reason: "K = auto needs a held-out share".into(),
+            })?;
+            let (k, candidates, holdout) = choose_k(data, n, p, max, params, &work.part(0.0, 0.7))?;
+            (k, true, candidates, holdout)
+        }
+    };
+    if work.is_cancelled() {
+        return Err(AlignError::Cancelled);
+    }
+    let from = if auto {
+        0.7
+    } else if params.holdout.is_some() {
+        0.4
+    } else {
+        0.0
+    };
+    let mut model = fit_once(data, k, params, &work.part(from, 1.0))?;
+    let local = model.local.as_mut().expect("fit_once sets the local maps");
+    let r = &mut local.report;
+    r.clusters_auto = auto;
+    r.candidates = candidates;
+    r.holdout_fraction = holdout.fraction;
+    r.holdout_rows = holdout.rows;
+    r.holdout_mse = holdout.lpa;
+    r.holdout_direct_mse = holdout.direct;
+    r.holdout_note = holdout.note;
+    Ok(model)
+}
+
+fn validate_params(p: &LpaParams) -> Result<()> {
+    let k_ok = match p.clusters {
+        Clusters::Fixed(k) => (1..=MAX_CLUSTERS).contains(&k),
+        Clusters::Auto { max } => (1..=MAX_CLUSTERS).contains(&max),
+    };
+    if !k_ok {
+        return Err(AlignError::InvalidParameter {
+            name: "lpa.clusters",
+            reason: format!("must be in 1..={MAX_CLUSTERS} (or auto)"),
+        });
+    }
+    if p.j == 0 {
+        return Err(AlignError::LatentDimZero {
+            field: "latent_dim",
+        });
+    }
+    if p.min_cluster_rows < p.j + 1 {
+        return Err(AlignError::InvalidParameter {
+            name: "lpa.min_cluster_rows",
+            reason: format!(
+                "must be at least J + 1 = {} (a local fit needs that many rows), got {}",
+                p.j + 1,
+                p.min_cluster_rows
+            ),
+        });
+    }
+    if !(p.ridge.is_finite() && p.ridge >= 0.0) {
+        return Err(AlignError::InvalidParameter {
+            name: "ridge",
+            reason: format!("must be finite and >= 0, got {}", p.ridge),
+        });
+    }
+    if let Some(h) = p.holdout
+        && !(h > 0.0 && h <= 0.5)
+    {
+        return Err(AlignError::InvalidParameter {
+            name: "lpa.holdout_fraction",
+            reason: format!("must be in (0, 0.5], got {h}"),
+        });
+    }
+    Ok(())
+}
+
+/// The number of pairs (a pass if the source does not know it).
+fn count_rows(data: &dyn PairedSource, hint: Option<u64>) -> Result<u64> {
+    if let Some(n) = hint {
+        return Ok(n);
+    }
+    let ds = data.cols().0;
+    let mut n = 0u64;
+    data.for_each_pair_chunk(&mut |a, _| {
+        n += (a.len() / ds.max(1)) as u64;
+        Ok(())
+    })?;
+    Ok(n)
+}
+
+/// Held-out errors of one split.
+struct HeldOut {
+    fraction: Option<f64>,
+    rows: u64,
+    lpa: Option<f64>,
+    direct: Option<f64>,
+    note: String,
+}
+
+impl HeldOut {
+    fn none(note: &str) -> Self {
+        HeldOut {
+            fraction: None,
+            rows: 0,
+            lpa: None,
+            direct: None,
+            note: note.into(),
+        }
+    }
+}
+
+/// The training rows `0..split` and held-out rows `split..n` of a share `p`.
+fn split_point(n: u64, p: f64) -> u64 {
+    let held = ((n as f64) * p).round().max(1.0) as u64;
+    n.saturating_sub(held)
+}
+
+/// Fits `K` on the training block and scores the held-out block; a fit that cannot be made
+/// on the training block (too few rows for `K` clusters) gives a note, not an error.
+fn held_out(
+    data: &dyn PairedSource,
+    n: u64,
+    p: f64,
+    k: usize,
+    params: &LpaParams,
+    work: &Work,
+) -> Result<HeldOut> {
+    let split = split_point(n, p);
+    let train = RowRange::new(data, 0, split);
+    let test = RowRange::new(data, split, n);
+    let model = match fit_once(&train, k, params, &work.part(0.0, 0.8)) {
+        Ok(m) => m,
+        Err(e @ (AlignError::Cancelled | AlignError::Numerical { .. })) => return Err(e),
+        Err(e) => {
+            return Ok(HeldOut {
+                note: format!("no held-out error: the fit on the first {split} rows failed: {e}"),
+                ..HeldOut::none("")
+            });
+        }
+    };
+    let lpa = blended_mse(&model, &test)?;
+    let direct = linear_mse(&model, &test)?;
+    Ok(HeldOut {
+        fraction: Some(p),
+        rows: n - split,
+        lpa: Some(lpa),
+        direct: Some(direct),
+        note: String::new(),
+    })
+}
+
+/// The `auto` choice of `K` (module docs).
+fn choose_k(
+    data: &dyn PairedSource,
+    n: u64,
+    p: f64,
+    max: usize,
+    params: &LpaParams,
+    work: &Work,
+) -> Result<(usize, Vec<ClusterCandidate>, HeldOut)> {
+    let split = split_point(n, p);
+    let train = RowRange::new(data, 0, split);
+    let test = RowRange::new(data, split, n);
+    let mut candidates = Vec::new();
+    let mut scored: Vec<(usize, f64, f64)> = Vec::new();
+    for k in 1..=max {
+        if work.is_cancelled() {
+            return Err(AlignError::Cancelled);
+        }
+        work.report(
+            (k - 1) as f64 / max as f64,
+            format!("LPA: held-out K = {k}"),
+        );
+        if split < (k * params.min_cluster_rows) as u64 {
+            candidates.push(ClusterCandidate {
+                clusters: k,
+                holdout_mse: None,
+                reason: format!(
+                    "{split} training rows cannot give {k} clusters of {} rows",
+                    params.min_cluster_rows
+                ),
+            });
+            continue;
+        }
+        match fit_once(&train, k, params, &Work::none()) {
+            Ok(model) => {
+                let mse = blended_mse(&model, &test)?;
+                let direct = linear_mse(&model, &test)?;
+                candidates.push(ClusterCandidate {
+                    clusters: k,
+                    holdout_mse: Some(mse),
+                    reason: String::new(),
+                });
+                scored.push((k, mse, direct));
+            }
+            Err(e @ (AlignError::Cancelled | AlignError::Numerical { .. })) => return Err(e),
+            Err(e) => candidates.push(ClusterCandidate {
+                clusters: k,
+                holdout_mse: None,
+                reason: e.to_string(),
+            }),
+        }
+    }
+    let best = scored.iter().map(|s| s.1).fold(f64::INFINITY, f64::min);
+    let Some(&(k, mse, direct)) = scored
+        .iter()
+        .find(|s| s.1 <= best * (1.0 + AUTO_K_TOLERANCE) || s.1 <= best)
+    else {
+        return Err(AlignError::InvalidParameter {
+            name: "lpa.clusters",
+            reason: format!(
+                "auto: no K in 1..={max} could be fitted on the first {split} rows: {}",
+                candidates
+                    .first()
+                    .map(|c| c.reason.clone())
+                    .unwrap_or_default()
+            ),
+        });
+    };
+    Ok((
+        k,
+        candidates,
+        HeldOut {
+            fraction: Some(p),
+            rows: n - split,
+            lpa: Some(mse),
+            direct: Some(direct),
+            note: String::new(),
+        },
+    ))
+}
+
+/// Steps 1–4 of the module docs with a fixed `K`, plus the training MSE.
+fn fit_once(
+    data: &dyn PairedSource,
+    k: usize,
+    params: &LpaParams,
+    work: &Work,
+) -> Result<AlignmentModel> {
+    let (ds, dt) = data.cols();
+    let j = params.j;
+    // Pass 1: joint moments and the mixture's subsample.
+    let mut joint = Moments::new(ds + dt);
+    let mut sample = Reservoir::new(MAX_MIXTURE_ROWS, ds, params.seed, 3);
+    data.for_each_pair_chunk(&mut |a, b| {
+        joint
+            .push_pair_chunk(a, ds, b)
+            .map_err(|e| AlignError::from_chunk(Side::Source, e))?;
+        sample.push(a, ds);
+        Ok(())
+    })?;
+    if work.is_cancelled() {
+        return Err(AlignError::Cancelled);
+    }
+    let direct = DirectParams {
+        j,
+        ridge: params.ridge,
+        pca: params.pca,
+    };
+    let global = fit_direct_from_moments(&joint, ds, &direct)?;
+    let n = joint.count();
+    if n < (k * params.min_cluster_rows) as u64 {
+        return Err(AlignError::InvalidParameter {
+            name: "lpa.min_cluster_rows",
+            reason: format!(
+                "{n} rows cannot give {k} clusters of at least {} rows",
+                params.min_cluster_rows
+            ),
+        });
+    }
+    let to_latent_s = latent_map(&global.source, j);
+    let to_latent_t = latent_map(&global.target, j);
+    work.report(
+        0.2,
+        format!("LPA: mixture of {k} on {} rows", sample.rows()),
+    );
+    let latent_sample = to_latent_s
+        .apply(&sample.data)
+        .map_err(|e| AlignError::from_chunk(Side::Source, e))?;
+    let em = fit_mixture(&latent_sample, j, k, params.seed, work)?;
+    let prepared = PreparedMixture::new(&em.mixture)?;
+
+    // Pass 2: the partition, per-cluster joint moments and target latents.
+    work.report(0.6, "LPA: partition");
+    let mut cluster_joint: Vec<Moments> = (0..k).map(|_| Moments::new(ds + dt)).collect();
+    let mut cluster_latent_t: Vec<Moments> = (0..k).map(|_| Moments::new(j)).collect();
+    let (mut gs, mut gt, mut gl) = (Vec::new(), Vec::new(), Vec::new());
+    data.for_each_pair_chunk(&mut |a, b| {
+        let m = check_chunk(a, ds, Side::Source)?;
+        check_chunk(b, dt, Side::Target)?;
+        let ls = to_latent_s
+            .apply(a)
+            .map_err(|e| AlignError::from_chunk(Side::Source, e))?;
+        let lt = to_latent_t
+            .apply(b)
+            .map_err(|e| AlignError::from_chunk(Side::Target, e))?;
+        let logw = prepared.log_weighted(&ls, m);
+        let labels: Vec<usize> = logw.chunks_exact(k).map(argmax).collect();
+        for c in 0..k {
+            gs.clear();
+            gt.clear();
+            gl.clear();
+            for (i, _) in labels.iter().enumerate().filter(|(_, l)| **l == c) {
+                gs.extend_from_slice(&a[i * ds..(i + 1) * ds]);
+                gt.extend_from_slice(&b[i * dt..(i + 1) * dt]);
+                gl.extend_from_slice(&lt[i * j..(i + 1) * j]);
+            }
+            if gs.is_empty() {
+                continue;
+            }
+            cluster_joint[c]
+                .push_pair_chunk(&gs, ds, &gt)
+                .map_err(|e| AlignError::from_chunk(Side::Source, e))?;
+            cluster_latent_t[c]
+                .push_chunk(&gl)
+                .map_err(|e| AlignError::from_chunk(Side::Target, e))?;
+        }
+        Ok(())
+    })?;
+    let cluster_rows: Vec<u64> = cluster_joint.iter().map(|m| m.count()).collect();
+    if let Some(small) = cluster_rows
+        .iter()
+        .position(|&r| r < params.min_cluster_rows as u64)
+    {
+        return Err(AlignError::InvalidParameter {
+            name: "lpa.min_cluster_rows",
+            reason: format!(
+                "cluster {small} of K = {k} has {} rows, fewer than the minimum {} (cluster \
+                 sizes {cluster_rows:?}); use fewer clusters or a lower minimum",
+                cluster_rows[small], params.min_cluster_rows
+            ),
+        });
+    }
+
+    // Step 4: local fits.
+    let mut locals = Vec::with_capacity(k);
+    let mut dims = Vec::with_capacity(k);
+    let mut ridges = Vec::with_capacity(k);
+    for (c, cj) in cluster_joint.iter().enumerate() {
+        let rank_s = PcaModel::from_moments(&cj.sub(0..ds), &params.pca, Side::Source)?.rank;
+        let rank_t = PcaModel::from_moments(&cj.sub(ds..ds + dt), &params.pca, Side::Target)?.rank;
+        let jk = j.min(rank_s).min(rank_t).max(1);
+        let small = k > 1 && cluster_rows[c] < (SMALL_CLUSTER_ROWS_PER_DIM * jk) as u64;
+        let ridge = if small {
+            params.ridge.max(SMALL_CLUSTER_RIDGE)
+        } else {
+            params.ridge
+        };
+        let local = if k == 1 {
+            global.clone()
+        } else {
+            fit_direct_from_moments(
+                cj,
+                ds,
+                &DirectParams {
+                    j: jk,
+                    ridge,
+                    pca: params.pca,
+                },
+            )?
+        };
+        locals.push(local);
+        dims.push(jk);
+        ridges.push(ridge);
+    }
+    let inverse_mixture = partition_mixture(&cluster_latent_t, n)?;
+    let report = LpaReport {
+        clusters: k,
+        clusters_auto: false,
+        min_cluster_rows: params.min_cluster_rows,
+        seed: params.seed,
+        cluster_rows,
+        cluster_latent_dims: dims,
+        cluster_ridges: ridges,
+        mixture_rows: sample.rows(),
+        em_iterations: em.iterations,
+        em_converged: em.converged,
+        mean_log_likelihood: em.mean_log_likelihood,
+        train_mse: 0.0,
+        holdout_fraction: None,
+        holdout_rows: 0,
+        holdout_mse: None,
+        holdout_direct_mse: None,
+        holdout_note: String::new(),
+        candidates: Vec::new(),
+    };
+    let mut model = global;
+    model.method = Method::Lpa;
+    model.local = Some(Box::new(LocalMaps {
+        mixture: em.mixture,
+        inverse_mixture,
+        locals,
+        report,
+    }));
+    work.report(0.8, "LPA: training error");
+    let train = if k == 1 {
+        model.train_mse.unwrap_or(0.0)
+    } else {
+        blended_mse(&model, data)?
+    };
+    model.train_mse = Some(train);
+    model.local.as_mut().expect("set above").report.train_mse = train;
+    Ok(model)
+}
+
+fn argmax(row: &[f64]) -> usize {
+    let mut best = 0;
+    for (i, v) in row.iter().enumerate() {
+        if *v > row[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+/// `c = V_Jᵀ (d − μ) / σ` as a row map.
+fn latent_map(p: &PcaModel, j: usize) -> CentredMap {
+    let v = p.basis(j);
+    let w = Mat::from_fn(p.dim(), j, |i, c| v[(i, c)] / p.scale[i]);
+    CentredMap::new(p.mean.clone(), w, vec![0.0; j])
+}
+
+/// The partition's Gaussians (weights `n_k / n`, latent mean and covariance + `REG_COVAR · I`).
+fn partition_mixture(latent: &[Moments], n: u64) -> Result<Mixture> {
+    let k = latent.len();
+    let c = latent.first().map_or(0, |m| m.dim());
+    let mut means = Matrix::zeros(k, c);
+    let mut covariances = Vec::with_capacity(k);
+    let mut weights = Vec::with_capacity(k);
+    for (kk, m) in latent.iter().enumerate() {
+        weights.push(m.count() as f64 / n.max(1) as f64);
+        for (i, v) in m.mean().into_iter().enumerate() {
+            means.data[kk * c + i] = v;
+        }
+        let mut cov = m.covariance();
+        for i in 0..c {
+            cov[(i, i)] += REG_COVAR;
+        }
+        covariances.push(Matrix::from_faer(cov.as_ref()));
+    }
+    let mixture = Mixture {
+        weights,
+        means,
+        covariances,
+    };
+    PreparedMixture::new(&mixture)?;
+    Ok(mixture)
+}
+
+/// A seeded uniform subsample of rows (Algorithm R).
+struct Reservoir {
+    cap: usize,
+    cols: usize,
+    seen: u64,
+    data: Vec<f64>,
+    rng: ChaCha8Rng,
+}
+
+impl Reservoir {
+    fn new(cap: usize, cols: usize, seed: u64, stream: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(stream);
+        Reservoir {
+            cap,
+            cols,
+            seen: 0,
+            data: Vec::new(),
+            rng,
+        }
+    }
+
+    fn rows(&self) -> usize {
+        self.data.len() / self.cols.max(1)
+    }
+
+    fn push(&mut self, chunk: &[f64], cols: usize) {
+        for row in chunk.chunks_exact(cols) {
+            if (self.seen as usize) < self.cap {
+                self.data.extend_from_slice(row);
+            } else {
+                let u = self.rng.random_range(0..=self.seen) as usize;
+                if u < self.cap {
+                    self.data[u * cols..(u + 1) * cols].copy_from_slice(row);
+                }
+            }
+            self.seen += 1;
+        }
+    }
+}
+
+/// The EM result.
+struct EmFit {
+    mixture: Mixture,
+    iterations: usize,
+    converged: bool,
+    mean_log_likelihood: f64,
+}
+
+/// A `K`-component full-covariance mixture on `x` (`n × c`, row-major) by EM from seeded
+/// k-means++ (module docs, step 2).
+fn fit_mixture(x: &[f64], c: usize, k: usize, seed: u64, work: &Work) -> Result<EmFit> {
+    let n = x.len() / c;
+    if n < k.max(2) {
+        return Err(AlignError::TooFewRows {
+            side: Side::Source,
+            needed: k.max(2) as u64,
+            got: n as u64,
+        });
+    }
+    let labels = kmeans(x, c, k, seed);
+    let mut resp = vec![0.0; n * k];
+    for (i, &l) in labels.iter().enumerate() {
+        resp[i * k + l] = 1.0;
+    }
+    let mut mixture = m_step(x, c, k, &resp);
+    let ln_2pi = (2.0 * std::f64::consts::PI).ln();
+    let mut last = f64::NEG_INFINITY;
+    let mut iterations = 0;
+    let mut converged = false;
+    let mut mean_ll = f64::NEG_INFINITY;
+    for it in 0..EM_MAX_ITER {
+        if work.is_cancelled() {
+            return Err(AlignError::Cancelled);
+        }
+        let prepared = PreparedMixture::new(&mixture)?;
+        let (r, total) = prepared.responsibilities(x, n);
+        mean_ll = total / n as f64 - 0.5 * c as f64 * ln_2pi;
+        iterations = it + 1;
+        if (mean_ll - last).abs() < EM_TOLERANCE {
+            converged = true;
+            break;
+        }
+        last = mean_ll;
+        mixture = m_step(x, c, k, &r);
+    }
+    Ok(EmFit {
+        mixture,
+        iterations,
+        converged,
+        mean_log_likelihood: mean_ll,
+    })
+}
+
+/// Weights, means and covariances (+ `REG_COVAR · I`) from responsibilities `r` (`n × k`).
+fn m_step(x: &[f64], c: usize, k: usize, r: &[f64]) -> Mixture {
+    let n = x.len() / c;
+    let mut weights = Vec::with_capacity(k);
+    let mut means = Matrix::zeros(k, c);
+    let mut covariances = Vec::with_capacity(k);
+    for kk in 0..k {
+        let nk: f64 = (0..n).map(|i| r[i * k + kk]).sum::<f64>() + 10.0 * f64::EPSILON;
+        let mut mu = vec![0.0; c];
+        for i in 0..n {
+            let w = r[i * k + kk];
+            for (m, v) in mu.iter_mut().zip(&x[i * c..(i + 1) * c]) {
+                *m += w * v;
+            }
+        }
+        mu.iter_mut().for_each(|m| *m /= nk);
+        let centred = Mat::from_fn(n, c, |i, j| r[i * k + kk].sqrt() * (x[i * c + j] - mu[j]));
+        let mut cov = centred.transpose() * &centred;
+        for i in 0..c {
+            for j in 0..c {
+                cov[(i, j)] /= nk;
+            }
+            cov[(i, i)] += REG_COVAR;
+        }
+        weights.push(nk / n as f64);
+        means.data[kk * c..(kk + 1) * c].copy_from_slice(&mu);
+        covariances.push(Matrix::from_faer(cov.as_ref()));
+    }
+    let total: f64 = weights.iter().sum();
+    weights.iter_mut().for_each(|w| *w /= total);
+    Mixture {
+        weights,
+        means,
+        covariances,
+    }
+}
+
+/// Seeded k-means++ then Lloyd iterations until no row moves (at most [`KMEANS_MAX_ITER`]).
+/// An emptied cluster is re-seeded with the row farthest from its centre.
+fn kmeans(x: &[f64], c: usize, k: usize, seed: u64) -> Vec<usize> {
+    let n = x.len() / c;
+    let row = |i: usize| &x[i * c..(i + 1) * c];
+    let d2 = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum::<f64>();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(4);
+    let mut centres: Vec<Vec<f64>> = vec![row(rng.random_range(0..n)).to_vec()];
+    let mut nearest: Vec<f64> = (0..n).map(|i| d2(row(i), &centres[0])).collect();
+    while centres.len() < k {
+        let total: f64 = nearest.iter().sum();
+        let pick = if total > 0.0 {
+            let mut u = rng.random_range(0.0..total);
+            let mut pick = n - 1;
+            for (i, d) in nearest.iter().enumerate() {
+                if u < *d {
+                    pick = i;
+                    break;
+                }
+                u -= d;
+            }
+            pick
+        } else {
+            rng.random_range(0..n)
+        };
+        centres.push(row(pick).to_vec());
+        let last = centres.last().expect("just pushed");
+        for (i, d) in nearest.iter_mut().enumerate() {
+            *d = d.min(d2(row(i), last));
+        }
+    }
+    let mut labels = vec![usize::MAX; n];
+    for _ in 0..KMEANS_MAX_ITER {
+        let mut moved = false;
+        for (i, l) in labels.iter_mut().enumerate() {
+            let mut best = 0;
+            let mut best_d = f64::INFINITY;
+            for (kk, ctr) in centres.iter().enumerate() {
+                let d = d2(row(i), ctr);
+                if d < best_d {
+                    best_d = d;
+                    best = kk;
+                }
+            }
+            if *l != best {
+                *l = best;
+                moved = true;
+            }
+        }
+        if !moved {
+            break;
+        }
+        let mut sums = vec![vec![0.0; c]; k];
+        let mut counts = vec![0usize; k];
+        for (i, &l) in labels.iter().enumerate() {
+            counts[l] += 1;
+            for (s, v) in sums[l].iter_mut().zip(row(i)) {
+                *s += v;
+            }
+        }
+        for kk in 0..k {
+            if counts[kk] > 0 {
+                centres[kk] = sums[kk].iter().map(|s| s / counts[kk] as f64).collect();
+            } else {
+                let far = (0..n)
+                    .max_by(|&a, &b| {
+                        d2(row(a), &centres[labels[a]]).total_cmp(&d2(row(b), &centres[labels[b]]))
+                    })
+                    .unwrap_or(0);
+                centres[kk] = row(far).to_vec();
+                labels[far] = kk;
+            }
+        }
+    }
+    labels
+}
+
+/// The blend of the local maps over one direction.
+#[derive(Debug)]
+pub(crate) struct Blend {
+    to_latent: CentredMap,
+    mixture: PreparedMixture,
+    maps: Vec<CentredMap>,
+    cols_out: usize,
+}
+
+impl Blend {
+    /// The forward blend of `model` (source → target) or its inverse.
+    pub(crate) fn new(model: &AlignmentModel, inverse: bool) -> Result<Self> {
+        let local = model
+            .local
+            .as_ref()
+            .ok_or_else(|| AlignError::InvalidModel {
+                reason: "not an LPA alignment".into(),
+            })?;
+        let (side, mixture, cols_out) = if inverse {
+            (&model.target, &local.inverse_mixture, model.source.dim())
+        } else {
+            (&model.source, &local.mixture, model.target.dim())
+        };
+        let maps = local
+            .locals
+            .iter()
+            .map(|l| {
+                let t = l.transformer();
+                if inverse {
+                    t.inverse_map().clone()
+                } else {
+                    t.forward_map().clone()
+                }
+            })
+            .collect();
+        Ok(Blend {
+            to_latent: latent_map(side, model.j),
+            mixture: PreparedMixture::new(mixture)?,
+            maps,
+            cols_out,
+        })
+    }
+
+    pub(crate) fn cols_in(&self) -> usize {
+        self.to_latent.cols_in()
+    }
+
+    /// Maps the rows of `x` into `out` (resized to `m × D_out`).
+    pub(crate) fn apply_to(
+        &self,
+        x: &[f64],
+        out: &mut Vec<f64>,
+    ) -> std::result::Result<(), crate::linalg::ChunkError> {
+        let din = self.cols_in();
+        let m = x.len() / din.max(1);
+        let latent = self.to_latent.apply(x)?;
+        let k = self.maps.len();
+        let (mut r, _) = self.mixture.responsibilities(&latent, m);
+        for row in r.chunks_exact_mut(k) {
+            let mut s = 0.0;
+            for v in row.iter_mut() {
+                if *v < RESPONSIBILITY_CUTOFF {
+                    *v = 0.0;
+                }
+                s += *v;
+            }
+            row.iter_mut().for_each(|v| *v /= s);
+        }
+        let dout = self.cols_out;
+        out.clear();
+        out.resize(m * dout, 0.0);
+        let (mut gathered, mut idx, mut y) = (Vec::new(), Vec::new(), Vec::new());
+        for (c, map) in self.maps.iter().enumerate() {
+            idx.clear();
+            idx.extend((0..m).filter(|&i| r[i * k + c] > 0.0));
+            if idx.is_empty() {
+                continue;
+            }
+            let input = if idx.len() == m {
+                x
+            } else {
+                gathered.clear();
+                for &i in &idx {
+                    gathered.extend_from_slice(&x[i * din..(i + 1) * din]);
+                }
+                &gathered[..]
+            };
+            map.apply_to(input, &mut y)?;
+            for (p, &i) in idx.iter().enumerate() {
+                let w = r[i * k + c];
+                for (o, v) in out[i * dout..(i + 1) * dout]
+                    .iter_mut()
+                    .zip(&y[p * dout..(p + 1) * dout])
+                {
+                    *o += w * v;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Mean squared transfer error of the blend over `data`'s pairs, in `model`'s global target
+/// standardized units.
+fn blended_mse(model: &AlignmentModel, data: &dyn PairedSource) -> Result<f64> {
+    let blend = Blend::new(model, false)?;
+    let mut out = Vec::new();
+    squared_error(model, data, &mut |a| {
+        blend
+            .apply_to(a, &mut out)
+            .map_err(|e| AlignError::from_chunk(Side::Source, e))?;
+        Ok(std::mem::take(&mut out))
+    })
+}
+
+/// The same for the global linear map alone.
+fn linear_mse(model: &AlignmentModel, data: &dyn PairedSource) -> Result<f64> {
+    let mut linear = model.clone();
+    linear.local = None;
+    let t = linear.transformer();
+    squared_error(model, data, &mut |a| t.transfer_chunk(a))
+}
+
+fn squared_error(
+    model: &AlignmentModel,
+    data: &dyn PairedSource,
+    predict: &mut dyn FnMut(&[f64]) -> Result<Vec<f64>>,
+) -> Result<f64> {
+    let dt = model.target.dim();
+    let scale = &model.target.scale;
+    let mut total = 0.0;
+    let mut rows = 0u64;
+    data.for_each_pair_chunk(&mut |a, b| {
+        let pred = predict(a)?;
+        for (row_p, row_t) in pred.chunks_exact(dt).zip(b.chunks_exact(dt)) {
+            for ((p, t), s) in row_p.iter().zip(row_t).zip(scale) {
+                let e = (p - t) / s;
+                total += e * e;
+            }
+            rows += 1;
+        }
+        Ok(())
+    })?;
+    Ok(total / (rows.max(1) as f64 * dt as f64))
+}
+
+/// Rows `lo..hi` of a paired source.
+pub struct RowRange<'a> {
+    inner: &'a dyn PairedSource,
+    lo: u64,
+    hi: u64,
+}
+
+impl<'a> RowRange<'a> {
+    pub fn new(inner: &'a dyn PairedSource, lo: u64, hi: u64) -> Self {
+        RowRange { inner, lo, hi }
+    }
+}
+
+impl PairedSource for RowRange<'_> {
+    fn cols(&self) -> (usize, usize) {
+        self.inner.cols()
+    }
+    fn rows_hint(&self) -> Option<u64> {
+        Some(self.hi - self.lo)
+    }
+    fn for_each_pair_chunk(&self, f: &mut PairChunkFn<'_>) -> Result<()> {
+        let (ds, dt) = self.inner.cols();
+        let mut at = 0u64;
+        self.inner.for_each_pair_chunk(&mut |a, b| {
+            let m = (a.len() / ds.max(1)) as u64;
+            let (start, end) = (at.max(self.lo), (at + m).min(self.hi));
+            if start < end {
+                let (s, e) = ((start - at) as usize, (end - at) as usize);
+                f(&a[s * ds..e * ds], &b[s * dt..e * dt])?;
+            }
+            at += m;
+            Ok(())
+        })
+    }
+}
