@@ -203,9 +203,20 @@ pub fn sweep_json(r: &proto::SweepResponse) -> serde_json::Value {
     let points: Vec<serde_json::Value> = r
         .points
         .iter()
-        .map(|p| serde_json::json!({ "latent_dim": p.latent_dim, "mse": p.mse }))
+        .map(|p| {
+            if r.sweep_over.is_empty() {
+                serde_json::json!({ "latent_dim": p.latent_dim, "mse": p.mse })
+            } else {
+                serde_json::json!({
+                    "clusters": p.clusters,
+                    "latent_dim": p.latent_dim,
+                    "mse": p.mse,
+                    "direct_mse": p.direct_mse,
+                })
+            }
+        })
         .collect();
-    serde_json::json!({
+    let mut out = serde_json::json!({
         "points": points,
         "suggested_latent_dim": r.suggested_latent_dim,
         "baseline_mse": r.baseline_mse,
@@ -217,7 +228,19 @@ pub fn sweep_json(r: &proto::SweepResponse) -> serde_json::Value {
         "source_rank": r.source_rank,
         "target_rank": r.target_rank,
         "note": sweep_note(r),
-    })
+    });
+    if !r.sweep_over.is_empty() {
+        out["method"] = "lpa".into();
+        out["sweep_over"] = r.sweep_over.clone().into();
+        out["suggested_clusters"] = r.suggested_clusters.into();
+        out["skipped"] = r
+            .skipped
+            .iter()
+            .map(|s| serde_json::json!({ "clusters": s.clusters, "reason": s.reason }))
+            .collect::<Vec<_>>()
+            .into();
+    }
+    out
 }
 
 /// Why a sweep stopped below the requested `max_dim`, if it did.

@@ -22,8 +22,8 @@
 //!    row) is fitted with ridge `max(λ, `[`SMALL_CLUSTER_RIDGE`]`)`.
 //! 5. **Transfer** of a source row `x`: `d̂_t = Σ_k r_k(x) f_k(x)` with `r_k` the mixture's
 //!    responsibilities at `c(x)` and `f_k` the cluster's affine map. Responsibilities below
-//!    [`RESPONSIBILITY_CUTOFF`] are dropped and the rest renormalized (the change is below
-//!    that share of the output; it lets a row touch only the maps near it).
+//!    [`RESPONSIBILITY_CUTOFF`] are dropped (the change is below that share of the output).
+//!    All `K` maps and the mixture's whitening are each one fused row map (one GEMM per chunk).
 //!
 //! **The inverse** (target → source) is *not* the inverse of the forward map: it is the local
 //! maps fitted the other way, each cluster's reverse regression `B_k = Σ_st (Σ_tt + λI)⁻¹`,
@@ -60,13 +60,14 @@ use crate::linalg::{CentredMap, Matrix, Moments};
 use crate::work::Work;
 
 /// Most rows the mixture is fitted on (a seeded uniform subsample of the source rows).
-pub const MAX_MIXTURE_ROWS: usize = 20_000;
+pub const MAX_MIXTURE_ROWS: usize = 5_000;
 /// Added to the diagonal of every mixture covariance (latent units; as scikit-learn).
 pub const REG_COVAR: f64 = 1e-6;
-/// EM stops when the mean log-likelihood per row gains less than this.
-pub const EM_TOLERANCE: f64 = 1e-10;
-/// Most EM iterations.
-pub const EM_MAX_ITER: usize = 500;
+/// EM stops when the mean log-likelihood per row changes by less than this (scikit-learn's
+/// default `tol`).
+pub const EM_TOLERANCE: f64 = 1e-3;
+/// Most EM iterations (scikit-learn's default `max_iter`).
+pub const EM_MAX_ITER: usize = 100;
 /// Most Lloyd iterations of the k-means initialisation.
 pub const KMEANS_MAX_ITER: usize = 100;
 /// A cluster with fewer than this many rows per latent dimension is "small" (step 4).
@@ -676,6 +677,109 @@ fn choose_k(
     ))
 }
 
+/// What an LPA sweep varies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SweepOver {
+    /// `K = 1..=max` at the latent dimension of the parameters.
+    Clusters { max: usize },
+    /// `J = 1..=max` at `K` clusters (each `J` with its own default `min_cluster_rows` unless
+    /// the parameters' was given explicitly, see `fixed_min_rows`).
+    LatentDim { clusters: usize, max: usize },
+}
+
+/// One point of an LPA sweep: held-out MSE of the blend and of the global direct map, both
+/// fitted on the first rows, or why the point was skipped.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LpaSweepPoint {
+    pub clusters: usize,
+    pub j: usize,
+    pub mse: Option<f64>,
+    pub direct_mse: Option<f64>,
+    pub reason: String,
+}
+
+/// Held-out sweep of LPA over `K` or over `J` (the same split as the fit's held-out error:
+/// the last share `holdout` of the rows). `base` gives ridge, seed and PCA settings;
+/// `fixed_min_rows` keeps `base.min_cluster_rows` at every `J` (else each `J` takes
+/// [`default_min_cluster_rows`]).
+pub fn sweep_lpa(
+    data: &dyn PairedSource,
+    base: &LpaParams,
+    over: SweepOver,
+    holdout: f64,
+    fixed_min_rows: bool,
+    work: &Work,
+) -> Result<Vec<LpaSweepPoint>> {
+    let mut check = base.clone();
+    check.clusters = Clusters::Fixed(1);
+    check.holdout = Some(holdout);
+    validate_params(&check)?;
+    let n = count_rows(data, data.rows_hint())?;
+    let split = split_point(n, holdout);
+    let (train, test) = (RowRange::new(data, 0, split), RowRange::new(data, split, n));
+    let grid: Vec<(usize, usize)> = match over {
+        SweepOver::Clusters { max } => (1..=max.min(MAX_CLUSTERS)).map(|k| (k, base.j)).collect(),
+        SweepOver::LatentDim { clusters, max } => (1..=max).map(|j| (clusters, j)).collect(),
+    };
+    let mut points = Vec::with_capacity(grid.len());
+    for (i, &(k, j)) in grid.iter().enumerate() {
+        if work.is_cancelled() {
+            return Err(AlignError::Cancelled);
+        }
+        work.report(
+            i as f64 / grid.len() as f64,
+            format!("LPA sweep: K = {k}, J = {j}"),
+        );
+        let mut p = base.clone();
+        p.j = j;
+        if !fixed_min_rows {
+            p.min_cluster_rows = default_min_cluster_rows(j);
+        }
+        let skipped = |reason: String| LpaSweepPoint {
+            clusters: k,
+            j,
+            mse: None,
+            direct_mse: None,
+            reason,
+        };
+        if split < (k * p.min_cluster_rows) as u64 {
+            points.push(skipped(format!(
+                "{split} training rows cannot give {k} clusters of {} rows",
+                p.min_cluster_rows
+            )));
+            continue;
+        }
+        match fit_once(&train, k, &p, &Work::none()) {
+            Ok(model) => points.push(LpaSweepPoint {
+                clusters: k,
+                j,
+                mse: Some(blended_mse(&model, &test)?),
+                direct_mse: Some(linear_mse(&model, &test)?),
+                reason: String::new(),
+            }),
+            Err(e @ (AlignError::Cancelled | AlignError::Numerical { .. })) => return Err(e),
+            Err(e) => points.push(skipped(e.to_string())),
+        }
+    }
+    Ok(points)
+}
+
+/// The `auto` rule over scored points: the smallest `K` within [`AUTO_K_TOLERANCE`] of the
+/// lowest held-out MSE.
+pub fn auto_clusters(points: &[LpaSweepPoint]) -> Option<usize> {
+    let best = points
+        .iter()
+        .filter_map(|p| p.mse)
+        .fold(f64::INFINITY, f64::min);
+    points
+        .iter()
+        .find(|p| {
+            p.mse
+                .is_some_and(|m| m <= best * (1.0 + AUTO_K_TOLERANCE) || m <= best)
+        })
+        .map(|p| p.clusters)
+}
+
 /// Steps 1–4 of the module docs with a fixed `K`, plus the training MSE.
 fn fit_once(
     data: &dyn PairedSource,
@@ -1102,12 +1206,18 @@ fn kmeans(x: &[f64], c: usize, k: usize, seed: u64) -> Vec<usize> {
     labels
 }
 
-/// The blend of the local maps over one direction.
+/// The blend of the local maps over one direction, as two fused row maps (one GEMM each):
+/// `(x − μ) [W_lat U_1 | … | W_lat U_K] − [m_k U_k]` gives every component's whitened
+/// coordinates (`U_k = L_k⁻ᵀ`, `Σ_k = L_k L_kᵀ`), and `(x − μ) [W_1 | … | W_K] + [b_k + (μ − c_k) W_k]`
+/// every local map's output (`(x − c_k) W_k + b_k`, re-centred on the global mean `μ` so that
+/// large offsets cancel before the product, as in [`CentredMap`]).
 #[derive(Debug)]
 pub(crate) struct Blend {
-    to_latent: CentredMap,
-    mixture: PreparedMixture,
-    maps: Vec<CentredMap>,
+    whiten: CentredMap,
+    log_norm: Vec<f64>,
+    /// Latent dimension of the mixture.
+    c: usize,
+    maps: CentredMap,
     cols_out: usize,
 }
 
@@ -1120,33 +1230,65 @@ impl Blend {
             .ok_or_else(|| AlignError::InvalidModel {
                 reason: "not an LPA alignment".into(),
             })?;
-        let (side, mixture, cols_out) = if inverse {
+        let (side, mixture, out_dim) = if inverse {
             (&model.target, &local.inverse_mixture, model.source.dim())
         } else {
             (&model.source, &local.mixture, model.target.dim())
         };
-        let maps = local
-            .locals
-            .iter()
-            .map(|l| {
-                let t = l.transformer();
-                if inverse {
-                    t.inverse_map().clone()
-                } else {
-                    t.forward_map().clone()
+        let (d, j, k) = (side.dim(), model.j, local.locals.len());
+        let v = side.basis(j);
+        let w_lat = Mat::from_fn(d, j, |i, c| v[(i, c)] / side.scale[i]);
+        let mut w_white = Mat::<f64>::zeros(d, k * j);
+        let mut b_white = vec![0.0; k * j];
+        let mut log_norm = Vec::with_capacity(k);
+        for (kk, cov) in mixture.covariances.iter().enumerate() {
+            let l = cholesky_lower(&cov.to_faer()).ok_or_else(|| AlignError::Numerical {
+                reason: format!("mixture covariance {kk} is not positive definite"),
+            })?;
+            let log_det: f64 = (0..j).map(|i| 2.0 * l[(i, i)].ln()).sum();
+            log_norm.push(mixture.weights[kk].ln() - 0.5 * log_det);
+            let u = lower_inverse(&l).transpose().to_owned();
+            let wu = &w_lat * &u;
+            for r in 0..d {
+                for c in 0..j {
+                    w_white[(r, kk * j + c)] = wu[(r, c)];
                 }
-            })
-            .collect();
+            }
+            for c in 0..j {
+                b_white[kk * j + c] = -(0..j)
+                    .map(|i| mixture.means.get(kk, i) * u[(i, c)])
+                    .sum::<f64>();
+            }
+        }
+        let mut w_maps = Mat::<f64>::zeros(d, k * out_dim);
+        let mut b_maps = vec![0.0; k * out_dim];
+        for (kk, l) in local.locals.iter().enumerate() {
+            let (from, to, m) = if inverse {
+                (&l.target, &l.source, l.inverse_matrix())
+            } else {
+                (&l.source, &l.target, l.forward_matrix())
+            };
+            for o in 0..out_dim {
+                let mut b = to.mean[o];
+                for i in 0..d {
+                    let w = m[(o, i)] / from.scale[i] * to.scale[o];
+                    w_maps[(i, kk * out_dim + o)] = w;
+                    b += (side.mean[i] - from.mean[i]) * w;
+                }
+                b_maps[kk * out_dim + o] = b;
+            }
+        }
         Ok(Blend {
-            to_latent: latent_map(side, model.j),
-            mixture: PreparedMixture::new(mixture)?,
-            maps,
-            cols_out,
+            whiten: CentredMap::new(side.mean.clone(), w_white, b_white),
+            log_norm,
+            c: j,
+            maps: CentredMap::new(side.mean.clone(), w_maps, b_maps),
+            cols_out: out_dim,
         })
     }
 
     pub(crate) fn cols_in(&self) -> usize {
-        self.to_latent.cols_in()
+        self.whiten.cols_in()
     }
 
     /// Maps the rows of `x` into `out` (resized to `m × D_out`).
@@ -1157,45 +1299,33 @@ impl Blend {
     ) -> std::result::Result<(), crate::linalg::ChunkError> {
         let din = self.cols_in();
         let m = x.len() / din.max(1);
-        let latent = self.to_latent.apply(x)?;
-        let k = self.maps.len();
-        let (mut r, _) = self.mixture.responsibilities(&latent, m);
-        for row in r.chunks_exact_mut(k) {
-            let mut s = 0.0;
-            for v in row.iter_mut() {
-                if *v < RESPONSIBILITY_CUTOFF {
-                    *v = 0.0;
-                }
-                s += *v;
-            }
-            row.iter_mut().for_each(|v| *v /= s);
-        }
-        let dout = self.cols_out;
+        let (k, c, dout) = (self.log_norm.len(), self.c, self.cols_out);
+        let white = self.whiten.apply(x)?;
+        let y = self.maps.apply(x)?;
         out.clear();
         out.resize(m * dout, 0.0);
-        let (mut gathered, mut idx, mut y) = (Vec::new(), Vec::new(), Vec::new());
-        for (c, map) in self.maps.iter().enumerate() {
-            idx.clear();
-            idx.extend((0..m).filter(|&i| r[i * k + c] > 0.0));
-            if idx.is_empty() {
-                continue;
+        let mut r = vec![0.0; k];
+        for i in 0..m {
+            let wrow = &white[i * k * c..(i + 1) * k * c];
+            let mut max = f64::NEG_INFINITY;
+            for (kk, rk) in r.iter_mut().enumerate() {
+                let d2: f64 = wrow[kk * c..(kk + 1) * c].iter().map(|v| v * v).sum();
+                *rk = self.log_norm[kk] - 0.5 * d2;
+                max = max.max(*rk);
             }
-            let input = if idx.len() == m {
-                x
-            } else {
-                gathered.clear();
-                for &i in &idx {
-                    gathered.extend_from_slice(&x[i * din..(i + 1) * din]);
+            let mut s = 0.0;
+            for rk in r.iter_mut() {
+                *rk = (*rk - max).exp();
+                s += *rk;
+            }
+            let orow = &mut out[i * dout..(i + 1) * dout];
+            let yrow = &y[i * k * dout..(i + 1) * k * dout];
+            for (kk, rk) in r.iter().enumerate() {
+                let w = rk / s;
+                if w < RESPONSIBILITY_CUTOFF {
+                    continue;
                 }
-                &gathered[..]
-            };
-            map.apply_to(input, &mut y)?;
-            for (p, &i) in idx.iter().enumerate() {
-                let w = r[i * k + c];
-                for (o, v) in out[i * dout..(i + 1) * dout]
-                    .iter_mut()
-                    .zip(&y[p * dout..(p + 1) * dout])
-                {
+                for (o, v) in orow.iter_mut().zip(&yrow[kk * dout..(kk + 1) * dout]) {
                     *o += w * v;
                 }
             }

@@ -79,7 +79,9 @@ fn one_cluster_is_the_direct_fit() {
 }
 
 /// Three pieces, each its own affine map, source blobs far apart.
-fn piecewise(n_per: usize, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<[[f64; 3]; 3]>, Vec<[f64; 3]>) {
+type Pieces = (Vec<f64>, Vec<f64>, Vec<[[f64; 3]; 3]>, Vec<[f64; 3]>);
+
+fn piecewise(n_per: usize, seed: u64) -> Pieces {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let centres = [[0.0, 0.0, 0.0], [12.0, 0.0, 3.0], [0.0, 12.0, -3.0]];
     let mut maps = Vec::new();

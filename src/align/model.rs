@@ -294,13 +294,6 @@ impl RowMap {
         self.apply_to(x, &mut out)?;
         Ok(out)
     }
-
-    fn linear(&self) -> &CentredMap {
-        match self {
-            RowMap::Linear(m) => m,
-            RowMap::Blend(_) => unreachable!("linear() is only called on linear models"),
-        }
-    }
 }
 
 /// Chunk-by-chunk transfer with a fitted model.
@@ -314,17 +307,6 @@ pub struct Transformer<'a> {
 }
 
 impl Transformer<'_> {
-    /// The affine source → target map of a linear model (panics for LPA; used to build
-    /// LPA's blend from its linear local fits).
-    pub(crate) fn forward_map(&self) -> &CentredMap {
-        self.forward.linear()
-    }
-
-    /// The affine target → source map of a linear model.
-    pub(crate) fn inverse_map(&self) -> &CentredMap {
-        self.inverse.linear()
-    }
-
     /// Source rows → transferred target rows (`m × D_s` in, `m × D_t` out, row-major).
     pub fn transfer_chunk(&self, source_chunk: &[f64]) -> Result<Vec<f64>> {
         check_chunk_shape(source_chunk, self.forward.cols_in(), Side::Source)?;

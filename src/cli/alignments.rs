@@ -255,14 +255,22 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
             target,
             method,
             max_dim,
+            latent_dim,
+            lpa,
             source_columns,
             target_columns,
         } => {
-            if method != Method::Direct {
+            if !matches!(method, Method::Direct | Method::Lpa) {
                 return Err(CliError::local(
-                    "--method: a sweep needs paired rows; only direct is supported",
+                    "--method: a sweep needs paired rows; use direct or lpa",
                 ));
             }
+            if lpa.skip_holdout {
+                return Err(CliError::local(
+                    "--skip-holdout: a sweep is a held-out error",
+                ));
+            }
+            let lpa = lpa_options(method, &lpa)?;
             let response = client(opts)
                 .await?
                 .sweep(proto::SweepRequest {
@@ -270,15 +278,17 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
                     target_dataset_id: target,
                     source_columns: selection(source_columns),
                     target_columns: selection(target_columns),
-                    method: proto::AlignmentMethod::Direct as i32,
+                    method: proto::AlignmentMethod::from(method) as i32,
                     max_dim: max_dim.unwrap_or(0),
+                    latent_dim: latent_dim.unwrap_or(0),
+                    lpa,
                     ..Default::default()
                 })
                 .await?
                 .into_inner();
             if opts.json {
                 println!("{}", sweep_json(&response));
-            } else {
+            } else if response.sweep_over.is_empty() {
                 println!("{:>4}  held-out mse", "J");
                 for p in &response.points {
                     println!("{:>4}  {:.6e}", p.latent_dim, p.mse);
@@ -289,6 +299,40 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
                 );
                 if let Some(note) = sweep_note(&response) {
                     println!("{note}");
+                }
+            } else {
+                println!(
+                    "{:>4} {:>4}  held-out mse (lpa)  held-out mse (direct)",
+                    "K", "J"
+                );
+                for p in &response.points {
+                    println!(
+                        "{:>4} {:>4}  {:>17.6e}  {:>21.6e}",
+                        p.clusters,
+                        p.latent_dim,
+                        p.mse,
+                        p.direct_mse.unwrap_or(f64::NAN)
+                    );
+                }
+                for s in &response.skipped {
+                    println!("skipped K = {}: {}", s.clusters, s.reason);
+                }
+                if response.sweep_over == "clusters" {
+                    println!(
+                        "suggested K = {} at J = {} (rule {}: {})",
+                        response.suggested_clusters,
+                        response.suggested_latent_dim,
+                        response.rule,
+                        response.rule_description
+                    );
+                } else {
+                    println!(
+                        "suggested J = {} at K = {} (rule {}: {})",
+                        response.suggested_latent_dim,
+                        response.suggested_clusters,
+                        response.rule,
+                        response.rule_description
+                    );
                 }
             }
             Ok(())

@@ -127,6 +127,12 @@ struct SweepJob {
     target_columns: Option<List>,
     ridge: Option<f64>,
     holdout_fraction: Option<f64>,
+    /// LPA sweeps: the J of a sweep over K, the K of a sweep over J (or "auto": over K).
+    latent_dim: Option<u32>,
+    clusters: Option<LatentDim>,
+    max_clusters: Option<u32>,
+    min_cluster_rows: Option<u32>,
+    lpa_seed: Option<u64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -191,16 +197,7 @@ fn fit_spec(job: FitJob) -> Result<proto::FitAlignmentRequest, String> {
         &job.method,
         "direct, rough, bounded, sparse, rough-bounded or lpa",
     )?;
-    let clusters = match &job.clusters {
-        None => None,
-        Some(LatentDim::Text(t)) if t == "auto" => Some("auto".to_string()),
-        Some(LatentDim::Number(n)) if *n >= 1 && *n <= i64::from(u32::MAX) => Some(n.to_string()),
-        Some(other) => {
-            return Err(format!(
-                "clusters: expected a positive integer or \"auto\", got {other:?}"
-            ));
-        }
-    };
+    let clusters = clusters_text(job.clusters.as_ref())?;
     let lpa_args = super::LpaArgs {
         clusters,
         max_clusters: job.max_clusters,
@@ -268,22 +265,57 @@ fn fit_spec(job: FitJob) -> Result<proto::FitAlignmentRequest, String> {
 }
 
 fn sweep_spec(job: SweepJob) -> Result<proto::SweepRequest, String> {
-    if let Some(m) = &job.method {
-        let method: Method = named("method", m, "direct")?;
-        if method != Method::Direct {
-            return Err("method: a sweep needs paired rows; only direct is supported".into());
-        }
+    let method = match &job.method {
+        Some(m) => named("method", m, "direct or lpa")?,
+        None => Method::Direct,
+    };
+    if !matches!(method, Method::Direct | Method::Lpa) {
+        return Err("method: a sweep needs paired rows; use direct or lpa".into());
     }
+    let clusters = clusters_text(job.clusters.as_ref())?;
+    let lpa = if method == Method::Lpa {
+        let args = super::LpaArgs {
+            clusters,
+            max_clusters: job.max_clusters,
+            min_cluster_rows: job.min_cluster_rows,
+            lpa_seed: job.lpa_seed,
+            holdout_fraction: job.holdout_fraction,
+            skip_holdout: false,
+        };
+        super::alignments::lpa_options(method, &args).map_err(|e| e.to_string())?
+    } else {
+        None
+    };
     Ok(proto::SweepRequest {
         source_dataset_id: job.source,
         target_dataset_id: job.target,
         source_columns: selection(job.source_columns),
         target_columns: selection(job.target_columns),
-        method: proto::AlignmentMethod::Direct as i32,
+        method: proto::AlignmentMethod::from(method) as i32,
         max_dim: job.max_dim.unwrap_or(0),
         ridge: job.ridge.unwrap_or(0.0),
-        holdout_fraction: job.holdout_fraction.unwrap_or(0.0),
+        holdout_fraction: if lpa.is_some() {
+            0.0
+        } else {
+            job.holdout_fraction.unwrap_or(0.0)
+        },
+        latent_dim: job.latent_dim.unwrap_or(0),
+        lpa,
     })
+}
+
+/// `clusters`: a count or "auto", as the CLI's text.
+fn clusters_text(v: Option<&LatentDim>) -> Result<Option<String>, String> {
+    match v {
+        None => Ok(None),
+        Some(LatentDim::Text(t)) if t == "auto" => Ok(Some("auto".to_string())),
+        Some(LatentDim::Number(n)) if *n >= 1 && *n <= i64::from(u32::MAX) => {
+            Ok(Some(n.to_string()))
+        }
+        Some(other) => Err(format!(
+            "clusters: expected a positive integer or \"auto\", got {other:?}"
+        )),
+    }
 }
 
 fn train_spec(job: TrainJob, base: &Path) -> Result<proto::TrainModelRequest, String> {

@@ -470,12 +470,19 @@ pub enum AlignAction {
         source: String,
         #[arg(long)]
         target: String,
-        /// Only direct: a held-out error needs paired rows.
+        /// direct or lpa: a held-out error needs paired rows. lpa with --clusters auto (the
+        /// default) sweeps K = 1..=--max-clusters at --latent-dim; with --clusters K it sweeps
+        /// J = 1..=--max-dim at that K.
         #[arg(long, value_enum, default_value = "direct")]
         method: Method,
         /// Largest J (default: the smallest rank of the two sides).
         #[arg(long)]
         max_dim: Option<u32>,
+        /// lpa sweep over K: the latent dimension (default: the direct sweep's suggestion).
+        #[arg(long)]
+        latent_dim: Option<u32>,
+        #[command(flatten)]
+        lpa: LpaArgs,
         #[arg(long, value_delimiter = ',')]
         source_columns: Option<Vec<String>>,
         #[arg(long, value_delimiter = ',')]

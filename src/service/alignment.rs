@@ -57,15 +57,60 @@ impl AlignmentService {
         caller: &Caller,
         req: proto::SweepRequest,
     ) -> Result<PreparedSweep, Error> {
-        match proto::AlignmentMethod::try_from(req.method) {
-            Ok(proto::AlignmentMethod::Unspecified | proto::AlignmentMethod::Direct) => {}
+        let lpa = match proto::AlignmentMethod::try_from(req.method) {
+            Ok(proto::AlignmentMethod::Unspecified | proto::AlignmentMethod::Direct) => {
+                if req.lpa.is_some() {
+                    return Err(Error::invalid("lpa", "only an lpa sweep takes lpa options"));
+                }
+                if req.latent_dim != 0 {
+                    return Err(Error::invalid(
+                        "latent_dim",
+                        "only an lpa sweep over clusters takes a latent dimension; a direct \
+                         sweep runs over J = 1..=max_dim",
+                    ));
+                }
+                None
+            }
+            Ok(proto::AlignmentMethod::Lpa) => {
+                let options = check_lpa_fields(Some(&req.lpa.unwrap_or_default()), Method::Lpa)?;
+                if options.holdout.is_none() {
+                    return Err(Error::invalid(
+                        "lpa.skip_holdout",
+                        "a sweep is a held-out error",
+                    ));
+                }
+                if req.holdout_fraction != 0.0 {
+                    return Err(Error::invalid(
+                        "holdout_fraction",
+                        "an lpa sweep takes its held-out share from lpa.holdout_fraction",
+                    ));
+                }
+                match options.clusters {
+                    align::Clusters::Fixed(_) if req.latent_dim != 0 => {
+                        return Err(Error::invalid(
+                            "latent_dim",
+                            "a sweep at fixed lpa.clusters runs over J = 1..=max_dim; give \
+                             max_dim, or lpa.clusters 0 to sweep over K at this J",
+                        ));
+                    }
+                    align::Clusters::Auto { .. } if req.max_dim != 0 => {
+                        return Err(Error::invalid(
+                            "max_dim",
+                            "a sweep over K (lpa.clusters 0) runs at latent_dim; the largest K \
+                             is lpa.auto_max_clusters",
+                        ));
+                    }
+                    _ => {}
+                }
+                Some((options, req.latent_dim))
+            }
             _ => {
                 return Err(Error::invalid(
                     "method",
-                    "a sweep needs a held-out error, which needs paired rows: use direct",
+                    "a sweep needs a held-out error, which needs paired rows: use direct or lpa",
                 ));
             }
-        }
+        };
         check_ridge(req.ridge)?;
         let fraction = if req.holdout_fraction == 0.0 {
             0.2
@@ -94,6 +139,7 @@ impl AlignmentService {
             ridge: req.ridge,
             max_dim: req.max_dim,
             fraction,
+            lpa,
         })
     }
 
@@ -109,8 +155,13 @@ impl AlignmentService {
             ridge,
             max_dim,
             fraction,
+            lpa,
         } = prepared;
         let pair = open_sides(&self.store, &s, &t).await?;
+        let fraction = lpa
+            .as_ref()
+            .and_then(|(o, _)| o.holdout)
+            .unwrap_or(fraction);
         let params = SweepParams {
             j_max: (max_dim > 0).then_some(max_dim as usize),
             holdout: align::Holdout::LastFraction(fraction),
@@ -118,12 +169,51 @@ impl AlignmentService {
             ..SweepParams::default()
         };
         let (s_names, t_names) = (s.names(), t.names());
-        let result = compute::try_run("sweep", move || {
-            let r = align::sweep_direct_with(&pair, &params, &work)
+        let (result, lpa_points) = compute::try_run("sweep", move || {
+            let direct_work = if lpa.is_some() {
+                work.part(0.0, 0.1)
+            } else {
+                work.clone()
+            };
+            let r = align::sweep_direct_with(&pair, &params, &direct_work)
                 .map_err(|e| named_columns(e, &s_names, &t_names));
-            StoredRows::core_result(r, &[&pair.source, &pair.target])
+            let r = StoredRows::core_result(r, &[&pair.source, &pair.target])?;
+            let Some((options, latent_dim)) = lpa else {
+                return Ok::<_, Error>((r, None));
+            };
+            let (over, j) = match options.clusters {
+                align::Clusters::Auto { max } => (
+                    align::lpa::SweepOver::Clusters { max },
+                    match latent_dim {
+                        0 => r.auto_j,
+                        j => j as usize,
+                    },
+                ),
+                align::Clusters::Fixed(k) => (
+                    align::lpa::SweepOver::LatentDim {
+                        clusters: k,
+                        max: r.j_max,
+                    },
+                    1,
+                ),
+            };
+            let base = options.params(j, ridge, align::PcaParams::default());
+            let points = align::lpa::sweep_lpa(
+                &pair,
+                &base,
+                over,
+                fraction,
+                options.min_cluster_rows.is_some(),
+                &work.part(0.1, 1.0),
+            )
+            .map_err(|e| named_columns(e, &s_names, &t_names));
+            let points = StoredRows::core_result(points, &[&pair.source, &pair.target])?;
+            Ok((r, Some((over, points))))
         })
         .await?;
+        if let Some((over, points)) = lpa_points {
+            return Ok(lpa_sweep_response(&result, over, &points));
+        }
         Ok(proto::SweepResponse {
             points: result
                 .points
@@ -131,6 +221,7 @@ impl AlignmentService {
                 .map(|p| proto::SweepPoint {
                     latent_dim: p.j as u32,
                     mse: p.mse,
+                    ..Default::default()
                 })
                 .collect(),
             suggested_latent_dim: result.auto_j as u32,
@@ -145,6 +236,7 @@ impl AlignmentService {
                 .unwrap_or_default(),
             source_rank: result.source_rank as u32,
             target_rank: result.target_rank as u32,
+            ..Default::default()
         })
     }
 
@@ -669,6 +761,8 @@ pub(crate) struct PreparedSweep {
     ridge: f64,
     max_dim: u32,
     fraction: f64,
+    /// lpa: its options (validated) and the latent dimension of a sweep over K.
+    lpa: Option<(align::LpaOptions, u32)>,
 }
 
 /// The input of a transform.
@@ -793,6 +887,77 @@ fn check_constraint_fields(req: &proto::FitAlignmentRequest, method: Method) -> 
         ));
     }
     Ok(())
+}
+
+/// The reply of an LPA sweep: scored points, the skipped ones, and the suggestion (K by the
+/// LPA rule, or J by the direct sweep's rule applied to the LPA curve).
+fn lpa_sweep_response(
+    direct: &align::SweepResult,
+    over: align::lpa::SweepOver,
+    points: &[align::lpa::LpaSweepPoint],
+) -> proto::SweepResponse {
+    let scored: Vec<proto::SweepPoint> = points
+        .iter()
+        .filter_map(|p| {
+            p.mse.map(|mse| proto::SweepPoint {
+                latent_dim: p.j as u32,
+                mse,
+                clusters: p.clusters as u32,
+                direct_mse: p.direct_mse,
+            })
+        })
+        .collect();
+    let skipped = points
+        .iter()
+        .filter(|p| p.mse.is_none())
+        .map(|p| proto::LpaCandidate {
+            clusters: p.clusters as u32,
+            holdout_mse: None,
+            reason: format!("J = {}: {}", p.j, p.reason),
+        })
+        .collect();
+    let (sweep_over, suggested_clusters, suggested_j, rule, threshold, description) = match over {
+        align::lpa::SweepOver::Clusters { .. } => (
+            "clusters",
+            align::lpa::auto_clusters(points).unwrap_or(0),
+            points.first().map_or(0, |p| p.j),
+            align::lpa::AUTO_RULE_NAME.to_string(),
+            align::lpa::AUTO_K_TOLERANCE,
+            align::lpa::auto_rule_description(),
+        ),
+        align::lpa::SweepOver::LatentDim { clusters, .. } => {
+            let curve: Vec<align::SweepPoint> = points
+                .iter()
+                .filter_map(|p| p.mse.map(|mse| align::SweepPoint { j: p.j, mse }))
+                .collect();
+            (
+                "latent_dim",
+                clusters,
+                align::auto_j(&curve, direct.baseline_mse, &direct.rule).unwrap_or(0),
+                align::AutoRule::NAME.to_string(),
+                direct.rule.threshold(),
+                direct.rule.description(),
+            )
+        }
+    };
+    proto::SweepResponse {
+        points: scored,
+        suggested_latent_dim: suggested_j as u32,
+        baseline_mse: direct.baseline_mse,
+        rule,
+        rule_threshold: threshold,
+        rule_description: description,
+        max_dim_used: direct.j_max as u32,
+        capped_by: direct
+            .capped_by
+            .map(|side| side.to_string())
+            .unwrap_or_default(),
+        source_rank: direct.source_rank as u32,
+        target_rank: direct.target_rank as u32,
+        sweep_over: sweep_over.into(),
+        suggested_clusters: suggested_clusters as u32,
+        skipped,
+    }
 }
 
 /// The LPA options of a request (`lpa` is refused for other methods).

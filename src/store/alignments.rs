@@ -16,7 +16,7 @@ pub struct AlignmentRecord {
     pub source_sha256: String,
     pub target_id: String,
     pub target_sha256: String,
-    /// `direct`, `rough`, `bounded`, `sparse` or `rough-bounded`.
+    /// `direct`, `rough`, `bounded`, `sparse`, `rough-bounded` or `lpa`.
     pub method: String,
     pub latent_dim: u32,
     pub train_mse: Option<f64>,
