@@ -19,6 +19,7 @@ async fn every_experiment_runs_through_the_service_and_writes_a_finite_summary_a
         Experiment::InverseDynamics,
         Experiment::FigureTransfer,
         Experiment::TrackingSpeedup,
+        Experiment::Breakdown,
     ];
     let work = mantra::work::Work::tracked();
     let input = experiments::run_with(&client, &cfg, &all, work.clone())
@@ -60,6 +61,24 @@ async fn every_experiment_runs_through_the_service_and_writes_a_finite_summary_a
         .iter()
         .find(|f| !f.auto && f.method.as_str() == "direct");
     assert!(direct18.unwrap().mse_standardized < 0.5);
+
+    // The breakdown study: its quick pairs, and LPA's held-out error within the auto rule's
+    // 5 % of direct's (K = 1 is the direct map) and below it where the forearm differs.
+    let b = s.breakdown.as_ref().unwrap();
+    let names: Vec<&str> = b.pairs.iter().map(|p| p.name.as_str()).collect();
+    assert_eq!(names, ["identical", "links x2"]);
+    for p in &b.pairs {
+        assert!(
+            p.holdout_lpa_standardized <= 1.05 * p.holdout_direct_standardized,
+            "{p:?}"
+        );
+        assert!(p.fk_own_few_m > 0.0 && p.fk_own_few_m < 0.05, "{p:?}");
+    }
+    let links = &b.pairs[1];
+    assert!(
+        links.holdout_lpa_standardized < links.holdout_direct_standardized,
+        "{links:?}"
+    );
 
     let ft = s.figure_transfer.as_ref().unwrap();
     assert_eq!(

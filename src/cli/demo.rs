@@ -42,6 +42,9 @@ pub enum ExperimentName {
     /// III-C with the full transfer map: burn-ins of 1, 3, 10 and 30 s, four eights, four
     /// minutes of online learning.
     TransferMap,
+    /// Where the linear map breaks down: direct and LPA on the nine arm pairs of growing
+    /// difference from the WAM-4 (the demo runs four).
+    Breakdown,
 }
 
 /// Run one of the paper's experiments against `--server` and write its report.
@@ -131,6 +134,7 @@ pub async fn demo(args: DemoArgs) -> Result<(), CliError> {
         Experiment::InverseDynamics,
         Experiment::FigureTransfer,
         Experiment::TrackingSpeedup,
+        Experiment::Breakdown,
     ];
     let result = run_and_write(&client, &all, &config(args.quick), &args.out, args.json).await;
     let _ = stop.send(());

@@ -26,9 +26,57 @@ pub struct Summary {
     /// III-C: speeding up the learning of a tracking controller with transferred samples.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tracking_speedup: Option<TrackingSpeedup>,
+    /// Where the linear transformation breaks down: direct and LPA on arm pairs of growing
+    /// difference from the WAM-4 (not in the paper; its open question).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub breakdown: Option<Breakdown>,
     /// Wall-clock seconds per stage (`"record_master"`, `"fit_direct"`, …), sorted by name.
     #[serde(default)]
     pub timings_s: BTreeMap<String, f64>,
+}
+
+/// The breakdown study (`crate::sim::experiments::breakdown`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Breakdown {
+    /// Latent dimension of both maps.
+    pub latent_dim: usize,
+    /// Rows of the training motion and of the held-out motion.
+    pub motion_rows: usize,
+    pub test_rows: usize,
+    /// Target rows of the small and large own-data models, and transferred rows added.
+    pub few_rows: usize,
+    pub many_rows: usize,
+    pub transferred_rows: usize,
+    /// One entry per pair, in order of growing difference.
+    pub pairs: Vec<BreakdownPair>,
+}
+
+/// One arm pair of the breakdown study.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BreakdownPair {
+    /// `identical`, `links x2`, `offset 0.6`, `master-5`, `permuted`, …
+    pub name: String,
+    /// `identical`, `links`, `offset`, `master` or `permuted`.
+    pub family: String,
+    /// The family's parameter: the length ratio, the offset (rad), 1 for master and permuted.
+    pub difference: f64,
+    pub target_joints: usize,
+    /// The K the LPA fit chose (`auto`).
+    pub lpa_clusters: u32,
+    /// Held-out transfer MSE (last 20 % of the rows, target standardized units) of the direct
+    /// map and of LPA, both fitted on the first 80 %.
+    pub holdout_direct_standardized: f64,
+    pub holdout_lpa_standardized: f64,
+    /// RMSE (m) of the target's end effector at the transferred joints of the held-out
+    /// motion against its true path.
+    pub figure_direct_m: f64,
+    pub figure_lpa_m: f64,
+    /// Forward-kinematics GP RMSE (m) on the held-out motion: own few rows, own many rows,
+    /// few plus transferred by direct, few plus transferred by LPA.
+    pub fk_own_few_m: f64,
+    pub fk_own_many_m: f64,
+    pub fk_few_plus_direct_m: f64,
+    pub fk_few_plus_lpa_m: f64,
 }
 
 /// The alignment method of one III-A fit.
@@ -451,6 +499,25 @@ impl Summary {
                 let p = |field: &str| format!("tracking_speedup.online_curve[{i}].{field}");
                 num(&|| p("t_s"), c.t_s)?;
                 num(&|| p("rmse_m"), c.rmse_m)?;
+            }
+        }
+        if let Some(b) = &self.breakdown {
+            for (i, q) in b.pairs.iter().enumerate() {
+                let p = |field: &str| format!("breakdown.pairs[{i}].{field}");
+                nums(
+                    &|| p("errors"),
+                    &[
+                        q.difference,
+                        q.holdout_direct_standardized,
+                        q.holdout_lpa_standardized,
+                        q.figure_direct_m,
+                        q.figure_lpa_m,
+                        q.fk_own_few_m,
+                        q.fk_own_many_m,
+                        q.fk_few_plus_direct_m,
+                        q.fk_few_plus_lpa_m,
+                    ],
+                )?;
             }
         }
         for (stage, &v) in &self.timings_s {

@@ -32,6 +32,7 @@
 //!
 //! Every number written comes from these runs; none is fixed in code.
 
+pub mod breakdown;
 pub mod tracking;
 
 use super::client::{Client, ExperimentError, Result, Table, entries};
@@ -70,6 +71,8 @@ pub struct ExperimentConfig {
     pub capacity: u32,
     /// Seed of the measurement noise and the random motion.
     pub seed: u64,
+    /// The breakdown study's sizes ([`breakdown`]).
+    pub breakdown: breakdown::BreakdownConfig,
 }
 
 impl ExperimentConfig {
@@ -86,6 +89,7 @@ impl ExperimentConfig {
             hyper_rows: 400,
             capacity: 200,
             seed: 1,
+            breakdown: breakdown::BreakdownConfig::demo(),
         }
     }
 
@@ -116,6 +120,7 @@ impl ExperimentConfig {
             hyper_rows: 150,
             capacity: 60,
             seed: 1,
+            breakdown: breakdown::BreakdownConfig::quick(),
         }
     }
 }
@@ -748,16 +753,19 @@ pub enum Experiment {
     InverseDynamics,
     FigureTransfer,
     TrackingSpeedup,
+    /// Where the linear map breaks down ([`breakdown`]).
+    Breakdown,
 }
 
 /// The experiments `mantra sim experiment NAME` and experiment jobs run, by name: the paper's
 /// three, and `transfer-map`, III-C with the full transfer map
 /// ([`ExperimentConfig::transfer_map`]).
-pub const EXPERIMENT_NAMES: [&str; 4] = [
+pub const EXPERIMENT_NAMES: [&str; 5] = [
     "inverse-dynamics",
     "figure-transfer",
     "tracking-speedup",
     "transfer-map",
+    "breakdown",
 ];
 
 /// The experiment named `name` ([`EXPERIMENT_NAMES`]) and its configuration, full or quick.
@@ -783,6 +791,14 @@ pub fn by_name(name: &str, quick: bool) -> Option<(Experiment, ExperimentConfig)
             Experiment::TrackingSpeedup,
             ExperimentConfig::transfer_map(),
         ),
+        "breakdown" if quick => (Experiment::Breakdown, base),
+        "breakdown" => (
+            Experiment::Breakdown,
+            ExperimentConfig {
+                breakdown: breakdown::BreakdownConfig::full(),
+                ..base
+            },
+        ),
         _ => return None,
     })
 }
@@ -806,6 +822,9 @@ pub fn planned_stages(cfg: &ExperimentConfig, which: &[Experiment]) -> usize {
     }
     if c {
         n += tracking::planned_stages(cfg);
+    }
+    if which.contains(&Experiment::Breakdown) {
+        n += 1;
     }
     n
 }
@@ -854,6 +873,15 @@ pub async fn run_with(
             input.summary.tracking_speedup = Some(r.summary);
             input.tracking = Some(r.traces);
         }
+    }
+    if which.contains(&Experiment::Breakdown) {
+        let b = timings
+            .stage(
+                "Breakdown: direct and LPA on arm pairs",
+                breakdown::breakdown(client, &cfg.breakdown),
+            )
+            .await?;
+        input.summary.breakdown = Some(b);
     }
     for (name, s) in timings.stages {
         input.summary.timings_s.insert(name, s);

@@ -401,7 +401,7 @@ async fn track(
 
 /// The RMSE (m, over x, y, z) of `model`'s mean on the joint positions and end-effector
 /// positions of `truth`.
-async fn model_rmse(client: &Client, model: &str, truth: &Table) -> Result<f64> {
+pub(super) async fn model_rmse(client: &Client, model: &str, truth: &Table) -> Result<f64> {
     let n = truth.columns.iter().filter(|c| c.starts_with('q')).count();
     let q = truth.select(&joint_names("q", n))?;
     let xyz = ["x", "y", "z"].map(String::from);

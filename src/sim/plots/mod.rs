@@ -15,6 +15,7 @@
 //! | [`FIG6_EIGHTS`] | figure eights, desired and achieved, in the plane of the desired eight (Fig. 6) |
 //! | [`TRANSFER_MAP`] | III-C's transfer map: tracking RMSE of every burn-in × eight × transfer cell, learning stopped and continued ([`tracking`]) |
 //! | [`ONLINE_CURVE`] | III-C's online learning: windowed tracking RMSE against seconds of learning, per transfer ([`tracking`]) |
+//! | [`BREAKDOWN`] | the breakdown study: held-out transfer MSE, figure error and FK-model error per arm pair, direct and LPA |
 
 use super::summary::{
     CONDITION_NAMES, FigureTraces, IdTraces, ReportInput, Sweep, Traces, TrackingTraces,
@@ -36,7 +37,9 @@ pub const FIG5_SWEEP: &str = "fig5_sweep.png";
 pub const FIG6_EIGHTS: &str = "fig6_figure_eights.png";
 pub const TRANSFER_MAP: &str = "transfer_map.png";
 pub const ONLINE_CURVE: &str = "online_curve.png";
+pub const BREAKDOWN: &str = "breakdown.png";
 
+mod breakdown;
 mod tracking;
 
 /// Most points drawn per line; longer lines are resampled at evenly spaced indices.
@@ -199,6 +202,16 @@ pub fn render_all(dir: &Path, input: &ReportInput) -> Result<Vec<Rendered>, Plot
                 tracking::online_curve_plot(p, ts)
             })?;
         }
+    }
+    if let Some(b) = &input.summary.breakdown
+        && !b.pairs.is_empty()
+    {
+        let caption = "Where the linear map breaks down: held-out transfer MSE, figure error \
+                       and forward-kinematics model error per arm pair (id identical, L forearm \
+                       ratio, o joint offset in rad, M5 Master-5, perm permuted joints), direct \
+                       and LPA"
+            .to_string();
+        draw(BREAKDOWN, caption, &|p| breakdown::breakdown_plot(p, b))?;
     }
     Ok(out)
 }

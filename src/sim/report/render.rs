@@ -150,6 +150,36 @@ pub fn summary_table(summary: &Summary) -> String {
             );
         }
     }
+    if let Some(b) = &summary.breakdown {
+        for p in &b.pairs {
+            row(
+                "breakdown",
+                format!("{}: held-out MSE direct / LPA (K)", p.name),
+                format!(
+                    "{} / {} ({})",
+                    num(p.holdout_direct_standardized),
+                    num(p.holdout_lpa_standardized),
+                    p.lpa_clusters
+                ),
+                "",
+            );
+            row(
+                "breakdown",
+                format!(
+                    "{}: FK mm, {} / {} own / +direct / +LPA",
+                    p.name, b.few_rows, b.many_rows
+                ),
+                format!(
+                    "{} / {} / {} / {}",
+                    num(1e3 * p.fk_own_few_m),
+                    num(1e3 * p.fk_own_many_m),
+                    num(1e3 * p.fk_few_plus_direct_m),
+                    num(1e3 * p.fk_few_plus_lpa_m)
+                ),
+                "",
+            );
+        }
+    }
     let claims = discussion(summary);
     for c in &claims {
         row(
@@ -359,6 +389,9 @@ pub(super) fn report_markdown(summary: &Summary, rendered: &[Rendered]) -> Strin
         embed(&mut o, rendered, plots::FIG6_EIGHTS);
     }
 
+    if let Some(b) = &summary.breakdown {
+        breakdown_section(&mut o, b, rendered);
+    }
     o.push_str("## Discussion\n\nEach claim of the paper, our numbers, and a verdict by the stated threshold.\n\n");
     for c in discussion(summary) {
         let _ = writeln!(o, "### {}. {}\n", c.number, c.title);
@@ -385,6 +418,66 @@ pub(super) fn report_markdown(summary: &Summary, rendered: &[Rendered]) -> Strin
         }
     }
     o
+}
+
+/// The breakdown study: its setup, one table row per pair, and the plot.
+fn breakdown_section(o: &mut String, b: &crate::sim::summary::Breakdown, rendered: &[Rendered]) {
+    let _ = writeln!(
+        o,
+        "## Where the linear map breaks down\n\n\
+         Not in the paper: its open question. The source is the WAM-4; each target arm moves \
+         the same joint motion ({} rows at 50 Hz, noise 1 mrad / 1 mm), so the pairs are exact \
+         and only the arm differs. Both maps use q + x, y, z at J = {}: the direct linear map \
+         and LPA (local linear maps blended by a Gaussian mixture, K chosen on held-out rows). \
+         *Held-out*: MSE on the last 20 % of the rows (target standardized units), both maps \
+         fitted on the first 80 %. *Figure*: a held-out joint-space Lissajous motion of the \
+         source ({} rows) transferred; the target's end effector at the transferred joints \
+         against its true path (RMSE). *FK*: exact GPs q → x, y, z on {} evenly spaced own \
+         rows, on {}, and on {} plus {} transferred source rows, scored on the target's \
+         held-out motion (RMSE). See `sim::experiments::breakdown` for the family.\n",
+        b.motion_rows,
+        b.latent_dim,
+        b.test_rows,
+        b.few_rows,
+        b.many_rows,
+        b.few_rows,
+        b.transferred_rows
+    );
+    let rows: Vec<Vec<String>> = b
+        .pairs
+        .iter()
+        .map(|p| {
+            vec![
+                p.name.clone(),
+                p.lpa_clusters.to_string(),
+                num(p.holdout_direct_standardized),
+                num(p.holdout_lpa_standardized),
+                num(1e3 * p.figure_direct_m),
+                num(1e3 * p.figure_lpa_m),
+                num(1e3 * p.fk_own_few_m),
+                num(1e3 * p.fk_own_many_m),
+                num(1e3 * p.fk_few_plus_direct_m),
+                num(1e3 * p.fk_few_plus_lpa_m),
+            ]
+        })
+        .collect();
+    o.push_str(&md_table(
+        &[
+            "pair",
+            "LPA K",
+            "held-out direct",
+            "held-out LPA",
+            "figure direct (mm)",
+            "figure LPA (mm)",
+            "FK own few (mm)",
+            "FK own many (mm)",
+            "FK few + direct (mm)",
+            "FK few + LPA (mm)",
+        ],
+        &rows,
+    ));
+    o.push('\n');
+    embed(o, rendered, crate::sim::plots::BREAKDOWN);
 }
 
 /// The guarded cells of the transfer map with their no-transfer counterparts:

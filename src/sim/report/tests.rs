@@ -67,7 +67,34 @@ fn summary() -> Summary {
     let mut timings_s = BTreeMap::new();
     timings_s.insert("record_master".into(), 4.2);
     timings_s.insert("fit_direct".into(), 0.31);
+    let pair = |name: &str, family: &str, d: f64, scale: f64| crate::sim::summary::BreakdownPair {
+        name: name.into(),
+        family: family.into(),
+        difference: d,
+        target_joints: 4,
+        lpa_clusters: if scale > 1.0 { 4 } else { 1 },
+        holdout_direct_standardized: 1e-4 * scale * scale,
+        holdout_lpa_standardized: 1e-4 * scale,
+        figure_direct_m: 1e-4,
+        figure_lpa_m: 2e-4 * scale,
+        fk_own_few_m: 1.5e-3,
+        fk_own_many_m: 1e-3,
+        fk_few_plus_direct_m: 1.6e-3,
+        fk_few_plus_lpa_m: 1.55e-3,
+    };
     Summary {
+        breakdown: Some(crate::sim::summary::Breakdown {
+            latent_dim: 7,
+            motion_rows: 2000,
+            test_rows: 1000,
+            few_rows: 200,
+            many_rows: 1000,
+            transferred_rows: 800,
+            pairs: vec![
+                pair("identical", "identical", 0.0, 1.0),
+                pair("links x2", "links", 2.0, 10.0),
+            ],
+        }),
         inverse_dynamics: Some(InverseDynamics {
             source_dims: 32,
             target_dims: 28,
@@ -375,7 +402,10 @@ fn the_report_embeds_every_plot_it_wrote_and_states_each_verdict() {
         .iter()
         .filter(|p| p.extension().is_some_and(|e| e == "png"))
         .collect();
-    assert_eq!(pngs.len(), 8);
+    // Figs. 3 (2), 4 (2), 5, 6, the transfer map, the online curve and the breakdown.
+    assert_eq!(pngs.len(), 9);
+    assert!(md.contains("## Where the linear map breaks down"));
+    assert!(md.contains("| links x2 | 4 |"), "{md}");
     for p in pngs {
         let name = p.file_name().unwrap().to_string_lossy();
         assert!(md.contains(&format!("]({name})")), "{name} not embedded");
