@@ -470,6 +470,44 @@ fn print_fitted(opts: &ClientOpts, f: &proto::FittedAlignment) {
                 r.constraints
             );
         }
+        if let Some(l) = &f.lpa {
+            println!(
+                "clusters:   K = {}{}; rows {:?}; local J {:?}",
+                l.clusters,
+                if l.clusters_auto { " (auto)" } else { "" },
+                l.cluster_rows,
+                l.locals.iter().map(|m| m.latent_dim).collect::<Vec<_>>()
+            );
+            println!(
+                "mixture:    EM {} iterations on {} rows ({}), seed {}",
+                l.em_iterations,
+                l.mixture_rows,
+                if l.em_converged {
+                    "converged"
+                } else {
+                    "iteration cap"
+                },
+                l.seed
+            );
+            match (l.holdout_mse, l.holdout_direct_mse) {
+                (Some(h), Some(d)) => println!(
+                    "held-out:   {h:.6e} lpa, {d:.6e} direct, on the last {} rows ({} %), both \
+                     fitted on the rows before",
+                    l.holdout_rows,
+                    100.0 * l.holdout_fraction.unwrap_or(0.0)
+                ),
+                _ => println!("held-out:   n/a ({})", l.holdout_note),
+            }
+            for c in &l.candidates {
+                match c.holdout_mse {
+                    Some(m) => println!("  K = {:>2}: held-out {m:.6e}", c.clusters),
+                    None => println!("  K = {:>2}: skipped, {}", c.clusters, c.reason),
+                }
+            }
+            if !l.rule.is_empty() {
+                println!("rule:       {}: {}", l.rule, l.rule_description);
+            }
+        }
     }
 }
 
