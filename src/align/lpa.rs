@@ -222,60 +222,70 @@ impl Mixture {
 /// A mixture with each covariance's Cholesky factor inverted, ready to score rows.
 #[derive(Debug, Clone)]
 struct PreparedMixture {
-    /// Per component: `y = (c − μ_k) L_k⁻ᵀ`, whose squared norm is the Mahalanobis distance.
-    whiten: Vec<CentredMap>,
+    /// All components side by side: `y_k = c U_k − μ_k U_k` with `U_k = L_k⁻ᵀ`
+    /// (`Σ_k = L_k L_kᵀ`), columns `k C..(k + 1) C`; `|y_k|²` is the Mahalanobis distance.
+    whiten: CentredMap,
     /// `ln w_k − ½ ln det Σ_k` (the `2π` term is common and dropped).
     log_norm: Vec<f64>,
 }
 
 impl PreparedMixture {
     fn new(m: &Mixture) -> Result<Self> {
-        let c = m.dim();
-        let mut whiten = Vec::with_capacity(m.components());
-        let mut log_norm = Vec::with_capacity(m.components());
-        for (k, cov) in m.covariances.iter().enumerate() {
+        let (c, k) = (m.dim(), m.components());
+        let mut w = Mat::<f64>::zeros(c, k * c);
+        let mut bias = vec![0.0; k * c];
+        let mut log_norm = Vec::with_capacity(k);
+        for (kk, cov) in m.covariances.iter().enumerate() {
             let l = cholesky_lower(&cov.to_faer()).ok_or_else(|| AlignError::Numerical {
-                reason: format!("mixture covariance {k} is not positive definite"),
+                reason: format!("mixture covariance {kk} is not positive definite"),
             })?;
             let log_det: f64 = (0..c).map(|i| 2.0 * l[(i, i)].ln()).sum();
             let l_inv = lower_inverse(&l);
-            let mean: Vec<f64> = (0..c).map(|i| m.means.get(k, i)).collect();
-            whiten.push(CentredMap::new(
-                mean,
-                l_inv.transpose().to_owned(),
-                vec![0.0; c],
-            ));
-            log_norm.push(m.weights[k].ln() - 0.5 * log_det);
+            for col in 0..c {
+                // U_k[i, col] = L_k⁻¹[col, i].
+                let mut b = 0.0;
+                for i in 0..c {
+                    let u = l_inv[(col, i)];
+                    w[(i, kk * c + col)] = u;
+                    b -= m.means.get(kk, i) * u;
+                }
+                bias[kk * c + col] = b;
+            }
+            log_norm.push(m.weights[kk].ln() - 0.5 * log_det);
         }
-        Ok(PreparedMixture { whiten, log_norm })
+        Ok(PreparedMixture {
+            whiten: CentredMap::new(vec![0.0; c], w, bias),
+            log_norm,
+        })
     }
 
     fn components(&self) -> usize {
         self.log_norm.len()
     }
 
-    /// `ln(w_k N(c; μ_k, Σ_k)) + (C/2) ln 2π` for each row of `latent` (`m × C`), as `m × K`.
-    fn log_weighted(&self, latent: &[f64], m: usize) -> Vec<f64> {
+    /// `ln(w_k N(c; μ_k, Σ_k)) + (C/2) ln 2π` for each row of `latent` (`m × C`), into `out`
+    /// (`m × K`); `y` is scratch.
+    fn log_weighted_into(&self, latent: &[f64], m: usize, y: &mut Vec<f64>, out: &mut Vec<f64>) {
         let k = self.components();
-        let mut out = vec![0.0; m * k];
-        let mut y = Vec::new();
-        for (kk, (w, ln)) in self.whiten.iter().zip(&self.log_norm).enumerate() {
-            // Inputs were checked finite by the caller's projection.
-            w.apply_to(latent, &mut y).expect("finite latents");
-            let c = w.cols_out();
-            for i in 0..m {
-                let d2: f64 = y[i * c..(i + 1) * c].iter().map(|v| v * v).sum();
-                out[i * k + kk] = ln - 0.5 * d2;
+        let c = self.whiten.cols_in();
+        // Inputs were checked finite by the caller's projection.
+        self.whiten.apply_to(latent, y).expect("finite latents");
+        out.clear();
+        out.reserve(m * k);
+        for row in y.chunks_exact(k * c) {
+            for (yk, ln) in row.chunks_exact(c).zip(&self.log_norm) {
+                let d2: f64 = yk.iter().map(|v| v * v).sum();
+                out.push(ln - 0.5 * d2);
             }
         }
-        out
     }
 
     /// Normalized responsibilities (`m × K`) and the sum of the rows' log-likelihoods (up to
     /// the common constant).
     fn responsibilities(&self, latent: &[f64], m: usize) -> (Vec<f64>, f64) {
         let k = self.components();
-        let mut r = self.log_weighted(latent, m);
+        let mut r = Vec::new();
+        self.log_weighted_into(latent, m, &mut Vec::new(), &mut r);
         let mut total = 0.0;
         for row in r.chunks_exact_mut(k) {
             let max = row.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
@@ -834,35 +844,40 @@ fn fit_once(
     work.report(0.6, "LPA: partition");
     let mut cluster_joint: Vec<Moments> = (0..k).map(|_| Moments::new(ds + dt)).collect();
     let mut cluster_latent_t: Vec<Moments> = (0..k).map(|_| Moments::new(j)).collect();
-    let (mut gs, mut gt, mut gl) = (Vec::new(), Vec::new(), Vec::new());
+    // Per cluster: its rows of the chunk (source, target, target latents), in row order.
+    let mut gs: Vec<Vec<f64>> = vec![Vec::new(); k];
+    let mut gt: Vec<Vec<f64>> = vec![Vec::new(); k];
+    let mut gl: Vec<Vec<f64>> = vec![Vec::new(); k];
+    let (mut ls, mut lt, mut y, mut logw) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     data.for_each_pair_chunk(&mut |a, b| {
         let m = check_chunk(a, ds, Side::Source)?;
         check_chunk(b, dt, Side::Target)?;
-        let ls = to_latent_s
-            .apply(a)
+        to_latent_s
+            .apply_to(a, &mut ls)
             .map_err(|e| AlignError::from_chunk(Side::Source, e))?;
-        let lt = to_latent_t
-            .apply(b)
+        to_latent_t
+            .apply_to(b, &mut lt)
             .map_err(|e| AlignError::from_chunk(Side::Target, e))?;
-        let logw = prepared.log_weighted(&ls, m);
-        let labels: Vec<usize> = logw.chunks_exact(k).map(argmax).collect();
+        prepared.log_weighted_into(&ls, m, &mut y, &mut logw);
+        gs.iter_mut()
+            .chain(gt.iter_mut())
+            .chain(gl.iter_mut())
+            .for_each(Vec::clear);
+        for (i, row) in logw.chunks_exact(k).enumerate() {
+            let c = argmax(row);
+            gs[c].extend_from_slice(&a[i * ds..(i + 1) * ds]);
+            gt[c].extend_from_slice(&b[i * dt..(i + 1) * dt]);
+            gl[c].extend_from_slice(&lt[i * j..(i + 1) * j]);
+        }
         for c in 0..k {
-            gs.clear();
-            gt.clear();
-            gl.clear();
-            for (i, _) in labels.iter().enumerate().filter(|(_, l)| **l == c) {
-                gs.extend_from_slice(&a[i * ds..(i + 1) * ds]);
-                gt.extend_from_slice(&b[i * dt..(i + 1) * dt]);
-                gl.extend_from_slice(&lt[i * j..(i + 1) * j]);
-            }
-            if gs.is_empty() {
+            if gs[c].is_empty() {
                 continue;
             }
             cluster_joint[c]
-                .push_pair_chunk(&gs, ds, &gt)
+                .push_pair_chunk(&gs[c], ds, &gt[c])
                 .map_err(|e| AlignError::from_chunk(Side::Source, e))?;
             cluster_latent_t[c]
-                .push_chunk(&gl)
+                .push_chunk(&gl[c])
                 .map_err(|e| AlignError::from_chunk(Side::Target, e))?;
         }
         Ok(())
