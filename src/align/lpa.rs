@@ -1112,6 +1112,8 @@ fn m_step(x: &[f64], c: usize, k: usize, r: &[f64]) -> Mixture {
     let mut weights = Vec::with_capacity(k);
     let mut means = Matrix::zeros(k, c);
     let mut covariances = Vec::with_capacity(k);
+    // `√r_ik (x_i − μ_k)`, row-major, for each component in turn.
+    let mut centred = vec![0.0; n * c];
     for kk in 0..k {
         let nk: f64 = (0..n).map(|i| r[i * k + kk]).sum::<f64>() + 10.0 * f64::EPSILON;
         let mut mu = vec![0.0; c];
@@ -1122,8 +1124,14 @@ fn m_step(x: &[f64], c: usize, k: usize, r: &[f64]) -> Mixture {
             }
         }
         mu.iter_mut().for_each(|m| *m /= nk);
-        let centred = Mat::from_fn(n, c, |i, j| r[i * k + kk].sqrt() * (x[i * c + j] - mu[j]));
-        let mut cov = centred.transpose() * &centred;
+        for (i, (y, xr)) in centred.chunks_exact_mut(c).zip(x.chunks_exact(c)).enumerate() {
+            let s = r[i * k + kk].sqrt();
+            for ((yv, xv), m) in y.iter_mut().zip(xr).zip(&mu) {
+                *yv = s * (xv - m);
+            }
+        }
+        let y = faer::MatRef::from_row_major_slice(&centred, n, c);
+        let mut cov = y.transpose() * y;
         for i in 0..c {
             for j in 0..c {
                 cov[(i, j)] /= nk;
