@@ -1361,12 +1361,10 @@ impl Blend {
 /// standardized units.
 fn blended_mse(model: &AlignmentModel, data: &dyn PairedSource) -> Result<f64> {
     let blend = Blend::new(model, false)?;
-    let mut out = Vec::new();
-    squared_error(model, data, &mut |a| {
+    squared_error(model, data, &mut |a, out| {
         blend
-            .apply_to(a, &mut out)
-            .map_err(|e| AlignError::from_chunk(Side::Source, e))?;
-        Ok(std::mem::take(&mut out))
+            .apply_to(a, out)
+            .map_err(|e| AlignError::from_chunk(Side::Source, e))
     })
 }
 
@@ -1375,20 +1373,26 @@ fn linear_mse(model: &AlignmentModel, data: &dyn PairedSource) -> Result<f64> {
     let mut linear = model.clone();
     linear.local = None;
     let t = linear.transformer();
-    squared_error(model, data, &mut |a| t.transfer_chunk(a))
+    squared_error(model, data, &mut |a, out| {
+        *out = t.transfer_chunk(a)?;
+        Ok(())
+    })
 }
 
+/// `predict` writes a chunk's predictions into the vector it is given (the same one for
+/// every chunk, so its memory is faulted in once).
 fn squared_error(
     model: &AlignmentModel,
     data: &dyn PairedSource,
-    predict: &mut dyn FnMut(&[f64]) -> Result<Vec<f64>>,
+    predict: &mut dyn FnMut(&[f64], &mut Vec<f64>) -> Result<()>,
 ) -> Result<f64> {
     let dt = model.target.dim();
     let scale = &model.target.scale;
     let mut total = 0.0;
     let mut rows = 0u64;
+    let mut pred = Vec::new();
     data.for_each_pair_chunk(&mut |a, b| {
-        let pred = predict(a)?;
+        predict(a, &mut pred)?;
         for (row_p, row_t) in pred.chunks_exact(dt).zip(b.chunks_exact(dt)) {
             for ((p, t), s) in row_p.iter().zip(row_t).zip(scale) {
                 let e = (p - t) / s;
