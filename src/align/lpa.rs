@@ -23,7 +23,11 @@
 //! 5. **Transfer** of a source row `x`: `d̂_t = Σ_k r_k(x) f_k(x)` with `r_k` the mixture's
 //!    responsibilities at `c(x)` and `f_k` the cluster's affine map. Responsibilities below
 //!    [`RESPONSIBILITY_CUTOFF`] are dropped (the change is below that share of the output).
-//!    All `K` maps and the mixture's whitening are each one fused row map (one GEMM per chunk).
+//!    Each `f_k` is low rank (`J_k`: the local source latents, then the local regression and
+//!    target PCA), so a block of rows takes three fused row maps (one GEMM each, in
+//!    `Blend`): `x` to the global latents and all `K` local source latents; the global
+//!    latents to all `K` components' whitened coordinates; the responsibility-weighted local
+//!    latents to the blended output.
 //!
 //! **The inverse** (target → source) is *not* the inverse of the forward map: it is the local
 //! maps fitted the other way, each cluster's reverse regression `B_k = Σ_st (Σ_tt + λI)⁻¹`,
@@ -1229,18 +1233,35 @@ fn kmeans(x: &[f64], c: usize, k: usize, seed: u64) -> Vec<usize> {
     labels
 }
 
-/// The blend of the local maps over one direction, as two fused row maps (one GEMM each):
-/// `(x − μ) [W_lat U_1 | … | W_lat U_K] − [m_k U_k]` gives every component's whitened
-/// coordinates (`U_k = L_k⁻ᵀ`, `Σ_k = L_k L_kᵀ`), and `(x − μ) [W_1 | … | W_K] + [b_k + (μ − c_k) W_k]`
-/// every local map's output (`(x − c_k) W_k + b_k`, re-centred on the global mean `μ` so that
-/// large offsets cancel before the product, as in [`CentredMap`]).
+/// Rows per block of [`Blend::apply_to`]: its three intermediate blocks (about 100 values a
+/// row each) stay in the L2 cache, and one block is one call of the row-product kernel.
+const BLEND_BLOCK_ROWS: usize = 128;
+
+/// The blend of the local maps over one direction, as three fused row maps per block of rows
+/// (one GEMM each). Every local map is low rank: `f_k(x) = (x − c_k) P_k Q_k + t_k` with
+/// `P_k = diag(1/σ_k) V_k` (`D_in × J_k`, the local source PCA), `Q_k = (V'_k A_k)ᵀ diag(σ'_k)`
+/// (`J_k × D_out`, the local regression and the target PCA) and `t_k` the local target mean.
+///
+/// 1. `(x − μ) [W_lat | P_1 | … | P_K] + [0 | (μ − c_1) P_1 | … ]`: the global latents `c(x)`
+///    and every local map's source latents `z_k`, re-centred on the global mean `μ` so that
+///    large offsets cancel before the product, as in [`CentredMap`].
+/// 2. `c [U_1 | … | U_K] − [m_1 U_1 | … ]` every component's whitened coordinates
+///    (`U_k = L_k⁻ᵀ`, `Σ_k = L_k L_kᵀ`), hence the responsibilities `r_k(x)`.
+/// 3. `[r_1 z_1 | … | r_K z_K | r_1 … r_K] [Q_1; …; Q_K; t_1; …; t_K] = Σ_k r_k f_k(x)`.
+///
+/// The same sums as the dense `Σ_k r_k ((x − c_k) W_k + t_k)` with `W_k = P_k Q_k`, in
+/// another order (round-off apart), at `D_in (J + Σ J_k) + J · K J + (Σ J_k + K) D_out`
+/// multiply-adds a row instead of `K D_in (J + D_out)`.
 #[derive(Debug)]
 pub(crate) struct Blend {
+    project: CentredMap,
     whiten: CentredMap,
     log_norm: Vec<f64>,
-    /// Latent dimension of the mixture.
+    /// Latent dimension `J` of the mixture.
     c: usize,
-    maps: CentredMap,
+    /// `J_k` of each local map (its columns of `z` follow the `J` global latents).
+    dims: Vec<usize>,
+    combine: CentredMap,
     cols_out: usize,
 }
 
@@ -1259,99 +1280,151 @@ impl Blend {
             (&model.source, &local.mixture, model.target.dim())
         };
         let (d, j, k) = (side.dim(), model.j, local.locals.len());
+        let prepared = PreparedMixture::new(mixture)?;
+        let dims: Vec<usize> = local.locals.iter().map(|l| l.j).collect();
+        let total: usize = dims.iter().sum();
+        // Stage 1: the global latents, then each local map's source latents.
         let v = side.basis(j);
-        let w_lat = Mat::from_fn(d, j, |i, c| v[(i, c)] / side.scale[i]);
-        let mut w_white = Mat::<f64>::zeros(d, k * j);
-        let mut b_white = vec![0.0; k * j];
-        let mut log_norm = Vec::with_capacity(k);
-        for (kk, cov) in mixture.covariances.iter().enumerate() {
-            let l = cholesky_lower(&cov.to_faer()).ok_or_else(|| AlignError::Numerical {
-                reason: format!("mixture covariance {kk} is not positive definite"),
-            })?;
-            let log_det: f64 = (0..j).map(|i| 2.0 * l[(i, i)].ln()).sum();
-            log_norm.push(mixture.weights[kk].ln() - 0.5 * log_det);
-            let u = lower_inverse(&l).transpose().to_owned();
-            let wu = &w_lat * &u;
-            for r in 0..d {
-                for c in 0..j {
-                    w_white[(r, kk * j + c)] = wu[(r, c)];
-                }
-            }
+        let mut w_proj = Mat::<f64>::zeros(d, j + total);
+        let mut b_proj = vec![0.0; j + total];
+        for r in 0..d {
             for c in 0..j {
-                b_white[kk * j + c] = -(0..j)
-                    .map(|i| mixture.means.get(kk, i) * u[(i, c)])
-                    .sum::<f64>();
+                w_proj[(r, c)] = v[(r, c)] / side.scale[r];
             }
         }
-        let mut w_maps = Mat::<f64>::zeros(d, k * out_dim);
-        let mut b_maps = vec![0.0; k * out_dim];
+        // Stage 3: `[Q_1; …; Q_K; t_1; …; t_K]`.
+        let mut w_comb = Mat::<f64>::zeros(total + k, out_dim);
+        let mut at = j;
         for (kk, l) in local.locals.iter().enumerate() {
-            let (from, to, m) = if inverse {
-                (&l.target, &l.source, l.inverse_matrix())
+            let (from, to, a) = if inverse {
+                (&l.target, &l.source, &l.a_inverse)
             } else {
-                (&l.source, &l.target, l.forward_matrix())
+                (&l.source, &l.target, &l.a)
             };
-            for o in 0..out_dim {
-                let mut b = to.mean[o];
-                for i in 0..d {
-                    let w = m[(o, i)] / from.scale[i] * to.scale[o];
-                    w_maps[(i, kk * out_dim + o)] = w;
-                    b += (side.mean[i] - from.mean[i]) * w;
+            let jk = l.j;
+            let vf = from.basis(jk);
+            for b in 0..jk {
+                let mut off = 0.0;
+                for r in 0..d {
+                    let p = vf[(r, b)] / from.scale[r];
+                    w_proj[(r, at + b)] = p;
+                    off += (side.mean[r] - from.mean[r]) * p;
                 }
-                b_maps[kk * out_dim + o] = b;
+                b_proj[at + b] = off;
             }
+            // Q_k[b, o] = σ'_o (V'_k A_k)[o, b].
+            let va = to.basis(jk) * a.to_faer();
+            for b in 0..jk {
+                for o in 0..out_dim {
+                    w_comb[(at - j + b, o)] = va[(o, b)] * to.scale[o];
+                }
+            }
+            for o in 0..out_dim {
+                w_comb[(total + kk, o)] = to.mean[o];
+            }
+            at += jk;
         }
         Ok(Blend {
-            whiten: CentredMap::new(side.mean.clone(), w_white, b_white),
-            log_norm,
+            project: CentredMap::new(side.mean.clone(), w_proj, b_proj),
+            whiten: prepared.whiten,
+            log_norm: prepared.log_norm,
             c: j,
-            maps: CentredMap::new(side.mean.clone(), w_maps, b_maps),
+            dims,
+            combine: CentredMap::new(vec![0.0; total + k], w_comb, vec![0.0; out_dim]),
             cols_out: out_dim,
         })
     }
 
     pub(crate) fn cols_in(&self) -> usize {
-        self.whiten.cols_in()
+        self.project.cols_in()
     }
 
-    /// Maps the rows of `x` into `out` (resized to `m × D_out`).
+    /// Maps the rows of `x` into `out` (resized to `m × D_out`); a large chunk is split in two
+    /// halves at a fixed row, mapped at the same time on the caller and a
+    /// [`crate::linalg::pool`] thread (which thread maps a half does not change its result).
     pub(crate) fn apply_to(
         &self,
         x: &[f64],
         out: &mut Vec<f64>,
     ) -> std::result::Result<(), crate::linalg::ChunkError> {
         let din = self.cols_in();
+        let dout = self.cols_out;
         let m = x.len() / din.max(1);
-        let (k, c, dout) = (self.log_norm.len(), self.c, self.cols_out);
-        let white = self.whiten.apply(x)?;
-        let y = self.maps.apply(x)?;
-        out.clear();
         out.resize(m * dout, 0.0);
+        out.truncate(m * dout);
+        if m >= 2 * BLEND_BLOCK_ROWS && self.project.worth_splitting(m) {
+            let half = m / 2;
+            let (xa, xb) = x.split_at(half * din);
+            let (oa, ob) = out.split_at_mut(half * dout);
+            let (ra, rb) = crate::linalg::pool::join(
+                || self.apply_into(xa, oa),
+                || self.apply_into(xb, ob),
+            );
+            ra.and(rb)
+        } else {
+            self.apply_into(x, out)
+        }
+    }
+
+    /// [`Self::apply_to`] on the calling thread, into `out` (`m × D_out`).
+    fn apply_into(
+        &self,
+        x: &[f64],
+        out: &mut [f64],
+    ) -> std::result::Result<(), crate::linalg::ChunkError> {
+        let (din, dout) = (self.cols_in(), self.cols_out);
+        let (k, c) = (self.log_norm.len(), self.c);
+        let pw = self.project.cols_out();
+        let zw = self.combine.cols_in();
+        let b = BLEND_BLOCK_ROWS;
+        let (mut proj, mut lat) = (vec![0.0; b * pw], vec![0.0; b * c]);
+        let (mut white, mut z) = (vec![0.0; b * k * c], vec![0.0; b * zw]);
         let mut r = vec![0.0; k];
-        for i in 0..m {
-            let wrow = &white[i * k * c..(i + 1) * k * c];
-            let mut max = f64::NEG_INFINITY;
-            for (kk, rk) in r.iter_mut().enumerate() {
-                let d2: f64 = wrow[kk * c..(kk + 1) * c].iter().map(|v| v * v).sum();
-                *rk = self.log_norm[kk] - 0.5 * d2;
-                max = max.max(*rk);
+        let m = x.len() / din.max(1);
+        for start in (0..m).step_by(b) {
+            let nb = b.min(m - start);
+            let (proj, lat) = (&mut proj[..nb * pw], &mut lat[..nb * c]);
+            let (white, z) = (&mut white[..nb * k * c], &mut z[..nb * zw]);
+            // Only a non-finite input is an error; it is caught here.
+            self.project
+                .apply_into(&x[start * din..(start + nb) * din], proj)?;
+            for (l, p) in lat.chunks_exact_mut(c).zip(proj.chunks_exact(pw)) {
+                l.copy_from_slice(&p[..c]);
             }
-            let mut s = 0.0;
-            for rk in r.iter_mut() {
-                *rk = (*rk - max).exp();
-                s += *rk;
-            }
-            let orow = &mut out[i * dout..(i + 1) * dout];
-            let yrow = &y[i * k * dout..(i + 1) * k * dout];
-            for (kk, rk) in r.iter().enumerate() {
-                let w = rk / s;
-                if w < RESPONSIBILITY_CUTOFF {
-                    continue;
+            // Finite inputs (an overflow to ±∞ is no error here, as in stage 1): one block
+            // of at most BLOCK_ROWS rows is written whole before any check.
+            let _ = self.whiten.apply_into(lat, white);
+            for ((wrow, prow), zrow) in white
+                .chunks_exact(k * c)
+                .zip(proj.chunks_exact(pw))
+                .zip(z.chunks_exact_mut(zw))
+            {
+                let mut max = f64::NEG_INFINITY;
+                for (kk, rk) in r.iter_mut().enumerate() {
+                    let d2: f64 = wrow[kk * c..(kk + 1) * c].iter().map(|v| v * v).sum();
+                    *rk = self.log_norm[kk] - 0.5 * d2;
+                    max = max.max(*rk);
                 }
-                for (o, v) in orow.iter_mut().zip(&yrow[kk * dout..(kk + 1) * dout]) {
-                    *o += w * v;
+                let mut s = 0.0;
+                for rk in r.iter_mut() {
+                    *rk = (*rk - max).exp();
+                    s += *rk;
+                }
+                let mut at = 0;
+                for (kk, (rk, &jk)) in r.iter().zip(&self.dims).enumerate() {
+                    let w = rk / s;
+                    // A dropped component adds exactly nothing.
+                    let w = if w < RESPONSIBILITY_CUTOFF { 0.0 } else { w };
+                    for (zv, pv) in zrow[at..at + jk].iter_mut().zip(&prow[c + at..c + at + jk]) {
+                        *zv = w * pv;
+                    }
+                    zrow[zw - k + kk] = w;
+                    at += jk;
                 }
             }
+            let _ = self
+                .combine
+                .apply_into(z, &mut out[start * dout..(start + nb) * dout]);
         }
         Ok(())
     }
