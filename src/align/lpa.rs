@@ -1356,10 +1356,8 @@ impl Blend {
             let half = m / 2;
             let (xa, xb) = x.split_at(half * din);
             let (oa, ob) = out.split_at_mut(half * dout);
-            let (ra, rb) = crate::linalg::pool::join(
-                || self.apply_into(xa, oa),
-                || self.apply_into(xb, ob),
-            );
+            let (ra, rb) =
+                crate::linalg::pool::join(|| self.apply_into(xa, oa), || self.apply_into(xb, ob));
             ra.and(rb)
         } else {
             self.apply_into(x, out)
