@@ -60,6 +60,7 @@ use super::direct::{DirectParams, fit_direct_from_moments};
 use super::error::{AlignError, Result, Side};
 use super::model::{AlignmentModel, Method};
 use super::pca::{PcaModel, PcaParams, check_chunk};
+use crate::linalg::kernels::{gram_lower_add, gram_stride};
 use crate::linalg::{CentredMap, Matrix, Moments};
 use crate::work::Work;
 
@@ -1111,40 +1112,55 @@ fn fit_mixture(x: &[f64], c: usize, k: usize, seed: u64, work: &Work) -> Result<
 }
 
 /// Weights, means and covariances (+ `REG_COVAR · I`) from responsibilities `r` (`n × k`).
+/// Every component's sums run over the rows in order; the covariance is the Gram matrix of
+/// `√r_ik (x_i − μ_k)` (centred first, as scikit-learn).
 fn m_step(x: &[f64], c: usize, k: usize, r: &[f64]) -> Mixture {
     let n = x.len() / c;
-    let mut weights = Vec::with_capacity(k);
-    let mut means = Matrix::zeros(k, c);
-    let mut covariances = Vec::with_capacity(k);
-    // `√r_ik (x_i − μ_k)`, row-major, for each component in turn.
-    let mut centred = vec![0.0; n * c];
-    for kk in 0..k {
-        let nk: f64 = (0..n).map(|i| r[i * k + kk]).sum::<f64>() + 10.0 * f64::EPSILON;
-        let mut mu = vec![0.0; c];
-        for i in 0..n {
-            let w = r[i * k + kk];
-            for (m, v) in mu.iter_mut().zip(&x[i * c..(i + 1) * c]) {
+    let mut nk = vec![0.0; k];
+    let mut sums = vec![0.0; k * c];
+    for (ri, xi) in r.chunks_exact(k).zip(x.chunks_exact(c)) {
+        for (kk, (w, acc)) in ri.iter().zip(&mut nk).enumerate() {
+            *acc += w;
+            for (m, v) in sums[kk * c..(kk + 1) * c].iter_mut().zip(xi) {
                 *m += w * v;
             }
         }
-        mu.iter_mut().for_each(|m| *m /= nk);
-        for (i, (y, xr)) in centred.chunks_exact_mut(c).zip(x.chunks_exact(c)).enumerate() {
+    }
+    let mut weights = Vec::with_capacity(k);
+    let mut means = Matrix::zeros(k, c);
+    let mut covariances = Vec::with_capacity(k);
+    // `√r_ik (x_i − μ_k)`, row-major at the Gram kernel's padded stride (padding 0), for each
+    // component in turn.
+    let stride = gram_stride(c);
+    let mut centred = vec![0.0; n * stride];
+    let mut gram = vec![0.0; stride * stride];
+    for kk in 0..k {
+        let nk = nk[kk] + 10.0 * f64::EPSILON;
+        let mu: Vec<f64> = sums[kk * c..(kk + 1) * c].iter().map(|m| m / nk).collect();
+        for (i, (y, xr)) in centred
+            .chunks_exact_mut(stride)
+            .zip(x.chunks_exact(c))
+            .enumerate()
+        {
             let s = r[i * k + kk].sqrt();
             for ((yv, xv), m) in y.iter_mut().zip(xr).zip(&mu) {
                 *yv = s * (xv - m);
             }
         }
-        let y = faer::MatRef::from_row_major_slice(&centred, n, c);
-        let mut cov = y.transpose() * y;
+        gram.fill(0.0);
+        gram_lower_add(&centred, n, stride, c, &mut gram, &[]);
+        let mut cov = Matrix::zeros(c, c);
         for i in 0..c {
-            for j in 0..c {
-                cov[(i, j)] /= nk;
+            for j in 0..=i {
+                let v = gram[i * stride + j] / nk;
+                cov.data[i * c + j] = v;
+                cov.data[j * c + i] = v;
             }
-            cov[(i, i)] += REG_COVAR;
+            cov.data[i * c + i] += REG_COVAR;
         }
         weights.push(nk / n as f64);
         means.data[kk * c..(kk + 1) * c].copy_from_slice(&mu);
-        covariances.push(Matrix::from_faer(cov.as_ref()));
+        covariances.push(cov);
     }
     let total: f64 = weights.iter().sum();
     weights.iter_mut().for_each(|w| *w /= total);
