@@ -1466,12 +1466,14 @@ fn linear_mse(model: &AlignmentModel, data: &dyn PairedSource) -> Result<f64> {
     })
 }
 
-/// `predict` writes a chunk's predictions into the vector it is given (the same one for
-/// every chunk, so its memory is faulted in once).
+/// Writes a chunk's predictions into the vector it is given (the same one for every chunk of
+/// [`squared_error`], so its memory is faulted in once).
+type PredictFn<'a> = dyn FnMut(&[f64], &mut Vec<f64>) -> Result<()> + 'a;
+
 fn squared_error(
     model: &AlignmentModel,
     data: &dyn PairedSource,
-    predict: &mut dyn FnMut(&[f64], &mut Vec<f64>) -> Result<()>,
+    predict: &mut PredictFn<'_>,
 ) -> Result<f64> {
     let dt = model.target.dim();
     let scale = &model.target.scale;
