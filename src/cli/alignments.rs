@@ -342,7 +342,8 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
             dataset,
             output,
             store_as,
-        } => transform(opts, id, dataset, output, store_as).await,
+            inverse,
+        } => transform(opts, id, dataset, output, store_as, inverse).await,
         AlignAction::Show { id } => {
             let fitted = client(opts)
                 .await?
@@ -517,13 +518,14 @@ async fn transform(
     dataset: String,
     output: Option<PathBuf>,
     store_as: Option<String>,
+    inverse: bool,
 ) -> Result<(), CliError> {
     let mut stream = client(opts)
         .await?
         .transform(proto::TransformRequest {
             alignment_id: id,
             input: Some(proto::transform_request::Input::DatasetId(dataset)),
-            inverse: false,
+            inverse,
             store_as: store_as.unwrap_or_default(),
         })
         .await?

@@ -501,6 +501,11 @@ pub enum AlignAction {
         /// Also store the result as a new data set of this name.
         #[arg(long)]
         store_as: Option<String>,
+        /// Map target → source instead: the data set holds the alignment's target columns
+        /// (direct: the reverse regression; rough: A⁻¹; lpa: the local reverse maps, fitted the
+        /// other way, not the inverse of the forward map).
+        #[arg(long)]
+        inverse: bool,
     },
     /// Show one alignment.
     Show { id: String },
