@@ -1420,9 +1420,16 @@ impl Blend {
                     max = max.max(*rk);
                 }
                 let mut s = 0.0;
-                for rk in r.iter_mut() {
-                    *rk = (*rk - max).exp();
-                    s += *rk;
+                if max.is_finite() {
+                    for rk in r.iter_mut() {
+                        *rk = (*rk - max).exp();
+                        s += *rk;
+                    }
+                } else {
+                    // So far from every component that all distances overflow (inputs
+                    // ~1e150 standard deviations out): equal weights, never NaN from ∞ − ∞.
+                    r.iter_mut().for_each(|rk| *rk = 1.0);
+                    s = k as f64;
                 }
                 let mut at = 0;
                 for (kk, (rk, &jk)) in r.iter().zip(&self.dims).enumerate() {

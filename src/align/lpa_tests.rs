@@ -302,6 +302,11 @@ fn a_stored_model_round_trips_and_validates() {
         })
         .unwrap();
     assert_eq!(streamed, transfer(&model, &s));
+    // Rows far outside the data (all mixture distances overflow) get finite or infinite
+    // values, never NaN.
+    let far = [1e200, -3e199, 5e199, 1.0, 2.0, 3.0];
+    let out = transfer(&model, &far);
+    assert!(out.iter().all(|v| !v.is_nan()), "{out:?}");
 }
 
 fn matrix(v: &Value) -> Vec<f64> {
