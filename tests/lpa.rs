@@ -308,3 +308,53 @@ async fn lpa_fits_transfers_sweeps_and_refuses_bad_options() {
     assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
     assert!(e.message().contains("paired rows"), "{}", e.message());
 }
+
+/// The breakdown study as an experiment job: it runs through the job's own client and its
+/// result is the summary with the `breakdown` key.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_breakdown_study_runs_as_an_experiment_job() {
+    let app = spawn_app().await;
+    let mut jobs = app.jobs().await;
+    let job = jobs
+        .submit(proto::SubmitJobsRequest {
+            jobs: vec![proto::JobSpec {
+                kind: Some(Kind::Experiment(proto::ExperimentJob {
+                    experiment: "breakdown".into(),
+                    quick: true,
+                })),
+            }],
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+        .remove(0);
+    let mut stream = jobs
+        .watch(proto::WatchJobsRequest {
+            ids: vec![job.id.clone()],
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    while stream.message().await.unwrap().is_some() {}
+    let done = jobs
+        .get(proto::GetJobRequest { id: job.id })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        done.state,
+        proto::JobState::Finished as i32,
+        "{}",
+        done.error
+    );
+    let summary: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    let pairs = summary["breakdown"]["pairs"].as_array().unwrap();
+    let names: Vec<&str> = pairs.iter().map(|p| p["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["identical", "links x2"]);
+    for p in pairs {
+        let direct = p["holdout_direct_standardized"].as_f64().unwrap();
+        let lpa = p["holdout_lpa_standardized"].as_f64().unwrap();
+        assert!(lpa <= 1.05 * direct, "{p}");
+    }
+}
