@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{download, spawn_app, upload};
+use common::{download, max_abs_diff, run_job, spawn_app, transform_rows as transform, upload};
 use mantra::align::synthetic::{
     LatentLinear, LatentLinearSpec, PeriodicCurve, PeriodicCurveSpec, planar_arm_rows,
     signed_permutation_of_four,
@@ -13,11 +13,10 @@ use mantra::align::{
     DirectParams, PairedSlices, RoughParams, SignPolicy, SliceSource, fit_direct, fit_rough,
 };
 use mantra::codec::{decode_f64s, encode_f64s};
+use mantra::proto;
 use mantra::proto::job_spec::Kind;
-use mantra::proto::{self, alignment_service_client::AlignmentServiceClient};
 use prost::Message;
 use tonic::Code;
-use tonic::transport::Channel;
 
 fn names(prefix: &str, n: usize) -> Vec<String> {
     (1..=n).map(|i| format!("{prefix}{i}")).collect()
@@ -84,33 +83,6 @@ fn transform_request(alignment_id: &str, dataset_id: &str) -> proto::TransformRe
         )),
         ..Default::default()
     }
-}
-
-/// Runs a transform and gathers `(columns, row-major values, stored data set)`.
-async fn transform(
-    client: &mut AlignmentServiceClient<Channel>,
-    request: proto::TransformRequest,
-) -> Result<(Vec<proto::Column>, Vec<f64>, Option<proto::DatasetInfo>), tonic::Status> {
-    let mut stream = client.transform(request).await?.into_inner();
-    let (mut columns, mut values, mut stored) = (None, Vec::new(), None);
-    while let Some(m) = stream.message().await? {
-        if columns.is_none() {
-            columns = Some(m.columns);
-        }
-        values.extend(decode_f64s(&m.data).unwrap());
-        if m.stored.is_some() {
-            stored = m.stored;
-        }
-    }
-    Ok((columns.expect("at least one message"), values, stored))
-}
-
-fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
 }
 
 fn mean_cov(data: &[f64], cols: usize) -> (Vec<f64>, Vec<f64>) {
@@ -859,31 +831,7 @@ async fn a_fit_alignment_job_searches_the_signs_like_the_rpc() {
     let request = fit_request(&p, proto::AlignmentMethod::Rough, 4);
     let mut alignments = app.alignments().await;
     let sync = alignments.fit(request.clone()).await.unwrap().into_inner();
-    let mut jobs = app.jobs().await;
-    let job = jobs
-        .submit(proto::SubmitJobsRequest {
-            jobs: vec![proto::JobSpec {
-                kind: Some(Kind::FitAlignment(request)),
-            }],
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs
-        .remove(0);
-    let mut stream = jobs
-        .watch(proto::WatchJobsRequest {
-            ids: vec![job.id.clone()],
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    while stream.message().await.unwrap().is_some() {}
-    let done = jobs
-        .get(proto::GetJobRequest { id: job.id })
-        .await
-        .unwrap()
-        .into_inner();
+    let done = run_job(&app, Kind::FitAlignment(request)).await;
     assert_eq!(
         done.state,
         proto::JobState::Finished as i32,

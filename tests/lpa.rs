@@ -3,51 +3,13 @@
 
 mod common;
 
-use common::{get_and_export, spawn_app, upload};
+use common::{get_and_export, max_abs_diff, run_job, spawn_app, transform_rows, upload};
+use mantra::align::synthetic::planar_arm_pair;
 use mantra::align::{Clusters, LpaParams, PairedSlices, fit_lpa};
-use mantra::codec::decode_f64s;
+use mantra::proto;
 use mantra::proto::job_spec::Kind;
-use mantra::proto::{self, alignment_service_client::AlignmentServiceClient};
 use mantra::work::Work;
-use rand::{RngExt, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use tonic::Code;
-use tonic::transport::Channel;
-
-/// `(q1, q2, x, y)` of two planar arms at the same joint angles: links (0.6, 0.4) and
-/// (0.35, 0.9).
-fn planar_pair(n: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let (mut s, mut t) = (Vec::new(), Vec::new());
-    for _ in 0..n {
-        let q1: f64 = rng.random_range(-1.2..1.2);
-        let q2: f64 = rng.random_range(0.2..2.4);
-        for (v, (l1, l2)) in [(&mut s, (0.6, 0.4)), (&mut t, (0.35, 0.9))] {
-            v.extend([
-                q1,
-                q2,
-                l1 * q1.cos() + l2 * (q1 + q2).cos(),
-                l1 * q1.sin() + l2 * (q1 + q2).sin(),
-            ]);
-        }
-    }
-    (s, t)
-}
-
-async fn transform(
-    client: &mut AlignmentServiceClient<Channel>,
-    request: proto::TransformRequest,
-) -> Result<(Vec<proto::Column>, Vec<f64>), tonic::Status> {
-    let mut stream = client.transform(request).await?.into_inner();
-    let (mut columns, mut values) = (None, Vec::new());
-    while let Some(m) = stream.message().await? {
-        if columns.is_none() {
-            columns = Some(m.columns);
-        }
-        values.extend(decode_f64s(&m.data).unwrap());
-    }
-    Ok((columns.unwrap_or_default(), values))
-}
 
 fn lpa_request(s: &str, t: &str, j: u32, options: proto::LpaOptions) -> proto::FitAlignmentRequest {
     proto::FitAlignmentRequest {
@@ -60,18 +22,11 @@ fn lpa_request(s: &str, t: &str, j: u32, options: proto::LpaOptions) -> proto::F
     }
 }
 
-fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-}
-
 #[tokio::test]
 async fn lpa_fits_transfers_sweeps_and_refuses_bad_options() {
     let app = spawn_app().await;
-    let (s, t) = planar_pair(2500, 7);
+    // Two planar arms at the same joint angles: links (0.6, 0.4) and (0.35, 0.9).
+    let (s, t) = planar_arm_pair(2500, (0.6, 0.4), (0.35, 0.9), 7);
     let cols = ["q1", "q2", "x", "y"];
     let mut datasets = app.datasets().await;
     let si = upload(&mut datasets, "arm-a", &cols, &s, 7_000)
@@ -104,7 +59,7 @@ async fn lpa_fits_transfers_sweeps_and_refuses_bad_options() {
     params.holdout = None;
     let core = fit_lpa(&PairedSlices::new(&s, 4, &t, 4), &params, &Work::none()).unwrap();
     let want = core.transformer().transfer_chunk(&s).unwrap();
-    let (columns, got) = transform(
+    let (columns, got, _) = transform_rows(
         &mut alignments,
         proto::TransformRequest {
             alignment_id: fitted.id.clone(),
@@ -130,7 +85,7 @@ async fn lpa_fits_transfers_sweeps_and_refuses_bad_options() {
     assert_eq!(again, got);
 
     // The inverse: the local reverse regressions, back onto the source's columns.
-    let (columns, back) = transform(
+    let (columns, back, _) = transform_rows(
         &mut alignments,
         proto::TransformRequest {
             alignment_id: fitted.id.clone(),
@@ -186,36 +141,16 @@ async fn lpa_fits_transfers_sweeps_and_refuses_bad_options() {
     assert!(over_j.points.iter().all(|p| p.clusters == 3));
 
     // A batch job fits the same alignment.
-    let mut jobs = app.jobs().await;
     let options = proto::LpaOptions {
         clusters: 3,
         skip_holdout: true,
         ..Default::default()
     };
-    let job = jobs
-        .submit(proto::SubmitJobsRequest {
-            jobs: vec![proto::JobSpec {
-                kind: Some(Kind::FitAlignment(lpa_request(&si.id, &ti.id, 4, options))),
-            }],
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs
-        .remove(0);
-    let mut stream = jobs
-        .watch(proto::WatchJobsRequest {
-            ids: vec![job.id.clone()],
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    while stream.message().await.unwrap().is_some() {}
-    let done = jobs
-        .get(proto::GetJobRequest { id: job.id })
-        .await
-        .unwrap()
-        .into_inner();
+    let done = run_job(
+        &app,
+        Kind::FitAlignment(lpa_request(&si.id, &ti.id, 4, options)),
+    )
+    .await;
     assert_eq!(
         done.state,
         proto::JobState::Finished as i32,
@@ -314,34 +249,14 @@ async fn lpa_fits_transfers_sweeps_and_refuses_bad_options() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_breakdown_study_runs_as_an_experiment_job() {
     let app = spawn_app().await;
-    let mut jobs = app.jobs().await;
-    let job = jobs
-        .submit(proto::SubmitJobsRequest {
-            jobs: vec![proto::JobSpec {
-                kind: Some(Kind::Experiment(proto::ExperimentJob {
-                    experiment: "breakdown".into(),
-                    quick: true,
-                })),
-            }],
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs
-        .remove(0);
-    let mut stream = jobs
-        .watch(proto::WatchJobsRequest {
-            ids: vec![job.id.clone()],
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    while stream.message().await.unwrap().is_some() {}
-    let done = jobs
-        .get(proto::GetJobRequest { id: job.id })
-        .await
-        .unwrap()
-        .into_inner();
+    let done = run_job(
+        &app,
+        Kind::Experiment(proto::ExperimentJob {
+            experiment: "breakdown".into(),
+            quick: true,
+        }),
+    )
+    .await;
     assert_eq!(
         done.state,
         proto::JobState::Finished as i32,

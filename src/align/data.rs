@@ -5,6 +5,9 @@
 //! The service layer implements these traits over its chunked storage; [`SliceSource`] and
 //! [`PairedSlices`] cover in-memory data, [`FnSource`] regenerates chunks on demand.
 
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
 use super::error::{AlignError, Result, Side};
 
 /// Callback receiving one row-major chunk.
@@ -202,5 +205,70 @@ impl<P: PairedSource + ?Sized> RowSource for TargetHalf<'_, P> {
     }
     fn for_each_chunk(&self, f: &mut ChunkFn<'_>) -> Result<()> {
         self.0.for_each_pair_chunk(&mut |_, b| f(b))
+    }
+}
+
+/// The number of pairs of `data`: its row hint, else one counting pass.
+pub(crate) fn count_pairs(data: &dyn PairedSource) -> Result<u64> {
+    if let Some(n) = data.rows_hint() {
+        return Ok(n);
+    }
+    let ds = data.cols().0;
+    let mut n = 0u64;
+    data.for_each_pair_chunk(&mut |a, _| {
+        n += (a.len() / ds.max(1)) as u64;
+        Ok(())
+    })?;
+    Ok(n)
+}
+
+/// A seeded uniform subsample of at most `cap` rows, fed row by row in one pass (Algorithm R
+/// with a ChaCha8 stream): row `i ≥ cap` replaces slot `u ~ U{0..=i}` if `u < cap`.
+/// Row-major in [`Reservoir::data`].
+pub(crate) struct Reservoir {
+    cap: usize,
+    cols: usize,
+    seen: u64,
+    pub(crate) data: Vec<f64>,
+    rng: ChaCha8Rng,
+}
+
+impl Reservoir {
+    pub(crate) fn new(cap: usize, cols: usize, seed: u64, stream: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(stream);
+        Reservoir {
+            cap,
+            cols,
+            seen: 0,
+            data: Vec::with_capacity(cap.min(1 << 16) * cols),
+            rng,
+        }
+    }
+
+    /// Rows kept.
+    pub(crate) fn rows(&self) -> usize {
+        self.data.len() / self.cols.max(1)
+    }
+
+    /// Rows offered so far.
+    pub(crate) fn seen(&self) -> u64 {
+        self.seen
+    }
+
+    /// Offers every whole row of `chunk` (`cols` columns each).
+    pub(crate) fn push(&mut self, chunk: &[f64]) {
+        let cols = self.cols;
+        for row in chunk.chunks_exact(cols) {
+            if (self.seen as usize) < self.cap {
+                self.data.extend_from_slice(row);
+            } else {
+                let u = self.rng.random_range(0..=self.seen) as usize;
+                if u < self.cap {
+                    self.data[u * cols..(u + 1) * cols].copy_from_slice(row);
+                }
+            }
+            self.seen += 1;
+        }
     }
 }

@@ -55,7 +55,7 @@ use faer::Mat;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::data::{PairChunkFn, PairedSource};
+use super::data::{PairChunkFn, PairedSource, Reservoir, count_pairs};
 use super::direct::{DirectParams, fit_direct_from_moments};
 use super::error::{AlignError, Result, Side};
 use super::model::{AlignmentModel, Method};
@@ -241,11 +241,10 @@ impl PreparedMixture {
         let mut bias = vec![0.0; k * c];
         let mut log_norm = Vec::with_capacity(k);
         for (kk, cov) in m.covariances.iter().enumerate() {
-            let l = cholesky_lower(&cov.to_faer()).ok_or_else(|| AlignError::Numerical {
-                reason: format!("mixture covariance {kk} is not positive definite"),
-            })?;
-            let log_det: f64 = (0..c).map(|i| 2.0 * l[(i, i)].ln()).sum();
-            let l_inv = lower_inverse(&l);
+            let (l_inv, log_det) =
+                inverse_cholesky(&cov.to_faer()).ok_or_else(|| AlignError::Numerical {
+                    reason: format!("mixture covariance {kk} is not positive definite"),
+                })?;
             for col in 0..c {
                 // U_k[i, col] = L_k⁻¹[col, i].
                 let mut b = 0.0;
@@ -308,69 +307,41 @@ impl PreparedMixture {
     }
 }
 
-/// Lower Cholesky factor of a symmetric matrix, `None` unless positive definite.
-fn cholesky_lower(a: &Mat<f64>) -> Option<Mat<f64>> {
-    let n = a.nrows();
-    let mut l = Mat::<f64>::zeros(n, n);
-    for j in 0..n {
-        let mut d = a[(j, j)];
-        for p in 0..j {
-            d -= l[(j, p)] * l[(j, p)];
-        }
-        if !(d > 0.0 && d.is_finite()) {
-            return None;
-        }
-        let djj = d.sqrt();
-        l[(j, j)] = djj;
-        for i in j + 1..n {
-            let mut s = 0.5 * (a[(i, j)] + a[(j, i)]);
-            for p in 0..j {
-                s -= l[(i, p)] * l[(j, p)];
-            }
-            l[(i, j)] = s / djj;
-        }
-    }
-    Some(l)
-}
-
-/// Inverse of a lower-triangular matrix with a positive diagonal (forward substitution).
-fn lower_inverse(l: &Mat<f64>) -> Mat<f64> {
+/// `L⁻¹` and `ln det Σ` of a symmetric positive-definite `Σ = L Lᵀ` (faer's Cholesky and a
+/// triangular solve against `I`); `None` unless positive definite.
+fn inverse_cholesky(sigma: &Mat<f64>) -> Option<(Mat<f64>, f64)> {
+    let llt = sigma.llt(faer::Side::Lower).ok()?;
+    let l = llt.L();
     let n = l.nrows();
-    let mut inv = Mat::<f64>::zeros(n, n);
-    for col in 0..n {
-        for i in col..n {
-            let mut s = if i == col { 1.0 } else { 0.0 };
-            for p in col..i {
-                s -= l[(i, p)] * inv[(p, col)];
-            }
-            inv[(i, col)] = s / l[(i, i)];
-        }
+    let log_det = (0..n).map(|i| 2.0 * l[(i, i)].ln()).sum::<f64>();
+    if !log_det.is_finite() {
+        return None;
     }
-    inv
+    let mut inv = Mat::<f64>::identity(n, n);
+    faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+        l,
+        inv.as_mut(),
+        faer::Par::Seq,
+    );
+    Some((inv, log_det))
 }
 
 /// What an LPA fit did (stored with the model and served).
 #[derive(Debug, Clone, PartialEq)]
 pub struct LpaReport {
-    /// `K` used.
-    pub clusters: usize,
-    /// Whether `K` came from the `auto` rule.
+    /// Whether `K` came from the `auto` rule (`K` is the number of local fits, each with its
+    /// own `j` and `ridge`; the blend's training MSE is the model's `train_mse`).
     pub clusters_auto: bool,
     pub min_cluster_rows: usize,
     pub seed: u64,
     /// Rows per cluster (the partition of step 3).
     pub cluster_rows: Vec<u64>,
-    /// `J_k` and ridge of each local fit.
-    pub cluster_latent_dims: Vec<usize>,
-    pub cluster_ridges: Vec<f64>,
     /// Rows the mixture was fitted on, EM iterations, whether EM met its tolerance, and the
     /// final mean log-likelihood per row (latent units, `2π` term included).
     pub mixture_rows: usize,
     pub em_iterations: usize,
     pub em_converged: bool,
     pub mean_log_likelihood: f64,
-    /// Training MSE of the blended map (module docs).
-    pub train_mse: f64,
     /// Held-out share, rows, the LPA's held-out MSE and the global direct map's on the same
     /// rows; `None` when not evaluated (see `holdout_note`).
     pub holdout_fraction: Option<f64>,
@@ -452,7 +423,7 @@ impl LocalMaps {
 /// direct fit's PCAs and maps, `train_mse` of the blend, and `local` set.
 pub fn fit_lpa(data: &dyn PairedSource, params: &LpaParams, work: &Work) -> Result<AlignmentModel> {
     validate_params(params)?;
-    let n = count_rows(data, data.rows_hint())?;
+    let n = count_pairs(data)?;
     let (k, auto, candidates, holdout) = match params.clusters {
         Clusters::Fixed(k) => {
             let holdout = match params.holdout {
@@ -536,20 +507,6 @@ fn validate_params(p: &LpaParams) -> Result<()> {
     Ok(())
 }
 
-/// The number of pairs (a pass if the source does not know it).
-fn count_rows(data: &dyn PairedSource, hint: Option<u64>) -> Result<u64> {
-    if let Some(n) = hint {
-        return Ok(n);
-    }
-    let ds = data.cols().0;
-    let mut n = 0u64;
-    data.for_each_pair_chunk(&mut |a, _| {
-        n += (a.len() / ds.max(1)) as u64;
-        Ok(())
-    })?;
-    Ok(n)
-}
-
 /// Held-out errors of one split.
 struct HeldOut {
     fraction: Option<f64>,
@@ -590,28 +547,45 @@ fn held_out(
     let split = split_point(n, p);
     let train = RowRange::new(data, 0, split);
     let test = RowRange::new(data, split, n);
-    let model = match fit_once(&train, k, params, &work.part(0.0, 0.8)) {
-        Ok(m) => m,
-        Err(e @ (AlignError::Cancelled | AlignError::Numerical { .. })) => return Err(e),
-        Err(e) => {
-            return Ok(HeldOut {
-                note: format!("no held-out error: the fit on the first {split} rows failed: {e}"),
-                ..HeldOut::none("")
-            });
-        }
-    };
-    let lpa = blended_mse(&model, &test)?;
-    let direct = linear_mse(&model, &test)?;
-    Ok(HeldOut {
-        fraction: Some(p),
-        rows: n - split,
-        lpa: Some(lpa),
-        direct: Some(direct),
-        note: String::new(),
+    Ok(match score_split(&train, &test, k, params, work)? {
+        Ok((lpa, direct)) => HeldOut {
+            fraction: Some(p),
+            rows: n - split,
+            lpa: Some(lpa),
+            direct: Some(direct),
+            note: String::new(),
+        },
+        Err(reason) => HeldOut::none(&format!("no held-out error: {reason}")),
     })
 }
 
-/// The `auto` choice of `K` (module docs).
+/// The held-out MSE of LPA with `K` clusters and of its global direct map, both fitted on
+/// `train` and scored on `test`; `Err(reason)` when `train` cannot give `K` clusters of
+/// `params.min_cluster_rows` (or another bad-input failure of that fit). Cancellation and
+/// numerical failures are errors.
+fn score_split(
+    train: &RowRange<'_>,
+    test: &RowRange<'_>,
+    k: usize,
+    params: &LpaParams,
+    work: &Work,
+) -> Result<std::result::Result<(f64, f64), String>> {
+    let rows = train.hi - train.lo;
+    if rows < (k * params.min_cluster_rows) as u64 {
+        return Ok(Err(format!(
+            "{rows} training rows cannot give {k} clusters of {} rows",
+            params.min_cluster_rows
+        )));
+    }
+    match fit_once(train, k, params, work) {
+        Ok(model) => Ok(Ok((blended_mse(&model, test)?, linear_mse(&model, test)?))),
+        Err(e @ (AlignError::Cancelled | AlignError::Numerical { .. })) => Err(e),
+        Err(e) => Ok(Err(format!("the fit on the first {rows} rows failed: {e}"))),
+    }
+}
+
+/// The `auto` choice of `K` (module docs): [`sweep_lpa`] over `1..=max` and
+/// [`auto_clusters`].
 fn choose_k(
     data: &dyn PairedSource,
     n: u64,
@@ -620,58 +594,22 @@ fn choose_k(
     params: &LpaParams,
     work: &Work,
 ) -> Result<(usize, Vec<ClusterCandidate>, HeldOut)> {
-    let split = split_point(n, p);
-    let train = RowRange::new(data, 0, split);
-    let test = RowRange::new(data, split, n);
-    let mut candidates = Vec::new();
-    let mut scored: Vec<(usize, f64, f64)> = Vec::new();
-    for k in 1..=max {
-        if work.is_cancelled() {
-            return Err(AlignError::Cancelled);
-        }
-        work.report(
-            (k - 1) as f64 / max as f64,
-            format!("LPA: held-out K = {k}"),
-        );
-        if split < (k * params.min_cluster_rows) as u64 {
-            candidates.push(ClusterCandidate {
-                clusters: k,
-                holdout_mse: None,
-                reason: format!(
-                    "{split} training rows cannot give {k} clusters of {} rows",
-                    params.min_cluster_rows
-                ),
-            });
-            continue;
-        }
-        match fit_once(&train, k, params, &Work::none()) {
-            Ok(model) => {
-                let mse = blended_mse(&model, &test)?;
-                let direct = linear_mse(&model, &test)?;
-                candidates.push(ClusterCandidate {
-                    clusters: k,
-                    holdout_mse: Some(mse),
-                    reason: String::new(),
-                });
-                scored.push((k, mse, direct));
-            }
-            Err(e @ (AlignError::Cancelled | AlignError::Numerical { .. })) => return Err(e),
-            Err(e) => candidates.push(ClusterCandidate {
-                clusters: k,
-                holdout_mse: None,
-                reason: e.to_string(),
-            }),
-        }
-    }
-    let best = scored.iter().map(|s| s.1).fold(f64::INFINITY, f64::min);
-    let Some(&(k, mse, direct)) = scored
+    let points = sweep_lpa(data, params, SweepOver::Clusters { max }, p, true, work)?;
+    let candidates = points
         .iter()
-        .find(|s| s.1 <= best * (1.0 + AUTO_K_TOLERANCE) || s.1 <= best)
+        .map(|q| ClusterCandidate {
+            clusters: q.clusters,
+            holdout_mse: q.mse,
+            reason: q.reason.clone(),
+        })
+        .collect::<Vec<_>>();
+    let Some(chosen) = auto_clusters(&points).and_then(|k| points.iter().find(|q| q.clusters == k))
     else {
         return Err(AlignError::InvalidParameter {
             name: "lpa.clusters",
             reason: format!(
-                "auto: no K in 1..={max} could be fitted on the first {split} rows: {}",
+                "auto: no K in 1..={max} could be fitted on the first {} rows: {}",
+                split_point(n, p),
                 candidates
                     .first()
                     .map(|c| c.reason.clone())
@@ -680,13 +618,13 @@ fn choose_k(
         });
     };
     Ok((
-        k,
+        chosen.clusters,
         candidates,
         HeldOut {
             fraction: Some(p),
-            rows: n - split,
-            lpa: Some(mse),
-            direct: Some(direct),
+            rows: n - split_point(n, p),
+            lpa: chosen.mse,
+            direct: chosen.direct_mse,
             note: String::new(),
         },
     ))
@@ -729,7 +667,7 @@ pub fn sweep_lpa(
     check.clusters = Clusters::Fixed(1);
     check.holdout = Some(holdout);
     validate_params(&check)?;
-    let n = count_rows(data, data.rows_hint())?;
+    let n = count_pairs(data)?;
     let split = split_point(n, holdout);
     let (train, test) = (RowRange::new(data, 0, split), RowRange::new(data, split, n));
     let grid: Vec<(usize, usize)> = match over {
@@ -750,31 +688,17 @@ pub fn sweep_lpa(
         if !fixed_min_rows {
             p.min_cluster_rows = default_min_cluster_rows(j);
         }
-        let skipped = |reason: String| LpaSweepPoint {
+        let (mse, direct_mse, reason) = match score_split(&train, &test, k, &p, &Work::none())? {
+            Ok((mse, direct)) => (Some(mse), Some(direct), String::new()),
+            Err(reason) => (None, None, reason),
+        };
+        points.push(LpaSweepPoint {
             clusters: k,
             j,
-            mse: None,
-            direct_mse: None,
+            mse,
+            direct_mse,
             reason,
-        };
-        if split < (k * p.min_cluster_rows) as u64 {
-            points.push(skipped(format!(
-                "{split} training rows cannot give {k} clusters of {} rows",
-                p.min_cluster_rows
-            )));
-            continue;
-        }
-        match fit_once(&train, k, &p, &Work::none()) {
-            Ok(model) => points.push(LpaSweepPoint {
-                clusters: k,
-                j,
-                mse: Some(blended_mse(&model, &test)?),
-                direct_mse: Some(linear_mse(&model, &test)?),
-                reason: String::new(),
-            }),
-            Err(e @ (AlignError::Cancelled | AlignError::Numerical { .. })) => return Err(e),
-            Err(e) => points.push(skipped(e.to_string())),
-        }
+        });
     }
     Ok(points)
 }
@@ -788,10 +712,7 @@ pub fn auto_clusters(points: &[LpaSweepPoint]) -> Option<usize> {
         .fold(f64::INFINITY, f64::min);
     points
         .iter()
-        .find(|p| {
-            p.mse
-                .is_some_and(|m| m <= best * (1.0 + AUTO_K_TOLERANCE) || m <= best)
-        })
+        .find(|p| p.mse.is_some_and(|m| m <= best * (1.0 + AUTO_K_TOLERANCE)))
         .map(|p| p.clusters)
 }
 
@@ -811,7 +732,7 @@ fn fit_once(
         joint
             .push_pair_chunk(a, ds, b)
             .map_err(|e| AlignError::from_chunk(Side::Source, e))?;
-        sample.push(a, ds);
+        sample.push(a);
         Ok(())
     })?;
     if work.is_cancelled() {
@@ -904,8 +825,6 @@ fn fit_once(
 
     // Step 4: local fits.
     let mut locals = Vec::with_capacity(k);
-    let mut dims = Vec::with_capacity(k);
-    let mut ridges = Vec::with_capacity(k);
     for (c, cj) in cluster_joint.iter().enumerate() {
         let rank_s = PcaModel::from_moments(&cj.sub(0..ds), &params.pca, Side::Source)?.rank;
         let rank_t = PcaModel::from_moments(&cj.sub(ds..ds + dt), &params.pca, Side::Target)?.rank;
@@ -930,23 +849,17 @@ fn fit_once(
             )?
         };
         locals.push(local);
-        dims.push(jk);
-        ridges.push(ridge);
     }
     let inverse_mixture = partition_mixture(&cluster_latent_t, n)?;
     let report = LpaReport {
-        clusters: k,
         clusters_auto: false,
         min_cluster_rows: params.min_cluster_rows,
         seed: params.seed,
         cluster_rows,
-        cluster_latent_dims: dims,
-        cluster_ridges: ridges,
         mixture_rows: sample.rows(),
         em_iterations: em.iterations,
         em_converged: em.converged,
         mean_log_likelihood: em.mean_log_likelihood,
-        train_mse: 0.0,
         holdout_fraction: None,
         holdout_rows: 0,
         holdout_mse: None,
@@ -969,7 +882,6 @@ fn fit_once(
         blended_mse(&model, data)?
     };
     model.train_mse = Some(train);
-    model.local.as_mut().expect("set above").report.train_mse = train;
     Ok(model)
 }
 
@@ -1015,47 +927,6 @@ fn partition_mixture(latent: &[Moments], n: u64) -> Result<Mixture> {
     };
     PreparedMixture::new(&mixture)?;
     Ok(mixture)
-}
-
-/// A seeded uniform subsample of rows (Algorithm R).
-struct Reservoir {
-    cap: usize,
-    cols: usize,
-    seen: u64,
-    data: Vec<f64>,
-    rng: ChaCha8Rng,
-}
-
-impl Reservoir {
-    fn new(cap: usize, cols: usize, seed: u64, stream: u64) -> Self {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        rng.set_stream(stream);
-        Reservoir {
-            cap,
-            cols,
-            seen: 0,
-            data: Vec::new(),
-            rng,
-        }
-    }
-
-    fn rows(&self) -> usize {
-        self.data.len() / self.cols.max(1)
-    }
-
-    fn push(&mut self, chunk: &[f64], cols: usize) {
-        for row in chunk.chunks_exact(cols) {
-            if (self.seen as usize) < self.cap {
-                self.data.extend_from_slice(row);
-            } else {
-                let u = self.rng.random_range(0..=self.seen) as usize;
-                if u < self.cap {
-                    self.data[u * cols..(u + 1) * cols].copy_from_slice(row);
-                }
-            }
-            self.seen += 1;
-        }
-    }
 }
 
 /// The EM result.
@@ -1464,9 +1335,7 @@ fn blended_mse(model: &AlignmentModel, data: &dyn PairedSource) -> Result<f64> {
 
 /// The same for the global linear map alone.
 fn linear_mse(model: &AlignmentModel, data: &dyn PairedSource) -> Result<f64> {
-    let mut linear = model.clone();
-    linear.local = None;
-    let t = linear.transformer();
+    let t = model.linear_transformer();
     squared_error(model, data, &mut |a, out| {
         *out = t.transfer_chunk(a)?;
         Ok(())

@@ -11,7 +11,7 @@ use super::data::{PairedSlices, SliceSource};
 use super::direct::{DirectParams, fit_direct};
 use super::lpa::{Clusters, LpaParams, fit_lpa};
 use super::model::{AlignmentModel, Method};
-use super::synthetic::{LatentLinear, LatentLinearSpec};
+use super::synthetic::{LatentLinear, LatentLinearSpec, planar_arm_pair};
 use crate::work::Work;
 
 fn params(clusters: Clusters, j: usize) -> LpaParams {
@@ -143,7 +143,8 @@ fn recovers_each_piece_of_a_piecewise_linear_map() {
     let r = &local.report;
     let (h, hd) = (r.holdout_mse.unwrap(), r.holdout_direct_mse.unwrap());
     assert!(h < 1e-3 * hd, "held-out lpa {h} vs direct {hd}");
-    assert!(r.train_mse < 1e-6, "train {}", r.train_mse);
+    let train = model.train_mse.unwrap();
+    assert!(train < 1e-6, "train {train}");
 }
 
 #[test]
@@ -151,9 +152,10 @@ fn auto_chooses_three_pieces_and_linear_data_do_not_overfit() {
     let (s, t, _, _) = piecewise(300, 9);
     let data = PairedSlices::new(&s, 3, &t, 3);
     let model = fit_lpa(&data, &params(Clusters::Auto { max: 6 }, 3), &Work::none()).unwrap();
-    let r = &model.local.as_ref().unwrap().report;
+    let local = model.local.as_ref().unwrap();
+    let r = &local.report;
     assert!(r.clusters_auto);
-    assert_eq!(r.clusters, 3, "candidates {:?}", r.candidates);
+    assert_eq!(local.locals.len(), 3, "candidates {:?}", r.candidates);
     assert_eq!(r.candidates.len(), 6);
 
     // Linear data with noise: with K = auto the held-out error stays within 5 % of direct's.
@@ -168,70 +170,34 @@ fn auto_chooses_three_pieces_and_linear_data_do_not_overfit() {
             Clusters::Fixed(4),
         ] {
             let model = fit_lpa(&data, &params(clusters, 3), &Work::none()).unwrap();
-            let r = &model.local.as_ref().unwrap().report;
+            let local = model.local.as_ref().unwrap();
+            let (r, k) = (&local.report, local.locals.len());
             let (h, hd) = (r.holdout_mse.unwrap(), r.holdout_direct_mse.unwrap());
             eprintln!(
-                "linear seed {seed} {clusters:?}: K = {}, held-out lpa/direct = {:.3}",
-                r.clusters,
+                "linear seed {seed} {clusters:?}: K = {k}, held-out lpa/direct = {:.3}",
                 h / hd
             );
             if let Clusters::Auto { .. } = clusters {
                 assert!(
                     h <= 1.05 * hd,
-                    "seed {seed}: held-out lpa {h} vs direct {hd} (K = {})",
-                    r.clusters
+                    "seed {seed}: held-out lpa {h} vs direct {hd} (K = {k})"
                 );
             }
         }
     }
 }
 
-/// `(q1, q2, x, y)` of a two-link planar arm with links `l`, q on a box, rows in random order.
-fn planar(n: usize, l: (f64, f64), seed: u64) -> Vec<f64> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    (0..n)
-        .flat_map(|_| {
-            let q1: f64 = rng.random_range(-1.2..1.2);
-            let q2: f64 = rng.random_range(0.2..2.4);
-            let x = l.0 * q1.cos() + l.1 * (q1 + q2).cos();
-            let y = l.0 * q1.sin() + l.1 * (q1 + q2).sin();
-            [q1, q2, x, y]
-        })
-        .collect()
-}
-
 #[test]
 fn planar_arms_with_different_links_beat_the_linear_map() {
-    let n = 3000;
-    let source = planar(n, (0.6, 0.4), 21);
     // Same joint angles, other links.
-    let target: Vec<f64> = source
-        .chunks_exact(4)
-        .flat_map(|r| {
-            let (q1, q2) = (r[0], r[1]);
-            let (l1, l2) = (0.35, 0.9);
-            [
-                q1,
-                q2,
-                l1 * q1.cos() + l2 * (q1 + q2).cos(),
-                l1 * q1.sin() + l2 * (q1 + q2).sin(),
-            ]
-        })
-        .collect();
+    let (source, target) = planar_arm_pair(3000, (0.6, 0.4), (0.35, 0.9), 21);
     let data = PairedSlices::new(&source, 4, &target, 4);
     let model = fit_lpa(&data, &params(Clusters::Auto { max: 8 }, 4), &Work::none()).unwrap();
-    let r = &model.local.as_ref().unwrap().report;
+    let local = model.local.as_ref().unwrap();
+    let (r, k) = (&local.report, local.locals.len());
     let (h, hd) = (r.holdout_mse.unwrap(), r.holdout_direct_mse.unwrap());
-    assert!(
-        r.clusters > 1,
-        "auto kept the linear map: {:?}",
-        r.candidates
-    );
-    assert!(
-        h < 0.5 * hd,
-        "held-out lpa {h} vs direct {hd} (K = {})",
-        r.clusters
-    );
+    assert!(k > 1, "auto kept the linear map: {:?}", r.candidates);
+    assert!(h < 0.5 * hd, "held-out lpa {h} vs direct {hd} (K = {k})");
 }
 
 #[test]

@@ -17,7 +17,7 @@ use super::error::{AlignError, Result, Side};
 use super::lpa::{Blend, LocalMaps};
 use super::pca::{PcaModel, check_chunk_shape};
 use super::sign_search::SignSearch;
-use crate::linalg::{CentredMap, ChunkError, Matrix, Moments};
+use crate::linalg::{CentredMap, Matrix, Moments};
 
 /// How `A` was obtained.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -233,27 +233,46 @@ impl AlignmentModel {
 
     /// A chunk transformer with the data-space maps precomputed. For LPA the maps are the
     /// blends of the local fits (forward: the mixture in the source latents; inverse: the local
-    /// reverse regressions blended in the target latents); a stored LPA model whose mixtures
-    /// cannot be prepared was refused by [`Self::validate`], so this falls back to nothing.
+    /// reverse regressions blended in the target latents). A model [`Self::validate`] accepts
+    /// always has blends; one whose mixtures cannot be prepared transfers nothing and every
+    /// call returns the reason.
     pub fn transformer(&self) -> Transformer<'_> {
-        let linear = |inverse: bool| {
-            let m = if inverse {
-                data_space_map(&self.target, &self.inverse_matrix(), &self.source)
-            } else {
-                data_space_map(&self.source, &self.forward_matrix(), &self.target)
-            };
-            RowMap::Linear(m)
-        };
-        let make = |inverse: bool| match &self.local {
-            Some(_) => Blend::new(self, inverse)
-                .map(|b| RowMap::Blend(Box::new(b)))
-                .unwrap_or_else(|_| linear(inverse)),
-            None => linear(inverse),
+        if self.local.is_none() {
+            return self.linear_transformer();
+        }
+        let blend = |inverse: bool| match Blend::new(self, inverse) {
+            Ok(b) => RowMap::Blend(Box::new(b)),
+            Err(error) => RowMap::Unusable {
+                cols_in: if inverse {
+                    self.target.dim()
+                } else {
+                    self.source.dim()
+                },
+                error,
+            },
         };
         Transformer {
             model: self,
-            forward: make(false),
-            inverse: make(true),
+            forward: blend(false),
+            inverse: blend(true),
+        }
+    }
+
+    /// The transformer of the global linear map `M = V_t A V_sᵀ` alone (for LPA: the global
+    /// direct fit, without the local maps).
+    pub fn linear_transformer(&self) -> Transformer<'_> {
+        Transformer {
+            model: self,
+            forward: RowMap::Linear(data_space_map(
+                &self.source,
+                &self.forward_matrix(),
+                &self.target,
+            )),
+            inverse: RowMap::Linear(data_space_map(
+                &self.target,
+                &self.inverse_matrix(),
+                &self.source,
+            )),
         }
     }
 }
@@ -267,11 +286,12 @@ fn data_space_map(from: &PcaModel, m: &Mat<f64>, to: &PcaModel) -> CentredMap {
     CentredMap::new(from.mean.clone(), w, to.mean.clone())
 }
 
-/// A row map: one affine map, or the blend of an LPA's local maps.
+/// A row map: one affine map, the blend of an LPA's local maps, or why there is none.
 #[derive(Debug)]
 enum RowMap {
     Linear(CentredMap),
     Blend(Box<Blend>),
+    Unusable { cols_in: usize, error: AlignError },
 }
 
 impl RowMap {
@@ -279,19 +299,23 @@ impl RowMap {
         match self {
             RowMap::Linear(m) => m.cols_in(),
             RowMap::Blend(b) => b.cols_in(),
+            RowMap::Unusable { cols_in, .. } => *cols_in,
         }
     }
 
-    fn apply_to(&self, x: &[f64], out: &mut Vec<f64>) -> std::result::Result<(), ChunkError> {
+    /// Maps the rows of `x` (of `side`) into `out`.
+    fn apply_to(&self, x: &[f64], out: &mut Vec<f64>, side: Side) -> Result<()> {
         match self {
             RowMap::Linear(m) => m.apply_to(x, out),
             RowMap::Blend(b) => b.apply_to(x, out),
+            RowMap::Unusable { error, .. } => return Err(error.clone()),
         }
+        .map_err(|e| AlignError::from_chunk(side, e))
     }
 
-    fn apply(&self, x: &[f64]) -> std::result::Result<Vec<f64>, ChunkError> {
+    fn apply(&self, x: &[f64], side: Side) -> Result<Vec<f64>> {
         let mut out = Vec::new();
-        self.apply_to(x, &mut out)?;
+        self.apply_to(x, &mut out, side)?;
         Ok(out)
     }
 }
@@ -310,17 +334,13 @@ impl Transformer<'_> {
     /// Source rows → transferred target rows (`m × D_s` in, `m × D_t` out, row-major).
     pub fn transfer_chunk(&self, source_chunk: &[f64]) -> Result<Vec<f64>> {
         check_chunk_shape(source_chunk, self.forward.cols_in(), Side::Source)?;
-        self.forward
-            .apply(source_chunk)
-            .map_err(|e| AlignError::from_chunk(Side::Source, e))
+        self.forward.apply(source_chunk, Side::Source)
     }
 
     /// Target rows → source rows (`m × D_t` in, `m × D_s` out).
     pub fn inverse_chunk(&self, target_chunk: &[f64]) -> Result<Vec<f64>> {
         check_chunk_shape(target_chunk, self.inverse.cols_in(), Side::Target)?;
-        self.inverse
-            .apply(target_chunk)
-            .map_err(|e| AlignError::from_chunk(Side::Target, e))
+        self.inverse.apply(target_chunk, Side::Target)
     }
 
     /// Streams a whole source through [`Self::transfer_chunk`], one output chunk per input chunk.
@@ -401,8 +421,7 @@ fn stream_map(
     let mut out = Vec::new();
     input.for_each_chunk(&mut |c| {
         check_chunk_shape(c, map.cols_in(), side)?;
-        map.apply_to(c, &mut out)
-            .map_err(|e| AlignError::from_chunk(side, e))?;
+        map.apply_to(c, &mut out, side)?;
         out = sink(std::mem::take(&mut out))?;
         Ok(())
     })

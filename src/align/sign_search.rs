@@ -88,7 +88,7 @@ use std::collections::HashSet;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::data::RowSource;
+use super::data::{Reservoir, RowSource};
 use super::error::{AlignError, Result, Side};
 use super::pca::{PcaModel, check_chunk};
 use super::rough::latent_skewness;
@@ -395,26 +395,13 @@ fn reservoir(
     stream: u64,
     side: Side,
 ) -> Result<Vec<f64>> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    rng.set_stream(stream);
-    let mut out: Vec<f64> = Vec::with_capacity(k * cols);
-    let mut seen = 0u64;
+    let mut sample = Reservoir::new(k, cols, seed, stream);
     data.for_each_chunk(&mut |c| {
         let m = check_chunk(c, cols, side)?;
-        for row in c.chunks_exact(cols).take(m) {
-            if (seen as usize) < k {
-                out.extend_from_slice(row);
-            } else {
-                let u = rng.random_range(0..=seen);
-                if (u as usize) < k {
-                    let u = u as usize;
-                    out[u * cols..(u + 1) * cols].copy_from_slice(row);
-                }
-            }
-            seen += 1;
-        }
+        sample.push(&c[..m * cols]);
         Ok(())
     })?;
+    let seen = sample.seen();
     if seen < 2 {
         return Err(AlignError::TooFewRows {
             side,
@@ -422,7 +409,7 @@ fn reservoir(
             got: seen,
         });
     }
-    Ok(out)
+    Ok(sample.data)
 }
 
 /// A score over sign patterns `τ` (canonical coordinates) with a current pattern that single

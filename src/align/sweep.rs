@@ -50,7 +50,7 @@
 //! cap and reports it ([`SweepResult::capped_by`], [`SweepResult::source_rank`],
 //! [`SweepResult::target_rank`]).
 
-use super::data::PairedSource;
+use super::data::{PairedSource, count_pairs};
 use super::direct::{DirectParams, fit_direct_from_moments};
 use super::error::{AlignError, Result, Side};
 use super::model::residual_mse_from_moments;
@@ -253,17 +253,7 @@ pub fn sweep_direct_with(
     if params.j_max == Some(0) {
         return Err(AlignError::LatentDimZero { field: "max_dim" });
     }
-    let n = match data.rows_hint() {
-        Some(n) => n,
-        None => {
-            let mut n = 0u64;
-            data.for_each_pair_chunk(&mut |a, _| {
-                n += (a.len() / ds.max(1)) as u64;
-                Ok(())
-            })?;
-            n
-        }
-    };
+    let n = count_pairs(data)?;
     if n < 8 {
         return Err(AlignError::TooFewRows {
             side: Side::Source,

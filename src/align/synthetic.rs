@@ -259,11 +259,38 @@ pub const PLANAR_ARM_LINKS: (f64, f64) = (0.6, 0.4);
 /// The forward kinematics of the two-link planar arm of [`planar_arm_rows`]:
 /// `x = l₁ cos q₁ + l₂ cos(q₁ + q₂)`, `y = l₁ sin q₁ + l₂ sin(q₁ + q₂)`.
 pub fn planar_arm_kinematics(q1: f64, q2: f64) -> (f64, f64) {
-    let (l1, l2) = PLANAR_ARM_LINKS;
+    two_link_planar(PLANAR_ARM_LINKS, q1, q2)
+}
+
+/// The end effector of a two-link planar arm with links `(l₁, l₂)` at `(q₁, q₂)`.
+pub fn two_link_planar((l1, l2): (f64, f64), q1: f64, q2: f64) -> (f64, f64) {
     (
         l1 * q1.cos() + l2 * (q1 + q2).cos(),
         l1 * q1.sin() + l2 * (q1 + q2).sin(),
     )
+}
+
+/// `n` seeded pairs of rows `(q1, q2, x, y)` of two planar arms at the same joint angles,
+/// with links `links_s` and `links_t`: joint angles uniform on `q₁ ∈ [−1.2, 1.2]`,
+/// `q₂ ∈ [0.2, 2.4]`, wide enough that one arm's end effector is a nonlinear function of the
+/// other's row. `(source, target)`, row-major.
+pub fn planar_arm_pair(
+    n: usize,
+    links_s: (f64, f64),
+    links_t: (f64, f64),
+    seed: u64,
+) -> (Vec<f64>, Vec<f64>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut s, mut t) = (Vec::with_capacity(4 * n), Vec::with_capacity(4 * n));
+    for _ in 0..n {
+        let q1 = rng.random_range(-1.2..1.2);
+        let q2 = rng.random_range(0.2..2.4);
+        for (rows, links) in [(&mut s, links_s), (&mut t, links_t)] {
+            let (x, y) = two_link_planar(links, q1, q2);
+            rows.extend([q1, q2, x, y]);
+        }
+    }
+    (s, t)
 }
 
 /// `n` seeded rows `(q1, q2, x, y)` of a two-link planar arm: joint angles uniform on the

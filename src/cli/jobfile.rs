@@ -5,7 +5,7 @@
 //! | kind | fields (required in bold) | as |
 //! |---|---|---|
 //! | `fit_alignment` | **source**, **target**, **method**, latent_dim, source_columns, target_columns, sign_policy, target_outputs, search_rows, search_seed, pairs, ridge, bounds, bounds_from_target, bounds_from_robot, l1, clusters, max_clusters, min_cluster_rows, lpa_seed, holdout_fraction, skip_holdout | `mantra align fit` |
-//! | `sweep` | **source**, **target**, method, max_dim, source_columns, target_columns, ridge, holdout_fraction | `mantra align sweep` |
+//! | `sweep` | **source**, **target**, method, max_dim, source_columns, target_columns, ridge, holdout_fraction, latent_dim, clusters, max_clusters, min_cluster_rows, lpa_seed (the last five: method lpa) | `mantra align sweep` |
 //! | `transform` | **alignment**, **dataset**, **store_as**, inverse | `mantra align transform` |
 //! | `train_model` | **datasets** (or dataset), inputs, outputs, model_kind, capacity, tolerance, hyper, max_rows, hyper_rows, seed, name, dataset_noise, filter_sigma, transfer_guard (folds) | `mantra model train` |
 //! | `experiment` | **experiment**, quick | `mantra sim experiment` |
@@ -197,16 +197,15 @@ fn fit_spec(job: FitJob) -> Result<proto::FitAlignmentRequest, String> {
         &job.method,
         "direct, rough, bounded, sparse, rough-bounded or lpa",
     )?;
-    let clusters = clusters_text(job.clusters.as_ref())?;
-    let lpa_args = super::LpaArgs {
-        clusters,
-        max_clusters: job.max_clusters,
-        min_cluster_rows: job.min_cluster_rows,
-        lpa_seed: job.lpa_seed,
-        holdout_fraction: job.holdout_fraction,
-        skip_holdout: job.skip_holdout.unwrap_or(false),
-    };
-    let lpa = super::alignments::lpa_options(method, &lpa_args).map_err(|e| e.to_string())?;
+    let lpa = lpa_options(
+        method,
+        job.clusters.as_ref(),
+        job.max_clusters,
+        job.min_cluster_rows,
+        job.lpa_seed,
+        job.holdout_fraction,
+        job.skip_holdout.unwrap_or(false),
+    )?;
     let latent_dim = match job.latent_dim {
         None => 0,
         Some(LatentDim::Text(t)) if t == "auto" => 0,
@@ -272,17 +271,16 @@ fn sweep_spec(job: SweepJob) -> Result<proto::SweepRequest, String> {
     if !matches!(method, Method::Direct | Method::Lpa) {
         return Err("method: a sweep needs paired rows; use direct or lpa".into());
     }
-    let clusters = clusters_text(job.clusters.as_ref())?;
     let lpa = if method == Method::Lpa {
-        let args = super::LpaArgs {
-            clusters,
-            max_clusters: job.max_clusters,
-            min_cluster_rows: job.min_cluster_rows,
-            lpa_seed: job.lpa_seed,
-            holdout_fraction: job.holdout_fraction,
-            skip_holdout: false,
-        };
-        super::alignments::lpa_options(method, &args).map_err(|e| e.to_string())?
+        lpa_options(
+            method,
+            job.clusters.as_ref(),
+            job.max_clusters,
+            job.min_cluster_rows,
+            job.lpa_seed,
+            job.holdout_fraction,
+            false,
+        )?
     } else {
         None
     };
@@ -304,18 +302,37 @@ fn sweep_spec(job: SweepJob) -> Result<proto::SweepRequest, String> {
     })
 }
 
-/// `clusters`: a count or "auto", as the CLI's text.
-fn clusters_text(v: Option<&LatentDim>) -> Result<Option<String>, String> {
-    match v {
-        None => Ok(None),
-        Some(LatentDim::Text(t)) if t == "auto" => Ok(Some("auto".to_string())),
-        Some(LatentDim::Number(n)) if *n >= 1 && *n <= i64::from(u32::MAX) => {
-            Ok(Some(n.to_string()))
+/// The LPA options of a job's fields, as `mantra align fit|sweep` makes them from its flags
+/// (`clusters`: a count or "auto").
+#[allow(clippy::too_many_arguments)]
+fn lpa_options(
+    method: Method,
+    clusters: Option<&LatentDim>,
+    max_clusters: Option<u32>,
+    min_cluster_rows: Option<u32>,
+    lpa_seed: Option<u64>,
+    holdout_fraction: Option<f64>,
+    skip_holdout: bool,
+) -> Result<Option<proto::LpaOptions>, String> {
+    let clusters = match clusters {
+        None => None,
+        Some(LatentDim::Text(t)) if t == "auto" => Some("auto".to_string()),
+        Some(LatentDim::Number(n)) if *n >= 1 && *n <= i64::from(u32::MAX) => Some(n.to_string()),
+        Some(other) => {
+            return Err(format!(
+                "clusters: expected a positive integer or \"auto\", got {other:?}"
+            ));
         }
-        Some(other) => Err(format!(
-            "clusters: expected a positive integer or \"auto\", got {other:?}"
-        )),
-    }
+    };
+    let args = super::LpaArgs {
+        clusters,
+        max_clusters,
+        min_cluster_rows,
+        lpa_seed,
+        holdout_fraction,
+        skip_holdout,
+    };
+    super::alignments::lpa_options(method, &args).map_err(|e| e.to_string())
 }
 
 fn train_spec(job: TrainJob, base: &Path) -> Result<proto::TrainModelRequest, String> {

@@ -62,6 +62,18 @@ pub(super) fn side_to_proto(
         dataset_sha256: meta.record.sha256.clone(),
         robot: meta.record.robot.clone(),
         columns: meta.columns().iter().map(column_to_proto).collect(),
+        ..pca_side_to_proto(p, explained_variance, condition)
+    }
+}
+
+/// A side's PCA alone (an LPA local fit's sides: the global side carries the data set and
+/// the columns).
+fn pca_side_to_proto(
+    p: &PcaModel,
+    explained_variance: f64,
+    condition: f64,
+) -> proto::AlignmentSide {
+    proto::AlignmentSide {
         mean: p.mean.clone(),
         scale: p.scale.clone(),
         constant: p.constant.clone(),
@@ -71,6 +83,7 @@ pub(super) fn side_to_proto(
         rows: p.n_rows,
         explained_variance,
         condition_number: condition,
+        ..Default::default()
     }
 }
 
@@ -149,7 +162,10 @@ pub(super) fn fitted_to_proto(
             .sign_search
             .as_ref()
             .map(|r| sign_search_to_proto(r, &target.names())),
-        lpa: model.local.as_deref().map(local_maps_to_proto),
+        lpa: model
+            .local
+            .as_deref()
+            .map(|l| local_maps_to_proto(l, model.train_mse.unwrap_or_default())),
     }
 }
 
@@ -178,30 +194,11 @@ fn mixture_from_proto(m: Option<&proto::GaussianMixture>, name: &str) -> Result<
     })
 }
 
-/// A local fit's side: its PCA only (the global side carries the data set and columns).
-fn local_side_to_proto(
-    p: &PcaModel,
-    explained_variance: f64,
-    condition: f64,
-) -> proto::AlignmentSide {
-    proto::AlignmentSide {
-        mean: p.mean.clone(),
-        scale: p.scale.clone(),
-        constant: p.constant.clone(),
-        eigenvalues: p.eigenvalues.clone(),
-        components: Some(matrix_ref_to_proto(&p.components)),
-        rank: p.rank as u32,
-        rows: p.n_rows,
-        explained_variance,
-        condition_number: condition,
-        ..Default::default()
-    }
-}
-
-fn local_maps_to_proto(l: &LocalMaps) -> proto::LocalMaps {
+/// `train_mse`: the blend's (the model's).
+fn local_maps_to_proto(l: &LocalMaps, train_mse: f64) -> proto::LocalMaps {
     let r = &l.report;
     proto::LocalMaps {
-        clusters: r.clusters as u32,
+        clusters: l.locals.len() as u32,
         clusters_auto: r.clusters_auto,
         mixture: Some(mixture_to_proto(&l.mixture)),
         inverse_mixture: Some(mixture_to_proto(&l.inverse_mixture)),
@@ -210,12 +207,12 @@ fn local_maps_to_proto(l: &LocalMaps) -> proto::LocalMaps {
             .iter()
             .map(|m| proto::LocalAlignment {
                 latent_dim: m.j as u32,
-                source: Some(local_side_to_proto(
+                source: Some(pca_side_to_proto(
                     &m.source,
                     m.explained_variance_source,
                     m.condition_source,
                 )),
-                target: Some(local_side_to_proto(
+                target: Some(pca_side_to_proto(
                     &m.target,
                     m.explained_variance_target,
                     m.condition_target,
@@ -234,7 +231,7 @@ fn local_maps_to_proto(l: &LocalMaps) -> proto::LocalMaps {
         em_iterations: r.em_iterations as u32,
         em_converged: r.em_converged,
         mean_log_likelihood: r.mean_log_likelihood,
-        train_mse: r.train_mse,
+        train_mse,
         holdout_fraction: r.holdout_fraction,
         holdout_rows: r.holdout_rows,
         holdout_mse: r.holdout_mse,
@@ -262,44 +259,24 @@ fn local_maps_to_proto(l: &LocalMaps) -> proto::LocalMaps {
     }
 }
 
+/// Each local fit is decoded as the direct alignment it is ([`model_from_proto`]).
 fn local_maps_from_proto(l: &proto::LocalMaps) -> Result<LocalMaps, Error> {
     let locals = l
         .locals
         .iter()
         .map(|m| {
-            let matrix = |x: Option<&proto::Matrix>, name: &str| {
-                matrix_from_proto(x.ok_or_else(|| corrupt(format!("{name} missing")))?, name)
-                    .map_err(corrupt)
-            };
-            let side = |s: Option<&proto::AlignmentSide>| {
-                s.map(|s| (s.explained_variance, s.condition_number))
-                    .unwrap_or_default()
-            };
-            let (ev_s, cond_s) = side(m.source.as_ref());
-            let (ev_t, cond_t) = side(m.target.as_ref());
-            Ok(AlignmentModel {
-                method: Method::Direct,
-                j: m.latent_dim as usize,
-                source: pca_from_proto(m.source.as_ref())?,
-                target: pca_from_proto(m.target.as_ref())?,
-                a: matrix(m.a.as_ref(), "a")?,
-                a_inverse: matrix(m.a_inverse.as_ref(), "a_inverse")?,
-                inverse_kind: InverseKind::ReverseRegression,
+            model_from_proto(&proto::FittedAlignment {
+                format_version: FORMAT_VERSION,
+                method: proto::AlignmentMethod::Direct as i32,
+                latent_dim: m.latent_dim,
+                source: m.source.clone(),
+                target: m.target.clone(),
+                a: m.a.clone(),
+                a_inverse: m.a_inverse.clone(),
                 ridge: m.ridge,
                 eigen_floor: m.eigen_floor,
-                floored: 0,
-                sign_policy: None,
-                signs: Vec::new(),
-                source_skewness: Vec::new(),
-                target_skewness: Vec::new(),
-                pairs: Vec::new(),
-                sign_search: None,
-                condition_source: cond_s,
-                condition_target: cond_t,
-                explained_variance_source: ev_s,
-                explained_variance_target: ev_t,
                 train_mse: m.train_mse,
-                local: None,
+                ..Default::default()
             })
         })
         .collect::<Result<Vec<_>, Error>>()?;
@@ -308,18 +285,14 @@ fn local_maps_from_proto(l: &proto::LocalMaps) -> Result<LocalMaps, Error> {
         inverse_mixture: mixture_from_proto(l.inverse_mixture.as_ref(), "lpa.inverse_mixture")?,
         locals,
         report: LpaReport {
-            clusters: l.clusters as usize,
             clusters_auto: l.clusters_auto,
             min_cluster_rows: l.min_cluster_rows as usize,
             seed: l.seed,
             cluster_rows: l.cluster_rows.clone(),
-            cluster_latent_dims: l.locals.iter().map(|m| m.latent_dim as usize).collect(),
-            cluster_ridges: l.locals.iter().map(|m| m.ridge).collect(),
             mixture_rows: l.mixture_rows as usize,
             em_iterations: l.em_iterations as usize,
             em_converged: l.em_converged,
             mean_log_likelihood: l.mean_log_likelihood,
-            train_mse: l.train_mse,
             holdout_fraction: l.holdout_fraction,
             holdout_rows: l.holdout_rows,
             holdout_mse: l.holdout_mse,

@@ -498,3 +498,57 @@ pub fn train_job(dataset: &str, hyper_fit: proto::HyperFitOptions) -> proto::Job
         )),
     }
 }
+
+/// Runs a transform and gathers `(columns, row-major values, stored data set)`.
+pub async fn transform_rows(
+    client: &mut AlignmentServiceClient<Channel>,
+    request: proto::TransformRequest,
+) -> Result<(Vec<proto::Column>, Vec<f64>, Option<proto::DatasetInfo>), tonic::Status> {
+    let mut stream = client.transform(request).await?.into_inner();
+    let (mut columns, mut values, mut stored) = (None, Vec::new(), None);
+    while let Some(m) = stream.message().await? {
+        if columns.is_none() {
+            columns = Some(m.columns);
+        }
+        values.extend(mantra::codec::decode_f64s(&m.data).unwrap());
+        if m.stored.is_some() {
+            stored = m.stored;
+        }
+    }
+    Ok((columns.expect("at least one message"), values, stored))
+}
+
+/// The largest absolute difference of two equally long slices.
+pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+/// Submits one job, watches it until it ends, and returns its final state.
+pub async fn run_job(app: &TestApp, kind: proto::job_spec::Kind) -> proto::Job {
+    let mut jobs = app.jobs().await;
+    let job = jobs
+        .submit(proto::SubmitJobsRequest {
+            jobs: vec![proto::JobSpec { kind: Some(kind) }],
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+        .remove(0);
+    let mut stream = jobs
+        .watch(proto::WatchJobsRequest {
+            ids: vec![job.id.clone()],
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    while stream.message().await.unwrap().is_some() {}
+    jobs.get(proto::GetJobRequest { id: job.id })
+        .await
+        .unwrap()
+        .into_inner()
+}

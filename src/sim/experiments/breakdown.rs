@@ -41,7 +41,9 @@
 //!   plus 800 transferred source rows (direct or LPA), scored on the target's held-out motion
 //!   (RMSE, m).
 
-use super::{Arm, KIN_LATENT_DIM, joint_names, robot_error, tracking::model_rmse};
+use super::{
+    Arm, KIN_LATENT_DIM, joint_names, path_error, path_of, robot_error, tracking::model_rmse,
+};
 use crate::proto;
 use crate::robot::Chain;
 use crate::sim::client::{Client, ExperimentError, Result, Table, entries};
@@ -309,25 +311,23 @@ fn evenly(table: &Table, count: usize) -> Table {
 }
 
 /// The RMSE (m) between the target's end effector at the transferred joints (clamped) and
-/// the true path.
+/// the true path ([`path_error`] over their common rows).
 fn figure_error(t: &Target, moved: &Table, truth: &Table) -> Result<f64> {
     let n = t.chain.dof();
     let q = moved.select(&joint_names("q", n))?;
-    let xyz = ["x", "y", "z"].map(String::from);
-    let truth = truth.select(&xyz)?;
-    let mut sq = 0.0;
-    for r in 0..q.rows().min(truth.rows()) {
-        let mut qr = q.data[r * n..(r + 1) * n].to_vec();
-        t.chain.clamp_to_limits(&mut qr);
-        for (a, b) in qr.iter_mut().zip(&t.offset) {
-            *a += b;
-        }
-        let p = t.chain.ee_position(&qr).map_err(robot_error)?;
-        sq += (0..3)
-            .map(|k| (p[k] - truth.data[r * 3 + k]).powi(2))
-            .sum::<f64>();
-    }
-    Ok((sq / q.rows().max(1) as f64).sqrt())
+    let achieved = q
+        .data
+        .chunks_exact(n)
+        .map(|row| {
+            let mut qr = row.to_vec();
+            t.chain.clamp_to_limits(&mut qr);
+            for (a, b) in qr.iter_mut().zip(&t.offset) {
+                *a += b;
+            }
+            t.chain.ee_position(&qr).map_err(robot_error)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(path_error(&achieved, &path_of(truth)?).rmse_m)
 }
 
 fn gp_request(datasets: Vec<String>, name: &str, seed: u64) -> proto::TrainModelRequest {
