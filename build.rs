@@ -8,10 +8,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("cargo:rerun-if-changed=proto");
     println!("cargo:rerun-if-changed=migrations");
     let mut files = Vec::new();
-    for entry in std::fs::read_dir("proto/mantra/v1")? {
-        let path = entry?.path();
-        if path.extension().is_some_and(|e| e == "proto") {
-            files.push(path);
+    // mantra's own services, and the Open Inference Protocol (`inference`, KServe v2).
+    for dir in ["proto/mantra/v1", "proto/inference"] {
+        for entry in std::fs::read_dir(dir)? {
+            let path = entry?.path();
+            if path.extension().is_some_and(|e| e == "proto") {
+                files.push(path);
+            }
         }
     }
     files.sort();

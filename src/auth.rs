@@ -12,8 +12,9 @@
 //!
 //! A client sends `authorization: Bearer <token>`. The layer hashes the token and compares
 //! the digest with every listed one in constant time (no early exit, so the time taken says
-//! nothing about which digest, or how much of one, matched). Health and reflection stay
-//! open. Without a token file every caller is the open [`Caller`].
+//! nothing about which digest, or how much of one, matched). Health, reflection and the
+//! inference protocol's ServerLive and ServerReady stay open. Without a token file every
+//! caller is the open [`Caller`].
 //!
 //! Read-only tokens are refused, with PERMISSION_DENIED, on every method that writes; the
 //! table [`METHOD_ACCESS`] says which those are (a test checks it covers every method of
@@ -38,7 +39,7 @@ pub enum Access {
     Write,
 }
 
-/// Every `mantra.v1` method and whether it writes.
+/// Every `mantra.v1` and `inference` method and whether it writes.
 pub const METHOD_ACCESS: &[(&str, Access)] = &[
     ("/mantra.v1.DatasetService/Upload", Access::Write),
     ("/mantra.v1.DatasetService/Get", Access::Read),
@@ -68,10 +69,33 @@ pub const METHOD_ACCESS: &[(&str, Access)] = &[
     ("/mantra.v1.JobService/List", Access::Read),
     ("/mantra.v1.JobService/Watch", Access::Read),
     ("/mantra.v1.JobService/Cancel", Access::Write),
+    // The Open Inference Protocol only reads (ServerLive and ServerReady are open).
+    ("/inference.GRPCInferenceService/ServerLive", Access::Read),
+    ("/inference.GRPCInferenceService/ServerReady", Access::Read),
+    ("/inference.GRPCInferenceService/ModelReady", Access::Read),
+    (
+        "/inference.GRPCInferenceService/ServerMetadata",
+        Access::Read,
+    ),
+    (
+        "/inference.GRPCInferenceService/ModelMetadata",
+        Access::Read,
+    ),
+    ("/inference.GRPCInferenceService/ModelInfer", Access::Read),
+    (
+        "/inference.GRPCInferenceService/RepositoryIndex",
+        Access::Read,
+    ),
 ];
 
-/// Services anyone may call without a token.
-const OPEN_PREFIXES: &[&str] = &["/grpc.health.v1.Health/", "/grpc.reflection."];
+/// Services anyone may call without a token: health, reflection, and the inference
+/// protocol's liveness and readiness probes (which say nothing about any tenant's data).
+const OPEN_PREFIXES: &[&str] = &[
+    "/grpc.health.v1.Health/",
+    "/grpc.reflection.",
+    "/inference.GRPCInferenceService/ServerLive",
+    "/inference.GRPCInferenceService/ServerReady",
+];
 
 /// The access a method path needs; unknown paths count as writes (they end UNIMPLEMENTED).
 pub fn access_of(path: &str) -> Access {

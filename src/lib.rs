@@ -63,10 +63,16 @@ pub mod transport;
 pub mod wire;
 pub mod work;
 
-/// Generated protobuf types and gRPC stubs for `mantra.v1`.
+/// Generated protobuf types and gRPC stubs for `mantra.v1` and, in [`proto::inference`], the
+/// Open Inference Protocol.
 #[allow(clippy::all, missing_docs)]
 pub mod proto {
     tonic::include_proto!("mantra.v1");
+
+    /// The Open Inference Protocol (KServe v2) messages and service, `proto/inference/`.
+    pub mod inference {
+        tonic::include_proto!("inference");
+    }
 
     /// The encoded file-descriptor set of `proto/`, served by reflection.
     pub const FILE_DESCRIPTOR_SET: &[u8] =

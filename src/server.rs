@@ -9,10 +9,11 @@ use crate::observe::layer::RpcLayer;
 use crate::observe::metrics::{Metrics, MetricsListener};
 use crate::proto::alignment_service_server::AlignmentServiceServer;
 use crate::proto::dataset_service_server::DatasetServiceServer;
+use crate::proto::inference::grpc_inference_service_server::GrpcInferenceServiceServer;
 use crate::proto::job_service_server::JobServiceServer;
 use crate::proto::model_service_server::ModelServiceServer;
 use crate::service::{
-    AlignmentService, DatasetService, JobConfig, JobHub, JobService, ModelService,
+    AlignmentService, DatasetService, InferenceService, JobConfig, JobHub, JobService, ModelService,
 };
 use crate::store::Store;
 use crate::transport::in_process_listener;
@@ -46,6 +47,7 @@ const SERVICE_NAMES: &[&str] = &[
     "mantra.v1.AlignmentService",
     "mantra.v1.ModelService",
     "mantra.v1.JobService",
+    "inference.GRPCInferenceService",
 ];
 
 /// The certificate chain and private key the server presents (PEM files).
@@ -211,6 +213,7 @@ impl Application {
             );
         }
         moved.log("jobs left running by a server that stopped were recovered");
+        InferenceService::prepare(&store).await?;
         tracing::info!(
             backend = store.backend().as_str(),
             replica = store.replica_id(),
@@ -282,10 +285,18 @@ impl Application {
             .max_decoding_message_size(max_message)
             .max_encoding_message_size(max_message);
         let (models_down, models_down_rx) = tokio::sync::watch::channel(false);
-        let model_service = ModelService::new(store.clone(), models_down_rx);
+        let model_service = ModelService::new(store.clone(), models_down_rx.clone());
         let models = ModelServiceServer::new(model_service.clone())
             .max_decoding_message_size(max_message)
             .max_encoding_message_size(max_message);
+        // The Open Inference Protocol shares the model service's decoded-model cache.
+        let inference = GrpcInferenceServiceServer::new(InferenceService::new(
+            store.clone(),
+            model_service.clone(),
+            models_down_rx,
+        ))
+        .max_decoding_message_size(max_message)
+        .max_encoding_message_size(max_message);
         // Experiment jobs run as clients of this server, over an in-process listener (no
         // socket, no TLS, the job's tenant named by a header only this process can send).
         let (connector, in_process_incoming) = in_process_listener();
@@ -318,6 +329,7 @@ impl Application {
             .add_service(datasets.clone())
             .add_service(alignments.clone())
             .add_service(models.clone())
+            .add_service(inference)
             .add_service(jobs.clone());
         let (in_process_down, in_process_down_rx) = tokio::sync::oneshot::channel::<()>();
         let in_process = tokio::spawn(

@@ -126,6 +126,24 @@ impl Store {
         Ok((records, more.then_some(last)))
     }
 
+    /// Every alignment of `tenant`, oldest first, by id and method (without the model).
+    pub async fn alignment_index(&self, tenant: &Tenant) -> Result<Vec<(AlignmentId, String)>> {
+        let rows = sqlx::query("SELECT id, method FROM alignments WHERE tenant = $1 ORDER BY seq")
+            .bind(tenant.as_str())
+            .fetch_all(&self.pool)
+            .await
+            .map_err(db_error("list alignments"))?;
+        rows.iter()
+            .map(|row| {
+                let id: String = row.try_get("id").map_err(db_error("id"))?;
+                Ok((
+                    AlignmentId::parse(&id, "id").map_err(|e| Error::Internal(e.to_string()))?,
+                    row.try_get("method").map_err(db_error("method"))?,
+                ))
+            })
+            .collect()
+    }
+
     pub async fn delete_alignment(&self, tenant: &Tenant, id: &AlignmentId) -> Result<()> {
         let done = sqlx::query("DELETE FROM alignments WHERE id = $1 AND tenant = $2")
             .bind(id.as_str())

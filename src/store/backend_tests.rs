@@ -120,6 +120,7 @@ fn model(id: &ModelId, version: u64) -> ModelRecord {
     ModelRecord {
         id: id.clone(),
         kind: "sogp".into(),
+        name: "arm".into(),
         version,
         info: vec![1, 2],
         model: vec![3, 4, 5],
@@ -188,6 +189,67 @@ async fn a_stale_model_write_is_refused_and_says_so() {
                 .unwrap_err(),
             Error::NotFound { .. }
         ));
+    }
+}
+
+#[tokio::test]
+async fn models_are_found_by_name_within_their_tenant_and_unnamed_ones_are_backfilled() {
+    let (a, b) = (
+        Tenant::parse("team-a", "t").unwrap(),
+        Tenant::parse("team-b", "t").unwrap(),
+    );
+    for backend in stores().await {
+        let store = &backend.store;
+        let (first, second, other) = (
+            ModelId::generate(),
+            ModelId::generate(),
+            ModelId::generate(),
+        );
+        store.insert_model(&a, &model(&first, 0)).await.unwrap();
+        store.insert_model(&a, &model(&second, 3)).await.unwrap();
+        let mut elsewhere = model(&other, 0);
+        elsewhere.name = "solo".into();
+        store.insert_model(&b, &elsewhere).await.unwrap();
+        assert_eq!(
+            store.model_ids_named(&a, "arm", 5).await.unwrap(),
+            vec![first.clone(), second.clone()]
+        );
+        assert_eq!(
+            store.model_ids_named(&a, "arm", 1).await.unwrap(),
+            vec![first.clone()]
+        );
+        assert!(
+            store
+                .model_ids_named(&a, "solo", 5)
+                .await
+                .unwrap()
+                .is_empty()
+        );
+        assert_eq!(
+            store.model_ids_named(&b, "solo", 5).await.unwrap(),
+            vec![other.clone()]
+        );
+        let index = store.model_index(&a).await.unwrap();
+        assert_eq!(
+            index
+                .iter()
+                .map(|e| (&e.id, e.name.as_str(), e.version))
+                .collect::<Vec<_>>(),
+            vec![(&first, "arm", 0), (&second, "arm", 3)]
+        );
+        assert_eq!(store.model(&a, &second).await.unwrap().name, "arm");
+        // A model stored before the name column existed has NULL there until backfilled.
+        sqlx::query("UPDATE models SET name = NULL WHERE id = $1")
+            .bind(first.as_str())
+            .execute(&store.pool)
+            .await
+            .unwrap();
+        let unnamed = store.models_without_name(10).await.unwrap();
+        assert_eq!(unnamed, vec![(first.clone(), vec![1, 2])]);
+        assert!(store.model_ids_named(&a, "arm", 5).await.unwrap() == vec![second.clone()]);
+        store.set_model_name(&first, "arm").await.unwrap();
+        assert!(store.models_without_name(10).await.unwrap().is_empty());
+        assert_eq!(store.model_ids_named(&a, "arm", 5).await.unwrap().len(), 2);
     }
 }
 

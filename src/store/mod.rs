@@ -43,7 +43,7 @@ pub use jobs::{
     ATTEMPTS_EXHAUSTED, CancelRequest, ClaimedJob, Heartbeat, JobOutcome, JobRecord, JobState,
     Lease, NewJob, Requeued,
 };
-pub use models::ModelRecord;
+pub use models::{ModelIndexEntry, ModelRecord};
 
 use crate::error::Error;
 use crate::tenant::Tenant;

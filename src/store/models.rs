@@ -14,6 +14,8 @@ pub struct ModelRecord {
     pub id: ModelId,
     /// `exact` or `sogp`.
     pub kind: String,
+    /// The name given at training (`ModelInfo.name`, possibly empty); not unique.
+    pub name: String,
     pub version: u64,
     pub info: Vec<u8>,
     pub model: Vec<u8>,
@@ -21,16 +23,26 @@ pub struct ModelRecord {
     pub updated_at: String,
 }
 
+/// One line of a tenant's model index ([`Store::model_index`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ModelIndexEntry {
+    pub id: ModelId,
+    pub name: String,
+    pub kind: String,
+    pub version: u64,
+}
+
 impl Store {
     /// Stores a newly trained model of `tenant`.
     pub async fn insert_model(&self, tenant: &Tenant, record: &ModelRecord) -> Result<()> {
         sqlx::query(
-            "INSERT INTO models (id, tenant, kind, version, info, model, created_at, updated_at) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
+            "INSERT INTO models (id, tenant, kind, name, version, info, model, created_at, \
+             updated_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
         )
         .bind(record.id.as_str())
         .bind(tenant.as_str())
         .bind(&record.kind)
+        .bind(&record.name)
         .bind(record.version as i64)
         .bind(&record.info)
         .bind(&record.model)
@@ -45,8 +57,8 @@ impl Store {
     /// A model of `tenant` with its state (another tenant's is not found).
     pub async fn model(&self, tenant: &Tenant, id: &ModelId) -> Result<ModelRecord> {
         let row = sqlx::query(
-            "SELECT id, kind, version, info, model, created_at, updated_at FROM models \
-             WHERE id = $1 AND tenant = $2",
+            "SELECT id, kind, COALESCE(name, '') AS name, version, info, model, created_at, \
+             updated_at FROM models WHERE id = $1 AND tenant = $2",
         )
         .bind(id.as_str())
         .bind(tenant.as_str())
@@ -57,6 +69,7 @@ impl Store {
         Ok(ModelRecord {
             id: id.clone(),
             kind: row.try_get("kind").map_err(db_error("kind"))?,
+            name: row.try_get("name").map_err(db_error("name"))?,
             version: row
                 .try_get::<i64, _>("version")
                 .map_err(db_error("version"))? as u64,
@@ -78,6 +91,80 @@ impl Store {
                 .map_err(db_error("get model version"))?
                 .ok_or_else(|| Error::not_found("model", id.as_str()))?;
         Ok(version as u64)
+    }
+
+    /// The ids of `tenant`'s models called `name`, oldest first, at most `limit` of them.
+    pub async fn model_ids_named(
+        &self,
+        tenant: &Tenant,
+        name: &str,
+        limit: u32,
+    ) -> Result<Vec<ModelId>> {
+        let ids: Vec<String> = sqlx::query_scalar(
+            "SELECT id FROM models WHERE tenant = $1 AND name = $2 ORDER BY seq LIMIT $3",
+        )
+        .bind(tenant.as_str())
+        .bind(name)
+        .bind(i64::from(limit))
+        .fetch_all(&self.pool)
+        .await
+        .map_err(db_error("find models by name"))?;
+        ids.iter()
+            .map(|id| ModelId::parse(id, "id").map_err(|e| Error::Internal(e.to_string())))
+            .collect()
+    }
+
+    /// Every model of `tenant`, oldest first, by id, name, kind and version (no state).
+    pub async fn model_index(&self, tenant: &Tenant) -> Result<Vec<ModelIndexEntry>> {
+        let rows = sqlx::query(
+            "SELECT id, COALESCE(name, '') AS name, kind, version FROM models \
+             WHERE tenant = $1 ORDER BY seq",
+        )
+        .bind(tenant.as_str())
+        .fetch_all(&self.pool)
+        .await
+        .map_err(db_error("list models"))?;
+        rows.iter()
+            .map(|row| {
+                let id: String = row.try_get("id").map_err(db_error("id"))?;
+                Ok(ModelIndexEntry {
+                    id: ModelId::parse(&id, "id").map_err(|e| Error::Internal(e.to_string()))?,
+                    name: row.try_get("name").map_err(db_error("name"))?,
+                    kind: row.try_get("kind").map_err(db_error("kind"))?,
+                    version: row
+                        .try_get::<i64, _>("version")
+                        .map_err(db_error("version"))? as u64,
+                })
+            })
+            .collect()
+    }
+
+    /// Up to `limit` models whose name column is not filled yet (stored before it existed),
+    /// with their encoded info.
+    pub async fn models_without_name(&self, limit: u32) -> Result<Vec<(ModelId, Vec<u8>)>> {
+        let rows = sqlx::query("SELECT id, info FROM models WHERE name IS NULL LIMIT $1")
+            .bind(i64::from(limit))
+            .fetch_all(&self.pool)
+            .await
+            .map_err(db_error("find unnamed models"))?;
+        rows.iter()
+            .map(|row| {
+                let id: String = row.try_get("id").map_err(db_error("id"))?;
+                let id = ModelId::parse(&id, "id").map_err(|e| Error::Internal(e.to_string()))?;
+                Ok((id, row.try_get("info").map_err(db_error("info"))?))
+            })
+            .collect()
+    }
+
+    /// Fills a model's name column (the name is fixed at training, so this never races).
+    pub async fn set_model_name(&self, id: &ModelId, name: &str) -> Result<()> {
+        sqlx::query("UPDATE models SET name = $1 WHERE id = $2")
+            .bind(name)
+            .bind(id.as_str())
+            .execute(&self.pool)
+            .await
+            .map_err(db_error("set model name"))?;
+        Ok(())
     }
 
     /// Just the encoded `ModelInfo` of a model.

@@ -27,7 +27,7 @@ fn model_bytes(model: &GpModel) -> usize {
 }
 
 /// A decoded model, shared by the requests that use it.
-pub(super) type Decoded = Arc<(proto::ModelInfo, GpModel)>;
+pub(crate) type Decoded = Arc<(proto::ModelInfo, GpModel)>;
 
 /// Decoded models by id, each with the version it holds.
 #[derive(Clone, Default)]

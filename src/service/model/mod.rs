@@ -25,14 +25,15 @@ use super::sources::StoredRows;
 use crate::align::Side;
 use crate::auth::caller_of;
 use crate::error::Error;
-use crate::gp::{GpModel, ModelKind};
+use crate::gp::{GpModel, ModelKind, PredictOptions, Prediction};
 use crate::ids::ModelId;
 use crate::names::Named;
 use crate::proto;
 use crate::store::{ModelRecord, Store, now_rfc3339};
 use crate::tenant::{Caller, Tenant};
 use crate::work::Work;
-use cache::{Decoded, ModelCache};
+pub(crate) use cache::Decoded;
+use cache::ModelCache;
 use learn::{LearnLease, LearnSession};
 use plan::{TrainPlan, resolve_training_sets};
 use predict::{check_answer_size, predict_blocks, predict_options, prediction_to_proto, rows_of};
@@ -115,7 +116,7 @@ impl ModelService {
 
     /// The stored version of `id`, decoded (from the cache when it holds that version).
     /// The tenant check is the version lookup, before the cache (which is keyed by id).
-    async fn load(&self, tenant: &Tenant, id: &ModelId) -> Result<Decoded, Error> {
+    pub(crate) async fn load(&self, tenant: &Tenant, id: &ModelId) -> Result<Decoded, Error> {
         let stored_version = self.store.model_version(tenant, id).await?;
         if let Some(hit) = self.cache.get(id.as_str(), stored_version) {
             return Ok(hit);
@@ -126,6 +127,21 @@ impl ModelService {
         let decoded = Arc::new(decoded);
         self.cache.insert(id.as_str(), version, decoded.clone());
         Ok(decoded)
+    }
+
+    /// Predicts the rows `x` (row-major, the model's input width) with a loaded model, in
+    /// blocks on the compute pool; INVALID_ARGUMENT naming `field` when the answer would not
+    /// fit in one message. Predict and the Open Inference Protocol's ModelInfer share it.
+    pub(crate) async fn predict_loaded(
+        &self,
+        loaded: Decoded,
+        x: Vec<f64>,
+        opts: PredictOptions,
+        field: &str,
+    ) -> Result<Prediction, Error> {
+        let (n_in, n_out) = (loaded.0.inputs.len(), loaded.0.outputs.len());
+        check_answer_size(x.len() / n_in.max(1), n_in, n_out, opts.jacobian, field)?;
+        compute::try_run("predict", move || predict_blocks(&loaded.1, &x, opts)).await
     }
 
     /// Validates a Train request and resolves its data sets and columns (no training yet).
@@ -261,6 +277,7 @@ impl ModelService {
                 &ModelRecord {
                     id: id.clone(),
                     kind: plan.kind.name().into(),
+                    name: info.name.clone(),
                     version: 0,
                     info: info_bytes,
                     model: model_bytes,
@@ -271,6 +288,31 @@ impl ModelService {
             .await?;
         tracing::info!(%id, seconds = info.train_seconds, nmse = ?info.train_nmse, "model trained");
         Ok(info)
+    }
+}
+
+/// Fills the name column of models stored before it existed (migration 0010), from their
+/// infos, in batches; returns how many were filled. Idempotent, so replicas that start
+/// together may both run it. A model whose info does not decode gets an empty name (it can
+/// still be called by its id) and a warning.
+pub(crate) async fn backfill_model_names(store: &Store) -> Result<u64, Error> {
+    let mut filled = 0;
+    loop {
+        let batch = store.models_without_name(500).await?;
+        if batch.is_empty() {
+            return Ok(filled);
+        }
+        for (id, info) in batch {
+            let name = match decode_info(&info) {
+                Ok(info) => info.name,
+                Err(e) => {
+                    tracing::warn!(%id, error = %e, "model info does not decode; its name is left empty");
+                    String::new()
+                }
+            };
+            store.set_model_name(&id, &name).await?;
+            filled += 1;
+        }
     }
 }
 
@@ -325,12 +367,15 @@ impl proto::model_service_server::ModelService for ModelService {
         if x.is_empty() {
             return Err(Error::invalid("inputs", "give at least one row to predict").into());
         }
-        let (n_in, n_out) = (info.inputs.len(), info.outputs.len());
-        check_answer_size(x.len() / n_in, n_in, n_out, req.jacobian, "inputs")?;
         let version = info.version;
-        let opts = predict_options(req.jacobian, req.include_noise);
-        let prediction =
-            compute::try_run("predict", move || predict_blocks(&loaded.1, &x, opts)).await?;
+        let prediction = self
+            .predict_loaded(
+                loaded,
+                x,
+                predict_options(req.jacobian, req.include_noise),
+                "inputs",
+            )
+            .await?;
         let (mean, variance, jacobian) = prediction_to_proto(&prediction);
         Ok(Response::new(proto::PredictResponse {
             mean: Some(mean),

@@ -1,0 +1,934 @@
+//! The Open Inference Protocol (`inference.GRPCInferenceService`, KServe v2) against a real
+//! server: every RPC; GP inference equal to `ModelService.Predict` and alignment inference
+//! equal to `AlignmentService.Transform`, in raw and typed tensors, FP64 and FP32; versions
+//! that follow a Learn stream; names; the errors; tenants, tokens and read-only tokens; and
+//! models stored before names were indexed.
+
+mod common;
+
+use common::{TestApp, spawn_app, spawn_app_with_config, transform_rows, upload};
+use mantra::align::synthetic::{LatentLinear, LatentLinearSpec};
+use mantra::auth::{new_token, token_file_entry};
+use mantra::codec::{decode_f64s, encode_f64s};
+use mantra::proto::inference::grpc_inference_service_client::GrpcInferenceServiceClient;
+use mantra::proto::inference::infer_parameter::ParameterChoice;
+use mantra::proto::inference::model_infer_request::{InferInputTensor, InferRequestedOutputTensor};
+use mantra::proto::inference::{self as oip, InferParameter, InferTensorContents};
+use mantra::proto::{self, model_service_client::ModelServiceClient};
+use mantra::tenant::Tenant;
+use mantra::transport::{ClientChannel, Credentials, with_credentials};
+use std::collections::HashMap;
+use tonic::Code;
+use tonic::transport::Channel;
+
+const INPUTS: [&str; 3] = ["q1", "q2", "q3"];
+const OUTPUTS: [&str; 2] = ["x", "y"];
+
+/// A smooth 3 → 2 map to learn.
+fn arm(q: &[f64]) -> [f64; 2] {
+    let r = 0.5 + 0.4 * q[1].cos() + 0.3 * (q[1] + q[2]).cos();
+    [q[0].cos() * r, q[0].sin() * r]
+}
+
+fn samples(rows: usize, seed: u64) -> Vec<f64> {
+    let mut rng = common::SplitMix(seed);
+    (0..rows * 3)
+        .map(|_| (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64 * 3.0 - 1.5)
+        .collect()
+}
+
+async fn upload_arm(app: &TestApp, rows: usize) -> String {
+    let q = samples(rows, 7);
+    let mut values = Vec::new();
+    for row in q.chunks_exact(3) {
+        values.extend_from_slice(row);
+        values.extend(arm(row));
+    }
+    let names: Vec<&str> = INPUTS.iter().chain(&OUTPUTS).copied().collect();
+    upload(&mut app.datasets().await, "arm", &names, &values, 64 << 10)
+        .await
+        .unwrap()
+        .id
+}
+
+fn train(dataset: &str, kind: proto::ModelKind, name: &str) -> proto::TrainModelRequest {
+    proto::TrainModelRequest {
+        dataset_ids: vec![dataset.into()],
+        kind: kind as i32,
+        name: name.into(),
+        hyperparameters: Some(proto::Hyperparameters {
+            length_scales: vec![1.0, 1.2, 1.5],
+            signal_variance: 1.0,
+            noise_variance: 1e-4,
+        }),
+        inputs: Some(proto::ColumnSelection {
+            entries: INPUTS.map(String::from).to_vec(),
+            ..Default::default()
+        }),
+        outputs: Some(proto::ColumnSelection {
+            entries: OUTPUTS.map(String::from).to_vec(),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+async fn train_on(
+    models: &mut ModelServiceClient<Channel>,
+    dataset: &str,
+    kind: proto::ModelKind,
+    name: &str,
+) -> proto::ModelInfo {
+    models
+        .train(train(dataset, kind, name))
+        .await
+        .unwrap()
+        .into_inner()
+}
+
+fn matrix(rows: usize, cols: usize, data: &[f64]) -> proto::Matrix {
+    proto::Matrix {
+        rows: rows as u32,
+        cols: cols as u32,
+        data: encode_f64s(data),
+    }
+}
+
+async fn oip_client(app: &TestApp) -> GrpcInferenceServiceClient<Channel> {
+    GrpcInferenceServiceClient::new(app.channel().await)
+}
+
+fn input(
+    name: &str,
+    datatype: &str,
+    shape: &[i64],
+    contents: Option<InferTensorContents>,
+) -> InferInputTensor {
+    InferInputTensor {
+        name: name.into(),
+        datatype: datatype.into(),
+        shape: shape.to_vec(),
+        parameters: HashMap::new(),
+        contents,
+    }
+}
+
+/// A request with one FP64 input as raw little-endian bytes.
+fn raw_request(
+    model: &str,
+    name: &str,
+    rows: usize,
+    cols: usize,
+    data: &[f64],
+) -> oip::ModelInferRequest {
+    oip::ModelInferRequest {
+        model_name: model.into(),
+        id: "req-1".into(),
+        inputs: vec![input(name, "FP64", &[rows as i64, cols as i64], None)],
+        raw_input_contents: vec![data.iter().flat_map(|v| v.to_le_bytes()).collect()],
+        ..Default::default()
+    }
+}
+
+/// The same request with the values as typed `fp64_contents`.
+fn typed_request(
+    model: &str,
+    name: &str,
+    rows: usize,
+    cols: usize,
+    data: &[f64],
+) -> oip::ModelInferRequest {
+    oip::ModelInferRequest {
+        model_name: model.into(),
+        inputs: vec![input(
+            name,
+            "FP64",
+            &[rows as i64, cols as i64],
+            Some(InferTensorContents {
+                fp64_contents: data.to_vec(),
+                ..Default::default()
+            }),
+        )],
+        ..Default::default()
+    }
+}
+
+fn ask(names: &[&str]) -> Vec<InferRequestedOutputTensor> {
+    names
+        .iter()
+        .map(|n| InferRequestedOutputTensor {
+            name: (*n).into(),
+            parameters: HashMap::new(),
+        })
+        .collect()
+}
+
+/// Every output of a reply by name: (shape, values), from raw or typed contents.
+fn outputs(r: &oip::ModelInferResponse) -> HashMap<String, (Vec<i64>, Vec<f64>)> {
+    r.outputs
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            assert_eq!(t.datatype, "FP64");
+            let values = match &t.contents {
+                Some(c) => {
+                    assert!(r.raw_output_contents.is_empty());
+                    c.fp64_contents.clone()
+                }
+                None => decode_f64s(&r.raw_output_contents[i]).unwrap(),
+            };
+            (t.name.clone(), (t.shape.clone(), values))
+        })
+        .collect()
+}
+
+fn metadata_of(name: impl Into<String>) -> oip::ModelMetadataRequest {
+    oip::ModelMetadataRequest {
+        name: name.into(),
+        version: String::new(),
+    }
+}
+
+fn ready_of(name: impl Into<String>, version: impl Into<String>) -> oip::ModelReadyRequest {
+    oip::ModelReadyRequest {
+        name: name.into(),
+        version: version.into(),
+    }
+}
+
+fn bool_param(v: bool) -> InferParameter {
+    InferParameter {
+        parameter_choice: Some(ParameterChoice::BoolParam(v)),
+    }
+}
+
+fn string_of(p: Option<&InferParameter>) -> String {
+    match p.and_then(|p| p.parameter_choice.as_ref()) {
+        Some(ParameterChoice::StringParam(s)) => s.clone(),
+        other => panic!("expected a string parameter, got {other:?}"),
+    }
+}
+
+async fn predict(
+    models: &mut ModelServiceClient<Channel>,
+    id: &str,
+    x: &[f64],
+    jacobian: bool,
+    noise: bool,
+) -> proto::PredictResponse {
+    models
+        .predict(proto::PredictRequest {
+            model_id: id.into(),
+            inputs: Some(matrix(x.len() / 3, 3, x)),
+            jacobian,
+            include_noise: noise,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+}
+
+fn values(m: &Option<proto::Matrix>) -> Vec<f64> {
+    decode_f64s(&m.as_ref().unwrap().data).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn gp_models_answer_over_the_protocol_exactly_what_predict_answers() {
+    let app = spawn_app().await;
+    let ds = upload_arm(&app, 150).await;
+    let mut models = app.models().await;
+    let exact = train_on(&mut models, &ds, proto::ModelKind::Exact, "arm-exact").await;
+    let sparse = train_on(&mut models, &ds, proto::ModelKind::Sogp, "arm-sparse").await;
+    let mut oip = oip_client(&app).await;
+
+    // The server.
+    assert!(
+        oip.server_live(oip::ServerLiveRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .live
+    );
+    assert!(
+        oip.server_ready(oip::ServerReadyRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .ready
+    );
+    let meta = oip
+        .server_metadata(oip::ServerMetadataRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(meta.name, "mantra");
+    assert_eq!(meta.version, env!("CARGO_PKG_VERSION"));
+    assert_eq!(meta.extensions, vec!["model_repository".to_string()]);
+
+    // The repository lists both models under their names, at version 0, ready.
+    let index = oip
+        .repository_index(oip::RepositoryIndexRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
+        .models;
+    let listed: Vec<(&str, &str, &str)> = index
+        .iter()
+        .map(|m| (m.name.as_str(), m.version.as_str(), m.state.as_str()))
+        .collect();
+    assert_eq!(
+        listed,
+        vec![("arm-exact", "0", "READY"), ("arm-sparse", "0", "READY")]
+    );
+
+    // Metadata: tensors, shapes, columns and the model's own names.
+    let md = oip
+        .model_metadata(metadata_of("arm-exact"))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        (md.platform.as_str(), md.versions.clone()),
+        ("mantra_gp_exact", vec!["0".to_string()])
+    );
+    assert_eq!(md.inputs.len(), 1);
+    assert_eq!(
+        (md.inputs[0].name.as_str(), md.inputs[0].datatype.as_str()),
+        ("q", "FP64")
+    );
+    assert_eq!(md.inputs[0].shape, vec![-1, 3]);
+    assert_eq!(
+        string_of(md.inputs[0].parameters.get("columns")),
+        "q1,q2,q3"
+    );
+    let shapes: Vec<(&str, Vec<i64>)> = md
+        .outputs
+        .iter()
+        .map(|t| (t.name.as_str(), t.shape.clone()))
+        .collect();
+    assert_eq!(
+        shapes,
+        vec![
+            ("mean", vec![-1, 2]),
+            ("variance", vec![-1, 2]),
+            ("jacobian", vec![-1, 2, 3])
+        ]
+    );
+    assert_eq!(string_of(md.outputs[0].parameters.get("columns")), "x,y");
+    assert_eq!(string_of(md.parameters.get("id")), exact.id);
+    assert!(
+        oip.model_ready(ready_of(exact.id.clone(), "0"))
+            .await
+            .unwrap()
+            .into_inner()
+            .ready
+    );
+
+    let q = samples(5, 99);
+    for (info, by) in [
+        (&exact, exact.id.clone()),
+        (&exact, "arm-exact".to_string()),
+        (&sparse, "arm-sparse".to_string()),
+    ] {
+        let reference = predict(&mut models, &info.id, &q, true, false).await;
+        // Raw FP64: all three outputs by default, bit for bit what Predict gives.
+        let reply = oip
+            .model_infer(raw_request(&by, "q", 5, 3, &q))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            (
+                reply.model_name.as_str(),
+                reply.model_version.as_str(),
+                reply.id.as_str()
+            ),
+            (by.as_str(), "0", "req-1")
+        );
+        let out = outputs(&reply);
+        assert_eq!(out["mean"], (vec![5, 2], values(&reference.mean)));
+        assert_eq!(out["variance"], (vec![5, 2], values(&reference.variance)));
+        assert_eq!(
+            out["jacobian"],
+            (vec![5, 2, 3], values(&reference.jacobian))
+        );
+        assert_eq!(
+            reply
+                .outputs
+                .iter()
+                .map(|t| t.name.as_str())
+                .collect::<Vec<_>>(),
+            ["mean", "variance", "jacobian"]
+        );
+        // Typed FP64, a subset in the order asked, and the noise variance.
+        let mut req = typed_request(&by, "q", 5, 3, &q);
+        req.outputs = ask(&["variance", "mean"]);
+        req.parameters
+            .insert("include_noise".into(), bool_param(true));
+        let reply = oip.model_infer(req).await.unwrap().into_inner();
+        assert!(reply.raw_output_contents.is_empty(), "typed in, typed out");
+        let noisy = predict(&mut models, &info.id, &q, false, true).await;
+        let out = outputs(&reply);
+        assert_eq!(
+            reply
+                .outputs
+                .iter()
+                .map(|t| t.name.as_str())
+                .collect::<Vec<_>>(),
+            ["variance", "mean"]
+        );
+        assert_eq!(out["variance"].1, values(&noisy.variance));
+        assert_eq!(out["mean"].1, values(&noisy.mean));
+        // FP32, raw and typed: widened, so equal to Predict on the f32-rounded rows.
+        let q32: Vec<f32> = q.iter().map(|&v| v as f32).collect();
+        let widened: Vec<f64> = q32.iter().map(|&v| f64::from(v)).collect();
+        let reference32 = predict(&mut models, &info.id, &widened, false, false).await;
+        let raw32 = oip::ModelInferRequest {
+            model_name: by.clone(),
+            inputs: vec![input("q", "FP32", &[5, 3], None)],
+            outputs: ask(&["mean"]),
+            raw_input_contents: vec![q32.iter().flat_map(|v| v.to_le_bytes()).collect()],
+            ..Default::default()
+        };
+        let out = outputs(&oip.model_infer(raw32).await.unwrap().into_inner());
+        assert_eq!(out["mean"].1, values(&reference32.mean));
+        let typed32 = oip::ModelInferRequest {
+            model_name: by.clone(),
+            inputs: vec![input(
+                "q",
+                "FP32",
+                &[5, 3],
+                Some(InferTensorContents {
+                    fp32_contents: q32.clone(),
+                    ..Default::default()
+                }),
+            )],
+            outputs: ask(&["mean"]),
+            ..Default::default()
+        };
+        let out = outputs(&oip.model_infer(typed32).await.unwrap().into_inner());
+        assert_eq!(out["mean"].1, values(&reference32.mean));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learn_stream_advances_the_served_version_and_old_versions_are_refused() {
+    let app = spawn_app().await;
+    let ds = upload_arm(&app, 60).await;
+    let mut models = app.models().await;
+    let info = train_on(&mut models, &ds, proto::ModelKind::Sogp, "online").await;
+    let q = samples(4, 3);
+    let learn: Vec<proto::LearnRequest> = q
+        .chunks_exact(3)
+        .enumerate()
+        .map(|(i, row)| proto::LearnRequest {
+            model_id: if i == 0 {
+                info.id.clone()
+            } else {
+                String::new()
+            },
+            inputs: Some(matrix(1, 3, row)),
+            outputs: Some(matrix(1, 2, &arm(row))),
+            persist_every: 1,
+            ..Default::default()
+        })
+        .collect();
+    let mut stream = models
+        .learn(tokio_stream::iter(learn))
+        .await
+        .unwrap()
+        .into_inner();
+    while stream.message().await.unwrap().is_some() {}
+    let version = models
+        .get(proto::GetModelRequest {
+            id: info.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .version;
+    assert_eq!(version, 4);
+    let mut oip = oip_client(&app).await;
+    let reply = oip
+        .model_infer(raw_request("online", "q", 4, 3, &q))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(reply.model_version, "4");
+    let predicted = predict(&mut models, &info.id, &q, false, false).await;
+    assert_eq!(outputs(&reply)["mean"].1, values(&predicted.mean));
+    let index = oip
+        .repository_index(oip::RepositoryIndexRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(index.models[0].version, "4");
+    // The version learned past, and one not yet reached, are NOT_FOUND and say why.
+    for old in ["0", "5"] {
+        let mut req = raw_request("online", "q", 4, 3, &q);
+        req.model_version = old.into();
+        let e = oip.model_infer(req).await.unwrap_err();
+        assert_eq!(e.code(), Code::NotFound, "{e:?}");
+        assert!(e.message().contains("at version 4"), "{e:?}");
+        let e = oip.model_ready(ready_of("online", old)).await.unwrap_err();
+        assert_eq!(e.code(), Code::NotFound, "{e:?}");
+    }
+    let mut req = raw_request("online", "q", 4, 3, &q);
+    req.model_version = "4".into();
+    oip.model_infer(req).await.unwrap();
+}
+
+fn latent_pair() -> (Vec<f64>, Vec<f64>) {
+    LatentLinear::new(LatentLinearSpec {
+        rows: 300,
+        source_cols: 5,
+        target_cols: 4,
+        latent_dim: 3,
+        noise_sd: 0.05,
+        offset: 1.0,
+        seed: 11,
+    })
+    .generate()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn alignments_transfer_over_the_protocol_exactly_what_transform_gives_both_ways() {
+    let app = spawn_app().await;
+    let (s, t) = latent_pair();
+    let mut datasets = app.datasets().await;
+    let src = upload(
+        &mut datasets,
+        "s",
+        &["s1", "s2", "s3", "s4", "s5"],
+        &s,
+        64 << 10,
+    )
+    .await
+    .unwrap()
+    .id;
+    let tgt = upload(&mut datasets, "t", &["t1", "t2", "t3", "t4"], &t, 64 << 10)
+        .await
+        .unwrap()
+        .id;
+    let mut alignments = app.alignments().await;
+    let fitted = alignments
+        .fit(proto::FitAlignmentRequest {
+            source_dataset_id: src,
+            target_dataset_id: tgt,
+            method: proto::AlignmentMethod::Direct as i32,
+            latent_dim: 3,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut oip = oip_client(&app).await;
+    let md = oip
+        .model_metadata(metadata_of(fitted.id.clone()))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        (md.platform.as_str(), md.versions.clone()),
+        ("mantra_alignment_direct", vec!["1".to_string()])
+    );
+    assert_eq!(
+        (md.inputs[0].name.as_str(), md.inputs[0].shape.clone()),
+        ("source", vec![-1, 5])
+    );
+    assert_eq!(
+        string_of(md.inputs[0].parameters.get("columns")),
+        "s1,s2,s3,s4,s5"
+    );
+    assert_eq!(
+        (md.outputs[0].name.as_str(), md.outputs[0].shape.clone()),
+        ("target", vec![-1, 4])
+    );
+    assert_eq!(
+        string_of(md.outputs[0].parameters.get("columns")),
+        "t1,t2,t3,t4"
+    );
+    let index = oip
+        .repository_index(oip::RepositoryIndexRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(index.models.len(), 1);
+    assert_eq!(
+        (
+            index.models[0].name.as_str(),
+            index.models[0].version.as_str()
+        ),
+        (fitted.id.as_str(), "1")
+    );
+
+    let rows = &s[..7 * 5];
+    let (_, reference, _) = transform_rows(
+        &mut alignments,
+        proto::TransformRequest {
+            alignment_id: fitted.id.clone(),
+            input: Some(proto::transform_request::Input::Rows(matrix(7, 5, rows))),
+            ..Default::default()
+        },
+    )
+    .await
+    .unwrap();
+    let reply = oip
+        .model_infer(raw_request(&fitted.id, "source", 7, 5, rows))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(reply.model_version, "1");
+    assert_eq!(outputs(&reply)["target"], (vec![7, 4], reference));
+    let typed = oip
+        .model_infer(typed_request(&fitted.id, "source", 7, 5, rows))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(outputs(&typed)["target"], outputs(&reply)["target"]);
+
+    // Inverse: target rows in as `target`, source rows out as `source`.
+    let back = &t[..6 * 4];
+    let (_, reference, _) = transform_rows(
+        &mut alignments,
+        proto::TransformRequest {
+            alignment_id: fitted.id.clone(),
+            input: Some(proto::transform_request::Input::Rows(matrix(6, 4, back))),
+            inverse: true,
+            ..Default::default()
+        },
+    )
+    .await
+    .unwrap();
+    let mut req = raw_request(&fitted.id, "target", 6, 4, back);
+    req.parameters.insert("inverse".into(), bool_param(true));
+    let reply = oip.model_infer(req).await.unwrap().into_inner();
+    assert_eq!(outputs(&reply)["source"], (vec![6, 5], reference));
+    // Forward naming on an inverse request is refused, naming the tensor.
+    let mut req = raw_request(&fitted.id, "source", 6, 4, back);
+    req.parameters.insert("inverse".into(), bool_param(true));
+    let e = oip.model_infer(req).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().starts_with("inputs[source].name"), "{e:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_requests_get_the_protocols_statuses_naming_the_tensor_or_field() {
+    let app = spawn_app().await;
+    let ds = upload_arm(&app, 40).await;
+    let mut models = app.models().await;
+    let one = train_on(&mut models, &ds, proto::ModelKind::Sogp, "twin").await;
+    models
+        .train(train(&ds, proto::ModelKind::Sogp, "twin"))
+        .await
+        .unwrap();
+    models
+        .train(train(&ds, proto::ModelKind::Sogp, "solo"))
+        .await
+        .unwrap();
+    let mut oip = oip_client(&app).await;
+    let q = samples(2, 1);
+    let expect = |r: Result<tonic::Response<oip::ModelInferResponse>, tonic::Status>,
+                  code: Code,
+                  start: &str| {
+        let e = r.unwrap_err();
+        assert_eq!(e.code(), code, "{start}: {e:?}");
+        assert!(
+            e.message().starts_with(start) || e.message().contains(start),
+            "{start}: {e:?}"
+        );
+    };
+    // Unknown models, of any kind.
+    expect(
+        oip.model_infer(raw_request("nobody", "q", 2, 3, &q)).await,
+        Code::NotFound,
+        "model nobody not found",
+    );
+    expect(
+        oip.model_infer(raw_request("gp_0000000000000000000000000f", "q", 2, 3, &q))
+            .await,
+        Code::NotFound,
+        "model gp_",
+    );
+    expect(
+        oip.model_infer(raw_request(
+            "al_0000000000000000000000000f",
+            "source",
+            2,
+            3,
+            &q,
+        ))
+        .await,
+        Code::NotFound,
+        "alignment al_",
+    );
+    expect(
+        oip.model_infer(raw_request("", "q", 2, 3, &q)).await,
+        Code::InvalidArgument,
+        "model_name: missing",
+    );
+    // A shared name lists the models and asks for an id; the index lists them by id.
+    expect(
+        oip.model_infer(raw_request("twin", "q", 2, 3, &q)).await,
+        Code::InvalidArgument,
+        "names 2 models",
+    );
+    let index = oip
+        .repository_index(oip::RepositoryIndexRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    let names: Vec<&str> = index.models.iter().map(|m| m.name.as_str()).collect();
+    assert_eq!(names[0], one.id);
+    assert!(
+        names[1].starts_with("gp_") && names[2] == "solo",
+        "{names:?}"
+    );
+    // Tensors: name, dtype, shape, sizes, values, outputs, parameters.
+    expect(
+        oip.model_infer(raw_request("solo", "x", 2, 3, &q)).await,
+        Code::InvalidArgument,
+        "inputs[x].name",
+    );
+    let mut r = raw_request("solo", "q", 2, 3, &q);
+    r.inputs[0].datatype = "INT64".into();
+    expect(
+        oip.model_infer(r).await,
+        Code::InvalidArgument,
+        "inputs[q].datatype",
+    );
+    expect(
+        oip.model_infer(raw_request("solo", "q", 3, 2, &q)).await,
+        Code::InvalidArgument,
+        "inputs[q].shape",
+    );
+    let mut r = raw_request("solo", "q", 2, 3, &q);
+    r.raw_input_contents[0].pop();
+    expect(
+        oip.model_infer(r).await,
+        Code::InvalidArgument,
+        "inputs[q].raw_input_contents",
+    );
+    let mut nan = q.clone();
+    nan[4] = f64::NAN;
+    expect(
+        oip.model_infer(typed_request("solo", "q", 2, 3, &nan))
+            .await,
+        Code::InvalidArgument,
+        "inputs[q].data: row 1, column 1",
+    );
+    let mut r = raw_request("solo", "q", 2, 3, &q);
+    r.outputs = ask(&["torque"]);
+    expect(
+        oip.model_infer(r).await,
+        Code::InvalidArgument,
+        "outputs[torque]",
+    );
+    let mut r = raw_request("solo", "q", 2, 3, &q);
+    r.parameters.insert(
+        "include_noise".into(),
+        InferParameter {
+            parameter_choice: Some(ParameterChoice::Int64Param(1)),
+        },
+    );
+    expect(
+        oip.model_infer(r).await,
+        Code::InvalidArgument,
+        "parameters[include_noise]",
+    );
+    let mut r = raw_request("solo", "q", 2, 3, &q);
+    r.model_version = "latest".into();
+    expect(
+        oip.model_infer(r).await,
+        Code::InvalidArgument,
+        "model_version",
+    );
+    // Metadata and readiness of unknown models; another repository.
+    let e = oip.model_metadata(metadata_of("nobody")).await.unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+    let e = oip.model_ready(ready_of("nobody", "")).await.unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+    let e = oip
+        .repository_index(oip::RepositoryIndexRequest {
+            repository_name: "elsewhere".into(),
+            ready: false,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+    oip.repository_index(oip::RepositoryIndexRequest {
+        repository_name: "default".into(),
+        ready: true,
+    })
+    .await
+    .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tenants_see_only_their_models_tokens_are_required_and_read_only_tokens_infer() {
+    let (writer, reader, other) = (new_token(), new_token(), new_token());
+    let file = tempfile::NamedTempFile::new().unwrap();
+    let team = |t: &str| Tenant::parse(t, "t").unwrap();
+    std::fs::write(
+        file.path(),
+        format!(
+            "{}{}{}",
+            token_file_entry(&writer, &team("team-a"), false),
+            token_file_entry(&reader, &team("team-a"), true),
+            token_file_entry(&other, &team("team-b"), false),
+        ),
+    )
+    .unwrap();
+    let path = file.into_temp_path().keep().unwrap();
+    let app = spawn_app_with_config(|c| c.auth_tokens = Some(path)).await;
+    let as_caller = |token: Option<&str>| {
+        let credentials = match token {
+            Some(t) => Credentials::bearer(t).unwrap(),
+            None => Credentials::none(),
+        };
+        let app = &app;
+        async move { with_credentials(app.channel().await, credentials) }
+    };
+    let channel_a: ClientChannel = as_caller(Some(&writer)).await;
+    let ds = {
+        let mut d = proto::dataset_service_client::DatasetServiceClient::new(channel_a.clone());
+        let q = samples(30, 5);
+        let mut values = Vec::new();
+        for row in q.chunks_exact(3) {
+            values.extend_from_slice(row);
+            values.extend(arm(row));
+        }
+        let names: Vec<&str> = INPUTS.iter().chain(&OUTPUTS).copied().collect();
+        upload(&mut d, "arm", &names, &values, 64 << 10)
+            .await
+            .unwrap()
+            .id
+    };
+    let info = ModelServiceClient::new(channel_a.clone())
+        .train(train(&ds, proto::ModelKind::Sogp, "team-arm"))
+        .await
+        .unwrap()
+        .into_inner();
+    let q = samples(1, 2);
+
+    // No token: only the probes answer.
+    let mut anonymous = GrpcInferenceServiceClient::new(as_caller(None).await);
+    assert!(
+        anonymous
+            .server_live(oip::ServerLiveRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .live
+    );
+    assert!(
+        anonymous
+            .server_ready(oip::ServerReadyRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .ready
+    );
+    let e = anonymous
+        .model_infer(raw_request("team-arm", "q", 1, 3, &q))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated);
+    let e = anonymous
+        .server_metadata(oip::ServerMetadataRequest {})
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated);
+    let e = anonymous
+        .repository_index(oip::RepositoryIndexRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated);
+
+    // A read-only token of the same tenant lists, describes and infers.
+    let mut read_only = GrpcInferenceServiceClient::new(as_caller(Some(&reader)).await);
+    let index = read_only
+        .repository_index(oip::RepositoryIndexRequest {
+            repository_name: "team-a".into(),
+            ready: false,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(index.models.len(), 1);
+    assert_eq!(index.models[0].name, "team-arm");
+    for name in ["team-arm", info.id.as_str()] {
+        read_only
+            .model_infer(raw_request(name, "q", 1, 3, &q))
+            .await
+            .unwrap();
+        read_only.model_metadata(metadata_of(name)).await.unwrap();
+    }
+
+    // Another tenant sees nothing: not by name, not by id, not in its index.
+    let mut b = GrpcInferenceServiceClient::new(as_caller(Some(&other)).await);
+    for name in ["team-arm", info.id.as_str()] {
+        let e = b
+            .model_infer(raw_request(name, "q", 1, 3, &q))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::NotFound, "{name}: {e:?}");
+        let e = b.model_ready(ready_of(name, "")).await.unwrap_err();
+        assert_eq!(e.code(), Code::NotFound, "{name}: {e:?}");
+    }
+    assert!(
+        b.repository_index(oip::RepositoryIndexRequest::default())
+            .await
+            .unwrap()
+            .into_inner()
+            .models
+            .is_empty()
+    );
+    let e = b
+        .repository_index(oip::RepositoryIndexRequest {
+            repository_name: "team-a".into(),
+            ready: false,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn models_stored_before_names_were_indexed_are_callable_by_name_after_a_restart() {
+    let app = spawn_app().await;
+    let ds = upload_arm(&app, 30).await;
+    let info = app
+        .models()
+        .await
+        .train(train(&ds, proto::ModelKind::Sogp, "legacy"))
+        .await
+        .unwrap()
+        .into_inner();
+    // As a database migrated from before 0010 holds it: the name column empty.
+    sqlx::any::install_default_drivers();
+    let pool = sqlx::AnyPool::connect(&app.db_url).await.unwrap();
+    sqlx::query("UPDATE models SET name = NULL")
+        .execute(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    let mut oip = oip_client(&app).await;
+    let q = samples(1, 4);
+    let e = oip
+        .model_infer(raw_request("legacy", "q", 1, 3, &q))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+    oip.model_infer(raw_request(&info.id, "q", 1, 3, &q))
+        .await
+        .unwrap();
+    let app = app.restart().await;
+    let mut oip = oip_client(&app).await;
+    let reply = oip
+        .model_infer(raw_request("legacy", "q", 1, 3, &q))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(reply.model_name, "legacy");
+}
