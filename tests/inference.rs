@@ -469,7 +469,7 @@ async fn a_learn_stream_advances_the_served_version_and_old_versions_are_refused
         req.model_version = old.into();
         let e = oip.model_infer(req).await.unwrap_err();
         assert_eq!(e.code(), Code::NotFound, "{e:?}");
-        assert!(e.message().contains("at version 4"), "{e:?}");
+        assert!(e.message().contains("the current version is 4"), "{e:?}");
         let e = oip.model_ready(ready_of("online", old)).await.unwrap_err();
         assert_eq!(e.code(), Code::NotFound, "{e:?}");
     }

@@ -211,23 +211,17 @@ async fn models_are_found_by_name_within_their_tenant_and_unnamed_ones_are_backf
         elsewhere.name = "solo".into();
         store.insert_model(&b, &elsewhere).await.unwrap();
         assert_eq!(
-            store.model_ids_named(&a, "arm", 5).await.unwrap(),
-            vec![first.clone(), second.clone()]
+            store.models_named(&a, "arm", 5).await.unwrap(),
+            vec![(first.clone(), 0), (second.clone(), 3)]
         );
         assert_eq!(
-            store.model_ids_named(&a, "arm", 1).await.unwrap(),
-            vec![first.clone()]
+            store.models_named(&a, "arm", 1).await.unwrap(),
+            vec![(first.clone(), 0)]
         );
-        assert!(
-            store
-                .model_ids_named(&a, "solo", 5)
-                .await
-                .unwrap()
-                .is_empty()
-        );
+        assert!(store.models_named(&a, "solo", 5).await.unwrap().is_empty());
         assert_eq!(
-            store.model_ids_named(&b, "solo", 5).await.unwrap(),
-            vec![other.clone()]
+            store.models_named(&b, "solo", 5).await.unwrap(),
+            vec![(other.clone(), 0)]
         );
         let index = store.model_index(&a).await.unwrap();
         assert_eq!(
@@ -246,10 +240,13 @@ async fn models_are_found_by_name_within_their_tenant_and_unnamed_ones_are_backf
             .unwrap();
         let unnamed = store.models_without_name(10).await.unwrap();
         assert_eq!(unnamed, vec![(first.clone(), vec![1, 2])]);
-        assert!(store.model_ids_named(&a, "arm", 5).await.unwrap() == vec![second.clone()]);
+        assert_eq!(
+            store.models_named(&a, "arm", 5).await.unwrap(),
+            vec![(second.clone(), 3)]
+        );
         store.set_model_name(&first, "arm").await.unwrap();
         assert!(store.models_without_name(10).await.unwrap().is_empty());
-        assert_eq!(store.model_ids_named(&a, "arm", 5).await.unwrap().len(), 2);
+        assert_eq!(store.models_named(&a, "arm", 5).await.unwrap().len(), 2);
     }
 }
 

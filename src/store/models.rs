@@ -93,15 +93,17 @@ impl Store {
         Ok(version as u64)
     }
 
-    /// The ids of `tenant`'s models called `name`, oldest first, at most `limit` of them.
-    pub async fn model_ids_named(
+    /// The ids and stored versions of `tenant`'s models called `name`, oldest first, at most
+    /// `limit` of them.
+    pub async fn models_named(
         &self,
         tenant: &Tenant,
         name: &str,
         limit: u32,
-    ) -> Result<Vec<ModelId>> {
-        let ids: Vec<String> = sqlx::query_scalar(
-            "SELECT id FROM models WHERE tenant = $1 AND name = $2 ORDER BY seq LIMIT $3",
+    ) -> Result<Vec<(ModelId, u64)>> {
+        let rows = sqlx::query(
+            "SELECT id, version FROM models WHERE tenant = $1 AND name = $2 ORDER BY seq \
+             LIMIT $3",
         )
         .bind(tenant.as_str())
         .bind(name)
@@ -109,8 +111,13 @@ impl Store {
         .fetch_all(&self.pool)
         .await
         .map_err(db_error("find models by name"))?;
-        ids.iter()
-            .map(|id| ModelId::parse(id, "id").map_err(|e| Error::Internal(e.to_string())))
+        rows.iter()
+            .map(|row| {
+                let id: String = row.try_get("id").map_err(db_error("id"))?;
+                let version: i64 = row.try_get("version").map_err(db_error("version"))?;
+                let id = ModelId::parse(&id, "id").map_err(|e| Error::Internal(e.to_string()))?;
+                Ok((id, version as u64))
+            })
             .collect()
     }
 

@@ -3,8 +3,10 @@
 # starts the release server on a free port with a temporary database, and runs interop.py
 # (data sets, errors, health, reflection), align_reference.py (alignments against numpy) and
 # model_reference.py (GP models against scikit-learn, and a Learn stream in a loop) and
-# jobs_reference.py (batch jobs against the synchronous RPCs and numpy), and
-# access_reference.py (tokens, tenants and TLS, on a second server it starts itself).
+# jobs_reference.py (batch jobs against the synchronous RPCs and numpy),
+# inference_reference.py (the Open Inference Protocol from tritonclient, against Predict and
+# Transform), and access_reference.py (tokens, tenants and TLS, on a second server it starts
+# itself).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 
@@ -21,7 +23,8 @@ if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi
 "$venv/bin/python" -m pip install --quiet --disable-pip-version-check \
-  grpcio grpcio-tools grpcio-health-checking grpcio-reflection numpy scikit-learn cryptography
+  grpcio grpcio-tools grpcio-health-checking grpcio-reflection numpy scikit-learn cryptography \
+  'tritonclient[grpc]'
 
 mkdir -p "$work/stubs"
 "$venv/bin/python" -m grpc_tools.protoc -I proto \
@@ -47,4 +50,5 @@ PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/interop.py --server "$
 PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/align_reference.py --server "$addr"
 PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/model_reference.py --server "$addr"
 PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/jobs_reference.py --server "$addr"
+PYTHONPATH="$work/stubs:tests/interop" "$venv/bin/python" tests/interop/inference_reference.py --server "$addr"
 PYTHONPATH="$work/stubs:tests/interop" "$venv/bin/python" tests/interop/access_reference.py --bin "$bin"

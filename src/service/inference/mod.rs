@@ -103,7 +103,8 @@ impl InferenceService {
         field: &str,
     ) -> Result<u64, Error> {
         let current = match served {
-            Served::Gp(id) => self.store.model_version(tenant, id).await?,
+            Served::Gp(_, Some(version)) => *version,
+            Served::Gp(id, None) => self.store.model_version(tenant, id).await?,
             Served::Alignment(id) => {
                 // Existence and tenant: the record (an alignment never changes).
                 self.store.alignment(tenant, id).await?;
@@ -121,7 +122,7 @@ impl InferenceService {
     ) -> Result<oip::ModelMetadataResponse, Error> {
         let served = resolve(&self.store, tenant, &req.name, "name").await?;
         match served {
-            Served::Gp(id) => {
+            Served::Gp(id, _) => {
                 let info = self.gp_info(tenant, &id).await?;
                 check_version(&req.version, info.version, &req.name, "version")?;
                 let (d, p) = (info.inputs.len() as i64, info.outputs.len() as i64);
@@ -198,7 +199,7 @@ impl InferenceService {
     ) -> Result<oip::ModelInferResponse, Error> {
         let served = resolve(&self.store, tenant, &req.model_name, "model_name").await?;
         match served {
-            Served::Gp(id) => self.infer_gp(tenant, &id, req).await,
+            Served::Gp(id, version) => self.infer_gp(tenant, &id, version, req).await,
             Served::Alignment(id) => self.infer_alignment(tenant, &id, req).await,
         }
     }
@@ -207,9 +208,13 @@ impl InferenceService {
         &self,
         tenant: &Tenant,
         id: &crate::ids::ModelId,
+        version: Option<u64>,
         req: oip::ModelInferRequest,
     ) -> Result<oip::ModelInferResponse, Error> {
-        let loaded = self.models.load(tenant, id).await?;
+        let loaded = match version {
+            Some(v) => self.models.load_at(tenant, id, v).await?,
+            None => self.models.load(tenant, id).await?,
+        };
         let info = &loaded.0;
         check_version(
             &req.model_version,

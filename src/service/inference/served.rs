@@ -33,7 +33,9 @@ pub const ALIGNMENT_VERSION: u64 = 1;
 /// A resolved model name.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Served {
-    Gp(ModelId),
+    /// A GP, with its stored version when the name lookup read it (then no second query is
+    /// needed to check the tenant and the decoded-model cache).
+    Gp(ModelId, Option<u64>),
     Alignment(AlignmentId),
 }
 
@@ -54,17 +56,17 @@ pub async fn resolve(
         ));
     }
     if let Ok(id) = ModelId::parse(name, field) {
-        return Ok(Served::Gp(id));
+        return Ok(Served::Gp(id, None));
     }
     if let Ok(id) = AlignmentId::parse(name, field) {
         return Ok(Served::Alignment(id));
     }
-    let ids = store.model_ids_named(tenant, name, 5).await?;
-    match ids.as_slice() {
+    let found = store.models_named(tenant, name, 5).await?;
+    match found.as_slice() {
         [] => Err(Error::not_found("model", name)),
-        [one] => Ok(Served::Gp(one.clone())),
+        [(id, version)] => Ok(Served::Gp(id.clone(), Some(*version))),
         many => {
-            let listed: Vec<&str> = many.iter().map(|id| id.as_str()).collect();
+            let listed: Vec<&str> = many.iter().map(|(id, _)| id.as_str()).collect();
             Err(Error::invalid(
                 field,
                 format!(
@@ -94,11 +96,11 @@ pub fn check_version(requested: &str, current: u64, name: &str, field: &str) -> 
         )
     })?;
     if asked != current {
+        // Reads "model arm version 3 (the current version is 5, the only one served) not found".
         return Err(Error::not_found(
-            "model version",
+            "model",
             format!(
-                "{asked} of {name} (it is at version {current}, and only the current version is \
-                 served; leave the version empty to follow it)"
+                "{name} version {asked} (the current version is {current}, the only one served)"
             ),
         ));
     }
@@ -136,10 +138,10 @@ mod tests {
         check_version("", 7, "arm", "model_version").unwrap();
         check_version("7", 7, "arm", "model_version").unwrap();
         match check_version("6", 7, "arm", "model_version").unwrap_err() {
-            Error::NotFound { kind, id } => {
-                assert_eq!(kind, "model version");
-                assert!(id.contains("at version 7"), "{id}");
-            }
+            e @ Error::NotFound { .. } => assert_eq!(
+                e.to_string(),
+                "model arm version 6 (the current version is 7, the only one served) not found"
+            ),
             other => panic!("{other:?}"),
         }
         match check_version("v7", 7, "arm", "model_version").unwrap_err() {

@@ -118,6 +118,17 @@ impl ModelService {
     /// The tenant check is the version lookup, before the cache (which is keyed by id).
     pub(crate) async fn load(&self, tenant: &Tenant, id: &ModelId) -> Result<Decoded, Error> {
         let stored_version = self.store.model_version(tenant, id).await?;
+        self.load_at(tenant, id, stored_version).await
+    }
+
+    /// [`Self::load`] when the stored version was just read by a query that checked the
+    /// tenant (the inference protocol's name lookup reads it with the id).
+    pub(crate) async fn load_at(
+        &self,
+        tenant: &Tenant,
+        id: &ModelId,
+        stored_version: u64,
+    ) -> Result<Decoded, Error> {
         if let Some(hit) = self.cache.get(id.as_str(), stored_version) {
             return Ok(hit);
         }
