@@ -32,6 +32,27 @@ impl InFlightLayer {
     }
 }
 
+impl InFlightLayer {
+    /// A place among the calls in flight, held until dropped; `None` when all are taken. For
+    /// calls that do not pass through the tower stack (the inference protocol's REST binding),
+    /// so they share the gRPC calls' limit.
+    pub fn try_acquire(&self) -> Option<tokio::sync::OwnedSemaphorePermit> {
+        self.permits.clone().try_acquire_owned().ok()
+    }
+
+    /// Why a call was refused when no place was free.
+    pub fn busy_message(&self) -> String {
+        busy_message(self.limit)
+    }
+}
+
+fn busy_message(limit: usize) -> String {
+    format!(
+        "the server is busy: {limit} calls are in flight, its limit (--max-concurrent-requests); \
+         retry with backoff"
+    )
+}
+
 impl<S> tower::Layer<S> for InFlightLayer {
     type Service = InFlight<S>;
 
@@ -84,11 +105,7 @@ where
                 response
             }),
             Err(_) => {
-                let status = tonic::Status::resource_exhausted(format!(
-                    "the server is busy: {} calls are in flight, its limit \
-                     (--max-concurrent-requests); retry with backoff",
-                    self.limit
-                ));
+                let status = tonic::Status::resource_exhausted(busy_message(self.limit));
                 Box::pin(async move { Ok(status.into_http()) })
             }
         }

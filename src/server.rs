@@ -84,6 +84,9 @@ pub struct ServerConfig {
     pub tls: Option<TlsFiles>,
     /// `HOST:PORT` for Prometheus metrics on `GET /metrics`; `None` serves none.
     pub metrics_addr: Option<String>,
+    /// `HOST:PORT` for the Open Inference Protocol's REST binding (`/v2/...`, plaintext
+    /// HTTP/1.1); `None` serves none.
+    pub http_addr: Option<String>,
 }
 
 impl Default for ServerConfig {
@@ -103,6 +106,7 @@ impl Default for ServerConfig {
             auth_tokens: None,
             tls: None,
             metrics_addr: None,
+            http_addr: None,
         }
     }
 }
@@ -128,6 +132,7 @@ impl ServerConfig {
             tls_cert = %self.tls.as_ref().map_or("none (plaintext)".into(), |t| t.cert.display().to_string()),
             tls_key = %self.tls.as_ref().map_or("none".into(), |t| t.key.display().to_string()),
             metrics_addr = %self.metrics_addr.as_deref().unwrap_or("none"),
+            http_addr = %self.http_addr.as_deref().unwrap_or("none"),
             "effective configuration"
         );
     }
@@ -176,6 +181,8 @@ pub struct Application {
     /// The public listener's builder, with TLS already set up when configured.
     public: Server,
     metrics_listener: Option<MetricsListener>,
+    /// The REST binding's socket, when configured.
+    http_listener: Option<(tokio::net::TcpListener, SocketAddr)>,
 }
 
 impl Application {
@@ -232,6 +239,17 @@ impl Application {
             Some(addr) => Some(MetricsListener::bind(addr).await?),
             None => None,
         };
+        let http_listener = match &config.http_addr {
+            Some(addr) => {
+                let cannot = |e: std::io::Error| {
+                    Error::invalid("http_addr", format!("cannot listen on {addr}: {e}"))
+                };
+                let listener = tokio::net::TcpListener::bind(addr).await.map_err(cannot)?;
+                let bound = listener.local_addr().map_err(cannot)?;
+                Some((listener, bound))
+            }
+            None => None,
+        };
         Ok(Application {
             incoming,
             local_addr,
@@ -240,6 +258,7 @@ impl Application {
             auth,
             public,
             metrics_listener,
+            http_listener,
         })
     }
 
@@ -250,6 +269,11 @@ impl Application {
 
     pub fn local_addr(&self) -> SocketAddr {
         self.local_addr
+    }
+
+    /// The bound address of the inference protocol's REST binding, when it is served.
+    pub fn http_addr(&self) -> Option<SocketAddr> {
+        self.http_listener.as_ref().map(|(_, a)| *a)
     }
 
     /// Serves until `shutdown` resolves; then health turns NOT_SERVING, new connections and
@@ -264,6 +288,7 @@ impl Application {
             auth,
             public,
             metrics_listener,
+            http_listener,
         } = self;
         let metrics = Metrics::new()?;
         let (reporter, health_service) = tonic_health::server::health_reporter();
@@ -290,13 +315,11 @@ impl Application {
             .max_decoding_message_size(max_message)
             .max_encoding_message_size(max_message);
         // The Open Inference Protocol shares the model service's decoded-model cache.
-        let inference = GrpcInferenceServiceServer::new(InferenceService::new(
-            store.clone(),
-            model_service.clone(),
-            models_down_rx,
-        ))
-        .max_decoding_message_size(max_message)
-        .max_encoding_message_size(max_message);
+        let inference_service =
+            InferenceService::new(store.clone(), model_service.clone(), models_down_rx.clone());
+        let inference = GrpcInferenceServiceServer::new(inference_service.clone())
+            .max_decoding_message_size(max_message)
+            .max_encoding_message_size(max_message);
         // Experiment jobs run as clients of this server, over an in-process listener (no
         // socket, no TLS, the job's tenant named by a header only this process can send).
         let (connector, in_process_incoming) = in_process_listener();
@@ -318,11 +341,36 @@ impl Application {
             .max_decoding_message_size(max_message)
             .max_encoding_message_size(max_message);
 
+        // One limit on calls in flight, shared by the REST binding.
+        let in_flight = InFlightLayer::new(config.max_concurrent_requests);
+        let rest = http_listener.map(|(listener, addr)| {
+            let router = crate::service::inference::rest::router(
+                crate::service::inference::rest::Rest {
+                    service: inference_service,
+                    auth: auth.clone(),
+                    limit: in_flight.clone(),
+                    metrics: metrics.clone(),
+                },
+                max_message,
+            );
+            let mut down = models_down_rx.clone();
+            tracing::info!(%addr, "inference protocol REST binding serving on /v2");
+            tokio::spawn(async move {
+                let served = axum::serve(listener, router)
+                    .with_graceful_shutdown(async move {
+                        let _ = down.wait_for(|stopping| *stopping).await;
+                    })
+                    .await;
+                if let Err(e) = served {
+                    tracing::warn!(error = %e, "the REST binding failed");
+                }
+            })
+        });
         // Outermost first: every call is counted and logged, refusals included.
         let public = tuned(public, &config)
             .layer(RpcLayer::new(metrics.clone()))
             .layer(AuthLayer::new(auth))
-            .layer(InFlightLayer::new(config.max_concurrent_requests))
+            .layer(in_flight)
             .add_service(health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
@@ -379,6 +427,9 @@ impl Application {
         }
         let _ = in_process_down.send(());
         let _ = tokio::time::timeout(grace, in_process).await;
+        if let Some(rest) = rest {
+            let _ = tokio::time::timeout(grace, rest).await;
+        }
         let _ = keeper_down.send(true);
         let _ = keeper.await;
         if let Err(e) = store.unregister_replica().await {

@@ -209,8 +209,8 @@ fn string_of(p: Option<&InferParameter>) -> String {
     }
 }
 
-async fn predict(
-    models: &mut ModelServiceClient<Channel>,
+async fn predict<T: common::GrpcTransport>(
+    models: &mut ModelServiceClient<T>,
     id: &str,
     x: &[f64],
     jacobian: bool,
@@ -931,4 +931,243 @@ async fn models_stored_before_names_were_indexed_are_callable_by_name_after_a_re
         .unwrap()
         .into_inner();
     assert_eq!(reply.model_name, "legacy");
+}
+
+/// One HTTP/1.1 request over a fresh connection: the status and the JSON body.
+async fn http(
+    addr: std::net::SocketAddr,
+    method: &str,
+    path: &str,
+    token: Option<&str>,
+    body: Option<&str>,
+) -> (u16, serde_json::Value) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut stream = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let mut request = format!("{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n");
+    if let Some(t) = token {
+        request.push_str(&format!("Authorization: Bearer {t}\r\n"));
+    }
+    let body = body.unwrap_or("");
+    request.push_str(&format!(
+        "Content-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+        body.len()
+    ));
+    stream.write_all(request.as_bytes()).await.unwrap();
+    let mut response = String::new();
+    stream.read_to_string(&mut response).await.unwrap();
+    let (head, body) = response.split_once("\r\n\r\n").expect("a full response");
+    let status = head
+        .split(' ')
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .expect("a status line");
+    assert!(
+        head.to_ascii_lowercase()
+            .contains("content-type: application/json"),
+        "{head}"
+    );
+    (status, serde_json::from_str(body).expect("a JSON body"))
+}
+
+fn numbers(v: &serde_json::Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_rest_binding_serves_the_same_models_behind_the_same_tokens() {
+    let (writer, reader, other) = (new_token(), new_token(), new_token());
+    let file = tempfile::NamedTempFile::new().unwrap();
+    let team = |t: &str| Tenant::parse(t, "t").unwrap();
+    std::fs::write(
+        file.path(),
+        format!(
+            "{}{}{}",
+            token_file_entry(&writer, &team("team-a"), false),
+            token_file_entry(&reader, &team("team-a"), true),
+            token_file_entry(&other, &team("team-b"), false),
+        ),
+    )
+    .unwrap();
+    let path = file.into_temp_path().keep().unwrap();
+    let app = spawn_app_with_config(|c| {
+        c.auth_tokens = Some(path);
+        c.http_addr = Some("127.0.0.1:0".into());
+    })
+    .await;
+    let rest = app.http_addr.expect("the REST binding is served");
+    let channel = with_credentials(app.channel().await, Credentials::bearer(&writer).unwrap());
+    let mut datasets = proto::dataset_service_client::DatasetServiceClient::new(channel.clone());
+    let q = samples(40, 8);
+    let mut rows = Vec::new();
+    for row in q.chunks_exact(3) {
+        rows.extend_from_slice(row);
+        rows.extend(arm(row));
+    }
+    let names: Vec<&str> = INPUTS.iter().chain(&OUTPUTS).copied().collect();
+    let ds = upload(&mut datasets, "arm", &names, &rows, 64 << 10)
+        .await
+        .unwrap()
+        .id;
+    let mut models = ModelServiceClient::new(channel);
+    let info = models
+        .train(train(&ds, proto::ModelKind::Sogp, "rest-arm"))
+        .await
+        .unwrap()
+        .into_inner();
+
+    // Probes are open; everything else needs a token of the tenant.
+    assert_eq!(
+        http(rest, "GET", "/v2/health/live", None, None).await,
+        (200, serde_json::json!({"live": true}))
+    );
+    assert_eq!(
+        http(rest, "GET", "/v2/health/ready", None, None).await,
+        (200, serde_json::json!({"ready": true}))
+    );
+    let (status, body) = http(rest, "GET", "/v2", None, None).await;
+    assert_eq!(status, 401, "{body}");
+    assert!(body["error"].as_str().unwrap().contains("Bearer"), "{body}");
+    let (status, body) = http(rest, "GET", "/v2", Some(&reader), None).await;
+    assert_eq!(
+        (status, body["name"].as_str()),
+        (200, Some("mantra")),
+        "{body}"
+    );
+
+    // Metadata, readiness and the index, by a read-only token.
+    let (status, md) = http(rest, "GET", "/v2/models/rest-arm", Some(&reader), None).await;
+    assert_eq!(status, 200, "{md}");
+    assert_eq!(md["inputs"][0]["shape"], serde_json::json!([-1, 3]));
+    assert_eq!(md["inputs"][0]["parameters"]["columns"], "q1,q2,q3");
+    assert_eq!(md["outputs"][2]["shape"], serde_json::json!([-1, 2, 3]));
+    let path = format!("/v2/models/{}/versions/0/ready", info.id);
+    assert_eq!(
+        http(rest, "GET", &path, Some(&reader), None).await,
+        (200, serde_json::json!({"name": info.id, "ready": true}))
+    );
+    let (status, index) = http(
+        rest,
+        "POST",
+        "/v2/repository/index",
+        Some(&reader),
+        Some("{}"),
+    )
+    .await;
+    assert_eq!(status, 200);
+    assert_eq!(index[0]["name"], "rest-arm");
+
+    // Infer with nested data: the numbers Predict gives, exactly (JSON round-trips f64).
+    let query = samples(2, 9);
+    let reference = predict(&mut models, &info.id, &query, true, false).await;
+    let body = serde_json::json!({
+        "id": "r1",
+        "inputs": [{"name": "q", "datatype": "FP64", "shape": [2, 3],
+                    "data": [&query[..3], &query[3..]]}],
+    })
+    .to_string();
+    let (status, reply) = http(
+        rest,
+        "POST",
+        "/v2/models/rest-arm/infer",
+        Some(&reader),
+        Some(&body),
+    )
+    .await;
+    assert_eq!(status, 200, "{reply}");
+    assert_eq!(
+        (reply["id"].as_str(), reply["model_version"].as_str()),
+        (Some("r1"), Some("0"))
+    );
+    let outputs = reply["outputs"].as_array().unwrap();
+    assert_eq!(outputs[0]["name"], "mean");
+    assert_eq!(outputs[0]["shape"], serde_json::json!([2, 2]));
+    assert_eq!(numbers(&outputs[0]["data"]), values(&reference.mean));
+    assert_eq!(numbers(&outputs[1]["data"]), values(&reference.variance));
+    assert_eq!(numbers(&outputs[2]["data"]), values(&reference.jacobian));
+    let body = serde_json::json!({
+        "inputs": [{"name": "q", "datatype": "FP64", "shape": [2, 3], "data": query}],
+        "outputs": [{"name": "variance"}],
+        "parameters": {"include_noise": true},
+    })
+    .to_string();
+    let path = format!("/v2/models/{}/versions/0/infer", info.id);
+    let (status, reply) = http(rest, "POST", &path, Some(&writer), Some(&body)).await;
+    assert_eq!(status, 200, "{reply}");
+    let noisy = predict(&mut models, &info.id, &query, false, true).await;
+    assert_eq!(reply["outputs"].as_array().unwrap().len(), 1);
+    assert_eq!(
+        numbers(&reply["outputs"][0]["data"]),
+        values(&noisy.variance)
+    );
+
+    // Errors: status and the field named, as over gRPC.
+    let one = r#"{"inputs":[{"name":"q","datatype":"FP64","shape":[1,3],"data":[1,2,3]}]}"#;
+    for (path, token, body, status, says) in [
+        (
+            "/v2/models/nobody/infer",
+            Some(&reader),
+            one,
+            404,
+            "model nobody not found",
+        ),
+        (
+            "/v2/models/rest-arm/infer",
+            Some(&other),
+            one,
+            404,
+            "model rest-arm not found",
+        ),
+        ("/v2/models/rest-arm/infer", None, one, 401, "Bearer"),
+        (
+            "/v2/models/rest-arm/infer",
+            Some(&reader),
+            "{",
+            400,
+            "body: not JSON",
+        ),
+        (
+            "/v2/models/rest-arm/infer",
+            Some(&reader),
+            r#"{"inputs":[{"name":"q","datatype":"FP64","shape":[1,2],"data":[1,2]}]}"#,
+            400,
+            "inputs[q].shape",
+        ),
+        (
+            "/v2/models/rest-arm/versions/3/infer",
+            Some(&reader),
+            one,
+            404,
+            "the current version is 0",
+        ),
+        ("/v2/nothing", Some(&reader), "{}", 404, "/v2"),
+    ] {
+        let (got, reply) = http(rest, "POST", path, token.map(|t| t.as_str()), Some(body)).await;
+        assert_eq!(got, status, "{path}: {reply}");
+        let message = reply["error"].as_str().unwrap_or_default();
+        assert!(message.contains(says), "{path}: {reply}");
+    }
+    // REST calls count in the metrics under the gRPC method they mirror.
+    let (_, text) = {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let mut s = tokio::net::TcpStream::connect(app.metrics_addr)
+            .await
+            .unwrap();
+        s.write_all(b"GET /metrics HTTP/1.1\r\nHost: m\r\nConnection: close\r\n\r\n")
+            .await
+            .unwrap();
+        let mut r = String::new();
+        s.read_to_string(&mut r).await.unwrap();
+        let (h, b) = r.split_once("\r\n\r\n").unwrap();
+        (h.to_string(), b.to_string())
+    };
+    assert!(
+        text.contains(
+            "mantra_rpc_requests_total{code=\"OK\",method=\"/inference.GRPCInferenceService/ModelInfer\"} 2"
+        ),
+        "{text}"
+    );
 }

@@ -89,6 +89,11 @@ pub struct ServeArgs {
     /// free port).
     #[arg(long, env = "MANTRA_METRICS_ADDR")]
     pub metrics_addr: Option<String>,
+    /// Serve the Open Inference Protocol's REST binding (KServe v2, /v2/...) at HOST:PORT,
+    /// plaintext HTTP/1.1, behind the same tokens as gRPC (default: off; the gRPC binding is
+    /// always on the main port).
+    #[arg(long, env = "MANTRA_HTTP_ADDR")]
+    pub http_addr: Option<String>,
 }
 
 /// Parses the command line, with `serve`'s --config file applied under its flags and
@@ -236,6 +241,7 @@ pub fn server_config(args: &ServeArgs) -> Result<ServerConfig, CliError> {
             _ => None,
         },
         metrics_addr: args.metrics_addr.clone(),
+        http_addr: args.http_addr.clone(),
     })
 }
 
@@ -258,12 +264,24 @@ pub async fn serve(args: ServeArgs) -> Result<(), CliError> {
              --tls-cert and --tls-key, or terminate TLS in front of the server"
         );
     }
+    if let (Some(_), Some(http)) = (&config.auth_tokens, &config.http_addr)
+        && !is_loopback(http)
+    {
+        tracing::warn!(
+            http_addr = %http,
+            "the inference REST binding is plaintext HTTP: bearer tokens sent to it travel in \
+             clear; keep it on loopback or behind a TLS-terminating proxy"
+        );
+    }
     // Installed before anything else, so a signal during start-up stops the server cleanly.
     let signal = shutdown_signal();
     let app = Application::build(config).await?;
     println!("mantra listening on {}", app.local_addr());
     if let Some(addr) = app.metrics_addr() {
         println!("mantra metrics on http://{addr}/metrics");
+    }
+    if let Some(addr) = app.http_addr() {
+        println!("mantra inference REST on http://{addr}/v2");
     }
     app.run_until(signal).await?;
     Ok(())

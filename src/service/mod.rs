@@ -9,7 +9,7 @@ mod constraints;
 pub mod convert;
 mod dataset;
 mod derive;
-mod inference;
+pub(crate) mod inference;
 pub mod jobs;
 mod model;
 mod model_codec;

@@ -22,6 +22,8 @@ pub struct TestApp {
     pub addr: SocketAddr,
     /// Prometheus metrics (`GET /metrics`); every test server serves them.
     pub metrics_addr: SocketAddr,
+    /// The inference protocol's REST binding, when the configuration asks for it.
+    pub http_addr: Option<SocketAddr>,
     pub url: String,
     pub db_url: String,
     dir: TempDir,
@@ -88,6 +90,7 @@ async fn start(dir: TempDir, mut config: ServerConfig) -> TestApp {
         .expect("server builds");
     let addr = app.local_addr();
     let metrics_addr = app.metrics_addr().expect("metrics are served");
+    let http_addr = app.http_addr();
     let (tx, rx) = oneshot::channel::<()>();
     let server = tokio::spawn(async move {
         app.run_until(async {
@@ -99,6 +102,7 @@ async fn start(dir: TempDir, mut config: ServerConfig) -> TestApp {
     TestApp {
         addr,
         metrics_addr,
+        http_addr,
         url: format!("http://{addr}"),
         db_url,
         dir,

@@ -14,6 +14,7 @@ import argparse
 import grpc
 import numpy as np
 import tritonclient.grpc as triton
+import tritonclient.http as triton_http
 from tritonclient.utils import InferenceServerException
 
 from interop_common import Checks, upload
@@ -69,6 +70,7 @@ def refused(call, code, text, what):
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--server", required=True)
+    parser.add_argument("--rest", help="HOST:PORT of the REST binding (--http-addr)")
     args = parser.parse_args()
     channel = grpc.insecure_channel(args.server)
     datasets = pb_grpc.DatasetServiceStub(channel)
@@ -226,7 +228,50 @@ def main():
     )
     refused(lambda: client.get_model_config("oip-exact"), "UNIMPLEMENTED", "", "ModelConfig is not served")
     client.close()
+    if args.rest:
+        rest_checks(args.rest, models, trained, query)
     check.done()
+
+
+def rest_checks(address, models, trained, query):
+    """The REST binding from tritonclient.http, with JSON tensors (binary_data=False)."""
+    client = triton_http.InferenceServerClient(url=address)
+    check(client.is_server_live() and client.is_server_ready(), "REST: live and ready")
+    check(client.get_server_metadata()["name"] == "mantra", "REST: server metadata")
+    index = {m["name"] for m in client.get_model_repository_index()}
+    check({"oip-exact", "oip-sparse"} <= index, f"REST: repository index {sorted(index)}")
+    check(client.is_model_ready("oip-exact"), "REST: is_model_ready")
+    md = client.get_model_metadata("oip-sparse")
+    check(md["inputs"][0]["shape"] == [-1, 4] and md["platform"] == "mantra_gp_sogp", "REST: metadata")
+    for name, info in trained.items():
+        reference = models.Predict(mpb.PredictRequest(model_id=info.id, inputs=matrix(query), jacobian=True))
+        tensor = triton_http.InferInput("q", list(query.shape), "FP64")
+        tensor.set_data_from_numpy(query, binary_data=False)
+        result = client.infer(
+            name,
+            [tensor],
+            outputs=[triton_http.InferRequestedOutput(o, binary_data=False) for o in ["mean", "jacobian"]],
+            request_id="rest-1",
+        )
+        check(rel(result.as_numpy("mean"), array(reference.mean)) <= TOL, f"REST {name}: mean = Predict")
+        check(
+            rel(result.as_numpy("jacobian").reshape(len(query), 12), array(reference.jacobian)) <= TOL,
+            f"REST {name}: jacobian = Predict",
+        )
+        check(result.get_response()["id"] == "rest-1", f"REST {name}: id echoed")
+    try:
+        client.infer("nobody", [tensor])
+        check(False, "REST: an unknown model is refused")
+    except InferenceServerException as e:
+        check("model nobody not found" in e.message(), f"REST: unknown model ({e.message()})")
+    binary = triton_http.InferInput("q", list(query.shape), "FP64")
+    binary.set_data_from_numpy(query, binary_data=True)
+    try:
+        client.infer("oip-exact", [binary])
+        check(False, "REST: binary tensors are refused")
+    except InferenceServerException as e:
+        check("binary" in e.message(), f"REST: binary tensors refused clearly ({e.message()})")
+    client.close()
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 "$venv/bin/python" -m pip install --quiet --disable-pip-version-check \
   grpcio grpcio-tools grpcio-health-checking grpcio-reflection numpy scikit-learn cryptography \
-  'tritonclient[grpc]'
+  'tritonclient[grpc,http]'
 
 mkdir -p "$work/stubs"
 "$venv/bin/python" -m grpc_tools.protoc -I proto \
@@ -32,7 +32,8 @@ mkdir -p "$work/stubs"
 
 bin=target/release/mantra
 [ -x "$bin" ] || cargo build --release --bin mantra
-"$bin" serve --addr 127.0.0.1:0 --db "sqlite://$work/interop.db" >"$work/server.out" 2>"$work/server.log" &
+"$bin" serve --addr 127.0.0.1:0 --http-addr 127.0.0.1:0 --db "sqlite://$work/interop.db" \
+  >"$work/server.out" 2>"$work/server.log" &
 server_pid=$!
 addr=""
 for _ in $(seq 1 100); do
@@ -50,5 +51,6 @@ PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/interop.py --server "$
 PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/align_reference.py --server "$addr"
 PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/model_reference.py --server "$addr"
 PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/jobs_reference.py --server "$addr"
-PYTHONPATH="$work/stubs:tests/interop" "$venv/bin/python" tests/interop/inference_reference.py --server "$addr"
+rest=$(sed -n 's|^mantra inference REST on http://\(.*\)/v2$|\1|p' "$work/server.out" | head -n 1)
+PYTHONPATH="$work/stubs:tests/interop" "$venv/bin/python" tests/interop/inference_reference.py --server "$addr" --rest "$rest"
 PYTHONPATH="$work/stubs:tests/interop" "$venv/bin/python" tests/interop/access_reference.py --bin "$bin"

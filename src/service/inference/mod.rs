@@ -10,6 +10,7 @@
 //! model is here — names, versions and tensors — is in [`served`]; the tensor forms in
 //! [`tensor`].
 
+pub mod rest;
 mod served;
 mod tensor;
 
@@ -70,6 +71,32 @@ impl InferenceService {
             tracing::info!(filled, "model names indexed for the inference protocol");
         }
         Ok(())
+    }
+
+    /// Whether the server serves inference now (false once it shuts down).
+    fn is_ready(&self) -> bool {
+        !*self.shutdown.borrow()
+    }
+
+    fn server_metadata_response() -> oip::ServerMetadataResponse {
+        oip::ServerMetadataResponse {
+            name: SERVER_NAME.into(),
+            version: env!("CARGO_PKG_VERSION").into(),
+            extensions: EXTENSIONS.iter().map(|e| (*e).to_owned()).collect(),
+        }
+    }
+
+    /// Whether a model can be called now: it resolves at the requested version (NOT_FOUND
+    /// otherwise), and the server is not shutting down.
+    async fn model_is_ready(
+        &self,
+        tenant: &Tenant,
+        req: oip::ModelReadyRequest,
+    ) -> Result<bool, Error> {
+        let served = resolve(&self.store, tenant, &req.name, "name").await?;
+        self.version_of(tenant, &served, &req.name, &req.version, "version")
+            .await?;
+        Ok(self.is_ready())
     }
 
     async fn gp_info(
@@ -386,7 +413,7 @@ impl oip::grpc_inference_service_server::GrpcInferenceService for InferenceServi
         _request: Request<oip::ServerReadyRequest>,
     ) -> Result<Response<oip::ServerReadyResponse>, Status> {
         Ok(Response::new(oip::ServerReadyResponse {
-            ready: !*self.shutdown.borrow(),
+            ready: self.is_ready(),
         }))
     }
 
@@ -395,13 +422,10 @@ impl oip::grpc_inference_service_server::GrpcInferenceService for InferenceServi
         request: Request<oip::ModelReadyRequest>,
     ) -> Result<Response<oip::ModelReadyResponse>, Status> {
         let caller = caller_of(&request)?;
-        let req = request.into_inner();
-        let served = resolve(&self.store, &caller.tenant, &req.name, "name").await?;
-        self.version_of(&caller.tenant, &served, &req.name, &req.version, "version")
+        let ready = self
+            .model_is_ready(&caller.tenant, request.into_inner())
             .await?;
-        Ok(Response::new(oip::ModelReadyResponse {
-            ready: !*self.shutdown.borrow(),
-        }))
+        Ok(Response::new(oip::ModelReadyResponse { ready }))
     }
 
     async fn server_metadata(
@@ -409,11 +433,7 @@ impl oip::grpc_inference_service_server::GrpcInferenceService for InferenceServi
         request: Request<oip::ServerMetadataRequest>,
     ) -> Result<Response<oip::ServerMetadataResponse>, Status> {
         caller_of(&request)?;
-        Ok(Response::new(oip::ServerMetadataResponse {
-            name: SERVER_NAME.into(),
-            version: env!("CARGO_PKG_VERSION").into(),
-            extensions: EXTENSIONS.iter().map(|e| (*e).to_owned()).collect(),
-        }))
+        Ok(Response::new(Self::server_metadata_response()))
     }
 
     async fn model_metadata(
