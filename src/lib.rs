@@ -18,7 +18,7 @@
 //! | [`dataset`] | column roles, the naming convention, header validation |
 //! | [`store`] | sqlx on SQLite: chunked data sets, atomic uploads, fitted alignments, models, the job queue with leases |
 //! | [`ingest`] | validating, hashing and storing an upload stream |
-//! | [`service`] | thin tonic handlers; store-backed chunk sources for the core; the job workers (`service::jobs`) |
+//! | [`service`] | thin tonic handlers; store-backed chunk sources for the core; the job workers (`service::jobs`); the Open Inference Protocol, gRPC and REST (`service::inference`) |
 //! | [`transport`] | message limits and HTTP/2 windows shared by server and clients |
 //! | [`observe`] | logging (text or JSON), one log line and metric sample per request, Prometheus metrics on `/metrics` |
 //! | [`server`] | start-up: bind, assemble services (health, reflection), graceful shutdown |
