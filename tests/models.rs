@@ -747,6 +747,22 @@ async fn bad_requests_get_statuses_that_name_the_field_and_store_nothing() {
             },
             "tolerance: ",
         ),
+        // Found by an independent check: this panicked in the sparse update ("chunk size must
+        // be non-zero") with no basis vector ever taken, and answered INTERNAL.
+        (
+            proto::TrainModelRequest {
+                tolerance: Some(1e308),
+                ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
+            },
+            "tolerance: must be in [0, 1)",
+        ),
+        (
+            proto::TrainModelRequest {
+                tolerance: Some(1.0),
+                ..train_request(vec![id.clone()], proto::ModelKind::Sogp)
+            },
+            "tolerance: must be in [0, 1)",
+        ),
         (
             proto::TrainModelRequest {
                 max_rows: Some(10),

@@ -90,8 +90,8 @@ pub enum ModelAction {
         /// sogp: the basis-vector budget (default 200).
         #[arg(long)]
         capacity: Option<u32>,
-        /// sogp: novelty tolerance ε; a sample becomes a basis vector when its novelty γ
-        /// exceeds ε·σ_f² (default 1e-6).
+        /// sogp: novelty tolerance ε in [0, 1); a sample becomes a basis vector when its
+        /// novelty γ (at most σ_f²) exceeds ε·σ_f² (default 1e-6).
         #[arg(long)]
         tolerance: Option<f64>,
         /// auto (fit by maximum marginal likelihood on ≤ 2000 rows) or a JSON file with

@@ -122,10 +122,17 @@ impl SogpSettings {
         if self.capacity == 0 {
             return Err(GpError::ZeroCapacity);
         }
-        if !(self.novelty_tol.is_finite() && self.novelty_tol >= 0.0) {
+        // γ/σ_f² is a conditional variance over the prior one, so it lies in [0, 1]: a
+        // tolerance of 1 or more would never take a basis vector, and the model would learn
+        // nothing from any sample.
+        if !(self.novelty_tol.is_finite() && (0.0..1.0).contains(&self.novelty_tol)) {
             return Err(GpError::InvalidParameter {
                 name: "novelty_tol",
-                reason: format!("must be finite and ≥ 0, got {}", self.novelty_tol),
+                reason: format!(
+                    "must be in [0, 1) (novelty is relative to σ_f² and never exceeds 1, so a \
+                     tolerance of 1 or more keeps no basis vector), got {}",
+                    self.novelty_tol
+                ),
             });
         }
         if !(self.min_noise_var.is_finite() && self.min_noise_var >= 0.0) {
@@ -784,6 +791,11 @@ impl Sogp {
     #[inline(always)]
     fn kalman_step(&mut self, n: usize, r: f64) {
         self.cache.clear();
+        if n == 0 {
+            // No basis vectors: nothing holds the sample's information (and no blocks of
+            // 4·n right-hand sides to solve).
+            return;
+        }
         let m = self.n_out;
         for i in 0..n {
             let vi = self.v[i];

@@ -702,6 +702,37 @@ fn bad_input_is_rejected_with_a_distinct_error_and_no_panic() {
         settings: SogpSettings::with_capacity(0),
     };
     assert_eq!(zero.fit(&data).unwrap_err(), GpError::ZeroCapacity);
+    // Novelty γ/σ_f² never exceeds 1: a tolerance of 1 or more (1e308 reached a zero-size
+    // chunk once) is refused, and one just under 1 still takes the first sample.
+    for tol in [1.0, 1e308, f64::MAX] {
+        let never = SogpParams {
+            kernel: k.clone(),
+            settings: SogpSettings {
+                novelty_tol: tol,
+                ..SogpSettings::with_capacity(10)
+            },
+        };
+        assert!(
+            matches!(
+                never.fit(&data),
+                Err(GpError::InvalidParameter {
+                    name: "novelty_tol",
+                    ..
+                })
+            ),
+            "{tol}"
+        );
+    }
+    let nearly = SogpParams {
+        kernel: k.clone(),
+        settings: SogpSettings {
+            novelty_tol: 1.0 - 1e-9,
+            ..SogpSettings::with_capacity(10)
+        },
+    }
+    .fit(&data)
+    .unwrap();
+    assert!(nearly.len() >= 1);
     let bad_kernel = SeArdParams {
         length_scales: vec![1.0, -1.0],
         ..k.clone()

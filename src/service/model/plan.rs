@@ -75,10 +75,16 @@ impl TrainPlan {
                     ));
                 }
                 let tolerance = req.tolerance.unwrap_or(DEFAULT_TOLERANCE);
-                if !(tolerance.is_finite() && tolerance >= 0.0) {
+                // Novelty is relative to σ_f² and never exceeds 1: a tolerance of 1 or more
+                // would keep no basis vector, and the model would learn nothing.
+                if !(tolerance.is_finite() && (0.0..1.0).contains(&tolerance)) {
                     return Err(Error::invalid(
                         "tolerance",
-                        format!("must be finite and >= 0, got {tolerance}"),
+                        format!(
+                            "must be in [0, 1): the novelty of a sample is relative to the \
+                             signal variance and never exceeds 1, so a tolerance of 1 or more \
+                             keeps no basis vector; got {tolerance}"
+                        ),
                     ));
                 }
                 (capacity, tolerance)
