@@ -1,7 +1,8 @@
 //! The server-wide limit on RPCs in flight: past it a call is refused at once with
 //! RESOURCE_EXHAUSTED instead of waiting in a queue that could grow without bound (compute
-//! work queues for the bounded compute pool). Health checks (`Health/Check`) are never
-//! refused, so an overloaded server still says it is alive; health `Watch` streams count.
+//! work queues for the bounded compute pool). Health checks (`Health/Check`) and the
+//! inference protocol's `ServerLive` and `ServerReady` are never refused, so an overloaded
+//! server still says it is alive; health `Watch` streams count.
 //!
 //! A call holds its place until its handler returns: for unary calls and uploads that is the
 //! whole call; a streaming response (Download, Transform, Watch, Learn) holds it while the
@@ -12,6 +13,14 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::task::{Context, Poll};
 use tokio::sync::Semaphore;
+
+/// Probes that are never refused for load, so an overloaded server still says it is alive:
+/// gRPC health checks and the inference protocol's liveness and readiness.
+const EXEMPT_PATHS: &[&str] = &[
+    "/grpc.health.v1.Health/Check",
+    "/inference.GRPCInferenceService/ServerLive",
+    "/inference.GRPCInferenceService/ServerReady",
+];
 
 /// RPCs in flight allowed at once, unless configured.
 pub const DEFAULT_MAX_CONCURRENT_REQUESTS: usize = 256;
@@ -95,7 +104,7 @@ where
     fn call(&mut self, request: http::Request<B>) -> Self::Future {
         let clone = self.inner.clone();
         let mut inner = std::mem::replace(&mut self.inner, clone);
-        if request.uri().path() == "/grpc.health.v1.Health/Check" {
+        if EXEMPT_PATHS.contains(&request.uri().path()) {
             return Box::pin(inner.call(request));
         }
         match self.permits.clone().try_acquire_owned() {

@@ -428,7 +428,12 @@ impl Application {
         let _ = in_process_down.send(());
         let _ = tokio::time::timeout(grace, in_process).await;
         if let Some(rest) = rest {
-            let _ = tokio::time::timeout(grace, rest).await;
+            // Its graceful shutdown began with the signal; whatever is still open after the
+            // grace period is cut, before the store closes under it.
+            let abort = rest.abort_handle();
+            if tokio::time::timeout(grace, rest).await.is_err() {
+                abort.abort();
+            }
         }
         let _ = keeper_down.send(true);
         let _ = keeper.await;

@@ -38,14 +38,23 @@ fn samples(rows: usize, seed: u64) -> Vec<f64> {
 }
 
 async fn upload_arm(app: &TestApp, rows: usize) -> String {
-    let q = samples(rows, 7);
+    upload_arm_with(&mut app.datasets().await, rows, 7).await
+}
+
+/// `rows` seeded rows of q1..q3 and the arm's x, y, uploaded as one data set.
+async fn upload_arm_with<T: common::GrpcTransport>(
+    datasets: &mut proto::dataset_service_client::DatasetServiceClient<T>,
+    rows: usize,
+    seed: u64,
+) -> String {
+    let q = samples(rows, seed);
     let mut values = Vec::new();
     for row in q.chunks_exact(3) {
         values.extend_from_slice(row);
         values.extend(arm(row));
     }
     let names: Vec<&str> = INPUTS.iter().chain(&OUTPUTS).copied().collect();
-    upload(&mut app.datasets().await, "arm", &names, &values, 64 << 10)
+    upload(datasets, "arm", &names, &values, 64 << 10)
         .await
         .unwrap()
         .id
@@ -196,6 +205,13 @@ fn ready_of(name: impl Into<String>, version: impl Into<String>) -> oip::ModelRe
     }
 }
 
+/// ServerLive and ServerReady both answer true.
+async fn assert_live_and_ready<T: common::GrpcTransport>(oip: &mut GrpcInferenceServiceClient<T>) {
+    let live = oip.server_live(oip::ServerLiveRequest {}).await.unwrap();
+    let ready = oip.server_ready(oip::ServerReadyRequest {}).await.unwrap();
+    assert!(live.into_inner().live && ready.into_inner().ready);
+}
+
 fn bool_param(v: bool) -> InferParameter {
     InferParameter {
         parameter_choice: Some(ParameterChoice::BoolParam(v)),
@@ -242,20 +258,7 @@ async fn gp_models_answer_over_the_protocol_exactly_what_predict_answers() {
     let mut oip = oip_client(&app).await;
 
     // The server.
-    assert!(
-        oip.server_live(oip::ServerLiveRequest {})
-            .await
-            .unwrap()
-            .into_inner()
-            .live
-    );
-    assert!(
-        oip.server_ready(oip::ServerReadyRequest {})
-            .await
-            .unwrap()
-            .into_inner()
-            .ready
-    );
+    assert_live_and_ready(&mut oip).await;
     let meta = oip
         .server_metadata(oip::ServerMetadataRequest {})
         .await
@@ -463,16 +466,24 @@ async fn a_learn_stream_advances_the_served_version_and_old_versions_are_refused
         .unwrap()
         .into_inner();
     assert_eq!(index.models[0].version, "4");
-    // The version learned past, and one not yet reached, are NOT_FOUND and say why.
+    // The version learned past, and one not yet reached, are NOT_FOUND and say why; they
+    // are not ready (as Triton answers, not an error, so a probe can poll).
     for old in ["0", "5"] {
         let mut req = raw_request("online", "q", 4, 3, &q);
         req.model_version = old.into();
         let e = oip.model_infer(req).await.unwrap_err();
         assert_eq!(e.code(), Code::NotFound, "{e:?}");
         assert!(e.message().contains("the current version is 4"), "{e:?}");
-        let e = oip.model_ready(ready_of("online", old)).await.unwrap_err();
-        assert_eq!(e.code(), Code::NotFound, "{e:?}");
+        let ready = oip.model_ready(ready_of("online", old)).await.unwrap();
+        assert!(!ready.into_inner().ready, "version {old}");
     }
+    assert!(
+        oip.model_ready(ready_of("online", "4"))
+            .await
+            .unwrap()
+            .into_inner()
+            .ready
+    );
     let mut req = raw_request("online", "q", 4, 3, &q);
     req.model_version = "4".into();
     oip.model_infer(req).await.unwrap();
@@ -746,8 +757,21 @@ async fn bad_requests_get_the_protocols_statuses_naming_the_tensor_or_field() {
     // Metadata and readiness of unknown models; another repository.
     let e = oip.model_metadata(metadata_of("nobody")).await.unwrap_err();
     assert_eq!(e.code(), Code::NotFound);
-    let e = oip.model_ready(ready_of("nobody", "")).await.unwrap_err();
-    assert_eq!(e.code(), Code::NotFound);
+    let unknown = oip.model_ready(ready_of("nobody", "")).await.unwrap();
+    assert!(!unknown.into_inner().ready);
+    let e = oip.model_ready(ready_of("twin", "")).await.unwrap_err();
+    assert_eq!(
+        e.code(),
+        Code::InvalidArgument,
+        "an ambiguous name is still refused"
+    );
+    let long = "n".repeat(257);
+    let e = oip
+        .model_infer(raw_request(&long, "q", 2, 3, &q))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().starts_with("model_name: 257 bytes"), "{e:?}");
     let e = oip
         .repository_index(oip::RepositoryIndexRequest {
             repository_name: "elsewhere".into(),
@@ -790,20 +814,12 @@ async fn tenants_see_only_their_models_tokens_are_required_and_read_only_tokens_
         async move { with_credentials(app.channel().await, credentials) }
     };
     let channel_a: ClientChannel = as_caller(Some(&writer)).await;
-    let ds = {
-        let mut d = proto::dataset_service_client::DatasetServiceClient::new(channel_a.clone());
-        let q = samples(30, 5);
-        let mut values = Vec::new();
-        for row in q.chunks_exact(3) {
-            values.extend_from_slice(row);
-            values.extend(arm(row));
-        }
-        let names: Vec<&str> = INPUTS.iter().chain(&OUTPUTS).copied().collect();
-        upload(&mut d, "arm", &names, &values, 64 << 10)
-            .await
-            .unwrap()
-            .id
-    };
+    let ds = upload_arm_with(
+        &mut proto::dataset_service_client::DatasetServiceClient::new(channel_a.clone()),
+        30,
+        5,
+    )
+    .await;
     let info = ModelServiceClient::new(channel_a.clone())
         .train(train(&ds, proto::ModelKind::Sogp, "team-arm"))
         .await
@@ -813,22 +829,7 @@ async fn tenants_see_only_their_models_tokens_are_required_and_read_only_tokens_
 
     // No token: only the probes answer.
     let mut anonymous = GrpcInferenceServiceClient::new(as_caller(None).await);
-    assert!(
-        anonymous
-            .server_live(oip::ServerLiveRequest {})
-            .await
-            .unwrap()
-            .into_inner()
-            .live
-    );
-    assert!(
-        anonymous
-            .server_ready(oip::ServerReadyRequest {})
-            .await
-            .unwrap()
-            .into_inner()
-            .ready
-    );
+    assert_live_and_ready(&mut anonymous).await;
     let e = anonymous
         .model_infer(raw_request("team-arm", "q", 1, 3, &q))
         .await
@@ -865,16 +866,60 @@ async fn tenants_see_only_their_models_tokens_are_required_and_read_only_tokens_
         read_only.model_metadata(metadata_of(name)).await.unwrap();
     }
 
+    // An alignment of team A's.
+    let alignment = proto::alignment_service_client::AlignmentServiceClient::new(channel_a.clone())
+        .fit(proto::FitAlignmentRequest {
+            source_dataset_id: ds.clone(),
+            target_dataset_id: ds.clone(),
+            source_columns: Some(proto::ColumnSelection {
+                entries: INPUTS.map(String::from).to_vec(),
+                ..Default::default()
+            }),
+            target_columns: Some(proto::ColumnSelection {
+                entries: OUTPUTS.map(String::from).to_vec(),
+                ..Default::default()
+            }),
+            method: proto::AlignmentMethod::Direct as i32,
+            latent_dim: 2,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    read_only
+        .model_infer(raw_request(&alignment.id, "source", 1, 3, &q))
+        .await
+        .unwrap();
+
     // Another tenant sees nothing: not by name, not by id, not in its index.
     let mut b = GrpcInferenceServiceClient::new(as_caller(Some(&other)).await);
+    let e = b
+        .model_infer(raw_request(&alignment.id, "source", 1, 3, &q))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::NotFound, "{e:?}");
+    let e = b
+        .model_metadata(metadata_of(alignment.id.clone()))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::NotFound, "{e:?}");
+    assert!(
+        !b.model_ready(ready_of(alignment.id.clone(), ""))
+            .await
+            .unwrap()
+            .into_inner()
+            .ready
+    );
     for name in ["team-arm", info.id.as_str()] {
         let e = b
             .model_infer(raw_request(name, "q", 1, 3, &q))
             .await
             .unwrap_err();
         assert_eq!(e.code(), Code::NotFound, "{name}: {e:?}");
-        let e = b.model_ready(ready_of(name, "")).await.unwrap_err();
+        let e = b.model_metadata(metadata_of(name)).await.unwrap_err();
         assert_eq!(e.code(), Code::NotFound, "{name}: {e:?}");
+        let ready = b.model_ready(ready_of(name, "")).await.unwrap();
+        assert!(!ready.into_inner().ready, "{name}");
     }
     assert!(
         b.repository_index(oip::RepositoryIndexRequest::default())
@@ -892,10 +937,31 @@ async fn tenants_see_only_their_models_tokens_are_required_and_read_only_tokens_
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::NotFound);
+    // Names are per tenant: team B's own "team-arm" is its own, and A's stays A's.
+    let channel_b: ClientChannel = as_caller(Some(&other)).await;
+    let ds_b = upload_arm_with(
+        &mut proto::dataset_service_client::DatasetServiceClient::new(channel_b.clone()),
+        30,
+        6,
+    )
+    .await;
+    let info_b = ModelServiceClient::new(channel_b)
+        .train(train(&ds_b, proto::ModelKind::Sogp, "team-arm"))
+        .await
+        .unwrap()
+        .into_inner();
+    for (client, id) in [(&mut b, &info_b.id), (&mut read_only, &info.id)] {
+        let md = client
+            .model_metadata(metadata_of("team-arm"))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(&string_of(md.parameters.get("id")), id);
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn models_stored_before_names_were_indexed_are_callable_by_name_after_a_restart() {
+async fn models_stored_without_a_name_in_the_index_are_found_by_name_at_once_and_after_a_restart() {
     let app = spawn_app().await;
     let ds = upload_arm(&app, 30).await;
     let info = app
@@ -913,17 +979,34 @@ async fn models_stored_before_names_were_indexed_are_callable_by_name_after_a_re
         .await
         .unwrap();
     pool.close().await;
+    // A name that finds nothing fills in the tenant's missing names first (a replica on an
+    // older binary stores models so), so the call finds the model at once.
     let mut oip = oip_client(&app).await;
     let q = samples(1, 4);
-    let e = oip
+    let reply = oip
         .model_infer(raw_request("legacy", "q", 1, 3, &q))
         .await
-        .unwrap_err();
-    assert_eq!(e.code(), Code::NotFound);
+        .unwrap()
+        .into_inner();
+    assert_eq!(reply.model_name, "legacy");
     oip.model_infer(raw_request(&info.id, "q", 1, 3, &q))
         .await
         .unwrap();
+    // And a start fills in every tenant's.
+    let pool = sqlx::AnyPool::connect(&app.db_url).await.unwrap();
+    sqlx::query("UPDATE models SET name = NULL")
+        .execute(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
     let app = app.restart().await;
+    let pool = sqlx::AnyPool::connect(&app.db_url).await.unwrap();
+    let unnamed: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM models WHERE name IS NULL")
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    assert_eq!(unnamed, 0);
     let mut oip = oip_client(&app).await;
     let reply = oip
         .model_infer(raw_request("legacy", "q", 1, 3, &q))
@@ -1000,18 +1083,12 @@ async fn the_rest_binding_serves_the_same_models_behind_the_same_tokens() {
     .await;
     let rest = app.http_addr.expect("the REST binding is served");
     let channel = with_credentials(app.channel().await, Credentials::bearer(&writer).unwrap());
-    let mut datasets = proto::dataset_service_client::DatasetServiceClient::new(channel.clone());
-    let q = samples(40, 8);
-    let mut rows = Vec::new();
-    for row in q.chunks_exact(3) {
-        rows.extend_from_slice(row);
-        rows.extend(arm(row));
-    }
-    let names: Vec<&str> = INPUTS.iter().chain(&OUTPUTS).copied().collect();
-    let ds = upload(&mut datasets, "arm", &names, &rows, 64 << 10)
-        .await
-        .unwrap()
-        .id;
+    let ds = upload_arm_with(
+        &mut proto::dataset_service_client::DatasetServiceClient::new(channel.clone()),
+        40,
+        8,
+    )
+    .await;
     let mut models = ModelServiceClient::new(channel);
     let info = models
         .train(train(&ds, proto::ModelKind::Sogp, "rest-arm"))
@@ -1048,6 +1125,10 @@ async fn the_rest_binding_serves_the_same_models_behind_the_same_tokens() {
     assert_eq!(
         http(rest, "GET", &path, Some(&reader), None).await,
         (200, serde_json::json!({"name": info.id, "ready": true}))
+    );
+    assert_eq!(
+        http(rest, "GET", "/v2/models/nobody/ready", Some(&reader), None).await,
+        (503, serde_json::json!({"name": "nobody", "ready": false}))
     );
     let (status, index) = http(
         rest,
@@ -1150,6 +1231,24 @@ async fn the_rest_binding_serves_the_same_models_behind_the_same_tokens() {
         let message = reply["error"].as_str().unwrap_or_default();
         assert!(message.contains(says), "{path}: {reply}");
     }
+    // A caller without a token is refused on the headers alone, before any body is read.
+    {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let mut s = tokio::net::TcpStream::connect(rest).await.unwrap();
+        s.write_all(
+            b"POST /v2/models/rest-arm/infer HTTP/1.1\r\nHost: m\r\n\
+              Content-Type: application/json\r\nContent-Length: 50000000\r\n\r\n",
+        )
+        .await
+        .unwrap();
+        let mut head = vec![0; 4096];
+        let n = tokio::time::timeout(std::time::Duration::from_secs(30), s.read(&mut head))
+            .await
+            .expect("answered without waiting for the 50 MB body")
+            .unwrap();
+        let head = String::from_utf8_lossy(&head[..n]);
+        assert!(head.starts_with("HTTP/1.1 401"), "{head}");
+    }
     // REST calls count in the metrics under the gRPC method they mirror.
     let (_, text) = {
         use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -1170,4 +1269,59 @@ async fn the_rest_binding_serves_the_same_models_behind_the_same_tokens() {
         ),
         "{text}"
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn past_the_in_flight_limit_calls_are_refused_but_the_probes_answer_on_both_bindings() {
+    let app = spawn_app_with_config(|c| {
+        c.max_concurrent_requests = 1;
+        c.http_addr = Some("127.0.0.1:0".into());
+    })
+    .await;
+    let rest = app.http_addr.expect("the REST binding is served");
+    // An upload left open holds the one place.
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    tx.send(common::header("held", &["a"])).await.unwrap();
+    let mut datasets = app.datasets().await;
+    let held = tokio::spawn(async move {
+        datasets
+            .upload(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+    });
+    let mut oip = oip_client(&app).await;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    loop {
+        match oip.server_metadata(oip::ServerMetadataRequest {}).await {
+            Err(e) if e.code() == Code::ResourceExhausted => break,
+            _ => {
+                assert!(
+                    std::time::Instant::now() < deadline,
+                    "the upload never held the place"
+                );
+                tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+            }
+        }
+    }
+    assert_live_and_ready(&mut oip).await;
+    let e = oip
+        .model_infer(raw_request("any", "q", 1, 3, &[0.0; 3]))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted);
+    assert_eq!(
+        http(rest, "GET", "/v2/health/live", None, None).await.0,
+        200
+    );
+    assert_eq!(
+        http(rest, "GET", "/v2/health/ready", None, None).await.0,
+        200
+    );
+    let (status, body) = http(rest, "GET", "/v2", None, None).await;
+    assert_eq!(status, 429, "{body}");
+    assert!(body["error"].as_str().unwrap().contains("busy"), "{body}");
+    drop(tx);
+    let _ = held.await;
+    oip.server_metadata(oip::ServerMetadataRequest {})
+        .await
+        .unwrap();
 }

@@ -732,7 +732,7 @@ fn bad_input_is_rejected_with_a_distinct_error_and_no_panic() {
     }
     .fit(&data)
     .unwrap();
-    assert!(nearly.len() >= 1);
+    assert!(!nearly.is_empty());
     let bad_kernel = SeArdParams {
         length_scales: vec![1.0, -1.0],
         ..k.clone()

@@ -238,14 +238,31 @@ async fn models_are_found_by_name_within_their_tenant_and_unnamed_ones_are_backf
             .execute(&store.pool)
             .await
             .unwrap();
-        let unnamed = store.models_without_name(10).await.unwrap();
+        let unnamed = store.models_without_name(None, 10).await.unwrap();
         assert_eq!(unnamed, vec![(first.clone(), vec![1, 2])]);
+        assert_eq!(
+            store.models_without_name(Some(&a), 10).await.unwrap(),
+            unnamed
+        );
+        assert!(
+            store
+                .models_without_name(Some(&b), 10)
+                .await
+                .unwrap()
+                .is_empty()
+        );
         assert_eq!(
             store.models_named(&a, "arm", 5).await.unwrap(),
             vec![(second.clone(), 3)]
         );
         store.set_model_name(&first, "arm").await.unwrap();
-        assert!(store.models_without_name(10).await.unwrap().is_empty());
+        assert!(
+            store
+                .models_without_name(None, 10)
+                .await
+                .unwrap()
+                .is_empty()
+        );
         assert_eq!(store.models_named(&a, "arm", 5).await.unwrap().len(), 2);
     }
 }

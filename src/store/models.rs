@@ -146,14 +146,32 @@ impl Store {
             .collect()
     }
 
-    /// Up to `limit` models whose name column is not filled yet (stored before it existed),
-    /// with their encoded info.
-    pub async fn models_without_name(&self, limit: u32) -> Result<Vec<(ModelId, Vec<u8>)>> {
-        let rows = sqlx::query("SELECT id, info FROM models WHERE name IS NULL LIMIT $1")
-            .bind(i64::from(limit))
-            .fetch_all(&self.pool)
-            .await
-            .map_err(db_error("find unnamed models"))?;
+    /// Up to `limit` models (of `tenant`, or of every tenant) whose name column is not filled
+    /// yet (stored before it existed, or by a replica on an older binary), with their
+    /// encoded info.
+    pub async fn models_without_name(
+        &self,
+        tenant: Option<&Tenant>,
+        limit: u32,
+    ) -> Result<Vec<(ModelId, Vec<u8>)>> {
+        let rows = match tenant {
+            Some(t) => {
+                sqlx::query(
+                    "SELECT id, info FROM models WHERE tenant = $1 AND name IS NULL LIMIT $2",
+                )
+                .bind(t.as_str())
+                .bind(i64::from(limit))
+                .fetch_all(&self.pool)
+                .await
+            }
+            None => {
+                sqlx::query("SELECT id, info FROM models WHERE name IS NULL LIMIT $1")
+                    .bind(i64::from(limit))
+                    .fetch_all(&self.pool)
+                    .await
+            }
+        }
+        .map_err(db_error("find unnamed models"))?;
         rows.iter()
             .map(|row| {
                 let id: String = row.try_get("id").map_err(db_error("id"))?;

@@ -124,6 +124,7 @@ def main():
         f"repository index: {sorted(listed)}",
     )
     check(client.is_model_ready("oip-exact"), "is_model_ready by name")
+    check(not client.is_model_ready("nobody"), "is_model_ready of an unknown model is False")
     check(client.is_model_ready(trained["oip-sparse"].id, "0"), "is_model_ready by id and version")
     md = client.get_model_metadata("oip-exact")
     check(md.platform == "mantra_gp_exact" and list(md.versions) == ["0"], f"model metadata: {md.platform}")
@@ -241,6 +242,7 @@ def rest_checks(address, models, trained, query):
     index = {m["name"] for m in client.get_model_repository_index()}
     check({"oip-exact", "oip-sparse"} <= index, f"REST: repository index {sorted(index)}")
     check(client.is_model_ready("oip-exact"), "REST: is_model_ready")
+    check(not client.is_model_ready("nobody"), "REST: is_model_ready of an unknown model is False")
     md = client.get_model_metadata("oip-sparse")
     check(md["inputs"][0]["shape"] == [-1, 4] and md["platform"] == "mantra_gp_sogp", "REST: metadata")
     for name, info in trained.items():

@@ -4,7 +4,8 @@
 //!
 //! It is served on the same port, behind the same tokens, tenants, limits and metrics as the
 //! `mantra.v1` services: a tenant is the model repository, and every call sees only its own
-//! models. `ServerLive` and `ServerReady` are open, like gRPC health, so probes need no token.
+//! models. `ServerLive` and `ServerReady` are open, like gRPC health, so probes need no token,
+//! and never refused for load.
 //! GP inference is `ModelService.Predict` (the same decoded-model cache and blockwise
 //! prediction); alignment inference is `AlignmentService.Transform` on the given rows. What a
 //! model is here — names, versions and tensors — is in [`served`]; the tensor forms in
@@ -86,17 +87,25 @@ impl InferenceService {
         }
     }
 
-    /// Whether a model can be called now: it resolves at the requested version (NOT_FOUND
-    /// otherwise), and the server is not shutting down.
+    /// Whether a model can be called now: it resolves, at the requested version, and the
+    /// server is not shutting down. As Triton answers, a model that does not exist (or not at
+    /// that version, or not for this tenant) is not ready rather than an error, so a probe
+    /// can poll for a model to appear; a malformed or ambiguous name is still refused.
     async fn model_is_ready(
         &self,
         tenant: &Tenant,
         req: oip::ModelReadyRequest,
     ) -> Result<bool, Error> {
-        let served = resolve(&self.store, tenant, &req.name, "name").await?;
-        self.version_of(tenant, &served, &req.name, &req.version, "version")
-            .await?;
-        Ok(self.is_ready())
+        let found = async {
+            let served = resolve(&self.store, tenant, &req.name, "name").await?;
+            self.version_of(tenant, &served, &req.name, &req.version, "version")
+                .await
+        };
+        match found.await {
+            Ok(_) => Ok(self.is_ready()),
+            Err(Error::NotFound { .. }) => Ok(false),
+            Err(e) => Err(e),
+        }
     }
 
     async fn gp_info(

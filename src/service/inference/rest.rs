@@ -24,6 +24,8 @@ use crate::error::Error;
 use crate::limits::InFlightLayer;
 use crate::observe::metrics::Metrics;
 use crate::proto::inference::{self as oip, InferParameter, InferTensorContents};
+use crate::tenant::Caller;
+use axum::Extension;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -45,7 +47,9 @@ pub struct Rest {
 
 const GRPC: &str = "/inference.GRPCInferenceService/";
 
-/// The router of every `/v2` route; bodies up to `max_body_bytes`.
+/// The router of every `/v2` route; bodies up to `max_body_bytes`. [`guard`] runs first, on
+/// the headers alone, so a caller without a valid token (or past the in-flight limit) is
+/// refused before any body is read.
 pub fn router(rest: Rest, max_body_bytes: usize) -> axum::Router {
     use axum::routing::{get, post};
     axum::Router::new()
@@ -71,6 +75,7 @@ pub fn router(rest: Rest, max_body_bytes: usize) -> axum::Router {
                 "no such route; the Open Inference Protocol's routes start with /v2",
             )
         })
+        .layer(axum::middleware::from_fn_with_state(rest.clone(), guard))
         .layer(axum::extract::DefaultBodyLimit::max(max_body_bytes))
         .with_state(rest)
 }
@@ -80,13 +85,30 @@ fn failure(status: StatusCode, message: impl Into<String>) -> Response {
     (status, [(header::CONTENT_TYPE, "application/json")], body).into_response()
 }
 
-fn ok(value: Value) -> Response {
+fn json_response(status: StatusCode, value: &Value) -> Response {
     (
-        StatusCode::OK,
+        status,
         [(header::CONTENT_TYPE, "application/json")],
         value.to_string(),
     )
         .into_response()
+}
+
+/// A handler's answer: the JSON, or the error with its status; the gRPC code rides along in
+/// the response's extensions for [`guard`] to count.
+fn respond(result: Result<Value, Error>) -> Response {
+    let (code, mut response) = match result {
+        Ok(value) => (Code::Ok, json_response(StatusCode::OK, &value)),
+        Err(e) => {
+            let status = tonic::Status::from(e);
+            (
+                status.code(),
+                failure(http_status(status.code()), status.message()),
+            )
+        }
+    };
+    response.extensions_mut().insert(code);
+    response
 }
 
 /// The HTTP status of a gRPC code (the protocol's REST binding uses 400 for bad requests).
@@ -104,96 +126,120 @@ fn http_status(code: Code) -> StatusCode {
     }
 }
 
-/// Runs one call as the gRPC method `method` would run: authorized by the token file, within
-/// the in-flight limit, timed and counted under that method, and logged.
-async fn call<F, Fut>(rest: &Rest, method: &str, headers: &HeaderMap, handler: F) -> Response
-where
-    F: FnOnce(Option<crate::tenant::Caller>) -> Fut,
-    Fut: std::future::Future<Output = Result<Value, Error>>,
-{
+/// The gRPC method a REST route mirrors (what it is authorized, limited and counted as).
+fn grpc_method_of(path: &str) -> Option<&'static str> {
+    let rest = path.strip_prefix("/v2")?;
+    Some(match rest {
+        "" | "/" => "ServerMetadata",
+        "/health/live" => "ServerLive",
+        "/health/ready" => "ServerReady",
+        "/repository/index" => "RepositoryIndex",
+        r if r.starts_with("/models/") && r.ends_with("/infer") => "ModelInfer",
+        r if r.starts_with("/models/") && r.ends_with("/ready") => "ModelReady",
+        r if r.starts_with("/models/") => "ModelMetadata",
+        _ => return None,
+    })
+}
+
+/// Runs before every route, on the headers: authorizes the call as the gRPC method it
+/// mirrors (the caller goes into the request's extensions), holds a place among the calls in
+/// flight (the probes excepted, as over gRPC), and counts and logs it under that method.
+async fn guard(
+    State(rest): State<Rest>,
+    mut request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let Some(method) = grpc_method_of(request.uri().path()) else {
+        return next.run(request).await;
+    };
     let path = format!("{GRPC}{method}");
     let started = Instant::now();
-    let (code, response) = match rest.auth.authorize(&path, headers) {
-        Err(Refusal::Unauthenticated(m)) => (Code::Unauthenticated, Err(m)),
-        Err(Refusal::PermissionDenied(m)) => (Code::PermissionDenied, Err(m)),
-        // The probes are never refused for load, like gRPC health checks.
-        Ok(caller) if matches!(method, "ServerLive" | "ServerReady") => {
-            match handler(caller).await {
-                Ok(value) => (Code::Ok, Ok(value)),
-                Err(e) => (Code::Internal, Err(e.to_string())),
+    let (code, response) = match rest.auth.authorize(&path, request.headers()) {
+        Err(Refusal::Unauthenticated(m)) => {
+            (Code::Unauthenticated, failure(StatusCode::UNAUTHORIZED, m))
+        }
+        Err(Refusal::PermissionDenied(m)) => {
+            (Code::PermissionDenied, failure(StatusCode::FORBIDDEN, m))
+        }
+        Ok(caller) => {
+            let probe = matches!(method, "ServerLive" | "ServerReady");
+            let permit = if probe {
+                None
+            } else {
+                rest.limit.try_acquire()
+            };
+            if !probe && permit.is_none() {
+                (
+                    Code::ResourceExhausted,
+                    failure(StatusCode::TOO_MANY_REQUESTS, rest.limit.busy_message()),
+                )
+            } else {
+                if let Some(caller) = caller {
+                    request.extensions_mut().insert(caller);
+                }
+                let response = next.run(request).await;
+                drop(permit);
+                let code = response.extensions().get::<Code>().copied().unwrap_or(
+                    if response.status().is_success() {
+                        Code::Ok
+                    } else {
+                        Code::InvalidArgument
+                    },
+                );
+                (code, response)
             }
         }
-        Ok(caller) => match rest.limit.try_acquire() {
-            None => (Code::ResourceExhausted, Err(rest.limit.busy_message())),
-            Some(_permit) => match handler(caller).await {
-                Ok(value) => (Code::Ok, Ok(value)),
-                Err(e) => {
-                    let status = tonic::Status::from(e);
-                    (status.code(), Err(status.message().to_owned()))
-                }
-            },
-        },
     };
     let elapsed = started.elapsed();
     rest.metrics.record_rpc(&path, code, elapsed);
     let latency_ms = (elapsed.as_secs_f64() * 1e6).round() / 1e3;
-    tracing::info!(method = %path, binding = "rest", code = %crate::service::status::code_name(code), latency_ms, "rpc");
-    match response {
-        Ok(value) => ok(value),
-        Err(message) => failure(http_status(code), message),
+    tracing::info!(
+        method = %path,
+        binding = "rest",
+        code = %crate::service::status::code_name(code),
+        latency_ms,
+        "rpc"
+    );
+    response
+}
+
+/// The caller [`guard`] found (every route but the open probes has one).
+type CallerOf = Extension<Caller>;
+
+async fn live() -> Response {
+    respond(Ok(json!({ "live": true })))
+}
+
+async fn ready(State(rest): State<Rest>) -> Response {
+    let ready = rest.service.is_ready();
+    let mut response = respond(Ok(json!({ "ready": ready })));
+    if !ready {
+        *response.status_mut() = StatusCode::SERVICE_UNAVAILABLE;
     }
+    response
 }
 
-fn tenant_of(caller: Option<crate::tenant::Caller>) -> Result<crate::tenant::Tenant, Error> {
-    caller
-        .map(|c| c.tenant)
-        .ok_or_else(|| Error::Internal("no caller for a tenant's route".into()))
-}
-
-async fn live(State(rest): State<Rest>, headers: HeaderMap) -> Response {
-    call(&rest, "ServerLive", &headers, |_| async {
-        Ok(json!({ "live": true }))
-    })
-    .await
-}
-
-async fn ready(State(rest): State<Rest>, headers: HeaderMap) -> Response {
-    let is_ready = rest.service.is_ready();
-    let response = call(&rest, "ServerReady", &headers, |_| async move {
-        Ok(json!({ "ready": is_ready }))
-    })
-    .await;
-    if is_ready {
-        response
-    } else {
-        let mut r = response;
-        *r.status_mut() = StatusCode::SERVICE_UNAVAILABLE;
-        r
-    }
-}
-
-async fn server_metadata(State(rest): State<Rest>, headers: HeaderMap) -> Response {
-    call(&rest, "ServerMetadata", &headers, |_| async {
-        let m = InferenceService::server_metadata_response();
-        Ok(json!({ "name": m.name, "version": m.version, "extensions": m.extensions }))
-    })
-    .await
+async fn server_metadata(_caller: CallerOf) -> Response {
+    let m = InferenceService::server_metadata_response();
+    respond(Ok(
+        json!({ "name": m.name, "version": m.version, "extensions": m.extensions }),
+    ))
 }
 
 async fn model_metadata(
     State(rest): State<Rest>,
+    Extension(caller): CallerOf,
     Path(name): Path<String>,
-    headers: HeaderMap,
 ) -> Response {
-    metadata(rest, name, String::new(), headers).await
+    respond(metadata(&rest, &caller, name, String::new()).await)
 }
 
 async fn model_metadata_at(
     State(rest): State<Rest>,
+    Extension(caller): CallerOf,
     Path((name, version)): Path<(String, String)>,
-    headers: HeaderMap,
 ) -> Response {
-    metadata(rest, name, version, headers).await
+    respond(metadata(&rest, &caller, name, version).await)
 }
 
 fn tensor_json(t: &oip::model_metadata_response::TensorMetadata) -> Value {
@@ -205,143 +251,151 @@ fn tensor_json(t: &oip::model_metadata_response::TensorMetadata) -> Value {
     })
 }
 
-async fn metadata(rest: Rest, name: String, version: String, headers: HeaderMap) -> Response {
-    let service = rest.service.clone();
-    call(&rest, "ModelMetadata", &headers, |caller| async move {
-        let tenant = tenant_of(caller)?;
-        let m = service
-            .metadata(&tenant, oip::ModelMetadataRequest { name, version })
-            .await?;
-        Ok(json!({
-            "name": m.name,
-            "versions": m.versions,
-            "platform": m.platform,
-            "inputs": m.inputs.iter().map(tensor_json).collect::<Vec<_>>(),
-            "outputs": m.outputs.iter().map(tensor_json).collect::<Vec<_>>(),
-            "parameters": parameters_json(&m.parameters),
-        }))
-    })
-    .await
+async fn metadata(
+    rest: &Rest,
+    caller: &Caller,
+    name: String,
+    version: String,
+) -> Result<Value, Error> {
+    let m = rest
+        .service
+        .metadata(&caller.tenant, oip::ModelMetadataRequest { name, version })
+        .await?;
+    Ok(json!({
+        "name": m.name,
+        "versions": m.versions,
+        "platform": m.platform,
+        "inputs": m.inputs.iter().map(tensor_json).collect::<Vec<_>>(),
+        "outputs": m.outputs.iter().map(tensor_json).collect::<Vec<_>>(),
+        "parameters": parameters_json(&m.parameters),
+    }))
 }
 
 async fn model_ready(
     State(rest): State<Rest>,
+    Extension(caller): CallerOf,
     Path(name): Path<String>,
-    headers: HeaderMap,
 ) -> Response {
-    readiness(rest, name, String::new(), headers).await
+    readiness(&rest, &caller, name, String::new()).await
 }
 
 async fn model_ready_at(
     State(rest): State<Rest>,
+    Extension(caller): CallerOf,
     Path((name, version)): Path<(String, String)>,
-    headers: HeaderMap,
 ) -> Response {
-    readiness(rest, name, version, headers).await
+    readiness(&rest, &caller, name, version).await
 }
 
-async fn readiness(rest: Rest, name: String, version: String, headers: HeaderMap) -> Response {
-    let service = rest.service.clone();
-    call(&rest, "ModelReady", &headers, |caller| async move {
-        let tenant = tenant_of(caller)?;
-        let ready = service
-            .model_is_ready(
-                &tenant,
-                oip::ModelReadyRequest {
-                    name: name.clone(),
-                    version,
-                },
-            )
-            .await?;
-        Ok(json!({ "name": name, "ready": ready }))
-    })
-    .await
+/// 200 when the model is ready, 503 (with `"ready": false`) when it is not: unknown, not at
+/// that version, or the server shutting down (tritonclient reads any status but 200 as not
+/// ready).
+async fn readiness(rest: &Rest, caller: &Caller, name: String, version: String) -> Response {
+    let request = oip::ModelReadyRequest {
+        name: name.clone(),
+        version,
+    };
+    match rest.service.model_is_ready(&caller.tenant, request).await {
+        Ok(ready) => {
+            let mut response = respond(Ok(json!({ "name": name, "ready": ready })));
+            if !ready {
+                *response.status_mut() = StatusCode::SERVICE_UNAVAILABLE;
+            }
+            response
+        }
+        Err(e) => respond(Err(e)),
+    }
 }
 
 async fn infer(
     State(rest): State<Rest>,
+    Extension(caller): CallerOf,
     Path(name): Path<String>,
     headers: HeaderMap,
     body: axum::body::Bytes,
 ) -> Response {
-    inference(rest, name, String::new(), headers, body).await
+    respond(inference(&rest, &caller, name, String::new(), &headers, body).await)
 }
 
 async fn infer_at(
     State(rest): State<Rest>,
+    Extension(caller): CallerOf,
     Path((name, version)): Path<(String, String)>,
     headers: HeaderMap,
     body: axum::body::Bytes,
 ) -> Response {
-    inference(rest, name, version, headers, body).await
+    respond(inference(&rest, &caller, name, version, &headers, body).await)
 }
 
+/// Parses off the async workers (a body may be 64 MiB of JSON), infers, and renders the
+/// reply there too.
 async fn inference(
-    rest: Rest,
+    rest: &Rest,
+    caller: &Caller,
     name: String,
     version: String,
-    headers: HeaderMap,
+    headers: &HeaderMap,
     body: axum::body::Bytes,
-) -> Response {
-    let service = rest.service.clone();
-    let binary = headers.contains_key("inference-header-content-length");
-    call(&rest, "ModelInfer", &headers, |caller| async move {
-        let tenant = tenant_of(caller)?;
-        if binary {
-            return Err(Error::invalid(
-                "Inference-Header-Content-Length",
-                "binary tensor data (Triton's binary extension) is not served; send the tensors \
-                 as JSON (tritonclient: binary_data=False)",
-            ));
-        }
-        let request = infer_request_from_json(&body, name, version)?;
-        let reply = service.infer(&tenant, request).await?;
-        Ok(infer_response_json(&reply))
-    })
-    .await
+) -> Result<Value, Error> {
+    if headers.contains_key("inference-header-content-length") {
+        return Err(Error::invalid(
+            "Inference-Header-Content-Length",
+            "binary tensor data (Triton's binary extension) is not served; send the tensors as \
+             JSON (tritonclient: binary_data=False)",
+        ));
+    }
+    let request =
+        tokio::task::spawn_blocking(move || infer_request_from_json(&body, name, version))
+            .await
+            .map_err(|e| Error::Internal(format!("the JSON parse task failed: {e}")))??;
+    let reply = rest.service.infer(&caller.tenant, request).await?;
+    tokio::task::spawn_blocking(move || infer_response_json(&reply))
+        .await
+        .map_err(|e| Error::Internal(format!("the JSON render task failed: {e}")))
 }
 
 async fn repository_index(
     State(rest): State<Rest>,
-    headers: HeaderMap,
+    Extension(caller): CallerOf,
     body: axum::body::Bytes,
 ) -> Response {
-    let service = rest.service.clone();
-    call(&rest, "RepositoryIndex", &headers, |caller| async move {
-        let tenant = tenant_of(caller)?;
-        let ready = if body.iter().all(u8::is_ascii_whitespace) {
-            false
-        } else {
-            let v: Value = serde_json::from_slice(&body)
-                .map_err(|e| Error::invalid("body", format!("not JSON: {e}")))?;
-            match v.get("ready") {
-                None => false,
-                Some(Value::Bool(b)) => *b,
-                Some(other) => {
-                    return Err(Error::invalid("ready", format!("must be a bool, got {other}")));
-                }
+    respond(index(&rest, &caller, &body).await)
+}
+
+async fn index(rest: &Rest, caller: &Caller, body: &[u8]) -> Result<Value, Error> {
+    let ready = if body.iter().all(u8::is_ascii_whitespace) {
+        false
+    } else {
+        let v: Value = serde_json::from_slice(body)
+            .map_err(|e| Error::invalid("body", format!("not JSON: {e}")))?;
+        match v.get("ready") {
+            None => false,
+            Some(Value::Bool(b)) => *b,
+            Some(other) => {
+                return Err(Error::invalid(
+                    "ready",
+                    format!("must be a bool, got {other}"),
+                ));
             }
-        };
-        let index = service
-            .repository_index(
-                &tenant,
-                oip::RepositoryIndexRequest {
-                    repository_name: String::new(),
-                    ready,
-                },
-            )
-            .await?;
-        Ok(Value::Array(
-            index
-                .models
-                .iter()
-                .map(|m| {
-                    json!({ "name": m.name, "version": m.version, "state": m.state, "reason": m.reason })
-                })
-                .collect(),
-        ))
-    })
-    .await
+        }
+    };
+    let index = rest
+        .service
+        .repository_index(
+            &caller.tenant,
+            oip::RepositoryIndexRequest {
+                repository_name: String::new(),
+                ready,
+            },
+        )
+        .await?;
+    Ok(Value::Array(
+        index
+            .models
+            .iter()
+            .map(|m| json!({ "name": m.name, "version": m.version, "state": m.state, "reason": m.reason }))
+            .collect(),
+    ))
 }
 
 fn parameters_json(p: &HashMap<String, InferParameter>) -> Value {
@@ -645,6 +699,26 @@ mod tests {
                 }
                 other => panic!("{}: {other:?}", String::from_utf8_lossy(body)),
             }
+        }
+    }
+
+    #[test]
+    fn every_route_is_authorized_and_counted_as_the_grpc_method_it_mirrors() {
+        for (path, method) in [
+            ("/v2", Some("ServerMetadata")),
+            ("/v2/health/live", Some("ServerLive")),
+            ("/v2/health/ready", Some("ServerReady")),
+            ("/v2/repository/index", Some("RepositoryIndex")),
+            ("/v2/models/arm", Some("ModelMetadata")),
+            ("/v2/models/arm/versions/3", Some("ModelMetadata")),
+            ("/v2/models/arm/ready", Some("ModelReady")),
+            ("/v2/models/arm/versions/3/ready", Some("ModelReady")),
+            ("/v2/models/arm/infer", Some("ModelInfer")),
+            ("/v2/models/arm/versions/3/infer", Some("ModelInfer")),
+            ("/v2/other", None),
+            ("/metrics", None),
+        ] {
+            assert_eq!(grpc_method_of(path), method, "{path}");
         }
     }
 

@@ -15,6 +15,7 @@ use crate::error::Error;
 use crate::ids::{AlignmentId, ModelId};
 use crate::proto::inference::InferParameter;
 use crate::proto::inference::model_metadata_response::TensorMetadata;
+use crate::service::model::{MAX_NAME_BYTES, backfill_model_names_of};
 use crate::store::Store;
 use crate::tenant::Tenant;
 use std::collections::HashMap;
@@ -55,13 +56,27 @@ pub async fn resolve(
             "missing model name (a model's id or unique name, or an alignment's id)",
         ));
     }
+    if name.len() > MAX_NAME_BYTES {
+        return Err(Error::invalid(
+            field,
+            format!(
+                "{} bytes is longer than any model name or id (at most {MAX_NAME_BYTES})",
+                name.len()
+            ),
+        ));
+    }
     if let Ok(id) = ModelId::parse(name, field) {
         return Ok(Served::Gp(id, None));
     }
     if let Ok(id) = AlignmentId::parse(name, field) {
         return Ok(Served::Alignment(id));
     }
-    let found = store.models_named(tenant, name, 5).await?;
+    let mut found = store.models_named(tenant, name, 5).await?;
+    // A replica still on a binary from before the name column stores models without a name
+    // there; fill in this tenant's before saying the name is unknown.
+    if found.is_empty() && backfill_model_names_of(store, tenant).await? > 0 {
+        found = store.models_named(tenant, name, 5).await?;
+    }
     match found.as_slice() {
         [] => Err(Error::not_found("model", name)),
         [(id, version)] => Ok(Served::Gp(id.clone(), Some(*version))),

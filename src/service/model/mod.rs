@@ -60,7 +60,7 @@ pub const MAX_RESTARTS: u32 = 50;
 pub const DEFAULT_PERSIST_EVERY: u32 = 1000;
 /// `train_nmse` is measured on at most this many training rows, evenly spaced.
 pub const TRAIN_NMSE_ROWS: usize = 10_000;
-const MAX_NAME_BYTES: usize = 256;
+pub(crate) const MAX_NAME_BYTES: usize = 256;
 /// The largest sparse GP budget. A stored sparse model is one `FittedModel` message, which
 /// `Export` returns whole under the gRPC limit ([`crate::transport::MAX_MESSAGE_BYTES`], 64 MiB),
 /// and it holds four B × B matrices (C, Q, the Cholesky factor and Σ̃): 32·B² bytes, 44 MiB at
@@ -307,9 +307,19 @@ impl ModelService {
 /// together may both run it. A model whose info does not decode gets an empty name (it can
 /// still be called by its id) and a warning.
 pub(crate) async fn backfill_model_names(store: &Store) -> Result<u64, Error> {
+    backfill_names(store, None).await
+}
+
+/// [`backfill_model_names`] for one tenant's models only (a name that found nothing may be
+/// the name of a model another replica, still on an older binary, stored without it).
+pub(crate) async fn backfill_model_names_of(store: &Store, tenant: &Tenant) -> Result<u64, Error> {
+    backfill_names(store, Some(tenant)).await
+}
+
+async fn backfill_names(store: &Store, tenant: Option<&Tenant>) -> Result<u64, Error> {
     let mut filled = 0;
     loop {
-        let batch = store.models_without_name(500).await?;
+        let batch = store.models_without_name(tenant, 500).await?;
         if batch.is_empty() {
             return Ok(filled);
         }
