@@ -384,6 +384,20 @@ async fn a_latent_dimension_above_the_rank_is_invalid_argument_stating_the_rank(
         let result = client.fit(fit_request(&p, method, 5)).await;
         assert_status(result, Code::InvalidArgument, "rank of the source data (3)");
     }
+    // Too many row pairs are refused before anything is read (64 MiB of them once needed
+    // gigabytes, and a stored rough fit holding them could not be read back).
+    let mut req = fit_request(&p, proto::AlignmentMethod::Rough, 3);
+    req.pairs = (0..100_001)
+        .map(|i| proto::RowPair {
+            source_row: i % 500,
+            target_row: i % 500,
+        })
+        .collect();
+    assert_status(
+        client.fit(req).await,
+        Code::InvalidArgument,
+        "pairs: 100001 row pairs, above the limit of 100000",
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -250,7 +250,24 @@ async fn bad_bounds_are_invalid_arguments_naming_the_field_and_infeasible_ones_n
         (
             "negative margin",
             Box::new(|r| r.bounds_from_target_margin = Some(-0.1)),
-            "bounds_from_target_margin: must be finite and >= 0",
+            "bounds_from_target_margin: must be in [0, 1e6]",
+        ),
+        // Extreme but finite: once the range hi − lo overflowed to ∞ and the fit answered
+        // "no linear map can meet the bounds" for bounds that exclude nothing.
+        (
+            "a range wider than a float",
+            Box::new(|r| r.bounds = vec![bound("q2", -1e308, 1e308)]),
+            "bounds: 'q2': the range -1e308:1e308 is wider than a float holds",
+        ),
+        (
+            "a huge margin",
+            Box::new(|r| r.bounds_from_target_margin = Some(1e307)),
+            "bounds_from_target_margin: must be in [0, 1e6]",
+        ),
+        (
+            "a huge ridge",
+            Box::new(|r| r.ridge = 1e300),
+            "ridge: must be in [0, 1e100]",
         ),
         (
             "negative l1",

@@ -99,6 +99,25 @@ async fn lpa_fits_transfers_sweeps_and_refuses_bad_options() {
     assert_eq!(columns.len(), 4);
     assert_eq!(back, model.transformer().inverse_chunk(&t).unwrap());
 
+    // A J above the data's ranks is refused, naming latent_dim (it once answered OK with
+    // every K skipped).
+    let e = alignments
+        .sweep(proto::SweepRequest {
+            source_dataset_id: si.id.clone(),
+            target_dataset_id: ti.id.clone(),
+            method: proto::AlignmentMethod::Lpa as i32,
+            latent_dim: 1000,
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    assert!(
+        e.message()
+            .starts_with("latent_dim: 1000 is above the ranks"),
+        "{e:?}"
+    );
+
     // Sweep over K at J = 4, and over J at K = 3.
     let over_k = alignments
         .sweep(proto::SweepRequest {

@@ -156,6 +156,10 @@ pub fn column_names(n: usize) -> Vec<String> {
     c
 }
 
+/// The most rows one recording holds: 11 hours at 500 Hz, about 6 GB at the WAM's 32
+/// columns. A longer duration would once overflow the size of its buffer.
+pub const MAX_RECORD_ROWS: usize = 20_000_000;
+
 /// Record `chain` doing `task` under the analytic task-space controller (the chain is its own
 /// [`ForwardModel`]). `progress` receives the completed fraction in [0, 1].
 pub fn record(
@@ -222,7 +226,20 @@ pub fn record_with_model(
     };
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
 
-    let rows = ((cfg.duration * cfg.control_hz) - 1e-9).ceil().max(0.0) as usize;
+    let steps = ((cfg.duration * cfg.control_hz) - 1e-9).ceil().max(0.0);
+    if steps.is_nan() || steps > MAX_RECORD_ROWS as f64 {
+        return Err(RobotError::InvalidParameter {
+            what: "duration",
+            reason: format!(
+                "{:?} s at {} Hz is {steps:e} rows, above the limit of {MAX_RECORD_ROWS} \
+                 (about {} GB in memory); record less, or in pieces",
+                cfg.duration,
+                cfg.control_hz,
+                MAX_RECORD_ROWS * 8 * 40 / 1_000_000_000
+            ),
+        });
+    }
+    let rows = steps as usize;
     let columns = column_names(n);
     let cols = columns.len();
     let mut data = Vec::with_capacity(rows * cols);
@@ -351,6 +368,23 @@ mod tests {
         WAM_CONTROL_HZ, master, master_start_posture, master_trefoil, wam, wam_start_posture,
         wam_trefoil,
     };
+
+    #[test]
+    fn a_duration_past_the_row_limit_is_refused_instead_of_overflowing_the_buffer() {
+        let chain = wam();
+        let q0 = wam_start_posture();
+        let tr = wam_trefoil(&chain, &q0).unwrap();
+        for duration in [1e308, 1e7] {
+            let cfg = RecordConfig::new(duration, WAM_CONTROL_HZ, q0.clone()).without_noise();
+            match record(&chain, &Task::Trefoil(tr.clone()), &cfg, |_| {}) {
+                Err(RobotError::InvalidParameter { what, reason }) => {
+                    assert_eq!(what, "duration");
+                    assert!(reason.contains("above the limit"), "{reason}");
+                }
+                other => panic!("{duration}: {:?}", other.map(|r| r.rows)),
+            }
+        }
+    }
 
     /// Trefoil tracking bound (m): the target of the issue is 2 mm; measured ≈ 0.01 mm.
     const TRACKING_BOUND: f64 = 2e-3;

@@ -181,6 +181,17 @@ impl AlignmentService {
             let Some((options, latent_dim)) = lpa else {
                 return Ok::<_, Error>((r, None));
             };
+            let rank = r.source_rank.min(r.target_rank);
+            if latent_dim as usize > rank {
+                return Err(Error::invalid(
+                    "latent_dim",
+                    format!(
+                        "{latent_dim} is above the ranks of the data (source {}, target {}); \
+                         every local fit would fail",
+                        r.source_rank, r.target_rank
+                    ),
+                ));
+            }
             let (over, j) = match options.clusters {
                 align::Clusters::Auto { max } => (
                     align::lpa::SweepOver::Clusters { max },
@@ -536,6 +547,7 @@ impl AlignmentService {
             ));
         };
         check_ridge(req.ridge)?;
+        check_pairs(&req.pairs)?;
         check_constraint_fields(&req, method)?;
         let lpa = check_lpa_fields(req.lpa.as_ref(), method)?;
         let named_policy = sign_policy_from_proto(req.sign_policy)
@@ -849,15 +861,39 @@ async fn open_sides(store: &Store, s: &SideMeta, t: &SideMeta) -> Result<StoredP
     })
 }
 
+/// The largest ridge λ accepted. λ acts on standardized latents (variances about 1): far
+/// below this every row already maps to the mean, and near f64's range the solvers' matrices
+/// (2λ on a diagonal) overflow to infinity.
+const MAX_RIDGE: f64 = 1e100;
+
+/// The most row pairs a Fit takes (`pairs`): they choose a rough alignment's signs and score
+/// it, which a few thousand do well; each costs memory in the fit, the stored model and the
+/// reply, and 64 MiB of pairs would have needed gigabytes.
+const MAX_PAIRS: usize = 100_000;
+
 fn check_ridge(ridge: f64) -> Result<(), Error> {
-    if ridge.is_finite() && ridge >= 0.0 {
+    if ridge.is_finite() && (0.0..=MAX_RIDGE).contains(&ridge) {
         Ok(())
     } else {
         Err(Error::invalid(
             "ridge",
-            format!("must be finite and >= 0, got {ridge}"),
+            format!("must be in [0, {MAX_RIDGE:e}], got {ridge}"),
         ))
     }
+}
+
+fn check_pairs(pairs: &[proto::RowPair]) -> Result<(), Error> {
+    if pairs.len() > MAX_PAIRS {
+        return Err(Error::invalid(
+            "pairs",
+            format!(
+                "{} row pairs, above the limit of {MAX_PAIRS}; a sample of them chooses the \
+                 signs as well",
+                pairs.len()
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// Bounds and L1 only where the method uses them; L1 finite and non-negative.

@@ -139,6 +139,16 @@ pub fn plan(req: &proto::FitAlignmentRequest, target: &[ColumnSpec]) -> Result<B
                 ),
             ));
         }
+        if !(b.hi - b.lo).is_finite() {
+            return Err(Error::invalid(
+                "bounds",
+                format!(
+                    "'{}': the range {:?}:{:?} is wider than a float holds; give bounds that \
+                     constrain something",
+                    b.column, b.lo, b.hi
+                ),
+            ));
+        }
         if b.lo >= b.hi {
             return Err(Error::invalid(
                 "bounds",
@@ -159,12 +169,14 @@ pub fn plan(req: &proto::FitAlignmentRequest, target: &[ColumnSpec]) -> Result<B
             Origin("user".into()),
         );
     }
+    // The margin widens each target column's range by that many ranges on each side; past a
+    // million it constrains nothing, and near f64's range the bounds overflow.
     if let Some(m) = req.bounds_from_target_margin
-        && !(m.is_finite() && m >= 0.0)
+        && !(m.is_finite() && (0.0..=1e6).contains(&m))
     {
         return Err(Error::invalid(
             "bounds_from_target_margin",
-            format!("must be finite and >= 0, got {m}"),
+            format!("must be in [0, 1e6], got {m}"),
         ));
     }
     Ok(BoundPlan {
