@@ -111,13 +111,11 @@ pub fn resample_limited(
             if !(rows.is_finite() && rows * cols as f64 <= max_values as f64) {
                 return Err(too_large("rate_hz", rows));
             }
+            check_step_resolution(t0, t1, *r)?;
             let kmax = kmax as usize;
-            (
-                (0..=kmax)
-                    .map(|k| (t0 + k as f64 / r).min(t1))
-                    .collect::<Vec<_>>(),
-                0,
-            )
+            let times: Vec<f64> = (0..=kmax).map(|k| (t0 + k as f64 / r).min(t1)).collect();
+            check_increasing_grid(&times, *r)?;
+            (times, 0)
         }
         Grid::Times(g) => {
             if g.iter().any(|x| !x.is_finite()) || g.windows(2).any(|w| w[1] < w[0]) {
@@ -268,9 +266,49 @@ pub fn rate_grid(
             max_values,
         });
     }
-    Ok((0..rows as usize)
+    check_step_resolution(start, end, rate)?;
+    let times: Vec<f64> = (0..rows as usize)
         .map(|k| (start + k as f64 / rate).min(end))
-        .collect())
+        .collect();
+    check_increasing_grid(&times, rate)?;
+    Ok(times)
+}
+
+/// Refuses a rate whose step `1/rate` is below twice the spacing of floats at the grid's
+/// times: `t0 + k/rate` would then round to repeated times (at t = 1e9 s the spacing is
+/// about 1.2e-7 s), and a stored time column must increase strictly. Checked after the size
+/// limit (a grid too large to hold says so first) and before the grid is allocated.
+fn check_step_resolution(start: f64, end: f64, rate: f64) -> Result<()> {
+    let resolution = start.abs().max(end.abs()) * f64::EPSILON;
+    if 1.0 / rate < 2.0 * resolution {
+        return Err(AlignError::InvalidParameter {
+            name: "rate_hz",
+            reason: format!(
+                "{rate} Hz steps by {:e} s, below the resolution of the times (about {:e} s at \
+                 t = {:e}); lower the rate, or shift the times to start near 0",
+                1.0 / rate,
+                resolution,
+                start.abs().max(end.abs())
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// The grid increases strictly (what [`check_step_resolution`] promises; kept as a check, as
+/// rounding near the limit is subtle).
+fn check_increasing_grid(times: &[f64], rate: f64) -> Result<()> {
+    match times.windows(2).position(|w| w[1] <= w[0]) {
+        None => Ok(()),
+        Some(i) => Err(AlignError::InvalidParameter {
+            name: "rate_hz",
+            reason: format!(
+                "at {rate} Hz the grid repeats the time {} (rows {i} and {}); lower the rate",
+                times[i],
+                i + 1
+            ),
+        }),
+    }
 }
 
 /// Smallest and largest time step (`t` strictly increasing, at least 2 entries).

@@ -653,6 +653,32 @@ fn resampling_rejects_bad_time_columns_non_increasing_time_and_too_few_points() 
     ));
 }
 
+/// Found by an audit: at t = 1e9 s floats are about 1.2e-7 s apart, so a 1e8 Hz grid
+/// (steps of 1e-8 s) rounded to repeated times and stored a time column that did not increase.
+#[test]
+fn a_rate_finer_than_the_times_resolution_is_refused_naming_rate_hz() {
+    let late: Vec<f64> = (0..30)
+        .flat_map(|i| [1e9 + i as f64 * 0.01, (i as f64).sin()])
+        .collect();
+    for r in [1e8, 1e7] {
+        match resample(&late, 2, 0, &Grid::Rate(r)).unwrap_err() {
+            AlignError::InvalidParameter { name, reason } => {
+                assert_eq!(name, "rate_hz");
+                assert!(reason.contains("below the resolution"), "{reason}");
+            }
+            other => panic!("{r}: {other:?}"),
+        }
+        match rate_grid(1e9, 1e9 + 0.29, r, 2, 1 << 30).unwrap_err() {
+            AlignError::InvalidParameter { name, .. } => assert_eq!(name, "rate_hz"),
+            other => panic!("{r}: {other:?}"),
+        }
+    }
+    // A rate the times can hold still resamples, to a strictly increasing grid.
+    let out = resample(&late, 2, 0, &Grid::Rate(1000.0)).unwrap();
+    let t: Vec<f64> = out.data.chunks_exact(2).map(|row| row[0]).collect();
+    assert!(t.len() > 200 && t.windows(2).all(|w| w[1] > w[0]));
+}
+
 #[test]
 fn resampling_clips_the_grid_to_the_data_range() {
     let data: Vec<f64> = (0..10).flat_map(|i| [i as f64, 2.0 * i as f64]).collect();
