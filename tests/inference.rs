@@ -788,23 +788,53 @@ async fn bad_requests_get_the_protocols_statuses_naming_the_tensor_or_field() {
     .unwrap();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn tenants_see_only_their_models_tokens_are_required_and_read_only_tokens_infer() {
-    let (writer, reader, other) = (new_token(), new_token(), new_token());
+/// Tokens of team A (a writer and a reader) and of team B.
+struct Tokens {
+    writer: String,
+    reader: String,
+    other: String,
+}
+
+/// A server with a token file for [`Tokens`], serving the REST binding too when `rest`.
+async fn token_server(rest: bool) -> (TestApp, Tokens) {
+    let tokens = Tokens {
+        writer: new_token(),
+        reader: new_token(),
+        other: new_token(),
+    };
     let file = tempfile::NamedTempFile::new().unwrap();
     let team = |t: &str| Tenant::parse(t, "t").unwrap();
     std::fs::write(
         file.path(),
         format!(
             "{}{}{}",
-            token_file_entry(&writer, &team("team-a"), false),
-            token_file_entry(&reader, &team("team-a"), true),
-            token_file_entry(&other, &team("team-b"), false),
+            token_file_entry(&tokens.writer, &team("team-a"), false),
+            token_file_entry(&tokens.reader, &team("team-a"), true),
+            token_file_entry(&tokens.other, &team("team-b"), false),
         ),
     )
     .unwrap();
     let path = file.into_temp_path().keep().unwrap();
-    let app = spawn_app_with_config(|c| c.auth_tokens = Some(path)).await;
+    let app = spawn_app_with_config(|c| {
+        c.auth_tokens = Some(path);
+        if rest {
+            c.http_addr = Some("127.0.0.1:0".into());
+        }
+    })
+    .await;
+    (app, tokens)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tenants_see_only_their_models_tokens_are_required_and_read_only_tokens_infer() {
+    let (
+        app,
+        Tokens {
+            writer,
+            reader,
+            other,
+        },
+    ) = token_server(false).await;
     let as_caller = |token: Option<&str>| {
         let credentials = match token {
             Some(t) => Credentials::bearer(t).unwrap(),
@@ -1062,25 +1092,14 @@ fn numbers(v: &serde_json::Value) -> Vec<f64> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_rest_binding_serves_the_same_models_behind_the_same_tokens() {
-    let (writer, reader, other) = (new_token(), new_token(), new_token());
-    let file = tempfile::NamedTempFile::new().unwrap();
-    let team = |t: &str| Tenant::parse(t, "t").unwrap();
-    std::fs::write(
-        file.path(),
-        format!(
-            "{}{}{}",
-            token_file_entry(&writer, &team("team-a"), false),
-            token_file_entry(&reader, &team("team-a"), true),
-            token_file_entry(&other, &team("team-b"), false),
-        ),
-    )
-    .unwrap();
-    let path = file.into_temp_path().keep().unwrap();
-    let app = spawn_app_with_config(|c| {
-        c.auth_tokens = Some(path);
-        c.http_addr = Some("127.0.0.1:0".into());
-    })
-    .await;
+    let (
+        app,
+        Tokens {
+            writer,
+            reader,
+            other,
+        },
+    ) = token_server(true).await;
     let rest = app.http_addr.expect("the REST binding is served");
     let channel = with_credentials(app.channel().await, Credentials::bearer(&writer).unwrap());
     let ds = upload_arm_with(

@@ -17,7 +17,7 @@ import tritonclient.grpc as triton
 import tritonclient.http as triton_http
 from tritonclient.utils import InferenceServerException
 
-from interop_common import Checks, upload
+from interop_common import Checks, array, fk, matrix, upload
 from mantra.v1 import alignment_pb2 as apb
 from mantra.v1 import alignment_pb2_grpc as apb_grpc
 from mantra.v1 import dataset_pb2_grpc as pb_grpc
@@ -28,23 +28,6 @@ check = Checks("inference-reference")
 TOL = 1e-12
 
 
-def fk(q):
-    """A 4-joint arm: base yaw, three pitch links of 0.5, 0.4 and 0.2 m."""
-    a = q[:, 1]
-    b = a + q[:, 2]
-    c = b + q[:, 3]
-    reach = 0.5 * np.cos(a) + 0.4 * np.cos(b) + 0.2 * np.cos(c)
-    height = 0.5 * np.sin(a) + 0.4 * np.sin(b) + 0.2 * np.sin(c)
-    return np.column_stack([np.cos(q[:, 0]) * reach, np.sin(q[:, 0]) * reach, height])
-
-
-def matrix(a):
-    a = np.ascontiguousarray(a, dtype="<f8")
-    return apb.Matrix(rows=a.shape[0], cols=a.shape[1], data=a.tobytes())
-
-
-def array(m):
-    return np.frombuffer(m.data, dtype="<f8").reshape(m.rows, m.cols)
 
 
 def rel(a, b):

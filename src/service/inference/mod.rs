@@ -17,7 +17,7 @@ mod tensor;
 
 use super::alignment_codec::model_from_proto;
 use super::compute;
-use super::model::backfill_model_names;
+use super::model::{backfill_model_names, decode_info};
 use crate::auth::caller_of;
 use crate::error::Error;
 use crate::gp::PredictOptions;
@@ -113,9 +113,7 @@ impl InferenceService {
         tenant: &Tenant,
         id: &crate::ids::ModelId,
     ) -> Result<proto::ModelInfo, Error> {
-        let bytes = self.store.model_info(tenant, id).await?;
-        proto::ModelInfo::decode(&bytes[..])
-            .map_err(|e| Error::Internal(format!("stored model info does not decode: {e}")))
+        decode_info(&self.store.model_info(tenant, id).await?)
     }
 
     async fn alignment(

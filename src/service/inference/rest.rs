@@ -399,11 +399,10 @@ async fn index(rest: &Rest, caller: &Caller, body: &[u8]) -> Result<Value, Error
 }
 
 fn parameters_json(p: &HashMap<String, InferParameter>) -> Value {
+    // serde_json's Map keeps its keys sorted, so the output is the same whatever the order.
     let mut map = Map::new();
-    let mut keys: Vec<&String> = p.keys().collect();
-    keys.sort();
-    for k in keys {
-        let v = match &p[k].parameter_choice {
+    for (k, param) in p {
+        let v = match &param.parameter_choice {
             Some(ParameterChoice::BoolParam(b)) => json!(b),
             Some(ParameterChoice::Int64Param(i)) => json!(i),
             Some(ParameterChoice::StringParam(s)) => json!(s),

@@ -341,7 +341,7 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-fn decode_info(bytes: &[u8]) -> Result<proto::ModelInfo, Error> {
+pub(crate) fn decode_info(bytes: &[u8]) -> Result<proto::ModelInfo, Error> {
     proto::ModelInfo::decode(bytes)
         .map_err(|e| Error::Internal(format!("stored model info does not decode: {e}")))
 }
