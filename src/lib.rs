@@ -54,6 +54,7 @@ pub mod names;
 pub mod observe;
 pub mod replica;
 pub mod robot;
+pub mod rosbag;
 pub mod server;
 pub mod service;
 pub mod sim;

@@ -100,6 +100,8 @@ pub async fn run(opts: &ClientOpts, action: DatasetAction) -> Result<(), CliErro
                 .into_inner();
             print_derived(opts, &reply, &smoothing)
         }
+        DatasetAction::Import(args) => super::bag::run(opts, args).await,
+        DatasetAction::Slice(args) => super::slice::run(opts, args).await,
         DatasetAction::Delete { id } => {
             let mut client = dataset_client(opts).await?;
             client

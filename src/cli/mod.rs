@@ -4,6 +4,7 @@
 //! message on stderr and exits non-zero.
 
 mod alignments;
+mod bag;
 mod client;
 mod datasets;
 mod demo;
@@ -14,6 +15,7 @@ mod models;
 mod progress;
 mod serve;
 mod sim;
+mod slice;
 mod values;
 
 use crate::align::{Method, SignPolicy};
@@ -352,6 +354,12 @@ pub enum DatasetAction {
         #[arg(long)]
         only_derived: bool,
     },
+    /// Import a ROS 2 bag (MCAP): sensor_msgs/msg/JointState messages of one topic become a
+    /// data set with columns t, q<i>, dq<i>, tau<i>.
+    Import(bag::ImportArgs),
+    /// Store a subset of a data set as a new data set: row ranges, every k-th row, a seeded
+    /// random fraction (and its complement), or a time range.
+    Slice(slice::SliceArgs),
 }
 
 /// Smoothing of `dataset derive`, `--smoothing`.

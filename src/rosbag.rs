@@ -1,0 +1,1 @@
+//! ROS 2 bags (MCAP files): the CDR decoding of the messages mantra imports. (Being written.)
