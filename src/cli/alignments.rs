@@ -1,7 +1,7 @@
 //! `mantra align …`: fit, sweep, transform, show, list, delete, export.
 
 use super::client::{CliError, collect_pages, connect, report_deleted, selection, write_export};
-use super::files::CsvWriter;
+use super::files::{CsvWriter, ReadOptions, is_stdout, open_matrix};
 use super::{AlignAction, ClientOpts};
 use crate::align::{Method, SignPolicy};
 use crate::codec::decode_f64s;
@@ -340,10 +340,19 @@ pub async fn run(opts: &ClientOpts, action: AlignAction) -> Result<(), CliError>
         AlignAction::Transform {
             id,
             dataset,
+            input,
+            columns,
             output,
             store_as,
             inverse,
-        } => transform(opts, id, dataset, output, store_as, inverse).await,
+        } => {
+            let from = match (dataset, input) {
+                (Some(d), _) => TransformInput::Dataset(d),
+                (None, Some(path)) => TransformInput::File { path, columns },
+                (None, None) => return Err(CliError::local("give --dataset or --input")),
+            };
+            transform(opts, id, from, output, store_as, inverse).await
+        }
         AlignAction::Show { id } => {
             let fitted = client(opts)
                 .await?
@@ -512,42 +521,156 @@ fn print_fitted(opts: &ClientOpts, f: &proto::FittedAlignment) {
     }
 }
 
+/// Where `align transform` takes its rows from.
+enum TransformInput {
+    /// A stored data set, transformed on the server (streamed back, or stored).
+    Dataset(String),
+    /// A local file, sent in blocks of inline rows.
+    File {
+        path: PathBuf,
+        columns: Option<Vec<String>>,
+    },
+}
+
+/// Rows per inline Transform request: well under the message limit for any width.
+const TRANSFORM_BATCH_ROWS: usize = 20_000;
+
 async fn transform(
     opts: &ClientOpts,
     id: String,
-    dataset: String,
+    from: TransformInput,
     output: Option<PathBuf>,
     store_as: Option<String>,
     inverse: bool,
 ) -> Result<(), CliError> {
-    let mut stream = client(opts)
-        .await?
-        .transform(proto::TransformRequest {
-            alignment_id: id,
-            input: Some(proto::transform_request::Input::DatasetId(dataset)),
-            inverse,
-            store_as: store_as.unwrap_or_default(),
-        })
-        .await?
-        .into_inner();
-    let (mut rows, mut cols, mut dataset_id) = (0u64, 0usize, None);
+    // The rows are never computed to be thrown away: without -o or --store-as they go to
+    // standard output, as CSV.
+    let output = match (output, &store_as) {
+        (Some(path), _) => Some(path),
+        (None, Some(_)) => None,
+        (None, None) => Some(PathBuf::from("-")),
+    };
+    let to_stdout = output.as_deref().is_some_and(is_stdout);
+    if opts.json && to_stdout {
+        return Err(CliError::local(
+            "--json prints one JSON object on standard output; give -o a file or --store-as",
+        ));
+    }
+    let mut c = client(opts).await?;
     let mut writer: Option<CsvWriter> = None;
-    let mut first = true;
-    while let Some(m) = stream.message().await? {
-        if first {
-            first = false;
-            cols = m.columns.len();
-            if let Some(path) = &output {
-                let names: Vec<String> = m.columns.iter().map(|c| c.name.clone()).collect();
-                writer = Some(CsvWriter::create(path, &names)?);
+    let (mut rows, mut cols, mut dataset_id) = (0u64, 0usize, None);
+    let mut write_block =
+        |m: proto::TransformResponse, writer: &mut Option<CsvWriter>| -> Result<(), CliError> {
+            if writer.is_none() && !m.columns.is_empty() {
+                cols = m.columns.len();
+                if let Some(path) = &output {
+                    let names: Vec<String> = m.columns.iter().map(|c| c.name.clone()).collect();
+                    *writer = Some(CsvWriter::create(path, &names)?);
+                }
+            }
+            if let Some(w) = writer.as_mut() {
+                w.write_values(&decode_f64s(&m.data)?)?;
+            }
+            rows += m.rows;
+            if let Some(info) = m.stored {
+                dataset_id = Some(info.id);
+            }
+            Ok(())
+        };
+    match from {
+        TransformInput::Dataset(dataset) => {
+            let mut stream = c
+                .transform(proto::TransformRequest {
+                    alignment_id: id,
+                    input: Some(proto::transform_request::Input::DatasetId(dataset)),
+                    inverse,
+                    store_as: store_as.unwrap_or_default(),
+                })
+                .await?
+                .into_inner();
+            while let Some(m) = stream.message().await? {
+                write_block(m, &mut writer)?;
             }
         }
-        if let Some(w) = writer.as_mut() {
-            w.write_values(&decode_f64s(&m.data)?)?;
-        }
-        rows += m.rows;
-        if let Some(info) = m.stored {
-            dataset_id = Some(info.id);
+        TransformInput::File { path, columns } => {
+            let fitted = c
+                .get(proto::GetAlignmentRequest { id: id.clone() })
+                .await?
+                .into_inner();
+            let side = if inverse {
+                &fitted.target
+            } else {
+                &fitted.source
+            };
+            let wanted: Vec<String> = side
+                .as_ref()
+                .map(|s| s.columns.iter().map(|c| c.name.clone()).collect())
+                .unwrap_or_default();
+            let mut source = open_matrix(
+                &path,
+                ReadOptions {
+                    columns,
+                    default_columns: Some(wanted.clone()),
+                    ..Default::default()
+                },
+            )?;
+            let file_cols = source.column_names().to_vec();
+            let pick: Vec<usize> = wanted
+                .iter()
+                .map(|name| {
+                    file_cols.iter().position(|c| c == name).ok_or_else(|| {
+                        CliError::local(format!(
+                            "{}: no column '{name}'; alignment {id} maps {}",
+                            path.display(),
+                            wanted.join(",")
+                        ))
+                    })
+                })
+                .collect::<Result<_, _>>()?;
+            let other = if inverse {
+                &fitted.source
+            } else {
+                &fitted.target
+            };
+            let width = pick
+                .len()
+                .max(other.as_ref().map_or(1, |s| s.columns.len()))
+                .max(1);
+            let batch = TRANSFORM_BATCH_ROWS.min((MAX_MESSAGE_BYTES / 4 / (8 * width)).max(1));
+            let mut block = Vec::new();
+            loop {
+                block.clear();
+                let n = source.read_rows(batch, &mut block)?;
+                if n == 0 {
+                    break;
+                }
+                let x: Vec<f64> = block
+                    .chunks_exact(file_cols.len())
+                    .flat_map(|row| pick.iter().map(move |&i| row[i]))
+                    .collect();
+                let mut stream = c
+                    .transform(proto::TransformRequest {
+                        alignment_id: id.clone(),
+                        input: Some(proto::transform_request::Input::Rows(proto::Matrix {
+                            rows: n as u32,
+                            cols: pick.len() as u32,
+                            data: crate::codec::encode_f64s(&x),
+                        })),
+                        inverse,
+                        store_as: String::new(),
+                    })
+                    .await?
+                    .into_inner();
+                while let Some(m) = stream.message().await? {
+                    write_block(m, &mut writer)?;
+                }
+            }
+            if rows == 0 {
+                return Err(CliError::local(format!(
+                    "{} has no rows to transfer",
+                    path.display()
+                )));
+            }
         }
     }
     if let Some(w) = writer {
@@ -556,15 +679,23 @@ async fn transform(
     if opts.json {
         println!(
             "{}",
-            json!({ "rows": rows, "cols": cols, "dataset_id": dataset_id })
+            json!({ "rows": rows, "cols": cols, "dataset_id": dataset_id, "output": output.map(|p| p.display().to_string()) })
         );
     } else {
-        println!("transferred {rows} rows × {cols} columns");
-        if let Some(path) = &output {
-            println!("wrote {}", path.display());
+        // With the rows on standard output, the summary goes to standard error.
+        let say = |line: String| {
+            if to_stdout {
+                eprintln!("{line}");
+            } else {
+                println!("{line}");
+            }
+        };
+        say(format!("transferred {rows} rows × {cols} columns"));
+        if let Some(path) = output.as_ref().filter(|p| !is_stdout(p)) {
+            say(format!("wrote {}", path.display()));
         }
         if let Some(id) = &dataset_id {
-            println!("stored as {id}");
+            say(format!("stored as {id}"));
         }
     }
     Ok(())

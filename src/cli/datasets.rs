@@ -1,14 +1,14 @@
 //! `mantra dataset …`: upload, list, show, download, delete, resample, resample-common, derive.
 
 use super::client::{CliError, collect_pages, dataset_client, report_deleted};
-use super::files::{CsvWriter, RowSource, open_matrix};
+use super::files::{CsvWriter, ReadOptions, RowSource, open_matrix};
 use super::progress::Progress;
 use super::{ClientOpts, DatasetAction, RateOf};
 use crate::codec::{decode_f64s, encode_f64s};
-use crate::dataset::{ColumnSpec, Role};
+use crate::dataset::Role;
 use crate::ingest::STORE_CHUNK_BYTES;
 use crate::proto::{self, upload_request::Kind};
-use crate::wire::column_to_proto;
+use crate::wire::role_to_proto;
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 use tokio::sync::mpsc;
@@ -22,7 +22,22 @@ pub async fn run(opts: &ClientOpts, action: DatasetAction) -> Result<(), CliErro
             robot,
             sample_rate,
             columns,
-        } => upload(opts, file, name, robot, sample_rate, columns).await,
+            roles,
+            roles_file,
+            delimiter,
+        } => {
+            let mut given = roles;
+            if let Some(path) = roles_file {
+                given.extend(read_roles_file(&path)?);
+            }
+            let roles = parse_roles(&given)?;
+            let options = ReadOptions {
+                columns,
+                delimiter,
+                ..Default::default()
+            };
+            upload(opts, file, name, robot, sample_rate, options, roles).await
+        }
         DatasetAction::List { page_size } => list(opts, page_size).await,
         DatasetAction::Show { id } => {
             let mut client = dataset_client(opts).await?;
@@ -141,7 +156,99 @@ pub fn info_json(info: &proto::DatasetInfo) -> Value {
         "sha256": info.sha256,
         "created_at": info.created_at,
         "columns": columns,
+        "warnings": info.warnings,
     })
+}
+
+/// Roles set by the user: column name → role and optional joint number.
+pub type RoleOverrides = Vec<(String, Role, Option<u32>)>;
+
+/// Parses `NAME=ROLE[:JOINT]` entries (`--roles`, `--roles-file`).
+fn parse_roles(entries: &[String]) -> Result<RoleOverrides, CliError> {
+    let mut out: RoleOverrides = Vec::new();
+    for entry in entries.iter().map(|e| e.trim()).filter(|e| !e.is_empty()) {
+        let bad = |why: &str| CliError::local(format!("--roles '{entry}': {why}"));
+        let (name, spec) = entry
+            .rsplit_once('=')
+            .ok_or_else(|| bad("write NAME=ROLE or NAME=ROLE:JOINT"))?;
+        let (role_text, joint) = match spec.split_once(':') {
+            Some((r, j)) => {
+                let joint: u32 = j
+                    .trim()
+                    .parse()
+                    .ok()
+                    .filter(|&j| j >= 1)
+                    .ok_or_else(|| bad("the joint number must be an integer ≥ 1"))?;
+                (r, Some(joint))
+            }
+            None => (spec, None),
+        };
+        let role_text = role_text.trim();
+        let role = match role_text {
+            "t" => Some(Role::Time),
+            other => Role::parse_alias(other),
+        }
+        .ok_or_else(|| {
+            bad(&format!(
+                "unknown role '{role_text}'; choose time, q, dq, ddq, tau, ee, other or one of {}",
+                Role::ALL.map(Role::as_str).join(", ")
+            ))
+        })?;
+        if joint.is_some() && !role.is_joint() {
+            return Err(bad("only joint roles take a joint number"));
+        }
+        let name = name.trim().to_owned();
+        if out.iter().any(|(n, ..)| *n == name) {
+            return Err(bad("the column is given twice"));
+        }
+        out.push((name, role, joint));
+    }
+    Ok(out)
+}
+
+/// The entries of a roles file: `NAME=ROLE[:JOINT]` per line or comma-separated, `#` comments.
+fn read_roles_file(path: &Path) -> Result<Vec<String>, CliError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| CliError::local(format!("cannot read {}: {e}", path.display())))?;
+    Ok(text
+        .lines()
+        .map(|l| l.split('#').next().unwrap_or(""))
+        .flat_map(|l| l.split(','))
+        .map(|e| e.trim().to_owned())
+        .filter(|e| !e.is_empty())
+        .collect())
+}
+
+/// The columns of each role, one line per role present, in the order of `Role::ALL`. A joint
+/// column whose number is not the one its name ends in shows it: `q0→1`.
+fn role_lines(info: &proto::DatasetInfo) -> Vec<String> {
+    let mut lines = Vec::new();
+    for role in Role::ALL {
+        let names: Vec<String> = info
+            .columns
+            .iter()
+            .filter(|c| {
+                crate::wire::role_from_proto(c.role, "role")
+                    .ok()
+                    .flatten()
+                    .unwrap_or(Role::Other)
+                    == role
+            })
+            .map(|c| match c.joint_index {
+                Some(j) if !c.name.ends_with(&j.to_string()) => format!("{}→{j}", c.name),
+                _ => c.name.clone(),
+            })
+            .collect();
+        if !names.is_empty() {
+            lines.push(format!(
+                "{} ({}): {}",
+                role.as_str(),
+                names.len(),
+                names.join(", ")
+            ));
+        }
+    }
+    lines
 }
 
 fn print_info(opts: &ClientOpts, info: &proto::DatasetInfo) {
@@ -158,8 +265,13 @@ fn print_info(opts: &ClientOpts, info: &proto::DatasetInfo) {
             info.byte_size, info.sha256
         );
         println!("created:     {}", info.created_at);
-        let names: Vec<&str> = info.columns.iter().map(|c| c.name.as_str()).collect();
-        println!("columns:     {}", names.join(", "));
+        for (i, line) in role_lines(info).iter().enumerate() {
+            let label = if i == 0 { "columns:" } else { "" };
+            println!("{label:<12} {line}");
+        }
+    }
+    for w in &info.warnings {
+        eprintln!("warning: {w}");
     }
 }
 
@@ -383,13 +495,43 @@ async fn upload(
     name: String,
     robot: String,
     sample_rate_hz: f64,
-    columns: Option<Vec<String>>,
+    options: ReadOptions,
+    roles: RoleOverrides,
 ) -> Result<(), CliError> {
-    let source = open_matrix(&file, columns)?;
+    let source = open_matrix(&file, options)?;
+    for (name, ..) in &roles {
+        if !source.column_names().contains(name) {
+            return Err(CliError::local(format!(
+                "--roles names '{name}', which is not a column of {} (its columns: {})",
+                file.display(),
+                source.column_names().join(", ")
+            )));
+        }
+    }
     let file_bytes = std::fs::metadata(&file).map(|m| m.len()).unwrap_or(0);
-    let info = upload_source(opts, source, name, robot, sample_rate_hz, file_bytes).await?;
+    let info = upload_source_with_roles(
+        opts,
+        source,
+        UploadMeta {
+            name,
+            robot,
+            sample_rate_hz,
+            roles,
+        },
+        file_bytes,
+    )
+    .await?;
     print_info(opts, &info);
     Ok(())
+}
+
+/// What an upload names besides its rows.
+pub struct UploadMeta {
+    pub name: String,
+    pub robot: String,
+    pub sample_rate_hz: f64,
+    /// Roles set explicitly; the server infers the others from the names.
+    pub roles: RoleOverrides,
 }
 
 /// Uploads every row of `source` as a new data set; `total_bytes` sizes the progress display
@@ -402,22 +544,54 @@ pub async fn upload_source(
     sample_rate_hz: f64,
     total_bytes: u64,
 ) -> Result<proto::DatasetInfo, CliError> {
-    let header = proto::UploadHeader {
+    let meta = UploadMeta {
         name,
         robot,
         sample_rate_hz,
-        columns: source
-            .column_names()
-            .iter()
-            .map(|n| column_to_proto(&ColumnSpec::from_name(n)))
-            .collect(),
+        roles: Vec::new(),
     };
+    upload_source_with_roles(opts, source, meta, total_bytes).await
+}
+
+/// [`upload_source`] with roles set explicitly. The reply's `warnings` are the source's (a
+/// dropped index column) and then the server's (what it guessed about the roles).
+pub async fn upload_source_with_roles(
+    opts: &ClientOpts,
+    source: Box<dyn RowSource>,
+    meta: UploadMeta,
+    total_bytes: u64,
+) -> Result<proto::DatasetInfo, CliError> {
+    let columns = source
+        .column_names()
+        .iter()
+        .map(|n| match meta.roles.iter().find(|(name, ..)| name == n) {
+            Some(&(_, role, joint_index)) => proto::Column {
+                name: n.clone(),
+                role: role_to_proto(role) as i32,
+                joint_index,
+            },
+            // Unset: the server infers it, for the whole header at once.
+            None => proto::Column {
+                name: n.clone(),
+                ..Default::default()
+            },
+        })
+        .collect();
+    let header = proto::UploadHeader {
+        name: meta.name,
+        robot: meta.robot,
+        sample_rate_hz: meta.sample_rate_hz,
+        columns,
+    };
+    let source_warnings = source.warnings();
     let mut client = dataset_client(opts).await?;
     let (tx, rx) = mpsc::channel(4);
     let producer = tokio::task::spawn_blocking(move || send_rows(source, header, tx, total_bytes));
     let (response, produced) = tokio::join!(client.upload(ReceiverStream::new(rx)), producer);
     produced.map_err(|e| CliError::local(format!("reader thread failed: {e}")))??;
-    Ok(response?.into_inner())
+    let mut info = response?.into_inner();
+    info.warnings.splice(0..0, source_warnings);
+    Ok(info)
 }
 
 /// Reads the file in blocks under the message limit and sends them. On a read error it

@@ -14,69 +14,268 @@ pub trait RowSource: Send {
     fn read_rows(&mut self, max_rows: usize, out: &mut Vec<f64>) -> Result<usize, CliError>;
     /// Bytes of the file consumed so far, for progress.
     fn position(&self) -> u64;
+    /// What reading the file changed or assumed (a dropped index column), one sentence each.
+    fn warnings(&self) -> Vec<String> {
+        Vec::new()
+    }
+}
+
+/// What the CSV reader accepts, for `--help` and the README.
+pub const CSV_CONVENTIONS: &str = "\
+CSV files: a UTF-8 BOM is skipped; numpy's '# ' before the header row (np.savetxt with
+header=...) is stripped, and later lines that start with '#' are comments; an unnamed first
+column (pandas' index, from df.to_csv() without index=False) is dropped with a warning; the
+delimiter (comma, tab, semicolon or whitespace) is detected from the header row unless
+--delimiter is given.";
+
+/// How a column separator is chosen: one byte, or any run of spaces and tabs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Delimiter {
+    Byte(u8),
+    Whitespace,
+}
+
+impl std::str::FromStr for Delimiter {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Ok(match s {
+            "comma" | "," => Delimiter::Byte(b','),
+            "tab" | "\\t" | "\t" => Delimiter::Byte(b'\t'),
+            "semicolon" | ";" => Delimiter::Byte(b';'),
+            "whitespace" | "space" | " " => Delimiter::Whitespace,
+            other if other.len() == 1 && other.is_ascii() && other != "\"" && other != "#" => {
+                Delimiter::Byte(other.as_bytes()[0])
+            }
+            other => {
+                return Err(format!(
+                    "'{other}': give comma, tab, semicolon, whitespace or one ASCII character"
+                ));
+            }
+        })
+    }
+}
+
+impl std::fmt::Display for Delimiter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Delimiter::Byte(b',') => f.write_str("comma"),
+            Delimiter::Byte(b'\t') => f.write_str("tab"),
+            Delimiter::Byte(b';') => f.write_str("semicolon"),
+            Delimiter::Byte(b) => write!(f, "'{}'", *b as char),
+            Delimiter::Whitespace => f.write_str("whitespace"),
+        }
+    }
+}
+
+/// The delimiter a header line uses: the most frequent of comma, tab and semicolon outside
+/// double quotes (ties in that order), else whitespace when the line has several words,
+/// else comma (a file of one column).
+pub fn detect_delimiter(header: &str) -> Delimiter {
+    let mut counts = [0usize; 3];
+    let mut quoted = false;
+    for c in header.chars() {
+        match c {
+            '"' => quoted = !quoted,
+            ',' if !quoted => counts[0] += 1,
+            '\t' if !quoted => counts[1] += 1,
+            ';' if !quoted => counts[2] += 1,
+            _ => {}
+        }
+    }
+    let best = (0..3).fold(0, |best, i| if counts[i] > counts[best] { i } else { best });
+    if counts[best] > 0 {
+        return Delimiter::Byte([b',', b'\t', b';'][best]);
+    }
+    if header.split_whitespace().count() > 1 {
+        Delimiter::Whitespace
+    } else {
+        Delimiter::Byte(b',')
+    }
+}
+
+/// How to read a matrix file.
+#[derive(Debug, Clone, Default)]
+pub struct ReadOptions {
+    /// Column names for a .npy file (`--columns`); a CSV file has its own.
+    pub columns: Option<Vec<String>>,
+    /// The names a .npy file takes when `columns` is unset: the model's or the alignment's
+    /// input columns. Without either, a .npy file is refused.
+    pub default_columns: Option<Vec<String>>,
+    /// The CSV delimiter; detected from the header row when unset.
+    pub delimiter: Option<Delimiter>,
 }
 
 /// Opens a CSV (by default) or .npy (by extension) file.
-pub fn open_matrix(
-    path: &Path,
-    columns: Option<Vec<String>>,
-) -> Result<Box<dyn RowSource>, CliError> {
+pub fn open_matrix(path: &Path, options: ReadOptions) -> Result<Box<dyn RowSource>, CliError> {
     let is_npy = path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("npy"));
     let file = File::open(path)
         .map_err(|e| CliError::local(format!("cannot open {}: {e}", path.display())))?;
     if is_npy {
-        let names = columns.ok_or_else(|| {
+        if options.delimiter.is_some() {
+            return Err(CliError::local("--delimiter is only for CSV files"));
+        }
+        let names = options.columns.or(options.default_columns).ok_or_else(|| {
             CliError::local("--columns is required for a .npy file (comma-separated names)")
         })?;
         Ok(Box::new(NpySource::open(file, names, path)?))
     } else {
-        if columns.is_some() {
+        if options.columns.is_some() {
             return Err(CliError::local(
                 "--columns is only for .npy files; a CSV file names its columns in its header row",
             ));
         }
-        Ok(Box::new(CsvSource::open(file, path)?))
+        Ok(Box::new(CsvSource::open(file, path, options.delimiter)?))
     }
 }
 
+/// A CSV file as people write it: a UTF-8 BOM, numpy's `# ` before the header
+/// (`np.savetxt(…, header=…)`), `#` comment lines (its footer), pandas' unnamed index column
+/// (dropped, with a warning) and comma, tab, semicolon or whitespace delimiters.
 struct CsvSource {
-    reader: csv::Reader<BufReader<File>>,
+    rows: CsvRows,
     names: Vec<String>,
-    record: csv::StringRecord,
-    line: u64,
+    /// Whether every row's first field is an unnamed index column to skip.
+    skip_first: bool,
+    /// Bytes of the header line, for the progress position.
+    header_bytes: u64,
+    warnings: Vec<String>,
+    fields: Vec<String>,
+}
+
+enum CsvRows {
+    Delimited {
+        reader: csv::Reader<BufReader<File>>,
+        record: csv::StringRecord,
+    },
+    Whitespace {
+        reader: BufReader<File>,
+        line: String,
+        line_number: u64,
+        position: u64,
+    },
 }
 
 impl CsvSource {
-    fn open(file: File, path: &Path) -> Result<Self, CliError> {
-        let mut reader = csv::ReaderBuilder::new()
-            .has_headers(true)
-            .trim(csv::Trim::All)
-            .from_reader(BufReader::with_capacity(1 << 20, file));
-        let names: Vec<String> = reader
-            .headers()
-            .map_err(|e| {
-                CliError::local(format!(
-                    "{}: cannot read the header row: {e}",
-                    path.display()
-                ))
-            })?
-            .iter()
-            .map(str::to_owned)
-            .collect();
+    fn open(file: File, path: &Path, delimiter: Option<Delimiter>) -> Result<Self, CliError> {
+        let mut reader = BufReader::with_capacity(1 << 20, file);
+        let mut first = String::new();
+        let header_bytes = std::io::BufRead::read_line(&mut reader, &mut first).map_err(|e| {
+            CliError::local(format!(
+                "{}: cannot read the header row: {e}",
+                path.display()
+            ))
+        })? as u64;
+        let mut line = first
+            .trim_start_matches('\u{feff}')
+            .trim_end_matches(['\n', '\r']);
+        if let Some(rest) = line.strip_prefix('#') {
+            line = rest.trim_start();
+        }
+        let delimiter = delimiter.unwrap_or_else(|| detect_delimiter(line));
+        let mut names: Vec<String> = match delimiter {
+            Delimiter::Whitespace => line.split_whitespace().map(str::to_owned).collect(),
+            Delimiter::Byte(b) => {
+                let mut header = csv::ReaderBuilder::new()
+                    .has_headers(false)
+                    .delimiter(b)
+                    .trim(csv::Trim::All)
+                    .from_reader(line.as_bytes());
+                let mut record = csv::StringRecord::new();
+                header.read_record(&mut record).map_err(|e| {
+                    CliError::local(format!(
+                        "{}: cannot read the header row: {e}",
+                        path.display()
+                    ))
+                })?;
+                record.iter().map(str::to_owned).collect()
+            }
+        };
         if names.is_empty() || (names.len() == 1 && names[0].is_empty()) {
             return Err(CliError::local(format!(
                 "{}: the file is empty; it needs a header row",
                 path.display()
             )));
         }
+        let mut warnings = Vec::new();
+        let skip_first = names.len() > 1
+            && (names[0].is_empty() || names[0] == "Unnamed: 0")
+            && names[1..].iter().all(|n| !n.is_empty());
+        if skip_first {
+            names.remove(0);
+            warnings.push(format!(
+                "{}: dropped the unnamed first column, an index (pandas writes one unless \
+                 to_csv(index=False))",
+                path.display()
+            ));
+        }
+        let rows = match delimiter {
+            Delimiter::Whitespace => CsvRows::Whitespace {
+                reader,
+                line: String::new(),
+                line_number: 1,
+                position: header_bytes,
+            },
+            Delimiter::Byte(b) => CsvRows::Delimited {
+                reader: csv::ReaderBuilder::new()
+                    .has_headers(false)
+                    .delimiter(b)
+                    .comment(Some(b'#'))
+                    .flexible(true)
+                    .trim(csv::Trim::All)
+                    .from_reader(reader),
+                record: csv::StringRecord::new(),
+            },
+        };
         Ok(CsvSource {
-            reader,
+            rows,
             names,
-            record: csv::StringRecord::new(),
-            line: 1,
+            skip_first,
+            header_bytes,
+            warnings,
+            fields: Vec::new(),
         })
+    }
+
+    /// The next data row's fields into `self.fields` and its line number; `None` at the end.
+    fn next_fields(&mut self) -> Result<Option<u64>, CliError> {
+        self.fields.clear();
+        match &mut self.rows {
+            CsvRows::Delimited { reader, record } => {
+                let more = reader.read_record(record).map_err(|e| {
+                    let line = e.position().map_or(0, |p| p.line() + 1);
+                    CliError::local(format!("CSV line {line}: {e}"))
+                })?;
+                if !more {
+                    return Ok(None);
+                }
+                self.fields.extend(record.iter().map(str::to_owned));
+                Ok(Some(record.position().map_or(0, |p| p.line() + 1)))
+            }
+            CsvRows::Whitespace {
+                reader,
+                line,
+                line_number,
+                position,
+            } => loop {
+                line.clear();
+                let n = std::io::BufRead::read_line(reader, line)
+                    .map_err(|e| CliError::local(format!("line {}: {e}", *line_number + 1)))?;
+                if n == 0 {
+                    return Ok(None);
+                }
+                *line_number += 1;
+                *position += n as u64;
+                let text = line.trim();
+                if text.is_empty() || text.starts_with('#') {
+                    continue;
+                }
+                self.fields
+                    .extend(text.split_whitespace().map(str::to_owned));
+                return Ok(Some(*line_number));
+            },
+        }
     }
 }
 
@@ -87,28 +286,23 @@ impl RowSource for CsvSource {
 
     fn read_rows(&mut self, max_rows: usize, out: &mut Vec<f64>) -> Result<usize, CliError> {
         let mut rows = 0;
+        let skip = usize::from(self.skip_first);
         while rows < max_rows {
-            let more = self
-                .reader
-                .read_record(&mut self.record)
-                .map_err(|e| CliError::local(format!("CSV line {}: {e}", self.line + 1)))?;
-            if !more {
+            let Some(line) = self.next_fields()? else {
                 break;
-            }
-            self.line += 1;
-            if self.record.len() != self.names.len() {
+            };
+            if self.fields.len() != self.names.len() + skip {
                 return Err(CliError::local(format!(
-                    "CSV line {}: {} fields, but the header has {}",
-                    self.line,
-                    self.record.len(),
-                    self.names.len()
+                    "CSV line {line}: {} fields, but the header has {}",
+                    self.fields.len(),
+                    self.names.len() + skip
                 )));
             }
-            for (i, field) in self.record.iter().enumerate() {
+            for (i, field) in self.fields[skip..].iter().enumerate() {
                 let value: f64 = field.parse().map_err(|_| {
                     CliError::local(format!(
-                        "CSV line {}, column '{}': '{field}' is not a number",
-                        self.line, self.names[i]
+                        "CSV line {line}, column '{}': '{field}' is not a number",
+                        self.names[i]
                     ))
                 })?;
                 out.push(value);
@@ -119,7 +313,14 @@ impl RowSource for CsvSource {
     }
 
     fn position(&self) -> u64 {
-        self.reader.position().byte()
+        match &self.rows {
+            CsvRows::Delimited { reader, .. } => self.header_bytes + reader.position().byte(),
+            CsvRows::Whitespace { position, .. } => *position,
+        }
+    }
+
+    fn warnings(&self) -> Vec<String> {
+        self.warnings.clone()
     }
 }
 
@@ -317,16 +518,24 @@ impl RowSource for NpySource {
 
 /// Writes a CSV file with a header row; values in shortest round-trip form.
 pub struct CsvWriter {
-    out: BufWriter<File>,
+    out: BufWriter<Box<dyn Write + Send>>,
     cols: usize,
     buffer: ryu::Buffer,
 }
 
 impl CsvWriter {
+    /// A CSV file at `path`, or standard output when `path` is `-`.
     pub fn create(path: &Path, names: &[String]) -> Result<Self, CliError> {
+        if is_stdout(path) {
+            return Self::to_writer(Box::new(std::io::stdout()), names);
+        }
         let file = File::create(path)
             .map_err(|e| CliError::local(format!("cannot create {}: {e}", path.display())))?;
-        let mut out = BufWriter::with_capacity(1 << 20, file);
+        Self::to_writer(Box::new(file), names)
+    }
+
+    fn to_writer(sink: Box<dyn Write + Send>, names: &[String]) -> Result<Self, CliError> {
+        let mut out = BufWriter::with_capacity(1 << 20, sink);
         let header: Vec<String> = names.iter().map(|n| csv_field(n)).collect();
         writeln!(out, "{}", header.join(",")).map_err(write_error)?;
         Ok(CsvWriter {
@@ -354,6 +563,11 @@ impl CsvWriter {
     pub fn finish(mut self) -> Result<(), CliError> {
         self.out.flush().map_err(write_error)
     }
+}
+
+/// Whether an output path means standard output (`-`).
+pub fn is_stdout(path: &Path) -> bool {
+    path.as_os_str() == "-"
 }
 
 fn csv_field(name: &str) -> String {

@@ -136,16 +136,20 @@ pub enum ModelAction {
     Predict {
         /// Model id.
         id: String,
-        /// Input CSV file.
+        /// Input CSV or .npy file holding the model's input columns (by name; a .npy file has
+        /// them in the model's order unless --columns names its columns).
         #[arg(long)]
         input: PathBuf,
+        /// Column names of a .npy --input, comma-separated.
+        #[arg(long, value_delimiter = ',')]
+        columns: Option<Vec<String>>,
         /// Also write the Jacobian of the mean.
         #[arg(long)]
         jacobian: bool,
         /// Variance of a new observation (adds the noise variance) instead of the latent one.
         #[arg(long)]
         include_noise: bool,
-        /// Output CSV file.
+        /// Output CSV file ("-" = standard output).
         #[arg(short = 'o', long = "output")]
         output: PathBuf,
     },
@@ -257,9 +261,9 @@ pub struct DatasetCommand {
 #[derive(Debug, Subcommand)]
 pub enum DatasetAction {
     /// Upload a CSV file with a header row, or a 2-D little-endian .npy file (C order,
-    /// float64/float32/int64/int32) with --columns. Roles follow from the column names:
-    /// t time, q<i> joint position, dq<i> velocity, ddq<i> acceleration, tau<i> torque,
-    /// x/y/z end-effector position, anything else other.
+    /// float64/float32/int64/int32) with --columns. Prints every column's role; whatever was
+    /// guessed or is missing is a warning on stderr (and in --json's "warnings").
+    #[command(after_long_help = upload_help())]
     Upload {
         file: PathBuf,
         /// Name of the data set.
@@ -274,6 +278,18 @@ pub enum DatasetAction {
         /// Column names for a .npy file, comma-separated.
         #[arg(long, value_delimiter = ',')]
         columns: Option<Vec<String>>,
+        /// Roles set explicitly, NAME=ROLE[:JOINT], comma-separated (ROLE: time, q, dq, ddq,
+        /// tau, ee, other or a full role name; JOINT: the 1-based joint number, default the
+        /// digits that end the name). Columns not named here follow the naming rule.
+        #[arg(long, value_delimiter = ',')]
+        roles: Vec<String>,
+        /// A file of NAME=ROLE[:JOINT] lines (# starts a comment), as --roles.
+        #[arg(long)]
+        roles_file: Option<PathBuf>,
+        /// CSV delimiter: comma, tab, semicolon, whitespace or one character (default:
+        /// detected from the header row).
+        #[arg(long)]
+        delimiter: Option<files::Delimiter>,
     },
     /// List data sets.
     List {
@@ -360,6 +376,15 @@ pub enum DatasetAction {
     /// Store a subset of a data set as a new data set: row ranges, every k-th row, a seeded
     /// random fraction (and its complement), or a time range.
     Slice(slice::SliceArgs),
+}
+
+/// `dataset upload --help`'s closing text: the file conventions and the naming rule.
+fn upload_help() -> String {
+    format!(
+        "{}\n\n{}",
+        files::CSV_CONVENTIONS,
+        crate::dataset::NAMING_RULE
+    )
 }
 
 /// Smoothing of `dataset derive`, `--smoothing`.
@@ -500,14 +525,22 @@ pub enum AlignAction {
     Transform {
         /// Alignment id.
         id: String,
-        /// Data set holding the alignment's source columns.
+        /// Data set holding the alignment's source columns (target columns with --inverse).
+        #[arg(long, conflicts_with = "input", required_unless_present = "input")]
+        dataset: Option<String>,
+        /// Or a local CSV or .npy file of rows holding those columns (by name; a .npy file
+        /// has them in the alignment's order unless --columns names its columns).
         #[arg(long)]
-        dataset: String,
-        /// Write the transferred rows to this CSV file.
+        input: Option<PathBuf>,
+        /// Column names of a .npy --input, comma-separated.
+        #[arg(long, value_delimiter = ',', requires = "input")]
+        columns: Option<Vec<String>>,
+        /// Write the transferred rows to this CSV file ("-" = standard output, the default
+        /// without --store-as).
         #[arg(short = 'o', long = "output")]
         output: Option<PathBuf>,
-        /// Also store the result as a new data set of this name.
-        #[arg(long)]
+        /// Also store the result as a new data set of this name (with --dataset only).
+        #[arg(long, conflicts_with = "input")]
         store_as: Option<String>,
         /// Map target → source instead: the data set holds the alignment's target columns
         /// (direct: the reverse regression; rough: A⁻¹; lpa: the local reverse maps, fitted the

@@ -1,7 +1,7 @@
 //! `mantra model …`: train, predict, show, list, delete, export.
 
 use super::client::{CliError, collect_pages, connect, report_deleted, selection, write_export};
-use super::files::{CsvWriter, open_matrix};
+use super::files::{CsvWriter, ReadOptions, is_stdout, open_matrix};
 use super::{ClientOpts, ModelAction};
 use crate::codec::{decode_f64s, encode_f64s};
 use crate::names::Named;
@@ -11,7 +11,7 @@ use crate::transport::ClientChannel;
 use crate::wire::model_kind_from_proto;
 use serde_json::{Value, json};
 use std::io::IsTerminal;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Rows sent per Predict request at most; fewer for wide models, so that the answer stays
 /// within half the message limit.
@@ -327,10 +327,17 @@ pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError>
         ModelAction::Predict {
             id,
             input,
+            columns,
             jacobian,
             include_noise,
             output,
-        } => predict(opts, id, &input, jacobian, include_noise, &output).await,
+        } => {
+            let read = PredictInput {
+                path: input,
+                columns,
+            };
+            predict(opts, id, &read, jacobian, include_noise, &output).await
+        }
         ModelAction::Show { id } => {
             let info = client(opts)
                 .await?
@@ -395,12 +402,19 @@ pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError>
     }
 }
 
-/// Reads the model's input columns (by name) from the CSV, predicts in batches and writes
+/// The rows `model predict` reads: a CSV or .npy file, and a .npy file's column names.
+struct PredictInput {
+    path: PathBuf,
+    columns: Option<Vec<String>>,
+}
+
+/// Reads the model's input columns (by name) from the CSV or .npy file (whose columns are
+/// the model's inputs unless `--columns` names them), predicts in batches and writes
 /// mean_<out>, var_<out> and, with --jacobian, d<out>_d<in>.
 async fn predict(
     opts: &ClientOpts,
     id: String,
-    input: &Path,
+    read: &PredictInput,
     jacobian: bool,
     include_noise: bool,
     output: &Path,
@@ -412,7 +426,20 @@ async fn predict(
         .into_inner();
     let inputs: Vec<String> = info.inputs.iter().map(|c| c.name.clone()).collect();
     let outputs: Vec<String> = info.outputs.iter().map(|c| c.name.clone()).collect();
-    let mut source = open_matrix(input, None)?;
+    if opts.json && is_stdout(output) {
+        return Err(CliError::local(
+            "--json prints one JSON object on standard output; give -o a file",
+        ));
+    }
+    let input = read.path.as_path();
+    let mut source = open_matrix(
+        input,
+        ReadOptions {
+            columns: read.columns.clone(),
+            default_columns: Some(inputs.clone()),
+            ..Default::default()
+        },
+    )?;
     let file_cols = source.column_names().to_vec();
     let pick: Vec<usize> = inputs
         .iter()
@@ -513,6 +540,8 @@ async fn predict(
             "{}",
             json!({ "rows": rows_done, "version": version, "output": output.display().to_string() })
         );
+    } else if is_stdout(output) {
+        eprintln!("predicted {rows_done} rows");
     } else {
         println!("predicted {rows_done} rows; wrote {}", output.display());
     }

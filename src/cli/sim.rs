@@ -6,7 +6,7 @@
 use super::ClientOpts;
 use super::client::{CliError, connect};
 use super::datasets::upload_source;
-use super::files::{CsvWriter, MemorySource, open_matrix};
+use super::files::{CsvWriter, MemorySource, ReadOptions, open_matrix};
 use super::progress::Progress;
 use super::values::SmoothingArg;
 use crate::robot::{
@@ -419,7 +419,7 @@ async fn download_rows(opts: &ClientOpts, id: &str) -> Result<(Vec<String>, Vec<
 
 /// Every row of a CSV (or .npy with no names: refused) file.
 fn read_file_rows(path: &std::path::Path) -> Result<(Vec<String>, Vec<f64>), CliError> {
-    let mut source = open_matrix(path, None)?;
+    let mut source = open_matrix(path, ReadOptions::default())?;
     let names = source.column_names().to_vec();
     let mut values = Vec::new();
     while source.read_rows(65_536, &mut values)? > 0 {}

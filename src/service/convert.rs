@@ -24,6 +24,7 @@ pub fn dataset_info(record: &DatasetRecord) -> proto::DatasetInfo {
         byte_size: record.byte_size(),
         sha256: record.sha256.clone(),
         created_at: record.created_at.clone(),
+        warnings: Vec::new(),
     }
 }
 

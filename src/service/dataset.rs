@@ -97,7 +97,7 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
                 .into());
             }
         };
-        let header = DatasetHeader::validate(
+        let (header, warnings) = DatasetHeader::validate_with_warnings(
             &header.name,
             &header.robot,
             header.sample_rate_hz,
@@ -128,8 +128,11 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
             }
         }
         let record = writer.finish().await?;
-        tracing::info!(id = %record.id, rows = record.rows, cols = record.cols(), "data set uploaded");
-        Ok(Response::new(dataset_info(&record)))
+        tracing::info!(id = %record.id, rows = record.rows, cols = record.cols(), warnings = warnings.len(), "data set uploaded");
+        Ok(Response::new(proto::DatasetInfo {
+            warnings,
+            ..dataset_info(&record)
+        }))
     }
 
     async fn get(
