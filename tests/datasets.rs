@@ -38,7 +38,15 @@ async fn uploaded_values_download_bit_exactly_including_subnormals_and_signed_ze
     assert_eq!((info.rows, info.cols), (3001, 7));
 
     let (meta, bytes) = download(&mut client, &info.id).await.unwrap();
-    assert_eq!(meta, info);
+    // The upload's reply alone carries the role warnings (these columns are no joints).
+    assert_eq!(info.warnings.len(), 1, "{:?}", info.warnings);
+    assert_eq!(
+        meta,
+        proto::DatasetInfo {
+            warnings: Vec::new(),
+            ..info.clone()
+        }
+    );
     assert_eq!(bytes, encode_f64s(&values), "bytes differ");
     assert_eq!(info.sha256, sha256_hex(&bytes));
     assert_eq!(info.byte_size, bytes.len() as u64);
@@ -64,7 +72,21 @@ async fn get_returns_metadata_with_roles_inferred_from_names() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(got, info);
+    // q3 and ddq3 without joints 1 and 2: said in the upload's reply, not stored.
+    assert_eq!(
+        info.warnings,
+        [
+            "joint_position columns cover joints up to 3 but miss joint(s) 1, 2",
+            "joint_acceleration columns cover joints up to 3 but miss joint(s) 1, 2"
+        ]
+    );
+    assert_eq!(
+        got,
+        proto::DatasetInfo {
+            warnings: Vec::new(),
+            ..info.clone()
+        }
+    );
     use proto::ColumnRole as R;
     let roles: Vec<i32> = got.columns.iter().map(|c| c.role).collect();
     assert_eq!(
