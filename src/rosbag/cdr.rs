@@ -534,8 +534,8 @@ mod tests {
             3.5,
             0.0,
             0.0,
-            0.70710678118654757,
-            0.70710678118654757,
+            std::f64::consts::FRAC_1_SQRT_2,
+            std::f64::consts::FRAC_1_SQRT_2,
         ] {
             w.f64(v);
         }
@@ -549,7 +549,7 @@ mod tests {
             assert_eq!(p.stamp, Stamp { sec: 5, nanosec: 6 });
             assert_eq!(p.frame_id, "map");
             assert_eq!(p.position, [1.0, -2.0, 3.5]);
-            assert_eq!(p.orientation[3], 0.70710678118654757);
+            assert_eq!(p.orientation[3], std::f64::consts::FRAC_1_SQRT_2);
         }
         // "map\0" ends at body offset 16: x is at 16 with no padding; a 1-byte frame id
         // ends at 14 and needs 2 bytes of padding to 16.
