@@ -24,7 +24,7 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 "$venv/bin/python" -m pip install --quiet --disable-pip-version-check \
   grpcio grpcio-tools grpcio-health-checking grpcio-reflection numpy scikit-learn cryptography \
-  'tritonclient[grpc,http]'
+  'tritonclient[grpc,http]' mcap mcap-ros2-support
 
 mkdir -p "$work/stubs"
 "$venv/bin/python" -m grpc_tools.protoc -I proto \
@@ -54,3 +54,4 @@ PYTHONPATH="$work/stubs" "$venv/bin/python" tests/interop/jobs_reference.py --se
 rest=$(sed -n 's|^mantra inference REST on http://\(.*\)/v2$|\1|p' "$work/server.out" | head -n 1)
 PYTHONPATH="$work/stubs:tests/interop" "$venv/bin/python" tests/interop/inference_reference.py --server "$addr" --rest "$rest"
 PYTHONPATH="$work/stubs:tests/interop" "$venv/bin/python" tests/interop/access_reference.py --bin "$bin"
+PYTHONPATH="$work/stubs:tests/interop" "$venv/bin/python" tests/interop/mcap_reference.py --server "$addr"
