@@ -49,6 +49,7 @@ pub const METHOD_ACCESS: &[(&str, Access)] = &[
     ("/mantra.v1.DatasetService/Resample", Access::Write),
     ("/mantra.v1.DatasetService/ResampleCommon", Access::Write),
     ("/mantra.v1.DatasetService/Derive", Access::Write),
+    ("/mantra.v1.DatasetService/Slice", Access::Write),
     ("/mantra.v1.AlignmentService/Fit", Access::Write),
     ("/mantra.v1.AlignmentService/Get", Access::Read),
     ("/mantra.v1.AlignmentService/List", Access::Read),

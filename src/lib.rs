@@ -58,6 +58,7 @@ pub mod rosbag;
 pub mod server;
 pub mod service;
 pub mod sim;
+pub mod slice;
 pub mod store;
 pub mod tenant;
 pub mod transport;

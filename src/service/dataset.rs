@@ -330,6 +330,21 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
         Ok(Response::new(reply))
     }
 
+    async fn slice(
+        &self,
+        request: Request<proto::SliceRequest>,
+    ) -> Result<Response<proto::SliceResponse>, Status> {
+        let caller = caller_of(&request)?;
+        let reply = super::slice::slice(
+            &self.store,
+            &caller.tenant,
+            self.max_dataset_bytes,
+            request.into_inner(),
+        )
+        .await?;
+        Ok(Response::new(reply))
+    }
+
     async fn delete(
         &self,
         request: Request<proto::DeleteDatasetRequest>,

@@ -14,6 +14,7 @@ pub mod jobs;
 mod model;
 mod model_codec;
 mod resample_common;
+mod slice;
 mod sources;
 pub mod status;
 
