@@ -770,7 +770,8 @@ mod tests {
             ..Default::default()
         });
         let (keep, _) = run(&s, &rows(12), 2, 5);
-        assert_eq!(keep, vec![0., 1., 2., 5., 6., 10.]);
+        // Also computed by an independent Python implementation of the documented algorithm.
+        assert_eq!(keep, vec![0., 1., 4., 7., 8., 11.]);
         let mut g = SplitMix64::new(0);
         // SplitMix64's published first output for seed 0.
         assert_eq!(g.next_u64(), 0xE220_A839_7B1D_CDAF);
