@@ -9,16 +9,20 @@ use clap::Args;
 use serde_json::{Value, json};
 
 /// The arguments of `dataset slice`.
-///
-/// The selections form a pipeline, each stage working on the rows the previous one kept, in
-/// stored row order: --rows, then --time, then --every, then --fraction. The new data set
-/// keeps the columns, roles, joint indices and robot; its sample rate is divided by K with
-/// --every and unknown (0) with --fraction.
 #[derive(Debug, Args)]
-#[command(after_help = "Examples:
+#[command(
+    after_help = "The selections form a pipeline, each stage working on the rows the previous one kept, in \
+stored row order, never repeating a row: --rows, then --time, then --every, then --fraction. A stage \
+that leaves no row is refused, naming it. The new data set keeps the columns, roles, joint indices \
+and robot; its sample rate is divided by K with --every and unknown (0) with --fraction. The random \
+choice is exact-count selection sampling on SplitMix64 (see SliceRequest in \
+proto/mantra/v1/dataset.proto).
+
+Examples:
   mantra dataset slice ds_… --rows 0..1000,2000..3000
   mantra dataset slice ds_… --time 1.5..3.0 --every 10
-  mantra dataset slice ds_… --fraction 0.8 --seed 7 --name train --complement-name test")]
+  mantra dataset slice ds_… --fraction 0.8 --seed 7 --name train --complement-name test"
+)]
 pub struct SliceArgs {
     /// The data set to take rows from.
     pub id: String,
@@ -53,8 +57,8 @@ pub struct SliceArgs {
     #[arg(long, value_name = "NAME", requires = "fraction")]
     pub complement_name: Option<String>,
     /// Name of the new data set (default: "<name>-slice").
-    #[arg(long, default_value = "")]
-    pub name: String,
+    #[arg(long, value_name = "NAME")]
+    pub name: Option<String>,
 }
 
 /// `START..END` (half-open) or `START..=END` (inclusive), as a half-open range.
@@ -108,7 +112,7 @@ pub async fn run(opts: &ClientOpts, args: SliceArgs) -> Result<(), CliError> {
         every_offset: args.offset.unwrap_or(0),
         fraction: args.fraction,
         seed: args.seed.unwrap_or(0),
-        name: args.name,
+        name: args.name.unwrap_or_default(),
         complement,
         complement_name: args.complement_name.unwrap_or_default(),
     };

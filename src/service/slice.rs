@@ -114,6 +114,12 @@ pub(super) async fn slice(
         })
         .transpose()?;
     let chunks = store.dataset_chunks(&id).await?;
+    if chunks.iter().map(|c| c.rows).sum::<u64>() != record.rows {
+        // Chunks are immutable once published: only a delete since `dataset` changes them.
+        return Err(Error::Aborted(format!(
+            "data set {id} was deleted during the read"
+        )));
+    }
 
     let mut counter = TimeCounter::new(&spec);
     if let Some(time_col) = time_col {
