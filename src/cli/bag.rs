@@ -197,13 +197,7 @@ pub async fn run(opts: &ClientOpts, args: ImportArgs) -> Result<(), CliError> {
         });
         println!("{v}");
     } else {
-        let names: Vec<&str> = info.columns.iter().map(|c| c.name.as_str()).collect();
-        println!("id:          {}", info.id);
-        println!("name:        {}", info.name);
-        println!("robot:       {}", info.robot);
-        println!("sample rate: {} Hz", info.sample_rate_hz);
-        println!("shape:       {} × {}", info.rows, info.cols);
-        println!("columns:     {}", names.join(", "));
+        super::datasets::print_info(opts, &info);
         println!(
             "imported:    {} messages of {} from {label}; joints {}",
             stats.messages,

@@ -251,7 +251,9 @@ fn role_lines(info: &proto::DatasetInfo) -> Vec<String> {
     lines
 }
 
-fn print_info(opts: &ClientOpts, info: &proto::DatasetInfo) {
+/// The human form of a data set's metadata (or its JSON with `--json`), with every column's
+/// role, and the upload's warnings on stderr.
+pub fn print_info(opts: &ClientOpts, info: &proto::DatasetInfo) {
     if opts.json {
         println!("{}", info_json(info));
     } else {

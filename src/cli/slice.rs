@@ -143,12 +143,7 @@ pub async fn run(opts: &ClientOpts, args: SliceArgs) -> Result<(), CliError> {
         println!("{v}");
         return Ok(());
     }
-    println!("id:          {}", info.id);
-    println!("name:        {}", info.name);
-    println!("robot:       {}", info.robot);
-    println!("sample rate: {} Hz", info.sample_rate_hz);
-    println!("shape:       {} × {}", info.rows, info.cols);
-    println!("sha256:      {}", info.sha256);
+    super::datasets::print_info(opts, info);
     if let Some(c) = &reply.complement {
         println!(
             "complement:  {} ({}), {} rows, sha256 {}",
