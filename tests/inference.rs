@@ -1298,18 +1298,36 @@ async fn past_the_in_flight_limit_calls_are_refused_but_the_probes_answer_on_bot
     })
     .await;
     let rest = app.http_addr.expect("the REST binding is served");
-    // An upload left open holds the one place.
-    let (tx, rx) = tokio::sync::mpsc::channel(1);
-    tx.send(common::header("held", &["a"])).await.unwrap();
-    let mut datasets = app.datasets().await;
-    let held = tokio::spawn(async move {
-        datasets
-            .upload(tokio_stream::wrappers::ReceiverStream::new(rx))
-            .await
-    });
+    // An upload left open holds the one place. The probes below take it for a moment too,
+    // so an upload that arrives during one is refused: then it is opened again.
+    let channel = app.channel().await;
+    let open_upload = || {
+        let mut datasets =
+            mantra::proto::dataset_service_client::DatasetServiceClient::new(channel.clone());
+        let (release, released) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(async move {
+            let (tx, rx) = tokio::sync::mpsc::channel(1);
+            tx.send(common::header("held", &["a"])).await.unwrap();
+            let upload = datasets.upload(tokio_stream::wrappers::ReceiverStream::new(rx));
+            tokio::pin!(upload);
+            tokio::select! {
+                reply = &mut upload => reply.map(|_| ()),
+                _ = released => {
+                    // Ending the stream ends the upload; its answer frees the place.
+                    drop(tx);
+                    upload.await.map(|_| ())
+                }
+            }
+        });
+        (task, release)
+    };
+    let (mut held, mut release) = open_upload();
     let mut oip = oip_client(&app).await;
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
     loop {
+        if held.is_finished() {
+            (held, release) = open_upload();
+        }
         match oip.server_metadata(oip::ServerMetadataRequest {}).await {
             Err(e) if e.code() == Code::ResourceExhausted => break,
             _ => {
@@ -1338,7 +1356,7 @@ async fn past_the_in_flight_limit_calls_are_refused_but_the_probes_answer_on_bot
     let (status, body) = http(rest, "GET", "/v2", None, None).await;
     assert_eq!(status, 429, "{body}");
     assert!(body["error"].as_str().unwrap().contains("busy"), "{body}");
-    drop(tx);
+    let _ = release.send(());
     let _ = held.await;
     oip.server_metadata(oip::ServerMetadataRequest {})
         .await
