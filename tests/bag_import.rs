@@ -5,25 +5,12 @@
 
 mod common;
 
-use common::{TestApp, spawn_app};
+use common::{TestApp, json_of, mantra, spawn_app};
 use mantra::codec::decode_f64s;
 use mantra::proto;
-use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Output;
-
-async fn mantra(args: Vec<String>) -> Output {
-    tokio::task::spawn_blocking(move || {
-        std::process::Command::new(env!("CARGO_BIN_EXE_mantra"))
-            .args(&args)
-            .env_remove("MANTRA_SERVER")
-            .output()
-            .expect("runs mantra")
-    })
-    .await
-    .unwrap()
-}
 
 /// `dataset import BAG --name NAME <extra> --server URL`.
 async fn import(app: &TestApp, bag: &Path, extra: &[&str]) -> Output {
@@ -34,17 +21,6 @@ async fn import(app: &TestApp, bag: &Path, extra: &[&str]) -> Output {
     v.extend(extra.iter().map(|s| s.to_string()));
     v.extend(["--server".to_string(), app.url.clone()]);
     mantra(v).await
-}
-
-fn json_of(out: &Output) -> Value {
-    assert!(
-        out.status.success(),
-        "failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let text = String::from_utf8(out.stdout.clone()).unwrap();
-    assert_eq!(text.trim().lines().count(), 1, "one line of JSON: {text}");
-    serde_json::from_str(text.trim()).expect("valid JSON")
 }
 
 /// One JointState message.

@@ -301,26 +301,13 @@ async fn derive(
             });
         }
     };
+    let columns = match super::datasets::derived_json(&reply) {
+        Value::Array(columns) => columns,
+        _ => Vec::new(),
+    };
     let info = reply
         .dataset
         .ok_or_else(|| CliError::local("the server's Derive reply has no data set"))?;
-    let columns = reply
-        .columns
-        .iter()
-        .map(|c| {
-            json!({
-                "column": c.column,
-                "velocity_column": c.velocity_column,
-                "acceleration_column": c.acceleration_column,
-                "lambda": c.smoothing_lambda,
-                "gcv_score": c.gcv_score,
-                "degrees_of_freedom": c.degrees_of_freedom,
-                "residual_std": c.residual_std,
-                "rms_residual": c.rms_residual,
-                "at_search_bound": c.at_search_bound,
-            })
-        })
-        .collect();
     Ok((info, columns))
 }
 

@@ -360,6 +360,27 @@ async fn expand_role_aliases(
     Ok(out)
 }
 
+/// Each derived column's smoothing, as `--json` prints it.
+pub fn derived_json(reply: &proto::DeriveResponse) -> Value {
+    reply
+        .columns
+        .iter()
+        .map(|c| {
+            json!({
+                "column": c.column,
+                "velocity_column": c.velocity_column,
+                "acceleration_column": c.acceleration_column,
+                "lambda": c.smoothing_lambda,
+                "gcv_score": c.gcv_score,
+                "degrees_of_freedom": c.degrees_of_freedom,
+                "residual_std": c.residual_std,
+                "rms_residual": c.rms_residual,
+                "at_search_bound": c.at_search_bound,
+            })
+        })
+        .collect()
+}
+
 fn print_derived(
     opts: &ClientOpts,
     reply: &proto::DeriveResponse,
@@ -369,23 +390,7 @@ fn print_derived(
     if opts.json {
         let mut v = info_json(info);
         v["smoothing"] = json!(smoothing.to_string());
-        v["derived"] = reply
-            .columns
-            .iter()
-            .map(|c| {
-                json!({
-                    "column": c.column,
-                    "velocity_column": c.velocity_column,
-                    "acceleration_column": c.acceleration_column,
-                    "lambda": c.smoothing_lambda,
-                    "gcv_score": c.gcv_score,
-                    "degrees_of_freedom": c.degrees_of_freedom,
-                    "residual_std": c.residual_std,
-                    "rms_residual": c.rms_residual,
-                    "at_search_bound": c.at_search_bound,
-                })
-            })
-            .collect();
+        v["derived"] = derived_json(reply);
         println!("{v}");
     } else {
         print_info(opts, info);

@@ -5,7 +5,7 @@ use super::convert::{columns_from_proto, dataset_info, page_size};
 use crate::align::{Grid, resample_limited};
 use crate::auth::caller_of;
 use crate::codec::{decode_f64s, encode_f64s};
-use crate::dataset::{DatasetHeader, RawColumn, Role};
+use crate::dataset::{DatasetHeader, Role};
 use crate::error::Error;
 use crate::ids::DatasetId;
 use crate::ingest::STORE_CHUNK_BYTES;
@@ -238,26 +238,7 @@ impl proto::dataset_service_server::DatasetService for DatasetService {
                 return Err(Error::invalid("grid", "give rate_hz or like_dataset_id").into());
             }
         };
-        let name = if request.name.is_empty() {
-            format!("{}-resampled", record.name)
-        } else {
-            request.name
-        };
-        let raw_columns = record
-            .columns
-            .iter()
-            .map(|c| RawColumn {
-                name: c.name.clone(),
-                role: Some(c.role),
-                joint_index: c.joint_index,
-            })
-            .collect();
-        let header = DatasetHeader::validate(&name, &record.robot, rate, raw_columns).map_err(
-            |e| match e {
-                Error::InvalidArgument { reason, .. } => Error::invalid("name", reason),
-                other => other,
-            },
-        )?;
+        let header = super::slice::header_of(&record, &request.name, "-resampled", "name", rate)?;
         let cols = record.cols();
         // The output may hold at most what a stored data set may (8 bytes a value).
         let max_values = self.max_dataset_bytes / 8;

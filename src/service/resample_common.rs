@@ -11,7 +11,7 @@ use super::convert::dataset_info;
 use super::dataset::{read_all, time_column};
 use crate::align::{self, AlignError, Grid, Resampled};
 use crate::codec::encode_f64s;
-use crate::dataset::{DatasetHeader, RawColumn};
+use crate::dataset::DatasetHeader;
 use crate::error::Error;
 use crate::ids::DatasetId;
 use crate::ingest::{STORE_CHUNK_BYTES, UploadWriter};
@@ -109,25 +109,7 @@ impl Side {
 
     /// The header of this side's resampled copy (same columns and robot, the grid's rate).
     fn header(&self, name: &str, name_field: &str, rate: f64) -> Result<DatasetHeader, Error> {
-        let name = if name.is_empty() {
-            format!("{}-common", self.record.name)
-        } else {
-            name.to_string()
-        };
-        let columns = self
-            .record
-            .columns
-            .iter()
-            .map(|c| RawColumn {
-                name: c.name.clone(),
-                role: Some(c.role),
-                joint_index: c.joint_index,
-            })
-            .collect();
-        DatasetHeader::validate(&name, &self.record.robot, rate, columns).map_err(|e| match e {
-            Error::InvalidArgument { reason, .. } => Error::invalid(name_field, reason),
-            other => other,
-        })
+        super::slice::header_of(&self.record, name, "-common", name_field, rate)
     }
 }
 

@@ -56,7 +56,8 @@ fn spec_of(request: &proto::SliceRequest) -> Result<Spec, Error> {
 
 /// The header of an output: the source's columns, roles, joint indices and robot under
 /// `name` (default `<source name><suffix>`), with `rate`. A bad name is refused under `field`.
-fn header_of(
+/// Every derived data set (slice, resample, resample-common) is headed so.
+pub(super) fn header_of(
     record: &DatasetRecord,
     name: &str,
     suffix: &str,
