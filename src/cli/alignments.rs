@@ -1,7 +1,7 @@
 //! `mantra align …`: fit, sweep, transform, show, list, delete, export.
 
 use super::client::{CliError, collect_pages, connect, report_deleted, selection, write_export};
-use super::files::{CsvWriter, ReadOptions, is_stdout, open_matrix};
+use super::files::{CsvWriter, ReadOptions, is_stdout, open_matrix, pick_columns};
 use super::{AlignAction, ClientOpts};
 use crate::align::{Method, SignPolicy};
 use crate::codec::decode_f64s;
@@ -615,18 +615,7 @@ async fn transform(
                 },
             )?;
             let file_cols = source.column_names().to_vec();
-            let pick: Vec<usize> = wanted
-                .iter()
-                .map(|name| {
-                    file_cols.iter().position(|c| c == name).ok_or_else(|| {
-                        CliError::local(format!(
-                            "{}: no column '{name}'; alignment {id} maps {}",
-                            path.display(),
-                            wanted.join(",")
-                        ))
-                    })
-                })
-                .collect::<Result<_, _>>()?;
+            let pick = pick_columns(&path, &file_cols, &wanted, &format!("alignment {id} maps"))?;
             let other = if inverse {
                 &fitted.source
             } else {

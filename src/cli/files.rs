@@ -141,7 +141,6 @@ struct CsvSource {
     /// Bytes of the header line, for the progress position.
     header_bytes: u64,
     warnings: Vec<String>,
-    fields: Vec<String>,
 }
 
 enum CsvRows {
@@ -234,24 +233,18 @@ impl CsvSource {
             skip_first,
             header_bytes,
             warnings,
-            fields: Vec::new(),
         })
     }
 
-    /// The next data row's fields into `self.fields` and its line number; `None` at the end.
-    fn next_fields(&mut self) -> Result<Option<u64>, CliError> {
-        self.fields.clear();
+    /// Reads the next data row into `rows`'s buffer; its line number, `None` at the end.
+    fn next_row(&mut self) -> Result<Option<u64>, CliError> {
         match &mut self.rows {
             CsvRows::Delimited { reader, record } => {
                 let more = reader.read_record(record).map_err(|e| {
                     let line = e.position().map_or(0, |p| p.line() + 1);
                     CliError::local(format!("CSV line {line}: {e}"))
                 })?;
-                if !more {
-                    return Ok(None);
-                }
-                self.fields.extend(record.iter().map(str::to_owned));
-                Ok(Some(record.position().map_or(0, |p| p.line() + 1)))
+                Ok(more.then(|| record.position().map_or(0, |p| p.line() + 1)))
             }
             CsvRows::Whitespace {
                 reader,
@@ -268,12 +261,9 @@ impl CsvSource {
                 *line_number += 1;
                 *position += n as u64;
                 let text = line.trim();
-                if text.is_empty() || text.starts_with('#') {
-                    continue;
+                if !text.is_empty() && !text.starts_with('#') {
+                    return Ok(Some(*line_number));
                 }
-                self.fields
-                    .extend(text.split_whitespace().map(str::to_owned));
-                return Ok(Some(*line_number));
             },
         }
     }
@@ -288,21 +278,27 @@ impl RowSource for CsvSource {
         let mut rows = 0;
         let skip = usize::from(self.skip_first);
         while rows < max_rows {
-            let Some(line) = self.next_fields()? else {
+            let Some(line) = self.next_row()? else {
                 break;
             };
-            if self.fields.len() != self.names.len() + skip {
+            // The fields are parsed where they lie, in the reader's buffer.
+            let (count, fields): (usize, Box<dyn Iterator<Item = &str>>) = match &self.rows {
+                CsvRows::Delimited { record, .. } => (record.len(), Box::new(record.iter())),
+                CsvRows::Whitespace { line, .. } => (
+                    line.split_whitespace().count(),
+                    Box::new(line.split_whitespace()),
+                ),
+            };
+            if count != self.names.len() + skip {
                 return Err(CliError::local(format!(
-                    "CSV line {line}: {} fields, but the header has {}",
-                    self.fields.len(),
+                    "CSV line {line}: {count} fields, but the header has {}",
                     self.names.len() + skip
                 )));
             }
-            for (i, field) in self.fields[skip..].iter().enumerate() {
+            for (name, field) in self.names.iter().zip(fields.skip(skip)) {
                 let value: f64 = field.parse().map_err(|_| {
                     CliError::local(format!(
-                        "CSV line {line}, column '{}': '{field}' is not a number",
-                        self.names[i]
+                        "CSV line {line}, column '{name}': '{field}' is not a number"
                     ))
                 })?;
                 out.push(value);
@@ -563,6 +559,28 @@ impl CsvWriter {
     pub fn finish(mut self) -> Result<(), CliError> {
         self.out.flush().map_err(write_error)
     }
+}
+
+/// The positions in `file_columns` of each of `wanted`, which the model or alignment `what`
+/// takes; a missing one is an error naming `path`.
+pub fn pick_columns(
+    path: &Path,
+    file_columns: &[String],
+    wanted: &[String],
+    what: &str,
+) -> Result<Vec<usize>, CliError> {
+    wanted
+        .iter()
+        .map(|name| {
+            file_columns.iter().position(|c| c == name).ok_or_else(|| {
+                CliError::local(format!(
+                    "{}: no column '{name}'; {what} {}",
+                    path.display(),
+                    wanted.join(",")
+                ))
+            })
+        })
+        .collect()
 }
 
 /// Whether an output path means standard output (`-`).

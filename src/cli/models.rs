@@ -1,7 +1,7 @@
 //! `mantra model …`: train, predict, show, list, delete, export.
 
 use super::client::{CliError, collect_pages, connect, report_deleted, selection, write_export};
-use super::files::{CsvWriter, ReadOptions, is_stdout, open_matrix};
+use super::files::{CsvWriter, ReadOptions, is_stdout, open_matrix, pick_columns};
 use super::{ClientOpts, ModelAction};
 use crate::codec::{decode_f64s, encode_f64s};
 use crate::names::Named;
@@ -441,18 +441,7 @@ async fn predict(
         },
     )?;
     let file_cols = source.column_names().to_vec();
-    let pick: Vec<usize> = inputs
-        .iter()
-        .map(|name| {
-            file_cols.iter().position(|c| c == name).ok_or_else(|| {
-                CliError::local(format!(
-                    "{}: no column '{name}'; model {id} takes {}",
-                    input.display(),
-                    inputs.join(",")
-                ))
-            })
-        })
-        .collect::<Result<_, _>>()?;
+    let pick = pick_columns(input, &file_cols, &inputs, &format!("model {id} takes"))?;
     let mut header: Vec<String> = outputs.iter().map(|o| format!("mean_{o}")).collect();
     header.extend(outputs.iter().map(|o| format!("var_{o}")));
     if jacobian {
