@@ -14,7 +14,12 @@ async fn upload(app: &common::TestApp, file: &Path, name: &str, extra: &[&str]) 
     let path = file.to_str().unwrap();
     let mut rest = vec!["dataset", "upload", path, "--name", name, "--json"];
     rest.extend_from_slice(extra);
-    json_of(&mantra(cli_args(&app.url, &rest)).await)
+    cli_json(app, &rest).await
+}
+
+/// Runs `mantra REST --server URL`, which must succeed, and parses its one JSON object.
+async fn cli_json(app: &common::TestApp, rest: &[&str]) -> Value {
+    json_of(&mantra(cli_args(&app.url, rest)).await)
 }
 
 /// `(name, role, joint_index)` of every column of an upload reply.
@@ -265,7 +270,7 @@ async fn roles_set_on_the_command_line_or_in_a_file_win_over_the_names() {
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(stderr.contains(expected), "{flag}: {stderr}");
     }
-    let list = json_of(&mantra(cli_args(&app.url, &["dataset", "list", "--json"])).await);
+    let list = cli_json(&app, &["dataset", "list", "--json"]).await;
     assert_eq!(list["datasets"].as_array().unwrap().len(), 2);
 }
 
@@ -331,25 +336,23 @@ async fn transform_prints_rows_it_would_drop_and_npy_inputs_take_the_names_they_
         source["id"].as_str().unwrap(),
         target["id"].as_str().unwrap(),
     );
-    let fit = json_of(
-        &mantra(cli_args(
-            &app.url,
-            &[
-                "align",
-                "fit",
-                "--source",
-                sid,
-                "--target",
-                tid,
-                "--method",
-                "direct",
-                "--latent-dim",
-                "2",
-                "--json",
-            ],
-        ))
-        .await,
-    );
+    let fit = cli_json(
+        &app,
+        &[
+            "align",
+            "fit",
+            "--source",
+            sid,
+            "--target",
+            tid,
+            "--method",
+            "direct",
+            "--latent-dim",
+            "2",
+            "--json",
+        ],
+    )
+    .await;
     let al = fit["id"].as_str().unwrap();
 
     // Neither -o nor --store-as: the rows are CSV on stdout, the summary on stderr.
@@ -384,44 +387,40 @@ async fn transform_prints_rows_it_would_drop_and_npy_inputs_take_the_names_they_
     let npy = dir.join("s.npy");
     write_npy(&npy, &s_rows);
     let from_file = dir.join("from_file.csv");
-    json_of(
-        &mantra(cli_args(
-            &app.url,
-            &[
-                "align",
-                "transform",
-                al,
-                "--input",
-                npy.to_str().unwrap(),
-                "-o",
-                from_file.to_str().unwrap(),
-                "--json",
-            ],
-        ))
-        .await,
-    );
+    cli_json(
+        &app,
+        &[
+            "align",
+            "transform",
+            al,
+            "--input",
+            npy.to_str().unwrap(),
+            "-o",
+            from_file.to_str().unwrap(),
+            "--json",
+        ],
+    )
+    .await;
     assert_eq!(common::read_csv(&from_file).1, printed);
     let reordered: Vec<Vec<f64>> = s_rows.iter().map(|r| vec![r[2], r[0], r[1]]).collect();
     write_npy(&npy, &reordered);
     let again = dir.join("again.csv");
-    json_of(
-        &mantra(cli_args(
-            &app.url,
-            &[
-                "align",
-                "transform",
-                al,
-                "--input",
-                npy.to_str().unwrap(),
-                "--columns",
-                "q3,q1,q2",
-                "-o",
-                again.to_str().unwrap(),
-                "--json",
-            ],
-        ))
-        .await,
-    );
+    cli_json(
+        &app,
+        &[
+            "align",
+            "transform",
+            al,
+            "--input",
+            npy.to_str().unwrap(),
+            "--columns",
+            "q3,q1,q2",
+            "-o",
+            again.to_str().unwrap(),
+            "--json",
+        ],
+    )
+    .await;
     assert_eq!(common::read_csv(&again).1, printed);
 
     // model predict with a .npy input and no --columns: the model's inputs, in order.
@@ -431,27 +430,25 @@ async fn transform_prints_rows_it_would_drop_and_npy_inputs_take_the_names_they_
         r#"{"length_scales": [1.0, 1.0], "signal_variance": 1.0, "noise_variance": 1e-4}"#,
     )
     .unwrap();
-    let model = json_of(
-        &mantra(cli_args(
-            &app.url,
-            &[
-                "model",
-                "train",
-                "--dataset",
-                sid,
-                "--inputs",
-                "q1,q2",
-                "--outputs",
-                "q3",
-                "--kind",
-                "exact",
-                "--hyper",
-                hyper.to_str().unwrap(),
-                "--json",
-            ],
-        ))
-        .await,
-    );
+    let model = cli_json(
+        &app,
+        &[
+            "model",
+            "train",
+            "--dataset",
+            sid,
+            "--inputs",
+            "q1,q2",
+            "--outputs",
+            "q3",
+            "--kind",
+            "exact",
+            "--hyper",
+            hyper.to_str().unwrap(),
+            "--json",
+        ],
+    )
+    .await;
     let mid = model["id"].as_str().unwrap();
     let two: Vec<Vec<f64>> = s_rows.iter().map(|r| vec![r[0], r[1]]).collect();
     write_npy(&npy, &two);
@@ -461,22 +458,20 @@ async fn transform_prints_rows_it_would_drop_and_npy_inputs_take_the_names_they_
         (npy.as_path(), &by_npy),
         (dir.join("s.csv").as_path(), &by_csv),
     ] {
-        json_of(
-            &mantra(cli_args(
-                &app.url,
-                &[
-                    "model",
-                    "predict",
-                    mid,
-                    "--input",
-                    input.to_str().unwrap(),
-                    "-o",
-                    output.to_str().unwrap(),
-                    "--json",
-                ],
-            ))
-            .await,
-        );
+        cli_json(
+            &app,
+            &[
+                "model",
+                "predict",
+                mid,
+                "--input",
+                input.to_str().unwrap(),
+                "-o",
+                output.to_str().unwrap(),
+                "--json",
+            ],
+        )
+        .await;
     }
     assert_eq!(common::read_csv(&by_npy), common::read_csv(&by_csv));
 }
