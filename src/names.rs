@@ -113,11 +113,12 @@ impl Named for SearchKind {
 
 impl Named for ModelKind {
     const WHAT: &'static str = "model kind";
-    const ALL: &'static [Self] = &[ModelKind::Sogp, ModelKind::Exact];
+    const ALL: &'static [Self] = &[ModelKind::Sogp, ModelKind::Exact, ModelKind::Sgpr];
     fn name(self) -> &'static str {
         match self {
             ModelKind::Exact => "exact",
             ModelKind::Sogp => "sogp",
+            ModelKind::Sgpr => "sgpr",
         }
     }
 }

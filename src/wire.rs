@@ -162,6 +162,7 @@ impl From<ModelKind> for proto::ModelKind {
         match k {
             ModelKind::Exact => proto::ModelKind::Exact,
             ModelKind::Sogp => proto::ModelKind::Sogp,
+            ModelKind::Sgpr => proto::ModelKind::Sgpr,
         }
     }
 }
@@ -172,6 +173,7 @@ pub fn model_kind_from_proto(raw: i32) -> Result<Option<ModelKind>, i32> {
         proto::ModelKind::Unspecified => Ok(None),
         proto::ModelKind::Exact => Ok(Some(ModelKind::Exact)),
         proto::ModelKind::Sogp => Ok(Some(ModelKind::Sogp)),
+        proto::ModelKind::Sgpr => Ok(Some(ModelKind::Sgpr)),
     }
 }
 

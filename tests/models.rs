@@ -1516,3 +1516,199 @@ async fn the_transfer_guard_keeps_a_right_transfer_and_drops_a_wrong_one_for_the
         assert_eq!(dropped.hyper_fit.is_some(), !given);
     }
 }
+
+/// The core's sgpr fit with the settings a Train request with `capacity` and
+/// `max_iterations` (and the default seed and box) makes.
+fn core_sgpr(x: &[f64], y: &[f64], inducing: usize, max_iter: usize) -> mantra::gp::SgprFit {
+    let data = Dataset::new(x, 3, y, 3).unwrap();
+    let settings = mantra::gp::SgprSettings {
+        inducing,
+        max_iter,
+        ..Default::default()
+    };
+    mantra::gp::fit_sgpr(
+        &settings,
+        &mantra::gp::DatasetChunks::new(&data, settings.chunk_rows),
+        &mantra::work::Work::none(),
+    )
+    .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_sgpr_model_is_the_cores_fit_reports_its_bound_and_learns_online() {
+    let app = spawn_app().await;
+    let (x, y) = samples(1200, 21);
+    let y = noisy(y, 22, 0.01);
+    let id = upload_fk(&app, &x, &y).await;
+    let mut models = app.models().await;
+    let req = proto::TrainModelRequest {
+        dataset_ids: vec![id.clone()],
+        kind: proto::ModelKind::Sgpr as i32,
+        capacity: Some(40),
+        max_iterations: Some(25),
+        ..Default::default()
+    };
+    let info = models.train(req).await.unwrap().into_inner();
+    assert_eq!(info.kind, proto::ModelKind::Sgpr as i32);
+    assert_eq!((info.basis_vectors, info.capacity), (40, 40));
+    let core = core_sgpr(&x, &y, 40, 25);
+    let fit = info.hyper_fit.clone().expect("fitted");
+    assert_eq!(fit.objective, "sgpr_evidence_lower_bound");
+    assert_eq!(fit.rows_used, 1200);
+    assert_eq!(fit.iterations as usize, core.iterations);
+    assert_eq!(fit.stop_reason, core.stop.name());
+    assert_eq!(fit.log_marginal_likelihood, core.bound);
+    assert_eq!(fit.warnings, core.at_bounds);
+    // The bound is reported with the model, and stored with it.
+    let got = models
+        .get(proto::GetModelRequest {
+            id: info.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(got.hyper_fit, info.hyper_fit);
+    // Predictions are the core model's, bit for bit (the same deterministic fit).
+    let (xq, yq) = samples(50, 23);
+    let resp = predict(&mut models, &info.id, &xq, true).await;
+    let reference = core
+        .model
+        .predict(
+            &xq,
+            PredictOptions {
+                jacobian: true,
+                include_noise: false,
+            },
+        )
+        .unwrap();
+    assert_same(&resp, &reference, 0.0);
+    // And they are good: 1200 noisy rows of a smooth map, 40 inducing inputs.
+    let nmse = mantra::gp::nmse(&values(&resp.mean), &yq, 3);
+    assert!(nmse < 1e-3, "held-out nMSE {nmse}");
+    // Exported as a sparse GP state with the inducing inputs as basis vectors.
+    let exported = export(&mut models, &info.id).await;
+    match exported.state {
+        Some(proto::fitted_model::State::Sparse(s)) => {
+            assert_eq!(s.basis.as_ref().unwrap().rows, 40);
+        }
+        other => panic!("expected a sparse state, got {other:?}"),
+    }
+    // It learns online like a sogp model, and stays the core's twin.
+    let mut twin = mantra::gp::Sogp::from_state(core.model.to_state()).unwrap();
+    let (x1, y1) = samples(30, 24);
+    let query = [0.1, 0.4, -0.3];
+    let responses = learn_loop(&mut models, &info.id, &x1, &y1, &query, 0)
+        .await
+        .unwrap();
+    assert_eq!(responses.len(), 30);
+    for (r, (q, p)) in responses
+        .iter()
+        .zip(x1.chunks_exact(3).zip(y1.chunks_exact(3)))
+    {
+        mantra::gp::OnlineRegressor::update(&mut twin, q, p).unwrap();
+        let reference = twin.predict(&query, PredictOptions::default()).unwrap();
+        assert!(max_rel(&values(&r.mean), &reference.mean) <= 1e-12);
+        assert!(r.basis_vectors <= 40);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sgpr_settings_out_of_range_are_invalid_argument_naming_the_field() {
+    let app = spawn_app().await;
+    let (x, y) = samples(100, 25);
+    let id = upload_fk(&app, &x, &y).await;
+    let other = upload_fk(&app, &x, &y).await;
+    let mut models = app.models().await;
+    let base = proto::TrainModelRequest {
+        dataset_ids: vec![id.clone()],
+        kind: proto::ModelKind::Sgpr as i32,
+        ..Default::default()
+    };
+    let cases: Vec<(&str, proto::TrainModelRequest)> = vec![
+        (
+            "capacity",
+            proto::TrainModelRequest {
+                capacity: Some(0),
+                ..base.clone()
+            },
+        ),
+        (
+            "capacity",
+            proto::TrainModelRequest {
+                capacity: Some(1201),
+                ..base.clone()
+            },
+        ),
+        (
+            "tolerance",
+            proto::TrainModelRequest {
+                tolerance: Some(0.1),
+                ..base.clone()
+            },
+        ),
+        (
+            "max_rows",
+            proto::TrainModelRequest {
+                max_rows: Some(10),
+                ..base.clone()
+            },
+        ),
+        (
+            "max_iterations",
+            proto::TrainModelRequest {
+                max_iterations: Some(1001),
+                ..base.clone()
+            },
+        ),
+        (
+            "max_iterations",
+            proto::TrainModelRequest {
+                kind: proto::ModelKind::Exact as i32,
+                max_iterations: Some(5),
+                ..base.clone()
+            },
+        ),
+        (
+            "dataset_noise[1].mode",
+            proto::TrainModelRequest {
+                dataset_ids: vec![id.clone(), other.clone()],
+                dataset_noise: vec![
+                    proto::DatasetNoise::default(),
+                    proto::DatasetNoise {
+                        mode: proto::NoiseMode::Fitted as i32,
+                        value: None,
+                    },
+                ],
+                ..base.clone()
+            },
+        ),
+    ];
+    for (field, req) in cases {
+        let err = models.train(req).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{field}: {err:?}");
+        assert!(
+            err.message().starts_with(field),
+            "{field}: {}",
+            err.message()
+        );
+    }
+    let list = models
+        .list(proto::ListModelsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(list.models.is_empty(), "nothing stored");
+    // Two data sets share one noise with sgpr, and train.
+    let info = models
+        .train(proto::TrainModelRequest {
+            dataset_ids: vec![id, other],
+            capacity: Some(20),
+            max_iterations: Some(5),
+            ..base
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.training.len(), 2);
+    assert_eq!(info.training[1].noise_mode, proto::NoiseMode::Shared as i32);
+}

@@ -7,7 +7,7 @@
 //! | `fit_alignment` | **source**, **target**, **method**, latent_dim, source_columns, target_columns, sign_policy, target_outputs, search_rows, search_seed, pairs, ridge, bounds, bounds_from_target, bounds_from_robot, l1, clusters, max_clusters, min_cluster_rows, lpa_seed, holdout_fraction, skip_holdout | `mantra align fit` |
 //! | `sweep` | **source**, **target**, method, max_dim, source_columns, target_columns, ridge, holdout_fraction, latent_dim, clusters, max_clusters, min_cluster_rows, lpa_seed (the last five: method lpa) | `mantra align sweep` |
 //! | `transform` | **alignment**, **dataset**, **store_as**, inverse | `mantra align transform` |
-//! | `train_model` | **datasets** (or dataset), inputs, outputs, model_kind, capacity, tolerance, hyper, max_rows, hyper_rows, seed, name, dataset_noise, filter_sigma, transfer_guard (folds) | `mantra model train` |
+//! | `train_model` | **datasets** (or dataset), inputs, outputs, model_kind, capacity, tolerance, hyper, max_rows, hyper_rows, seed, name, dataset_noise, filter_sigma, transfer_guard (folds), max_iterations | `mantra model train` |
 //! | `experiment` | **experiment**, quick | `mantra sim experiment` |
 //!
 //! Lists (columns, data sets, pairs, bounds) are arrays or comma-separated strings.
@@ -174,6 +174,7 @@ struct TrainJob {
     dataset_noise: Option<NoiseList>,
     filter_sigma: Option<f64>,
     transfer_guard: Option<u32>,
+    max_iterations: Option<u32>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -342,7 +343,7 @@ fn train_spec(job: TrainJob, base: &Path) -> Result<proto::TrainModelRequest, St
         (None, None) => return Err("datasets: missing (the data set ids to train on)".into()),
     };
     let kind: ModelKind = match &job.model_kind {
-        Some(raw) => named("model_kind", raw, "sogp or exact")?,
+        Some(raw) => named("model_kind", raw, "sogp, exact or sgpr")?,
         None => ModelKind::Sogp,
     };
     if job.hyper_rows == Some(0) {
@@ -390,6 +391,7 @@ fn train_spec(job: TrainJob, base: &Path) -> Result<proto::TrainModelRequest, St
         transfer_guard: job
             .transfer_guard
             .map(|folds| proto::TransferGuard { folds }),
+        max_iterations: job.max_iterations,
     })
 }
 

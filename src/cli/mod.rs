@@ -86,12 +86,20 @@ pub enum ModelAction {
         /// Output columns, like --inputs. Default: the end-effector position.
         #[arg(long, value_delimiter = ',')]
         outputs: Option<Vec<String>>,
-        /// sogp (sparse online GP, bounded memory, learns online) or exact.
+        /// sogp (sparse online GP, bounded memory, learns online), exact, or sgpr (the
+        /// variational sparse GP: inducing inputs and hyperparameters fitted to every row,
+        /// for recordings of tens of thousands of rows; learns online like sogp).
         #[arg(long, value_enum, default_value = "sogp")]
         kind: ModelKind,
-        /// sogp: the basis-vector budget (default 200).
-        #[arg(long)]
+        /// sogp: the basis-vector budget (default 200); sgpr: the inducing inputs (default
+        /// 500, at most 1200).
+        #[arg(long, visible_alias = "inducing")]
         capacity: Option<u32>,
+        /// sgpr: L-BFGS iterations of the bound on every row at most (default 40); with more
+        /// than 20 000 rows, up to 200 iterations on a seeded sample of 10 000 rows run
+        /// first.
+        #[arg(long)]
+        max_iterations: Option<u32>,
         /// sogp: novelty tolerance ε in [0, 1); a sample becomes a basis vector when its
         /// novelty γ (at most σ_f²) exceeds ε·σ_f² (default 1e-6).
         #[arg(long)]

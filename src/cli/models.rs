@@ -57,6 +57,16 @@ fn info_json(m: &proto::ModelInfo) -> Value {
         "hyperparameters": hyper_json(m.hyperparameters.as_ref()),
         "hyperparameters_fitted": m.hyper_fit.is_some(),
         "hyper_fit_seconds": m.hyper_fit.as_ref().map(|f| f.fit_seconds),
+        "hyper_fit": m.hyper_fit.as_ref().map(|f| json!({
+            "objective": f.objective,
+            "value": f.log_marginal_likelihood,
+            "rows_used": f.rows_used,
+            "restarts": f.restarts,
+            "iterations": f.iterations,
+            "stop_reason": f.stop_reason,
+            "warnings": f.warnings,
+            "seconds": f.fit_seconds,
+        })),
         "train_nmse": m.train_nmse,
         "train_seconds": m.train_seconds,
         "samples_seen": m.samples_seen,
@@ -107,6 +117,10 @@ fn print_info(opts: &ClientOpts, m: &proto::ModelInfo) {
         Ok(proto::ModelKind::Exact) => {
             println!("rows:          {} (limit {})", m.basis_vectors, m.max_rows)
         }
+        Ok(proto::ModelKind::Sgpr) => println!(
+            "inducing:      {} inputs (asked {}), learns online as a sparse GP of that budget",
+            m.basis_vectors, m.capacity
+        ),
         _ => println!(
             "basis vectors: {} of {} (tolerance {:e})",
             m.basis_vectors, m.capacity, m.tolerance
@@ -123,6 +137,28 @@ fn print_info(opts: &ClientOpts, m: &proto::ModelInfo) {
              (standardized units)",
             h.length_scales, h.signal_variance, h.noise_variance
         );
+    }
+    if let Some(f) = &m.hyper_fit {
+        let what = if f.objective == "sgpr_evidence_lower_bound" {
+            "evidence lower bound"
+        } else {
+            "log marginal likelihood"
+        };
+        println!(
+            "fit:           {what} {:.6e} on {} rows, {} iterations (stopped: {}), {:.1} s",
+            f.log_marginal_likelihood,
+            f.rows_used,
+            f.iterations,
+            if f.stop_reason.is_empty() {
+                "not reported"
+            } else {
+                f.stop_reason.as_str()
+            },
+            f.fit_seconds
+        );
+        for w in &f.warnings {
+            eprintln!("warning: {w}");
+        }
     }
     if let Some(n) = m.train_nmse {
         println!("train nMSE:    {n:.4e}");
@@ -274,6 +310,7 @@ pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError>
             outputs,
             kind,
             capacity,
+            max_iterations,
             tolerance,
             hyper,
             max_rows,
@@ -308,6 +345,7 @@ pub async fn run(opts: &ClientOpts, action: ModelAction) -> Result<(), CliError>
                 dataset_noise,
                 filter_sigma,
                 transfer_guard: transfer_guard.map(|folds| proto::TransferGuard { folds }),
+                max_iterations,
             };
             if std::io::stderr().is_terminal() {
                 eprintln!(

@@ -138,6 +138,8 @@ pub struct RestartOutcome {
     pub rows: usize,
     pub iterations: usize,
     pub converged: bool,
+    /// Why its L-BFGS run ended.
+    pub stop: Stop,
 }
 
 /// Result of [`fit_hyperparameters`].
@@ -353,6 +355,29 @@ pub fn fit_hyperparameters_grouped(
         restarts: outcomes,
         refinement,
     })
+}
+
+/// Every hyperparameter of `p` that ended at an end of the box `bounds` (within 1e-6 of it
+/// in log space), one sentence each, for a fit's report: a parameter at a bound is a fit that
+/// the box, not the data, decided (a signal variance at its upper bound on pooled rows from
+/// two arms, say). A length scale at its upper bound is the usual sign of an input the
+/// outputs do not depend on.
+pub fn at_bounds(p: &SeArdParams, bounds: &HyperBounds) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut check = |name: String, v: f64, (lo, hi): (f64, f64)| {
+        let tol = 1e-6;
+        if (v.ln() - lo.ln()).abs() <= tol {
+            out.push(format!("{name} ended at its lower bound {lo:e}"));
+        } else if (v.ln() - hi.ln()).abs() <= tol {
+            out.push(format!("{name} ended at its upper bound {hi:e}"));
+        }
+    };
+    for (d, l) in p.length_scales.iter().enumerate() {
+        check(format!("length_scales[{d}]"), *l, bounds.length_scale);
+    }
+    check("signal_variance".into(), p.signal_var, bounds.signal_var);
+    check("noise_variance".into(), p.noise_var, bounds.noise_var);
+    out
 }
 
 /// Relative decrease of f below which the screened fit's L-BFGS runs stop: scipy's L-BFGS-B
@@ -681,6 +706,7 @@ fn run(
             rows: n,
             iterations: res.iterations,
             converged: res.converged,
+            stop: res.stop,
         },
         res.hist,
     ))
@@ -922,24 +948,56 @@ fn screened(
     Ok((outcomes, refinement))
 }
 
-struct LbfgsResult {
-    x: Vec<f64>,
-    f: f64,
-    iterations: usize,
-    converged: bool,
+pub(crate) struct LbfgsResult {
+    pub(crate) x: Vec<f64>,
+    pub(crate) f: f64,
+    pub(crate) iterations: usize,
+    pub(crate) converged: bool,
+    /// Why the run ended.
+    pub(crate) stop: Stop,
     /// The curvature pairs at the end, for a next stage to start from.
-    hist: Vec<Pair>,
+    pub(crate) hist: Vec<Pair>,
+}
+
+/// Why an L-BFGS run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stop {
+    /// The projected gradient's ∞-norm fell below the tolerance.
+    Gradient,
+    /// The relative decrease of one step fell below the tolerance.
+    Decrease,
+    /// The iteration limit was reached.
+    MaxIterations,
+    /// No step along the search direction decreased the objective (40 halvings).
+    LineSearch,
+}
+
+impl Stop {
+    /// A short name for reports: `gradient`, `decrease`, `max_iterations`, `line_search`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stop::Gradient => "gradient",
+            Stop::Decrease => "decrease",
+            Stop::MaxIterations => "max_iterations",
+            Stop::LineSearch => "line_search",
+        }
+    }
+
+    /// Whether the run ended at a (numerically) stationary point.
+    pub fn converged(self) -> bool {
+        matches!(self, Stop::Gradient | Stop::Decrease)
+    }
 }
 
 /// An L-BFGS curvature pair (s, y, 1/sᵀy).
-type Pair = (Vec<f64>, Vec<f64>, f64);
+pub(crate) type Pair = (Vec<f64>, Vec<f64>, f64);
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 /// An objective in two calls, so that rejected line-search trials cost only the value.
-trait Objective {
+pub(crate) trait Objective {
     /// f(x), `None` where it cannot be evaluated.
     fn value(&mut self, x: &[f64]) -> Option<f64>;
     /// ∇f at the point of the last successful [`Objective::value`].
@@ -948,7 +1006,7 @@ trait Objective {
 
 /// Box-projected L-BFGS with backtracking, starting from the curvature pairs `hist`; `None`
 /// if the start itself cannot be evaluated.
-fn lbfgs(
+pub(crate) fn lbfgs(
     f: &mut dyn Objective,
     mut x: Vec<f64>,
     (lo, hi): (&[f64], &[f64]),
@@ -961,7 +1019,7 @@ fn lbfgs(
     let n = x.len();
     let mut fx = f.value(&x)?;
     let mut g = f.gradient()?;
-    let mut converged = false;
+    let mut stop = Stop::MaxIterations;
     let mut it = 0;
     while it < max_iter {
         // Free variables: not at a bound with the gradient pushing outwards.
@@ -970,7 +1028,7 @@ fn lbfgs(
             .collect();
         let pg: Vec<f64> = (0..n).map(|i| if free[i] { g[i] } else { 0.0 }).collect();
         if pg.iter().fold(0.0_f64, |a, v| a.max(v.abs())) < grad_tol {
-            converged = true;
+            stop = Stop::Gradient;
             break;
         }
         it += 1;
@@ -1019,6 +1077,7 @@ fn lbfgs(
             t *= 0.5;
         }
         let Some((xt, ft, gt, s)) = accepted else {
+            stop = Stop::LineSearch;
             break;
         };
         let y: Vec<f64> = gt.iter().zip(&g).map(|(a, b)| a - b).collect();
@@ -1034,7 +1093,7 @@ fn lbfgs(
         fx = ft;
         g = gt;
         if decrease.abs() <= ftol * fx.abs().max(1.0) {
-            converged = true;
+            stop = Stop::Decrease;
             break;
         }
     }
@@ -1042,7 +1101,8 @@ fn lbfgs(
         x,
         f: fx,
         iterations: it,
-        converged,
+        converged: stop.converged(),
+        stop,
         hist,
     })
 }

@@ -9,6 +9,9 @@
 //! * [`noise`]: per-row noise by group ([`NoiseGroups`], [`NoiseMode`]): each training data set
 //!   may carry its own noise variance, so a wrong transfer weighs little.
 //! * [`filter`]: the residual filter of transferred rows against a model of the own rows.
+//! * [`sgpr`]: the variational sparse GP of Titsias (2009) (SGPR/VFE), its inducing inputs
+//!   and hyperparameters fitted to every row by the evidence lower bound, served as a
+//!   [`Sogp`] with the inducing inputs as basis vectors.
 //! * [`sogp`]: the sparse online GP of Csató & Opper (2002) ([`SogpParams`] → [`Sogp`]).
 //! * [`scale`]: the per-column [`Standardizer`] both models use.
 //!
@@ -34,19 +37,22 @@ mod lanes;
 pub mod metrics;
 pub mod noise;
 pub mod scale;
+pub mod sgpr;
 pub mod sogp;
 
 #[cfg(test)]
 mod tests;
 #[cfg(test)]
 mod tests_noise;
+#[cfg(test)]
+mod tests_sgpr;
 
 pub use error::GpError;
 pub use exact::{ExactGp, ExactGpParams, ExactState, JitterPolicy, MAX_EXACT_ROWS};
 pub use filter::{ResidualFilter, residual_filter};
 pub use hyper::{
-    HyperBounds, HyperFit, HyperFitSettings, MAX_RESTARTS, RestartOutcome, fit_hyperparameters,
-    fit_hyperparameters_grouped, fit_hyperparameters_with,
+    HyperBounds, HyperFit, HyperFitSettings, MAX_RESTARTS, RestartOutcome, Stop, at_bounds,
+    fit_hyperparameters, fit_hyperparameters_grouped, fit_hyperparameters_with,
 };
 pub use kernel::{
     Dataset, LENGTH_SCALE_RANGE, NOISE_VAR_MAX, PredictOptions, Prediction, SIGNAL_VAR_RANGE,
@@ -55,6 +61,7 @@ pub use kernel::{
 pub use metrics::nmse;
 pub use noise::{NoiseGroups, NoiseMode, stratified_shares};
 pub use scale::{MAX_SCALE, Standardizer};
+pub use sgpr::{DatasetChunks, RowChunks, SgprFit, SgprSettings, fit_sgpr};
 pub use sogp::{Invariants, Sogp, SogpParams, SogpSettings, SogpState, UpdateKind};
 
 /// What every GP model of this module offers: batch prediction in raw units.
@@ -89,6 +96,9 @@ pub enum ModelKind {
     Exact,
     /// [`Sogp`]: a budget of basis vectors, O(B²) per sample.
     Sogp,
+    /// [`sgpr`]: M inducing inputs fitted to every row by the evidence lower bound, served as
+    /// a [`Sogp`].
+    Sgpr,
 }
 
 /// A model rebuilt from a [`GpState`].

@@ -56,8 +56,22 @@ impl Standardizer {
                 m2[d] += delta * (row[d] - mean[d]);
             }
         }
+        Self::from_moments(what, mean, &m2, rows)
+    }
+
+    /// The standardizer of `rows` rows with column means `mean` and sums of squared
+    /// deviations `m2` (Welford's M2), with [`Standardizer::fit_named`]'s rules: a column
+    /// whose standard deviation is within 1e-12 of its mean's magnitude (constant) keeps
+    /// scale 1, and one that overflows is refused, naming it.
+    pub(crate) fn from_moments(
+        what: &'static str,
+        mean: Vec<f64>,
+        m2: &[f64],
+        rows: usize,
+    ) -> Result<Self, GpError> {
+        let width = mean.len();
         let mut scale = Vec::with_capacity(width);
-        for (column, (mu, s2)) in mean.iter().zip(&m2).enumerate() {
+        for (column, (mu, s2)) in mean.iter().zip(m2).enumerate() {
             // Finite data overflow only here: a delta beyond f64::MAX (mean not finite) or a
             // sum of squares beyond it (m2 = ∞, then NaN once ∞ − ∞ appears).
             let sd = (s2 / rows as f64).max(0.0).sqrt();

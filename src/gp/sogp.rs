@@ -1186,6 +1186,52 @@ impl Sogp {
         }
     }
 
+    /// A sparse GP from a posterior over the values at `basis` given in whitened form: the
+    /// lower Cholesky factor `chol` (B × B, row-major) of K_BB (with whatever jitter the
+    /// caller used), β (B × n_out, row-major) and Σ̃ (B × B, row-major, symmetric), as the
+    /// variational sparse GP ([`crate::gp::sgpr`]) produces them. α and diag(Q + C) are
+    /// derived here, so the model predicts and learns online like one built sample by sample.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn from_whitened(
+        params: &SogpParams,
+        x_scaler: Standardizer,
+        y_scaler: Standardizer,
+        basis: Vec<f64>,
+        chol: &[f64],
+        beta: Vec<f64>,
+        sigma: &[f64],
+        samples_seen: u64,
+    ) -> Result<Self, GpError> {
+        let mut model = Sogp::new(params, x_scaler, y_scaler)?;
+        let (d, m) = (model.n_in, model.n_out);
+        let b = basis.len() / d.max(1);
+        if basis.len() != b * d
+            || chol.len() != b * b
+            || beta.len() != b * m
+            || sigma.len() != b * b
+        {
+            return Err(GpError::InvalidState {
+                reason: format!("shapes inconsistent with {b} basis vectors"),
+            });
+        }
+        if b > params.settings.capacity {
+            return Err(GpError::InvalidState {
+                reason: format!(
+                    "{b} basis vectors exceed capacity {}",
+                    params.settings.capacity
+                ),
+            });
+        }
+        model.basis = basis;
+        model.l = Lower::from_row_major(chol, b);
+        model.beta = beta;
+        model.sigma = Square::from_dense(sigma, b);
+        model.p_diag = vec![0.0; b];
+        model.samples_seen = samples_seen;
+        model.recompute_alpha_and_p_diag();
+        Ok(model)
+    }
+
     /// Rebuilds a model from a snapshot after checking shapes, finiteness, symmetry
     /// (|A_ij − A_ji| ≤ 1e-8·max|A| for C, Q and Σ̃), size ≤ capacity, Q_ii + C_ii > 0 and a
     /// positive diagonal of the Cholesky factor. A snapshot without the whitened fields is

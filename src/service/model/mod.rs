@@ -68,6 +68,12 @@ pub(crate) const MAX_NAME_BYTES: usize = 256;
 /// model could be trained but never exported. (The bound with the widths is checked per request,
 /// [`model_codec::sparse_encoded_bytes`]; a unit test encodes a model at this capacity.)
 pub const MAX_CAPACITY: u32 = 1200;
+/// Sgpr: the inducing inputs when the request sets none.
+pub const DEFAULT_INDUCING: u32 = 500;
+/// Sgpr: the L-BFGS iterations on every row when the request sets none, and the most (the
+/// sample stage before them is the core's default, [`crate::gp::SgprSettings`]).
+pub const DEFAULT_SGPR_ITERATIONS: u32 = 40;
+pub const MAX_SGPR_ITERATIONS: u32 = 1000;
 const _: () = assert!(
     model_codec::sparse_encoded_bytes(MAX_CAPACITY as usize, 0, 0)
         < crate::transport::MAX_MESSAGE_BYTES - (16 << 20)

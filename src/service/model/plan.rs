@@ -1,9 +1,9 @@
 //! Validating a Train request and resolving its data sets and columns.
 
 use super::{
-    DEFAULT_CAPACITY, DEFAULT_EXACT_MAX_ROWS, DEFAULT_HYPER_ROWS, DEFAULT_RESTARTS,
-    DEFAULT_TOLERANCE, EXACT_MAX_ROWS_LIMIT, MAX_CAPACITY, MAX_HYPER_ROWS, MAX_NAME_BYTES,
-    MAX_RESTARTS,
+    DEFAULT_CAPACITY, DEFAULT_EXACT_MAX_ROWS, DEFAULT_HYPER_ROWS, DEFAULT_INDUCING,
+    DEFAULT_RESTARTS, DEFAULT_SGPR_ITERATIONS, DEFAULT_TOLERANCE, EXACT_MAX_ROWS_LIMIT,
+    MAX_CAPACITY, MAX_HYPER_ROWS, MAX_NAME_BYTES, MAX_RESTARTS, MAX_SGPR_ITERATIONS,
 };
 use crate::dataset::Role;
 use crate::error::Error;
@@ -19,8 +19,11 @@ use crate::store::{DatasetRecord, Store};
 /// The validated settings of a Train request.
 pub(super) struct TrainPlan {
     pub(super) kind: ModelKind,
+    /// Sogp: the basis-vector budget; sgpr: the inducing inputs.
     pub(super) capacity: u32,
     pub(super) tolerance: f64,
+    /// Sgpr: L-BFGS iterations of the bound's fit at most.
+    pub(super) max_iterations: usize,
     pub(super) max_rows: u32,
     pub(super) hyper: Option<proto::Hyperparameters>,
     pub(super) hyper_fit: HyperFitSettings,
@@ -44,7 +47,7 @@ impl TrainPlan {
             .map_err(|raw| {
                 Error::invalid(
                     "kind",
-                    format!("unknown model kind {raw}; choose exact or sogp"),
+                    format!("unknown model kind {raw}; choose exact, sogp or sgpr"),
                 )
             })?
             .unwrap_or(ModelKind::Sogp);
@@ -89,7 +92,24 @@ impl TrainPlan {
                 }
                 (capacity, tolerance)
             }
-            _ => {
+            ModelKind::Sgpr => {
+                let m = req.capacity.unwrap_or(DEFAULT_INDUCING);
+                if !(1..=MAX_CAPACITY).contains(&m) {
+                    return Err(Error::invalid(
+                        "capacity",
+                        format!(
+                            "kind sgpr: the inducing inputs must be 1..={MAX_CAPACITY} (a sparse \
+                             model stores four M x M matrices and is exported as one message), \
+                             got {m}"
+                        ),
+                    ));
+                }
+                if req.tolerance.is_some() {
+                    return Err(sogp_only("tolerance"));
+                }
+                (m, 0.0)
+            }
+            ModelKind::Exact => {
                 if req.capacity.is_some() {
                     return Err(sogp_only("capacity"));
                 }
@@ -116,6 +136,37 @@ impl TrainPlan {
             }
             (_, None) => 0,
         };
+        let max_iterations = match (kind, req.max_iterations) {
+            (ModelKind::Sgpr, None) => DEFAULT_SGPR_ITERATIONS,
+            (ModelKind::Sgpr, Some(n)) if n <= MAX_SGPR_ITERATIONS => n,
+            (ModelKind::Sgpr, Some(n)) => {
+                return Err(Error::invalid(
+                    "max_iterations",
+                    format!("must be 0..={MAX_SGPR_ITERATIONS}, got {n}"),
+                ));
+            }
+            (_, Some(_)) => {
+                return Err(Error::invalid(
+                    "max_iterations",
+                    "applies to kind sgpr only (the exact fit's iterations are fixed)",
+                ));
+            }
+            (_, None) => 0,
+        } as usize;
+        if kind == ModelKind::Sgpr
+            && let Some(i) = (1..req.dataset_noise.len()).find(|&i| {
+                matches!(
+                    proto::NoiseMode::try_from(req.dataset_noise[i].mode),
+                    Ok(proto::NoiseMode::Fitted | proto::NoiseMode::Given)
+                )
+            })
+        {
+            return Err(Error::invalid(
+                format!("dataset_noise[{i}].mode"),
+                "kind sgpr has one noise variance for all its rows: every data set shares the \
+                 first's (use kind exact or sogp to weigh data sets by their own noise)",
+            ));
+        }
         let fit = req.hyper_fit.unwrap_or_default();
         let hyper_rows = match fit.max_rows {
             0 => DEFAULT_HYPER_ROWS,
@@ -146,7 +197,14 @@ impl TrainPlan {
                 ),
             ));
         }
-        let noise = noise_plan(req)?;
+        let mut noise = noise_plan(req)?;
+        if kind == ModelKind::Sgpr {
+            // One noise for every row (refused above when asked otherwise).
+            noise
+                .iter_mut()
+                .skip(1)
+                .for_each(|m| *m = NoiseMode::Shared);
+        }
         let filter_sigma = match req.filter_sigma {
             None => None,
             Some(k) if !(k.is_finite() && k > 0.0) => {
@@ -196,6 +254,7 @@ impl TrainPlan {
             capacity,
             tolerance,
             max_rows,
+            max_iterations,
             noise,
             filter_sigma,
             hyper: req.hyperparameters.clone(),
@@ -211,7 +270,7 @@ impl TrainPlan {
     /// INVALID_ARGUMENT naming `capacity` when a sparse model of this budget with `n_in`
     /// inputs and `n_out` outputs could not be exported as one message.
     pub(super) fn check_encoded_size(&self, n_in: usize, n_out: usize) -> Result<(), Error> {
-        if self.kind != ModelKind::Sogp {
+        if self.kind == ModelKind::Exact {
             return Ok(());
         }
         let bytes = sparse_encoded_bytes(self.capacity as usize, n_in, n_out);

@@ -8,8 +8,9 @@ use crate::align::RowSource;
 use crate::error::Error;
 use crate::gp::GpError;
 use crate::gp::{
-    self, Dataset, ExactGpParams, GpModel, ModelKind, NoiseGroups, NoiseMode, PredictOptions,
-    ResidualFilter, SeArdParams, SogpParams, SogpSettings,
+    self, Dataset, DatasetChunks, ExactGpParams, GpModel, HyperFit, HyperFitSettings, ModelKind,
+    NoiseGroups, NoiseMode, PredictOptions, ResidualFilter, SeArdParams, SgprFit, SgprSettings,
+    SogpParams, SogpSettings,
 };
 use crate::names::Named;
 use crate::proto;
@@ -131,7 +132,23 @@ pub(super) fn train_blocking(
         HYPER_UNTIL
     };
     let given_kernel = given.clone();
+    // Sgpr fits its hyperparameters with the model, by its bound on every row.
+    let mut sgpr_model = None;
     let (mut kernel, mut noise_vars, mut hyper_fit, mut hyper_rows) = match given {
+        None if plan.kind == ModelKind::Sgpr => {
+            let t = Instant::now();
+            let fit = fit_sgpr_model(plan, None, &data, &work.part(filter_until, HYPER_UNTIL))
+                .map_err(named)?;
+            let report = sgpr_fit_report(&fit, t.elapsed().as_secs_f64());
+            let kernel = fit.model.kernel().clone();
+            sgpr_model = Some(GpModel::Sparse(fit.model));
+            (
+                kernel.clone(),
+                vec![kernel.noise_var; kept.len()],
+                Some(report),
+                kept.clone(),
+            )
+        }
         Some(k) => {
             let vars = modes
                 .iter()
@@ -154,12 +171,7 @@ pub(super) fn train_blocking(
                 &work.part(filter_until, HYPER_UNTIL),
             )
             .map_err(named)?;
-            let report = proto::HyperFitReport {
-                log_marginal_likelihood: fit.log_marginal_likelihood,
-                rows_used: fit.rows_used as u64,
-                restarts: plan.hyper_fit.restarts as u32,
-                fit_seconds: t.elapsed().as_secs_f64(),
-            };
+            let report = exact_fit_report(&fit, &plan.hyper_fit, t.elapsed().as_secs_f64());
             (
                 fit.params,
                 fit.group_noise_vars,
@@ -205,17 +217,21 @@ pub(super) fn train_blocking(
         noise = NoiseGroups::single(own, g.own_kernel.noise_var);
         hyper_fit = g.own_fit;
         kernel = g.own_kernel;
+        sgpr_model = None;
     }
     let data = Dataset::new(&x, n_in, &y, n_out).map_err(named)?;
     let row_groups = NoiseGroups::from_counts(&kept, Vec::new()).row_groups;
-    let model = fit_model(
-        plan,
-        kernel,
-        &data,
-        &noise,
-        &work.part(guard_until, FIT_UNTIL),
-    )
-    .map_err(named)?;
+    let model = match sgpr_model {
+        Some(model) => model,
+        None => fit_model(
+            plan,
+            kernel,
+            &data,
+            &noise,
+            &work.part(guard_until, FIT_UNTIL),
+        )
+        .map_err(named)?,
+    };
     if work.is_cancelled() {
         return Err(Error::Cancelled);
     }
@@ -295,7 +311,80 @@ fn fit_model(
             };
             GpModel::Sparse(params.fit_grouped_with(data, noise, work)?)
         }
+        // One noise for all rows (the plan refuses per-data-set noise for sgpr); the
+        // inducing inputs are fitted with the given kernel.
+        ModelKind::Sgpr => GpModel::Sparse(fit_sgpr_model(plan, Some(kernel), data, work)?.model),
     })
+}
+
+/// The sgpr fit of `data` (hyperparameters fitted unless `kernel` is given).
+fn fit_sgpr_model(
+    plan: &TrainPlan,
+    kernel: Option<SeArdParams>,
+    data: &Dataset<'_>,
+    work: &Work,
+) -> Result<SgprFit, GpError> {
+    let settings = SgprSettings {
+        inducing: plan.capacity as usize,
+        max_iter: plan.max_iterations,
+        seed: plan.hyper_fit.seed,
+        bounds: plan.hyper_fit.bounds,
+        kernel,
+        ..SgprSettings::default()
+    };
+    gp::fit_sgpr(
+        &settings,
+        &DatasetChunks::new(data, settings.chunk_rows),
+        work,
+    )
+}
+
+/// The report of an exact-GP hyperparameter fit: the chosen fit's iterations and stop reason
+/// (without screening the best start's run; with screening the refinement stages', summed,
+/// and the last stage's stop), and the hyperparameters left at a bound of the box.
+pub(super) fn exact_fit_report(
+    fit: &HyperFit,
+    settings: &HyperFitSettings,
+    seconds: f64,
+) -> proto::HyperFitReport {
+    let (iterations, stop) = match fit.refinement.last() {
+        Some(last) => (
+            fit.refinement.iter().map(|r| r.iterations).sum::<usize>(),
+            last.stop.name(),
+        ),
+        None => fit
+            .restarts
+            .iter()
+            .max_by(|a, b| {
+                a.log_marginal_likelihood
+                    .total_cmp(&b.log_marginal_likelihood)
+            })
+            .map_or((0, ""), |b| (b.iterations, b.stop.name())),
+    };
+    proto::HyperFitReport {
+        log_marginal_likelihood: fit.log_marginal_likelihood,
+        rows_used: fit.rows_used as u64,
+        restarts: settings.restarts as u32,
+        fit_seconds: seconds,
+        iterations: iterations as u32,
+        stop_reason: stop.into(),
+        warnings: gp::at_bounds(&fit.params, &settings.bounds),
+        objective: "exact_log_marginal_likelihood".into(),
+    }
+}
+
+/// The report of an sgpr fit.
+fn sgpr_fit_report(fit: &SgprFit, seconds: f64) -> proto::HyperFitReport {
+    proto::HyperFitReport {
+        log_marginal_likelihood: fit.bound,
+        rows_used: fit.rows as u64,
+        restarts: 1,
+        fit_seconds: seconds,
+        iterations: fit.iterations as u32,
+        stop_reason: fit.stop.name().into(),
+        warnings: fit.at_bounds.clone(),
+        objective: "sgpr_evidence_lower_bound".into(),
+    }
 }
 
 /// What the transfer guard decided, with the first data set's own hyperparameters (and their
@@ -344,12 +433,7 @@ fn run_guard(
             let fit =
                 gp::fit_hyperparameters_with(&plan.hyper_fit, &own_data, &work.part(0.0, 0.2))
                     .map_err(named)?;
-            let report = proto::HyperFitReport {
-                log_marginal_likelihood: fit.log_marginal_likelihood,
-                rows_used: fit.rows_used as u64,
-                restarts: plan.hyper_fit.restarts as u32,
-                fit_seconds: t.elapsed().as_secs_f64(),
-            };
+            let report = exact_fit_report(&fit, &plan.hyper_fit, t.elapsed().as_secs_f64());
             (fit.params, Some(report))
         }
     };
