@@ -13,11 +13,11 @@ What it does, as GPyTorch's SGPR tutorial does: inputs and outputs standardized 
 population standard deviation, as mantra), one model per torque (GPyTorch's SGPR has no
 shared-kernel multi-output form; mantra's sgpr fits the 7 torques with one kernel), a
 ScaleKernel(RBFKernel(ard_num_dims=21)) with M inducing points started at M seeded random
-training rows, Adam with learning rate 0.1 for `SGPR_PEER_ITERS` (default 100) steps on the
+training rows, Adam with learning rate 0.1 for `SGPR_PEER_ITERS` (default 50) steps on the
 exact marginal likelihood of the model (the collapsed bound), in float64 on 2 threads.
 Prints one table row per M in `SGPR_PEER_M` (default 250,500): total training time over the
 7 torques, per-joint SMSE on the test rows, and the p99 of one-row predictions with variance
-(all 7 models per row) over 2 000 test rows.
+(all 7 models per row) over the first 200 test rows.
 """
 import os
 import sys
@@ -31,7 +31,14 @@ if not hasattr(torch.jit, "script"):
 import gpytorch  # noqa: E402
 
 torch.set_num_threads(2)
+# One-row predictions timed (all 7 models per row): GPyTorch's single-row predict takes
+# milliseconds, so 200 rows rather than mantra's 2 000.
+LATENCY_ROWS = 200
 torch.set_default_dtype(torch.float64)
+
+
+def log(msg):
+    print(msg, file=sys.stderr, flush=True)
 
 
 def load(path):
@@ -54,14 +61,16 @@ class Sgpr(gpytorch.models.ExactGP):
 
 def main():
     folder = sys.argv[1] if len(sys.argv) > 1 else "target/sarcos"
+    t0 = time.perf_counter()
     x, y = load(os.path.join(folder, "train.csv"))
     tx, ty = load(os.path.join(folder, "test.csv"))
+    log(f"loaded {len(x)} + {len(tx)} rows in {time.perf_counter() - t0:.1f} s")
     mx, sx = x.mean(0), x.std(0)
     my, sy = y.mean(0), y.std(0)
     X = torch.tensor((x - mx) / sx)
     TX = torch.tensor((tx - mx) / sx)
     Y = (y - my) / sy
-    iters = int(os.environ.get("SGPR_PEER_ITERS", "100"))
+    iters = int(os.environ.get("SGPR_PEER_ITERS", "50"))
     for m in [int(v) for v in os.environ.get("SGPR_PEER_M", "250,500").split(",")]:
         rng = np.random.default_rng(0)
         z = X[rng.choice(len(X), m, replace=False)]
@@ -83,14 +92,17 @@ def main():
             model.eval()
             lik.eval()
             models.append(model)
+            log(f"M={m}: torque {j + 1} trained, {time.perf_counter() - start:.1f} s so far")
         train_s = time.perf_counter() - start
+        t0 = time.perf_counter()
         smse = []
         with torch.no_grad():
             for j, model in enumerate(models):
                 mean = model(TX).mean.numpy() * sy[j] + my[j]
                 smse.append(np.mean((mean - ty[:, j]) ** 2) / np.var(ty[:, j]))
+            log(f"M={m}: test predictions in {time.perf_counter() - t0:.1f} s")
             lat = []
-            for r in range(2000):
+            for r in range(LATENCY_ROWS):
                 row = TX[r : r + 1]
                 t = time.perf_counter()
                 for model in models:

@@ -23,7 +23,8 @@
 //!   `target/sarcos/`, run with `$SARCOS_PEER_PYTHON` when it is set.
 //!
 //! `SARCOS_MODELS` (comma-separated among sgpr250, sgpr500, sgpr1000, exact, sogp) picks
-//! models; `SARCOS_MAX_ITER` sets the sgpr fits' L-BFGS iterations (default 200).
+//! models; `SARCOS_MAX_ITER` sets the sgpr fits' L-BFGS iterations on every row (default the
+//! service's, 40, after up to 200 on a 10 000-row sample).
 //! `SARCOS_STREAM_1M=1` instead fits sgpr (M = 250, 20 iterations) on one million generated
 //! rows read chunk by chunk and never held in memory, and prints the process's peak resident
 //! memory (VmHWM).
@@ -275,9 +276,100 @@ fn stream_1m() {
     );
 }
 
+/// The exact GP's hyperparameters on 3 000 training rows and one torque (`SARCOS_HYPER=J`,
+/// the torque's index 0..=6), held out on the 4 449 test rows: the default fit (3 restarts on
+/// 2 000 rows), the fit on all 3 000 rows, and the kernel of an sgpr fit on all 3 000 rows
+/// (M = `SARCOS_HYPER_M`, default 300), each frozen into the exact GP on all 3 000 rows.
+fn hyper_comparison(sets: &Sets, joint: usize) {
+    let n = 3000;
+    let x = &sets.x[..n * 21];
+    let y: Vec<f64> = sets.y[..n * 7]
+        .iter()
+        .skip(joint)
+        .step_by(7)
+        .copied()
+        .collect();
+    let ty: Vec<f64> = sets.ty.iter().skip(joint).step_by(7).copied().collect();
+    let data = Dataset::new(x, 21, &y, 1).unwrap();
+    let score = |name: &str, kernel: SeArdParams, secs: f64, extra: String| {
+        let exact = ExactGpParams::new(kernel).fit(&data).unwrap();
+        let pred = exact.predict(&sets.tx, PredictOptions::default()).unwrap();
+        let var = column_sd(&ty, 1)[0].powi(2);
+        let mse = pred
+            .mean
+            .iter()
+            .zip(&ty)
+            .map(|(a, b)| (a - b).powi(2))
+            .sum::<f64>()
+            / ty.len() as f64;
+        println!("| {name:<28} | {secs:>7.1} | {:.4} | {extra} |", mse / var);
+    };
+    println!("torque {} on {n} rows, 21 inputs:", joint + 1);
+    println!("| hyperparameters              | fit s   | SMSE   | fit |");
+    println!("|------------------------------|--------:|-------:|-----|");
+    let t = Instant::now();
+    let fit = fit_hyperparameters(&HyperFitSettings::default(), &data).unwrap();
+    score(
+        "exact fit, 2000 rows (default)",
+        fit.params.clone(),
+        t.elapsed().as_secs_f64(),
+        format!("LML {:.1}", fit.log_marginal_likelihood),
+    );
+    let t = Instant::now();
+    let all = HyperFitSettings {
+        max_rows: n,
+        ..HyperFitSettings::default()
+    };
+    let fit = fit_hyperparameters(&all, &data).unwrap();
+    score(
+        "exact fit, all 3000 rows",
+        fit.params.clone(),
+        t.elapsed().as_secs_f64(),
+        format!("LML {:.1}", fit.log_marginal_likelihood),
+    );
+    let m: usize = std::env::var("SARCOS_HYPER_M")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(300);
+    for optimize_inducing in [false, true] {
+        let t = Instant::now();
+        let fit = fit_sgpr(
+            &SgprSettings {
+                inducing: m,
+                optimize_inducing,
+                max_iter: 200,
+                ..SgprSettings::default()
+            },
+            &DatasetChunks::new(&data, 1024),
+            &Work::none(),
+        )
+        .unwrap();
+        score(
+            &format!(
+                "sgpr bound, M={m}, Z {}",
+                if optimize_inducing {
+                    "fitted"
+                } else {
+                    "k-means"
+                }
+            ),
+            fit.model.kernel().clone(),
+            t.elapsed().as_secs_f64(),
+            format!("{} it, {}", fit.iterations, fit.stop.name()),
+        );
+    }
+}
+
 fn main() {
     if std::env::var_os("SARCOS_STREAM_1M").is_some() {
         stream_1m();
+        return;
+    }
+    if let Some(j) = std::env::var("SARCOS_HYPER")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        hyper_comparison(&generate(), j);
         return;
     }
     let models: Vec<String> = std::env::var("SARCOS_MODELS")
@@ -288,7 +380,7 @@ fn main() {
     let max_iter: usize = std::env::var("SARCOS_MAX_ITER")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(200);
+        .unwrap_or(SgprSettings::default().max_iter);
     let t = Instant::now();
     let sets = generate();
     println!(
