@@ -149,7 +149,14 @@ async fn run_claimed(
                     let (fraction, message) = latest
                         .map(|r| (r.fraction, r.message))
                         .unwrap_or((0.0, "started".into()));
-                    match hub.store.heartbeat_job(lease, hub.store.now_ms(), lease_ms, fraction, &message).await {
+                    // A database cut off by the network (no reset, only silence) leaves the
+                    // call waiting on TCP retransmits for minutes: bound it by the heartbeat
+                    // interval, so that the lease check below still runs in time.
+                    let beat = hub.store.heartbeat_job(lease, hub.store.now_ms(), lease_ms, fraction, &message);
+                    let beat = tokio::time::timeout(hub.config.heartbeat, beat).await.unwrap_or_else(|_| {
+                        Err(Error::Internal("no answer from the database in time".into()))
+                    });
+                    match beat {
                         Ok(Heartbeat::Held { cancel_requested }) => {
                             renewed_at = Instant::now();
                             if cancel_requested {

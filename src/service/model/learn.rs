@@ -68,10 +68,17 @@ impl LearnLease {
                 let mut renewed_at = std::time::Instant::now();
                 loop {
                     tick.tick().await;
-                    match store
-                        .renew_learn_lease(&model_id, &owner, store.now_ms(), ttl)
+                    // Bounded, as a job's heartbeat is: a database cut off by the network
+                    // would otherwise keep the call waiting past the lease.
+                    let renew = store.renew_learn_lease(&model_id, &owner, store.now_ms(), ttl);
+                    let renewed = tokio::time::timeout(LEARN_LEASE_RENEW, renew)
                         .await
-                    {
+                        .unwrap_or_else(|_| {
+                            Err(Error::Internal(
+                                "no answer from the database in time".into(),
+                            ))
+                        });
+                    match renewed {
                         Ok(true) => renewed_at = std::time::Instant::now(),
                         Ok(false) => {
                             let _ = lost_tx.send(true);
