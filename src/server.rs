@@ -185,6 +185,46 @@ pub struct Application {
     http_listener: Option<(tokio::net::TcpListener, SocketAddr)>,
 }
 
+/// A SQLite database's directory must be writable by the server: the file and its WAL and
+/// shared-memory files are made there. SQLite says only "unable to open database file" when
+/// it is not; this names the directory, its owner and mode (typically a volume mounted for
+/// another user than the container's).
+fn check_sqlite_dir(db_url: &str) -> Result<(), Error> {
+    use std::os::unix::fs::MetadataExt;
+    let Some(file) = crate::store::sqlite_file(crate::store::Backend::of_url(db_url)?, db_url)
+    else {
+        return Ok(());
+    };
+    let dir = match file.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => dir.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let probe = dir.join(format!(".mantra-write-check-{}", std::process::id()));
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+    {
+        Ok(_) => {
+            let _ = std::fs::remove_file(&probe);
+            Ok(())
+        }
+        Err(e) => {
+            let owner = std::fs::metadata(&dir)
+                .map(|m| format!(" (owned by uid {}, mode {:o})", m.uid(), m.mode() & 0o7777))
+                .unwrap_or_default();
+            Err(Error::invalid(
+                "db",
+                format!(
+                    "cannot write the database directory {}{owner}: {e}; it must be writable \
+                     by the server's user",
+                    dir.display()
+                ),
+            ))
+        }
+    }
+}
+
 impl Application {
     /// Opens the database (running migrations), reads the token file and the TLS files, and
     /// binds the listening socket. Every configuration error names its setting.
@@ -203,6 +243,7 @@ impl Application {
             Some(files) => load_tls(files)?,
             None => Server::builder(),
         };
+        check_sqlite_dir(&config.db_url)?;
         let store = Store::open(&config.db_url).await?;
         let now = crate::store::now_rfc3339();
         store.register_replica(store.now_ms(), &now).await?;

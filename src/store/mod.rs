@@ -285,7 +285,7 @@ fn blob_readers(backend: Backend, url: &str) -> Option<std::sync::Arc<blob::Blob
 }
 
 /// The database file of a SQLite `url`; `None` for PostgreSQL and in-memory databases.
-fn sqlite_file(backend: Backend, url: &str) -> Option<std::path::PathBuf> {
+pub(crate) fn sqlite_file(backend: Backend, url: &str) -> Option<std::path::PathBuf> {
     if backend != Backend::Sqlite || url.contains(":memory:") || url.contains("mode=memory") {
         return None;
     }
