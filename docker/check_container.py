@@ -15,6 +15,8 @@ It checks that the server starts, the HEALTHCHECK passes, a client can upload an
 data set, SIGTERM stops it with exit code 0 within the grace period, its log holds no ANSI
 colour codes, and it wrote nothing outside the data directory.
 
+docker/test-image.sh runs the real image with podman; this check stays for machines without it.
+
 Usage: docker/check_container.py [path/to/mantra]   (run as root: it drops to nobody)
 """
 
@@ -34,10 +36,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def dockerfile():
-    """ENV, ENTRYPOINT, CMD and the HEALTHCHECK command of the runtime stage."""
+    """ENV, ENTRYPOINT, CMD and the HEALTHCHECK command of the runtime stage (`AS runtime`,
+    which both the default stage and `packed` build on)."""
     text = open(os.path.join(ROOT, "docker", "Dockerfile")).read()
     text = re.sub(r"\\\n", " ", text)  # join continued lines
-    stage = text.split("\nFROM ")[-1]
+    stages = [s for s in text.split("\nFROM ")[1:] if s.split("\n", 1)[0].endswith(" AS runtime")]
+    assert len(stages) == 1, "the Dockerfile has no single stage named runtime"
+    stage = stages[0]
     env, entrypoint, cmd, health = {}, None, None, None
     for line in stage.splitlines():
         line = line.strip()
