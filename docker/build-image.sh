@@ -7,9 +7,10 @@
 #
 # 1. localhost/debian:bookworm-slim, the Dockerfile's base: `debootstrap --variant=minbase
 #    bookworm` from Debian's packages, trimmed (apt lists, docs, man pages), imported with
-#    `podman import`. The rootfs tarball is cached in target/container-cache/ (ignored), so
-#    only the first run debootstraps; the import is skipped when podman already has it.
-# 2. mantra:latest (also tagged localhost/mantra:latest): `podman build --target packed`, the
+#    `podman import`. Skipped when podman's store already has it; otherwise the rootfs
+#    tarball cached in target/container-cache/ (ignored) is imported, and only a run with
+#    neither debootstraps.
+# 2. localhost/mantra:latest: `podman build --target packed`, the
 #    Dockerfile stage that packs a binary built outside the image by cargo. The rust:bookworm
 #    builder stage cannot be pulled here; it stays the Dockerfile's default for docker users.
 #    The binary is a copy stripped of its debug info (`objcopy --strip-debug`; the symbols
@@ -30,7 +31,9 @@ step_start=$SECONDS
 step() { echo "build-image: $1 ($((SECONDS - step_start)) s)"; step_start=$SECONDS; }
 
 rootfs_tar="$cache/debian-bookworm-minbase.tar"
-if [ ! -s "$rootfs_tar" ]; then
+# Podman's own store may already hold the base (a fresh clone on the same machine): then the
+# rootfs is not needed at all.
+if ! podman image exists "$base" && [ ! -s "$rootfs_tar" ]; then
     command -v debootstrap >/dev/null || { echo "build-image: debootstrap is missing (apt-get install debootstrap)" >&2; exit 1; }
     dir="$cache/rootfs.tmp"
     rm -rf "$dir"

@@ -1,8 +1,17 @@
 # Three mantra replicas sharing one PostgreSQL database, behind Envoy on one gRPC port:
 #   docker compose -f docker/compose.replicas.yaml up --build
-# Clients use http://localhost:50051 as with one node. Not run here (no Docker engine on the
-# development machines); docker/check_replicas_config.py checks that this file and
-# docker/envoy.replicas.yaml agree.
+# Clients use http://localhost:50051 as with one node. docker/check_replicas_config.py checks
+# that this file and docker/envoy.replicas.yaml agree.
+#
+# What ran (docker/test-image.sh, in .ci/run; no Docker engine, so podman, not compose):
+# postgres and mantra-1..3 as containers on one podman network, with this file's environment,
+# volume, health checks and container ports, compared with this file while they run
+# (docker/test_image.py). The differences: PostgreSQL is an image of Debian's postgresql-15
+# package (docker/postgres.Containerfile, the same POSTGRES_* and data path), not postgres:15;
+# the balancer is not run, since Envoy is not packaged in Debian and no registry is reachable:
+# it stays as written here, untested, and the test's client balances over the replicas itself
+# (each replica publishes its gRPC port too); shorter job leases (MANTRA_JOB_LEASE=4), one job
+# worker and JSON logs; no restart policy (a killed replica must stay dead).
 #
 # Credentials come from the environment (or docker compose --env-file FILE); the defaults
 # are for trying it out only. The password is put into MANTRA_DB's URL as it is, so keep it to

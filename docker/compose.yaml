@@ -1,6 +1,9 @@
 # One mantra node with a named volume: docker compose -f docker/compose.yaml up --build
-# Not run here (no Docker engine on the development machines); .ci/run checks the binary
-# under the image's exact command and environment instead (docker/check_container.py).
+# No Docker engine runs on the development machines, so compose itself is not run there. What
+# runs in .ci/run (docker/test-image.sh) is this service as podman containers of the same
+# image: this environment, a named volume at /data, container ports 50051 and 9464 published
+# (on the host's loopback, free host ports), the image's HEALTHCHECK and a 30 s stop grace;
+# docker/test_image.py compares each running container with this file (podman inspect).
 services:
   mantra:
     build:

@@ -693,8 +693,10 @@ def test_replicas():
     log(f"{cut[1]} logged, {stopped_ms / 1000 - cut_at:.1f} s after the cut: {json.loads(line)['message']}")
     time.sleep(JOB_LEASE_S + 1)
     podman("network", "connect", "--alias", cut[1], net, cut[0])
-    reconnected = wait_for(f"{cut[1]} SERVING again", lambda: podman("exec", cut[0], "mantra", "health", check=False).returncode == 0, 30)
-    log(f"podman network connect {cut[1]}: healthy again")
+    wait_for(f"{cut[1]} SERVING again through its published port",
+             lambda: run([BINARY, "health", "--server", cut[2]], check=False, timeout=10).returncode == 0, 30)
+    need(podman("healthcheck", "run", cut[0], check=False).returncode == 0, f"{cut[0]} unhealthy")
+    log(f"podman network connect {cut[1]}: SERVING again through its published port, healthy")
 
     # Every job finishes, exactly once.
     def all_ended():
