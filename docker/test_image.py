@@ -400,6 +400,7 @@ class Gate:
         self.open = threading.Event()
         self.open.set()
         self.sent = 0
+        self.sockets = []
         self.listener = socket.create_server(("127.0.0.1", 0))
         self.port = self.listener.getsockname()[1]
         threading.Thread(target=self.accept, daemon=True).start()
@@ -411,6 +412,7 @@ class Gate:
             except OSError:
                 return
             server = socket.create_connection(("127.0.0.1", self.target))
+            self.sockets += [client, server]
             threading.Thread(target=self.pump, args=(client, server, True), daemon=True).start()
             threading.Thread(target=self.pump, args=(server, client, False), daemon=True).start()
 
@@ -433,7 +435,14 @@ class Gate:
                 pass
 
     def close(self):
+        """Ends every connection, as a link that died would (a server that has gone away in
+        its network namespace may leave no one to answer)."""
         self.listener.close()
+        for sock in self.sockets:
+            try:
+                sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
 
 
 def drain_case(name, port, finish):
@@ -455,10 +464,12 @@ def drain_case(name, port, finish):
     stopping = subprocess.Popen(["podman", "stop", "--time", str(GRACE_S), name],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     time.sleep(1.0)  # SIGTERM has arrived: health NOT_SERVING, the upload in flight
-    if not finish:
-        stopping.wait(timeout=GRACE_S + 30)
-    gate.open.set()
+    if finish:
+        gate.open.set()
     stopping.wait(timeout=GRACE_S + 30)
+    if not finish:
+        gate.close()  # the server has gone: so has the link
+        gate.open.set()
     took = time.time() - started
     need(stopping.returncode == 0, f"podman stop failed: {stopping.stderr.read()}")
     out, err = upload.communicate(timeout=60)
