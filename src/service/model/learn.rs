@@ -88,6 +88,11 @@ impl LearnLease {
                             tracing::warn!(%model_id, error = %e, "Learn lease renewal failed");
                             // Give the model up before the lease can expire under us.
                             if renewed_at.elapsed() + 2 * LEARN_LEASE_RENEW >= LEARN_LEASE_TTL {
+                                tracing::warn!(
+                                    %model_id,
+                                    "the Learn lease could not be renewed; giving the model up \
+                                     before the lease can expire"
+                                );
                                 let _ = lost_tx.send(true);
                                 return;
                             }
