@@ -11,7 +11,9 @@
 #       makes). What docker/build-image.sh does with podman where no registry is reachable.
 #
 # Both stages are the same image but for where the binary comes from: user, volume,
-# environment, health check and command are set once, in the runtime stage.
+# environment, health check and command are set once, in the runtime stage. Each build skips
+# the stages its target does not need (BuildKit, Docker's default builder since 23.0, and
+# podman do; the legacy builder, DOCKER_BUILDKIT=0, would build `packed` too and need the file).
 FROM debian:bookworm-slim AS runtime
 RUN useradd --system --uid 10001 --home-dir /data mantra \
     && mkdir -p /data && chown mantra /data

@@ -27,7 +27,8 @@ client is the mantra CLI on the host (a real gRPC client). Tests:
   another is cut off (`podman network disconnect`, then connect). Every job finishes exactly
   once (the job_attempts audit of tests/replicas.rs, read with psql); the Learn lease of the
   killed replica's stream moves to another replica once it expires; the cut-off replica stops
-  its job before its lease expires (its log says so).
+  its job, and gives up its Learn stream's model, before the leases expire (its log says so),
+  and another replica takes the model only after the expiry.
 
 Each container that a compose file describes is compared with it while it runs (`podman
 inspect`): environment, volume, ports, health check and stop grace (see compose_check).
@@ -691,6 +692,11 @@ def test_replicas():
     need(waited >= 7, f"{keeper[1]} took the model {waited:.1f} s after the kill, before the lease (10 s) could expire")
     log(f"{keeper[1]} took the model's Learn lease {waited:.1f} s after the kill (lease 10 s, renewed every 2 s)")
 
+    # A Learn stream on mantra-2 too, to be cut off with its job.
+    cut_stream = subprocess.Popen(learn(cut[2], model, 600), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    background.append(cut_stream)
+    wait_for("the Learn lease on mantra-2", lambda: [r for r in psql(pg, f"SELECT owner FROM learn_leases WHERE model_id = '{model}'") if r[0].startswith(cut[3])], 30)
+
     alive = [keeper[2], cut[2]]
     for k in range(9, 15):  # six more, over the two left
         ids += [j["id"] for j in cli(next_server(alive), "job", "submit", jobs_file(1, k))["jobs"]]
@@ -702,7 +708,20 @@ def test_replicas():
     stamp = json.loads(line)["timestamp"]
     stopped_ms = utc_ms(stamp)
     log(f"{cut[1]} logged, {stopped_ms / 1000 - cut_at:.1f} s after the cut: {json.loads(line)['message']}")
-    time.sleep(JOB_LEASE_S + 1)
+    # Its Learn stream gives the model up before the lease can expire, and another replica
+    # gets the model only once it has.
+    lease = psql(pg, f"SELECT owner, expires_ms FROM learn_leases WHERE model_id = '{model}'")
+    need(lease and lease[0][0].startswith(cut[3]), f"the Learn lease is not mantra-2's: {lease}")
+    expires_ms = int(lease[0][1])
+    line = wait_for(f"{cut[1]} gives the model up", lambda: [l for l in logs(cut[0]).splitlines() if "giving the model up before the lease can expire" in l], 30)[0]
+    gave_up_ms = utc_ms(json.loads(line)["timestamp"])
+    need(gave_up_ms < expires_ms, f"gave the model up at {gave_up_ms}, after its lease expired at {expires_ms}")
+    wait_for(f"{keeper[1]} takes the model from the cut-off replica", takes_over, 60, 0.25)
+    taken_ms = int(time.time() * 1000)
+    need(taken_ms >= expires_ms, f"{keeper[1]} took the model at {taken_ms}, before the lease expired at {expires_ms}")
+    log(f"{cut[1]} gave its Learn stream's model up {expires_ms - gave_up_ms} ms before the lease expired; "
+        f"{keeper[1]} took the model {taken_ms - expires_ms} ms after the expiry")
+    time.sleep(max(0.0, stopped_ms / 1000 + JOB_LEASE_S + 1 - time.time()))
     podman("network", "connect", "--alias", cut[1], net, cut[0])
     wait_for(f"{cut[1]} SERVING again through its published port",
              lambda: run([BINARY, "health", "--server", cut[2]], check=False, timeout=10).returncode == 0, 30)
