@@ -436,12 +436,14 @@ class Gate:
                 pass
 
     def close(self):
-        """Ends every connection, as a link that died would (a server that has gone away in
-        its network namespace may leave no one to answer)."""
+        """Resets every connection, as the kernel does for a server process that exits with
+        data unread. (A relay that only shut its sockets down would leave the client waiting
+        for a window to write into: it does not notice the end while its writes are stalled.)"""
         self.listener.close()
         for sock in self.sockets:
             try:
-                sock.shutdown(socket.SHUT_RDWR)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                sock.close()
             except OSError:
                 pass
 
@@ -469,7 +471,7 @@ def drain_case(name, port, finish):
         gate.open.set()
     stopping.wait(timeout=GRACE_S + 30)
     if not finish:
-        gate.close()  # the server has gone: so has the link
+        gate.close()  # the server has gone: its connection is reset
         gate.open.set()
     took = time.time() - started
     need(stopping.returncode == 0, f"podman stop failed: {stopping.stderr.read()}")
