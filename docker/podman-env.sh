@@ -4,7 +4,8 @@
 # not permitted"), so fixed ones. A containers.conf of our own, under the ignored cache
 # directory, says both; CONTAINERS_CONF points podman at it. Nothing outside the repository
 # is changed.
-MANTRA_CONTAINER_CACHE="${MANTRA_CONTAINER_CACHE:-$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)/target/container-cache}"
+# Always this checkout's own (the packed binary must be inside the build context).
+MANTRA_CONTAINER_CACHE="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)/target/container-cache"
 mkdir -p "$MANTRA_CONTAINER_CACHE"
 # (A CONTAINERS_CONF of the caller's own wins; ours is written afresh each time.)
 if [ -z "${CONTAINERS_CONF:-}" ] || [ "$CONTAINERS_CONF" = "$MANTRA_CONTAINER_CACHE/containers.conf" ]; then
