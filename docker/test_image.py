@@ -157,7 +157,7 @@ def stop(name, timeout=GRACE_S):
 
 
 def remove(name):
-    podman("rm", "-f", name, check=False)
+    podman("rm", "-f", "-v", name, check=False)  # -v: and its anonymous volumes
     if name in created["containers"]:
         created["containers"].remove(name)
 
@@ -795,7 +795,7 @@ def cleanup():
             p.kill()
             p.wait()
     for c in list(created["containers"]):
-        podman("rm", "-f", "-t", "0", c, check=False)
+        podman("rm", "-f", "-v", "-t", "0", c, check=False)
     for v in created["volumes"]:
         podman("volume", "rm", "-f", v, check=False)
     for n in created["networks"]:
@@ -810,7 +810,7 @@ def remove_stale():
         for name in podman(*listing, check=False).stdout.split():
             m = re.match(r"mantra-test-(\d+)-", name)
             if m and not os.path.exists(f"/proc/{m.group(1)}"):
-                rm = ["rm", "-f", "-t", "0"] if kind == "container" else [kind, "rm", "-f"]
+                rm = ["rm", "-f", "-v", "-t", "0"] if kind == "container" else [kind, "rm", "-f"]
                 podman(*rm, name, check=False)
 
 
