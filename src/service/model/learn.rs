@@ -68,10 +68,17 @@ impl LearnLease {
                 let mut renewed_at = std::time::Instant::now();
                 loop {
                     tick.tick().await;
-                    match store
-                        .renew_learn_lease(&model_id, &owner, store.now_ms(), ttl)
+                    // Bounded, as a job's heartbeat is: a database cut off by the network
+                    // would otherwise keep the call waiting past the lease.
+                    let renew = store.renew_learn_lease(&model_id, &owner, store.now_ms(), ttl);
+                    let renewed = tokio::time::timeout(LEARN_LEASE_RENEW, renew)
                         .await
-                    {
+                        .unwrap_or_else(|_| {
+                            Err(Error::Internal(
+                                "no answer from the database in time".into(),
+                            ))
+                        });
+                    match renewed {
                         Ok(true) => renewed_at = std::time::Instant::now(),
                         Ok(false) => {
                             let _ = lost_tx.send(true);
@@ -81,6 +88,11 @@ impl LearnLease {
                             tracing::warn!(%model_id, error = %e, "Learn lease renewal failed");
                             // Give the model up before the lease can expire under us.
                             if renewed_at.elapsed() + 2 * LEARN_LEASE_RENEW >= LEARN_LEASE_TTL {
+                                tracing::warn!(
+                                    %model_id,
+                                    "the Learn lease could not be renewed; giving the model up \
+                                     before the lease can expire"
+                                );
                                 let _ = lost_tx.send(true);
                                 return;
                             }
