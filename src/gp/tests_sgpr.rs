@@ -188,7 +188,10 @@ fn a_fit_raises_the_bound_and_predicts_held_out_rows() {
     // The same seed gives the same model, bit for bit.
     let again = fit_sgpr(&settings, &DatasetChunks::new(&ds, 512), &Work::none()).unwrap();
     assert_eq!(again.model.to_state(), fit.model.to_state());
-    assert_eq!(fit.sample_rows, 0, "3000 rows are not more than twice the 10 000 sample");
+    assert_eq!(
+        fit.sample_rows, 0,
+        "3000 rows are not more than twice the 10 000 sample"
+    );
     // With a sample of 600 rows, most iterations run on it first, then on every row.
     let staged = SgprSettings {
         sample_rows: 600,
@@ -199,10 +202,18 @@ fn a_fit_raises_the_bound_and_predicts_held_out_rows() {
     let fit = fit_sgpr(&staged, &DatasetChunks::new(&ds, 512), &Work::none()).unwrap();
     assert_eq!(fit.sample_rows, 600);
     assert!(fit.sample_iterations > 10 && fit.iterations <= 10);
-    assert!(fit.bound > fit.start_bound, "{} ≤ {}", fit.bound, fit.start_bound);
+    assert!(
+        fit.bound > fit.start_bound,
+        "{} ≤ {}",
+        fit.bound,
+        fit.start_bound
+    );
     let pred = fit.model.predict(&q, PredictOptions::default()).unwrap();
     let staged_nmse = crate::gp::nmse(&pred.mean, &t, p);
-    assert!(staged_nmse < 1e-2, "held-out nMSE {staged_nmse} after the staged fit");
+    assert!(
+        staged_nmse < 1e-2,
+        "held-out nMSE {staged_nmse} after the staged fit"
+    );
 }
 
 #[test]
