@@ -27,7 +27,7 @@
 //! service's, 40, after up to 200 on a 10 000-row sample).
 //! `SARCOS_STREAM_1M=1` instead fits sgpr (M = 250, 20 iterations) on one million generated
 //! rows read chunk by chunk and never held in memory, and prints the process's peak resident
-//! memory (VmHWM).
+//! memory (VmHWM); `SARCOS_STREAM_ROWS` sets another number of rows.
 
 use std::time::Instant;
 
@@ -243,11 +243,16 @@ impl RowChunks for Generated {
 }
 
 fn stream_1m() {
+    // `SARCOS_STREAM_ROWS` changes the million, to see whether the peak grows with the rows.
+    let rows: usize = std::env::var("SARCOS_STREAM_ROWS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1_000_000);
     let source = Generated {
         chain: wam(),
         ex: Excitation::new(&wam(), 44_484),
         chunk: 4096,
-        chunks: 1_000_000usize.div_ceil(4096),
+        chunks: rows.div_ceil(4096).max(1),
     };
     let before = vm_hwm_kib();
     let t = Instant::now();
