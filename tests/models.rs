@@ -126,6 +126,15 @@ async fn export(models: &mut ModelServiceClient<Channel>, id: &str) -> proto::Fi
     proto::FittedModel::decode(&bytes[..]).unwrap()
 }
 
+/// The models the server lists (the first page, which holds every model of these tests).
+async fn stored_models(models: &mut ModelServiceClient<Channel>) -> proto::ListModelsResponse {
+    models
+        .list(proto::ListModelsRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
+}
+
 fn max_rel(a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len());
     a.iter()
@@ -904,11 +913,7 @@ async fn bad_requests_get_statuses_that_name_the_field_and_store_nothing() {
     );
 
     // Only the first, good model was stored.
-    let list = models
-        .list(proto::ListModelsRequest::default())
-        .await
-        .unwrap()
-        .into_inner();
+    let list = stored_models(&mut models).await;
     assert_eq!(list.models.len(), 1);
     assert_eq!(list.models[0].id, info.id);
 
@@ -1384,11 +1389,7 @@ async fn bad_noise_settings_and_filters_are_invalid_argument_naming_the_field() 
     // The defaults train.
     models.train(fitted(vec![])).await.unwrap();
     // Only the good model was stored.
-    let list = models
-        .list(proto::ListModelsRequest::default())
-        .await
-        .unwrap()
-        .into_inner();
+    let list = stored_models(&mut models).await;
     assert_eq!(list.models.len(), 1);
 }
 
@@ -1692,11 +1693,7 @@ async fn sgpr_settings_out_of_range_are_invalid_argument_naming_the_field() {
             err.message()
         );
     }
-    let list = models
-        .list(proto::ListModelsRequest::default())
-        .await
-        .unwrap()
-        .into_inner();
+    let list = stored_models(&mut models).await;
     assert!(list.models.is_empty(), "nothing stored");
     // Two data sets share one noise with sgpr, and train.
     let info = models

@@ -46,24 +46,18 @@ impl Standardizer {
         if rows == 0 {
             return Err(GpError::EmptyData);
         }
-        let mut mean = vec![0.0; width];
-        let mut m2 = vec![0.0; width];
-        for (r, row) in data.chunks_exact(width).enumerate() {
-            let n = (r + 1) as f64;
-            for d in 0..width {
-                let delta = row[d] - mean[d];
-                mean[d] += delta / n;
-                m2[d] += delta * (row[d] - mean[d]);
-            }
+        let mut moments = Moments::new(width);
+        for row in data.chunks_exact(width) {
+            moments.push(row);
         }
-        Self::from_moments(what, mean, &m2, rows)
+        moments.standardizer(what)
     }
 
     /// The standardizer of `rows` rows with column means `mean` and sums of squared
     /// deviations `m2` (Welford's M2), with [`Standardizer::fit_named`]'s rules: a column
     /// whose standard deviation is within 1e-12 of its mean's magnitude (constant) keeps
     /// scale 1, and one that overflows is refused, naming it.
-    pub(crate) fn from_moments(
+    fn from_moments(
         what: &'static str,
         mean: Vec<f64>,
         m2: &[f64],
@@ -129,5 +123,57 @@ impl Standardizer {
             self.apply_into(row, o);
         }
         out
+    }
+}
+
+/// Column means and sums of squared deviations by Welford's update, one row at a time, for a
+/// [`Standardizer`] of rows that arrive in pieces (the sparse GP's chunks); the same
+/// arithmetic in the same order as [`Standardizer::fit_named`] on all rows at once.
+#[derive(Debug, Clone)]
+pub(crate) struct Moments {
+    rows: usize,
+    mean: Vec<f64>,
+    m2: Vec<f64>,
+}
+
+impl Moments {
+    pub(crate) fn new(width: usize) -> Self {
+        Self {
+            rows: 0,
+            mean: vec![0.0; width],
+            m2: vec![0.0; width],
+        }
+    }
+
+    pub(crate) fn push(&mut self, row: &[f64]) {
+        self.rows += 1;
+        let n = self.rows as f64;
+        for ((mu, m2), v) in self.mean.iter_mut().zip(&mut self.m2).zip(row) {
+            let delta = v - *mu;
+            *mu += delta / n;
+            *m2 += delta * (v - *mu);
+        }
+    }
+
+    pub(crate) fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Σ over the rows of each column's squared standardized value under `scaler`, from the
+    /// moments: M2 / σ² per column, summed (the scaler's mean is these rows' mean).
+    pub(crate) fn sum_of_squares_under(&self, scaler: &Standardizer) -> f64 {
+        self.m2
+            .iter()
+            .zip(&scaler.scale)
+            .map(|(m2, s)| m2 / (s * s))
+            .sum()
+    }
+
+    /// The standardizer of the rows pushed so far (errors name the data `what`).
+    pub(crate) fn standardizer(&self, what: &'static str) -> Result<Standardizer, GpError> {
+        if self.rows == 0 {
+            return Err(GpError::EmptyData);
+        }
+        Standardizer::from_moments(what, self.mean.clone(), &self.m2, self.rows)
     }
 }

@@ -62,7 +62,7 @@ use crate::gp::hyper::{
     HyperBounds, HyperFitSettings, Objective, Stop, at_bounds, fit_hyperparameters, lbfgs,
 };
 use crate::gp::kernel::{Dataset, SeArdParams, exp_kernel};
-use crate::gp::scale::Standardizer;
+use crate::gp::scale::{Moments, Standardizer};
 use crate::gp::sogp::{Sogp, SogpParams, SogpSettings};
 use crate::work::Work;
 
@@ -456,11 +456,9 @@ fn first_pass(
     let (d, p) = (source.n_in(), source.n_out());
     let cap = settings.sample_rows.max(settings.inducing);
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed ^ 0x5167_7072);
-    let (mut mx, mut m2x) = (vec![0.0; d], vec![0.0; d]);
-    let (mut my, mut m2y) = (vec![0.0; p], vec![0.0; p]);
+    let (mut mx, mut my) = (Moments::new(d), Moments::new(p));
     let (mut sx, mut sy) = (Vec::new(), Vec::new());
     let (mut x, mut y) = (Vec::new(), Vec::new());
-    let mut n = 0usize;
     for c in 0..source.chunks() {
         if work.is_cancelled() {
             return Err(GpError::Cancelled);
@@ -477,19 +475,10 @@ fn first_pass(
             });
         }
         for r in 0..rows {
-            n += 1;
-            let k = n as f64;
             let (xr, yr) = (&x[r * d..(r + 1) * d], &y[r * p..(r + 1) * p]);
-            for (((mu, m2), v), _) in mx.iter_mut().zip(&mut m2x).zip(xr).zip(0..) {
-                let delta = v - *mu;
-                *mu += delta / k;
-                *m2 += delta * (v - *mu);
-            }
-            for ((mu, m2), v) in my.iter_mut().zip(&mut m2y).zip(yr) {
-                let delta = v - *mu;
-                *mu += delta / k;
-                *m2 += delta * (v - *mu);
-            }
+            mx.push(xr);
+            my.push(yr);
+            let n = mx.rows();
             if n <= cap {
                 sx.extend_from_slice(xr);
                 sy.extend_from_slice(yr);
@@ -502,18 +491,11 @@ fn first_pass(
             }
         }
     }
-    if n == 0 {
-        return Err(GpError::EmptyData);
-    }
-    let x_scaler = Standardizer::from_moments("inputs", mx, &m2x, n)?;
-    let y_scaler = Standardizer::from_moments("outputs", my, &m2y, n)?;
-    let yy = m2y
-        .iter()
-        .zip(&y_scaler.scale)
-        .map(|(m2, s)| m2 / (s * s))
-        .sum();
+    let x_scaler = mx.standardizer("inputs")?;
+    let y_scaler = my.standardizer("outputs")?;
+    let yy = my.sum_of_squares_under(&y_scaler);
     Ok(FirstPass {
-        rows: n,
+        rows: mx.rows(),
         x_scaler,
         y_scaler,
         yy,
