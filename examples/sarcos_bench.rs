@@ -15,14 +15,15 @@
 //!
 //! **Models**, side by side in one run (one-row predict p99 with variance over 2 000 test
 //! rows, each timed alone):
-//! * `sgpr` at M = 250, 500, 1000 on all 44 484 rows, 7 torques with shared hyperparameters;
+//! * `sgpr` at M = 250, 500, 750, 1000 on all 44 484 rows, 7 torques with shared
+//!   hyperparameters;
 //! * the exact GP on 5 000 rows (hyperparameters by the service's default fit: 3 restarts on
 //!   2 000 rows);
 //! * `sogp` (capacity 1 000, the exact GP's hyperparameters);
 //! * the peer, `benches/sgpr_peer.py` (GPyTorch's SGPR), on the same rows written to
 //!   `target/sarcos/`, run with `$SARCOS_PEER_PYTHON` when it is set.
 //!
-//! `SARCOS_MODELS` (comma-separated among sgpr250, sgpr500, sgpr1000, exact, sogp) picks
+//! `SARCOS_MODELS` (comma-separated among sgpr250, sgpr500, sgpr750, sgpr1000, exact, sogp) picks
 //! models; `SARCOS_MAX_ITER` sets the sgpr fits' L-BFGS iterations on every row (default the
 //! service's, 40, after up to 200 on a 10 000-row sample).
 //! `SARCOS_STREAM_1M=1` instead fits sgpr (M = 250, 20 iterations) on one million generated
@@ -285,6 +286,61 @@ fn stream_1m() {
 /// the torque's index 0..=6), held out on the 4 449 test rows: the default fit (3 restarts on
 /// 2 000 rows), the fit on all 3 000 rows, and the kernel of an sgpr fit on all 3 000 rows
 /// (M = `SARCOS_HYPER_M`, default 300), each frozen into the exact GP on all 3 000 rows.
+/// `SARCOS_HYPER_GRID=rows:iterations[:restarts[:screen_rows]],...` instead scores one exact
+/// fit per entry (e.g. `1000:300,2000:50`). Every fit prints on stderr when each of its
+/// stages began and how each restart and refinement stage ended (iterations, stop reason).
+/// [`fit_hyperparameters_with`] that prints, on stderr, when each stage of the fit began
+/// (from its progress messages) and how each restart and refinement stage ended.
+fn traced_fit(settings: &HyperFitSettings, data: &Dataset<'_>) -> mantra::gp::HyperFit {
+    let work = Work::tracked();
+    let t = Instant::now();
+    let done = std::sync::atomic::AtomicBool::new(false);
+    let fit = std::thread::scope(|s| {
+        s.spawn(|| {
+            let mut stage = String::new();
+            while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                if let Some(r) = work.latest() {
+                    let head = r
+                        .message
+                        .split(", evaluation")
+                        .next()
+                        .unwrap_or("")
+                        .to_string();
+                    if head != stage {
+                        eprintln!("  {:7.2} s  {head}", t.elapsed().as_secs_f64());
+                        stage = head;
+                    }
+                }
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+        });
+        let fit = fit_hyperparameters_with(settings, data, &work).unwrap();
+        done.store(true, std::sync::atomic::Ordering::Relaxed);
+        fit
+    });
+    eprintln!("  {:7.2} s  done", t.elapsed().as_secs_f64());
+    eprintln!(
+        "    ell {:?} sf2 {:.3e} sn2 {:.3e}",
+        fit.params
+            .length_scales
+            .iter()
+            .map(|l| format!("{l:.3}"))
+            .collect::<Vec<_>>(),
+        fit.params.signal_var,
+        fit.params.noise_var
+    );
+    for o in fit.restarts.iter().chain(&fit.refinement) {
+        eprintln!(
+            "    {} rows: {} it, {}, LML {:.1}",
+            o.rows,
+            o.iterations,
+            o.stop.name(),
+            o.log_marginal_likelihood
+        );
+    }
+    fit
+}
+
 fn hyper_comparison(sets: &Sets, joint: usize) {
     let n = 3000;
     let x = &sets.x[..n * 21];
@@ -312,8 +368,29 @@ fn hyper_comparison(sets: &Sets, joint: usize) {
     println!("torque {} on {n} rows, 21 inputs:", joint + 1);
     println!("| hyperparameters              | fit s   | SMSE   | fit |");
     println!("|------------------------------|--------:|-------:|-----|");
+    if let Ok(grid) = std::env::var("SARCOS_HYPER_GRID") {
+        for cell in grid.split(',') {
+            let v: Vec<usize> = cell.split(':').map(|x| x.parse().unwrap()).collect();
+            let settings = HyperFitSettings {
+                max_rows: v[0],
+                max_iter: v[1],
+                restarts: v.get(2).copied().unwrap_or(3),
+                screen_rows: v.get(3).copied().unwrap_or(500),
+                ..HyperFitSettings::default()
+            };
+            let t = Instant::now();
+            let fit = traced_fit(&settings, &data);
+            score(
+                &format!("grid {cell}"),
+                fit.params.clone(),
+                t.elapsed().as_secs_f64(),
+                format!("LML {:.1}", fit.log_marginal_likelihood),
+            );
+        }
+        return;
+    }
     let t = Instant::now();
-    let fit = fit_hyperparameters(&HyperFitSettings::default(), &data).unwrap();
+    let fit = traced_fit(&HyperFitSettings::default(), &data);
     score(
         "exact fit, 2000 rows (default)",
         fit.params.clone(),
@@ -325,7 +402,7 @@ fn hyper_comparison(sets: &Sets, joint: usize) {
         max_rows: n,
         ..HyperFitSettings::default()
     };
-    let fit = fit_hyperparameters(&all, &data).unwrap();
+    let fit = traced_fit(&all, &data);
     score(
         "exact fit, all 3000 rows",
         fit.params.clone(),
@@ -378,7 +455,7 @@ fn main() {
         return;
     }
     let models: Vec<String> = std::env::var("SARCOS_MODELS")
-        .unwrap_or_else(|_| "sgpr250,sgpr500,sgpr1000,exact,sogp".into())
+        .unwrap_or_else(|_| "sgpr250,sgpr500,sgpr750,sgpr1000,exact,sogp".into())
         .split(',')
         .map(|s| s.trim().to_string())
         .collect();
@@ -405,7 +482,7 @@ fn main() {
         "|------------------|---------:|-------:|--------------------------------------------------|--------:|-----|"
     );
     let data = Dataset::new(&sets.x, 21, &sets.y, 7).unwrap();
-    for m in [250usize, 500, 1000] {
+    for m in [250usize, 500, 750, 1000] {
         if !models.iter().any(|s| *s == format!("sgpr{m}")) {
             continue;
         }

@@ -27,7 +27,7 @@ use faer::{Mat, Side};
 use crate::gp::error::GpError;
 use crate::gp::kernel::{
     Dataset, PredictOptions, Prediction, SeArdParams, check_query, expansion_mean_jacobian,
-    kernel_vector, se,
+    kernel_vector,
 };
 use crate::gp::noise::NoiseGroups;
 use crate::gp::scale::Standardizer;
@@ -153,11 +153,13 @@ pub struct ExactState {
 /// K_f(Z, Z) for standardized rows.
 fn gram(kernel: &SeArdParams, inv_l2: &[f64], z: &[f64], n: usize, d: usize) -> Mat<f64> {
     let mut k = Mat::<f64>::zeros(n, n);
+    let mut row = vec![0.0; n];
     for i in 0..n {
         let zi = &z[i * d..(i + 1) * d];
+        // k(z_i, z_j) for j < i in one call: the same bits as `se` pair by pair.
+        kernel_vector(kernel.signal_var, inv_l2, &z[..i * d], zi, &mut row[..i]);
         k[(i, i)] = kernel.signal_var;
-        for j in 0..i {
-            let v = se(kernel.signal_var, inv_l2, zi, &z[j * d..(j + 1) * d]);
+        for (j, &v) in row[..i].iter().enumerate() {
             k[(i, j)] = v;
             k[(j, i)] = v;
         }

@@ -169,6 +169,11 @@ pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
 /// within a few ulp of `f64::exp`. It exists because the system libm's `exp` on this
 /// platform was measured to take a slow path of 300–600 ns for some ordinary arguments
 /// (e.g. x ≈ −3.07), which dominated prediction time.
+///
+/// k is rounded by adding and subtracting 1.5·2⁵² (round half to even), not by `f64::round`,
+/// which the baseline x86-64 target compiles to a call into libm: that call was 10 % of an
+/// sgpr fit's time. [`exp_scaled_in_place`] is the same computation over a slice, written so
+/// that it vectorizes, and agrees with this function bit for bit.
 #[inline]
 pub(crate) fn exp_kernel(x: f64) -> f64 {
     if x.is_nan() {
@@ -180,12 +185,30 @@ pub(crate) fn exp_kernel(x: f64) -> f64 {
     if x > 709.7 {
         return f64::INFINITY;
     }
+    let (p, k) = exp_parts(x);
+    if k < -1020 {
+        // Subnormal result: scale in two steps.
+        let s = f64::from_bits(((k + 60 + 1023) as u64) << 52);
+        return p * s * f64::from_bits(((1023 - 60) as u64) << 52);
+    }
+    p * f64::from_bits(((k + 1023) as u64) << 52)
+}
+
+/// 1.5·2⁵²: x + ROUND_MAGIC − ROUND_MAGIC is x rounded to an integer (half to even) for
+/// |x| < 2⁵¹, and the low bits of x + ROUND_MAGIC hold that integer.
+const ROUND_MAGIC: f64 = 6_755_399_441_055_744.0;
+
+/// e^r with x = k ln 2 + r, and k, for |x| ≤ 746 (see [`exp_kernel`]).
+#[inline(always)]
+fn exp_parts(x: f64) -> (f64, i64) {
     // fdlibm's split of ln 2: head with 32 trailing zero bits, tail.
     const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
     const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
     const INV_LN2: f64 = std::f64::consts::LOG2_E;
-    let k = (x * INV_LN2).round();
-    let r = (x - k * LN2_HI) - k * LN2_LO;
+    let t = x * INV_LN2 + ROUND_MAGIC;
+    let kf = t - ROUND_MAGIC;
+    let k = t.to_bits().wrapping_sub(ROUND_MAGIC.to_bits()) as i64;
+    let r = (x - kf * LN2_HI) - kf * LN2_LO;
     // 1/n! for n = 13 down to 1.
     const C: [f64; 13] = [
         1.0 / 6_227_020_800.0,
@@ -206,25 +229,59 @@ pub(crate) fn exp_kernel(x: f64) -> f64 {
     for c in &C[1..] {
         p = p * r + c;
     }
-    p = p * r + 1.0;
-    let ki = k as i64;
-    if ki < -1020 {
-        // Subnormal result: scale in two steps.
-        let s = f64::from_bits(((ki + 60 + 1023) as u64) << 52);
-        return p * s * f64::from_bits(((1023 - 60) as u64) << 52);
+    (p * r + 1.0, k)
+}
+
+/// The arguments [`exp_scaled_in_place`] takes its branch-free path for: k ≥ −1020 (no
+/// subnormal result) and no overflow.
+const EXP_FAST: (f64, f64) = (-707.0, 709.0);
+
+/// v ← scale · e^v for every entry, bit for bit `scale * exp_kernel(v)`. Runs in a function
+/// compiled for AVX2 when the CPU has it: the arguments in [`EXP_FAST`] go through a
+/// branch-free loop that LLVM vectorizes (the integer k and the exponent bits are 64-bit lane
+/// operations), and the few others (underflow, overflow, NaN) are redone by [`exp_kernel`].
+pub(crate) fn exp_scaled_in_place(v: &mut [f64], scale: f64) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        fn avx2(v: &mut [f64], scale: f64) {
+            exp_scaled_body(v, scale)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            return unsafe { avx2(v, scale) };
+        }
     }
-    p * f64::from_bits(((ki + 1023) as u64) << 52)
+    exp_scaled_body(v, scale)
+}
+
+#[inline(always)]
+fn exp_scaled_body(v: &mut [f64], scale: f64) {
+    const BLOCK: usize = 64;
+    let mut keep = [0.0f64; BLOCK];
+    for chunk in v.chunks_mut(BLOCK) {
+        let keep = &mut keep[..chunk.len()];
+        keep.copy_from_slice(chunk);
+        let mut slow = false;
+        for (o, &x) in chunk.iter_mut().zip(keep.iter()) {
+            slow |= !(x >= EXP_FAST.0 && x <= EXP_FAST.1);
+            let (p, k) = exp_parts(x.clamp(EXP_FAST.0, EXP_FAST.1));
+            *o = scale * (p * f64::from_bits((k.wrapping_add(1023) as u64) << 52));
+        }
+        if slow {
+            for (o, &x) in chunk.iter_mut().zip(keep.iter()) {
+                if !(x >= EXP_FAST.0 && x <= EXP_FAST.1) {
+                    *o = scale * exp_kernel(x);
+                }
+            }
+        }
+    }
 }
 
 /// k(a, b) given precomputed 1/ℓ².
 #[inline(always)]
 pub(crate) fn se(signal_var: f64, inv_l2: &[f64], a: &[f64], b: &[f64]) -> f64 {
-    let mut s = 0.0;
-    for ((x, y), w) in a.iter().zip(b).zip(inv_l2) {
-        let d = x - y;
-        s += d * d * w;
-    }
-    signal_var * exp_kernel(-0.5 * s)
+    signal_var * exp_kernel(-0.5 * weighted_sq_dist(inv_l2, a, b))
 }
 
 /// Writes k(z, c_i) for every row c_i of `centers` into `out` (standardized space).
@@ -237,9 +294,24 @@ pub(crate) fn kernel_vector(
     out: &mut [f64],
 ) {
     let d = z.len();
+    // The exponents first, then one vectorized pass of exponentials: the same bits as
+    // `se(signal_var, inv_l2, z, c)` for each center c.
     for (o, c) in out.iter_mut().zip(centers.chunks_exact(d)) {
-        *o = se(signal_var, inv_l2, z, c);
+        *o = -0.5 * weighted_sq_dist(inv_l2, z, c);
     }
+    let n = (centers.len() / d.max(1)).min(out.len());
+    exp_scaled_in_place(&mut out[..n], signal_var);
+}
+
+/// Σ_d (a_d − b_d)² w_d, summed in order (the exponent of [`se`]).
+#[inline(always)]
+fn weighted_sq_dist(inv_l2: &[f64], a: &[f64], b: &[f64]) -> f64 {
+    let mut s = 0.0;
+    for ((x, y), w) in a.iter().zip(b).zip(inv_l2) {
+        let d = x - y;
+        s += d * d * w;
+    }
+    s
 }
 
 /// A borrowed, validated training set: row-major inputs (rows × n_in) and outputs

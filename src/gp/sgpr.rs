@@ -61,7 +61,7 @@ use crate::gp::error::{GpError, check_finite};
 use crate::gp::hyper::{
     HyperBounds, HyperFitSettings, Objective, Stop, at_bounds, fit_hyperparameters, lbfgs,
 };
-use crate::gp::kernel::{Dataset, SeArdParams, exp_kernel};
+use crate::gp::kernel::{Dataset, SeArdParams, exp_scaled_in_place};
 use crate::gp::scale::{Moments, Standardizer};
 use crate::gp::sogp::{Sogp, SogpParams, SogpSettings};
 use crate::work::Work;
@@ -800,9 +800,11 @@ impl<'a> Bound<'a> {
         );
         for i in 0..c {
             let xn: f64 = (0..d).map(|t| xl[(i, t)] * xl[(i, t)]).sum();
-            for (v, z2) in k.col_as_slice_mut(i).iter_mut().zip(zn) {
-                *v = kernel.signal_var * exp_kernel(-0.5 * (*v + z2 + xn).max(0.0));
+            let col = k.col_as_slice_mut(i);
+            for (v, z2) in col.iter_mut().zip(zn) {
+                *v = -0.5 * (*v + z2 + xn).max(0.0);
             }
+            exp_scaled_in_place(col, kernel.signal_var);
         }
         k
     }

@@ -274,8 +274,8 @@ fn with_simd<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
-/// k, w = L⁻¹k and v = Σ̃w of the last one-row prediction, at its standardized input `z`,
-/// for an update at the same input (a control loop predicts at the state it will learn at
+/// k and w = L⁻¹k of the last one-row prediction, at its standardized input `z`, for an
+/// update at the same input (a control loop predicts at the state it will learn at
 /// next). Valid while the model is unchanged: every mutation clears it. A clone starts empty.
 /// The buffers stay allocated between steps; `valid` says whether they hold a projection.
 #[derive(Default)]
@@ -287,7 +287,6 @@ struct Projection {
     z: Vec<f64>,
     k: Vec<f64>,
     w: Vec<f64>,
-    v: Vec<f64>,
     /// Scratch of a one-row prediction (standardized mean and Jacobian).
     mean: Vec<f64>,
     jac: Vec<f64>,
@@ -586,21 +585,26 @@ impl Sogp {
         }
     }
 
-    /// k = k(B, z), w = L⁻¹k and v = Σ̃w for the standardized `z` (the one code path of both
-    /// a prediction and an update, so that a cached projection equals a fresh one bit for
-    /// bit).
+    /// k = k(B, z) and w = L⁻¹k for the standardized `z` (the one code path of both a
+    /// prediction and an update, so that a cached projection equals a fresh one bit for bit).
     #[inline(always)]
-    fn fill_projection(&self, z: &[f64], k: &mut [f64], w: &mut [f64], v: &mut [f64]) {
+    fn fill_whitened(&self, z: &[f64], k: &mut [f64], w: &mut [f64]) {
         kernel_vector(self.kernel.signal_var, &self.inv_l2, &self.basis, z, k);
         w.copy_from_slice(k);
         forward_solve(&self.l, w);
+    }
+
+    /// [`Sogp::fill_whitened`], then v = Σ̃w (what an update needs beyond a prediction).
+    #[inline(always)]
+    fn fill_projection(&self, z: &[f64], k: &mut [f64], w: &mut [f64], v: &mut [f64]) {
+        self.fill_whitened(z, k, w);
         mat_vec(&self.sigma, w, v);
     }
 
     /// For the standardized `self.z`: k = k(B, z), w = L⁻¹k, v = Σ̃w; returns (σ_z², γ) with
     /// γ = k** − ‖w‖² and σ_z² = γ + wᵀΣ̃w, each clamped at ≥ 0.
     /// If the last one-row prediction was at this `z` and the model has not changed since,
-    /// its k, w and v are taken from the cache (computed by the same code, so bit for bit).
+    /// its k and w are taken from the cache (computed by the same code, so bit for bit).
     #[inline(always)]
     fn project(&mut self) -> (f64, f64) {
         self.resize_scratch();
@@ -610,7 +614,9 @@ impl Sogp {
                 p.valid = false;
                 self.k[..b].copy_from_slice(&p.k);
                 self.w[..b].copy_from_slice(&p.w);
-                self.v[..b].copy_from_slice(&p.v);
+                // The prediction left v out (its variance is the quadratic form wᵀΣ̃w, half
+                // the work of Σ̃w); computed here as `fill_projection` computes it.
+                mat_vec(&self.sigma, &self.w[..b], &mut self.v[..b]);
                 true
             }
             _ => false,
@@ -1352,19 +1358,12 @@ impl Sogp {
     }
 
     /// Standardized mean (`mean`, n_out) and latent variance of one standardized input `z`,
-    /// with k, w = L⁻¹k and v = Σ̃w left in `k`, `w`, `v`.
+    /// with k and w = L⁻¹k left in `k`, `w`.
     #[inline(always)]
-    fn predict_std(
-        &self,
-        z: &[f64],
-        k: &mut [f64],
-        w: &mut [f64],
-        v: &mut [f64],
-        mean: &mut [f64],
-    ) -> f64 {
+    fn predict_std(&self, z: &[f64], k: &mut [f64], w: &mut [f64], mean: &mut [f64]) -> f64 {
         let m = self.n_out;
-        // v = Σ̃w as the update computes it (so an update at z can reuse it), wᵀΣ̃w = wᵀv.
-        self.fill_projection(z, k, w, v);
+        // k and w as the update computes them (so an update at z can reuse them).
+        self.fill_whitened(z, k, w);
         mean.iter_mut().for_each(|v| *v = 0.0);
         for (wi, row) in w.iter().zip(self.beta.chunks_exact(m)) {
             for (mj, bj) in mean.iter_mut().zip(row) {
@@ -1372,7 +1371,7 @@ impl Sogp {
             }
         }
         let gamma = (self.kernel.signal_var - dot(w, w)).max(0.0);
-        (gamma + dot(w, v).max(0.0)).max(0.0)
+        (gamma + quad_form_from(&self.sigma, w, 0).max(0.0)).max(0.0)
     }
 
     /// α = L⁻ᵀβ computed afresh.
@@ -1440,7 +1439,7 @@ impl Sogp {
         };
         p.valid = false;
         p.z.resize(d, 0.0);
-        for v in [&mut p.k, &mut p.w, &mut p.v] {
+        for v in [&mut p.k, &mut p.w] {
             v.resize(b, 0.0);
         }
         p.mean.resize(m, 0.0);
@@ -1450,13 +1449,12 @@ impl Sogp {
             z,
             k,
             w,
-            v,
             mean,
             jac,
         } = p;
         for r in 0..rows {
             self.x_scaler.apply_into(&x[r * d..(r + 1) * d], z);
-            let mut var = self.predict_std(z, k, w, v, mean);
+            let mut var = self.predict_std(z, k, w, mean);
             if opts.jacobian {
                 // ∂m/∂z = (∂k/∂z)ᵀα with the maintained α = L⁻ᵀβ.
                 expansion_jacobian(&self.inv_l2, &self.basis, &self.alpha, m, z, k, jac);

@@ -1021,6 +1021,59 @@ fn the_kernel_exponential_agrees_with_the_standard_library_to_a_few_ulp() {
 }
 
 #[test]
+fn the_vectorized_exponential_equals_the_scalar_one_bit_for_bit() {
+    use crate::gp::kernel::{exp_kernel, exp_scaled_in_place};
+    let mut r = rng(31);
+    // Edges of the branch-free range, underflow, overflow, NaN and infinities among ordinary
+    // kernel arguments, at every position of a block and across block boundaries.
+    let mut x: Vec<f64> = vec![
+        0.0,
+        -0.0,
+        -706.9,
+        -707.0,
+        -707.1,
+        -708.5,
+        -744.0,
+        -745.1,
+        -745.3,
+        -1e4,
+        708.9,
+        709.0,
+        709.5,
+        710.0,
+        f64::NAN,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        -0.5 * std::f64::consts::LN_2,
+        0.5 * std::f64::consts::LN_2,
+        -1020.5 * std::f64::consts::LN_2,
+    ];
+    for i in 0..5000 {
+        x.push(match i % 3 {
+            0 => -r.random_range(0.0..60.0),
+            1 => -r.random_range(0.0..800.0),
+            _ => r.random_range(-750.0..750.0),
+        });
+    }
+    for scale in [1.0, 2.5, 1e-3] {
+        for len in [0, 1, 3, 63, 64, 65, x.len()] {
+            for offset in [0, 7] {
+                let src = &x[offset.min(x.len())..][..len.min(x.len() - offset.min(x.len()))];
+                let mut v = src.to_vec();
+                exp_scaled_in_place(&mut v, scale);
+                for (a, &xi) in v.iter().zip(src) {
+                    let b = scale * exp_kernel(xi);
+                    assert!(
+                        a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()),
+                        "x {xi:e}, scale {scale}: {a:e} vs {b:e}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn batched_and_single_row_predictions_agree() {
     let d = 4;
     let (x, y) = synthetic(28, 300, d, 0.05);
