@@ -363,7 +363,7 @@ fn hyper_comparison(sets: &Sets, joint: usize) {
             .map(|(a, b)| (a - b).powi(2))
             .sum::<f64>()
             / ty.len() as f64;
-        println!("| {name:<28} | {secs:>7.1} | {:.4} | {extra} |", mse / var);
+        println!("| {name:<28} | {secs:>7.1} | {:.6} | {extra} |", mse / var);
     };
     println!("torque {} on {n} rows, 21 inputs:", joint + 1);
     println!("| hyperparameters              | fit s   | SMSE   | fit |");

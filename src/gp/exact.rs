@@ -20,11 +20,11 @@
 //! The jitter policy: try δ = 0; on failure δ = `initial`·mean(diag K_y), multiplied by
 //! `factor` until `max`·mean(diag K_y); the δ used is reported by [`ExactGp::jitter`].
 
-use faer::linalg::solvers::DenseSolveCore;
 use faer::prelude::*;
-use faer::{Mat, Side};
+use faer::Mat;
 
 use crate::gp::error::GpError;
+use crate::gp::spd::{PARALLEL_MIN, cholesky_lower, cholesky_solve, spd_inverse_lower};
 use crate::gp::kernel::{
     Dataset, PredictOptions, Prediction, SeArdParams, check_query, expansion_mean_jacobian,
     kernel_vector,
@@ -150,31 +150,47 @@ pub struct ExactState {
     pub group_noise_vars: Vec<f64>,
 }
 
-/// K_f(Z, Z) for standardized rows.
+/// The lower triangle of K_f(Z, Z) for standardized rows (the upper triangle is zero: the
+/// factorization and the gradient read only the lower one). Column j holds k(z_i, z_j) for
+/// i ≥ j, written contiguously; from [`PARALLEL_MIN`] rows the columns are computed in two
+/// halves of equal work at once (column j costs O(n − j)). Each entry is the same bits as
+/// `se` for its pair, whichever half computed it.
 fn gram(kernel: &SeArdParams, inv_l2: &[f64], z: &[f64], n: usize, d: usize) -> Mat<f64> {
     let mut k = Mat::<f64>::zeros(n, n);
-    let mut row = vec![0.0; n];
-    for i in 0..n {
-        let zi = &z[i * d..(i + 1) * d];
-        // k(z_i, z_j) for j < i in one call: the same bits as `se` pair by pair.
-        kernel_vector(kernel.signal_var, inv_l2, &z[..i * d], zi, &mut row[..i]);
-        k[(i, i)] = kernel.signal_var;
-        for (j, &v) in row[..i].iter().enumerate() {
-            k[(i, j)] = v;
-            k[(j, i)] = v;
+    let fill = |mut cols: faer::MatMut<'_, f64>, first: usize| {
+        for c in 0..cols.ncols() {
+            let j = first + c;
+            let col = cols.rb_mut().col_mut(c).try_as_col_major_mut().expect("contiguous");
+            let col = &mut col.as_slice_mut()[j..];
+            col[0] = kernel.signal_var;
+            kernel_vector(
+                kernel.signal_var,
+                inv_l2,
+                &z[(j + 1) * d..n * d],
+                &z[j * d..(j + 1) * d],
+                &mut col[1..],
+            );
         }
+    };
+    if n < PARALLEL_MIN {
+        fill(k.as_mut(), 0);
+    } else {
+        let split = ((n as f64) * (1.0 - std::f64::consts::FRAC_1_SQRT_2)) as usize;
+        let (left, right) = k.as_mut().split_at_col_mut(split);
+        crate::linalg::pool::join(|| fill(left, 0), || fill(right, split));
     }
     k
 }
 
-/// Cholesky of K_f + diag(σ²_{g(i)}) + δ I following the jitter schedule (δ relative to the
-/// mean diagonal); `fixed` forces one δ.
+/// Cholesky factor L of K_f + diag(σ²_{g(i)}) + δ I following the jitter schedule (δ relative
+/// to the mean diagonal); `fixed` forces one δ. On two cores from [`PARALLEL_MIN`] rows
+/// ([`crate::gp::spd`]).
 fn factor(
     kf: &Mat<f64>,
     noise: &NoiseGroups,
     policy: &JitterPolicy,
     fixed: Option<f64>,
-) -> Result<(faer::linalg::solvers::Llt<f64>, f64), GpError> {
+) -> Result<(Mat<f64>, f64), GpError> {
     let n = kf.nrows();
     // Mean of the diagonal as a sum of d_i / n, which cannot overflow where the sum would.
     let mean_diag = (0..n).map(|i| kf[(i, i)] / n.max(1) as f64).sum::<f64>() + noise.mean_noise();
@@ -183,7 +199,7 @@ fn factor(
         for i in 0..n {
             k[(i, i)] += noise.row_noise(i) + delta;
         }
-        k.llt(Side::Lower).ok()
+        cholesky_lower(k.as_ref())
     };
     if let Some(delta) = fixed {
         return try_with(delta)
@@ -256,7 +272,8 @@ pub(crate) struct LmlFactor {
     pub(crate) jitter: f64,
     inv_l2: Vec<f64>,
     kf: Mat<f64>,
-    llt: faer::linalg::solvers::Llt<f64>,
+    /// L with L Lᵀ = K_y.
+    chol: Mat<f64>,
     a: Mat<f64>,
     d: usize,
     m: usize,
@@ -291,10 +308,10 @@ impl LmlFactor {
         noise.validate(n, kernel.noise_var)?;
         let inv_l2 = kernel.inv_sq_lengths();
         let kf = gram(kernel, &inv_l2, z, n, d);
-        let (llt, jitter) = factor(&kf, noise, policy, None)?;
+        let (chol, jitter) = factor(&kf, noise, policy, None)?;
         let y = Mat::<f64>::from_fn(n, m, |i, j| ys[i * m + j]);
-        let a = llt.solve(&y);
-        let l = llt.L();
+        let a = cholesky_solve(chol.as_ref(), y.as_ref());
+        let l = &chol;
         let mut lml = 0.0;
         for j in 0..m {
             for i in 0..n {
@@ -309,7 +326,7 @@ impl LmlFactor {
             jitter,
             inv_l2,
             kf,
-            llt,
+            chol,
             a,
             d,
             m,
@@ -331,7 +348,7 @@ impl LmlFactor {
     pub(crate) fn gradient(&self, z: &[f64]) -> Vec<f64> {
         let (d, m) = (self.d, self.m);
         let n = self.kf.nrows();
-        let kinv = self.llt.inverse();
+        let kinv = spd_inverse_lower(self.chol.as_ref());
         let col = |mat: &Mat<f64>, k: usize| -> Vec<f64> {
             (0..mat.nrows()).map(|i| mat[(i, k)]).collect::<Vec<_>>()
         };
@@ -340,10 +357,35 @@ impl LmlFactor {
         let z_cols: Vec<Vec<f64>> = (0..d)
             .map(|dd| (0..n).map(|i| z[i * d + dd]).collect())
             .collect();
-        let mf = m as f64;
+        let columns = |range: std::ops::Range<usize>| {
+            self.gradient_columns(&kinv, &a_cols, &z_cols, range)
+        };
+        if n < PARALLEL_MIN {
+            return columns(0..n);
+        }
+        // Column k costs O(n − k): the first n(1 − 1/√2) columns are half the work.
+        let split = ((n as f64) * (1.0 - std::f64::consts::FRAC_1_SQRT_2)) as usize;
+        let (mut grad, rest) = crate::linalg::pool::join(|| columns(0..split), || columns(split..n));
+        for (g, r) in grad.iter_mut().zip(&rest) {
+            *g += r;
+        }
+        grad
+    }
+
+    /// The terms of [`LmlFactor::gradient`] from the lower triangle's columns `range`.
+    fn gradient_columns(
+        &self,
+        kinv: &Mat<f64>,
+        a_cols: &[Vec<f64>],
+        z_cols: &[Vec<f64>],
+        range: std::ops::Range<usize>,
+    ) -> Vec<f64> {
+        let d = self.d;
+        let n = self.kf.nrows();
+        let mf = self.m as f64;
         let mut grad = vec![0.0; d + 1 + self.noise.groups()];
         let mut w = vec![0.0; n];
-        for k in 0..n {
+        for k in range {
             let kinv_k = &kinv
                 .col(k)
                 .try_as_col_major()
@@ -360,7 +402,7 @@ impl LmlFactor {
             for (wi, ki) in w.iter_mut().zip(kinv_k) {
                 *wi = -mf * ki;
             }
-            for ac in &a_cols {
+            for ac in a_cols {
                 let akj = ac[k];
                 for (wi, ai) in w.iter_mut().zip(&ac[k..]) {
                     *wi += ai * akj;
@@ -454,10 +496,9 @@ impl ExactGp {
         let n = z.len() / n_in;
         let inv_l2 = kernel.inv_sq_lengths();
         let kf = gram(&kernel, &inv_l2, &z, n, n_in);
-        let (llt, jitter) = factor(&kf, &noise, policy, fixed_jitter)?;
+        let (chol, jitter) = factor(&kf, &noise, policy, fixed_jitter)?;
         let y = Mat::<f64>::from_fn(n, n_out, |i, j| ys[i * n_out + j]);
-        let a = llt.solve(&y);
-        let chol = llt.L().to_owned();
+        let a = cholesky_solve(chol.as_ref(), y.as_ref());
         let mut alpha = vec![0.0; n * n_out];
         let mut lml = -0.5 * (n * n_out) as f64 * (2.0 * std::f64::consts::PI).ln();
         for i in 0..n {

@@ -172,7 +172,11 @@ pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
 ///
 /// k is rounded by adding and subtracting 1.5·2⁵² (round half to even), not by `f64::round`,
 /// which the baseline x86-64 target compiles to a call into libm: that call was 10 % of an
-/// sgpr fit's time. [`exp_scaled_in_place`] is the same computation over a slice, written so
+/// sgpr fit's time. The two roundings differ only at exact ties x·log₂e = j + ½, where
+/// either k leaves |r| ≤ ½ ln 2 and the same e^x to within the polynomial's accuracy. The
+/// result is accurate up to x ≈ 709.43 (k = 1024 above it: ∞, where e^x is finite up to
+/// 709.78); kernel arguments are ≤ 0, and the scaled form below never takes its fast path
+/// above 709. [`exp_scaled_in_place`] is the same computation over a slice, written so
 /// that it vectorizes, and agrees with this function bit for bit.
 #[inline]
 pub(crate) fn exp_kernel(x: f64) -> f64 {

@@ -39,6 +39,7 @@ pub mod noise;
 pub mod scale;
 pub mod sgpr;
 pub mod sogp;
+mod spd;
 
 #[cfg(test)]
 mod tests;

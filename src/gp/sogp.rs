@@ -25,9 +25,10 @@
 //!   needs anyway), diag(Q + C) is updated by r s² and one entry every second update is
 //!   recomputed exactly in turn, and both are recomputed at each refresh; C = L⁻ᵀ(Σ̃ − I)L⁻¹ and Q are
 //!   formed only for snapshots.
-//! * A one-row prediction leaves k, w and v = Σ̃w of its input in a small cache, and an
-//!   update at that same input (what a control loop does next) starts from them, so the
-//!   pair costs one kernel vector, one forward substitution and one product with Σ̃.
+//! * A one-row prediction leaves k and w of its input in a small cache, and an update at
+//!   that same input (what a control loop does next) starts from them, so the pair costs one
+//!   kernel vector and one forward substitution, plus the prediction's quadratic form wᵀΣ̃w
+//!   (over Σ̃'s lower triangle) and the update's product v = Σ̃w.
 //!
 //! **Update** with a sample (z, y) (standardized), k = k(B, z), k** = σ_f², w = L⁻¹k:
 //! novelty γ = k** − ‖w‖² (clamped at ≥ 0), σ_z² = γ + wᵀΣ̃w,

@@ -514,10 +514,10 @@ fn jacobian_of_the_mean_matches_central_finite_differences() {
     check_jacobian(&sparse, &xt);
 }
 
-#[test]
-fn log_marginal_likelihood_gradient_matches_finite_differences() {
+/// ∂ log p/∂θ against central differences of log p on `n` synthetic rows (relative 1e-6).
+fn check_lml_gradient(n: usize) {
     let d = 3;
-    let (x, y) = synthetic(14, 50, d, 0.1);
+    let (x, y) = synthetic(14, n, d, 0.1);
     let z = Standardizer::fit(&x, d).unwrap().apply(&x);
     let ys = Standardizer::fit(&y, 3).unwrap().apply(&y);
     let k = SeArdParams {
@@ -543,12 +543,106 @@ fn log_marginal_likelihood_gradient_matches_finite_differences() {
                 .unwrap()
                 .0;
         let fd = (lp - lm) / (2.0 * h);
-        // Relative 1e-6.
         assert!(
             (fd - g[p]).abs() <= 1e-6 * g[p].abs().max(1.0),
-            "θ{p}: fd {fd} vs {}",
+            "n = {n}, θ{p}: fd {fd} vs {}",
             g[p]
         );
+    }
+}
+
+#[test]
+fn log_marginal_likelihood_gradient_matches_finite_differences() {
+    check_lml_gradient(50);
+}
+
+/// From `spd::PARALLEL_MIN` rows the factorization, the inverse and the gradient's sum run in
+/// two halves (`gp::spd`): the same check there, with an odd n so that no split is even.
+#[test]
+fn log_marginal_likelihood_gradient_matches_finite_differences_on_the_two_core_path() {
+    let n = crate::gp::spd::PARALLEL_MIN + 189;
+    assert!(n % 2 == 1);
+    check_lml_gradient(n);
+}
+
+/// A seeded SPD matrix B Bᵀ/n + I/10 of order n.
+fn spd_matrix(seed: u64, n: usize) -> faer::Mat<f64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let b = faer::Mat::<f64>::from_fn(n, n, |_, _| rng.sample(StandardNormal));
+    let mut a = &b * b.transpose() / (n as f64);
+    for i in 0..n {
+        a[(i, i)] += 0.1;
+    }
+    a
+}
+
+fn max_abs_diff(a: faer::MatRef<'_, f64>, b: faer::MatRef<'_, f64>, lower_only: bool) -> f64 {
+    let mut m = 0.0_f64;
+    for j in 0..a.ncols() {
+        for i in (if lower_only { j } else { 0 })..a.nrows() {
+            m = m.max((a[(i, j)] - b[(i, j)]).abs());
+        }
+    }
+    m
+}
+
+/// The two-core Cholesky factor and inverse (`gp::spd`) against faer's sequential `Llt`, and
+/// against their definitions L Lᵀ = A and A·A⁻¹ = I, at orders on both sides of
+/// `PARALLEL_MIN` (odd and even, so that every block split is exercised).
+#[test]
+fn the_two_core_cholesky_and_inverse_equal_faers_sequential_ones() {
+    use crate::gp::spd::{PARALLEL_MIN, cholesky_lower, cholesky_solve, spd_inverse_lower};
+    for n in [7, PARALLEL_MIN - 1, PARALLEL_MIN, 2 * PARALLEL_MIN + 3] {
+        let a = spd_matrix(n as u64, n);
+        let llt = a.llt(faer::Side::Lower).unwrap();
+        let l = cholesky_lower(a.as_ref()).expect("positive definite");
+        assert!(
+            max_abs_diff(l.as_ref(), llt.L(), false) < 1e-10,
+            "n = {n}: L differs from faer's"
+        );
+        let llt_t = &l * l.transpose();
+        assert!(
+            max_abs_diff(llt_t.as_ref(), a.as_ref(), false) < 1e-11,
+            "n = {n}: L Lᵀ ≠ A"
+        );
+        let inv = spd_inverse_lower(l.as_ref());
+        let reference = faer::linalg::solvers::DenseSolveCore::inverse(&llt);
+        let scale = (0..n).map(|i| reference[(i, i)].abs()).fold(0.0, f64::max);
+        assert!(
+            max_abs_diff(inv.as_ref(), reference.as_ref(), true) < 1e-10 * scale,
+            "n = {n}: inverse differs from faer's"
+        );
+        for j in 0..n {
+            for i in 0..j {
+                assert_eq!(inv[(i, j)], 0.0, "n = {n}: upper triangle ({i}, {j}) written");
+            }
+        }
+        let b = faer::Mat::<f64>::from_fn(n, 2, |i, j| (i as f64 * 0.37 + j as f64).sin());
+        let x = cholesky_solve(l.as_ref(), b.as_ref());
+        let ax = &a * &x;
+        assert!(max_abs_diff(ax.as_ref(), b.as_ref(), false) < 1e-9, "n = {n}: A x ≠ b");
+    }
+}
+
+/// A matrix that is not positive definite only in its last rows (what the second block's
+/// factorization meets) or that holds a NaN fails the two-core Cholesky as it fails faer's.
+#[test]
+fn the_two_core_cholesky_rejects_an_indefinite_or_nan_matrix() {
+    use crate::gp::spd::{PARALLEL_MIN, cholesky_lower};
+    let n = PARALLEL_MIN + 40;
+    let mut a = spd_matrix(3, n);
+    a[(n - 2, n - 2)] = -1.0;
+    assert!(a.llt(faer::Side::Lower).is_err());
+    assert!(cholesky_lower(a.as_ref()).is_none());
+    // A NaN in the second block's rows, which only the block products carry there.
+    let mut a = spd_matrix(4, n);
+    a[(n - 5, 3)] = f64::NAN;
+    assert_eq!(
+        cholesky_lower(a.as_ref()).is_none(),
+        a.llt(faer::Side::Lower).is_err()
+    );
+    if let Some(l) = cholesky_lower(a.as_ref()) {
+        assert!(l[(n - 1, n - 1)].is_nan(), "a NaN in A must reach L");
     }
 }
 
