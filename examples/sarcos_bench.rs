@@ -282,13 +282,6 @@ fn stream_1m() {
     );
 }
 
-/// The exact GP's hyperparameters on 3 000 training rows and one torque (`SARCOS_HYPER=J`,
-/// the torque's index 0..=6), held out on the 4 449 test rows: the default fit (3 restarts on
-/// 2 000 rows), the fit on all 3 000 rows, and the kernel of an sgpr fit on all 3 000 rows
-/// (M = `SARCOS_HYPER_M`, default 300), each frozen into the exact GP on all 3 000 rows.
-/// `SARCOS_HYPER_GRID=rows:iterations[:restarts[:screen_rows]],...` instead scores one exact
-/// fit per entry (e.g. `1000:300,2000:50`). Every fit prints on stderr when each of its
-/// stages began and how each restart and refinement stage ended (iterations, stop reason).
 /// [`fit_hyperparameters_with`] that prints, on stderr, when each stage of the fit began
 /// (from its progress messages) and how each restart and refinement stage ended.
 fn traced_fit(settings: &HyperFitSettings, data: &Dataset<'_>) -> mantra::gp::HyperFit {
@@ -341,6 +334,13 @@ fn traced_fit(settings: &HyperFitSettings, data: &Dataset<'_>) -> mantra::gp::Hy
     fit
 }
 
+/// The exact GP's hyperparameters on 3 000 training rows and one torque (`SARCOS_HYPER=J`,
+/// the torque's index 0..=6), held out on the 4 449 test rows: the default fit (3 restarts on
+/// 2 000 rows), the fit on all 3 000 rows, and the kernel of an sgpr fit on all 3 000 rows
+/// (M = `SARCOS_HYPER_M`, default 300), each frozen into the exact GP on all 3 000 rows.
+/// `SARCOS_HYPER_GRID=rows:iterations[:restarts[:screen_rows]],...` instead scores one exact
+/// fit per entry (e.g. `1000:300,2000:50`). Every fit prints on stderr when each of its
+/// stages began and how each restart and refinement stage ended (iterations, stop reason).
 fn hyper_comparison(sets: &Sets, joint: usize) {
     let n = 3000;
     let x = &sets.x[..n * 21];

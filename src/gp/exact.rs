@@ -20,17 +20,17 @@
 //! The jitter policy: try δ = 0; on failure δ = `initial`·mean(diag K_y), multiplied by
 //! `factor` until `max`·mean(diag K_y); the δ used is reported by [`ExactGp::jitter`].
 
-use faer::prelude::*;
 use faer::Mat;
+use faer::prelude::*;
 
 use crate::gp::error::GpError;
-use crate::gp::spd::{PARALLEL_MIN, cholesky_lower, cholesky_solve, spd_inverse_lower};
 use crate::gp::kernel::{
-    Dataset, PredictOptions, Prediction, SeArdParams, check_query, expansion_mean_jacobian,
-    kernel_vector,
+    Dataset, PredictOptions, Prediction, SeArdParams, check_query, exp_scaled_in_place,
+    expansion_mean_jacobian, kernel_vector,
 };
 use crate::gp::noise::NoiseGroups;
 use crate::gp::scale::Standardizer;
+use crate::gp::spd::{PARALLEL_MIN, cholesky_lower, cholesky_solve, spd_inverse_lower};
 use crate::gp::{Regressor, emit_raw};
 
 /// Jitter schedule for the Cholesky factorization (relative to the mean diagonal).
@@ -152,24 +152,45 @@ pub struct ExactState {
 
 /// The lower triangle of K_f(Z, Z) for standardized rows (the upper triangle is zero: the
 /// factorization and the gradient read only the lower one). Column j holds k(z_i, z_j) for
-/// i ≥ j, written contiguously; from [`PARALLEL_MIN`] rows the columns are computed in two
-/// halves of equal work at once (column j costs O(n − j)). Each entry is the same bits as
-/// `se` for its pair, whichever half computed it.
-fn gram(kernel: &SeArdParams, inv_l2: &[f64], z: &[f64], n: usize, d: usize) -> Mat<f64> {
+/// i ≥ j, written contiguously: its exponents are accumulated one input dimension at a time
+/// down the column (Z by columns, so the loop is element-wise and vectorizes), in the order
+/// of `se`'s sum, then exponentiated in one pass: each entry is the same bits as `se` for its
+/// pair. From [`PARALLEL_MIN`] rows the columns are computed in two halves of equal work at
+/// once (column j costs O(n − j)).
+pub(crate) fn gram(
+    kernel: &SeArdParams,
+    inv_l2: &[f64],
+    z: &[f64],
+    n: usize,
+    d: usize,
+) -> Mat<f64> {
+    let z_cols: Vec<Vec<f64>> = (0..d)
+        .map(|t| (0..n).map(|i| z[i * d + t]).collect())
+        .collect();
     let mut k = Mat::<f64>::zeros(n, n);
     let fill = |mut cols: faer::MatMut<'_, f64>, first: usize| {
         for c in 0..cols.ncols() {
             let j = first + c;
-            let col = cols.rb_mut().col_mut(c).try_as_col_major_mut().expect("contiguous");
+            let col = cols
+                .rb_mut()
+                .col_mut(c)
+                .try_as_col_major_mut()
+                .expect("contiguous");
             let col = &mut col.as_slice_mut()[j..];
             col[0] = kernel.signal_var;
-            kernel_vector(
-                kernel.signal_var,
-                inv_l2,
-                &z[(j + 1) * d..n * d],
-                &z[j * d..(j + 1) * d],
-                &mut col[1..],
-            );
+            let below = &mut col[1..];
+            // The zeros above are the sum's start, as in `se`.
+            for (zc, &w) in z_cols.iter().zip(inv_l2) {
+                let zj = zc[j];
+                for (o, zi) in below.iter_mut().zip(&zc[j + 1..]) {
+                    let diff = zi - zj;
+                    *o += diff * diff * w;
+                }
+            }
+            for o in below.iter_mut() {
+                *o *= -0.5;
+            }
+            exp_scaled_in_place(below, kernel.signal_var);
         }
     };
     if n < PARALLEL_MIN {
@@ -357,15 +378,15 @@ impl LmlFactor {
         let z_cols: Vec<Vec<f64>> = (0..d)
             .map(|dd| (0..n).map(|i| z[i * d + dd]).collect())
             .collect();
-        let columns = |range: std::ops::Range<usize>| {
-            self.gradient_columns(&kinv, &a_cols, &z_cols, range)
-        };
+        let columns =
+            |range: std::ops::Range<usize>| self.gradient_columns(&kinv, &a_cols, &z_cols, range);
         if n < PARALLEL_MIN {
             return columns(0..n);
         }
         // Column k costs O(n − k): the first n(1 − 1/√2) columns are half the work.
         let split = ((n as f64) * (1.0 - std::f64::consts::FRAC_1_SQRT_2)) as usize;
-        let (mut grad, rest) = crate::linalg::pool::join(|| columns(0..split), || columns(split..n));
+        let (mut grad, rest) =
+            crate::linalg::pool::join(|| columns(0..split), || columns(split..n));
         for (g, r) in grad.iter_mut().zip(&rest) {
             *g += r;
         }
@@ -420,17 +441,33 @@ impl LmlFactor {
             }
             grad[d] += sf;
             for (dd, zc) in z_cols.iter().enumerate() {
-                let zk = zc[k];
-                let mut s = 0.0;
-                for (wi, zi) in w[1..].iter().zip(&zc[k + 1..]) {
-                    let diff = zi - zk;
-                    s += wi * diff * diff;
-                }
-                grad[dd] += s * self.inv_l2[dd];
+                grad[dd] += weighted_sq_diff_sum(&w[1..], &zc[k + 1..], zc[k]) * self.inv_l2[dd];
             }
         }
         grad
     }
+}
+
+/// Σ_i w_i (z_i − c)² in eight interleaved partial sums (independent chains, so the loop is
+/// bound by throughput rather than by the latency of one chain of additions), combined in a
+/// fixed order.
+#[inline]
+fn weighted_sq_diff_sum(w: &[f64], z: &[f64], c: f64) -> f64 {
+    let mut acc = [0.0; 8];
+    let (cw, cz) = (w.chunks_exact(8), z.chunks_exact(8));
+    let (rw, rz) = (cw.remainder(), cz.remainder());
+    for (ws, zs) in cw.zip(cz) {
+        for t in 0..8 {
+            let diff = zs[t] - c;
+            acc[t] += ws[t] * diff * diff;
+        }
+    }
+    let mut tail = 0.0;
+    for (wi, zi) in rw.iter().zip(rz) {
+        let diff = zi - c;
+        tail += wi * diff * diff;
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
 }
 
 impl ExactGp {

@@ -55,6 +55,8 @@
 //!   the whole subset (the algorithm before screening).
 //! * Each trial point of the line search costs one Cholesky factorization (the value); the
 //!   gradient, which needs K_y⁻¹ from that same factor, is computed only for accepted points.
+//!   From 512 rows the Gram matrix, the factorization, K_y⁻¹ and the gradient's sum run on
+//!   two cores (`gp::spd`; the refinement stages, one start at a time, were on one).
 //!
 //! The best restart wins; its hyperparameters are then frozen into an exact or sparse GP.
 

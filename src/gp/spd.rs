@@ -93,11 +93,38 @@ pub(crate) fn cholesky_lower(a: MatRef<'_, f64>) -> Option<Mat<f64>> {
         let (s_top, _, s_bottom_left, s_bottom_right) = s.as_mut().split_at_mut(t, t);
         pool::join(
             || {
-                mul(s_top, BlockStructure::TriangularLower, Accum::Add, top, BlockStructure::Rectangular, top.transpose(), BlockStructure::Rectangular, -1.0)
+                mul(
+                    s_top,
+                    BlockStructure::TriangularLower,
+                    Accum::Add,
+                    top,
+                    BlockStructure::Rectangular,
+                    top.transpose(),
+                    BlockStructure::Rectangular,
+                    -1.0,
+                )
             },
             move || {
-                mul(s_bottom_left, BlockStructure::Rectangular, Accum::Add, bottom, BlockStructure::Rectangular, top.transpose(), BlockStructure::Rectangular, -1.0);
-                mul(s_bottom_right, BlockStructure::TriangularLower, Accum::Add, bottom, BlockStructure::Rectangular, bottom.transpose(), BlockStructure::Rectangular, -1.0);
+                mul(
+                    s_bottom_left,
+                    BlockStructure::Rectangular,
+                    Accum::Add,
+                    bottom,
+                    BlockStructure::Rectangular,
+                    top.transpose(),
+                    BlockStructure::Rectangular,
+                    -1.0,
+                );
+                mul(
+                    s_bottom_right,
+                    BlockStructure::TriangularLower,
+                    Accum::Add,
+                    bottom,
+                    BlockStructure::Rectangular,
+                    bottom.transpose(),
+                    BlockStructure::Rectangular,
+                    -1.0,
+                );
             },
         );
     }
@@ -125,7 +152,16 @@ pub(crate) fn spd_inverse_lower(l: MatRef<'_, f64>) -> Mat<f64> {
         let mut l_inv = Mat::<f64>::zeros(n, n);
         invert_lower_triangular(l_inv.as_mut(), l, Par::Seq);
         let mut out = Mat::<f64>::zeros(n, n);
-        mul(out.as_mut(), BlockStructure::TriangularLower, Accum::Replace, l_inv.transpose(), BlockStructure::TriangularUpper, l_inv.as_ref(), BlockStructure::TriangularLower, 1.0);
+        mul(
+            out.as_mut(),
+            BlockStructure::TriangularLower,
+            Accum::Replace,
+            l_inv.transpose(),
+            BlockStructure::TriangularUpper,
+            l_inv.as_ref(),
+            BlockStructure::TriangularLower,
+            1.0,
+        );
         return out;
     }
     let h = n / 2;
@@ -146,7 +182,16 @@ pub(crate) fn spd_inverse_lower(l: MatRef<'_, f64>) -> Mat<f64> {
         let (l21_top, l21_bottom) = l21.split_at_row(r / 2);
         let p = p.as_ref();
         let product = |dst: MatMut<'_, f64>, lhs: MatRef<'_, f64>| {
-            mul(dst, BlockStructure::Rectangular, Accum::Replace, lhs, BlockStructure::Rectangular, p, BlockStructure::TriangularLower, 1.0)
+            mul(
+                dst,
+                BlockStructure::Rectangular,
+                Accum::Replace,
+                lhs,
+                BlockStructure::Rectangular,
+                p,
+                BlockStructure::TriangularLower,
+                1.0,
+            )
         };
         pool::join(|| product(top, l21_top), || product(bottom, l21_bottom));
     }
@@ -156,7 +201,16 @@ pub(crate) fn spd_inverse_lower(l: MatRef<'_, f64>) -> Mat<f64> {
         let (t_left, t_right) = tm.as_ref().split_at_col(h / 2);
         let q = q.as_ref();
         let product = |dst: MatMut<'_, f64>, rhs: MatRef<'_, f64>| {
-            mul(dst, BlockStructure::Rectangular, Accum::Replace, q, BlockStructure::TriangularLower, rhs, BlockStructure::Rectangular, -1.0)
+            mul(
+                dst,
+                BlockStructure::Rectangular,
+                Accum::Replace,
+                q,
+                BlockStructure::TriangularLower,
+                rhs,
+                BlockStructure::Rectangular,
+                -1.0,
+            )
         };
         pool::join(|| product(left, t_left), || product(right, t_right));
     }
@@ -168,13 +222,49 @@ pub(crate) fn spd_inverse_lower(l: MatRef<'_, f64>) -> Mat<f64> {
             || {
                 // PᵀP + CᵀC, lower triangle.
                 let mut x11 = x11;
-                mul(x11.as_mut(), BlockStructure::TriangularLower, Accum::Replace, p.transpose(), BlockStructure::TriangularUpper, p, BlockStructure::TriangularLower, 1.0);
-                mul(x11, BlockStructure::TriangularLower, Accum::Add, c.transpose(), BlockStructure::Rectangular, c, BlockStructure::Rectangular, 1.0);
+                mul(
+                    x11.as_mut(),
+                    BlockStructure::TriangularLower,
+                    Accum::Replace,
+                    p.transpose(),
+                    BlockStructure::TriangularUpper,
+                    p,
+                    BlockStructure::TriangularLower,
+                    1.0,
+                );
+                mul(
+                    x11,
+                    BlockStructure::TriangularLower,
+                    Accum::Add,
+                    c.transpose(),
+                    BlockStructure::Rectangular,
+                    c,
+                    BlockStructure::Rectangular,
+                    1.0,
+                );
             },
             move || {
                 // QᵀC, and QᵀQ's lower triangle.
-                mul(x21, BlockStructure::Rectangular, Accum::Replace, q.transpose(), BlockStructure::TriangularUpper, c, BlockStructure::Rectangular, 1.0);
-                mul(x22, BlockStructure::TriangularLower, Accum::Replace, q.transpose(), BlockStructure::TriangularUpper, q, BlockStructure::TriangularLower, 1.0);
+                mul(
+                    x21,
+                    BlockStructure::Rectangular,
+                    Accum::Replace,
+                    q.transpose(),
+                    BlockStructure::TriangularUpper,
+                    c,
+                    BlockStructure::Rectangular,
+                    1.0,
+                );
+                mul(
+                    x22,
+                    BlockStructure::TriangularLower,
+                    Accum::Replace,
+                    q.transpose(),
+                    BlockStructure::TriangularUpper,
+                    q,
+                    BlockStructure::TriangularLower,
+                    1.0,
+                );
             },
         );
     }

@@ -614,13 +614,53 @@ fn the_two_core_cholesky_and_inverse_equal_faers_sequential_ones() {
         );
         for j in 0..n {
             for i in 0..j {
-                assert_eq!(inv[(i, j)], 0.0, "n = {n}: upper triangle ({i}, {j}) written");
+                assert_eq!(
+                    inv[(i, j)],
+                    0.0,
+                    "n = {n}: upper triangle ({i}, {j}) written"
+                );
             }
         }
         let b = faer::Mat::<f64>::from_fn(n, 2, |i, j| (i as f64 * 0.37 + j as f64).sin());
         let x = cholesky_solve(l.as_ref(), b.as_ref());
         let ax = &a * &x;
-        assert!(max_abs_diff(ax.as_ref(), b.as_ref(), false) < 1e-9, "n = {n}: A x ≠ b");
+        assert!(
+            max_abs_diff(ax.as_ref(), b.as_ref(), false) < 1e-9,
+            "n = {n}: A x ≠ b"
+        );
+    }
+}
+
+/// The exact GP's Gram matrix (accumulated down its columns, in two halves from
+/// `PARALLEL_MIN` rows) holds `se` of every pair bit for bit in its lower triangle, and zeros
+/// above it.
+#[test]
+fn the_gram_matrix_equals_the_pairwise_kernel_bit_for_bit() {
+    let d = 5;
+    let k = SeArdParams {
+        signal_var: 1.7,
+        length_scales: vec![0.3, 1.0, 2.5, 0.8, 40.0],
+        noise_var: 0.01,
+    };
+    let inv_l2 = k.inv_sq_lengths();
+    for n in [1, 9, crate::gp::spd::PARALLEL_MIN + 3] {
+        let (x, _) = synthetic(n as u64, n, d, 0.1);
+        let g = crate::gp::exact::gram(&k, &inv_l2, &x, n, d);
+        for j in 0..n {
+            for i in 0..n {
+                let want = if i >= j {
+                    crate::gp::kernel::se(
+                        k.signal_var,
+                        &inv_l2,
+                        &x[i * d..(i + 1) * d],
+                        &x[j * d..(j + 1) * d],
+                    )
+                } else {
+                    0.0
+                };
+                assert_eq!(g[(i, j)].to_bits(), want.to_bits(), "n = {n}, ({i}, {j})");
+            }
+        }
     }
 }
 
