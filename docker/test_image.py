@@ -659,20 +659,21 @@ def test_replicas():
     log(f"Learn stream on {killed[1]} holds {model} (lease owner {owner[0][0]}); one on {keeper[1]} is refused: "
         f"{refused.stderr.strip().splitlines()[-1][:120]}")
 
-    def jobs_file(n, seed):
+    def jobs_file(n, seed, hyper_rows=1200):
         path = os.path.join(WORK, f"job{seed}.toml")
         with open(path, "w") as f:
             for k in range(n):
                 f.write(f'[[jobs]]\nkind = "train_model"\ndatasets = ["{fk}"]\ninputs = "q"\noutputs = "ee"\n'
-                        f'hyper = "auto"\nhyper_rows = 1200\nseed = {seed * 100 + k}\n\n')
+                        f'hyper = "auto"\nhyper_rows = {hyper_rows}\nseed = {seed * 100 + k}\n\n')
         return path
 
     ids = []
     for k in range(9):  # nine Submits, one job each, round robin over the three
         ids += [j["id"] for j in cli(next_server(servers), "job", "submit", jobs_file(1, k))["jobs"]]
 
-    def running_on(r):
-        return psql(pg, f"SELECT id FROM jobs WHERE state = 'running' AND lease_owner LIKE '{r[3]}%'")
+    def running_on(r, progress_below=1.0):
+        return psql(pg, f"SELECT id FROM jobs WHERE state = 'running' AND lease_owner LIKE '{r[3]}%' "
+                        f"AND progress < {progress_below}")
 
     wait_for(f"a job running on {killed[1]}", lambda: running_on(killed), 60)
     killed_at = time.time()
@@ -699,10 +700,15 @@ def test_replicas():
     background.append(cut_stream)
     wait_for("the Learn lease on mantra-2", lambda: [r for r in psql(pg, f"SELECT owner FROM learn_leases WHERE model_id = '{model}'") if r[0].startswith(cut[3])], 30)
 
+    # The cut must find a job that outlives the ~2 s its replica takes to notice that the lease
+    # cannot be renewed: a 1200-row job took about 3 s alone once the exact fit ran on both
+    # cores, and a cut near its end once let it finish first (nothing to stop, so no log line).
+    # So these six fit on 2000 rows (about twice as long), and the cut waits for one at most a
+    # fifth done, most of its time (the 2000-row refinement, by n³) still ahead.
     alive = [keeper[2], cut[2]]
     for k in range(9, 15):  # six more, over the two left
-        ids += [j["id"] for j in cli(next_server(alive), "job", "submit", jobs_file(1, k))["jobs"]]
-    wait_for(f"a job running on {cut[1]}", lambda: running_on(cut), 60)
+        ids += [j["id"] for j in cli(next_server(alive), "job", "submit", jobs_file(1, k, 2000))["jobs"]]
+    wait_for(f"a job at most a fifth done running on {cut[1]}", lambda: running_on(cut, 0.2), 60)
     cut_at = time.time()
     podman("network", "disconnect", net, cut[0])
     log(f"podman network disconnect {cut[1]} while it runs a job")
