@@ -30,7 +30,9 @@ use crate::gp::kernel::{
 };
 use crate::gp::noise::NoiseGroups;
 use crate::gp::scale::Standardizer;
-use crate::gp::spd::{PARALLEL_MIN, cholesky_lower, cholesky_solve, spd_inverse_lower};
+use crate::gp::spd::{
+    cholesky_lower, cholesky_solve, lower_columns_half, parallel, spd_inverse_lower,
+};
 use crate::gp::{Regressor, emit_raw};
 
 /// Jitter schedule for the Cholesky factorization (relative to the mean diagonal).
@@ -150,12 +152,19 @@ pub struct ExactState {
     pub group_noise_vars: Vec<f64>,
 }
 
+/// The columns of the row-major n × d matrix `z` (one vector per input dimension).
+fn columns_of(z: &[f64], n: usize, d: usize) -> Vec<Vec<f64>> {
+    (0..d)
+        .map(|t| (0..n).map(|i| z[i * d + t]).collect())
+        .collect()
+}
+
 /// The lower triangle of K_f(Z, Z) for standardized rows (the upper triangle is zero: the
 /// factorization and the gradient read only the lower one). Column j holds k(z_i, z_j) for
 /// i ≥ j, written contiguously: its exponents are accumulated one input dimension at a time
 /// down the column (Z by columns, so the loop is element-wise and vectorizes), in the order
 /// of `se`'s sum, then exponentiated in one pass: each entry is the same bits as `se` for its
-/// pair. From [`PARALLEL_MIN`] rows the columns are computed in two halves of equal work at
+/// pair. From `spd::PARALLEL_MIN` rows the columns are computed in two halves of equal work at
 /// once (column j costs O(n − j)).
 pub(crate) fn gram(
     kernel: &SeArdParams,
@@ -164,9 +173,7 @@ pub(crate) fn gram(
     n: usize,
     d: usize,
 ) -> Mat<f64> {
-    let z_cols: Vec<Vec<f64>> = (0..d)
-        .map(|t| (0..n).map(|i| z[i * d + t]).collect())
-        .collect();
+    let z_cols = columns_of(z, n, d);
     let mut k = Mat::<f64>::zeros(n, n);
     let fill = |mut cols: faer::MatMut<'_, f64>, first: usize| {
         for c in 0..cols.ncols() {
@@ -193,10 +200,10 @@ pub(crate) fn gram(
             exp_scaled_in_place(below, kernel.signal_var);
         }
     };
-    if n < PARALLEL_MIN {
+    if !parallel(n) {
         fill(k.as_mut(), 0);
     } else {
-        let split = ((n as f64) * (1.0 - std::f64::consts::FRAC_1_SQRT_2)) as usize;
+        let split = lower_columns_half(n);
         let (left, right) = k.as_mut().split_at_col_mut(split);
         crate::linalg::pool::join(|| fill(left, 0), || fill(right, split));
     }
@@ -204,7 +211,7 @@ pub(crate) fn gram(
 }
 
 /// Cholesky factor L of K_f + diag(σ²_{g(i)}) + δ I following the jitter schedule (δ relative
-/// to the mean diagonal); `fixed` forces one δ. On two cores from [`PARALLEL_MIN`] rows
+/// to the mean diagonal); `fixed` forces one δ. On two cores from `spd::PARALLEL_MIN` rows
 /// ([`crate::gp::spd`]).
 fn factor(
     kf: &Mat<f64>,
@@ -375,16 +382,14 @@ impl LmlFactor {
         };
         // Columns of A and of Z (one per output / input dimension).
         let a_cols: Vec<Vec<f64>> = (0..m).map(|j| col(&self.a, j)).collect();
-        let z_cols: Vec<Vec<f64>> = (0..d)
-            .map(|dd| (0..n).map(|i| z[i * d + dd]).collect())
-            .collect();
+        let z_cols = columns_of(z, n, d);
         let columns =
             |range: std::ops::Range<usize>| self.gradient_columns(&kinv, &a_cols, &z_cols, range);
-        if n < PARALLEL_MIN {
+        if !parallel(n) {
             return columns(0..n);
         }
-        // Column k costs O(n − k): the first n(1 − 1/√2) columns are half the work.
-        let split = ((n as f64) * (1.0 - std::f64::consts::FRAC_1_SQRT_2)) as usize;
+        // Column k costs O(n − k).
+        let split = lower_columns_half(n);
         let (mut grad, rest) =
             crate::linalg::pool::join(|| columns(0..split), || columns(split..n));
         for (g, r) in grad.iter_mut().zip(&rest) {

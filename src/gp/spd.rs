@@ -4,9 +4,10 @@
 //!
 //! Both split the matrix in 2 × 2 blocks at h = ⌊n/2⌋ and run their block products as two
 //! halves at once through [`pool::join`] (the process's compute threads, so no thread beyond
-//! them multiplies a matrix; see [`crate::linalg::pool`]). The split points depend only on n,
-//! so the result never depends on which thread ran which half. Below [`PARALLEL_MIN`] rows,
-//! or with one compute thread, they are faer's sequential routines, unchanged.
+//! them multiplies a matrix; see [`crate::linalg::pool`]). The blocks and split points depend
+//! only on n, so the result never depends on which thread ran which half, nor on how many
+//! compute threads there are (with one, `join` runs both halves on the caller). Below
+//! [`PARALLEL_MIN`] rows they are faer's sequential routines, unchanged.
 //!
 //! **Cholesky**, A = [A₁₁ ·; A₂₁ A₂₂] = L Lᵀ with L = [L₁₁ 0; L₂₁ L₂₂]:
 //! L₁₁ = chol(A₁₁), L₂₁ = A₂₁ L₁₁⁻ᵀ (rows independent: two halves), S = A₂₂ − L₂₁ L₂₁ᵀ (lower
@@ -28,6 +29,8 @@ use crate::linalg::pool;
 /// Orders below which the sequential routines run (the halves' products are then too small
 /// for the hand-off to pay).
 pub(crate) const PARALLEL_MIN: usize = 512;
+
+use BlockStructure::{Rectangular, TriangularLower, TriangularUpper};
 
 /// dst ← (`accum`: dst +) α · lhs · rhs over the given structures, on the calling thread.
 #[allow(clippy::too_many_arguments)]
@@ -54,8 +57,42 @@ fn mul(
     );
 }
 
-fn parallel(n: usize) -> bool {
-    n >= PARALLEL_MIN && pool::global().threads() >= 2
+/// Whether an order-n matrix takes the blocked path (module docs).
+pub(crate) fn parallel(n: usize) -> bool {
+    n >= PARALLEL_MIN
+}
+
+/// The column that splits the lower triangle of an order-n matrix into two halves of equal
+/// work when column j costs O(n − j): the first n(1 − 1/√2) columns hold half the entries.
+pub(crate) fn lower_columns_half(n: usize) -> usize {
+    ((n as f64) * (1.0 - std::f64::consts::FRAC_1_SQRT_2)) as usize
+}
+
+/// The row that splits the lower triangle of an order-n matrix into two halves of equal work
+/// when row i costs O(i): the first n/√2 rows hold half the entries.
+fn lower_rows_half(n: usize) -> usize {
+    ((n as f64) * std::f64::consts::FRAC_1_SQRT_2) as usize
+}
+
+/// M⁻¹ of a lower-triangular `m` (lower triangle; zeros above).
+fn invert_lower(m: MatRef<'_, f64>) -> Mat<f64> {
+    let mut inv = Mat::<f64>::zeros(m.nrows(), m.ncols());
+    invert_lower_triangular(inv.as_mut(), m, Par::Seq);
+    inv
+}
+
+/// The lower triangle of dst ← (`accum`: dst +) MᵀM for a lower-triangular `m`.
+fn lower_gram_of_lower(dst: MatMut<'_, f64>, accum: Accum, m: MatRef<'_, f64>) {
+    mul(
+        dst,
+        TriangularLower,
+        accum,
+        m.transpose(),
+        TriangularUpper,
+        m,
+        TriangularLower,
+        1.0,
+    );
 }
 
 /// The lower Cholesky factor L of `a` (L Lᵀ = a; only the lower triangle of `a` is read,
@@ -87,7 +124,7 @@ pub(crate) fn cholesky_lower(a: MatRef<'_, f64>) -> Option<Mat<f64>> {
     s.as_mut()
         .copy_from_triangular_lower(a.submatrix(h, h, r, r));
     {
-        let t = ((r as f64) * std::f64::consts::FRAC_1_SQRT_2) as usize;
+        let t = lower_rows_half(r);
         let l21 = l21t.transpose();
         let (top, bottom) = l21.split_at_row(t);
         let (s_top, _, s_bottom_left, s_bottom_right) = s.as_mut().split_at_mut(t, t);
@@ -95,34 +132,34 @@ pub(crate) fn cholesky_lower(a: MatRef<'_, f64>) -> Option<Mat<f64>> {
             || {
                 mul(
                     s_top,
-                    BlockStructure::TriangularLower,
+                    TriangularLower,
                     Accum::Add,
                     top,
-                    BlockStructure::Rectangular,
+                    Rectangular,
                     top.transpose(),
-                    BlockStructure::Rectangular,
+                    Rectangular,
                     -1.0,
                 )
             },
             move || {
                 mul(
                     s_bottom_left,
-                    BlockStructure::Rectangular,
+                    Rectangular,
                     Accum::Add,
                     bottom,
-                    BlockStructure::Rectangular,
+                    Rectangular,
                     top.transpose(),
-                    BlockStructure::Rectangular,
+                    Rectangular,
                     -1.0,
                 );
                 mul(
                     s_bottom_right,
-                    BlockStructure::TriangularLower,
+                    TriangularLower,
                     Accum::Add,
                     bottom,
-                    BlockStructure::Rectangular,
+                    Rectangular,
                     bottom.transpose(),
-                    BlockStructure::Rectangular,
+                    Rectangular,
                     -1.0,
                 );
             },
@@ -149,19 +186,8 @@ pub(crate) fn spd_inverse_lower(l: MatRef<'_, f64>) -> Mat<f64> {
     let n = l.nrows();
     if !parallel(n) {
         // faer's own sequence (llt::inverse): L⁻¹, then the lower triangle of L⁻ᵀL⁻¹.
-        let mut l_inv = Mat::<f64>::zeros(n, n);
-        invert_lower_triangular(l_inv.as_mut(), l, Par::Seq);
         let mut out = Mat::<f64>::zeros(n, n);
-        mul(
-            out.as_mut(),
-            BlockStructure::TriangularLower,
-            Accum::Replace,
-            l_inv.transpose(),
-            BlockStructure::TriangularUpper,
-            l_inv.as_ref(),
-            BlockStructure::TriangularLower,
-            1.0,
-        );
+        lower_gram_of_lower(out.as_mut(), Accum::Replace, invert_lower(l).as_ref());
         return out;
     }
     let h = n / 2;
@@ -169,50 +195,48 @@ pub(crate) fn spd_inverse_lower(l: MatRef<'_, f64>) -> Mat<f64> {
     let l11 = l.submatrix(0, 0, h, h);
     let l21 = l.submatrix(h, 0, r, h);
     let l22 = l.submatrix(h, h, r, r);
-    let invert = |t: MatRef<'_, f64>| {
-        let mut m = Mat::<f64>::zeros(t.nrows(), t.ncols());
-        invert_lower_triangular(m.as_mut(), t, Par::Seq);
-        m
-    };
-    let (p, q) = pool::join(|| invert(l11), || invert(l22));
+    let (p, q) = pool::join(|| invert_lower(l11), || invert_lower(l22));
     // T = L₂₁ P (rows in two halves), C = −Q T (columns in two halves).
     let mut tm = Mat::<f64>::zeros(r, h);
     {
         let (top, bottom) = tm.as_mut().split_at_row_mut(r / 2);
         let (l21_top, l21_bottom) = l21.split_at_row(r / 2);
         let p = p.as_ref();
-        let product = |dst: MatMut<'_, f64>, lhs: MatRef<'_, f64>| {
+        let times_p = |dst: MatMut<'_, f64>, lhs: MatRef<'_, f64>| {
             mul(
                 dst,
-                BlockStructure::Rectangular,
+                Rectangular,
                 Accum::Replace,
                 lhs,
-                BlockStructure::Rectangular,
+                Rectangular,
                 p,
-                BlockStructure::TriangularLower,
+                TriangularLower,
                 1.0,
             )
         };
-        pool::join(|| product(top, l21_top), || product(bottom, l21_bottom));
+        pool::join(|| times_p(top, l21_top), || times_p(bottom, l21_bottom));
     }
     let mut c = Mat::<f64>::zeros(r, h);
     {
         let (left, right) = c.as_mut().split_at_col_mut(h / 2);
         let (t_left, t_right) = tm.as_ref().split_at_col(h / 2);
         let q = q.as_ref();
-        let product = |dst: MatMut<'_, f64>, rhs: MatRef<'_, f64>| {
+        let minus_q_times = |dst: MatMut<'_, f64>, rhs: MatRef<'_, f64>| {
             mul(
                 dst,
-                BlockStructure::Rectangular,
+                Rectangular,
                 Accum::Replace,
                 q,
-                BlockStructure::TriangularLower,
+                TriangularLower,
                 rhs,
-                BlockStructure::Rectangular,
+                Rectangular,
                 -1.0,
             )
         };
-        pool::join(|| product(left, t_left), || product(right, t_right));
+        pool::join(
+            || minus_q_times(left, t_left),
+            || minus_q_times(right, t_right),
+        );
     }
     let mut out = Mat::<f64>::zeros(n, n);
     {
@@ -222,49 +246,33 @@ pub(crate) fn spd_inverse_lower(l: MatRef<'_, f64>) -> Mat<f64> {
             || {
                 // PᵀP + CᵀC, lower triangle.
                 let mut x11 = x11;
-                mul(
-                    x11.as_mut(),
-                    BlockStructure::TriangularLower,
-                    Accum::Replace,
-                    p.transpose(),
-                    BlockStructure::TriangularUpper,
-                    p,
-                    BlockStructure::TriangularLower,
-                    1.0,
-                );
+                lower_gram_of_lower(x11.as_mut(), Accum::Replace, p);
+                let ct = c.transpose();
                 mul(
                     x11,
-                    BlockStructure::TriangularLower,
+                    TriangularLower,
                     Accum::Add,
-                    c.transpose(),
-                    BlockStructure::Rectangular,
+                    ct,
+                    Rectangular,
                     c,
-                    BlockStructure::Rectangular,
+                    Rectangular,
                     1.0,
                 );
             },
             move || {
                 // QᵀC, and QᵀQ's lower triangle.
+                let qt = q.transpose();
                 mul(
                     x21,
-                    BlockStructure::Rectangular,
+                    Rectangular,
                     Accum::Replace,
-                    q.transpose(),
-                    BlockStructure::TriangularUpper,
+                    qt,
+                    TriangularUpper,
                     c,
-                    BlockStructure::Rectangular,
+                    Rectangular,
                     1.0,
                 );
-                mul(
-                    x22,
-                    BlockStructure::TriangularLower,
-                    Accum::Replace,
-                    q.transpose(),
-                    BlockStructure::TriangularUpper,
-                    q,
-                    BlockStructure::TriangularLower,
-                    1.0,
-                );
+                lower_gram_of_lower(x22, Accum::Replace, q);
             },
         );
     }
